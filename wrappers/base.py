@@ -1,0 +1,148 @@
+"""The base every advgym domain implements: controllable initial conditions x and a failure flag C.
+
+An :class:`InitialConditionWrapper` turns an ordinary Gymnasium env into an evaluation domain in the
+sense of Uesato et al. (2019), Section 2: every episode starts from an explicit initial condition
+``x`` (drawn from the domain's distribution ``P_X`` unless given) and reports whether it ended in a
+catastrophic failure ``C``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+ALLOWED_RESET_OPTIONS = frozenset({"initial_condition"})
+
+
+class InitialConditionWrapper(gym.Wrapper):
+    """Base wrapper exposing controllable initial conditions and a failure indicator.
+
+    Subclasses set :attr:`initial_condition_space` and :attr:`initial_condition_names` in their
+    constructor and implement :meth:`sample_initial_conditions`, :meth:`_reset_to` and
+    :meth:`_is_failure`.
+
+    * ``reset(seed=s, options={"initial_condition": x})`` starts the episode at exactly ``x``;
+      without an x, one is drawn from ``P_X`` with the wrapper's own seeded generator.
+    * :meth:`set_next_initial_condition` does the same for the next reset: SB3's VecEnv
+      auto-reset calls ``reset()`` with no options (SB3 issue #1790).
+    * ``info["initial_condition"]`` (the episode's x) is present at reset and on every step;
+      ``info["failure"]`` (bool) on every step. A failure terminates the episode; a time-limit
+      truncation is never a failure.
+    """
+
+    initial_condition_space: spaces.Box
+    initial_condition_names: tuple[str, ...]
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self._next_initial_condition: np.ndarray | None = None
+        self._initial_condition: np.ndarray | None = None
+        self._x_rng: np.random.Generator | None = None
+
+    # -- what a domain implements ---------------------------------------------------------------
+    def sample_initial_conditions(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """Draw ``n`` i.i.d. initial conditions from ``P_X``; returns shape ``(n, d)``."""
+        raise NotImplementedError
+
+    def _reset_to(self, initial_condition: np.ndarray, seed: int | None) -> tuple[Any, dict]:
+        """Reset the inner env with ``seed`` and put it exactly at ``initial_condition``."""
+        raise NotImplementedError
+
+    def _is_failure(self, obs: Any, terminated: bool, truncated: bool, info: dict) -> bool:
+        """Whether the step that produced ``(obs, terminated, truncated, info)`` is a catastrophe."""
+        raise NotImplementedError
+
+    def config(self) -> dict[str, Any]:
+        """The wrapper's configuration as JSON-able values (recorded in datasets and reports)."""
+        return {}
+
+    # -- the contract ---------------------------------------------------------------------------
+    @property
+    def initial_condition(self) -> np.ndarray | None:
+        """The x of the current episode (None before the first reset)."""
+        return None if self._initial_condition is None else self._initial_condition.copy()
+
+    def validate_initial_condition(self, initial_condition: Sequence[float] | np.ndarray) -> np.ndarray:
+        """Return ``initial_condition`` as a float64 vector, or raise ``ValueError`` naming the problem."""
+        names = self.initial_condition_names
+        try:
+            x = np.asarray(initial_condition, dtype=np.float64)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"initial_condition must be a vector of {len(names)} floats, got {initial_condition!r}") from e
+        if x.shape != (len(names),):
+            raise ValueError(
+                f"initial_condition has shape {x.shape}, expected ({len(names)},) for {type(self).__name__} "
+                f"with components {names}"
+            )
+        low, high = self.initial_condition_space.low, self.initial_condition_space.high
+        for i, name in enumerate(names):
+            if not np.isfinite(x[i]):
+                raise ValueError(f"initial_condition component {name!r} (index {i}) is {x[i]}, expected a finite value")
+            if not (low[i] <= x[i] <= high[i]):
+                raise ValueError(
+                    f"initial_condition component {name!r} (index {i}) = {x[i]:.6g} lies outside "
+                    f"[{low[i]:.6g}, {high[i]:.6g}]"
+                )
+        return x
+
+    def set_next_initial_condition(self, initial_condition: Sequence[float] | np.ndarray | None) -> None:
+        """Use ``initial_condition`` for the next reset (survives VecEnv auto-reset); None clears it."""
+        self._next_initial_condition = (
+            None if initial_condition is None else self.validate_initial_condition(initial_condition)
+        )
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        """Reset to ``options["initial_condition"]``, the x set for the next reset, or a draw from P_X."""
+        options = dict(options or {})
+        unknown = set(options) - ALLOWED_RESET_OPTIONS
+        if unknown:
+            raise ValueError(
+                f"unknown reset option(s) {sorted(unknown)} for {type(self).__name__}; "
+                f"the only option is 'initial_condition'"
+            )
+        if seed is not None or self._x_rng is None:
+            self._x_rng = np.random.default_rng(seed)
+        if options.get("initial_condition") is not None:
+            x = self.validate_initial_condition(options["initial_condition"])
+        elif self._next_initial_condition is not None:
+            x = self._next_initial_condition
+        else:
+            x = self.validate_initial_condition(self.sample_initial_conditions(1, self._x_rng)[0])
+        self._next_initial_condition = None
+        self._initial_condition = x
+        obs, info = self._reset_to(x.copy(), seed)
+        info = dict(info)
+        info["initial_condition"] = x.copy()
+        info["failure"] = False
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        """Step the inner env; add ``info["failure"]`` and ``info["initial_condition"]``."""
+        if self._initial_condition is None:
+            raise gym.error.ResetNeeded("Cannot call step() before reset()")
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        failure = bool(self._is_failure(obs, bool(terminated), bool(truncated), info))
+        info = dict(info)
+        info["failure"] = failure
+        info["initial_condition"] = self._initial_condition.copy()
+        return obs, reward, bool(terminated) or failure, bool(truncated) and not failure, info
+
+
+def box_mixture_sample(
+    rng: np.random.Generator,
+    n: int,
+    nominal_low: np.ndarray,
+    nominal_high: np.ndarray,
+    wide_low: np.ndarray,
+    wide_high: np.ndarray,
+    hard_fraction: float,
+) -> np.ndarray:
+    """Draw ``n`` points from a mixture of two uniform boxes: nominal w.p. 1 - hard_fraction, else wide."""
+    hard = rng.random(n) < hard_fraction
+    nominal = rng.uniform(nominal_low, nominal_high, size=(n, len(nominal_low)))
+    wide = rng.uniform(wide_low, wide_high, size=(n, len(wide_low)))
+    return np.where(hard[:, None], wide, nominal)

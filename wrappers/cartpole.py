@@ -1,0 +1,70 @@
+"""CartPole with controllable initial state: the fast domain for tests, the quick start and benchmarks."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+from gymnasium.wrappers import TimeLimit
+
+from advgym.wrappers.base import InitialConditionWrapper, box_mixture_sample
+
+NAMES = ("cart_position", "cart_velocity", "pole_angle", "pole_angular_velocity")
+
+
+class CartPoleScenario(InitialConditionWrapper):
+    """Gymnasium CartPole whose episode starts at an explicit state x; id ``advgym/CartPole-v0``.
+
+    x = (cart_position [m], cart_velocity [m/s], pole_angle [rad], pole_angular_velocity [rad/s]).
+
+    P_X is a mixture: with probability ``1 - hard_fraction`` (default 0.9) x is uniform on
+    Gymnasium's own start box ±0.05 in every component; otherwise it is uniform on the wide box
+    ``initial_condition_space`` = ±1.5 m, ±1.5 m/s, ±0.15 rad, ±1.5 rad/s, which holds states that are
+    hard or impossible to recover. Failure C: the pole falls past 12° or the cart leaves ±2.4 m before
+    the time limit (``horizon`` steps, default 200); reaching the limit is a success.
+
+    Example:
+        >>> import gymnasium as gym, advgym
+        >>> env = gym.make("advgym/CartPole-v0")
+        >>> obs, info = env.reset(seed=0, options={"initial_condition": [0.0, 0.0, 0.1, 0.0]})
+        >>> info["initial_condition"].tolist()
+        [0.0, 0.0, 0.1, 0.0]
+    """
+
+    def __init__(self, horizon: int = 200, hard_fraction: float = 0.1, render_mode: str | None = None) -> None:
+        if not isinstance(horizon, int) or horizon <= 0:
+            raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
+        if not 0.0 <= hard_fraction <= 1.0:
+            raise ValueError(f"hard_fraction must be in [0, 1], got {hard_fraction!r}")
+        super().__init__(TimeLimit(CartPoleEnv(render_mode=render_mode), max_episode_steps=horizon))
+        self.horizon = horizon
+        self.hard_fraction = hard_fraction
+        self._wide = np.array([1.5, 1.5, 0.15, 1.5])
+        self._nominal = np.full(4, 0.05)
+        self.initial_condition_space = spaces.Box(-self._wide, self._wide, dtype=np.float64)
+        self.initial_condition_names = NAMES
+
+    def config(self) -> dict[str, Any]:
+        return {"horizon": self.horizon, "hard_fraction": self.hard_fraction}
+
+    def sample_initial_conditions(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        return box_mixture_sample(rng, n, -self._nominal, self._nominal, -self._wide, self._wide, self.hard_fraction)
+
+    def _reset_to(self, initial_condition: np.ndarray, seed: int | None) -> tuple[Any, dict]:
+        _, info = self.env.reset(seed=seed)
+        cartpole = self.env.unwrapped
+        assert isinstance(cartpole, CartPoleEnv)
+        cartpole.state = initial_condition.copy()
+        cartpole.steps_beyond_terminated = None
+        return np.array(cartpole.state, dtype=np.float32), info
+
+    def _is_failure(self, obs: Any, terminated: bool, truncated: bool, info: dict) -> bool:
+        return terminated
+
+
+def make_cartpole(horizon: int = 200, hard_fraction: float = 0.1, render_mode: str | None = None) -> gym.Env:
+    """Entry point of ``advgym/CartPole-v0``."""
+    return CartPoleScenario(horizon=horizon, hard_fraction=hard_fraction, render_mode=render_mode)

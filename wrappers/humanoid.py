@@ -1,0 +1,119 @@
+"""MuJoCo Humanoid Stand: stand without falling from a perturbed start (the paper's Humanoid Stand)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from advgym.wrappers.base import InitialConditionWrapper
+
+_ROOT_QPOS = ("root_z", "root_qw", "root_qx", "root_qy", "root_qz")
+_ROOT_QVEL = ("root_vx", "root_vy", "root_vz", "root_wx", "root_wy", "root_wz")
+
+
+class HumanoidStandScenario(InitialConditionWrapper):
+    """Gymnasium ``Humanoid-v5`` with the forward reward off; id ``advgym/HumanoidStand-v0``.
+
+    x is the perturbation added to the standing start pose, 45 components:
+
+    * ``qpos:<name>`` (22): the torso height ``root_z``, the four torso quaternion entries
+      (renormalised by MuJoCo, as Gymnasium's own reset noise is) and the 17 joint angles [rad];
+    * ``qvel:<name>`` (23): the torso's linear and angular velocity and the 17 joint velocities.
+
+    The root's horizontal position is not perturbed (the task is invariant to it).
+
+    P_X: ``x = s * u`` with ``u`` uniform on [-1, 1]^45 and a per-episode scale ``s`` that is
+    ``small_scale`` (default 0.02) with probability ``1 - hard_fraction`` and ``large_scale``
+    (default 0.1) with probability ``hard_fraction`` (default 0.1): most starts are small jolts a
+    trained stander absorbs, a few are shoves that can topple it.
+    ``initial_condition_space`` is the box ±``large_scale``.
+
+    Failure C: the torso height leaves (1.0, 2.0) m — the humanoid falls — within ``horizon``
+    steps (default 300 = 4.5 s of simulation). 300 steps is long enough that balance must be held
+    (a passive body falls within ≈ 40 steps) and short enough for ≈ 0.2 s episodes here.
+
+    The observation is Humanoid-v5's 45-dimensional position and velocity part (without cinert,
+    cvel, qfrc_actuator and cfrc_ext, ``full_observation=False``), with which PPO learns to stand
+    here; ``full_observation=True`` gives the stock 348 dimensions.
+    """
+
+    def __init__(
+        self,
+        horizon: int = 300,
+        small_scale: float = 0.02,
+        large_scale: float = 0.1,
+        hard_fraction: float = 0.1,
+        full_observation: bool = False,
+        render_mode: str | None = None,
+    ) -> None:
+        if not isinstance(horizon, int) or horizon <= 0:
+            raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
+        if not 0.0 < small_scale <= large_scale:
+            raise ValueError(f"need 0 < small_scale <= large_scale, got {small_scale!r}, {large_scale!r}")
+        if not 0.0 <= hard_fraction <= 1.0:
+            raise ValueError(f"hard_fraction must be in [0, 1], got {hard_fraction!r}")
+        reduced = not full_observation
+        env = gym.make(
+            "Humanoid-v5",
+            forward_reward_weight=0.0,
+            reset_noise_scale=0.0,
+            include_cinert_in_observation=not reduced,
+            include_cvel_in_observation=not reduced,
+            include_qfrc_actuator_in_observation=not reduced,
+            include_cfrc_ext_in_observation=not reduced,
+            max_episode_steps=horizon,
+            render_mode=render_mode,
+            disable_env_checker=True,
+        )
+        super().__init__(env)
+        self.horizon = horizon
+        self.small_scale = small_scale
+        self.large_scale = large_scale
+        self.hard_fraction = hard_fraction
+        self.full_observation = full_observation
+        model = env.unwrapped.model  # type: ignore[attr-defined]
+        joints = [model.joint(j).name for j in range(1, model.njnt)]
+        self.initial_condition_names = (
+            tuple(f"qpos:{n}" for n in _ROOT_QPOS + tuple(joints))
+            + tuple(f"qvel:{n}" for n in _ROOT_QVEL + tuple(joints))
+        )
+        self._nq, self._nv = model.nq, model.nv
+        d = len(self.initial_condition_names)
+        assert d == (self._nq - 2) + self._nv
+        self.initial_condition_space = spaces.Box(-large_scale, large_scale, shape=(d,), dtype=np.float64)
+
+    def config(self) -> dict[str, Any]:
+        return {
+            "horizon": self.horizon,
+            "small_scale": self.small_scale,
+            "large_scale": self.large_scale,
+            "hard_fraction": self.hard_fraction,
+            "full_observation": self.full_observation,
+        }
+
+    def sample_initial_conditions(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        d = len(self.initial_condition_names)
+        scale = np.where(rng.random(n) < self.hard_fraction, self.large_scale, self.small_scale)
+        return scale[:, None] * rng.uniform(-1.0, 1.0, size=(n, d))
+
+    def _reset_to(self, initial_condition: np.ndarray, seed: int | None) -> tuple[Any, dict]:
+        _, info = self.env.reset(seed=seed)
+        mujoco_env = self.env.unwrapped
+        qpos = mujoco_env.init_qpos.copy()  # type: ignore[attr-defined]
+        qvel = mujoco_env.init_qvel.copy()  # type: ignore[attr-defined]
+        n_pos = self._nq - 2
+        qpos[2:] += initial_condition[:n_pos]
+        qvel += initial_condition[n_pos:]
+        mujoco_env.set_state(qpos, qvel)  # type: ignore[attr-defined]
+        return mujoco_env._get_obs(), info  # type: ignore[attr-defined]
+
+    def _is_failure(self, obs: Any, terminated: bool, truncated: bool, info: dict) -> bool:
+        return terminated
+
+
+def make_humanoid_stand(**kwargs: Any) -> gym.Env:
+    """Entry point of ``advgym/HumanoidStand-v0``."""
+    return HumanoidStandScenario(**kwargs)
