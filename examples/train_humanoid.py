@@ -1,0 +1,133 @@
+"""Train PPO to stand on advgym/HumanoidStand-v0, recording (x, θ, C) with AVFDataCallback.
+
+Writes a run directory: ``model.zip`` (+ ``model.obs_norm.npz``), tagged ``checkpoints/``, the
+training-time ``dataset/`` and the TensorBoard log ``tb/``. Resumable: run the same command again
+after an interruption and it continues from the last saved state (``resume/``).
+
+    python examples/train_humanoid.py --run-dir runs/humanoid --total-timesteps 3000000
+
+The recipe (45-dim observation, VecNormalize, PPO [256, 256] tanh, log_std_init -1) is the one that
+learned to stand on this kind of machine (see ECOSYSTEM-NOTES); ≈ 1,000–1,500 steps/s on one core.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from _common import load_vec_normalize, parse_config, save_config, save_vec_normalize
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.vec_env import VecNormalize
+
+from advgym import AVFDataCallback, make_training_env
+from advgym.callbacks import save_obs_normalization
+
+
+@dataclass
+class Config:
+    """Train a standing humanoid with PPO and record its training-time failures."""
+
+    run_dir: str = field(default="runs/humanoid", metadata={"help": "output run directory"})
+    total_timesteps: int = field(default=3_000_000, metadata={"help": "environment steps in total"})
+    n_envs: int = field(default=8, metadata={"help": "sub-envs (DummyVecEnv)"})
+    max_noise: float = field(default=0.2, metadata={"help": "exploration noise spread over sub-envs from 0 to this"})
+    seed: int = field(default=0, metadata={"help": "seed of envs, noise and PPO"})
+    checkpoint_freq: int = field(default=250_000, metadata={"help": "timesteps between tagged checkpoints"})
+    resume_every: int = field(default=100_000, metadata={"help": "timesteps between resumable saves"})
+
+
+class ResumeSaver(BaseCallback):
+    """Every ``every`` steps save the model and VecNormalize statistics needed to continue training."""
+
+    def __init__(self, resume_dir: Path, every: int, data_callback: AVFDataCallback) -> None:
+        super().__init__()
+        self.resume_dir, self.every, self.data_callback, self._last = resume_dir, every, data_callback, 0
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps - self._last >= self.every:
+            self._last = self.num_timesteps
+            self.save()
+        return True
+
+    def save(self) -> None:
+        self.resume_dir.mkdir(parents=True, exist_ok=True)
+        self.data_callback.flush()
+        self.model.save(self.resume_dir / "model.zip")
+        vec_normalize = self.model.get_vec_normalize_env()
+        assert vec_normalize is not None
+        save_vec_normalize(vec_normalize, self.resume_dir / "vec_normalize.npz")
+        state = {"num_timesteps": self.num_timesteps, "last_checkpoint": self.data_callback._last_checkpoint}
+        (self.resume_dir / "state.json").write_text(json.dumps(state))
+
+
+def main(config: Config) -> None:
+    torch.set_num_threads(1)
+    run_dir = Path(config.run_dir)
+    save_config(config, run_dir)
+    env = VecNormalize(
+        make_training_env(
+            "advgym/HumanoidStand-v0",
+            n_envs=config.n_envs,
+            noise_levels=np.linspace(0.0, config.max_noise, config.n_envs),
+            seed=config.seed,
+        )
+    )
+    resume_dir = run_dir / "resume"
+    data_callback = AVFDataCallback(run_dir, flush_every=500, checkpoint_freq=config.checkpoint_freq)
+    data_callback.total_timesteps_override = config.total_timesteps
+    if (resume_dir / "state.json").is_file():
+        state = json.loads((resume_dir / "state.json").read_text())
+        model = PPO.load(resume_dir / "model.zip", env=env, device="cpu")
+        load_vec_normalize(env, resume_dir / "vec_normalize.npz")
+        data_callback._last_checkpoint = state["last_checkpoint"]
+        remaining = config.total_timesteps - state["num_timesteps"]
+        print(f"resuming at {state['num_timesteps']} timesteps, {remaining} to go")
+        # Episodes recorded after the last resumable save would be recorded twice: drop them.
+        _drop_shards_after(run_dir / "dataset", state["num_timesteps"])
+    else:
+        model = PPO(
+            "MlpPolicy",
+            env,
+            n_steps=512,
+            batch_size=512,
+            n_epochs=10,
+            learning_rate=3e-4,
+            policy_kwargs=dict(net_arch=dict(pi=[256, 256], vf=[256, 256]), activation_fn=torch.nn.Tanh, log_std_init=-1),
+            tensorboard_log=str(run_dir / "tb"),
+            seed=config.seed,
+            device="cpu",
+        )
+        remaining = config.total_timesteps
+    saver = ResumeSaver(resume_dir, config.resume_every, data_callback)
+    try:
+        if remaining > 0:
+            model.learn(remaining, callback=CallbackList([data_callback, saver]), reset_num_timesteps=False)
+    finally:
+        data_callback.flush()
+        saver.save()
+    model.save(run_dir / "model.zip")
+    save_obs_normalization(env, run_dir / "model.zip")
+    print(f"done: {data_callback.episodes} episodes, {data_callback.failures} failures recorded; {dataclasses.asdict(config)}")
+
+
+def _drop_shards_after(dataset_dir: Path, num_timesteps: int) -> None:
+    for shard in sorted(dataset_dir.glob("shard-*.npz")):
+        with np.load(shard, allow_pickle=False) as data:
+            keep = data["timestep"] <= num_timesteps
+            if keep.all():
+                continue
+            arrays = {k: data[k][keep] for k in data.files}
+        if keep.any():
+            np.savez(shard.with_suffix(".tmp.npz"), **arrays)
+            shard.with_suffix(".tmp.npz").replace(shard)
+        else:
+            shard.unlink()
+
+
+if __name__ == "__main__":
+    main(parse_config(Config))
