@@ -1,0 +1,213 @@
+"""A one-step domain whose failure probability f*(x) is known exactly: the test bed for the statistics.
+
+Every real domain hides f*(x) = P(C = 1 | x) behind a simulator, so nothing can check an estimator
+or an adversary against the truth there. :class:`SyntheticScenario` makes f* a formula: an episode
+is a single step from ``x``, which fails with probability ``f*(x)`` (a sharp logistic bump), with
+the coin flipped by the generator the episode seed fixes. So ``p = E_{P_X}[f*]`` is an integral,
+computed by :meth:`SyntheticScenario.true_failure_probability`, and the failure probability of the
+best of ``n`` candidates, the quantity the AVF adversary's cost depends on, is one more integral
+(:meth:`SyntheticScenario.argmax_failure_probability`).
+
+The action picks the agent: an agent that always takes action ``a`` fails with probability
+``action_scales[a] * f*(x)``, so :class:`ConstantActionPolicy` agents have different known
+failure probabilities (for model selection).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from scipy import integrate
+
+from advgym.wrappers.base import InitialConditionWrapper
+
+# The bump must fit inside the unit box with this many logistic widths to spare, so the mass
+# outside the box, which the exact formulas below leave out, is below exp(-40) ≈ 4e-18 of the peak.
+_TAIL_WIDTHS = 40.0
+
+
+def _logistic(z: np.ndarray | float) -> np.ndarray:
+    return np.asarray(0.5 * (1.0 + np.tanh(0.5 * np.asarray(z, dtype=np.float64))))
+
+
+class _OneStepEnv(gym.Env):
+    """The raw env: the observation is x; the single step fails with probability scale[a]·f*(x)."""
+
+    metadata: dict[str, Any] = {"render_modes": []}
+
+    def __init__(self, scenario: SyntheticScenario) -> None:
+        self._scenario = scenario
+        d = scenario.dim
+        self.observation_space = spaces.Box(0.0, 1.0, shape=(d,), dtype=np.float64)
+        self.action_space = spaces.Discrete(len(scenario.action_scales))
+        self.x = np.zeros(d)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
+        super().reset(seed=seed)
+        return self.x.copy(), {}
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        if not self.action_space.contains(action):
+            raise ValueError(f"action {action!r} is not in {self.action_space}")
+        failed = bool(self.np_random.random() < self._scenario.failure_probability(self.x, int(action)))
+        # The episode is over either way (terminated, not truncated: there is nothing left to bootstrap).
+        return self.x.copy(), -1.0 if failed else 0.0, True, False, {"synthetic_failure": failed}
+
+
+class SyntheticScenario(InitialConditionWrapper):
+    """One-step episodes with an analytic failure probability; id ``advgym/Synthetic-v0``.
+
+    x is uniform on the unit box [0, 1]^dim (P_X). Only the first ``min(dim, 2)`` components
+    matter: with r the distance of those components from ``center``,
+    ``f*(x) = 1 / (1 + exp((r - radius) / width))``, a disc of radius ``radius`` where failure is
+    near certain, with logistic edges of width ``width``. The defaults give ``p ≈ 1.0e-3``.
+    The episode's single step fails with probability ``action_scales[a] * f*(x)`` for action
+    ``a``; the observation is x itself and the reward is -1 on failure, 0 otherwise.
+
+    Example:
+        >>> import gymnasium as gym, advgym
+        >>> env = gym.make("advgym/Synthetic-v0")
+        >>> scenario = env.get_wrapper_attr("true_failure_probability")
+        >>> round(scenario() * 1e3, 2)
+        1.02
+    """
+
+    def __init__(
+        self,
+        dim: int = 2,
+        center: Sequence[float] | None = None,
+        radius: float = 0.0165,
+        width: float = 0.004,
+        action_scales: Sequence[float] = (1.0, 0.5, 0.25, 0.1),
+        render_mode: str | None = None,
+    ) -> None:
+        if not isinstance(dim, int) or dim < 1:
+            raise ValueError(f"dim must be a positive integer, got {dim!r}")
+        k = min(dim, 2)
+        center_arr = np.full(k, 0.5) if center is None else np.asarray(center, dtype=np.float64)
+        if center_arr.shape != (k,):
+            raise ValueError(f"center must have {k} components (the bump lives on the first {k}), got {center!r}")
+        if not (radius > 0.0 and width > 0.0):
+            raise ValueError(f"radius and width must be positive, got radius={radius!r}, width={width!r}")
+        edge = float(np.min(np.minimum(center_arr, 1.0 - center_arr)))
+        if edge < radius + _TAIL_WIDTHS * width:
+            raise ValueError(
+                f"the bump (center {center_arr.tolist()}, radius {radius}, width {width}) must lie inside the unit box "
+                f"with {_TAIL_WIDTHS:.0f} widths to spare (distance to the nearest edge is {edge:.4g}); "
+                "move the center inwards or shrink radius/width"
+            )
+        scales = np.asarray(action_scales, dtype=np.float64)
+        if scales.ndim != 1 or len(scales) == 0 or np.any(scales < 0.0) or np.any(scales > 1.0):
+            raise ValueError(f"action_scales must be a non-empty list of numbers in [0, 1], got {action_scales!r}")
+        self.dim = dim
+        self.center = center_arr
+        self.radius = float(radius)
+        self.width = float(width)
+        self.action_scales = tuple(float(s) for s in scales)
+        self._edge = edge
+        super().__init__(_OneStepEnv(self))
+        self.initial_condition_space = spaces.Box(0.0, 1.0, shape=(dim,), dtype=np.float64)
+        self.initial_condition_names = tuple(f"x{i}" for i in range(dim))
+
+    def config(self) -> dict[str, Any]:
+        return {
+            "dim": self.dim,
+            "center": self.center.tolist(),
+            "radius": self.radius,
+            "width": self.width,
+            "action_scales": list(self.action_scales),
+        }
+
+    def sample_initial_conditions(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        return rng.random((n, self.dim))
+
+    def _reset_to(self, initial_condition: np.ndarray, seed: int | None) -> tuple[Any, dict]:
+        inner = self.env.unwrapped
+        assert isinstance(inner, _OneStepEnv)
+        inner.x = initial_condition.copy()
+        return self.env.reset(seed=seed)
+
+    def _is_failure(self, obs: Any, terminated: bool, truncated: bool, info: dict) -> bool:
+        return bool(info["synthetic_failure"])
+
+    # -- the truth ------------------------------------------------------------------------------
+    def _scale(self, action: int) -> float:
+        if not (isinstance(action, (int, np.integer)) and 0 <= action < len(self.action_scales)):
+            raise ValueError(f"action must be an integer in [0, {len(self.action_scales)}), got {action!r}")
+        return self.action_scales[int(action)]
+
+    def failure_probability(self, x: np.ndarray | Sequence[float], action: int = 0) -> np.ndarray:
+        """f*(x) for the agent that takes ``action``: shape ``(n,)`` for x of shape ``(n, dim)``, else ``()``."""
+        x = np.asarray(x, dtype=np.float64)
+        if x.shape[-1:] != (self.dim,):
+            raise ValueError(f"x must have shape (n, {self.dim}) or ({self.dim},), got {x.shape}")
+        r = np.linalg.norm(x[..., : len(self.center)] - self.center, axis=-1)
+        return self._scale(action) * _logistic((self.radius - r) / self.width)
+
+    def _ball_measure(self, t: float) -> float:
+        """P_X(r ≤ t) for t inside the box: the length 2t (1-D) or the area πt² (2-D)."""
+        return 2.0 * t if len(self.center) == 1 else float(np.pi * t * t)
+
+    def _expected_profile(self, n_candidates: int) -> float:
+        """E[b(R)] where R is the smallest distance among ``n_candidates`` draws from P_X.
+
+        Integration by parts: E[b(R)] = ∫ -b'(t) P(R ≤ t) dt with P(R ≤ t) = 1 - (1 - A(t))^n and
+        -b'(t) = σ(z)(1 - σ(z)) / width, z = (radius - t) / width. Up to the nearest edge A(t) is
+        the ball measure; beyond it the integrand is below exp(-40) (checked in the constructor).
+        """
+
+        def integrand(t: float) -> float:
+            s = float(_logistic((self.radius - t) / self.width))
+            return s * (1.0 - s) / self.width * -np.expm1(n_candidates * np.log1p(-self._ball_measure(t)))
+
+        points = [self.radius + k * self.width for k in (-5, 0, 5)]
+        total, _ = integrate.quad(
+            integrand, 0.0, self._edge, points=[p for p in points if 0 < p < self._edge], limit=200
+        )
+        # b(0) < 1, so the atom at t = 0 (P(R ≤ 0) = 0) contributes nothing; the boundary term is b(edge) ≈ 0.
+        return float(total)
+
+    def true_failure_probability(self, action: int = 0) -> float:
+        """p = E_{P_X}[f*(x)] for the agent that takes ``action``, by exact 1-D integration."""
+        return self._scale(action) * self._expected_profile(1)
+
+    def argmax_failure_probability(self, n_candidates: int, action: int = 0) -> float:
+        """E[f*(x̂)] where x̂ maximises f* over ``n_candidates`` i.i.d. draws from P_X (Algorithm 2, f = f*).
+
+        The oracle AVF adversary runs x̂, so its episodes to the first failure are geometric with
+        mean ``1 / argmax_failure_probability(n)``.
+        """
+        if not isinstance(n_candidates, (int, np.integer)) or n_candidates < 1:
+            raise ValueError(f"n_candidates must be a positive integer, got {n_candidates!r}")
+        return self._scale(action) * self._expected_profile(int(n_candidates))
+
+
+class ConstantActionPolicy:
+    """An agent for :class:`SyntheticScenario` that always takes ``action`` (picklable, so workers can run it)."""
+
+    def __init__(self, action: int) -> None:
+        self.action = int(action)
+
+    def __call__(self, obs: Any) -> int:
+        return self.action
+
+    def __repr__(self) -> str:
+        return f"ConstantActionPolicy({self.action})"
+
+
+def make_synthetic(
+    dim: int = 2,
+    center: Sequence[float] | None = None,
+    radius: float = 0.0165,
+    width: float = 0.004,
+    action_scales: Sequence[float] = (1.0, 0.5, 0.25, 0.1),
+    render_mode: str | None = None,
+) -> gym.Env:
+    """Entry point of ``advgym/Synthetic-v0``."""
+    return SyntheticScenario(
+        dim=dim, center=center, radius=radius, width=width, action_scales=action_scales, render_mode=render_mode
+    )
