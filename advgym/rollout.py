@@ -1,0 +1,412 @@
+"""Run episodes at exact initial conditions and seeds, in parallel, streaming outcomes in input order.
+
+Every adversary and estimator in advgym reduces to "run the policy from these initial conditions x
+with these seeds and tell me which episodes failed". :class:`RolloutEngine` does that with a pool of
+worker processes (one per CPU core by default); each worker builds its env and loads its policy
+once. Episode ``i`` is fully determined by ``(x_i, seed_i)`` and the policy, so the outcomes do not
+depend on the number of workers. :meth:`RolloutEngine.run` yields outcomes in input order as soon
+as they (and all before them) are done, so a failure search can stop at its first failure and an
+evaluation can persist each outcome as it arrives.
+
+Example:
+    >>> import advgym
+    >>> from advgym.rollout import episode_seeds, run_episodes
+    >>> xs = [[0.0, 0.0, 0.1, 0.0], [0.0, 0.0, -0.1, 0.0]]
+    >>> outcomes = run_episodes(lambda obs: int(obs[2] > 0), "advgym/CartPole-v0", xs, episode_seeds(0, 2),
+    ...                         workers=1, progress=False)
+    >>> [o.length for o in outcomes]
+    [200, 200]
+
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import pickle
+import sys
+from collections import deque
+from collections.abc import Iterable, Iterator, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+from tqdm.auto import tqdm
+
+from advgym.envs import EnvLike, EnvSpec, env_name, env_spec, get_initial_condition_wrapper, make_env
+from advgym.policies import Policy, load_policy
+
+Task = tuple[int, np.ndarray, int]
+"""One episode to run: ``(index, initial_condition, seed)``."""
+
+
+@dataclass(frozen=True)
+class EpisodeOutcome:
+    """What one episode gave: its index in the request, its x and seed, C, return and length."""
+
+    index: int
+    initial_condition: np.ndarray
+    seed: int
+    failure: bool
+    episode_return: float
+    length: int
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able form (x as a list of floats)."""
+        return {
+            "index": int(self.index),
+            "initial_condition": [float(v) for v in self.initial_condition],
+            "seed": int(self.seed),
+            "failure": bool(self.failure),
+            "episode_return": float(self.episode_return),
+            "length": int(self.length),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> EpisodeOutcome:
+        """Inverse of :meth:`to_dict`."""
+        return cls(
+            index=int(d["index"]),
+            initial_condition=np.asarray(d["initial_condition"], dtype=np.float64),
+            seed=int(d["seed"]),
+            failure=bool(d["failure"]),
+            episode_return=float(d["episode_return"]),
+            length=int(d["length"]),
+        )
+
+
+def episode_seeds(seed: int, n: int, start: int = 0) -> np.ndarray:
+    """Per-episode seeds ``start .. start + n - 1`` derived from the master ``seed``.
+
+    Episode ``i``'s seed depends only on ``(seed, i)``, not on ``n``, so asking for more episodes
+    later extends the same sequence. Seeds are 32-bit (``np.random.SeedSequence(seed).generate_state``)
+    and returned as ``int64``.
+    """
+    if n < 0 or start < 0:
+        raise ValueError(f"need n >= 0 and start >= 0, got n={n}, start={start}")
+    words = np.random.SeedSequence(seed).generate_state(start + n, dtype=np.uint32)
+    return words[start:].astype(np.int64)
+
+
+def run_episode(
+    policy: Policy | Any, env: gym.Env, initial_condition: Any, seed: int, index: int = 0
+) -> EpisodeOutcome:
+    """Run one episode of ``policy`` in ``env`` from exactly ``initial_condition`` with ``seed``.
+
+    C is True if any step reported ``info["failure"]``.
+    """
+    obs, info = env.reset(seed=int(seed), options={"initial_condition": initial_condition})
+    if isinstance(policy, Policy):
+        policy.reset(int(seed))
+    failure = bool(info.get("failure", False))
+    episode_return = 0.0
+    length = 0
+    done = False
+    while not done:
+        obs, reward, terminated, truncated, info = env.step(policy(obs))
+        episode_return += float(reward)
+        length += 1
+        failure = failure or bool(info.get("failure", False))
+        done = bool(terminated or truncated)
+    return EpisodeOutcome(
+        index=int(index),
+        initial_condition=np.array(info["initial_condition"], dtype=np.float64),
+        seed=int(seed),
+        failure=failure,
+        episode_return=episode_return,
+        length=length,
+    )
+
+
+# -- backends --------------------------------------------------------------------------------------
+class Backend(Protocol):
+    """Where episodes run. ``submit`` takes a small chunk of tasks and returns a future of their outcomes.
+
+    The engine keeps at most ``max_in_flight`` chunks submitted and consumes them in order, so a
+    backend only has to run chunks; ordering, streaming and early stopping are the engine's. A
+    backend is built as ``Backend(policy, env_spec, workers)``; ``backend="ray"`` loads
+    ``advgym.ray_backend.RayBackend`` with that signature.
+    """
+
+    workers: int
+    max_in_flight: int
+
+    def submit(self, tasks: list[Task]) -> Future[list[EpisodeOutcome]]: ...
+
+    def close(self) -> None: ...
+
+
+def _threads_to_one() -> int | None:
+    """Set torch to one thread (if torch is in use) and return the previous count."""
+    if "torch" not in sys.modules:
+        return None
+    import torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    return previous
+
+
+class InProcessBackend:
+    """Runs each chunk synchronously in the caller's process (``workers=1``): no start-up cost."""
+
+    max_in_flight = 1
+
+    def __init__(self, policy: Policy, env: gym.Env) -> None:
+        self.workers = 1
+        self._policy = policy
+        self._env = env
+
+    def submit(self, tasks: list[Task]) -> Future[list[EpisodeOutcome]]:
+        future: Future[list[EpisodeOutcome]] = Future()
+        previous = _threads_to_one()  # as in the workers, so results do not depend on the worker count
+        try:
+            future.set_result([run_episode(self._policy, self._env, x, s, i) for i, x, s in tasks])
+        except BaseException as e:
+            future.set_exception(e)
+        finally:
+            if previous is not None:
+                import torch
+
+                torch.set_num_threads(previous)
+        return future
+
+    def close(self) -> None:
+        pass
+
+
+_worker_state: tuple[Policy, gym.Env] | None = None
+
+
+def _init_worker(policy: Policy, spec: EnvSpec) -> None:
+    global _worker_state
+    import advgym  # noqa: F401  (registers the advgym/* ids in this process)
+
+    _ = policy.model  # load the model once per worker (None for a plain callable)
+    _threads_to_one()
+    _worker_state = (policy, spec.make())
+
+
+def _run_chunk(tasks: list[Task]) -> list[EpisodeOutcome]:
+    assert _worker_state is not None, "worker not initialised"
+    policy, env = _worker_state
+    return [run_episode(policy, env, x, s, i) for i, x, s in tasks]
+
+
+class ProcessBackend:
+    """A pool of ``workers`` processes (forkserver on Linux, spawn elsewhere), started on first use."""
+
+    def __init__(self, policy: Policy, spec: EnvSpec, workers: int) -> None:
+        self.workers = workers
+        self.max_in_flight = 2 * workers
+        try:
+            pickle.dumps(policy)
+        except Exception as e:
+            raise ValueError(
+                f"policy {policy!r} cannot be sent to worker processes (not picklable: {e}); "
+                "pass a module-level function or an SB3 model/zip, or use workers=1"
+            ) from e
+        self._initargs = (policy, spec)
+        self._executor: ProcessPoolExecutor | None = None
+
+    def _pool(self) -> ProcessPoolExecutor:
+        if self._executor is None:
+            context: multiprocessing.context.BaseContext
+            if "forkserver" in multiprocessing.get_all_start_methods():
+                context = multiprocessing.get_context("forkserver")
+                # Import the heavy modules once in the fork server instead of once per worker (torch
+                # alone takes seconds); importing is safe before a fork, running torch ops is not.
+                preload = ["__main__", "advgym.rollout"]
+                if "stable_baselines3" in sys.modules:
+                    preload.append("stable_baselines3")
+                context.set_forkserver_preload(preload)
+            else:
+                context = multiprocessing.get_context("spawn")
+            self._executor = ProcessPoolExecutor(
+                max_workers=self.workers,
+                mp_context=context,
+                initializer=_init_worker,
+                initargs=self._initargs,
+            )
+        return self._executor
+
+    def submit(self, tasks: list[Task]) -> Future[list[EpisodeOutcome]]:
+        return self._pool().submit(_run_chunk, tasks)
+
+    def close(self) -> None:
+        if self._executor is not None:
+            self._executor.shutdown(wait=True, cancel_futures=True)
+            self._executor = None
+
+
+def _make_backend(name: str, policy: Policy, env: gym.Env, spec: EnvSpec | None, workers: int) -> Backend:
+    if name == "local":
+        if workers <= 1:
+            return InProcessBackend(policy, env)
+        assert spec is not None
+        return ProcessBackend(policy, spec, workers)
+    if name == "ray":
+        try:
+            from advgym.ray_backend import RayBackend  # type: ignore[import-not-found]
+        except ImportError as e:
+            raise ImportError(
+                f"backend='ray' needs advgym.ray_backend and Ray ({e}); install with pip install 'advgym[ray]', "
+                "or use backend='local'"
+            ) from e
+        assert spec is not None
+        return RayBackend(policy, spec, workers)  # type: ignore[no-any-return]
+    raise ValueError(f"unknown backend {name!r}; use 'local' (processes on this machine) or 'ray'")
+
+
+# -- the engine ------------------------------------------------------------------------------------
+class RolloutEngine:
+    """Runs episodes of one policy in one env at given initial conditions and seeds.
+
+    Args:
+        policy: An SB3 model, a path to an SB3 ``.zip``, a callable ``obs -> action`` or a
+            :class:`~advgym.policies.Policy`.
+        env: An env id, a zero-argument env factory or an env instance (see :mod:`advgym.envs`).
+        workers: Worker processes; default ``os.cpu_count()``. ``1`` (or ``0``) runs episodes in
+            this process, with no start-up cost.
+        deterministic: Deterministic actions (default); otherwise sampled, seeded by each episode's seed.
+        progress: Show a tqdm bar with the episode and failure counts.
+        backend: ``"local"`` (processes on this machine) or ``"ray"`` (``advgym.ray_backend``).
+        chunk_size: Episodes per task sent to a worker; default chosen from the request size (small,
+            so stopping early wastes little).
+
+    Use it as a context manager (the worker pool is started on the first :meth:`run` and kept
+    until :meth:`close`)::
+
+        with RolloutEngine("ckpt.zip", "advgym/CartPole-v0") as engine:
+            for outcome in engine.run(xs, seeds):
+                if outcome.failure:
+                    break
+
+    Scripts that use workers must guard their entry point with ``if __name__ == "__main__":``
+    (workers start with forkserver/spawn and import the main module).
+
+    """
+
+    def __init__(
+        self,
+        policy: Any,
+        env: EnvLike,
+        workers: int | None = None,
+        deterministic: bool = True,
+        progress: bool = True,
+        backend: str = "local",
+        *,
+        chunk_size: int | None = None,
+    ) -> None:
+        if backend not in ("local", "ray"):
+            raise ValueError(f"unknown backend {backend!r}; use 'local' (processes on this machine) or 'ray'")
+        self.workers = (os.cpu_count() or 1) if workers is None else max(int(workers), 1)
+        self.policy = load_policy(policy, deterministic=deterministic)
+        self.env = make_env(env)
+        self.env_name = env_name(self.env)
+        self.policy.check_spaces(self.env)
+        self._wrapper = get_initial_condition_wrapper(self.env)
+        self.progress = progress
+        self.chunk_size = chunk_size
+        spec = None
+        if self.workers > 1:
+            spec = EnvSpec(env_id=env) if isinstance(env, str) else env_spec(env)
+        self._backend = _make_backend(backend, self.policy, self.env, spec, self.workers)
+
+    def __enter__(self) -> RolloutEngine:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Stop the workers (waiting for the few episodes in flight)."""
+        self._backend.close()
+
+    def _chunk_size(self, n: int) -> int:
+        if self.chunk_size is not None:
+            return max(int(self.chunk_size), 1)
+        if self._backend.workers <= 1:
+            return 1
+        # ~16 chunks per worker at least, at most 8 episodes per chunk.
+        return int(min(8, max(1, n // (16 * self._backend.workers))))
+
+    def _tasks(self, initial_conditions: Any, seeds: Any) -> list[Task]:
+        xs = np.asarray(initial_conditions, dtype=np.float64)
+        seed_array = np.asarray(seeds)
+        d = len(self._wrapper.initial_condition_names)
+        if xs.ndim != 2 or xs.shape[1] != d:
+            raise ValueError(f"initial_conditions has shape {xs.shape}, expected (n, {d}) for {self.env_name}")
+        if seed_array.shape != (len(xs),):
+            raise ValueError(
+                f"seeds has shape {seed_array.shape}, expected ({len(xs)},): one seed per initial condition"
+            )
+        if len(xs) and (not np.issubdtype(seed_array.dtype, np.integer) or seed_array.min() < 0):
+            raise ValueError(
+                "seeds must be non-negative integers; derive them with advgym.rollout.episode_seeds(seed, n)"
+            )
+        for i, x in enumerate(xs):
+            try:
+                self._wrapper.validate_initial_condition(x)
+            except ValueError as e:
+                raise ValueError(f"initial_conditions[{i}]: {e}") from None
+        return [(i, xs[i], int(seed_array[i])) for i in range(len(xs))]
+
+    def run(
+        self, initial_conditions: Sequence[Any] | np.ndarray, seeds: Iterable[int] | np.ndarray
+    ) -> Iterator[EpisodeOutcome]:
+        """Yield the outcome of episode ``i`` (from ``initial_conditions[i]`` with ``seeds[i]``) in order of ``i``.
+
+        Breaking out of the loop cancels the episodes not yet started; the few in flight finish.
+
+        Raises:
+            ValueError: if the shapes are wrong, a seed is negative or an x lies outside the env's
+                initial-condition space (checked before any episode runs).
+            RuntimeError: if a worker process dies.
+
+        """
+        tasks = self._tasks(initial_conditions, list(seeds) if not isinstance(seeds, np.ndarray) else seeds)
+        size = self._chunk_size(len(tasks))
+        chunks = deque(tasks[i : i + size] for i in range(0, len(tasks), size))
+        in_flight: deque[tuple[list[Task], Future[list[EpisodeOutcome]]]] = deque()
+        failures = 0
+        bar = tqdm(total=len(tasks), disable=not self.progress, desc=f"episodes ({self.env_name})", unit="ep")
+        try:
+            while chunks or in_flight:
+                while chunks and len(in_flight) < self._backend.max_in_flight:
+                    chunk = chunks.popleft()
+                    in_flight.append((chunk, self._backend.submit(chunk)))
+                chunk, future = in_flight.popleft()
+                try:
+                    outcomes = future.result()
+                except BrokenProcessPool as e:
+                    self._backend.close()
+                    raise RuntimeError(
+                        f"a rollout worker process died while running episodes {chunk[0][0]}..{chunk[-1][0]} "
+                        f"on {self.env_name} (crash, out of memory or a failing env/policy set-up); "
+                        "run with workers=1 to see the error in this process"
+                    ) from e
+                for outcome in outcomes:
+                    failures += outcome.failure
+                    bar.update(1)
+                    bar.set_postfix(failures=failures, refresh=False)
+                    yield outcome
+        finally:
+            for _, future in in_flight:
+                future.cancel()
+            bar.close()
+
+
+def run_episodes(
+    policy: Any,
+    env: EnvLike,
+    initial_conditions: Sequence[Any] | np.ndarray,
+    seeds: Iterable[int] | np.ndarray,
+    **kwargs: Any,
+) -> list[EpisodeOutcome]:
+    """Run every episode and return the outcomes in input order; ``kwargs`` go to :class:`RolloutEngine`."""
+    with RolloutEngine(policy, env, **kwargs) as engine:
+        return list(engine.run(initial_conditions, seeds))
