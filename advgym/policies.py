@@ -176,6 +176,13 @@ def _spaces_match(policy_space: spaces.Space, env_space: spaces.Space) -> bool:
     return bool(policy_space == env_space)
 
 
+def _describe(space: spaces.Space) -> str:
+    """Name ``space`` briefly: a Box by its shape and dtype, not its (possibly hundreds of) bounds."""
+    if isinstance(space, spaces.Box):
+        return f"Box(shape={space.shape}, {space.dtype})"
+    return str(space)
+
+
 class Policy:
     """A picklable ``obs -> action`` callable around an SB3 model, an SB3 ``.zip`` or a plain callable.
 
@@ -249,7 +256,7 @@ class Policy:
         ):
             if mine is not None and not _spaces_match(mine, theirs):
                 raise ValueError(
-                    f"policy {self!r} has {kind} space {mine} but env {name} has {theirs}; "
+                    f"policy {self!r} has {kind} space {_describe(mine)} but env {name} has {_describe(theirs)}; "
                     "evaluate the policy on the env it was trained on"
                 )
         if self.obs_norm is not None and isinstance(env.observation_space, spaces.Box):

@@ -220,8 +220,8 @@ class ProcessBackend:
                 # Import the heavy modules once in the fork server instead of once per worker (torch
                 # alone takes seconds); importing is safe before a fork, running torch ops is not.
                 preload = ["__main__", "advgym.rollout"]
-                if "stable_baselines3" in sys.modules:
-                    preload.append("stable_baselines3")
+                if "stable_baselines3" in sys.modules:  # torch._dynamo is imported by the first SB3 load (≈ 3 s)
+                    preload += ["stable_baselines3", "torch._dynamo"]
                 context.set_forkserver_preload(preload)
             else:
                 context = multiprocessing.get_context("spawn")
@@ -235,6 +235,13 @@ class ProcessBackend:
 
     def submit(self, tasks: list[Task]) -> Future[list[EpisodeOutcome]]:
         return self._pool().submit(_run_chunk, tasks)
+
+    def worker_pids(self) -> list[int]:
+        """Process ids of the running workers (empty before the first run and after close)."""
+        if self._executor is None:
+            return []
+        processes = getattr(self._executor, "_processes", None) or {}
+        return sorted(int(pid) for pid in processes)
 
     def close(self) -> None:
         if self._executor is not None:
@@ -315,6 +322,11 @@ class RolloutEngine:
         if self.workers > 1:
             spec = EnvSpec(env_id=env) if isinstance(env, str) else env_spec(env)
         self._backend = _make_backend(backend, self.policy, self.env, spec, self.workers)
+
+    @property
+    def backend(self) -> Backend:
+        """The backend running the episodes."""
+        return self._backend
 
     def __enter__(self) -> RolloutEngine:
         return self
