@@ -20,10 +20,9 @@ from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
-from gymnasium import spaces
-from scipy import integrate
-
 from advgym.wrappers.base import InitialConditionWrapper
+from gymnasium import spaces
+from scipy import integrate, special
 
 # The bump must fit inside the unit box with this many logistic widths to spare, so the mass
 # outside the box, which the exact formulas below leave out, is below exp(-40) ≈ 4e-18 of the peak.
@@ -31,15 +30,14 @@ _TAIL_WIDTHS = 40.0
 
 
 def _logistic(z: np.ndarray | float) -> np.ndarray:
-    return np.asarray(0.5 * (1.0 + np.tanh(0.5 * np.asarray(z, dtype=np.float64))))
+    return np.asarray(special.expit(z), dtype=np.float64)
 
 
 class _OneStepEnv(gym.Env):
     """The raw env: the observation is x; the single step fails with probability scale[a]·f*(x)."""
 
-    metadata: dict[str, Any] = {"render_modes": []}
-
     def __init__(self, scenario: SyntheticScenario) -> None:
+        self.metadata = {"render_modes": []}
         self._scenario = scenario
         d = scenario.dim
         self.observation_space = spaces.Box(0.0, 1.0, shape=(d,), dtype=np.float64)
@@ -74,6 +72,7 @@ class SyntheticScenario(InitialConditionWrapper):
         >>> scenario = env.get_wrapper_attr("true_failure_probability")
         >>> round(scenario() * 1e3, 2)
         1.02
+
     """
 
     def __init__(
@@ -145,7 +144,8 @@ class SyntheticScenario(InitialConditionWrapper):
         x = np.asarray(x, dtype=np.float64)
         if x.shape[-1:] != (self.dim,):
             raise ValueError(f"x must have shape (n, {self.dim}) or ({self.dim},), got {x.shape}")
-        r = np.linalg.norm(x[..., : len(self.center)] - self.center, axis=-1)
+        offset = x[..., : len(self.center)] - self.center
+        r = np.sqrt(np.einsum("...i,...i->...", offset, offset))
         return self._scale(action) * _logistic((self.radius - r) / self.width)
 
     def _ball_measure(self, t: float) -> float:
@@ -172,7 +172,7 @@ class SyntheticScenario(InitialConditionWrapper):
         return float(total)
 
     def true_failure_probability(self, action: int = 0) -> float:
-        """p = E_{P_X}[f*(x)] for the agent that takes ``action``, by exact 1-D integration."""
+        """P = E_{P_X}[f*(x)] for the agent that takes ``action``, by exact 1-D integration."""
         return self._scale(action) * self._expected_profile(1)
 
     def argmax_failure_probability(self, n_candidates: int, action: int = 0) -> float:
