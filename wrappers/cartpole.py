@@ -20,10 +20,10 @@ class CartPoleScenario(InitialConditionWrapper):
 
     x = (cart_position [m], cart_velocity [m/s], pole_angle [rad], pole_angular_velocity [rad/s]).
 
-    P_X is a mixture: with probability ``1 - hard_fraction`` (default 0.9) x is uniform on
+    P_X is a mixture: with probability ``1 - hard_fraction`` (default 0.95) x is uniform on
     Gymnasium's own start box ±0.05 in every component; otherwise it is uniform on the wide box
-    ``initial_condition_space`` = ±1.5 m, ±1.5 m/s, ±0.15 rad, ±1.5 rad/s, which holds states that are
-    hard or impossible to recover. Failure C: the pole falls past 12° or the cart leaves ±2.4 m before
+    ``initial_condition_space`` = ±0.6 m, ±0.6 m/s, ±0.06 rad, ±0.6 rad/s, whose corners (pole
+    falling fast one way while the cart runs the other) are hard or impossible to recover. Failure C: the pole falls past 12° or the cart leaves ±2.4 m before
     the time limit (``horizon`` steps, default 200); reaching the limit is a success.
 
     Example:
@@ -34,7 +34,7 @@ class CartPoleScenario(InitialConditionWrapper):
         [0.0, 0.0, 0.1, 0.0]
     """
 
-    def __init__(self, horizon: int = 200, hard_fraction: float = 0.1, render_mode: str | None = None) -> None:
+    def __init__(self, horizon: int = 200, hard_fraction: float = 0.05, render_mode: str | None = None) -> None:
         if not isinstance(horizon, int) or horizon <= 0:
             raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
         if not 0.0 <= hard_fraction <= 1.0:
@@ -42,7 +42,7 @@ class CartPoleScenario(InitialConditionWrapper):
         super().__init__(TimeLimit(CartPoleEnv(render_mode=render_mode), max_episode_steps=horizon))
         self.horizon = horizon
         self.hard_fraction = hard_fraction
-        self._wide = np.array([1.5, 1.5, 0.15, 1.5])
+        self._wide = np.array([0.6, 0.6, 0.06, 0.6])
         self._nominal = np.full(4, 0.05)
         self.initial_condition_space = spaces.Box(-self._wide, self._wide, dtype=np.float64)
         self.initial_condition_names = NAMES
@@ -65,6 +65,6 @@ class CartPoleScenario(InitialConditionWrapper):
         return terminated
 
 
-def make_cartpole(horizon: int = 200, hard_fraction: float = 0.1, render_mode: str | None = None) -> gym.Env:
+def make_cartpole(horizon: int = 200, hard_fraction: float = 0.05, render_mode: str | None = None) -> gym.Env:
     """Entry point of ``advgym/CartPole-v0``."""
     return CartPoleScenario(horizon=horizon, hard_fraction=hard_fraction, render_mode=render_mode)
