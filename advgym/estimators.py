@@ -415,7 +415,7 @@ class AVFEstimator:
         avf: Any object with ``predict(x, theta=None)`` returning probabilities in [0, 1].
         alpha: The exponent α of the proposal.
         floor: ε as a fraction of E_{P_X}[f^α] (0 gives the paper's estimator, unbiased only where f > 0).
-        normalizer_samples: m; default max(100 T, 100 000).
+        normalizer_samples: m; default from the pilot: 2% relative error of Ẑ, at least max(100 T, 1e5).
         pilot_samples: P_X draws that fix ε and the cap.
         confidence: Interval level.
         safeguard: Section 4.4's safeguard: spend half the episodes on VMC and report VMC's estimate
@@ -465,12 +465,23 @@ class AVFEstimator:
             raise ValueError("the AVF predicts 0 on every pilot draw; use floor > 0 with an AVF that is positive")
         return Proposal(self.alpha, epsilon, cap)
 
+    @staticmethod
+    def default_normalizer_samples(h_pilot: np.ndarray, episodes: int) -> int:
+        """Return m: enough P_X draws for a 2% relative error of Ẑ by the pilot's variance, in [max(100 T, 1e5), 1e7].
+
+        Chosen from the pilot, before the normaliser's own draws, so Ẑ stays unbiased.
+        """
+        mean = float(h_pilot.mean())
+        needed = float(h_pilot.var()) / (0.02 * mean) ** 2 if mean > 0 else 0.0
+        return int(min(max(needed, 100 * episodes, 100_000), 10_000_000))
+
     def plan(
         self, sample: Sampler, predict: Callable[[np.ndarray], np.ndarray], episodes: int, seed: int = 0
     ) -> ProposalPlan:
         """Fix h from a pilot, draw ``episodes`` proposals from q and estimate Z (the seed fixes all three)."""
         pilot = sample(self.pilot_samples, np.random.default_rng([seed, _PILOT_STREAM]))
-        h = self.proposal(self._f(predict, pilot))
+        f_pilot = self._f(predict, pilot)
+        h = self.proposal(f_pilot)
         items, acceptance, draws = rejection_sample(
             sample,
             lambda y: h(self._f(predict, y)),
@@ -478,7 +489,7 @@ class AVFEstimator:
             np.random.default_rng([seed, _PROPOSAL_STREAM]),
             batch_size=self.batch_size,
         )
-        m = self.normalizer_samples or max(100 * episodes, 100_000)
+        m = self.normalizer_samples or self.default_normalizer_samples(h(f_pilot), episodes)
         rng, total, total_sq, done = np.random.default_rng([seed, _NORMALIZER_STREAM]), 0.0, 0.0, 0
         while done < m:
             hv = h(self._f(predict, sample(min(self.batch_size, m - done), rng)))

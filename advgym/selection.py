@@ -1,0 +1,123 @@
+"""Model selection: rank policy checkpoints by estimated failure probability (the paper's Section 4.3).
+
+Failures of good agents are too rare for VMC to tell them apart with a practical budget; the AVF
+estimator, queried at each checkpoint's own θ (its training progress and noise), finds the weak
+ones' failures quickly. :func:`select_most_reliable` estimates every checkpoint's p with the same
+seed (the same proposal randomness for each, so differences come from the agents) and ranks them.
+
+Example:
+    >>> import advgym
+    >>> from advgym.selection import select_most_reliable
+    >>> from advgym.wrappers.synthetic import ConstantActionPolicy
+    >>> ranking = select_most_reliable([ConstantActionPolicy(0), ConstantActionPolicy(3)], None,
+    ...                                "advgym/Synthetic-v0", episodes=3000, workers=1, progress=False)
+    >>> ranking[0].index
+    1
+
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from advgym.envs import EnvLike
+from advgym.estimators import AVFEstimator, Estimate, VMCEstimator
+
+
+@dataclass
+class SelectionResult:
+    """One checkpoint's place in the ranking."""
+
+    rank: int
+    """1 = the lowest estimated failure probability."""
+    index: int
+    """Its position in the ``policies`` given."""
+    policy: Any
+    theta: Any
+    """The θ the AVF was queried at (None: the AVF's final agent)."""
+    estimate: Estimate
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able form (the policy as its path, or its repr)."""
+        policy = str(self.policy) if isinstance(self.policy, (str, os.PathLike)) else repr(self.policy)
+        theta = None if self.theta is None else np.asarray(self.theta, dtype=np.float64).tolist()
+        return {"rank": self.rank, "index": self.index, "policy": policy, "theta": theta, **self.estimate.to_dict()}
+
+
+def checkpoints_from_index(directory: str | os.PathLike[str]) -> tuple[list[Path], list[np.ndarray]]:
+    """Read the checkpoints and their θ = (progress, noise) from ``<directory>/index.json``.
+
+    That index is what :class:`advgym.AVFDataCallback` writes beside its ``ckpt-*.zip`` files.
+    """
+    index_path = Path(directory) / "index.json"
+    if not index_path.is_file():
+        raise FileNotFoundError(
+            f"{index_path} not found; pass a checkpoint directory written by AVFDataCallback(checkpoint_freq=...) "
+            "or a list of policies with thetas"
+        )
+    try:
+        entries = json.loads(index_path.read_text())
+        paths = [index_path.parent / str(e["path"]) for e in entries]
+        thetas = [np.array([float(e["progress"]), float(e.get("noise", 0.0))]) for e in entries]
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{index_path} is not a checkpoint index (a list of {{path, progress, noise}}): {e}") from e
+    return paths, thetas
+
+
+def select_most_reliable(
+    policies: Sequence[Any] | str | os.PathLike[str],
+    avf: Any,
+    env: EnvLike,
+    episodes: int = 1000,
+    thetas: Sequence[Any] | None = None,
+    seed: int = 0,
+    workers: int | None = None,
+    progress: bool = True,
+    **estimator_kwargs: Any,
+) -> list[SelectionResult]:
+    """Estimate every policy's failure probability and rank them, most reliable first.
+
+    Args:
+        policies: SB3 models, ``.zip`` paths or callables; or a checkpoint directory with an
+            ``index.json`` (its θ are then read from the index unless ``thetas`` is given).
+        avf: The AVF (queried at each policy's θ); None ranks by VMC instead.
+        env: An env id, a zero-argument factory or an env.
+        episodes: Episodes per policy.
+        thetas: One θ per policy for the AVF (None: every policy is treated as the final agent).
+        seed: The same seed for every policy.
+        workers: Worker processes per estimate.
+        progress: Show progress bars.
+        **estimator_kwargs: Passed to :class:`~advgym.estimators.AVFEstimator` (e.g. ``alpha``) or
+            :class:`~advgym.estimators.VMCEstimator` (``confidence``).
+
+    Returns:
+        One :class:`SelectionResult` per policy, sorted by estimated p (ties: by the upper end of
+        the interval, then input order). Every result carries its interval, so read them together:
+        two agents whose intervals overlap are not shown to differ.
+
+    """
+    if isinstance(policies, (str, os.PathLike)):
+        paths, index_thetas = checkpoints_from_index(policies)
+        policies, thetas = paths, (index_thetas if thetas is None else thetas)
+    policies = list(policies)
+    if not policies:
+        raise ValueError("select_most_reliable needs at least one policy")
+    if thetas is not None and len(thetas) != len(policies):
+        raise ValueError(f"got {len(thetas)} thetas for {len(policies)} policies; give one θ per policy")
+    estimator = VMCEstimator(**estimator_kwargs) if avf is None else AVFEstimator(avf, **estimator_kwargs)
+    results = []
+    for i, policy in enumerate(policies):
+        theta = None if thetas is None else thetas[i]
+        estimate = estimator.estimate(policy, env, episodes, seed=seed, workers=workers, theta=theta, progress=progress)
+        results.append(SelectionResult(0, i, policy, theta, estimate))
+    results.sort(key=lambda r: (r.estimate.p, r.estimate.ci_high, r.index))
+    for rank, result in enumerate(results, start=1):
+        result.rank = rank
+    return results

@@ -1,0 +1,260 @@
+"""Risk estimators on Synthetic-v0, where p and f* are known exactly.
+
+Most tests run the estimators' own proposal code (``AVFEstimator.plan``) and draw each outcome
+exactly as the env does, C = default_rng(seed).random() < f*(x) (test_synthetic checks that
+coupling), so many independent trials are cheap; a few go end to end through the rollout engine.
+
+Tolerances: the mean of R independent estimates has standard deviation σ/√R, with σ estimated
+from the same R trials (relative error ≈ 1/√(2R)); we allow 4σ/√R, a false alarm below 1e-4
+for an unbiased estimator. Coverage: if an interval covered exactly 95%, the number of covering
+trials out of R = 500 would be Binomial(500, 0.95), standard deviation 0.97 percentage points, so
+demanding ≥ 93% (2 standard deviations below nominal) fails an exact 95% interval 2% of the time and
+a conservative one far less often.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+from advgym.wrappers.synthetic import ConstantActionPolicy, SyntheticScenario
+from scipy import integrate, stats
+
+import advgym  # noqa: F401
+from advgym.estimators import (
+    AVFEstimator,
+    VMCEstimator,
+    clopper_pearson,
+    importance_sampling_estimate,
+    vmc_estimate,
+)
+from advgym.rollout import episode_seeds
+
+ENV = SyntheticScenario()
+P = ENV.true_failure_probability()
+
+
+class FunctionAVF:
+    """The smallest AVF: ``predict(x, theta)`` from a function of x."""
+
+    def __init__(self, fn):
+        self.fn = fn
+
+    def predict(self, x, theta=None):
+        return self.fn(np.asarray(x))
+
+
+EXACT = FunctionAVF(ENV.failure_probability)
+# An AVF trained on weaker agents typically over-estimates and is blurred: wider, offset by 1.2 radii.
+_BLURRED = SyntheticScenario(center=(0.52, 0.5), radius=0.04, width=0.01)
+BLURRED = FunctionAVF(_BLURRED.failure_probability)
+CONSTANT = FunctionAVF(lambda x: np.full(len(x), 0.01))
+# A confidently wrong AVF: a sharp bump three radii away from the true one.
+_MISPLACED = SyntheticScenario(center=(0.55, 0.5))
+MISPLACED = FunctionAVF(_MISPLACED.failure_probability)
+
+
+def simulate(xs, seeds):
+    """C exactly as Synthetic-v0 draws it for an agent taking action 0."""
+    u = np.array([np.random.default_rng(int(s)).random() for s in seeds])
+    return u < ENV.failure_probability(xs)
+
+
+def avf_trials(avf, trials, episodes, normalizer_samples, pilot_samples=10_000):
+    estimator = AVFEstimator(avf, normalizer_samples=normalizer_samples, pilot_samples=pilot_samples)
+    out = []
+    for trial in range(trials):
+        plan = estimator.plan(ENV.sample_initial_conditions, avf.predict, episodes, seed=trial)
+        out.append(plan.estimate(simulate(plan.initial_conditions, episode_seeds(trial, episodes))))
+    return out
+
+
+@functools.cache
+def default_trials(name):
+    """500 independent AVF estimates with T = 100 episodes each (shared by the tests below)."""
+    avf = {"exact": EXACT, "blurred": BLURRED, "constant": CONSTANT, "misplaced": MISPLACED}[name]
+    return avf_trials(avf, trials=500, episodes=100, normalizer_samples=20_000, pilot_samples=5000)
+
+
+def check_unbiased_and_covering(estimates, min_coverage=0.93):
+    p_hat = np.array([e.p for e in estimates])
+    assert abs(p_hat.mean() - P) < 4 * p_hat.std(ddof=1) / np.sqrt(len(p_hat))
+    coverage = np.mean([e.ci_low <= P <= e.ci_high for e in estimates])
+    if min_coverage is not None:
+        assert coverage >= min_coverage
+    return p_hat, coverage
+
+
+# -- VMC -------------------------------------------------------------------------------------------
+def test_clopper_pearson_is_the_exact_interval():
+    for k, n in [(0, 1000), (1, 1000), (7, 300), (300, 300)]:
+        ci = stats.binomtest(k, n).proportion_ci(0.95, method="exact")
+        assert clopper_pearson(k, n) == pytest.approx((ci.low, ci.high), abs=1e-12)
+    assert clopper_pearson(0, 1000)[1] == pytest.approx(1 - 0.025 ** (1 / 1000))
+
+
+def test_vmc_intervals_cover_p():
+    rng = np.random.default_rng(0)
+    n, trials = 3000, 2000  # about 3 failures per trial: the regime where normal intervals fail
+    counts = rng.binomial(n, P, size=trials)
+    estimates = [vmc_estimate(np.arange(n) < k) for k in counts]
+    check_unbiased_and_covering(estimates, min_coverage=0.94)  # Bin(2000, 0.95): sd 0.49 points
+    zero = next(e for e in estimates if e.failures == 0)
+    assert zero.ci_low == 0.0 and zero.ci_high == pytest.approx(1 - 0.025 ** (1 / n)) and zero.warnings
+
+
+def test_vmc_estimator_end_to_end_equals_simulation():
+    est = VMCEstimator().estimate(ConstantActionPolicy(0), "advgym/Synthetic-v0", episodes=4000, seed=5, workers=1,
+                                  progress=False)  # fmt: skip
+    xs = ENV.sample_initial_conditions(4000, np.random.default_rng([5, 11]))
+    assert est.failures == int(simulate(xs, episode_seeds(5, 4000)).sum())
+    assert est.episodes == 4000 and est.method == "vmc" and est.effective_sample_size is None
+
+
+# -- the AVF estimator's proposal --------------------------------------------------------------------
+def test_rejection_sampler_draws_from_q():
+    # f(x) = x0^4, so f^α = x0² (α = 1/2): the proposal's x0-marginal is ∝ h(x0) = min(max(x0², ε), cap)/cap,
+    # with ε and cap fixed by the pilot; its CDF is computed by quadrature and compared by KS and χ².
+    avf = FunctionAVF(lambda x: x[:, 0] ** 4)
+    estimator = AVFEstimator(avf, normalizer_samples=10_000)
+    plan = estimator.plan(ENV.sample_initial_conditions, avf.predict, 5000, seed=1)
+    h = plan.proposal
+    assert h.epsilon == pytest.approx(0.1 / 3, rel=0.05)  # floor 0.1 × E[x0²] = 1/30
+    density = lambda t: float(h(np.array([t**4]))[0])  # noqa: E731
+    total = integrate.quad(density, 0, 1, points=[np.sqrt(h.epsilon)])[0]
+    cdf = np.vectorize(lambda t: integrate.quad(density, 0, min(max(t, 0), 1), points=[np.sqrt(h.epsilon)])[0] / total)
+    x0 = plan.initial_conditions[:, 0]
+    # Under the null hypothesis the p-values are uniform: a false alarm has probability 1e-3 each.
+    assert stats.kstest(x0, cdf).pvalue > 1e-3
+    edges = np.linspace(0, 1, 21)
+    expected = np.diff(cdf(edges)) * len(x0)
+    assert stats.chisquare(np.histogram(x0, edges)[0], expected).pvalue > 1e-3
+    # The acceptance probabilities are h at the proposals, and the second coordinate stays uniform.
+    assert np.allclose(plan.acceptance, h(avf.predict(plan.initial_conditions)))
+    assert stats.kstest(plan.initial_conditions[:, 1], "uniform").pvalue > 1e-3
+    # Draws per proposal: 1/E_{P_X}[h] (negative binomial mean); the normaliser estimates E[h].
+    assert plan.proposal_draws / 5000 == pytest.approx(1 / plan.normalizer, rel=0.1)
+    assert plan.normalizer == pytest.approx(total, rel=0.05)
+
+
+# -- the AVF estimator: bias and coverage --------------------------------------------------------------
+@pytest.mark.parametrize("name", ["exact", "blurred", "constant"])
+def test_avf_estimator_is_unbiased_and_its_intervals_cover(name):
+    check_unbiased_and_covering(default_trials(name))
+
+
+def test_avf_estimator_with_the_exact_avf_beats_vmc():
+    estimates = default_trials("exact")
+    p_hat = np.array([e.p for e in estimates])
+    # VMC with 100 episodes has relative standard deviation sqrt((1 - p) / (100 p)) ≈ 3.1.
+    assert p_hat.std() / P < 0.5
+    assert min(e.failures for e in estimates) > 10
+    assert np.median([e.failure_effective_sample_size for e in estimates]) > 10
+
+
+def test_avf_estimator_is_unbiased_for_a_misplaced_avf():
+    estimates = default_trials("misplaced")
+    check_unbiased_and_covering(estimates, min_coverage=None)
+    # Its failures carry very uneven weights, and the estimator says so.
+    assert np.mean([bool(e.warnings) for e in estimates]) > 0.5
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("avf", [EXACT, BLURRED, CONSTANT, MISPLACED], ids=["exact", "blurred", "constant", "wrong"])
+def test_avf_estimator_unbiased_and_covering_many_trials(avf):
+    # Bin(2000, 0.95) has sd 0.49 points: 94% is 2 sd below nominal. The misplaced AVF's interval
+    # is asymptotic and under-covers at this budget (measured ≈ 0.90 at T = 1000): checked for bias only.
+    estimates = avf_trials(avf, trials=2000, episodes=1000, normalizer_samples=None)
+    check_unbiased_and_covering(estimates, min_coverage=None if avf is MISPLACED else 0.94)
+
+
+# -- the AVF estimator: arrays, diagnostics ------------------------------------------------------------
+def test_constant_avf_reduces_to_vmc():
+    est = avf_trials(CONSTANT, trials=1, episodes=2000, normalizer_samples=1000)[0]
+    assert est.normalizer == 1.0 and est.max_weight == 1.0 and est.proposal_draws == 2000
+    assert est.p == est.failures / 2000 and est.effective_sample_size == pytest.approx(2000)
+
+
+def test_zero_failures_give_an_upper_bound_through_the_largest_weight():
+    h = np.full(500, 0.5)
+    est = importance_sampling_estimate(np.zeros(500, bool), h, normalizer=0.2, min_acceptance=0.01)
+    # Largest possible weight Z / h_min = 20; one failure at that weight in 500 episodes is 0.04;
+    # the gamma (Poisson) 97.5% quantile for 0 observed events is -ln(0.025) ≈ 3.69 such units.
+    assert est.p == 0.0 and est.ci_low == 0.0
+    assert est.ci_high == pytest.approx(-np.log(0.025) * 20 / 500, rel=1e-6)
+    assert est.failures == 0 and "no failures" in est.warnings[0]
+
+
+def test_uneven_weights_raise_warnings():
+    c = np.zeros(1000, bool)
+    c[:3] = True
+    h = np.full(1000, 0.5)
+    h[0] = 0.001  # one failure with a 500× larger weight
+    est = importance_sampling_estimate(c, h, normalizer=0.3, min_acceptance=0.001)
+    assert est.failure_effective_sample_size < 1.1
+    assert any("effective failures" in w for w in est.warnings)
+    assert any("one failure carries" in w for w in est.warnings)
+
+
+def test_estimate_to_dict_is_json():
+    import json
+
+    est = avf_trials(EXACT, trials=1, episodes=50, normalizer_samples=10_000)[0]
+    d = json.loads(json.dumps(est.to_dict()))
+    assert d["p"] == est.p and d["method"] == "avf" and d["proposal_draws"] > 50
+
+
+def test_pool_estimates_are_unbiased_for_the_pool_fraction():
+    rng = np.random.default_rng(3)
+    xs = rng.random((50_000, 2))
+    c = simulate(xs, np.arange(50_000))
+    p_pool = c.mean()
+    f_pool = ENV.failure_probability(xs)
+    avf = [AVFEstimator(EXACT).estimate_pool(f_pool, c, episodes=100, seed=k) for k in range(300)]
+    vmc = [VMCEstimator().estimate_pool(c, episodes=5000, seed=k) for k in range(300)]
+    for estimates in (avf, vmc):
+        p_hat = np.array([e.p for e in estimates])
+        assert abs(p_hat.mean() - p_pool) < 4 * p_hat.std(ddof=1) / np.sqrt(len(p_hat))
+
+
+# -- end to end -------------------------------------------------------------------------------------
+def test_avf_estimator_end_to_end_equals_simulation():
+    seen = []
+    est = AVFEstimator(EXACT, normalizer_samples=20_000).estimate(
+        ConstantActionPolicy(0), "advgym/Synthetic-v0", episodes=200, seed=7, workers=1, progress=False,
+        on_outcome=seen.append,
+    )  # fmt: skip
+    plan = AVFEstimator(EXACT, normalizer_samples=20_000).plan(ENV.sample_initial_conditions, EXACT.predict, 200, 7)
+    assert len(seen) == 200 and [o.index for o in seen] == list(range(200))
+    assert np.array_equal([o.failure for o in seen], simulate(plan.initial_conditions, episode_seeds(7, 200)))
+    assert est.p == plan.estimate(np.array([o.failure for o in seen])).p
+    assert est.ci_low <= P <= est.ci_high
+
+
+def test_safeguard_reports_vmc_when_failures_are_common():
+    easy = SyntheticScenario(radius=0.25, width=0.005)  # p ≈ 0.2: VMC sees plenty of failures
+    avf = FunctionAVF(easy.failure_probability)
+    est = AVFEstimator(avf, safeguard=True, normalizer_samples=10_000).estimate(
+        ConstantActionPolicy(0), functools.partial(SyntheticScenario, radius=0.25, width=0.005), episodes=400,
+        workers=1, progress=False,
+    )  # fmt: skip
+    assert est.method == "vmc (safeguard)" and est.episodes == 200
+    rare = AVFEstimator(EXACT, safeguard=True, normalizer_samples=10_000).estimate(
+        ConstantActionPolicy(0), "advgym/Synthetic-v0", episodes=400, workers=1, progress=False
+    )
+    assert rare.method == "avf (safeguard)" and rare.episodes == 200
+
+
+def test_bad_arguments_raise_value_errors():
+    with pytest.raises(ValueError, match="predict"):
+        AVFEstimator(object())
+    with pytest.raises(ValueError, match="alpha"):
+        AVFEstimator(EXACT, alpha=0)
+    with pytest.raises(ValueError, match="confidence"):
+        VMCEstimator(confidence=95)
+    bad = AVFEstimator(FunctionAVF(lambda x: np.full(len(x), 2.0)))
+    with pytest.raises(ValueError, match="probabilities"):
+        bad.plan(ENV.sample_initial_conditions, bad.avf.predict, 10)
+    with pytest.raises(ValueError, match="episodes"):
+        VMCEstimator().estimate(ConstantActionPolicy(0), "advgym/Synthetic-v0", episodes=0, workers=1)
