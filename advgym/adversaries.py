@@ -378,12 +378,12 @@ class AVFAdversary(Adversary):
         return f
 
     def proposals(self, sample: Sampler, rng: np.random.Generator, theta: Any = None) -> Iterator[np.ndarray]:
-        n = self.n_candidates
-        groups = max(1, self.score_batch // n)
-        while True:
+        n, groups = self.n_candidates, 1
+        while True:  # score 1, 2, 4, ... rounds at once: short searches waste few AVF calls
             candidates = sample(groups * n, rng)
             best = self._score(candidates, theta).reshape(groups, n).argmax(axis=1)
             yield from candidates[np.arange(groups) * n + best]
+            groups = min(2 * groups, max(1, self.score_batch // n))
 
     def pool_proposals(self, candidates: np.ndarray, rng: np.random.Generator, theta: Any = None) -> Iterator[int]:
         f = np.concatenate(

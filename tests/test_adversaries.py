@@ -1,0 +1,220 @@
+"""Failure search on Synthetic-v0, where the expected cost of each adversary is known exactly.
+
+Theory. Each AVF-adversary proposal is the argmax of f = f* over n fresh candidates, so it fails
+with probability q_n = E[f*(argmax)] (``argmax_failure_probability``, an exact integral) and the
+episodes to the first failure are geometric: mean 1/q_n, standard deviation √(1 - q_n)/q_n. VMC is
+the case n = 1: mean 1/p. Tolerance: the mean of K searches has standard deviation √(1 - q)/(q√K);
+the brief's ±20% is ≥ 3.4 such standard deviations for every K and n below.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from advgym.wrappers.synthetic import ConstantActionPolicy, SyntheticScenario
+
+import advgym  # noqa: F401
+from advgym.adversaries import AVFAdversary, PrioritizedReplayAdversary, VMCAdversary, run_search
+from advgym.dataset import FailureDataset
+from advgym.rollout import RolloutEngine, episode_seeds, run_episodes
+
+ENV = SyntheticScenario()
+P = ENV.true_failure_probability()
+AGENT = ConstantActionPolicy(0)
+
+
+class FunctionAVF:
+    def __init__(self, fn):
+        self.fn = fn
+
+    def predict(self, x, theta=None):
+        return self.fn(np.asarray(x))
+
+
+EXACT = FunctionAVF(ENV.failure_probability)
+
+
+def seeded_outcomes(xs, seeds):
+    """C exactly as Synthetic-v0 draws it (the first uniform of the episode's seeded generator)."""
+    return [np.random.default_rng(int(s)).random() < ENV.failure_probability(x) for x, s in zip(xs, seeds, strict=True)]
+
+
+def bernoulli_outcomes(rng):
+    """C ~ Bernoulli(f*(x)) from one generator: the same distribution, vectorised (for long VMC runs)."""
+    return lambda xs, seeds: rng.random(len(xs)) < ENV.failure_probability(xs)
+
+
+def mean_episodes(adversary, searches, evaluate=seeded_outcomes, batch_size=1, max_episodes=100_000):
+    results = []
+    for k in range(searches):
+        stream = adversary.proposals(ENV.sample_initial_conditions, np.random.default_rng([k, 31]))
+        results.append(run_search(stream, evaluate, k, max_episodes, batch_size=batch_size))
+    assert all(r.found for r in results)
+    return np.mean([r.episodes for r in results])
+
+
+@pytest.mark.parametrize("n", [1000, 100])
+def test_avf_adversary_with_exact_avf_matches_theory(n):
+    theory = 1 / ENV.argmax_failure_probability(n)  # 1.83 for n = 1000, 10.6 for n = 100
+    assert mean_episodes(AVFAdversary(EXACT, n_candidates=n), searches=400) == pytest.approx(theory, rel=0.2)
+
+
+def test_vmc_adversary_costs_one_over_p_and_avf_is_far_cheaper():
+    vmc = mean_episodes(VMCAdversary(), 300, bernoulli_outcomes(np.random.default_rng(0)), batch_size=1024)
+    assert vmc == pytest.approx(1 / P, rel=0.2)  # K = 300: sd of the mean 5.8%
+    assert mean_episodes(AVFAdversary(EXACT), 100) < vmc / 100
+
+
+def test_search_through_the_engine_equals_the_simulation_and_replays():
+    adversary = AVFAdversary(EXACT, n_candidates=300)
+    with RolloutEngine(AGENT, "advgym/Synthetic-v0", workers=1, progress=False) as engine:
+        for seed in range(10):
+            result = adversary.search(AGENT, "advgym/Synthetic-v0", max_episodes=200, seed=seed, engine=engine)
+            stream = adversary.proposals(ENV.sample_initial_conditions, np.random.default_rng([seed, 31]))
+            expected = run_search(stream, seeded_outcomes, seed, 200)
+            assert result.found and result.episodes == expected.episodes
+            assert np.array_equal(result.initial_condition, expected.initial_condition)
+            assert result.seed == int(episode_seeds(seed, 1, start=result.episodes - 1)[0])
+            # Lookahead (proposals sent ahead) does not change the count: it is taken in proposal order.
+            ahead = adversary.search(AGENT, "advgym/Synthetic-v0", 200, seed=seed, engine=engine, lookahead=8)
+            assert ahead.episodes == result.episodes and ahead.seed == result.seed
+    replay = run_episodes(AGENT, "advgym/Synthetic-v0", [result.initial_condition], [result.seed], workers=1,
+                          progress=False)  # fmt: skip
+    assert replay[0].failure
+
+
+def test_every_reported_failure_replays_as_a_failure():
+    result = VMCAdversary().search(AGENT, "advgym/Synthetic-v0", max_episodes=4000, seed=2, workers=1, progress=False,
+                                   stop_at_first=False)  # fmt: skip
+    assert result.episodes == 4000 and len(result.failures) >= 1
+    assert [k for _, _, k in result.failures] == sorted(k for _, _, k in result.failures)
+    xs = [x for x, _, _ in result.failures]
+    seeds = [s for _, s, _ in result.failures]
+    assert all(o.failure for o in run_episodes(AGENT, "advgym/Synthetic-v0", xs, seeds, workers=1, progress=False))
+
+
+def test_two_workers_give_the_same_search_as_one():
+    adversary = AVFAdversary(EXACT, n_candidates=100)
+    kwargs = dict(max_episodes=500, progress=False)
+    one = [adversary.search(AGENT, "advgym/Synthetic-v0", seed=s, workers=1, **kwargs) for s in range(4)]
+    with RolloutEngine(AGENT, "advgym/Synthetic-v0", workers=2, progress=False) as engine:
+        two = [adversary.search(AGENT, "advgym/Synthetic-v0", seed=s, engine=engine, **kwargs) for s in range(4)]
+    assert [r.episodes for r in one] == [r.episodes for r in two]
+    assert [r.seed for r in one] == [r.seed for r in two]
+
+
+# -- prioritized replay ------------------------------------------------------------------------------
+def training_data(x, noise, progress):
+    n = len(x)
+    return FailureDataset(
+        x=np.asarray(x, dtype=np.float64), theta=np.column_stack([progress, noise]), failure=np.ones(n, bool),
+        meta={"initial_condition_names": ["x0", "x1"], "theta_names": ["progress", "noise"]},
+    )  # fmt: skip
+
+
+def test_prioritized_replay_orders_least_noise_then_most_recent():
+    x = [[0.1, 0.1], [0.2, 0.2], [0.3, 0.3], [0.4, 0.4]]
+    adversary = PrioritizedReplayAdversary(training_data(x, noise=[0.2, 0.0, 0.0, 0.2], progress=[0.9, 0.5, 0.7, 0.1]))
+    assert adversary.replay_list.tolist() == [[0.3, 0.3], [0.2, 0.2], [0.1, 0.1], [0.4, 0.4]]
+
+
+def test_prioritized_replay_falls_back_to_vmc_when_its_list_is_exhausted():
+    # The training failures lie where f* ≈ 1e-30: replaying them never fails.
+    x = np.random.default_rng(0).uniform(0.0, 0.2, size=(30, 2))
+    adversary = PrioritizedReplayAdversary(training_data(x, np.zeros(30), np.linspace(0, 1, 30)))
+    result = adversary.search(AGENT, "advgym/Synthetic-v0", max_episodes=20_000, seed=4, workers=1, progress=False)
+    vmc = VMCAdversary().search(AGENT, "advgym/Synthetic-v0", max_episodes=20_000, seed=4, workers=1, progress=False)
+    assert result.found and result.episodes > 30
+    # After the list, the proposals are exactly VMC's (same generator): the same x fails.
+    stream = adversary.proposals(ENV.sample_initial_conditions, np.random.default_rng([4, 31]))
+    proposals = [next(stream) for _ in range(40)]
+    assert np.array_equal(proposals[:30], adversary.replay_list)
+    vmc_stream = VMCAdversary().proposals(ENV.sample_initial_conditions, np.random.default_rng([4, 31]))
+    assert np.array_equal(proposals[30:], [next(vmc_stream) for _ in range(10)])
+    replay = run_episodes(AGENT, "advgym/Synthetic-v0", [result.initial_condition], [result.seed], workers=1,
+                          progress=False)  # fmt: skip
+    assert replay[0].failure and vmc.found
+
+
+def test_prioritized_replay_finds_a_training_failure_that_still_fails():
+    x = [[0.1, 0.1], [0.5, 0.5], [0.9, 0.9]]  # the second lies in the bump: f* ≈ 1
+    adversary = PrioritizedReplayAdversary(training_data(x, np.zeros(3), [1.0, 0.5, 0.0]))
+    result = adversary.search(AGENT, "advgym/Synthetic-v0", max_episodes=10, seed=0, workers=1, progress=False)
+    assert result.found and result.episodes == 2 and result.initial_condition.tolist() == [0.5, 0.5]
+
+
+def test_prioritized_replay_skips_x_outside_the_env_and_checks_names():
+    adversary = PrioritizedReplayAdversary(training_data([[1.5, 0.5], [0.5, 0.5]], np.zeros(2), [1.0, 0.0]))
+    with pytest.warns(UserWarning, match="outside"):
+        result = adversary.search(AGENT, "advgym/Synthetic-v0", max_episodes=5, seed=0, workers=1, progress=False)
+    assert result.episodes == 1
+    with pytest.raises(ValueError, match="do not match"):
+        adversary.search(AGENT, lambda: SyntheticScenario(dim=3), max_episodes=5, workers=1, progress=False)
+    with pytest.raises(ValueError, match="FailureDataset"):
+        PrioritizedReplayAdversary(np.zeros((3, 2)))
+
+
+# -- outcome pools -----------------------------------------------------------------------------------
+def make_pool(n, seed=0):
+    xs = np.random.default_rng(seed).random((n, 2))
+    seeds = episode_seeds(seed, n)
+    return xs, seeds, np.array(seeded_outcomes(xs, seeds))
+
+
+def test_pool_search_costs_and_replays():
+    xs, seeds, c = make_pool(20_000)
+    f_count = int(c.sum())
+    vmc = [VMCAdversary().search_pool(xs, c, seed=k, seeds=seeds) for k in range(300)]
+    # Without replacement: episodes to the first of F failures among N is (N + 1)/(F + 1) on average,
+    # with standard deviation ≈ the mean; K = 300: 5.8%, so ±20% is 3.4 standard deviations.
+    assert np.mean([r.episodes for r in vmc]) == pytest.approx((len(c) + 1) / (f_count + 1), rel=0.2)
+    avf = [AVFAdversary(EXACT).search_pool(xs, c, seed=k, seeds=seeds) for k in range(50)]
+    assert np.mean([r.episodes for r in avf]) < 5
+    for r in vmc[:5] + avf[:5]:
+        i = r.pool_index
+        assert c[i] and np.array_equal(r.initial_condition, xs[i]) and r.seed == seeds[i]
+    replay = run_episodes(AGENT, "advgym/Synthetic-v0", [r.initial_condition for r in avf[:5]],
+                          [r.seed for r in avf[:5]], workers=1, progress=False)  # fmt: skip
+    assert all(o.failure for o in replay)
+
+
+def test_pool_search_tries_each_entry_once_and_stops_when_the_pool_is_used_up():
+    xs, _, _ = make_pool(3000)
+    never = np.zeros(3000, bool)
+    for adversary in (VMCAdversary(), AVFAdversary(EXACT, n_candidates=100)):
+        stream = adversary.pool_proposals(xs, np.random.default_rng(0))
+        assert sorted(stream) == list(range(3000))
+        result = adversary.search_pool(xs, never, seed=1)
+        assert not result.found and result.episodes == 3000 and result.pool_index is None
+
+
+def test_prioritized_replay_pool_search_counts_the_list_first():
+    xs, seeds, c = make_pool(20_000)
+    adversary = PrioritizedReplayAdversary(training_data([[0.1, 0.1], [0.9, 0.9]], np.zeros(2), [1.0, 0.0]))
+    missed = adversary.search_pool(xs, c, seed=3, seeds=seeds, replay_failure=np.array([False, False]))
+    plain = VMCAdversary().search_pool(xs, c, seed=3, seeds=seeds)
+    assert missed.episodes == plain.episodes + 2 and missed.pool_index == plain.pool_index
+    hit = adversary.search_pool(xs, c, seed=3, replay_failure=np.array([False, True]))
+    assert hit.episodes == 2 and hit.initial_condition.tolist() == [0.9, 0.9] and hit.pool_index is None
+    with pytest.raises(ValueError, match="replay_failure"):
+        adversary.search_pool(xs, c)
+
+
+def test_search_result_to_dict_and_errors():
+    import json
+
+    stream = AVFAdversary(EXACT).proposals(ENV.sample_initial_conditions, np.random.default_rng(0))
+    result = run_search(stream, seeded_outcomes, 0, 100)
+    assert json.loads(json.dumps(result.to_dict()))["episodes"] == result.episodes
+    with pytest.raises(ValueError, match="max_episodes"):
+        run_search(stream, seeded_outcomes, 0, 0)
+    with pytest.raises(ValueError, match="n_candidates"):
+        AVFAdversary(EXACT, n_candidates=0)
+    with pytest.raises(ValueError, match="predict"):
+        AVFAdversary(object())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        budget = VMCAdversary().search(AGENT, "advgym/Synthetic-v0", max_episodes=3, seed=0, workers=1, progress=False)
+    assert budget.episodes <= 3
