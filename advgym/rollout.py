@@ -24,7 +24,9 @@ from __future__ import annotations
 import multiprocessing
 import os
 import pickle
+import signal
 import sys
+import time
 from collections import deque
 from collections.abc import Iterable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -185,6 +187,9 @@ def _init_worker(policy: Policy, spec: EnvSpec) -> None:
     global _worker_state
     import advgym  # noqa: F401  (registers the advgym/* ids in this process)
 
+    # Ctrl-C is the caller's to handle: it cancels the run and closes the pool.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
     _ = policy.model  # load the model once per worker (None for a plain callable)
     _threads_to_one()
     _worker_state = (policy, spec.make())
@@ -243,10 +248,21 @@ class ProcessBackend:
         processes = getattr(self._executor, "_processes", None) or {}
         return sorted(int(pid) for pid in processes)
 
-    def close(self) -> None:
-        if self._executor is not None:
-            self._executor.shutdown(wait=True, cancel_futures=True)
-            self._executor = None
+    def close(self, timeout: float = 30.0) -> None:
+        """Cancel queued chunks, let running ones finish for up to ``timeout`` s, then kill the workers."""
+        if self._executor is None:
+            return
+        processes = list((getattr(self._executor, "_processes", None) or {}).values())
+        self._executor.shutdown(wait=False, cancel_futures=True)
+        deadline = time.monotonic() + timeout
+        for process in processes:
+            process.join(max(deadline - time.monotonic(), 0.0))
+        for process in processes:
+            if process.is_alive():
+                process.kill()
+                process.join()
+        self._executor.shutdown(wait=True)
+        self._executor = None
 
 
 def _make_backend(name: str, policy: Policy, env: gym.Env, spec: EnvSpec | None, workers: int) -> Backend:
@@ -360,9 +376,11 @@ class RolloutEngine:
             raise ValueError(
                 "seeds must be non-negative integers; derive them with advgym.rollout.episode_seeds(seed, n)"
             )
-        for i, x in enumerate(xs):
+        space = self._wrapper.initial_condition_space
+        bad = ~(np.isfinite(xs) & (xs >= space.low) & (xs <= space.high)).all(axis=1)
+        for i in np.flatnonzero(bad)[:1]:
             try:
-                self._wrapper.validate_initial_condition(x)
+                self._wrapper.validate_initial_condition(xs[i])
             except ValueError as e:
                 raise ValueError(f"initial_conditions[{i}]: {e}") from None
         return [(i, xs[i], int(seed_array[i])) for i in range(len(xs))]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import time
 from pathlib import Path
 
 import gymnasium as gym
@@ -40,11 +41,24 @@ class SeedRecordingPolicy:
 
 
 class ExitingPolicy:
-    """Kills its worker process (as a segfault would) when the cart starts far right."""
+    """Kills its worker process (as a segfault would) in the episode with seed 13."""
+
+    def on_episode_start(self, seed: int) -> None:
+        if seed == 13:
+            os._exit(3)
 
     def __call__(self, obs: np.ndarray) -> int:
-        if obs[0] > 1.0:
-            os._exit(3)
+        return pd_policy(obs)
+
+
+class StallingPolicy:
+    """Hangs (as a stuck simulator would) in every episode with a seed of 3 or more."""
+
+    def on_episode_start(self, seed: int) -> None:
+        if seed >= 3:
+            time.sleep(120)
+
+    def __call__(self, obs: np.ndarray) -> int:
         return pd_policy(obs)
 
 
@@ -64,8 +78,10 @@ def ppo_zip(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def episodes() -> tuple[np.ndarray, np.ndarray]:
-    env = make_env(ENV_ID)
-    xs = get_initial_condition_wrapper(env).sample_initial_conditions(40, np.random.default_rng(0))
+    # Uniform over the whole initial-condition space (not P_X, under which failures are rare), so
+    # that episodes differ: some fail early, some late, some never.
+    space = get_initial_condition_wrapper(make_env(ENV_ID)).initial_condition_space
+    xs = np.random.default_rng(0).uniform(space.low, space.high, size=(24, 4))
     return xs, episode_seeds(0, len(xs))
 
 
@@ -162,9 +178,21 @@ def test_early_break_stops_work_and_leaves_no_processes(tmp_path: Path) -> None:
         assert not status.exists(), f"worker {pid} still running after close()"
 
 
+def test_close_kills_stuck_workers() -> None:
+    xs = np.zeros((20, 4))
+    engine = RolloutEngine(StallingPolicy(), ENV_ID, workers=2, progress=False, chunk_size=1)
+    for outcome in engine.run(xs, np.arange(20)):
+        if outcome.index == 2:
+            break
+    pids = engine.backend.worker_pids()  # type: ignore[attr-defined]
+    start = time.monotonic()
+    engine.backend.close(timeout=1.0)  # type: ignore[call-arg]
+    assert time.monotonic() - start < 15
+    assert pids and not any(Path(f"/proc/{pid}").exists() for pid in pids)
+
+
 def test_worker_crash_is_a_runtime_error_not_a_hang() -> None:
     xs = np.zeros((20, 4))
-    xs[13, 0] = 1.2
     with pytest.raises(RuntimeError, match="worker process died"):
         run_episodes(ExitingPolicy(), ENV_ID, xs, np.arange(20), workers=2, progress=False)
 
@@ -225,8 +253,7 @@ def test_lambda_policy_and_factory_work_in_process() -> None:
 
 def test_progress_bar_shows_episodes_and_failures(capsys: pytest.CaptureFixture[str]) -> None:
     xs = np.zeros((4, 4))
-    xs[1, 2] = 0.15  # a pole leaning this far falls under the balancer: one failure
-    xs[1, 3] = 1.5
+    xs[1] = [0.0, 0.6, 0.06, 0.6]  # moving and falling right: the balancer cannot recover it
     outcomes = run_episodes(pd_policy, ENV_ID, xs, [0, 1, 2, 3], workers=1, progress=True)
     assert [o.failure for o in outcomes] == [False, True, False, False]
     err = capsys.readouterr().err

@@ -1,0 +1,137 @@
+"""Throughput of the rollout engine against a plain Python loop, with 1 and 2 workers.
+
+For each domain, the same episodes (x drawn from P_X, seeds from ``episode_seeds``) are run
+
+* ``raw``: a plain loop ``env.reset(seed, options={"initial_condition": x})`` / ``model.predict`` /
+  ``env.step`` in this process — the floor the engine is measured against;
+* ``engine w=1``: ``RolloutEngine(workers=1)`` (in-process);
+* ``engine w=N``: ``RolloutEngine(workers=N)`` with the pool already started (steady state); the
+  pool start-up time (processes, imports, model loading) is reported separately.
+
+Every configuration must give the same outcomes as the raw loop; the script checks it. The machine
+is shared, so the 1-minute load average is printed before and after: compare numbers from one run.
+
+    python benchmarks/bench_rollout.py                       # CartPole (PPO 64x64), Highway if present
+    python benchmarks/bench_rollout.py --envs advgym/Highway-v0 --episodes 40
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3 import PPO
+
+import advgym
+from advgym.envs import get_initial_condition_wrapper
+from advgym.rollout import RolloutEngine, episode_seeds
+
+DEFAULT_EPISODES = {"advgym/CartPole-v0": 400, "advgym/Highway-v0": 40}
+TRAIN_STEPS = {"advgym/CartPole-v0": 4096, "advgym/Highway-v0": 0}  # untrained PPO drives (and crashes) too
+
+
+def make_model(env_id: str, directory: Path) -> Path:
+    """PPO with the default MlpPolicy (64x64), trained briefly so that CartPole episodes are long."""
+    model = PPO("MlpPolicy", gym.make(env_id), n_steps=512, batch_size=64, seed=0, device="cpu")
+    if TRAIN_STEPS.get(env_id, 0):
+        model.learn(TRAIN_STEPS[env_id])
+    path = directory / f"{env_id.replace('/', '_')}.zip"
+    model.save(path)
+    return path
+
+
+def raw_loop(model: PPO, env: gym.Env, xs: np.ndarray, seeds: np.ndarray) -> list[tuple[bool, float, int]]:
+    results = []
+    for x, seed in zip(xs, seeds, strict=True):
+        obs, _ = env.reset(seed=int(seed), options={"initial_condition": x})
+        done, failure, ret, length = False, False, 0.0, 0
+        while not done:
+            action, _ = model.predict(obs, deterministic=True)
+            obs, reward, terminated, truncated, info = env.step(action)
+            ret, length = ret + float(reward), length + 1
+            failure = failure or bool(info["failure"])
+            done = terminated or truncated
+        results.append((failure, ret, length))
+    return results
+
+
+def worker_cpu_seconds(pids: list[int]) -> float:
+    """User + system CPU time of the given processes (Linux /proc), so overhead can be told apart from load."""
+    total = 0
+    for pid in pids:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        total += int(fields[11]) + int(fields[12])  # utime, stime (fields 14 and 15 of stat)
+    return total / os.sysconf("SC_CLK_TCK")
+
+
+def bench_env(env_id: str, episodes: int, worker_counts: list[int], directory: Path) -> dict:
+    import torch
+
+    torch.set_num_threads(1)  # as in the engine's workers; a fair single-core baseline
+    path = make_model(env_id, directory)
+    model = PPO.load(path, device="cpu")
+    env = gym.make(env_id)
+    xs = get_initial_condition_wrapper(env).sample_initial_conditions(episodes, np.random.default_rng(0))
+    seeds = episode_seeds(0, episodes)
+
+    raw_loop(model, env, xs[:2], seeds[:2])  # warm-up
+    start, cpu_start = time.perf_counter(), time.process_time()
+    reference = raw_loop(model, env, xs, seeds)
+    raw_s, raw_cpu = time.perf_counter() - start, time.process_time() - cpu_start
+    steps = sum(length for _, _, length in reference)
+    row: dict = {
+        "env": env_id,
+        "episodes": episodes,
+        "mean_length": steps / episodes,
+        "failures": sum(f for f, _, _ in reference),
+        "raw_eps_per_s": episodes / raw_s,
+        "raw_cpu_ms_per_ep": 1e3 * raw_cpu / episodes,
+    }
+    for workers in worker_counts:
+        start = time.perf_counter()
+        with RolloutEngine(path, env_id, workers=workers, progress=False) as engine:
+            list(engine.run(xs[: max(workers, 1) * 2], seeds[: max(workers, 1) * 2]))  # start the pool, warm up
+            startup_s = time.perf_counter() - start
+            pids = engine.backend.worker_pids() if hasattr(engine.backend, "worker_pids") else []
+            start, cpu_start, workers_cpu = time.perf_counter(), time.process_time(), worker_cpu_seconds(pids)
+            outcomes = list(engine.run(xs, seeds))
+            run_s = time.perf_counter() - start
+            cpu = time.process_time() - cpu_start + worker_cpu_seconds(pids) - workers_cpu
+        got = [(o.failure, o.episode_return, o.length) for o in outcomes]
+        assert got == reference, f"{env_id}: engine with {workers} workers disagrees with the raw loop"
+        row[f"w{workers}_eps_per_s"] = episodes / run_s
+        row[f"w{workers}_cpu_ms_per_ep"] = 1e3 * cpu / episodes  # main process + workers
+        row[f"w{workers}_startup_s"] = startup_s
+    return row
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--envs", nargs="+", default=None, help="env ids (default: CartPole, and Highway if present)")
+    parser.add_argument("--episodes", type=int, default=None, help="episodes per env (default: per-env)")
+    parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--out", type=Path, default=None, help="write the rows as JSON here")
+    args = parser.parse_args()
+    env_ids = args.envs or [e for e in DEFAULT_EPISODES if e in gym.registry]
+    print(f"advgym {advgym.__version__}; cpu_count {os.cpu_count()}; load average before {os.getloadavg()}")
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for env_id in env_ids:
+            row = bench_env(env_id, args.episodes or DEFAULT_EPISODES.get(env_id, 100), args.workers, Path(tmp))
+            rows.append(row)
+            parts = [f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()]
+            print("  ".join(parts), flush=True)
+    print(f"load average after {os.getloadavg()}")
+    print("eps_per_s: wall-clock episodes/s; cpu_ms_per_ep: CPU time per episode over all our processes")
+    if args.out:
+        args.out.write_text(json.dumps(rows, indent=2))
+
+
+if __name__ == "__main__":
+    main()
