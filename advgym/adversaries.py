@@ -103,6 +103,7 @@ def run_search(
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     start = time.perf_counter()
     stream = iter(proposals)
+    seed_buffer = np.zeros(0, dtype=np.int64)  # episode_seeds(seed, n) regrown by doubling: O(total) work
     failures: list[tuple[np.ndarray, int, int]] = []
     done = 0
     bar = tqdm(total=max_episodes, disable=not progress, desc=f"failure search ({method})", unit="ep")
@@ -111,7 +112,9 @@ def run_search(
             batch = list(islice(stream, min(batch_size, max_episodes - done)))
             if not batch:
                 break  # a finite stream (an exhausted pool) ended
-            items, seeds = np.asarray(batch), episode_seeds(seed, len(batch), start=done)
+            if done + len(batch) > len(seed_buffer):
+                seed_buffer = episode_seeds(seed, max(2 * len(seed_buffer), done + len(batch), 1024))
+            items, seeds = np.asarray(batch), seed_buffer[done : done + len(batch)]
             ran = 0
             results = iter(evaluate(items, seeds))
             try:

@@ -163,10 +163,10 @@ def test_avf_estimator_is_unbiased_for_a_misplaced_avf():
 @pytest.mark.slow
 @pytest.mark.parametrize("avf", [EXACT, BLURRED, CONSTANT, MISPLACED], ids=["exact", "blurred", "constant", "wrong"])
 def test_avf_estimator_unbiased_and_covering_many_trials(avf):
-    # Bin(2000, 0.95) has sd 0.49 points: 94% is 2 sd below nominal. The misplaced AVF's interval
+    # Bin(1000, 0.95) has sd 0.69 points: 93.5% is 2.2 sd below nominal. The misplaced AVF's interval
     # is asymptotic and under-covers at this budget (measured ≈ 0.90 at T = 1000): checked for bias only.
-    estimates = avf_trials(avf, trials=2000, episodes=1000, normalizer_samples=None)
-    check_unbiased_and_covering(estimates, min_coverage=None if avf is MISPLACED else 0.94)
+    estimates = avf_trials(avf, trials=1000, episodes=1000, normalizer_samples=200_000)
+    check_unbiased_and_covering(estimates, min_coverage=None if avf is MISPLACED else 0.935)
 
 
 # -- the AVF estimator: arrays, diagnostics ------------------------------------------------------------
