@@ -411,6 +411,12 @@ class AVFEstimator:
     rather than mix in P_X (Hesterberg 1995) because a mixture's weight depends on Z non-linearly,
     and the plug-in Ẑ would then bias p̂. α = 1/2 is variance-optimal when f = f* (Prop. 3.2).
 
+    The interval (:func:`importance_sampling_estimate`) is asymptotic. Where f under-rates part of
+    the failure region, failures there are rare under q and carry large weights, and until some are
+    seen the interval is too narrow: on Synthetic-v0 with an AVF bump three radii off the truth it
+    covered 80% at T = 100 and ≈ 90% at T = 1000 (≥ 96% for the exact, a blurred and a constant
+    AVF). The ``warnings`` flag few effective failures and dominant weights.
+
     Args:
         avf: Any object with ``predict(x, theta=None)`` returning probabilities in [0, 1].
         alpha: The exponent α of the proposal.
