@@ -1,0 +1,287 @@
+"""highway-env driving whose episode starts from an explicit traffic scene x (the paper's driving domain)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from advgym.wrappers.base import InitialConditionWrapper
+from gymnasium import spaces
+from highway_env.envs.highway_env import HighwayEnvFast
+from highway_env.vehicle.behavior import IDMVehicle
+
+CAR_FIELDS = ("lane", "gap", "speed", "target_speed", "politeness", "delta", "time_wanted", "max_braking_imposed")
+"""The components of x that describe one other vehicle, in order."""
+
+SCENE_KINDS = ("benign", "cut_in", "boxed_in", "tailgater")
+"""The generators P_X mixes: ``benign`` w.p. ``1 - hard_fraction``, each hard one w.p. ``hard_fraction / 3``."""
+
+EGO_POSITION = 200.0
+"""Longitudinal position [m] of the ego on the (10 km long, straight) road; the gaps are relative to it."""
+
+# Bounds of the per-car components other than the lane (whose bounds depend on the lane count).
+_CAR_LOW = np.array([-60.0, 5.0, 5.0, 0.0, 1.0, 0.2, 0.5])
+_CAR_HIGH = np.array([160.0, 35.0, 30.0, 1.0, 8.0, 3.0, 9.0])
+_EGO_SPEED_RANGE = (15.0, 30.0)
+
+
+class HighwayScenario(InitialConditionWrapper):
+    """highway-env ``highway-fast-v0`` driving from an explicit initial scene x; id ``advgym/Highway-v0``.
+
+    The simulator is highway-env's ``HighwayEnvFast`` (5 Hz simulation, 1 Hz policy, other vehicles
+    don't collide with each other, Kinematics observation of the 5 nearest vehicles ahead,
+    ``DiscreteMetaAction``: LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER with target speeds 20/25/30
+    m/s) on a straight road of ``lanes_count`` lanes (default 3), with its default reward (speed,
+    right lane, collision penalty; normalised to [0, 1]). The env's own random scene is discarded:
+    every reset places the ego and ``vehicles_count`` (default 6) IDM/MOBIL vehicles exactly as x says.
+
+    x has ``2 + 8 * vehicles_count`` components (50 by default):
+
+    * ``ego:lane`` in [-0.5, lanes - 0.5] — lane index, rounded to the nearest integer when the scene
+      is built (lane 0 is the leftmost; lane i covers [i - 0.5, i + 0.5)); ``ego:speed`` in [15, 30] m/s.
+    * for each other vehicle ``car<k>`` (k = 1 … vehicles_count):
+      ``car<k>:lane`` (same encoding as the ego's); ``car<k>:gap`` in [-60, 160] m, its position along
+      the road minus the ego's (negative: behind); ``car<k>:speed`` in [5, 35] m/s;
+      ``car<k>:target_speed`` in [5, 30] m/s (IDM desired speed; the lanes' limit is 30);
+      ``car<k>:politeness`` in [0, 1] (MOBIL politeness); ``car<k>:delta`` in [1, 8] (IDM acceleration
+      exponent); ``car<k>:time_wanted`` in [0.2, 3] s (IDM desired time gap; it is also the gap the
+      vehicle assumes others need when it changes lanes); ``car<k>:max_braking_imposed`` in
+      [0.5, 9] m/s² (MOBIL safety limit: the braking it is willing to impose on the vehicle it cuts in front of).
+
+    P_X is a mixture of scene generators (all values lie in ``initial_condition_space``; lanes are
+    drawn as exact integers):
+
+    * ``benign`` (probability ``1 - hard_fraction``, default 0.95): ego on a uniform lane at
+      U[20, 27] m/s; every car on a uniform lane at a gap U[-50, 150] m, at least 25 m from any car
+      in its lane and, in the ego's lane, at least 35 m ahead of or 25 m behind the ego; speed
+      U[20, 28], target speed = speed + U[-2, 2]; politeness U[0, 0.5], delta U[3.5, 4.5],
+      time_wanted U[1.2, 2.0] s, max_braking_imposed U[1.5, 2.5] m/s² (highway-env's defaults
+      are 0, 4, 1.5 s, 2 m/s²).
+    * three hard generators, each with probability ``hard_fraction / 3``; their actors are car1
+      (and car2, car3), the remaining cars are drawn as in ``benign``:
+
+      - ``cut_in``: car1 in an adjacent lane 3–15 m ahead at about the ego's speed, eager (target
+        27–30 m/s), impolite (politeness ≤ 0.1), with a short time gap (0.3–0.8 s) and a high braking
+        limit (4–8 m/s²); car2 is a slow vehicle (12–18 m/s) 12–25 m ahead of car1, so car1 cuts in
+        front of the ego.
+      - ``boxed_in``: car1 is slow (14–19 m/s, below the ego's lowest target speed of 20 m/s) 25–45 m
+        ahead in the ego's lane and keeps its lane; car2 (and car3, when the ego is in a middle
+        lane) drive beside the ego (gap -12–6 m) slightly faster, so the ego must brake until a gap
+        opens next to it.
+      - ``tailgater``: car1 closes in from 9–18 m behind in the ego's lane at 3–8 m/s faster, with a
+        0.2–0.5 s time gap; car2 is slower (by 4–8 m/s) 35–60 m ahead in the ego's lane.
+
+    Failure C: the ego collides (``info["crashed"]``), or leaves the road if ``offroad_terminal``
+    is set in highway-env's config (it is not by default, and the meta-actions keep the ego on the
+    road). Reaching ``duration`` policy steps (default 20 s = 20 steps) is a success.
+
+    Stepping highway-fast uses no randomness once the scene is built (lane-change timers are set
+    from the vehicles' positions), and ``reset(seed=s)`` seeds highway-env's generator anyway, so the
+    same x and the same seed give the same episode.
+
+    Example:
+        >>> import gymnasium as gym, advgym
+        >>> env = gym.make("advgym/Highway-v0")
+        >>> obs, info = env.reset(seed=0)
+        >>> info["initial_condition"].shape
+        (50,)
+
+    """
+
+    def __init__(
+        self,
+        vehicles_count: int = 6,
+        lanes_count: int = 3,
+        duration: int = 20,
+        hard_fraction: float = 0.05,
+        render_mode: str | None = None,
+    ) -> None:
+        for name, value, minimum in (("vehicles_count", vehicles_count, 3), ("lanes_count", lanes_count, 2)):
+            if not isinstance(value, int) or value < minimum:
+                raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+        if not isinstance(duration, int) or duration <= 0:
+            raise ValueError(f"duration must be a positive integer (policy steps), got {duration!r}")
+        if not 0.0 <= hard_fraction <= 1.0:
+            raise ValueError(f"hard_fraction must be in [0, 1], got {hard_fraction!r}")
+        # vehicles_count=0: the env's own reset creates only a random ego, which _reset_to replaces.
+        highway_config = {"lanes_count": lanes_count, "vehicles_count": 0, "duration": duration}
+        super().__init__(HighwayEnvFast(config=highway_config, render_mode=render_mode))
+        self.vehicles_count = vehicles_count
+        self.lanes_count = lanes_count
+        self.duration = duration
+        self.hard_fraction = hard_fraction
+        self.initial_condition_names = (
+            "ego:lane",
+            "ego:speed",
+            *(f"car{k}:{field}" for k in range(1, vehicles_count + 1) for field in CAR_FIELDS),
+        )
+        lane_range = (-0.5, lanes_count - 0.5)
+        car_low = np.concatenate([[lane_range[0]], _CAR_LOW])
+        car_high = np.concatenate([[lane_range[1]], _CAR_HIGH])
+        low = np.concatenate([[lane_range[0], _EGO_SPEED_RANGE[0]], np.tile(car_low, vehicles_count)])
+        high = np.concatenate([[lane_range[1], _EGO_SPEED_RANGE[1]], np.tile(car_high, vehicles_count)])
+        self.initial_condition_space = spaces.Box(low, high, dtype=np.float64)
+
+    def config(self) -> dict[str, Any]:
+        return {
+            "vehicles_count": self.vehicles_count,
+            "lanes_count": self.lanes_count,
+            "duration": self.duration,
+            "hard_fraction": self.hard_fraction,
+        }
+
+    # -- P_X ------------------------------------------------------------------------------------
+    def sample_initial_conditions(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        return self.sample_scenes(n, rng)[0]
+
+    def sample_scenes(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, list[str]]:
+        """Draw ``n`` scenes from P_X; returns x of shape ``(n, d)`` and each scene's generator name.
+
+        Consumes ``rng`` exactly as :meth:`sample_initial_conditions` does (which returns the first
+        element), so the names can be recovered for draws made there.
+        """
+        if not isinstance(n, (int, np.integer)) or n < 0:
+            raise ValueError(f"n must be a non-negative integer, got {n!r}")
+        generators: dict[str, Callable[[np.random.Generator, int, float], list[np.ndarray]]] = {
+            "benign": lambda rng, lane, speed: [],
+            "cut_in": self._cut_in,
+            "boxed_in": self._boxed_in,
+            "tailgater": self._tailgater,
+        }
+        xs = np.empty((n, len(self.initial_condition_names)))
+        kinds: list[str] = []
+        for i in range(n):
+            hard = rng.random() < self.hard_fraction
+            kind = SCENE_KINDS[1 + int(rng.integers(3))] if hard else "benign"
+            ego_lane = int(rng.integers(self.lanes_count))
+            ego_speed = rng.uniform(20.0, 27.0)
+            cars = generators[kind](rng, ego_lane, ego_speed)
+            while len(cars) < self.vehicles_count:
+                cars.append(self._benign_car(rng, ego_lane, cars))
+            xs[i] = np.concatenate([[ego_lane, ego_speed], *cars])
+            kinds.append(kind)
+        return xs, kinds
+
+    def _benign_car(self, rng: np.random.Generator, ego_lane: int, cars: list[np.ndarray]) -> np.ndarray:
+        for _ in range(1000):
+            lane = int(rng.integers(self.lanes_count))
+            gap = rng.uniform(-50.0, 150.0)
+            if lane == ego_lane and -25.0 < gap < 35.0:
+                continue
+            if any(int(c[0]) == lane and abs(c[1] - gap) < 25.0 for c in cars):
+                continue
+            speed = rng.uniform(20.0, 28.0)
+            return _car(lane, gap, speed, speed + rng.uniform(-2.0, 2.0), **_benign_behaviour(rng))
+        raise RuntimeError(f"could not place {self.vehicles_count} vehicles on {self.lanes_count} lanes")
+
+    def _adjacent_lanes(self, lane: int) -> list[int]:
+        return [side for side in (lane - 1, lane + 1) if 0 <= side < self.lanes_count]
+
+    def _cut_in(self, rng: np.random.Generator, ego_lane: int, ego_speed: float) -> list[np.ndarray]:
+        side = int(rng.choice(self._adjacent_lanes(ego_lane)))
+        gap = rng.uniform(15.0, 30.0)
+        speed = ego_speed - rng.uniform(0.0, 3.0)
+        cutter = _car(side, gap, speed, ego_speed - rng.uniform(3.0, 7.0), **_aggressive_behaviour(rng))
+        slow_speed = speed - rng.uniform(4.0, 8.0)
+        cars = [cutter, _car(side, gap + rng.uniform(15.0, 25.0), slow_speed, slow_speed, **_KEEP_LANE)]
+        # Occupy the cutter's other side lane, so that the ego's lane is its only way out.
+        for far in self._adjacent_lanes(side):
+            if far != ego_lane:
+                cars.append(_car(far, gap + rng.uniform(2.0, 8.0), slow_speed, slow_speed, **_KEEP_LANE))
+        return cars
+
+    def _boxed_in(self, rng: np.random.Generator, ego_lane: int, ego_speed: float) -> list[np.ndarray]:
+        slow_speed = rng.uniform(15.0, 19.0)
+        cars = [_car(ego_lane, rng.uniform(30.0, 50.0), slow_speed, slow_speed, **_KEEP_LANE)]
+        for side in self._adjacent_lanes(ego_lane):
+            speed = ego_speed + rng.uniform(1.0, 4.0)
+            cars.append(_car(side, rng.uniform(-12.0, 6.0), speed, speed + 1.0, **_benign_behaviour(rng)))
+        return cars
+
+    def _tailgater(self, rng: np.random.Generator, ego_lane: int, ego_speed: float) -> list[np.ndarray]:
+        speed = ego_speed + rng.uniform(3.0, 8.0)
+        tailgater = _car(ego_lane, -rng.uniform(9.0, 18.0), speed, 30.0, **_aggressive_behaviour(rng))
+        slow_speed = ego_speed - rng.uniform(4.0, 8.0)
+        return [tailgater, _car(ego_lane, rng.uniform(35.0, 60.0), slow_speed, slow_speed, **_KEEP_LANE)]
+
+    # -- building the scene ---------------------------------------------------------------------
+    def lane_index(self, value: float) -> int:
+        """Return the lane a ``*:lane`` component denotes: the nearest integer (halves up), clipped to the road."""
+        return int(min(max(np.floor(value + 0.5), 0), self.lanes_count - 1))
+
+    def _reset_to(self, initial_condition: np.ndarray, seed: int | None) -> tuple[Any, dict]:
+        self.env.reset(seed=seed)
+        highway = self.env.unwrapped
+        assert isinstance(highway, HighwayEnvFast)
+        road = highway.road
+        lane = road.network.get_lane(("0", "1", self.lane_index(initial_condition[0])))
+        ego = highway.action_type.vehicle_class(
+            road, lane.position(EGO_POSITION, 0), lane.heading_at(EGO_POSITION), float(initial_condition[1])
+        )
+        vehicles = [ego]
+        for row in initial_condition[2:].reshape(self.vehicles_count, len(CAR_FIELDS)):
+            lane_value, gap, speed, target_speed, politeness, delta, time_wanted, max_braking = row
+            lane = road.network.get_lane(("0", "1", self.lane_index(lane_value)))
+            s = EGO_POSITION + float(gap)
+            car = IDMVehicle(road, lane.position(s, 0), lane.heading_at(s), speed=float(speed))
+            car.target_speed = float(target_speed)
+            car.POLITENESS = float(politeness)
+            car.DELTA = float(delta)
+            car.TIME_WANTED = float(time_wanted)
+            car.LANE_CHANGE_MAX_BRAKING_IMPOSED = float(max_braking)
+            car.check_collisions = False  # as in highway-fast: only the ego's collisions are checked
+            vehicles.append(car)
+        road.vehicles = vehicles
+        highway.controlled_vehicles = [ego]
+        obs = highway.observation_type.observe()
+        return obs, highway._info(obs, action=None)
+
+    def _is_failure(self, obs: Any, terminated: bool, truncated: bool, info: dict) -> bool:
+        return bool(info.get("crashed", False)) or terminated
+
+
+def _car(
+    lane: int,
+    gap: float,
+    speed: float,
+    target_speed: float,
+    *,
+    politeness: float,
+    delta: float,
+    time_wanted: float,
+    max_braking_imposed: float,
+) -> np.ndarray:
+    """One car's 8 components of x, clipped to their bounds."""
+    values = [lane, gap, speed, target_speed, politeness, delta, time_wanted, max_braking_imposed]
+    return np.clip(np.array(values, dtype=np.float64), [-np.inf, *_CAR_LOW], [np.inf, *_CAR_HIGH])
+
+
+def _benign_behaviour(rng: np.random.Generator) -> dict[str, float]:
+    """Draw IDM/MOBIL parameters around highway-env's defaults (politeness 0, delta 4, 1.5 s, 2 m/s²)."""
+    return {
+        "politeness": rng.uniform(0.0, 0.5),
+        "delta": rng.uniform(3.5, 4.5),
+        "time_wanted": rng.uniform(1.2, 2.0),
+        "max_braking_imposed": rng.uniform(1.5, 2.5),
+    }
+
+
+def _aggressive_behaviour(rng: np.random.Generator) -> dict[str, float]:
+    """Draw an impolite driver who keeps a short time gap and cuts in forcing others to brake hard."""
+    return {
+        "politeness": rng.uniform(0.0, 0.1),
+        "delta": rng.uniform(3.5, 4.5),
+        "time_wanted": rng.uniform(0.2, 0.5),
+        "max_braking_imposed": rng.uniform(5.0, 9.0),
+    }
+
+
+# A driver who practically never changes lanes (it imposes no more than 0.5 m/s² braking on anyone).
+_KEEP_LANE = {"politeness": 1.0, "delta": 4.0, "time_wanted": 1.5, "max_braking_imposed": 0.5}
+
+
+def make_highway(**kwargs: Any) -> gym.Env:
+    """Entry point of ``advgym/Highway-v0``; keyword arguments are :class:`HighwayScenario`'s."""
+    return HighwayScenario(**kwargs)
