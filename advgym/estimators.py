@@ -6,220 +6,50 @@ Two estimators (Uesato et al., 2019, Section 3.2 and Algorithm 1):
 * :class:`AVFEstimator` — importance sampling with the proposal q ∝ f(x)^α p_X(x) built from an
   AVF f, sampled by rejection from P_X; unbiased for *any* f.
 
-Both also work on arrays (:func:`vmc_estimate`, :func:`importance_sampling_estimate`,
-``estimate_pool``), so benchmarks can replay them against a stored outcome pool by lookup.
+Both also work on arrays (:mod:`advgym.estimates`: :func:`vmc_estimate`,
+:func:`importance_sampling_estimate`; and ``estimate_pool``), so benchmarks can replay them against
+a stored outcome pool by lookup.
 
 Example:
-    >>> import numpy as np
-    >>> from advgym.estimators import vmc_estimate
-    >>> est = vmc_estimate(np.zeros(1000, dtype=bool))
-    >>> est.p, round(est.ci_high, 5)
-    (0.0, 0.00368)
+    >>> import advgym
+    >>> from advgym.estimators import VMCEstimator
+    >>> from advgym.wrappers.synthetic import ConstantActionPolicy
+    >>> est = VMCEstimator().estimate(ConstantActionPolicy(0), "advgym/Synthetic-v0", episodes=500,
+    ...                               workers=1, progress=False)
+    >>> est.episodes, est.method
+    (500, 'vmc')
 
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy import stats
 
 from advgym.envs import EnvLike, get_initial_condition_wrapper, make_env
+from advgym.estimates import Estimate, check_confidence, clopper_pearson, importance_sampling_estimate, vmc_estimate
 from advgym.rollout import RolloutEngine, episode_seeds
+
+__all__ = [
+    "AVFEstimator",
+    "Estimate",
+    "Proposal",
+    "ProposalPlan",
+    "VMCEstimator",
+    "clopper_pearson",
+    "importance_sampling_estimate",
+    "rejection_sample",
+    "vmc_estimate",
+]
 
 Sampler = Callable[[int, np.random.Generator], np.ndarray]
 """``sample(n, rng)``: n i.i.d. draws from P_X (rows of x, or indices into an outcome pool)."""
 
 # Independent random streams derived from the user's seed: np.random.default_rng([seed, stream]).
 _VMC_STREAM, _PILOT_STREAM, _PROPOSAL_STREAM, _NORMALIZER_STREAM = 11, 21, 22, 23
-
-
-@dataclass
-class Estimate:
-    """A failure-probability estimate with its interval and the diagnostics that say how far to trust it."""
-
-    p: float
-    """The estimate of p."""
-    std_error: float
-    """Its estimated standard error."""
-    ci_low: float
-    ci_high: float
-    """The ``confidence`` interval for p."""
-    confidence: float
-    episodes: int
-    failures: int
-    method: str
-    effective_sample_size: float | None = None
-    """(Σw)² / Σw² over all episodes (importance sampling only; None for VMC)."""
-    failure_effective_sample_size: float | None = None
-    """The same over the failing episodes: how many equally weighted failures the estimate is worth."""
-    max_weight: float | None = None
-    """The largest importance weight among failures (or the largest possible one, with no failures)."""
-    normalizer: float | None = None
-    """Z = E_{P_X}[h], the rejection sampler's acceptance rate (importance sampling only)."""
-    normalizer_samples: int | None = None
-    proposal_draws: int | None = None
-    """Draws from P_X the rejection sampler made to propose the ``episodes`` initial conditions."""
-    warnings: list[str] = field(default_factory=list)
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-able form."""
-        return asdict(self)
-
-    def __str__(self) -> str:
-        pct = round(100 * self.confidence)
-        return (
-            f"p = {self.p:.3g} ± {self.std_error:.2g} ({pct}% CI [{self.ci_low:.3g}, {self.ci_high:.3g}]; "
-            f"{self.failures} failures in {self.episodes} episodes, {self.method})"
-        )
-
-
-# -- on arrays -------------------------------------------------------------------------------------
-def _check_confidence(confidence: float) -> None:
-    if not 0.0 < confidence < 1.0:
-        raise ValueError(f"confidence must be in (0, 1), e.g. 0.95; got {confidence!r}")
-
-
-def clopper_pearson(failures: int, episodes: int, confidence: float = 0.95) -> tuple[float, float]:
-    """Return the exact (Clopper–Pearson, 1934) binomial interval; with 0 failures its top is 1 - (δ/2)^(1/n)."""
-    _check_confidence(confidence)
-    delta = 1.0 - confidence
-    low = 0.0 if failures == 0 else float(stats.beta.ppf(delta / 2, failures, episodes - failures + 1))
-    high = 1.0 if failures == episodes else float(stats.beta.ppf(1 - delta / 2, failures + 1, episodes - failures))
-    return low, high
-
-
-def vmc_estimate(failure: np.ndarray, confidence: float = 0.95) -> Estimate:
-    """VMC on outcomes C_1..C_n of episodes from x ~ P_X: p̂ = mean(C), exact Clopper–Pearson interval.
-
-    Unbiased, assuming the episodes are independent draws from P_X; std_error = sqrt(p̂(1 - p̂)/n).
-    """
-    c = np.asarray(failure, dtype=bool).ravel()
-    n, k = len(c), int(c.sum())
-    if n == 0:
-        raise ValueError("vmc_estimate needs at least one episode, got an empty failure array")
-    p = k / n
-    low, high = clopper_pearson(k, n, confidence)
-    warnings = [] if k else [f"no failures in {n} episodes: ci_high = {high:.3g} is the exact upper bound"]
-    return Estimate(p, math.sqrt(p * (1 - p) / n), low, high, confidence, n, k, "vmc", warnings=warnings)
-
-
-def _gamma_interval(p: float, var: float, step: float, confidence: float) -> tuple[float, float]:
-    """Fay & Feuer (1997) gamma interval for a weighted sum of rare events, here with variance ``var``.
-
-    The lower end is the δ/2 quantile of the gamma distribution with mean p and variance var; the
-    upper end the 1 - δ/2 quantile of the one with mean p + step and variance var + step², as if
-    one more failure of weight ``step`` had been seen. With equal weights this is the exact Poisson
-    (Garwood) interval; with many failures it tends to the normal one.
-    """
-    delta = 1.0 - confidence
-    if p <= 0.0:
-        low = 0.0
-    elif var <= 0.0:
-        low = p
-    else:
-        low = float(stats.gamma.ppf(delta / 2, p * p / var, scale=var / p))
-    mean, v = p + step, var + step * step
-    high = float(stats.gamma.ppf(1 - delta / 2, mean * mean / v, scale=v / mean))
-    return max(low, 0.0), min(high, 1.0)
-
-
-def importance_sampling_estimate(
-    failure: np.ndarray,
-    acceptance: np.ndarray,
-    normalizer: float,
-    normalizer_variance: float = 0.0,
-    *,
-    min_acceptance: float,
-    confidence: float = 0.95,
-    normalizer_samples: int | None = None,
-    proposal_draws: int | None = None,
-    method: str = "avf",
-) -> Estimate:
-    """Run the AVF estimator on arrays: outcomes C_t of episodes from x_t ~ q, with q = h p_X / Z.
-
-    Estimates p = E_{P_X}[C] by p̂ = Ẑ · mean_t(C_t / h(x_t)) — Algorithm 1's ``Z S / T`` — i.e. the
-    importance weights are w_t = p_X/q = Ẑ / h(x_t) (Section 3.2). p̂ is unbiased when Ẑ is an
-    unbiased estimate of Z = E_{P_X}[h] independent of the episodes (or exact) and h > 0 wherever the
-    agent can fail. Its variance, by the delta method over the two independent means (exact for a
-    product of independent means), is Z² Var(S̄) + S̄² Var(Ẑ) + Var(S̄) Var(Ẑ) with plug-in estimates.
-
-    The interval is :func:`_gamma_interval` with that variance; the extra failure's weight is the
-    largest failing weight, or, with no failures, the largest weight h can produce, Ẑ⁺ / h_min (Ẑ⁺ =
-    Ẑ + z·se(Ẑ)). That zero-failure bound is rigorous up to Ẑ: p = E_q[w C] ≤ w_max · P_q(C = 1),
-    and 0 failures in T bound P_q(C = 1) by ≈ -ln(δ/2) / T.
-
-    Args:
-        failure: C_t, shape (T,).
-        acceptance: h(x_t) in (0, 1], shape (T,).
-        normalizer: Ẑ (or the exact Z).
-        normalizer_variance: Var(Ẑ), i.e. sample variance of h / m; 0 for an exact Z.
-        min_acceptance: The smallest value h can take (the floor), for the zero-failure bound.
-        confidence: Interval level.
-        normalizer_samples: m, reported as is.
-        proposal_draws: P_X draws of the rejection sampler, reported as is.
-        method: Name in the result.
-
-    """
-    _check_confidence(confidence)
-    c = np.asarray(failure, dtype=bool).ravel()
-    h = np.asarray(acceptance, dtype=np.float64).ravel()
-    if len(c) == 0 or c.shape != h.shape:
-        raise ValueError(f"failure and acceptance must be non-empty and of one shape, got {c.shape} and {h.shape}")
-    if not np.all((h > 0.0) & (h <= 1.0)):
-        raise ValueError("acceptance probabilities must lie in (0, 1]")
-    t, k = len(c), int(c.sum())
-    s = c / h
-    s_bar = float(s.mean())
-    var_s = float(s.var(ddof=1)) / t if t > 1 else 0.0
-    z = float(normalizer)
-    p = z * s_bar
-    var = z * z * var_s + s_bar * s_bar * normalizer_variance + var_s * normalizer_variance
-    w = z / h
-    fw = w[c]
-    z_crit = float(stats.norm.ppf(0.5 + confidence / 2))
-    if k:
-        w_star = float(fw.max())
-    else:
-        w_star = (z + z_crit * math.sqrt(normalizer_variance)) / min_acceptance
-    low, high = _gamma_interval(p, var, w_star / t, confidence)
-    ess = float(w.sum() ** 2 / (w * w).sum())
-    ess_f = float(fw.sum() ** 2 / (fw * fw).sum()) if k else 0.0
-    warnings = []
-    if k == 0:
-        warnings.append(
-            f"no failures in {t} episodes: ci_high = {high:.3g} bounds p through the largest possible weight"
-        )
-    elif ess_f < 5.0:
-        warnings.append(
-            f"the estimate rests on {ess_f:.1f} effective failures ({k} failures, uneven weights): "
-            "the interval may be unreliable; run more episodes"
-        )
-    if k >= 2 and fw.max() > 0.5 * fw.sum():
-        warnings.append(f"one failure carries {fw.max() / fw.sum():.0%} of the estimate; the AVF misjudged its x")
-    if normalizer_variance > (0.1 * z) ** 2:
-        warnings.append("the normalising constant Z is uncertain by more than 10%; raise normalizer_samples")
-    return Estimate(
-        p,
-        math.sqrt(var),
-        low,
-        high,
-        confidence,
-        t,
-        k,
-        method,
-        effective_sample_size=ess,
-        failure_effective_sample_size=ess_f,
-        max_weight=w_star,
-        normalizer=z,
-        normalizer_samples=normalizer_samples,
-        proposal_draws=proposal_draws,
-        warnings=warnings,
-    )
 
 
 # -- the proposal q ∝ h p_X ------------------------------------------------------------------------
@@ -343,9 +173,9 @@ def _run_failures(
         return np.array([o.failure for o in outcomes(eng)], dtype=bool)
 
 
-def _domain_sampler(env: EnvLike, engine: Any) -> Sampler:
-    wrapper = get_initial_condition_wrapper(engine.env if engine is not None else make_env(env))
-    return wrapper.sample_initial_conditions
+def _domain(env: EnvLike, engine: Any) -> Any:
+    """Return the InitialConditionWrapper of the env the episodes run in (the engine's, if given)."""
+    return get_initial_condition_wrapper(engine.env if engine is not None else make_env(env))
 
 
 def _check_run_args(episodes: int, seed: int) -> None:
@@ -365,7 +195,7 @@ class VMCEstimator:
     """
 
     def __init__(self, confidence: float = 0.95) -> None:
-        _check_confidence(confidence)
+        check_confidence(confidence)
         self.confidence = confidence
 
     def estimate(
@@ -384,7 +214,7 @@ class VMCEstimator:
     ) -> Estimate:
         """Estimate p for ``policy`` in ``env``; ``theta`` is accepted for a uniform signature and ignored."""
         _check_run_args(episodes, seed)
-        xs = _domain_sampler(env, engine)(episodes, np.random.default_rng([seed, _VMC_STREAM]))
+        xs = _domain(env, engine).sample_initial_conditions(episodes, np.random.default_rng([seed, _VMC_STREAM]))
         seeds = episode_seeds(seed, episodes, start=seed_start)
         c = _run_failures(policy, env, xs, seeds, workers, progress, engine, on_outcome)
         return vmc_estimate(c, self.confidence)
@@ -449,7 +279,7 @@ class AVFEstimator:
             raise ValueError(f"alpha must be positive (0.5 is variance-optimal for an exact AVF), got {alpha!r}")
         if not floor >= 0.0:
             raise ValueError(f"floor must be >= 0 (a fraction of E[f^alpha], e.g. 0.1), got {floor!r}")
-        _check_confidence(confidence)
+        check_confidence(confidence)
         self.avf, self.alpha, self.floor = avf, float(alpha), float(floor)
         self.normalizer_samples, self.pilot_samples = normalizer_samples, int(pilot_samples)
         self.confidence, self.batch_size = confidence, int(batch_size)
@@ -518,13 +348,13 @@ class AVFEstimator:
     ) -> Estimate:
         """Estimate p for ``policy`` in ``env``, the AVF queried at ``theta`` (None: the final agent)."""
         _check_run_args(episodes, seed)
-        sample = _domain_sampler(env, engine)
+        wrapper = _domain(env, engine)
         names = getattr(self.avf, "initial_condition_names", None)
-        wrapper_names = get_initial_condition_wrapper(
-            engine.env if engine is not None else make_env(env)
-        ).initial_condition_names
-        if names is not None and tuple(names) != tuple(wrapper_names):
-            raise ValueError(f"the AVF was trained on initial conditions {tuple(names)}, the env has {wrapper_names}")
+        if names is not None and tuple(names) != tuple(wrapper.initial_condition_names):
+            raise ValueError(
+                f"the AVF was trained on initial conditions {tuple(names)}, "
+                f"the env has {wrapper.initial_condition_names}"
+            )
         vmc = None
         if self.safeguard:
             n_vmc, episodes = episodes // 2, episodes - episodes // 2
@@ -543,7 +373,7 @@ class AVFEstimator:
                 vmc.method = "vmc (safeguard)"
                 vmc.warnings.append(f"safeguard: VMC saw {vmc.failures} failures, so its estimate is reported")
                 return vmc
-        plan = self.plan(sample, lambda x: self.avf.predict(x, theta), episodes, seed)
+        plan = self.plan(wrapper.sample_initial_conditions, lambda x: self.avf.predict(x, theta), episodes, seed)
         seeds = episode_seeds(seed, episodes)
         c = _run_failures(policy, env, plan.initial_conditions, seeds, workers, progress, engine, on_outcome)
         est = plan.estimate(c, self.confidence)
