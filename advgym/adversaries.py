@@ -153,7 +153,9 @@ class Adversary:
         """Yield initial conditions to try, in order, without end."""
         raise NotImplementedError
 
-    def pool_proposals(self, candidates: np.ndarray, rng: np.random.Generator, theta: Any = None) -> Iterator[int]:
+    def pool_proposals(
+        self, candidates: np.ndarray, rng: np.random.Generator, theta: Any = None, scores: np.ndarray | None = None
+    ) -> Iterator[int]:
         """Yield indices into the pool ``candidates`` (P_X = uniform over it), each at most once.
 
         An entry's stored outcome never changes, so trying it twice cannot help (this is the pool
@@ -212,18 +214,20 @@ class Adversary:
         seeds: np.ndarray | None = None,
         theta: Any = None,
         stop_at_first: bool = True,
+        scores: np.ndarray | None = None,
     ) -> SearchResult:
         """Search an outcome pool by lookup: entry i is x = ``candidates[i]`` with stored outcome ``failure[i]``.
 
         ``seeds[i]`` (if given) is the entry's episode seed, reported with each failure. The
-        episode count is the number of lookups, in proposal order.
+        episode count is the number of lookups, in proposal order. ``scores`` (AVF adversary only):
+        the AVF's f at every entry, computed once and reused across searches (else computed here).
         """
         candidates = np.asarray(candidates, dtype=np.float64)
         failure = np.asarray(failure, dtype=bool)
         if candidates.ndim != 2 or failure.shape != (len(candidates),):
             raise ValueError(f"need candidates (N, d) and failure (N,), got {candidates.shape} and {failure.shape}")
         rng = np.random.default_rng([seed, _ADVERSARY_STREAM])
-        stream = self.pool_proposals(candidates, rng, theta)
+        stream = self.pool_proposals(candidates, rng, theta, scores)
         budget = len(candidates) if max_episodes is None else max_episodes
         result = run_search(stream, lambda idx, _: failure[idx], seed, budget, 256, stop_at_first, self.name)
         pool_seeds = np.full(len(candidates), -1, dtype=np.int64) if seeds is None else np.asarray(seeds)
@@ -244,7 +248,9 @@ class VMCAdversary(Adversary):
         while True:
             yield from sample(1024, rng)
 
-    def pool_proposals(self, candidates: np.ndarray, rng: np.random.Generator, theta: Any = None) -> Iterator[int]:
+    def pool_proposals(
+        self, candidates: np.ndarray, rng: np.random.Generator, theta: Any = None, scores: np.ndarray | None = None
+    ) -> Iterator[int]:
         # Without replacement: a uniformly random order of the pool, so the expected cost is (N + 1) / (F + 1).
         yield from (int(i) for i in rng.permutation(len(candidates)))
 
@@ -388,15 +394,24 @@ class AVFAdversary(Adversary):
             yield from candidates[np.arange(groups) * n + best]
             groups = min(2 * groups, max(1, self.score_batch // n))
 
-    def pool_proposals(self, candidates: np.ndarray, rng: np.random.Generator, theta: Any = None) -> Iterator[int]:
-        f = np.concatenate(
-            [
-                self._score(candidates[i : i + self.score_batch], theta)
-                for i in range(0, len(candidates), self.score_batch)
-            ]
-        )
-        available = np.arange(len(candidates))  # entries not yet run: available[:left]
-        left = len(candidates)
+    def pool_proposals(
+        self, candidates: np.ndarray, rng: np.random.Generator, theta: Any = None, scores: np.ndarray | None = None
+    ) -> Iterator[int]:
+        if scores is None:
+            scores = np.concatenate(
+                [
+                    self._score(candidates[i : i + self.score_batch], theta)
+                    for i in range(0, len(candidates), self.score_batch)
+                ]
+            )
+        f = np.asarray(scores, dtype=np.float64).reshape(-1)
+        if f.shape != (len(candidates),):
+            raise ValueError(f"scores has shape {f.shape}, expected ({len(candidates)},): one f per pool entry")
+        return self._pool_stream(f, rng)
+
+    def _pool_stream(self, f: np.ndarray, rng: np.random.Generator) -> Iterator[int]:
+        available = np.arange(len(f))  # entries not yet run: available[:left]
+        left = len(f)
         while left:
             pick = rng.choice(left, size=min(self.n_candidates, left), replace=False)
             j = int(pick[np.argmax(f[available[pick]])])

@@ -170,8 +170,10 @@ def test_pool_search_costs_and_replays():
     # Without replacement: episodes to the first of F failures among N is (N + 1)/(F + 1) on average,
     # with standard deviation ≈ the mean; K = 300: 5.8%, so ±20% is 3.4 standard deviations.
     assert np.mean([r.episodes for r in vmc]) == pytest.approx((len(c) + 1) / (f_count + 1), rel=0.2)
-    avf = [AVFAdversary(EXACT).search_pool(xs, c, seed=k, seeds=seeds) for k in range(50)]
+    scores = ENV.failure_probability(xs)  # computed once, reused by every search
+    avf = [AVFAdversary(EXACT).search_pool(xs, c, seed=k, seeds=seeds, scores=scores) for k in range(50)]
     assert np.mean([r.episodes for r in avf]) < 5
+    assert AVFAdversary(EXACT).search_pool(xs, c, seed=7).pool_index == avf[7].pool_index
     for r in vmc[:5] + avf[:5]:
         i = r.pool_index
         assert c[i] and np.array_equal(r.initial_condition, xs[i]) and r.seed == seeds[i]
