@@ -1,0 +1,66 @@
+"""Train PPO on advgym/Highway-v0, recording (x, θ, C) of every training episode with AVFDataCallback.
+
+Writes a run directory: ``model.zip`` (the final agent), ``checkpoints/`` (tagged with their training
+progress), ``dataset/`` (the training-time FailureDataset) and ``tb/`` (TensorBoard).
+
+    python examples/train_highway.py --run-dir runs/highway --seed 0
+
+highway-env is slow (≈ 50–150 steps/s here), so this takes tens of minutes; the hyperparameters
+(n_steps 512 per update, lr 5e-4, γ 0.8) are the ones that learn highway-fast quickly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from _common import parse_config, save_config
+from stable_baselines3 import PPO
+
+from advgym import AVFDataCallback, make_training_env
+
+
+@dataclass
+class Config:
+    """Train a highway driving agent with PPO and record its training-time crashes."""
+
+    run_dir: str = field(default="runs/highway", metadata={"help": "output run directory"})
+    total_timesteps: int = field(default=40_000, metadata={"help": "environment steps (policy decisions) in total"})
+    n_envs: int = field(default=4, metadata={"help": "sub-envs, exploration noise spread from 0 to max-noise"})
+    max_noise: float = field(default=0.4, metadata={"help": "largest sub-env exploration noise (ε)"})
+    seed: int = field(default=0, metadata={"help": "seed of envs, noise and PPO"})
+    checkpoint_freq: int = field(default=5_000, metadata={"help": "timesteps between tagged checkpoints"})
+
+
+def main(config: Config) -> Path:
+    torch.set_num_threads(1)
+    run_dir = Path(config.run_dir)
+    save_config(config, run_dir)
+    levels = [config.max_noise * i / max(config.n_envs - 1, 1) for i in range(config.n_envs)]
+    env = make_training_env("advgym/Highway-v0", n_envs=config.n_envs, noise_levels=levels, seed=config.seed)
+    model = PPO(
+        "MlpPolicy",
+        env,
+        n_steps=512 // config.n_envs,
+        batch_size=64,
+        n_epochs=10,
+        learning_rate=5e-4,
+        gamma=0.8,
+        policy_kwargs=dict(net_arch=dict(pi=[256, 256], vf=[256, 256])),
+        tensorboard_log=str(run_dir / "tb"),
+        seed=config.seed,
+        device="cpu",
+    )
+    callback = AVFDataCallback(run_dir, flush_every=100, checkpoint_freq=config.checkpoint_freq)
+    try:
+        model.learn(config.total_timesteps, callback=callback)
+    finally:
+        callback.flush()  # keep what was recorded, even on Ctrl-C
+    model.save(run_dir / "model.zip")
+    print(f"done: {callback.episodes} episodes, {callback.failures} failures recorded in {run_dir}")
+    return run_dir
+
+
+if __name__ == "__main__":
+    main(parse_config(Config))
