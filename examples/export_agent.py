@@ -1,0 +1,58 @@
+"""Copy a training run directory into a small, committable agent directory.
+
+Keeps the final model (and its ``.obs_norm.npz``), the configuration, a few checkpoints and the
+training-time dataset (x stored as float32 to halve its size), and leaves out the TensorBoard log and
+the resume state. If training was stopped before ``total_timesteps``, progress θ is recomputed
+against the steps actually trained, so that progress 1 is the exported final model.
+
+    python examples/export_agent.py runs/humanoid examples/agents/humanoid --checkpoints 4
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from advgym.dataset import FailureDataset, write_meta, write_shard
+
+
+def export(run_dir: Path, out_dir: Path, checkpoints: int) -> None:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for name in ("model.zip", "model.obs_norm.npz", "config.json"):
+        if (run_dir / name).is_file():
+            shutil.copy2(run_dir / name, out_dir / name)
+    dataset = FailureDataset.load(run_dir / "dataset")
+    trained = int(dataset.timestep.max())
+    dataset.theta[:, 0] = np.minimum(dataset.timestep / trained, 1.0)
+    dataset.meta["total_timesteps"] = trained
+    arrays = dataset.arrays()
+    arrays["x"] = arrays["x"].astype(np.float32)
+    (out_dir / "dataset").mkdir(exist_ok=True)
+    for old in (out_dir / "dataset").glob("shard-*.npz"):
+        old.unlink()
+    write_shard(out_dir / "dataset" / "shard-000000.npz", arrays)
+    write_meta(out_dir / "dataset", dataset.meta)
+    index_path = run_dir / "checkpoints" / "index.json"
+    if index_path.is_file() and checkpoints > 0:
+        index = json.loads(index_path.read_text())
+        keep = [index[int(i)] for i in np.unique(np.linspace(0, len(index) - 1, checkpoints).round())]
+        (out_dir / "checkpoints").mkdir(exist_ok=True)
+        for entry in keep:
+            entry["progress"] = min(entry["timesteps"] / trained, 1.0)
+            for src in (run_dir / "checkpoints").glob(entry["path"].removesuffix(".zip") + ".*"):
+                shutil.copy2(src, out_dir / "checkpoints" / src.name)
+        (out_dir / "checkpoints" / "index.json").write_text(json.dumps(keep, indent=2))
+    print(f"exported {len(dataset)} episodes ({int(dataset.failure.sum())} failures) trained for {trained} steps to {out_dir}")
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dir", type=Path)
+    parser.add_argument("out_dir", type=Path)
+    parser.add_argument("--checkpoints", type=int, default=4, help="checkpoints kept, spread evenly (default: 4)")
+    args = parser.parse_args()
+    export(args.run_dir, args.out_dir, args.checkpoints)
