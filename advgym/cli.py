@@ -1,0 +1,275 @@
+"""Command line: ``advgym-evaluate`` (search for failures and estimate the failure probability) and ``advgym-replay``.
+
+Thin by design: it parses, calls :mod:`advgym.evaluation`, :mod:`advgym.report` and
+:mod:`advgym.replay`, and prints. Bad input ends with one line ``<prog>: error: <problem>`` on
+stderr and exit code 2, never a traceback; Ctrl-C ends with exit code 130 and says how to resume.
+
+    advgym-evaluate --policy runs/cartpole/model.zip
+    advgym-replay --failures advgym-out/cartpole-model-both-seed0/failures.csv --row 1 --video failure.gif
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import warnings
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+
+EVALUATE = "advgym-evaluate"
+REPLAY = "advgym-replay"
+
+
+class UsageError(Exception):
+    """A command-line mistake argparse found."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> Any:  # one line, no usage dump; main() turns it into exit code 2
+        raise UsageError(message)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be a non-negative integer, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be positive, got {value}")
+    return value
+
+
+def _json_object(text: str) -> dict[str, Any]:
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise argparse.ArgumentTypeError(f"not valid JSON ({e}): {text!r}") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"expected a JSON object like '{{\"horizon\": 200}}', got {text!r}")
+    return value
+
+
+def _add_action_mode(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("--deterministic", dest="deterministic", action="store_true", default=True,
+                       help="act deterministically (default)")  # fmt: skip
+    group.add_argument("--stochastic", dest="deterministic", action="store_false",
+                       help="sample actions, seeded by each episode's seed (default: deterministic)")  # fmt: skip
+
+
+def evaluate_parser() -> argparse.ArgumentParser:
+    """Build the ``advgym-evaluate`` argument parser."""
+    from advgym.evaluation import DEFAULT_EPISODES, FALLBACK_EPISODES, MODES
+
+    budgets = ", ".join(f"{k.split('/')[-1]} {v}" for k, v in DEFAULT_EPISODES.items())
+    p = _Parser(
+        prog=EVALUATE,
+        description="Search for catastrophic failures of an SB3 policy and estimate its failure probability "
+        "(Uesato et al., ICLR 2019). With a policy inside a training run directory written by "
+        "advgym.AVFDataCallback, nothing else is needed.",
+    )
+    p.add_argument("--policy", required=True, help="SB3 .zip to evaluate (the algorithm is read from the file)")
+    p.add_argument("--env", help="env id (default: the run's dataset/meta.json)")
+    p.add_argument("--env-config", type=_json_object,
+                   help="JSON keyword arguments for gym.make (default: the run's recorded wrapper config)")  # fmt: skip
+    p.add_argument("--data", help="training FailureDataset directory (default: <run>/dataset)")
+    p.add_argument("--avf", help="fitted AVF directory (default: fit one on the data, cached in <run>/avf-cache)")
+    p.add_argument("--arch", choices=("mlp", "dnd"), default="mlp", help="AVF architecture to fit (default: mlp)")
+    p.add_argument("--mode", choices=MODES, default="both",
+                   help="search: find a failure; estimate: failure probability; both (default); "
+                   "select: rank the run's checkpoints (checkpoints/index.json)")  # fmt: skip
+    p.add_argument("--episodes", type=_positive_int,
+                   help=f"episode budget of each adversary and each estimator (default by env: {budgets}; "
+                   f"others {FALLBACK_EPISODES})")  # fmt: skip
+    p.add_argument("--alpha", type=_positive_float, default=0.5,
+                   help="exponent of the AVF estimator's proposal q ∝ f^alpha p_X (default: 0.5)")  # fmt: skip
+    p.add_argument("--workers", type=_positive_int, help="rollout worker processes (default: one per CPU core)")
+    p.add_argument("--seed", type=_non_negative_int, default=0, help="seed of every proposal and episode (default: 0)")
+    _add_action_mode(p)
+    p.add_argument("--out", help="output directory (default: advgym-out/<run>-<policy>-<mode>-seed<seed>)")
+    p.add_argument("--compare-vmc", action="store_true", help="also run vanilla Monte Carlo on the same budget")
+    p.add_argument("--device", default="cpu", help="torch device for the policy and the AVF (default: cpu)")
+    p.add_argument("--backend", choices=("local", "ray"), default="local",
+                   help="where episodes run: local processes (default) or a Ray cluster")  # fmt: skip
+    p.add_argument("--ray-address", help="Ray cluster address for --backend ray (default: start or find a local one)")
+    p.add_argument("--no-progress", dest="progress", action="store_false", help="hide the progress bars")
+    return p
+
+
+def replay_parser() -> argparse.ArgumentParser:
+    """Build the ``advgym-replay`` argument parser."""
+    p = _Parser(
+        prog=REPLAY,
+        description="Re-run one episode from its initial condition and seed; exit 0 if it fails, 1 if it does not.",
+    )
+    p.add_argument("--policy", help="SB3 .zip (default with --failures: the row's policy)")
+    p.add_argument("--env", help="env id (default: the row's, or the policy's run directory)")
+    p.add_argument("--env-config", type=_json_object, help="JSON keyword arguments for gym.make")
+    p.add_argument("--seed", type=_non_negative_int, help="episode seed")
+    p.add_argument("--initial-condition", help='x as comma-separated numbers, e.g. "0.1,-0.2,0.03,0.4"')
+    p.add_argument("--failures", help="a failures.csv written by advgym-evaluate")
+    p.add_argument("--row", type=_positive_int, help="row of --failures to replay (its 'row' column, from 1)")
+    _add_action_mode(p)
+    p.add_argument("--video", help="record the episode to this .gif or .mp4 (mp4 needs imageio-ffmpeg)")
+    p.add_argument("--device", default="cpu", help="torch device for the policy (default: cpu)")
+    return p
+
+
+def _one_line(e: BaseException) -> str:
+    return " ".join((str(e) or type(e).__name__).split())
+
+
+def _run(prog: str, body: Any, argv: list[str]) -> int:
+    try:
+        return int(body(argv))
+    except UsageError as e:
+        print(f"{prog}: error: {_one_line(e)} (see {prog} --help)", file=sys.stderr)
+        return 2
+    except SystemExit as e:  # --help
+        return int(e.code or 0) if isinstance(e.code, int) or e.code is None else 2
+    except (ValueError, OSError, ImportError, gym.error.Error) as e:
+        print(f"{prog}: error: {_one_line(e)}", file=sys.stderr)
+        return 2
+
+
+# -- advgym-evaluate -------------------------------------------------------------------------------
+def main(argv: list[str] | None = None) -> int:
+    """``advgym-evaluate``: returns the exit code (0 done, 2 bad input, 130 interrupted)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    return _run(EVALUATE, _evaluate, argv)
+
+
+def _evaluate(argv: list[str]) -> int:
+    args = evaluate_parser().parse_args(argv)
+    if args.ray_address is not None:
+        if args.backend != "ray":
+            raise UsageError("--ray-address needs --backend ray")
+        os.environ["RAY_ADDRESS"] = args.ray_address  # ray.init() connects to it
+    from advgym.evaluation import default_out_dir, evaluate, resolve_inputs
+    from advgym.report import command_line, summary, write_report
+
+    inputs = resolve_inputs(args.policy, env=args.env, env_config=args.env_config, data=args.data, avf=args.avf)
+    out = Path(args.out) if args.out else default_out_dir(inputs, args.mode, args.seed)
+    command = command_line(EVALUATE, argv)
+    print(f"{EVALUATE}: {inputs.policy} on {inputs.env_id}, mode {args.mode}, seed {args.seed}; output in {out}")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # SB3/Gymnasium chatter about spaces and seeding
+            result = evaluate(
+                inputs, out, mode=args.mode, episodes=args.episodes, alpha=args.alpha, arch=args.arch,
+                workers=args.workers, seed=args.seed, deterministic=args.deterministic,
+                compare_vmc=args.compare_vmc, device=args.device, backend=args.backend, progress=args.progress,
+            )  # fmt: skip
+    except KeyboardInterrupt:
+        log = out / "episodes.jsonl"
+        done = sum(1 for _ in open(log, encoding="utf-8")) if log.is_file() else 0
+        print(
+            f"\n{EVALUATE}: interrupted; {done} finished episodes are saved in {log}.\n"
+            f"Run the same command again to resume where it stopped:\n  {command}",
+            file=sys.stderr,
+        )
+        return 130
+    report = write_report(result, command)
+    print()
+    print(summary(result))
+    print(
+        f"\nwrote {out}/report.json, report.md, failures.csv ({report['failures']['count']} failures), "
+        + ", ".join(report["files"]["plots"])
+    )
+    return 0
+
+
+# -- advgym-replay ---------------------------------------------------------------------------------
+def replay_main(argv: list[str] | None = None) -> int:
+    """``advgym-replay``: 0 if the episode fails again, 1 if it does not, 2 for bad input."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    return _run(REPLAY, _replay, argv)
+
+
+def _read_failure_row(path: str, row: int | None) -> dict[str, str]:
+    import csv
+
+    if row is None:
+        raise UsageError("--failures needs --row N (the 'row' column of the file)")
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"failures file {path} does not exist; pass the failures.csv of an evaluation")
+    with open(path, newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    if rows and not {"policy", "env", "seed", "initial_condition"} <= set(rows[0]):
+        raise ValueError(f"{path} is not a failures.csv written by advgym-evaluate (missing columns)")
+    for entry in rows:
+        if entry.get("row") == str(row):
+            return entry
+    raise ValueError(f"{path} has no row {row}; it has rows 1..{len(rows)}")
+
+
+def _parse_x(text: str) -> list[float]:
+    try:
+        return [float(v) for v in text.replace(" ", "").strip("[]()").split(",") if v != ""]
+    except ValueError:
+        raise ValueError(f"--initial-condition must be comma-separated numbers, got {text!r}") from None
+
+
+def _replay(argv: list[str]) -> int:
+    args = replay_parser().parse_args(argv)
+    if args.video:
+        os.environ.setdefault("MUJOCO_GL", "egl")  # off-screen MuJoCo; must be set before mujoco is imported
+    policy, env_id, env_config = args.policy, args.env, args.env_config
+    seed, x_text, deterministic = args.seed, args.initial_condition, args.deterministic
+    if args.failures is not None:
+        entry = _read_failure_row(args.failures, args.row)
+        policy = policy or entry["policy"]
+        env_id = env_id or entry["env"]
+        env_config = env_config if env_config is not None else json.loads(entry.get("env_config") or "{}")
+        seed = int(entry["seed"]) if seed is None else seed
+        x_text = x_text or entry["initial_condition"]
+        deterministic = deterministic and entry.get("deterministic", "True") == "True"
+    if policy is None or seed is None or x_text is None:
+        raise UsageError("give --policy, --seed and --initial-condition, or --failures FILE --row N")
+    if env_id is None:
+        from advgym.evaluation import resolve_inputs
+
+        inputs = resolve_inputs(policy, env_config=env_config)
+        env_id, env_config = inputs.env_id, inputs.env_config
+    from advgym.replay import replay_episode
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        outcome = replay_episode(policy, env_id, _parse_x(x_text), seed, env_config or {}, deterministic, args.video,
+                                 args.device)  # fmt: skip
+    what = f"episode (seed {seed}) on {env_id}: {outcome.length} steps, return {outcome.episode_return:.4g}"
+    if args.video:
+        what += f"; video written to {args.video}"
+    if outcome.failure:
+        print(f"{REPLAY}: failed again, as recorded: {what}")
+        return 0
+    print(f"{REPLAY}: did NOT fail: {what}")
+    return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

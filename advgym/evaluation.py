@@ -1,0 +1,451 @@
+"""The whole evaluation of one policy, as ``advgym-evaluate`` runs it: find the inputs, fit the AVF, search, estimate.
+
+:func:`resolve_inputs` reads what a training run directory (written by
+:class:`~advgym.AVFDataCallback`) says about a policy file: the env id and wrapper configuration,
+the training data, and, for a checkpoint listed in ``checkpoints/index.json``, its θ. :func:`evaluate`
+then runs, through one resumable engine (:mod:`advgym.resume`), the failure search (AVF adversary,
+prioritized replay, and VMC with ``compare_vmc``), the risk estimation (AVF estimator, and VMC
+with ``compare_vmc``) or the ranking of the run's checkpoints, and returns an :class:`Evaluation`
+that :mod:`advgym.report` writes out.
+
+Example:
+    >>> from advgym.evaluation import resolve_inputs, evaluate  # doctest: +SKIP
+    >>> inputs = resolve_inputs("runs/cartpole/model.zip")  # doctest: +SKIP
+    >>> result = evaluate(inputs, out_dir="advgym-out/cartpole", episodes=500)  # doctest: +SKIP
+
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from advgym.adversaries import AVFAdversary, PrioritizedReplayAdversary, SearchResult, VMCAdversary
+from advgym.dataset import FailureDataset, read_meta
+from advgym.envs import EnvSpec, get_initial_condition_wrapper
+from advgym.estimators import AVFEstimator, Estimate, ProposalPlan, VMCEstimator, vmc_estimate
+from advgym.policies import Policy, detect_algorithm, load_policy
+from advgym.resume import CachedEngine, EpisodeLog, context_key, file_sha256, load_or_fit_avf
+from advgym.rollout import EpisodeOutcome, RolloutEngine
+from advgym.selection import SelectionResult, checkpoints_from_index
+
+MODES = ("search", "estimate", "both", "select")
+#: Default episode budget per method (each adversary's search, each estimator), by env id: what a
+#: 2-core laptop runs in a couple of minutes. Other envs get :data:`FALLBACK_EPISODES`.
+DEFAULT_EPISODES = {"advgym/CartPole-v0": 500, "advgym/Highway-v0": 200, "advgym/HumanoidStand-v0": 300}
+FALLBACK_EPISODES = 300
+EPISODE_LOG = "episodes.jsonl"
+AVF_DIR = "avf"
+
+
+@dataclass
+class EvaluationInputs:
+    """What is evaluated, and where its env and data came from."""
+
+    policy: Path
+    env_id: str
+    env_config: dict[str, Any]
+    run_dir: Path | None = None
+    """The training run directory the policy sits in (None: a lone zip)."""
+    data_dir: Path | None = None
+    avf_path: Path | None = None
+    theta: np.ndarray | None = None
+    """θ the AVF is queried at (None: the final agent)."""
+    theta_source: str = "final agent (progress 1, noise 0)"
+
+
+def find_run_dir(policy: Path) -> Path | None:
+    """Return the run directory of ``policy``: its directory or the parent of ``checkpoints/``, if it has data."""
+    candidates = [policy.parent]
+    if policy.parent.name == "checkpoints":
+        candidates.append(policy.parent.parent)
+    for candidate in candidates:
+        if (candidate / "dataset" / "meta.json").is_file() or (candidate / "checkpoints" / "index.json").is_file():
+            return candidate
+    return None
+
+
+def resolve_inputs(
+    policy: str | os.PathLike[str],
+    env: str | None = None,
+    env_config: dict[str, Any] | None = None,
+    data: str | os.PathLike[str] | None = None,
+    avf: str | os.PathLike[str] | None = None,
+) -> EvaluationInputs:
+    """Fill in what is not given from the policy's run directory.
+
+    Raises:
+        FileNotFoundError: the policy, data or AVF path does not exist.
+        ValueError: the env cannot be told, or the data was recorded on another env.
+
+    """
+    policy_path = Path(policy)
+    if not policy_path.is_file():
+        raise FileNotFoundError(f"policy file {policy_path} does not exist; pass the .zip written by model.save()")
+    run_dir = find_run_dir(policy_path.resolve())
+    data_dir = Path(data) if data is not None else None
+    if data_dir is None and run_dir is not None and (run_dir / "dataset" / "meta.json").is_file():
+        data_dir = run_dir / "dataset"
+    if data_dir is not None and not data_dir.is_dir():
+        raise FileNotFoundError(f"dataset directory {data_dir} does not exist; pass the dataset/ of a training run")
+    meta = read_meta(data_dir) if data_dir is not None else None
+    data_env = meta.get("env_id") if meta is not None else None
+    env_id = env or data_env
+    if env_id is None:
+        raise ValueError(
+            f"cannot tell which env {policy_path} was trained on: no run directory with dataset/meta.json beside it; "
+            "pass --env ID (e.g. advgym/CartPole-v0)"
+        )
+    if data_env is not None and data_env != env_id:
+        raise ValueError(f"the dataset {data_dir} was recorded on {data_env}, not {env_id}; pass data from {env_id}")
+    config = dict(env_config) if env_config is not None else dict((meta or {}).get("env_config") or {})
+    avf_path = Path(avf) if avf is not None else None
+    if avf_path is not None and not avf_path.exists():
+        raise FileNotFoundError(f"AVF {avf_path} does not exist; pass a directory written by AVF.save")
+    inputs = EvaluationInputs(policy_path, env_id, config, run_dir, data_dir, avf_path)
+    if run_dir is not None and (run_dir / "checkpoints" / "index.json").is_file():
+        paths, thetas = checkpoints_from_index(run_dir / "checkpoints")
+        for path, theta in zip(paths, thetas, strict=True):
+            if path.resolve() == policy_path.resolve():
+                inputs.theta = theta
+                inputs.theta_source = f"checkpoints/index.json (progress {theta[0]:g}, noise {theta[1]:g})"
+    return inputs
+
+
+def default_out_dir(inputs: EvaluationInputs, mode: str, seed: int) -> Path:
+    """``advgym-out/<run>-<policy stem>-<mode>-seed<seed>`` (without ``<run>-`` for a lone zip)."""
+    stem = inputs.policy.name.removesuffix(".zip")
+    prefix = f"{inputs.run_dir.name}-" if inputs.run_dir is not None else ""
+    return Path("advgym-out") / f"{prefix}{stem}-{mode}-seed{seed}"
+
+
+@dataclass
+class Evaluation:
+    """Everything one evaluation produced, for :mod:`advgym.report` to write."""
+
+    inputs: EvaluationInputs
+    settings: dict[str, Any]
+    out_dir: Path
+    algorithm: str
+    policy_sha256: str
+    initial_condition_names: tuple[str, ...]
+    sample: Callable[[int, np.random.Generator], np.ndarray]
+    """P_X of the env."""
+    avf: Any = None
+    avf_info: dict[str, Any] = field(default_factory=dict)
+    dataset_info: dict[str, Any] = field(default_factory=dict)
+    search: dict[str, SearchResult] = field(default_factory=dict)
+    estimates: dict[str, Estimate] = field(default_factory=dict)
+    plans: dict[str, ProposalPlan] = field(default_factory=dict)
+    """The AVF estimator's proposal plan per estimate (acceptance of each episode), for running estimates."""
+    selection: list[SelectionResult] = field(default_factory=list)
+    selection_vmc: dict[str, Estimate] = field(default_factory=dict)
+    records: dict[str, list[EpisodeOutcome]] = field(default_factory=dict)
+    """Every episode of each phase, in the phase's order."""
+    timings: dict[str, float] = field(default_factory=dict)
+    resumed_episodes: int = 0
+    new_episodes: int = 0
+
+
+class _RecordingAVFEstimator(AVFEstimator):
+    """An :class:`AVFEstimator` that keeps its last proposal plan (for running estimates and the progress bar)."""
+
+    last_plan: ProposalPlan | None = None
+
+    def plan(self, *args: Any, **kwargs: Any) -> ProposalPlan:
+        self.last_plan = super().plan(*args, **kwargs)
+        return self.last_plan
+
+
+def running_avf(estimator: _RecordingAVFEstimator) -> Callable[[np.ndarray], tuple[float, float, float]]:
+    """Return ``running(c)``: the AVF estimate and interval after the first ``len(c)`` planned episodes."""
+
+    def running(c: np.ndarray) -> tuple[float, float, float]:
+        plan = estimator.last_plan
+        if plan is None or len(c) == 0:
+            return float("nan"), 0.0, 1.0
+        est = _truncated_plan_estimate(plan, c, estimator.confidence)
+        return est.p, est.ci_low, est.ci_high
+
+    return running
+
+
+def _truncated_plan_estimate(plan: ProposalPlan, c: np.ndarray, confidence: float) -> Estimate:
+    from advgym.estimators import importance_sampling_estimate
+
+    return importance_sampling_estimate(
+        c,
+        plan.acceptance[: len(c)],
+        plan.normalizer,
+        plan.normalizer_variance,
+        min_acceptance=plan.proposal.min_acceptance,
+        confidence=confidence,
+    )
+
+
+def running_vmc(c: np.ndarray) -> tuple[float, float, float]:
+    """Return the VMC estimate and interval after the episodes ``c``."""
+    if len(c) == 0:
+        return float("nan"), 0.0, 1.0
+    est = vmc_estimate(c)
+    return est.p, est.ci_low, est.ci_high
+
+
+def _make_env(env_id: str, env_config: dict[str, Any]) -> Any:
+    try:
+        return EnvSpec(env_id=env_id, kwargs=env_config).make()
+    except TypeError as e:  # gym.make(**config) with a keyword the env does not take
+        raise ValueError(f"env {env_id} does not accept the configuration {env_config}: {e}") from e
+
+
+def _check_dataset(dataset: FailureDataset, names: tuple[str, ...], env_id: str, data_dir: Path) -> None:
+    if dataset.initial_condition_names != names:
+        raise ValueError(
+            f"the dataset {data_dir} has initial conditions {dataset.initial_condition_names} but {env_id} has "
+            f"{names}; pass data recorded on {env_id}"
+        )
+
+
+def _obtain_avf(
+    inputs: EvaluationInputs,
+    dataset: FailureDataset | None,
+    out_dir: Path,
+    arch: str,
+    device: str,
+    progress: bool,
+) -> tuple[Any, dict[str, Any]]:
+    """Return the AVF to use: ``--avf``, else the one a previous run of this evaluation saved, else cached or fitted."""
+    from advgym.avf import AVF, AVFTrainer
+
+    saved = out_dir / AVF_DIR
+    if inputs.avf_path is not None:
+        return AVF.load(inputs.avf_path, device=device), {"source": "given", "path": str(inputs.avf_path)}
+    if (saved / "avf.json").is_file():
+        avf = AVF.load(saved, device=device)
+        if getattr(avf, "arch", arch) == arch:
+            return avf, {"source": "resumed", "path": str(saved)}
+    if dataset is None or inputs.data_dir is None:
+        raise ValueError(
+            f"no training data for {inputs.policy} (no dataset/ in its run directory) and no AVF given; "
+            "pass --data DIR (a FailureDataset) or --avf DIR"
+        )
+    trainer = AVFTrainer(arch, seed=0, device=device, progress=progress)
+    return load_or_fit_avf(inputs.data_dir, dataset, trainer, device=device)
+
+
+def evaluate(
+    inputs: EvaluationInputs,
+    out_dir: str | os.PathLike[str],
+    mode: str = "both",
+    episodes: int | None = None,
+    alpha: float = 0.5,
+    arch: str = "mlp",
+    workers: int | None = None,
+    seed: int = 0,
+    deterministic: bool = True,
+    compare_vmc: bool = False,
+    device: str = "cpu",
+    backend: str = "local",
+    progress: bool = True,
+) -> Evaluation:
+    """Run the evaluation ``mode`` of ``inputs.policy``; episodes are logged to ``out_dir/episodes.jsonl``.
+
+    Running it again with the same arguments answers the logged episodes from the log and gives
+    the same result as one uninterrupted run.
+
+    Args:
+        inputs: From :func:`resolve_inputs`.
+        out_dir: Output directory (the episode log and the AVF used are kept there).
+        mode: ``"search"``, ``"estimate"``, ``"both"`` or ``"select"`` (rank the run's checkpoints).
+        episodes: Episode budget per method (default: :data:`DEFAULT_EPISODES` for the env).
+        alpha: The AVF estimator's exponent α.
+        arch: AVF architecture to fit (``"mlp"`` or ``"dnd"``) when no AVF is given.
+        workers: Rollout worker processes (default: one per core).
+        seed: Fixes every proposal and episode seed.
+        deterministic: Deterministic actions (else sampled, seeded per episode).
+        compare_vmc: Also run VMC on the same budget.
+        device: Torch device for the policy and the AVF.
+        backend: ``"local"`` or ``"ray"``.
+        progress: Show progress bars.
+
+    """
+    if mode not in MODES:
+        raise ValueError(f"unknown mode {mode!r}; use one of {', '.join(MODES)}")
+    episodes = DEFAULT_EPISODES.get(inputs.env_id, FALLBACK_EPISODES) if episodes is None else episodes
+    if not isinstance(episodes, (int, np.integer)) or episodes < 1:
+        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    if not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    if not alpha > 0:
+        raise ValueError(f"alpha must be positive (0.5 is variance-optimal for an exact AVF), got {alpha!r}")
+    timings: dict[str, float] = {}
+    start = time.perf_counter()
+    out = Path(out_dir)
+    env = _make_env(inputs.env_id, inputs.env_config)
+    wrapper = get_initial_condition_wrapper(env)
+    names = tuple(wrapper.initial_condition_names)
+    algorithm = detect_algorithm(inputs.policy)
+    policy = load_policy(inputs.policy, deterministic=deterministic, device=device)
+    policy.check_spaces(env)  # before any fitting: a mismatch is the user's first thing to hear
+    dataset = None
+    if inputs.data_dir is not None:
+        dataset = FailureDataset.load(inputs.data_dir)
+        _check_dataset(dataset, names, inputs.env_id, inputs.data_dir)
+    settings = {
+        "mode": mode, "episodes": int(episodes), "alpha": float(alpha), "arch": arch, "workers": workers,
+        "seed": int(seed), "deterministic": bool(deterministic), "compare_vmc": bool(compare_vmc),
+        "device": device, "backend": backend,
+    }  # fmt: skip
+    result = Evaluation(
+        inputs, settings, out, algorithm, file_sha256(inputs.policy), names, wrapper.sample_initial_conditions
+    )
+    if dataset is not None:
+        assert inputs.data_dir is not None
+        result.dataset_info = {"path": str(inputs.data_dir), "episodes": len(dataset),
+                               "failures": int(dataset.failure.sum()), "meta": dataset.meta}  # fmt: skip
+    timings["setup_s"] = time.perf_counter() - start
+    # Every mode uses the AVF: search and estimation with it, selection ranks by its estimates.
+    t = time.perf_counter()
+    avf, info = _obtain_avf(inputs, dataset, out, arch, device, progress)
+    avf.check_compatible(names, inputs.env_id)
+    timings["avf_s"] = time.perf_counter() - t
+    result.avf, result.avf_info = avf, info
+    out.mkdir(parents=True, exist_ok=True)
+    if info["source"] != "resumed":
+        avf.save(out / AVF_DIR)  # a rerun of this evaluation uses exactly this AVF
+    with EpisodeLog(out / EPISODE_LOG) as log:
+        if mode == "select":
+            _select(result, policy, env, log, episodes, alpha, seed, workers, deterministic, compare_vmc, device,
+                    backend, progress)  # fmt: skip
+        else:
+            context = context_key(result.policy_sha256, inputs.env_id, inputs.env_config, deterministic)
+            with RolloutEngine(policy, env, workers=workers, deterministic=deterministic, progress=False,
+                               backend=backend) as engine:  # fmt: skip
+                cached = CachedEngine(engine, log, context, progress)
+                if mode in ("search", "both"):
+                    _search(result, cached, dataset, episodes, seed, compare_vmc)
+                if mode in ("estimate", "both"):
+                    _estimate(result, cached, episodes, alpha, seed, compare_vmc)
+                result.records.update(cached.records)
+                result.resumed_episodes += cached.resumed_episodes
+                result.new_episodes += cached.new_episodes
+    result.timings.update(timings)
+    result.timings["total_s"] = time.perf_counter() - start
+    return result
+
+
+def _search(
+    result: Evaluation,
+    cached: CachedEngine,
+    dataset: FailureDataset | None,
+    episodes: int,
+    seed: int,
+    compare_vmc: bool,
+) -> None:
+    adversaries: list[Any] = [AVFAdversary(result.avf)]
+    if dataset is not None:
+        adversaries.append(PrioritizedReplayAdversary(dataset))
+    if compare_vmc:
+        adversaries.append(VMCAdversary())
+    for adversary in adversaries:
+        t = time.perf_counter()
+        with cached.phase(f"search/{adversary.name}", episodes):
+            search = adversary.search(
+                cached.engine.policy,
+                cached.env,
+                episodes,
+                seed,
+                theta=result.inputs.theta,
+                progress=False,
+                engine=cached,
+            )
+        result.search[adversary.name] = search
+        result.timings[f"search/{adversary.name}_s"] = time.perf_counter() - t
+
+
+def _estimate(
+    result: Evaluation, cached: CachedEngine, episodes: int, alpha: float, seed: int, compare_vmc: bool
+) -> None:
+    avf_estimator = _RecordingAVFEstimator(result.avf, alpha=alpha)
+    t = time.perf_counter()
+    with cached.phase("estimate/avf", episodes, running_avf(avf_estimator)):
+        result.estimates["avf"] = avf_estimator.estimate(
+            cached.engine.policy, cached.env, episodes, seed, theta=result.inputs.theta, progress=False, engine=cached
+        )
+    assert avf_estimator.last_plan is not None
+    result.plans["avf"] = avf_estimator.last_plan
+    result.timings["estimate/avf_s"] = time.perf_counter() - t
+    if compare_vmc:
+        t = time.perf_counter()
+        with cached.phase("estimate/vmc", episodes, running_vmc):
+            result.estimates["vmc"] = VMCEstimator().estimate(
+                cached.engine.policy, cached.env, episodes, seed, progress=False, engine=cached
+            )
+        result.timings["estimate/vmc_s"] = time.perf_counter() - t
+
+
+def _select(
+    result: Evaluation,
+    policy: Policy,
+    env: Any,
+    log: EpisodeLog,
+    episodes: int,
+    alpha: float,
+    seed: int,
+    workers: int | None,
+    deterministic: bool,
+    compare_vmc: bool,
+    device: str,
+    backend: str,
+    progress: bool,
+) -> None:
+    """Rank the run's checkpoints (and the policy itself, if not among them) by their AVF estimate."""
+    inputs = result.inputs
+    if inputs.run_dir is None or not (inputs.run_dir / "checkpoints" / "index.json").is_file():
+        raise FileNotFoundError(
+            f"--mode select ranks the checkpoints in checkpoints/index.json of {inputs.policy}'s run directory, "
+            "and there is none; train with AVFDataCallback(checkpoint_freq=...)"
+        )
+    paths, thetas = checkpoints_from_index(inputs.run_dir / "checkpoints")
+    candidates: list[tuple[Path, np.ndarray | None]] = list(zip(paths, thetas, strict=True))
+    if all(p.resolve() != inputs.policy.resolve() for p in paths):
+        candidates.append((inputs.policy, inputs.theta))
+    results = []
+    for i, (path, theta) in enumerate(candidates):
+        member = (
+            policy
+            if path.resolve() == inputs.policy.resolve()
+            else load_policy(path, deterministic=deterministic, device=device)
+        )
+        member.check_spaces(env)
+        context = context_key(file_sha256(path), inputs.env_id, inputs.env_config, deterministic)
+        estimator = _RecordingAVFEstimator(result.avf, alpha=alpha)
+        t = time.perf_counter()
+        name = path.name.removesuffix(".zip")
+        with RolloutEngine(member, env, workers=workers, deterministic=deterministic, progress=False,
+                           backend=backend) as engine:  # fmt: skip
+            cached = CachedEngine(engine, log, context, progress)
+            with cached.phase(f"select/{name}/avf", episodes, running_avf(estimator)):
+                estimate = estimator.estimate(member, env, episodes, seed, theta=theta, progress=False, engine=cached)
+            if compare_vmc:
+                with cached.phase(f"select/{name}/vmc", episodes, running_vmc):
+                    result.selection_vmc[name] = VMCEstimator().estimate(
+                        member, env, episodes, seed, progress=False, engine=cached
+                    )
+            result.records.update(cached.records)
+            result.resumed_episodes += cached.resumed_episodes
+            result.new_episodes += cached.new_episodes
+        assert estimator.last_plan is not None
+        result.plans[f"select/{name}"] = estimator.last_plan
+        result.timings[f"select/{name}_s"] = time.perf_counter() - t
+        results.append(SelectionResult(0, i, path, theta, estimate))
+    results.sort(key=lambda r: (r.estimate.p, r.estimate.ci_high, r.index))  # as select_most_reliable ranks
+    for rank, entry in enumerate(results, start=1):
+        entry.rank = rank
+    result.selection = results

@@ -1,0 +1,99 @@
+"""The evaluation's plots (PNG, matplotlib's Agg canvas; no display and no global backend change).
+
+* ``estimate.png`` — the failure-probability estimate and its interval against episodes, computed
+  from the per-episode outcomes (AVF and, when compared, VMC).
+* ``avf_scores.png`` — the distribution of AVF scores f(x, θ) over P_X, with the scores of the
+  initial conditions tried and of those that failed.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from advgym.evaluation import Evaluation
+from advgym.report import running_curve
+
+COLORS = {"avf": "tab:blue", "vmc": "tab:orange"}
+_SCORE_STREAM = 41  # P_X draws for the score histogram: np.random.default_rng([seed, _SCORE_STREAM])
+
+
+def _save(fig: Figure, path: Path) -> str:
+    FigureCanvasAgg(fig)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    return str(path)
+
+
+def plot_estimates(result: Evaluation, path: Path) -> str | None:
+    """Plot the running estimate with its interval against episodes, per estimator (None without estimates)."""
+    curves = {}
+    for name, est in result.estimates.items():
+        outcomes = result.records.get(f"estimate/{name}", [])
+        c = np.array([o.failure for o in outcomes], dtype=bool)
+        curves[name] = (running_curve(c, result.plans.get(name), points=200, confidence=est.confidence), est)
+    if not curves:
+        return None
+    fig = Figure(figsize=(7, 4.2))
+    ax = fig.add_subplot()
+    top = 0.0
+    for name, (curve, est) in curves.items():
+        t = np.array(curve["episodes"])
+        color = COLORS.get(name, None)
+        ax.plot(t, curve["p"], color=color, label=f"{name}: p = {est.p:.3g} [{est.ci_low:.3g}, {est.ci_high:.3g}]")
+        ax.fill_between(t, curve["ci_low"], curve["ci_high"], color=color, alpha=0.2, linewidth=0)
+        late = t >= max(1, t[-1] // 10)
+        top = max(top, float(np.max(np.array(curve["ci_high"])[late])))
+    ax.set_xscale("log")
+    ax.set_ylim(0.0, min(1.0, 1.15 * top) if top > 0 else 1.0)
+    ax.set_xlabel("episodes")
+    ax.set_ylabel("estimated failure probability")
+    conf = round(100 * next(iter(result.estimates.values())).confidence)
+    ax.set_title(f"{result.inputs.policy.name} on {result.inputs.env_id}: estimate and {conf}% interval")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper right", fontsize="small")
+    return _save(fig, path)
+
+
+def plot_avf_scores(result: Evaluation, path: Path, samples: int = 20_000) -> str | None:
+    """Histogram of log10 f(x, θ) over P_X, with the tried and the failing initial conditions' scores."""
+    if result.avf is None:
+        return None
+    rng = np.random.default_rng([result.settings["seed"], _SCORE_STREAM])
+    theta = result.inputs.theta
+    scores = np.log10(result.avf.predict(result.sample(samples, rng), theta))
+    outcomes = [o for phase, records in result.records.items() if not phase.startswith("select/") for o in records]
+    tried = np.log10(result.avf.predict(np.array([o.initial_condition for o in outcomes]), theta)) if outcomes else None
+    everything = scores if tried is None else np.concatenate([scores, tried])
+    bins = np.linspace(everything.min(), everything.max(), 50).tolist()
+    fig = Figure(figsize=(7, 4.2))
+    ax = fig.add_subplot()
+    ax.hist(scores, bins=bins, density=True, color="0.75", label=f"P_X ({samples} draws)")
+    if tried is not None:
+        failed = np.array([o.failure for o in outcomes], dtype=bool)
+        ax.hist(tried, bins=bins, density=True, histtype="step", color="tab:blue", linewidth=1.5,
+                label=f"tried ({len(tried)})")  # fmt: skip
+        ymin = ax.get_ylim()[1] * -0.06
+        ax.plot(tried, np.full(len(tried), ymin), "|", color="tab:blue", alpha=0.4, markersize=8)
+        if failed.any():
+            ax.hist(tried[failed], bins=bins, density=True, histtype="step", color="tab:red", linewidth=1.5,
+                    label=f"failed ({int(failed.sum())})")  # fmt: skip
+            ax.plot(tried[failed], np.full(int(failed.sum()), 2 * ymin), "|", color="tab:red", markersize=8)
+        ax.set_ylim(bottom=3 * ymin)
+    ax.set_xlabel("log10 AVF score f(x, θ)")
+    ax.set_ylabel("density")
+    ax.set_title(f"AVF scores over P_X ({result.inputs.env_id})")
+    ax.legend(loc="upper left", fontsize="small")
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def write_plots(result: Evaluation) -> list[str]:
+    """Write every plot that applies into ``result.out_dir``; returns their paths."""
+    written = [
+        plot_estimates(result, result.out_dir / "estimate.png"),
+        plot_avf_scores(result, result.out_dir / "avf_scores.png"),
+    ]
+    return [p for p in written if p is not None]
