@@ -66,6 +66,15 @@ class SearchResult:
     pool_index: int | None = None
     """With :meth:`Adversary.search_pool`: the first failure's index in the pool."""
 
+    def __str__(self) -> str:
+        if not self.found:
+            return f"no failure in {self.episodes} episodes ({self.method}, {self.wall_time_s:.1f} s)"
+        x = np.array2string(np.asarray(self.initial_condition), precision=4, separator=", ")
+        return (
+            f"failure after {self.episodes} episodes ({self.method}, {self.wall_time_s:.1f} s): "
+            f"initial_condition={x}, seed={self.seed}; {len(self.failures)} failure(s) in all"
+        )
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-able form."""
         return {

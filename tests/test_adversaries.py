@@ -210,6 +210,7 @@ def test_search_result_to_dict_and_errors():
     stream = AVFAdversary(EXACT).proposals(ENV.sample_initial_conditions, np.random.default_rng(0))
     result = run_search(stream, seeded_outcomes, 0, 100)
     assert json.loads(json.dumps(result.to_dict()))["episodes"] == result.episodes
+    assert str(result).startswith(f"failure after {result.episodes} episodes")
     with pytest.raises(ValueError, match="max_episodes"):
         run_search(stream, seeded_outcomes, 0, 0)
     with pytest.raises(ValueError, match="n_candidates"):
