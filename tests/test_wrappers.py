@@ -283,7 +283,8 @@ def test_non_editable_install_has_advgym_wrappers_and_no_top_level_wrappers(tmp_
     junk = (".git", "runs", "build", "dist", "*.egg-info", "__pycache__", ".mypy_cache", ".ruff_cache")
     shutil.copytree(REPO, source, ignore=shutil.ignore_patterns(*junk))
     venv = tmp_path / "venv"
-    subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)], check=True)
+    # --without-pip: the venv's bundled setuptools (no bdist_wheel) would shadow the system's build tools.
+    subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", "--without-pip", str(venv)], check=True)
     python = str(venv / "bin" / "python")
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     pip = [python, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation", "--no-cache-dir", "."]
