@@ -11,11 +11,11 @@ evaluation can persist each outcome as it arrives.
 Example:
     >>> import advgym
     >>> from advgym.rollout import episode_seeds, run_episodes
-    >>> xs = [[0.0, 0.0, 0.1, 0.0], [0.0, 0.0, -0.1, 0.0]]
-    >>> outcomes = run_episodes(lambda obs: int(obs[2] > 0), "advgym/CartPole-v0", xs, episode_seeds(0, 2),
-    ...                         workers=1, progress=False)
-    >>> [o.length for o in outcomes]
-    [200, 200]
+    >>> xs = [[0.0, 0.0, 0.05, 0.0], [0.0, 0.6, 0.06, 0.6]]
+    >>> balance = lambda obs: int(obs[2] + 0.5 * obs[3] > 0)
+    >>> outcomes = run_episodes(balance, "advgym/CartPole-v0", xs, episode_seeds(0, 2), workers=1, progress=False)
+    >>> [(o.failure, o.length) for o in outcomes]
+    [(False, 200), (True, 91)]
 
 """
 
@@ -31,7 +31,7 @@ from collections import deque
 from collections.abc import Iterable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import gymnasium as gym
@@ -50,11 +50,22 @@ class EpisodeOutcome:
     """What one episode gave: its index in the request, its x and seed, C, return and length."""
 
     index: int
-    initial_condition: np.ndarray
+    initial_condition: np.ndarray = field(hash=False)
     seed: int
     failure: bool
     episode_return: float
     length: int
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, EpisodeOutcome):
+            return NotImplemented
+        return (self.index, self.seed, self.failure, self.episode_return, self.length) == (
+            other.index,
+            other.seed,
+            other.failure,
+            other.episode_return,
+            other.length,
+        ) and np.array_equal(self.initial_condition, other.initial_condition)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able form (x as a list of floats)."""
@@ -80,17 +91,34 @@ class EpisodeOutcome:
         )
 
 
-def episode_seeds(seed: int, n: int, start: int = 0) -> np.ndarray:
-    """Per-episode seeds ``start .. start + n - 1`` derived from the master ``seed``.
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_MIX1 = np.uint64(0xBF58476D1CE4E5B9)
+_MIX2 = np.uint64(0x94D049BB133111EB)
 
-    Episode ``i``'s seed depends only on ``(seed, i)``, not on ``n``, so asking for more episodes
-    later extends the same sequence. Seeds are 32-bit (``np.random.SeedSequence(seed).generate_state``)
-    and returned as ``int64``.
+
+def episode_seeds(seed: int, n: int, start: int = 0) -> np.ndarray:
+    """Per-episode seeds for episodes ``start .. start + n - 1``, derived from the master ``seed``.
+
+    Episode ``i``'s seed depends only on ``(seed, i)``, not on ``n`` or ``start``, so asking for more
+    episodes later extends the same sequence, at a cost independent of ``start``. The seed is the
+    SplitMix64 output (Steele, Lea & Flood, 2014) for counter ``i`` under a key drawn from
+    ``np.random.SeedSequence(seed)``, truncated to 32 bits (what every simulator's seeding takes),
+    returned as ``int64``.
+
+    Example:
+        >>> episode_seeds(0, 3).tolist() == episode_seeds(0, 2).tolist() + episode_seeds(0, 1, start=2).tolist()
+        True
+
     """
     if n < 0 or start < 0:
         raise ValueError(f"need n >= 0 and start >= 0, got n={n}, start={start}")
-    words = np.random.SeedSequence(seed).generate_state(start + n, dtype=np.uint32)
-    return words[start:].astype(np.int64)
+    key = np.random.SeedSequence(seed).generate_state(1, dtype=np.uint64)[0]
+    with np.errstate(over="ignore"):
+        z = key + (np.arange(start, start + n, dtype=np.uint64) + np.uint64(1)) * _GOLDEN
+        z = (z ^ (z >> np.uint64(30))) * _MIX1
+        z = (z ^ (z >> np.uint64(27))) * _MIX2
+        z = z ^ (z >> np.uint64(31))
+    return (z >> np.uint64(32)).astype(np.int64)
 
 
 def run_episode(

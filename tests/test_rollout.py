@@ -69,7 +69,9 @@ def cartpole_factory() -> gym.Env:
 @pytest.fixture(scope="session")
 def ppo_zip(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A tiny real PPO, trained for 512 steps: it balances sometimes and fails often."""
-    model = PPO("MlpPolicy", gym.make(ENV_ID), n_steps=256, batch_size=64, seed=0, policy_kwargs=dict(net_arch=[8]))
+    model = PPO(
+        "MlpPolicy", gym.make(ENV_ID), n_steps=256, batch_size=128, n_epochs=4, seed=0, policy_kwargs=dict(net_arch=[8])
+    )
     model.learn(512)
     path = tmp_path_factory.mktemp("ppo") / "ppo_cartpole.zip"
     model.save(path)
@@ -112,9 +114,8 @@ def test_each_episode_starts_at_exactly_its_initial_condition_and_replays() -> N
     np.testing.assert_array_equal(outcome.initial_condition, x)
     np.testing.assert_array_equal(first_obs[0], x.astype(np.float32))
     assert (outcome.index, outcome.seed) == (4, 123)
-    replay = run_episode(pd_policy, make_env(ENV_ID), x, seed=123, index=4)
-    assert _key([replay]) == _key([outcome])
-    np.testing.assert_array_equal(replay.initial_condition, x)
+    assert run_episode(pd_policy, make_env(ENV_ID), x, seed=123, index=4) == outcome
+    assert run_episode(pd_policy, make_env(ENV_ID), x + 1e-9, seed=123, index=4) != outcome
 
 
 @pytest.mark.parametrize("kind", ["model", "zip", "callable"])
@@ -263,8 +264,7 @@ def test_progress_bar_shows_episodes_and_failures(capsys: pytest.CaptureFixture[
 def test_outcome_round_trips_through_json() -> None:
     outcome = run_episode(pd_policy, make_env(ENV_ID), [0.1, 0.0, 0.02, 0.0], seed=5)
     restored = EpisodeOutcome.from_dict(json.loads(json.dumps(outcome.to_dict())))
-    assert _key([restored]) == _key([outcome]) and restored.seed == 5
-    np.testing.assert_array_equal(restored.initial_condition, outcome.initial_condition)
+    assert restored == outcome and restored.seed == 5
 
 
 def test_env_spec_rebuilds_the_env() -> None:
