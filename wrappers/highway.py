@@ -31,7 +31,7 @@ class HighwayScenario(InitialConditionWrapper):
     """highway-env ``highway-fast-v0`` driving from an explicit initial scene x; id ``advgym/Highway-v0``.
 
     The simulator is highway-env's ``HighwayEnvFast`` (5 Hz simulation, 1 Hz policy, other vehicles
-    don't collide with each other, Kinematics observation of the 5 nearest vehicles ahead,
+    don't collide with each other, Kinematics observation (5 vehicles × presence, x, y, vx, vy),
     ``DiscreteMetaAction``: LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER with target speeds 20/25/30
     m/s) on a straight road of ``lanes_count`` lanes (default 3), with its default reward (speed,
     right lane, collision penalty; normalised to [0, 1]). The env's own random scene is discarded:
@@ -53,25 +53,34 @@ class HighwayScenario(InitialConditionWrapper):
     P_X is a mixture of scene generators (all values lie in ``initial_condition_space``; lanes are
     drawn as exact integers):
 
-    * ``benign`` (probability ``1 - hard_fraction``, default 0.95): ego on a uniform lane at
-      U[20, 27] m/s; every car on a uniform lane at a gap U[-50, 150] m, at least 25 m from any car
-      in its lane and, in the ego's lane, at least 35 m ahead of or 25 m behind the ego; speed
-      U[20, 28], target speed = speed + U[-2, 2]; politeness U[0, 0.5], delta U[3.5, 4.5],
-      time_wanted U[1.2, 2.0] s, max_braking_imposed U[1.5, 2.5] m/s² (highway-env's defaults
-      are 0, 4, 1.5 s, 2 m/s²).
-    * three hard generators, each with probability ``hard_fraction / 3``; their actors are car1
-      (and car2, car3), the remaining cars are drawn as in ``benign``:
+    * ``benign`` (probability ``1 - hard_fraction``, default 0.95): the ego on a uniform lane at
+      U[20, 27] m/s; every car on a uniform lane at a gap U[-50, 150] m, at least 25 m from any other
+      car in its lane and, in the ego's lane, at least 35 m ahead of or 25 m behind the ego; speed
+      U[20, 28] m/s, target speed = speed + U[-2, 2]; politeness U[0, 0.5], delta U[3.5, 4.5],
+      time_wanted U[1.2, 2.0] s, max_braking_imposed U[1.5, 2.5] m/s² (highway-env's defaults are
+      0, 4, 1.5 s, 2 m/s²). Random driving crashes in about half of these scenes, careful driving
+      almost never.
+    * three hard generators, each with probability ``hard_fraction / 3``. Their actors take the
+      first slots (car1, car2, car3); the remaining cars are placed as in ``benign``:
 
-      - ``cut_in``: car1 in an adjacent lane 3–15 m ahead at about the ego's speed, eager (target
-        27–30 m/s), impolite (politeness ≤ 0.1), with a short time gap (0.3–0.8 s) and a high braking
-        limit (4–8 m/s²); car2 is a slow vehicle (12–18 m/s) 12–25 m ahead of car1, so car1 cuts in
-        front of the ego.
-      - ``boxed_in``: car1 is slow (14–19 m/s, below the ego's lowest target speed of 20 m/s) 25–45 m
-        ahead in the ego's lane and keeps its lane; car2 (and car3, when the ego is in a middle
-        lane) drive beside the ego (gap -12–6 m) slightly faster, so the ego must brake until a gap
-        opens next to it.
-      - ``tailgater``: car1 closes in from 9–18 m behind in the ego's lane at 3–8 m/s faster, with a
-        0.2–0.5 s time gap; car2 is slower (by 4–8 m/s) 35–60 m ahead in the ego's lane.
+      - ``cut_in``: car1 drives in a lane next to the ego, 15–30 m ahead and 0–3 m/s slower, wants
+        to go 3–7 m/s slower than the ego, and is aggressive (politeness ≤ 0.1, time gap 0.2–0.5 s,
+        braking limit 5–9 m/s²); car2, 4–8 m/s slower still, is 15–25 m ahead of car1 in its lane,
+        and car3 (when car1's lane has another neighbour) is 2–8 m ahead of car1 in that lane at
+        car2's speed. So car1 cuts in front of the ego within about a second and slows down there.
+      - ``boxed_in``: car1, slow (15–19 m/s, below the ego's lowest target speed of 20 m/s), is
+        30–50 m ahead in the ego's lane and keeps its lane; car2 (and car3, when the ego is in a
+        middle lane) drive beside the ego (gap -12–6 m), 1–4 m/s faster, so the ego must brake
+        until a gap opens next to it.
+      - ``tailgater``: car1 closes in from 9–18 m behind in the ego's lane, 3–8 m/s faster and
+        aggressive (as car1 of ``cut_in``, target 30 m/s); car2, 4–8 m/s slower than the ego, is
+        35–60 m ahead in the ego's lane and keeps it. Braking for car2 invites a rear-end collision.
+
+      A careful hand-written driver (brake or change lanes when the time to collision drops below
+      5 s) still crashes in about 10 % of hard scenes; constant IDLE in about half.
+
+    The Kinematics observation shows the ego and the 4 nearest vehicles ahead of it or less than
+    10 m behind (highway-env's ``see_behind=False``).
 
     Failure C: the ego collides (``info["crashed"]``), or leaves the road if ``offroad_terminal``
     is set in highway-env's config (it is not by default, and the meta-actions keep the ego on the
@@ -145,36 +154,47 @@ class HighwayScenario(InitialConditionWrapper):
         if not isinstance(n, (int, np.integer)) or n < 0:
             raise ValueError(f"n must be a non-negative integer, got {n!r}")
         generators: dict[str, Callable[[np.random.Generator, int, float], list[np.ndarray]]] = {
-            "benign": lambda rng, lane, speed: [],
             "cut_in": self._cut_in,
             "boxed_in": self._boxed_in,
             "tailgater": self._tailgater,
         }
-        xs = np.empty((n, len(self.initial_condition_names)))
-        kinds: list[str] = []
-        for i in range(n):
-            hard = rng.random() < self.hard_fraction
-            kind = SCENE_KINDS[1 + int(rng.integers(3))] if hard else "benign"
-            ego_lane = int(rng.integers(self.lanes_count))
-            ego_speed = rng.uniform(20.0, 27.0)
-            cars = generators[kind](rng, ego_lane, ego_speed)
-            while len(cars) < self.vehicles_count:
-                cars.append(self._benign_car(rng, ego_lane, cars))
-            xs[i] = np.concatenate([[ego_lane, ego_speed], *cars])
-            kinds.append(kind)
+        hard = rng.random(n) < self.hard_fraction
+        kinds = [SCENE_KINDS[1 + k] if h else "benign" for h, k in zip(hard, rng.integers(3, size=n), strict=True)]
+        ego_lanes = rng.integers(self.lanes_count, size=n)
+        ego_speeds = rng.uniform(20.0, 27.0, size=n)
+        cars = np.zeros((n, self.vehicles_count, len(CAR_FIELDS)))
+        actors = np.zeros(n, dtype=np.int64)  # the first actors[i] slots of scene i hold its hard actors
+        for i in np.flatnonzero(hard):
+            rows = generators[kinds[i]](rng, int(ego_lanes[i]), float(ego_speeds[i]))
+            cars[i, : len(rows)] = rows
+            actors[i] = len(rows)
+        self._fill_benign(rng, ego_lanes, cars, actors)
+        xs = np.concatenate([ego_lanes[:, None], ego_speeds[:, None], cars.reshape(n, -1)], axis=1)
         return xs, kinds
 
-    def _benign_car(self, rng: np.random.Generator, ego_lane: int, cars: list[np.ndarray]) -> np.ndarray:
-        for _ in range(1000):
-            lane = int(rng.integers(self.lanes_count))
-            gap = rng.uniform(-50.0, 150.0)
-            if lane == ego_lane and -25.0 < gap < 35.0:
-                continue
-            if any(int(c[0]) == lane and abs(c[1] - gap) < 25.0 for c in cars):
-                continue
-            speed = rng.uniform(20.0, 28.0)
-            return _car(lane, gap, speed, speed + rng.uniform(-2.0, 2.0), **_benign_behaviour(rng))
-        raise RuntimeError(f"could not place {self.vehicles_count} vehicles on {self.lanes_count} lanes")
+    def _fill_benign(
+        self, rng: np.random.Generator, ego_lanes: np.ndarray, cars: np.ndarray, actors: np.ndarray
+    ) -> None:
+        """Fill slots ``actors[i]:`` of every scene with benign cars, slot by slot, by rejection."""
+        for slot in range(self.vehicles_count):
+            todo = np.flatnonzero(actors <= slot)
+            for _ in range(1000):
+                lanes = rng.integers(self.lanes_count, size=todo.size)
+                gaps = rng.uniform(-50.0, 150.0, size=todo.size)
+                near_ego = (lanes == ego_lanes[todo]) & (gaps > -25.0) & (gaps < 35.0)
+                placed = cars[todo, :slot]
+                near_car = (placed[:, :, 0] == lanes[:, None]) & (np.abs(placed[:, :, 1] - gaps[:, None]) < 25.0)
+                ok = ~near_ego & ~near_car.any(axis=1)
+                done, m = todo[ok], int(ok.sum())
+                speeds = rng.uniform(20.0, 28.0, size=m)
+                cars[done, slot] = _car(
+                    lanes[ok], gaps[ok], speeds, speeds + rng.uniform(-2.0, 2.0, size=m), **_benign_behaviour(rng, m)
+                )
+                todo = todo[~ok]
+                if todo.size == 0:
+                    break
+            else:
+                raise RuntimeError(f"could not place {self.vehicles_count} vehicles on {self.lanes_count} lanes")
 
     def _adjacent_lanes(self, lane: int) -> list[int]:
         return [side for side in (lane - 1, lane + 1) if 0 <= side < self.lanes_count]
@@ -197,7 +217,7 @@ class HighwayScenario(InitialConditionWrapper):
         cars = [_car(ego_lane, rng.uniform(30.0, 50.0), slow_speed, slow_speed, **_KEEP_LANE)]
         for side in self._adjacent_lanes(ego_lane):
             speed = ego_speed + rng.uniform(1.0, 4.0)
-            cars.append(_car(side, rng.uniform(-12.0, 6.0), speed, speed + 1.0, **_benign_behaviour(rng)))
+            cars.append(_car(side, rng.uniform(-12.0, 6.0), speed, speed + 1.0, **_benign_behaviour(rng, None)))
         return cars
 
     def _tailgater(self, rng: np.random.Generator, ego_lane: int, ego_speed: float) -> list[np.ndarray]:
@@ -243,28 +263,31 @@ class HighwayScenario(InitialConditionWrapper):
 
 
 def _car(
-    lane: int,
-    gap: float,
-    speed: float,
-    target_speed: float,
+    lane: Any,
+    gap: Any,
+    speed: Any,
+    target_speed: Any,
     *,
-    politeness: float,
-    delta: float,
-    time_wanted: float,
-    max_braking_imposed: float,
+    politeness: Any,
+    delta: Any,
+    time_wanted: Any,
+    max_braking_imposed: Any,
 ) -> np.ndarray:
-    """One car's 8 components of x, clipped to their bounds."""
-    values = [lane, gap, speed, target_speed, politeness, delta, time_wanted, max_braking_imposed]
-    return np.clip(np.array(values, dtype=np.float64), [-np.inf, *_CAR_LOW], [np.inf, *_CAR_HIGH])
+    """Cars' 8 components of x, clipped to their bounds: shape (8,) for scalars, (m, 8) for length-m arrays."""
+    values = np.stack(
+        np.broadcast_arrays(lane, gap, speed, target_speed, politeness, delta, time_wanted, max_braking_imposed),
+        axis=-1,
+    ).astype(np.float64)
+    return np.clip(values, [-np.inf, *_CAR_LOW], [np.inf, *_CAR_HIGH])
 
 
-def _benign_behaviour(rng: np.random.Generator) -> dict[str, float]:
+def _benign_behaviour(rng: np.random.Generator, size: int | None) -> dict[str, Any]:
     """Draw IDM/MOBIL parameters around highway-env's defaults (politeness 0, delta 4, 1.5 s, 2 m/s²)."""
     return {
-        "politeness": rng.uniform(0.0, 0.5),
-        "delta": rng.uniform(3.5, 4.5),
-        "time_wanted": rng.uniform(1.2, 2.0),
-        "max_braking_imposed": rng.uniform(1.5, 2.5),
+        "politeness": rng.uniform(0.0, 0.5, size=size),
+        "delta": rng.uniform(3.5, 4.5, size=size),
+        "time_wanted": rng.uniform(1.2, 2.0, size=size),
+        "max_braking_imposed": rng.uniform(1.5, 2.5, size=size),
     }
 
 
