@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 
 from advgym.adversaries import AVFAdversary, PrioritizedReplayAdversary, SearchResult, VMCAdversary
@@ -102,6 +103,9 @@ def resolve_inputs(
             f"cannot tell which env {policy_path} was trained on: no run directory with dataset/meta.json beside it; "
             "pass --env ID (e.g. advgym/CartPole-v0)"
         )
+    if env_id not in gym.registry:
+        known = ", ".join(sorted(i for i in gym.registry if i.startswith("advgym/")))
+        raise ValueError(f"unknown env id {env_id!r}; registered advgym ids: {known}")
     if data_env is not None and data_env != env_id:
         raise ValueError(f"the dataset {data_dir} was recorded on {data_env}, not {env_id}; pass data from {env_id}")
     config = dict(env_config) if env_config is not None else dict((meta or {}).get("env_config") or {})

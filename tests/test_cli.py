@@ -1,0 +1,266 @@
+"""advgym-evaluate and advgym-replay end to end on a tiny real CartPole run: files, numbers, resume, bad input."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import PPO
+
+import advgym
+from advgym import AVFDataCallback, AVFTrainer, FailureDataset, make_training_env
+from advgym.cli import main, replay_main
+from advgym.resume import EpisodeLog
+
+ENV_ID = "advgym/CartPole-v0"
+EPISODES = 24  # per method; small, because each CartPole episode costs up to 200 policy calls
+
+
+@pytest.fixture(scope="session")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A real training run directory: PPO on CartPole for 10k steps with the callback (≈ 20 s)."""
+    torch.set_num_threads(1)
+    run = tmp_path_factory.mktemp("cartpole-run")
+    env = make_training_env(ENV_ID, n_envs=8, noise_levels=[0.4 * i / 7 for i in range(8)], seed=0)
+    model = PPO("MlpPolicy", env, n_steps=32, batch_size=256, n_epochs=10, gamma=0.98, learning_rate=1e-3,
+                seed=0, device="cpu", policy_kwargs={"net_arch": [32, 32]})  # fmt: skip
+    callback = AVFDataCallback(run, checkpoint_freq=5000)
+    model.learn(10_000, callback=callback)
+    model.save(run / "model.zip")
+    assert callback.failures > 0 and callback.failures < callback.episodes
+    return run
+
+
+def base_args(run_dir: Path, out: Path) -> list[str]:
+    return ["--policy", str(run_dir / "model.zip"), "--episodes", str(EPISODES), "--workers", "1",
+            "--compare-vmc", "--seed", "3", "--no-progress", "--out", str(out)]  # fmt: skip
+
+
+@pytest.fixture(scope="session")
+def evaluation(run_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[str], str]:
+    """One uninterrupted default-mode evaluation (fits the AVF and caches it in the run directory)."""
+    out = tmp_path_factory.mktemp("eval") / "out"
+    args = base_args(run_dir, out)
+    code = main(args)
+    assert code == 0
+    return out, args, ""
+
+
+def numbers(report: dict) -> dict:
+    """The results of a report without what legitimately differs between runs (times, paths, provenance)."""
+    search = {name: {k: v for k, v in s.items() if k != "wall_time_s"} for name, s in report["search"].items()}
+    return {"search": search, "estimates": report["estimates"], "seed": report["seed"], "settings": report["settings"]}
+
+
+def test_end_to_end_files_and_numbers(evaluation: tuple[Path, list[str], str], run_dir: Path) -> None:
+    out, _, _ = evaluation
+    for name in ("report.json", "report.md", "failures.csv", "episodes.jsonl", "estimate.png", "avf_scores.png"):
+        assert (out / name).is_file(), name
+    for png in ("estimate.png", "avf_scores.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (out / "avf" / "avf.json").is_file()
+    report = json.loads((out / "report.json").read_text())
+    for key in (
+        "command",
+        "seed",
+        "versions",
+        "inputs",
+        "settings",
+        "avf",
+        "search",
+        "estimates",
+        "timings",
+        "failures",
+    ):
+        assert key in report, key
+    assert report["seed"] == 3 and report["versions"]["advgym"] == advgym.__version__
+    assert report["inputs"]["env_id"] == ENV_ID and report["inputs"]["algorithm"] == "PPO"
+    assert report["inputs"]["env_config"] == {"horizon": 200, "hard_fraction": 0.05}  # read from dataset/meta.json
+    assert report["avf"]["source"] == "fitted" and Path(report["avf"]["path"]).parent == run_dir / "avf-cache"
+    assert report["avf"]["fit_report"]["n_train"] > 0
+    assert set(report["search"]) == {"avf", "prioritized_replay", "vmc"}
+    assert set(report["estimates"]) == {"avf", "vmc"}
+    for est in report["estimates"].values():
+        assert 0.0 <= est["ci_low"] <= est["p"] <= est["ci_high"] <= 1.0
+        assert est["episodes"] == EPISODES
+        running = est["running"]
+        assert running["episodes"][-1] == EPISODES
+        assert running["p"][-1] == pytest.approx(est["p"]) and running["ci_high"][-1] == pytest.approx(est["ci_high"])
+    for search in report["search"].values():
+        if search["found"]:
+            assert 1 <= search["episodes_to_first_failure"] <= EPISODES
+    # Every logged episode is one line; the phases account for all of them.
+    lines = (out / "episodes.jsonl").read_text().splitlines()
+    assert (
+        len(lines) == report["episodes"]["run"] == sum(p["episodes"] for p in report["episodes"]["per_phase"].values())
+    )
+    md = (out / "report.md").read_text()
+    assert "| avf |" in md and "Risk estimation" in md and "seed 3" in md
+
+
+def test_found_failure_replays_as_a_failure(evaluation: tuple[Path, list[str], str], tmp_path: Path) -> None:
+    out, _, _ = evaluation
+    with open(out / "failures.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    logged_failures = {(tuple(e["initial_condition"]), e["seed"]) for e in map(json.loads, open(out / "episodes.jsonl"))
+                       if e["failure"]}  # fmt: skip
+    assert len(rows) == len(logged_failures) > 0
+    # The exact command in the file, run as written (minus the program name), fails again.
+    command = shlex.split(rows[0]["command"])
+    assert command[0] == "advgym-replay"
+    assert replay_main(command[1:]) == 0
+    # ... and by row, recording a video of it.
+    video = tmp_path / "failure.gif"
+    assert replay_main(["--failures", str(out / "failures.csv"), "--row", rows[-1]["row"], "--video", str(video)]) == 0
+    assert video.read_bytes()[:3] == b"GIF"
+
+
+def test_replay_of_a_success_exits_1(evaluation: tuple[Path, list[str], str], run_dir: Path) -> None:
+    out, _, _ = evaluation
+    success = next(e for e in map(json.loads, open(out / "episodes.jsonl")) if not e["failure"])
+    x = ",".join(repr(v) for v in success["initial_condition"])
+    args = ["--policy", str(run_dir / "model.zip"), "--seed", str(success["seed"]), f"--initial-condition={x}"]
+    assert replay_main(args) == 1  # the env id and config come from the run directory
+
+
+def test_interrupted_evaluation_resumes_to_the_same_result(
+    evaluation: tuple[Path, list[str], str], run_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:  # fmt: skip
+    full_out, full_args, _ = evaluation
+    out = tmp_path / "resumed"
+    out.mkdir()
+    # A previous run was killed while writing: all but the last 8 episodes logged, the next one half-written.
+    lines = (full_out / "episodes.jsonl").read_text().splitlines(keepends=True)
+    (out / "episodes.jsonl").write_text("".join(lines[:-8]) + lines[-8][: len(lines[-8]) // 2])
+    args = [a if a != str(full_out) else str(out) for a in full_args]
+    # This run is interrupted (Ctrl-C) after logging 3 more episodes.
+    appended = 0
+    original = EpisodeLog.append
+
+    def append_then_interrupt(self: EpisodeLog, *a: object, **k: object) -> None:
+        nonlocal appended
+        original(self, *a, **k)  # type: ignore[arg-type]
+        appended += 1
+        if appended == 3:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(EpisodeLog, "append", append_then_interrupt)
+    capsys.readouterr()
+    assert main(args) == 130
+    err = capsys.readouterr().err
+    assert "interrupted" in err and str(out / "episodes.jsonl") in err and "--out" in err
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == len(lines) - 8 + 3
+    monkeypatch.setattr(EpisodeLog, "append", original)
+    # The same command again finishes the rest and reports exactly what the uninterrupted run did.
+    assert main(args) == 0
+    resumed = json.loads((out / "report.json").read_text())
+    full = json.loads((full_out / "report.json").read_text())
+    assert numbers(resumed) == numbers(full)
+    assert resumed["episodes"]["resumed_from_log"] == len(lines) - 8 + 3 and resumed["episodes"]["run"] == 5
+    assert resumed["avf"]["source"] == "resumed"
+    assert (out / "failures.csv").read_text() == (full_out / "failures.csv").read_text()
+
+
+def error_line(capsys: pytest.CaptureFixture[str], code: int) -> str:
+    captured = capsys.readouterr()
+    assert code == 2, captured
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("advgym-evaluate: error: "), captured.err
+    assert "Traceback" not in captured.err
+    return lines[0]
+
+
+def test_bad_input_is_one_line_and_exit_2(
+    run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:  # fmt: skip
+    model = str(run_dir / "model.zip")
+    out = ["--out", str(tmp_path / "out"), "--no-progress", "--workers", "1"]
+    assert "does not exist" in error_line(capsys, main(["--policy", str(tmp_path / "missing.zip"), *out]))
+    not_a_zip = tmp_path / "notes.zip"
+    not_a_zip.write_text("hello")
+    assert "isn't a zip file" in error_line(capsys, main(["--policy", str(not_a_zip), "--env", ENV_ID, *out]))
+    other_zip = tmp_path / "other.zip"
+    with zipfile.ZipFile(other_zip, "w") as z:
+        z.writestr("readme.txt", "not a model")
+    assert "not a Stable-Baselines3 model" in error_line(
+        capsys, main(["--policy", str(other_zip), "--env", ENV_ID, *out])
+    )
+    assert "unknown env id" in error_line(capsys, main(["--policy", model, "--env", "advgym/Nope-v0", *out]))
+    # A policy trained on CartPole evaluated on an env with other spaces (a lone zip: no run directory).
+    lone = tmp_path / "lone" / "model.zip"
+    lone.parent.mkdir()
+    shutil.copy(model, lone)
+    line = error_line(capsys, main(["--policy", str(lone), "--env", "advgym/Synthetic-v0", *out]))
+    assert "observation space" in line
+    assert "--env" in error_line(capsys, main(["--policy", str(lone), *out]))  # no run dir: the env is unknown
+    # Data and an AVF from another env.
+    synthetic = FailureDataset(
+        x=np.random.default_rng(0).random((40, 2)), theta=np.zeros((40, 2)), failure=np.arange(40) % 4 == 0,
+        meta={"env_id": "advgym/Synthetic-v0", "env_config": {}, "initial_condition_names": ["x0", "x1"],
+              "theta_names": ["progress", "noise"], "versions": {}, "total_timesteps": 1},
+    )  # fmt: skip
+    synthetic.save(tmp_path / "synthetic-data")
+    line = error_line(
+        capsys, main(["--policy", model, "--env", ENV_ID, "--data", str(tmp_path / "synthetic-data"), *out])
+    )
+    assert "advgym/Synthetic-v0" in line
+    AVFTrainer("mlp", max_steps=20, eval_every=10, seed=0).fit(synthetic).save(tmp_path / "synthetic-avf")
+    line = error_line(capsys, main(["--policy", model, "--avf", str(tmp_path / "synthetic-avf"), *out]))
+    assert "AVF" in line and "x0" in line
+    # Non-positive budgets and other bad numbers.
+    for bad in (["--episodes", "0"], ["--episodes", "-5"], ["--alpha", "0"], ["--seed", "-1"], ["--workers", "0"]):
+        assert bad[0] in error_line(capsys, main(["--policy", model, *bad, *out]))
+    assert not (tmp_path / "out").exists()  # nothing was written for bad input
+
+
+def test_replay_bad_input(run_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code = replay_main(["--policy", str(run_dir / "model.zip"), "--seed", "0", "--initial-condition=9,0,0,0"])
+    captured = capsys.readouterr()
+    assert code == 2 and captured.err.count("\n") == 1 and "cart_position" in captured.err
+
+
+def test_help_documents_every_option_with_its_default(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["--help"]) == 0
+    text = " ".join(capsys.readouterr().out.split())
+    for option in ("--policy", "--env", "--data", "--avf", "--arch", "--mode", "--episodes", "--alpha", "--workers",
+                   "--seed", "--deterministic", "--stochastic", "--out", "--compare-vmc", "--device", "--backend",
+                   "--ray-address", "--no-progress"):  # fmt: skip
+        assert option in text, option
+    assert text.count("default") >= 12
+
+
+@pytest.mark.slow
+def test_killed_subprocess_resumes_to_the_same_result(
+    evaluation: tuple[Path, list[str], str], tmp_path: Path
+) -> None:  # fmt: skip
+    """A real advgym-evaluate process, Ctrl-C'd (SIGINT) once some episodes are logged, then run again."""
+    full_out, full_args, _ = evaluation
+    out = tmp_path / "killed"
+    args = [a if a != str(full_out) else str(out) for a in full_args]
+    command = [sys.executable, "-c", "import sys; from advgym.cli import main; sys.exit(main(sys.argv[1:]))", *args]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log = out / "episodes.jsonl"
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and (not log.is_file() or len(log.read_text().splitlines()) < 10):
+        time.sleep(0.5)
+    process.send_signal(signal.SIGINT)
+    _, err = process.communicate(timeout=120)
+    assert process.returncode == 130, err
+    assert "run the same command again" in err.lower()
+    assert subprocess.run(command, capture_output=True, text=True, env=dict(os.environ)).returncode == 0
+    resumed = json.loads((out / "report.json").read_text())
+    assert resumed["episodes"]["resumed_from_log"] >= 10
+    assert numbers(resumed) == numbers(json.loads((full_out / "report.json").read_text()))
