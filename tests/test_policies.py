@@ -207,3 +207,20 @@ def test_load_policy_applies_deterministic_to_a_policy(saved: dict[str, Path]) -
     assert load_policy(policy) is policy
     assert load_policy(policy, deterministic=False).deterministic is False
     assert policy.deterministic
+
+
+def test_obs_norm_matches_sb3_vec_normalize(tmp_path: Path) -> None:
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    from advgym.callbacks import save_obs_normalization
+
+    venv = VecNormalize(DummyVecEnv([lambda: gym.make("Pendulum-v1")]), clip_obs=1.5)
+    venv.seed(0)
+    venv.reset()
+    for _ in range(50):  # gather running statistics
+        venv.step(np.array([venv.action_space.sample()]))
+    written = save_obs_normalization(venv, tmp_path / "model.zip")
+    assert written == tmp_path / "model.obs_norm.npz"
+    normalizer = ObservationNormalizer.load(written)
+    raw = np.array([[0.9, -0.4, 7.0], [-1.0, 1.0, -8.0]], dtype=np.float32)
+    np.testing.assert_allclose(normalizer(raw), venv.normalize_obs(raw), rtol=1e-6)
