@@ -363,7 +363,7 @@ class RolloutEngine:
         self.progress = progress
         self.chunk_size = chunk_size
         spec = None
-        if self.workers > 1:
+        if self.workers > 1 or backend != "local":  # other backends always run episodes elsewhere
             spec = EnvSpec(env_id=env) if isinstance(env, str) else env_spec(env)
         self._backend = _make_backend(backend, self.policy, self.env, spec, self.workers)
 
