@@ -188,6 +188,7 @@ class Adversary:
         engine: RolloutEngine | None = None,
         stop_at_first: bool = True,
         lookahead: int | None = None,
+        backend: str = "local",
     ) -> SearchResult:
         """Search for a failure of ``policy`` in ``env`` within ``max_episodes`` episodes.
 
@@ -202,9 +203,14 @@ class Adversary:
             engine: A running :class:`~advgym.rollout.RolloutEngine` to reuse (not closed here).
             stop_at_first: Stop at the first failure (else use the whole budget and report all failures).
             lookahead: Proposals sent to the engine at once; default 4 × workers (1 with one worker).
+            backend: Where a new engine runs episodes: ``"local"`` or ``"ray"`` (ignored with ``engine``).
 
         """
-        eng = engine if engine is not None else RolloutEngine(policy, env, workers=workers, progress=False)
+        eng = (
+            engine
+            if engine is not None
+            else RolloutEngine(policy, env, workers=workers, progress=False, backend=backend)
+        )
         try:
             rng = np.random.default_rng([seed, _ADVERSARY_STREAM])
             stream = self._stream(get_initial_condition_wrapper(eng.env), rng, theta)

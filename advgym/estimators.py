@@ -158,6 +158,7 @@ def _run_failures(
     progress: bool,
     engine: Any,
     on_outcome: Callable[[Any], None] | None,
+    backend: str = "local",
 ) -> np.ndarray:
     """Run the episodes (through ``engine`` or a new RolloutEngine) and return C in input order."""
 
@@ -169,7 +170,7 @@ def _run_failures(
 
     if engine is not None:
         return np.array([o.failure for o in outcomes(engine)], dtype=bool)
-    with RolloutEngine(policy, env, workers=workers, progress=progress) as eng:
+    with RolloutEngine(policy, env, workers=workers, progress=progress, backend=backend) as eng:
         return np.array([o.failure for o in outcomes(eng)], dtype=bool)
 
 
@@ -211,12 +212,16 @@ class VMCEstimator:
         on_outcome: Callable[[Any], None] | None = None,
         *,
         seed_start: int = 0,
+        backend: str = "local",
     ) -> Estimate:
-        """Estimate p for ``policy`` in ``env``; ``theta`` is accepted for a uniform signature and ignored."""
+        """Estimate p for ``policy`` in ``env``; ``theta`` is accepted for a uniform signature and ignored.
+
+        ``backend`` (``"local"`` or ``"ray"``) is where a new engine runs the episodes (ignored with ``engine``).
+        """
         _check_run_args(episodes, seed)
         xs = _domain(env, engine).sample_initial_conditions(episodes, np.random.default_rng([seed, _VMC_STREAM]))
         seeds = episode_seeds(seed, episodes, start=seed_start)
-        c = _run_failures(policy, env, xs, seeds, workers, progress, engine, on_outcome)
+        c = _run_failures(policy, env, xs, seeds, workers, progress, engine, on_outcome, backend)
         return vmc_estimate(c, self.confidence)
 
     def estimate_pool(self, failure: np.ndarray, episodes: int, seed: int = 0) -> Estimate:
@@ -345,8 +350,13 @@ class AVFEstimator:
         progress: bool = True,
         engine: Any = None,
         on_outcome: Callable[[Any], None] | None = None,
+        *,
+        backend: str = "local",
     ) -> Estimate:
-        """Estimate p for ``policy`` in ``env``, the AVF queried at ``theta`` (None: the final agent)."""
+        """Estimate p for ``policy`` in ``env``, the AVF queried at ``theta`` (None: the final agent).
+
+        ``backend`` (``"local"`` or ``"ray"``) is where new engines run the episodes (ignored with ``engine``).
+        """
         _check_run_args(episodes, seed)
         wrapper = _domain(env, engine)
         names = getattr(self.avf, "initial_condition_names", None)
@@ -368,6 +378,7 @@ class AVFEstimator:
                 engine=engine,
                 on_outcome=on_outcome,
                 seed_start=episodes,
+                backend=backend,
             )
             if vmc.failures >= self.safeguard_failures:
                 vmc.method = "vmc (safeguard)"
@@ -375,7 +386,7 @@ class AVFEstimator:
                 return vmc
         plan = self.plan(wrapper.sample_initial_conditions, lambda x: self.avf.predict(x, theta), episodes, seed)
         seeds = episode_seeds(seed, episodes)
-        c = _run_failures(policy, env, plan.initial_conditions, seeds, workers, progress, engine, on_outcome)
+        c = _run_failures(policy, env, plan.initial_conditions, seeds, workers, progress, engine, on_outcome, backend)
         est = plan.estimate(c, self.confidence)
         if vmc is not None:
             est.method = "avf (safeguard)"

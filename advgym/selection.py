@@ -80,6 +80,7 @@ def select_most_reliable(
     seed: int = 0,
     workers: int | None = None,
     progress: bool = True,
+    backend: str = "local",
     **estimator_kwargs: Any,
 ) -> list[SelectionResult]:
     """Estimate every policy's failure probability and rank them, most reliable first.
@@ -94,6 +95,7 @@ def select_most_reliable(
         seed: The same seed for every policy.
         workers: Worker processes per estimate.
         progress: Show progress bars.
+        backend: Where the episodes run: ``"local"`` (processes on this machine) or ``"ray"``.
         **estimator_kwargs: Passed to :class:`~advgym.estimators.AVFEstimator` (e.g. ``alpha``) or
             :class:`~advgym.estimators.VMCEstimator` (``confidence``).
 
@@ -115,7 +117,9 @@ def select_most_reliable(
     results = []
     for i, policy in enumerate(policies):
         theta = None if thetas is None else thetas[i]
-        estimate = estimator.estimate(policy, env, episodes, seed=seed, workers=workers, theta=theta, progress=progress)
+        estimate = estimator.estimate(
+            policy, env, episodes, seed=seed, workers=workers, theta=theta, progress=progress, backend=backend
+        )
         results.append(SelectionResult(0, i, policy, theta, estimate))
     results.sort(key=lambda r: (r.estimate.p, r.estimate.ci_high, r.index))
     for rank, result in enumerate(results, start=1):
