@@ -221,3 +221,33 @@ def test_search_result_to_dict_and_errors():
         warnings.simplefilter("error")
         budget = VMCAdversary().search(AGENT, "advgym/Synthetic-v0", max_episodes=3, seed=0, workers=1, progress=False)
     assert budget.episodes <= 3
+
+
+@pytest.mark.slow
+def test_an_avf_trained_on_weaker_agents_finds_failures_and_estimates_p():
+    # The continuation setting of Section 3.3 on Synthetic-v0: earlier, noisier agents fail on a
+    # wider disc (radius 0.06 at progress 0, the final agent's 0.0165 at progress 1, wider with
+    # noise); an MLP AVF fitted on their episodes is queried at the final agent (θ = (1, 0)).
+    from advgym import AVFTrainer
+    from advgym.estimators import AVFEstimator
+
+    rng = np.random.default_rng(0)
+    n = 30_000
+    x, progress, noise = rng.random((n, 2)), rng.random(n), rng.choice([0.0, 0.2, 0.4], n)
+    radius = 0.06 - 0.0435 * progress + 0.03 * noise
+    c = rng.random(n) < 1 / (1 + np.exp((np.linalg.norm(x - 0.5, axis=1) - radius) / 0.004))
+    meta = {"initial_condition_names": ["x0", "x1"], "theta_names": ["progress", "noise"]}
+    data = FailureDataset(x=x, theta=np.column_stack([progress, noise]), failure=c, meta=meta)
+    avf = AVFTrainer("mlp", max_steps=1500, progress=False, seed=0).fit(data)
+    # Failure search: the oracle needs 1.83 episodes on average, VMC 981; allow 3× the oracle.
+    cost = mean_episodes(AVFAdversary(avf), searches=30, max_episodes=2000)
+    assert cost < 3 / ENV.argmax_failure_probability(1000)
+    # Risk estimation: 10 independent estimates of 200 episodes; their mean within 4 standard
+    # errors (from the spread of the 10) of the true p, and far tighter than VMC's (sd ≈ 2.2 p).
+    estimator = AVFEstimator(avf, normalizer_samples=100_000)
+    p_hat = []
+    for k in range(10):
+        plan = estimator.plan(ENV.sample_initial_conditions, avf.predict, 200, seed=k)
+        p_hat.append(plan.estimate(np.array(seeded_outcomes(plan.initial_conditions, episode_seeds(k, 200)))).p)
+    assert abs(np.mean(p_hat) - P) < 4 * np.std(p_hat, ddof=1) / np.sqrt(10)
+    assert np.std(p_hat) < 0.5 * P

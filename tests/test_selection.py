@@ -65,3 +65,18 @@ def test_bad_arguments():
         select_most_reliable(AGENTS, AgentAwareAVF(), "advgym/Synthetic-v0", thetas=[[0]], workers=1)
     with pytest.raises(ValueError, match="at least one"):
         select_most_reliable([], AgentAwareAVF(), "advgym/Synthetic-v0", workers=1)
+
+
+def test_ranks_checkpoints_with_an_advgym_avf_queried_at_each_theta():
+    from advgym.avf import CallableAVF
+
+    # θ = (progress, noise) as AVFDataCallback records it; checkpoint a was saved at progress a/3.
+    def f(x, theta):
+        return ENV.failure_probability(x, round(3 * float(theta[0, 0])))
+
+    avf = CallableAVF(f, ["x0", "x1"], uses_theta=True)
+    thetas = [np.array([a / 3, 0.0]) for a in range(4)]
+    ranking = select_most_reliable(AGENTS, avf, "advgym/Synthetic-v0", episodes=200, thetas=thetas, seed=2,
+                                   workers=1, progress=False)  # fmt: skip
+    assert [r.index for r in ranking] == [3, 2, 1, 0]
+    assert ranking[0].to_dict()["theta"] == [1.0, 0.0]
