@@ -186,16 +186,16 @@ class RayBackend:
                 f"need max_attempts >= 1 and chunks_per_actor >= 1, got {max_attempts}, {chunks_per_actor}"
             )
         self.workers = max(int(workers), 1)
-        self.max_in_flight = chunks_per_actor * self.workers
         self.max_attempts = max_attempts
         self.chunks_per_actor = chunks_per_actor
         cpus = init_ray(address, self.workers)
-        if cpus < self.workers:
+        if cpus < self.workers:  # more actors would wait for a CPU, and the chunks sent to them with them
             warnings.warn(
-                f"the Ray cluster has {cpus} CPUs but workers={self.workers}: only {cpus} actors can run, the "
-                "others wait for CPUs; pass workers <= the cluster's CPU count",
+                f"the Ray cluster has {cpus} CPUs but workers={self.workers}: starting {max(cpus, 1)} actors",
                 stacklevel=2,
             )
+            self.workers = max(cpus, 1)
+        self.max_in_flight = chunks_per_actor * self.workers
         try:
             self._policy_ref = self._ray.put(portable_policy(policy))
         except Exception as e:
@@ -277,8 +277,9 @@ class RayBackend:
             slot.running -= 1
         try:
             outcomes = self._ray.get(ref)
-        except self._ray.exceptions.RayActorError as e:
-            self._replace(slot, generation)
+        except (self._ray.exceptions.RayActorError, self._ray.exceptions.ObjectLostError) as e:
+            if isinstance(e, self._ray.exceptions.RayActorError):
+                self._replace(slot, generation)
             if chunk.attempts < self.max_attempts:
                 self._pending.appendleft(chunk)  # re-run whole; the dead attempt returned nothing
                 return

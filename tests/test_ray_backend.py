@@ -31,6 +31,11 @@ def pd_policy(obs: np.ndarray) -> int:
     return int(obs[2] + 0.5 * obs[3] > 0)
 
 
+def rate_policy(obs: np.ndarray) -> int:
+    """Push toward the side the pole is turning to: fails from about half of P_X."""
+    return int(obs[3] > 0)
+
+
 class ExitOncePolicy:
     """pd_policy that kills its own worker process (as a segfault would) at the start of episode ``seed``,
     the first time only: a marker file records that it happened."""
@@ -121,13 +126,13 @@ def test_ppo_outcomes_identical_to_local(ray_instance, ppo_zip: Path, tmp_path: 
 
 
 def test_estimates_identical_to_local(ray_instance) -> None:
-    local = RolloutEngine(pd_policy, ENV_ID, workers=1, progress=False)
-    with RolloutEngine(pd_policy, ENV_ID, workers=2, progress=False, backend="ray") as remote:
+    local = RolloutEngine(rate_policy, ENV_ID, workers=1, progress=False)
+    with RolloutEngine(rate_policy, ENV_ID, workers=2, progress=False, backend="ray") as remote:
         for estimator in (VMCEstimator(), AVFEstimator(EdgeAVF(), pilot_samples=2000)):
-            expected = estimator.estimate(pd_policy, ENV_ID, episodes=60, seed=5, engine=local)
-            got = estimator.estimate(pd_policy, ENV_ID, episodes=60, seed=5, engine=remote)
+            expected = estimator.estimate(rate_policy, ENV_ID, episodes=60, seed=5, engine=local)
+            got = estimator.estimate(rate_policy, ENV_ID, episodes=60, seed=5, engine=remote)
             assert json.dumps(got.to_dict()) == json.dumps(expected.to_dict())  # NaN-safe field-by-field equality
-    assert expected.failures > 0  # the AVF estimate saw failures, so its weights were exercised
+            assert 0 < expected.failures < 60  # a non-trivial estimate (and importance weights) to agree on
 
 
 def test_dead_workers_lose_and_double_no_episode(ray_instance, tmp_path: Path) -> None:
