@@ -69,8 +69,8 @@ class SyntheticScenario(InitialConditionWrapper):
     Example:
         >>> import gymnasium as gym, advgym
         >>> env = gym.make("advgym/Synthetic-v0")
-        >>> scenario = env.get_wrapper_attr("true_failure_probability")
-        >>> round(scenario() * 1e3, 2)
+        >>> true_p = env.get_wrapper_attr("true_failure_probability")
+        >>> round(true_p() * 1e3, 2)
         1.02
 
     """
