@@ -91,31 +91,49 @@ def evaluate_parser() -> argparse.ArgumentParser:
         description="Search for catastrophic failures of an SB3 policy and estimate its failure probability "
         "(Uesato et al., ICLR 2019). With a policy inside a training run directory written by "
         "advgym.AVFDataCallback, nothing else is needed.",
+        epilog="Every finished episode is appended to DIR/episodes.jsonl: after Ctrl-C or a crash, run the same "
+        "command again and it continues where it stopped, with the same final result.",
     )
-    p.add_argument("--policy", required=True, help="SB3 .zip to evaluate (the algorithm is read from the file)")
-    p.add_argument("--env", help="env id (default: the run's dataset/meta.json)")
-    p.add_argument("--env-config", type=_json_object,
-                   help="JSON keyword arguments for gym.make (default: the run's recorded wrapper config)")  # fmt: skip
-    p.add_argument("--data", help="training FailureDataset directory (default: <run>/dataset)")
-    p.add_argument("--avf", help="fitted AVF directory (default: fit one on the data, cached in <run>/avf-cache)")
+    p.add_argument(
+        "--policy", required=True, metavar="ZIP", help="SB3 .zip to evaluate (the algorithm is read from the file)"
+    )
+    p.add_argument("--env", metavar="ID", help="env id (default: the run's dataset/meta.json)")
+    p.add_argument("--env-config", type=_json_object, metavar="JSON",
+                   help="keyword arguments for gym.make (default: the run's recorded wrapper config)")  # fmt: skip
+    p.add_argument("--data", metavar="DIR", help="training FailureDataset directory (default: <run>/dataset)")
+    p.add_argument(
+        "--avf", metavar="DIR", help="fitted AVF directory (default: fit one on the data, cached in <run>/avf-cache)"
+    )
     p.add_argument("--arch", choices=("mlp", "dnd"), default="mlp", help="AVF architecture to fit (default: mlp)")
     p.add_argument("--mode", choices=MODES, default="both",
                    help="search: find a failure; estimate: failure probability; both (default); "
                    "select: rank the run's checkpoints (checkpoints/index.json)")  # fmt: skip
-    p.add_argument("--episodes", type=_positive_int,
+    p.add_argument("--episodes", type=_positive_int, metavar="N",
                    help=f"episode budget of each adversary and each estimator (default by env: {budgets}; "
                    f"others {FALLBACK_EPISODES})")  # fmt: skip
-    p.add_argument("--alpha", type=_positive_float, default=0.5,
+    p.add_argument("--alpha", type=_positive_float, default=0.5, metavar="A",
                    help="exponent of the AVF estimator's proposal q ∝ f^alpha p_X (default: 0.5)")  # fmt: skip
-    p.add_argument("--workers", type=_positive_int, help="rollout worker processes (default: one per CPU core)")
-    p.add_argument("--seed", type=_non_negative_int, default=0, help="seed of every proposal and episode (default: 0)")
+    p.add_argument(
+        "--workers", type=_positive_int, metavar="N", help="rollout worker processes (default: one per CPU core)"
+    )
+    p.add_argument(
+        "--seed", type=_non_negative_int, default=0, metavar="S", help="seed of every proposal and episode (default: 0)"
+    )
     _add_action_mode(p)
-    p.add_argument("--out", help="output directory (default: advgym-out/<run>-<policy>-<mode>-seed<seed>)")
+    p.add_argument(
+        "--out", metavar="DIR", help="output directory (default: advgym-out/<run>-<policy>-<mode>-seed<seed>)"
+    )
     p.add_argument("--compare-vmc", action="store_true", help="also run vanilla Monte Carlo on the same budget")
-    p.add_argument("--device", default="cpu", help="torch device for the policy and the AVF (default: cpu)")
+    p.add_argument(
+        "--device", default="cpu", metavar="DEV", help="torch device for the policy and the AVF (default: cpu)"
+    )
     p.add_argument("--backend", choices=("local", "ray"), default="local",
                    help="where episodes run: local processes (default) or a Ray cluster")  # fmt: skip
-    p.add_argument("--ray-address", help="Ray cluster address for --backend ray (default: start or find a local one)")
+    p.add_argument(
+        "--ray-address",
+        metavar="ADDR",
+        help="Ray cluster address for --backend ray (default: start or find a local one)",
+    )
     p.add_argument("--no-progress", dest="progress", action="store_false", help="hide the progress bars")
     return p
 
@@ -126,16 +144,22 @@ def replay_parser() -> argparse.ArgumentParser:
         prog=REPLAY,
         description="Re-run one episode from its initial condition and seed; exit 0 if it fails, 1 if it does not.",
     )
-    p.add_argument("--policy", help="SB3 .zip (default with --failures: the row's policy)")
-    p.add_argument("--env", help="env id (default: the row's, or the policy's run directory)")
-    p.add_argument("--env-config", type=_json_object, help="JSON keyword arguments for gym.make")
-    p.add_argument("--seed", type=_non_negative_int, help="episode seed")
-    p.add_argument("--initial-condition", help='x as comma-separated numbers, e.g. "0.1,-0.2,0.03,0.4"')
-    p.add_argument("--failures", help="a failures.csv written by advgym-evaluate")
-    p.add_argument("--row", type=_positive_int, help="row of --failures to replay (its 'row' column, from 1)")
+    p.add_argument("--policy", metavar="ZIP", help="SB3 .zip (default with --failures: the row's policy)")
+    p.add_argument("--env", metavar="ID", help="env id (default: the row's, or the policy's run directory)")
+    p.add_argument("--env-config", type=_json_object, metavar="JSON", help="keyword arguments for gym.make")
+    p.add_argument("--seed", type=_non_negative_int, metavar="S", help="episode seed")
+    p.add_argument(
+        "--initial-condition",
+        metavar="X",
+        help="x as comma-separated numbers; write --initial-condition=-0.1,0.2 when it starts with a minus",
+    )
+    p.add_argument("--failures", metavar="CSV", help="a failures.csv written by advgym-evaluate")
+    p.add_argument(
+        "--row", type=_positive_int, metavar="N", help="row of --failures to replay (its 'row' column, from 1)"
+    )
     _add_action_mode(p)
-    p.add_argument("--video", help="record the episode to this .gif or .mp4 (mp4 needs imageio-ffmpeg)")
-    p.add_argument("--device", default="cpu", help="torch device for the policy (default: cpu)")
+    p.add_argument("--video", metavar="FILE", help="record the episode to this .gif or .mp4 (mp4 needs imageio-ffmpeg)")
+    p.add_argument("--device", default="cpu", metavar="DEV", help="torch device for the policy (default: cpu)")
     return p
 
 

@@ -264,3 +264,38 @@ def test_killed_subprocess_resumes_to_the_same_result(
     resumed = json.loads((out / "report.json").read_text())
     assert resumed["episodes"]["resumed_from_log"] >= 10
     assert numbers(resumed) == numbers(json.loads((full_out / "report.json").read_text()))
+
+
+def test_select_ranks_the_run_checkpoints(
+    run_dir: Path, evaluation: tuple[Path, list[str], str], tmp_path: Path
+) -> None:
+    out = tmp_path / "select"
+    args = ["--policy", str(run_dir / "model.zip"), "--mode", "select", "--episodes", "8", "--workers", "1",
+            "--no-progress", "--out", str(out)]  # fmt: skip
+    assert main(args) == 0
+    report = json.loads((out / "report.json").read_text())
+    index = json.loads((run_dir / "checkpoints" / "index.json").read_text())
+    ranking = report["selection"]
+    assert len(ranking) == len(index) + 1  # the checkpoints and model.zip, which the index does not list
+    assert sorted(r["rank"] for r in ranking) == list(range(1, len(ranking) + 1))
+    assert [r["p"] for r in sorted(ranking, key=lambda r: r["rank"])] == sorted(r["p"] for r in ranking)
+    progress = {Path(e["path"]).stem: e["progress"] for e in index}
+    for r in ranking:
+        assert 0.0 <= r["ci_low"] <= r["p"] <= r["ci_high"] <= 1.0 and r["episodes"] == 8
+        if r["name"] in progress:  # the AVF was queried at the checkpoint's own θ
+            assert r["theta"] == [progress[r["name"]], 0.0]
+    assert report["avf"]["source"] == "cache"  # fitted once per dataset and setting
+
+
+def test_stochastic_failures_replay_with_their_seed(run_dir: Path, evaluation: tuple[Path, list[str], str],
+                                                    tmp_path: Path) -> None:  # fmt: skip
+    out = tmp_path / "stochastic"
+    args = ["--policy", str(run_dir / "model.zip"), "--mode", "search", "--stochastic", "--episodes", "12",
+            "--workers", "1", "--no-progress", "--out", str(out)]  # fmt: skip
+    assert main(args) == 0
+    with open(out / "failures.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert rows, "the AVF adversary found no failure of the stochastic policy in 12 episodes"
+    command = shlex.split(rows[0]["command"])
+    assert "--stochastic" in command
+    assert replay_main(command[1:]) == 0
