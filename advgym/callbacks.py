@@ -112,6 +112,12 @@ def algorithm_noise(model: Any) -> tuple[float, str] | None:
     return None
 
 
+_NOT_A_DOMAIN = (
+    "AVFDataCallback needs info['initial_condition'] and info['failure'] from an InitialConditionWrapper "
+    "domain (e.g. gym.make('advgym/CartPole-v0')); the training env has neither"
+)
+
+
 class AVFDataCallback(BaseCallback):
     """Record x, θ and C of every finished training episode of every sub-env, exactly once.
 
@@ -184,6 +190,8 @@ class AVFDataCallback(BaseCallback):
         env = self.training_env
         n = env.num_envs
         self._returns, self._lengths = np.zeros(n), np.zeros(n, dtype=np.int64)
+        if not env.env_method("has_wrapper_attr", "initial_condition_names", indices=[0])[0]:
+            raise ValueError(_NOT_A_DOMAIN)
         spec = env.get_attr("spec", indices=[0])[0]
         names = env.env_method("get_wrapper_attr", "initial_condition_names", indices=[0])[0]
         config = env.env_method("get_wrapper_attr", "config", indices=[0])[0]
@@ -216,7 +224,7 @@ class AVFDataCallback(BaseCallback):
     # -- recording --------------------------------------------------------------------------------
     def _total_timesteps(self) -> int:
         total = self.total_timesteps_override or getattr(self.model, "_total_timesteps", 0)
-        return int(total) or int(self.locals.get("total_timesteps", 0)) or 1
+        return int(total or 0) or int(self.locals.get("total_timesteps") or 0) or 1
 
     def _noise(self, info: dict[str, Any]) -> float:
         wrapper = float(info.get("exploration_noise", 0.0))
@@ -230,10 +238,7 @@ class AVFDataCallback(BaseCallback):
     def _record(self, i: int, info: dict[str, Any]) -> None:
         assert self._returns is not None and self._lengths is not None
         if "initial_condition" not in info or "failure" not in info:
-            raise ValueError(
-                "AVFDataCallback needs info['initial_condition'] and info['failure'] from an "
-                "InitialConditionWrapper domain (e.g. gym.make('advgym/CartPole-v0')); the training env has neither"
-            )
+            raise ValueError(_NOT_A_DOMAIN)
         monitor = info.get("episode")
         failure = bool(info["failure"])
         self._pending.append(

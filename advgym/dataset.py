@@ -91,7 +91,9 @@ class FailureDataset:
         self.failure = np.asarray(self.failure).astype(np.bool_).reshape(n)
         for name in _EXTRAS:
             value = getattr(self, name)
-            arr = np.zeros(n, dtype=_DTYPES[name]) if value is None else np.asarray(value, dtype=_DTYPES[name])
+            arr: np.ndarray = (
+                np.zeros(n, dtype=_DTYPES[name]) if value is None else np.asarray(value, dtype=_DTYPES[name])
+            )
             if arr.shape != (n,):
                 raise ValueError(f"{name} must have shape ({n},), got {arr.shape}")
             setattr(self, name, arr)
@@ -136,7 +138,7 @@ class FailureDataset:
         for label in (False, True):
             idx = np.flatnonzero(self.failure == label)
             rng.shuffle(idx)
-            held[idx[: int(round(held_out_fraction * len(idx)))]] = True
+            held[idx[: round(held_out_fraction * len(idx))]] = True
         return self.subset(~held), self.subset(held)
 
     @staticmethod
@@ -152,7 +154,9 @@ class FailureDataset:
                     f"{first.initial_condition_names} vs {other.initial_condition_names}"
                 )
             if other.theta_names != first.theta_names:
-                raise ValueError(f"cannot concatenate datasets with theta_names {first.theta_names} vs {other.theta_names}")
+                raise ValueError(
+                    f"cannot concatenate datasets with theta_names {first.theta_names} vs {other.theta_names}"
+                )
         arrays = {k: np.concatenate([getattr(d, k) for d in datasets]) for k in _DTYPES}
         return FailureDataset(meta=first.meta, **arrays)
 
@@ -187,7 +191,7 @@ class FailureDataset:
 
 def write_shard(path: Path, arrays: dict[str, np.ndarray]) -> None:
     """Write one shard atomically (temp file, fsync, rename)."""
-    atomic_write_bytes(path, lambda f: np.savez(f, **arrays))
+    atomic_write_bytes(path, lambda f: np.savez(f, **arrays))  # type: ignore[arg-type]
 
 
 def write_meta(directory: Path, meta: dict[str, Any]) -> None:
@@ -206,7 +210,9 @@ def read_meta(directory: Path) -> dict[str, Any]:
         raise ValueError(f"{path}: not valid JSON ({e})") from e
     version = meta.get("format_version") if isinstance(meta, dict) else None
     if version != FORMAT_VERSION:
-        raise ValueError(f"{path}: unknown dataset format_version {version!r}; this advgym reads version {FORMAT_VERSION}")
+        raise ValueError(
+            f"{path}: unknown dataset format_version {version!r}; this advgym reads version {FORMAT_VERSION}"
+        )
     for key in ("initial_condition_names", "theta_names"):
         if not isinstance(meta.get(key), list):
             raise ValueError(f"{path}: missing or malformed {key!r}")

@@ -24,7 +24,9 @@ def parse_config(cls: type[T], argv: list[str] | None = None) -> T:
         if isinstance(default, bool):
             parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help_text)
         else:
-            parser.add_argument(flag, type=type(default) if default is not None else str, default=default, help=help_text)
+            parser.add_argument(
+                flag, type=type(default) if default is not None else str, default=default, help=help_text
+            )
     return cls(**vars(parser.parse_args(argv)))
 
 

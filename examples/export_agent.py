@@ -46,7 +46,8 @@ def export(run_dir: Path, out_dir: Path, checkpoints: int) -> None:
             for src in (run_dir / "checkpoints").glob(entry["path"].removesuffix(".zip") + ".*"):
                 shutil.copy2(src, out_dir / "checkpoints" / src.name)
         (out_dir / "checkpoints" / "index.json").write_text(json.dumps(keep, indent=2))
-    print(f"exported {len(dataset)} episodes ({int(dataset.failure.sum())} failures) trained for {trained} steps to {out_dir}")
+    failures = int(dataset.failure.sum())
+    print(f"exported {len(dataset)} episodes ({failures} failures) trained for {trained} steps to {out_dir}")
 
 
 if __name__ == "__main__":

@@ -97,7 +97,9 @@ def main(config: Config) -> None:
             batch_size=512,
             n_epochs=10,
             learning_rate=3e-4,
-            policy_kwargs=dict(net_arch=dict(pi=[256, 256], vf=[256, 256]), activation_fn=torch.nn.Tanh, log_std_init=-1),
+            policy_kwargs=dict(
+                net_arch=dict(pi=[256, 256], vf=[256, 256]), activation_fn=torch.nn.Tanh, log_std_init=-1
+            ),
             tensorboard_log=str(run_dir / "tb"),
             seed=config.seed,
             device="cpu",
@@ -112,7 +114,8 @@ def main(config: Config) -> None:
         saver.save()
     model.save(run_dir / "model.zip")
     save_obs_normalization(env, run_dir / "model.zip")
-    print(f"done: {data_callback.episodes} episodes, {data_callback.failures} failures recorded; {dataclasses.asdict(config)}")
+    episodes, failures = data_callback.episodes, data_callback.failures
+    print(f"done: {episodes} episodes, {failures} failures recorded; {dataclasses.asdict(config)}")
 
 
 def _drop_shards_after(dataset_dir: Path, num_timesteps: int) -> None:

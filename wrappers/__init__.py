@@ -7,7 +7,6 @@ Importing this package registers the advgym domains with Gymnasium (idempotently
 from __future__ import annotations
 
 import gymnasium as gym
-
 from advgym.wrappers.base import InitialConditionWrapper
 from advgym.wrappers.noise import ExplorationNoise
 

@@ -72,7 +72,9 @@ class InitialConditionWrapper(gym.Wrapper):
         try:
             x = np.asarray(initial_condition, dtype=np.float64)
         except (TypeError, ValueError) as e:
-            raise ValueError(f"initial_condition must be a vector of {len(names)} floats, got {initial_condition!r}") from e
+            raise ValueError(
+                f"initial_condition must be a vector of {len(names)} floats, got {initial_condition!r}"
+            ) from e
         if x.shape != (len(names),):
             raise ValueError(
                 f"initial_condition has shape {x.shape}, expected ({len(names)},) for {type(self).__name__} "

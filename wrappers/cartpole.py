@@ -6,11 +6,10 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from advgym.wrappers.base import InitialConditionWrapper, box_mixture_sample
 from gymnasium import spaces
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 from gymnasium.wrappers import TimeLimit
-
-from advgym.wrappers.base import InitialConditionWrapper, box_mixture_sample
 
 NAMES = ("cart_position", "cart_velocity", "pole_angle", "pole_angular_velocity")
 
@@ -23,8 +22,10 @@ class CartPoleScenario(InitialConditionWrapper):
     P_X is a mixture: with probability ``1 - hard_fraction`` (default 0.95) x is uniform on
     Gymnasium's own start box ±0.05 in every component; otherwise it is uniform on the wide box
     ``initial_condition_space`` = ±0.6 m, ±0.6 m/s, ±0.06 rad, ±0.6 rad/s, whose corners (pole
-    falling fast one way while the cart runs the other) are hard or impossible to recover. Failure C: the pole falls past 12° or the cart leaves ±2.4 m before
-    the time limit (``horizon`` steps, default 200); reaching the limit is a success.
+    falling fast one way while the cart runs the other) are hard or impossible to recover.
+
+    Failure C: the pole falls past 12° or the cart leaves ±2.4 m before the time limit (``horizon``
+    steps, default 200); reaching the limit is a success.
 
     Example:
         >>> import gymnasium as gym, advgym

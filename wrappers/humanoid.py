@@ -6,9 +6,8 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from gymnasium import spaces
-
 from advgym.wrappers.base import InitialConditionWrapper
+from gymnasium import spaces
 
 _ROOT_QPOS = ("root_z", "root_qw", "root_qx", "root_qy", "root_qz")
 _ROOT_QVEL = ("root_vx", "root_vy", "root_vz", "root_wx", "root_wy", "root_wz")
@@ -76,9 +75,8 @@ class HumanoidStandScenario(InitialConditionWrapper):
         self.full_observation = full_observation
         model = env.unwrapped.model  # type: ignore[attr-defined]
         joints = [model.joint(j).name for j in range(1, model.njnt)]
-        self.initial_condition_names = (
-            tuple(f"qpos:{n}" for n in _ROOT_QPOS + tuple(joints))
-            + tuple(f"qvel:{n}" for n in _ROOT_QVEL + tuple(joints))
+        self.initial_condition_names = tuple(f"qpos:{n}" for n in _ROOT_QPOS + tuple(joints)) + tuple(
+            f"qvel:{n}" for n in _ROOT_QVEL + tuple(joints)
         )
         self._nq, self._nv = model.nq, model.nv
         d = len(self.initial_condition_names)

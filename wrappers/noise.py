@@ -44,8 +44,8 @@ class ExplorationNoise(gym.Wrapper):
                 half_range = (space.high - space.low) / 2.0
                 noisy = np.asarray(action) + self._rng.normal(0.0, self.level, size=space.shape) * half_range
                 action = np.clip(noisy, space.low, space.high).astype(space.dtype)
-            elif self._rng.random() < self.level:
-                action = int(self._rng.integers(space.n))
+            elif isinstance(space, spaces.Discrete) and self._rng.random() < self.level:
+                action = int(space.start + self._rng.integers(space.n))
         obs, reward, terminated, truncated, info = self.env.step(action)
         info = dict(info)
         info["exploration_noise"] = self.level
