@@ -4,7 +4,7 @@ For every domain this prints
   * steps/s of the wrapped env against the raw simulator with the same settings (random actions,
     resets included), as CPU time of this process (robust to other load on the machine) and wall time;
     rounds alternate raw and wrapped so that drifting load hits both alike;
-  * seconds per episode of the wrapped env under the random policy;
+  * CPU (and wall) seconds per episode of the wrapped env under each policy;
   * the failure rate under P_X of a uniformly random policy and of a constant one (CartPole: push
     left; Highway: IDLE; Humanoid: zero torques), with the episode counts and a 95 % Wilson interval.
     For Highway the rate is also broken down by scene generator.
@@ -113,10 +113,10 @@ def throughput(env: gym.Env, steps: int, seed: int) -> tuple[float, float, int]:
 
 def failure_rate(
     env: InitialConditionWrapper, policy: Callable[[], Any], xs: np.ndarray, seed: int
-) -> tuple[np.ndarray, float]:
-    """Failure flag of one episode per x (episode seeds seed, seed+1, ...) and the wall seconds taken."""
+) -> tuple[np.ndarray, float, float]:
+    """Failure flag of one episode per x (episode seeds seed, seed+1, ...), CPU and wall seconds taken."""
     failures = np.zeros(len(xs), dtype=bool)
-    start = time.perf_counter()
+    cpu, wall = time.process_time(), time.perf_counter()
     for i, x in enumerate(xs):
         env.reset(seed=seed + i, options={"initial_condition": x})
         while True:
@@ -124,7 +124,7 @@ def failure_rate(
             if terminated or truncated:
                 failures[i] = info["failure"]
                 break
-    return failures, time.perf_counter() - start
+    return failures, time.process_time() - cpu, time.perf_counter() - wall
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -170,8 +170,10 @@ def bench(domain: Domain, rounds: int, episode_scale: float, seed: int) -> None:
         domain.constant_name: lambda: domain.constant_action(wrapped.action_space),
     }
     for name, policy in policies.items():
-        failures, seconds = failure_rate(wrapped, policy, xs, seed)
-        print(f"{name:>13} policy: failure rate {rate(failures)}; {seconds / n:.3f} s per episode (wall)")
+        failures, cpu, wall = failure_rate(wrapped, policy, xs, seed)
+        print(
+            f"{name:>13} policy: failure rate {rate(failures)}; {cpu / n:.4f} CPU s ({wall / n:.4f} wall s) per episode"
+        )
         if len(set(kinds)) > 1:
             for kind in sorted(set(kinds)):
                 mask = np.array([k == kind for k in kinds])

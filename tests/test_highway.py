@@ -174,11 +174,11 @@ def test_benign_scenes_keep_their_distances(env: HighwayScenario) -> None:
     xs = HighwayScenario(hard_fraction=0.0).sample_initial_conditions(300, np.random.default_rng(1))
     for x in xs:
         cars = x[2:].reshape(-1, len(CAR_FIELDS))
-        ahead_in_ego_lane = cars[(cars[:, 0] == x[0])][:, 1]
-        assert np.all((ahead_in_ego_lane >= 35.0) | (ahead_in_ego_lane <= -25.0))
+        gaps, in_ego_lane = cars[:, 1], cars[:, 0] == x[0]
+        assert np.all((gaps <= -25.0) | (gaps >= np.where(in_ego_lane, 35.0, 25.0)))
+        assert np.all(np.where(gaps > 0, cars[:, 2] >= 22.0, cars[:, 2] <= 24.0))
         for lane in range(env.lanes_count):
-            gaps = np.sort(cars[cars[:, 0] == lane][:, 1])
-            assert np.all(np.diff(gaps) >= 25.0)
+            assert np.all(np.diff(np.sort(gaps[cars[:, 0] == lane])) >= 25.0)
 
 
 def test_hard_scenes_put_their_actors_in_the_first_slots(env: HighwayScenario) -> None:

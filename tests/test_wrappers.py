@@ -50,6 +50,23 @@ def n_steps(env_id: str) -> int:
     return 5 if env_id == "advgym/Highway-v0" else 30
 
 
+def failing_case(env: gym.Env, env_id: str) -> tuple[np.ndarray, object]:
+    """An x and a constant action that fail within a few dozen steps, by the physics of the domain."""
+    if env_id == "advgym/CartPole-v0":  # pole falling right, cart pushed left
+        return np.array([0.0, 0.0, 0.06, 0.6]), 0
+    if env_id == "advgym/Highway-v0":  # IDLE into a car stopped 12 m ahead
+        x = attr(env, "sample_initial_conditions")(1, np.random.default_rng(0))[0]
+        names = list(attr(env, "initial_condition_names"))
+        x[names.index("ego:speed")] = 25.0
+        x[names.index("car1:lane")] = x[names.index("ego:lane")]
+        x[names.index("car1:gap")] = 12.0
+        x[names.index("car1:speed")] = x[names.index("car1:target_speed")] = 5.0
+        return x, 1
+    # Humanoid: the largest perturbation of every component, limp (zero torques)
+    space = attr(env, "initial_condition_space")
+    return space.high.copy(), np.zeros(env.action_space.shape, dtype=env.action_space.dtype)
+
+
 @pytest.fixture(params=ENV_IDS)
 def env_id(request: pytest.FixtureRequest) -> str:
     return request.param
@@ -143,19 +160,19 @@ def test_set_next_initial_condition_applies_to_the_next_reset_only(env: gym.Env)
 
 
 def test_failure_terminates_and_truncation_is_not_failure(env: gym.Env, env_id: str) -> None:
-    # The invariants must hold on every step of every episode; random play from P_X meets failures.
+    x, action = failing_case(env, env_id)
+    steps = rollout(env, x, 0, [action] * 400)
+    assert steps[-1][4] is True and steps[-1][2] is True and steps[-1][3] is False
+    assert not any(step[4] for step in steps[:-1]), "failure is reported from the step it happens on"
+    # The invariants hold on every step of random play from P_X too.
     horizon = {"advgym/CartPole-v0": 200, "advgym/Highway-v0": 20, "advgym/HumanoidStand-v0": 300}[env_id]
     actions = fixed_actions(env, horizon)
-    outcomes = []
     for seed in range(2):
-        steps = rollout(env, None, seed, actions)
-        for _, _, terminated, truncated, failure in steps[1:]:
+        for _, _, terminated, truncated, failure in rollout(env, None, seed, actions)[1:]:
             if failure:
                 assert terminated and not truncated
             if truncated:
                 assert not failure
-        outcomes.append(steps[-1][4])
-    assert any(outcomes), "random play from P_X never failed: the test would not exercise the failure path"
 
 
 @pytest.mark.parametrize("bad", ["short", "long", "nan", "outside"])
@@ -191,18 +208,9 @@ def test_unknown_reset_option_is_rejected(env: gym.Env) -> None:
 # -- VecEnv auto-reset ------------------------------------------------------------------------
 def make_env(env_id: str) -> gym.Env:
     # "advgym:<id>" imports advgym first, so spawned SubprocVecEnv workers know the id.
-    return gym.make(f"advgym:{env_id}")
-
-
-def highway_crash_scene(env: gym.Env) -> np.ndarray:
-    """A P_X scene with car1 stopped 12 m ahead of the ego, in its lane: constant IDLE crashes at once."""
-    x = attr(env, "sample_initial_conditions")(1, np.random.default_rng(0))[0]
-    names = list(attr(env, "initial_condition_names"))
-    x[names.index("ego:speed")] = 25.0
-    x[names.index("car1:lane")] = x[names.index("ego:lane")]
-    x[names.index("car1:gap")] = 12.0
-    x[names.index("car1:speed")] = x[names.index("car1:target_speed")] = 5.0
-    return x
+    # Highway episodes are cut to 5 steps: the P_X episode before the auto-reset then ends soon.
+    kwargs = {"duration": 5} if env_id == "advgym/Highway-v0" else {}
+    return gym.make(f"advgym:{env_id}", **kwargs)
 
 
 def _step_until_done(vec, index: int, actions, max_steps: int) -> tuple[np.ndarray, list[dict]]:
@@ -218,13 +226,8 @@ def test_set_next_initial_condition_survives_vecenv_auto_reset(env_id: str, vec_
     if vec_cls is SubprocVecEnv and env_id != "advgym/CartPole-v0":
         pytest.skip("worker start-up costs seconds per domain; one domain covers the process boundary")
     probe = make_env(env_id)
-    # An x that fails fast under the constant actions below, so that sub-env 1 finishes episodes quickly.
-    if env_id == "advgym/CartPole-v0":
-        x_next = np.array([0.0, 0.0, 0.06, 0.6])
-    elif env_id == "advgym/Highway-v0":
-        x_next = highway_crash_scene(probe)
-    else:
-        x_next = attr(probe, "initial_condition_space").high.copy()
+    # An x that fails fast under a constant action, so that sub-env 1 finishes episodes quickly.
+    x_next, action = failing_case(probe, env_id)
     expected_obs, _ = probe.reset(seed=0, options={"initial_condition": x_next})
     probe.close()
 
@@ -233,8 +236,6 @@ def test_set_next_initial_condition_survives_vecenv_auto_reset(env_id: str, vec_
         vec.seed(0)
         vec.reset()
         vec.env_method("set_next_initial_condition", x_next, indices=[1])
-        # CartPole: push left; Highway: IDLE; Humanoid: zero torques.
-        action = 1 if env_id == "advgym/Highway-v0" else vec.action_space.sample() * 0
         actions = np.array([action, action])
         obs, infos = _step_until_done(vec, 1, actions, 400)
         # The finished episode reports its own x (a draw from P_X); the auto-reset started x_next.

@@ -55,8 +55,9 @@ class HighwayScenario(InitialConditionWrapper):
 
     * ``benign`` (probability ``1 - hard_fraction``, default 0.95): the ego on a uniform lane at
       U[20, 27] m/s; every car on a uniform lane at a gap U[-50, 150] m, at least 25 m from any other
-      car in its lane and, in the ego's lane, at least 35 m ahead of or 25 m behind the ego; speed
-      U[20, 28] m/s, target speed = speed + U[-2, 2]; politeness U[0, 0.5], delta U[3.5, 4.5],
+      car in its lane and outside the ego's neighbourhood (no gap in (-25, 25) m in any lane, nor in
+      (-25, 35) m in the ego's lane); cars ahead drive at U[22, 30] m/s, cars behind at U[18, 24]
+      m/s, target speed = speed + U[-2, 2]; politeness U[0, 0.5], delta U[3.5, 4.5],
       time_wanted U[1.2, 2.0] s, max_braking_imposed U[1.5, 2.5] m/s² (highway-env's defaults are
       0, 4, 1.5 s, 2 m/s²). Random driving crashes in about half of these scenes, careful driving
       almost never.
@@ -181,12 +182,13 @@ class HighwayScenario(InitialConditionWrapper):
             for _ in range(1000):
                 lanes = rng.integers(self.lanes_count, size=todo.size)
                 gaps = rng.uniform(-50.0, 150.0, size=todo.size)
-                near_ego = (lanes == ego_lanes[todo]) & (gaps > -25.0) & (gaps < 35.0)
+                near_ego = (gaps > -25.0) & (gaps < np.where(lanes == ego_lanes[todo], 35.0, 25.0))
                 placed = cars[todo, :slot]
                 near_car = (placed[:, :, 0] == lanes[:, None]) & (np.abs(placed[:, :, 1] - gaps[:, None]) < 25.0)
                 ok = ~near_ego & ~near_car.any(axis=1)
                 done, m = todo[ok], int(ok.sum())
-                speeds = rng.uniform(20.0, 28.0, size=m)
+                # Cars ahead drive at 22-30 m/s, cars behind at 18-24: traffic that the ego rarely has to dodge.
+                speeds = np.where(gaps[ok] >= 0.0, rng.uniform(22.0, 30.0, size=m), rng.uniform(18.0, 24.0, size=m))
                 cars[done, slot] = _car(
                     lanes[ok], gaps[ok], speeds, speeds + rng.uniform(-2.0, 2.0, size=m), **_benign_behaviour(rng, m)
                 )
