@@ -24,17 +24,26 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 
 from advgym.adversaries import AVFAdversary, PrioritizedReplayAdversary, SearchResult, VMCAdversary
-from advgym.dataset import FailureDataset, read_meta
+from advgym.dataset import FailureDataset
 from advgym.envs import EnvSpec, get_initial_condition_wrapper
 from advgym.estimators import AVFEstimator, Estimate, ProposalPlan, VMCEstimator, vmc_estimate
 from advgym.policies import Policy, detect_algorithm, load_policy
 from advgym.resume import CachedEngine, EpisodeLog, context_key, file_sha256, load_or_fit_avf
 from advgym.rollout import EpisodeOutcome, RolloutEngine
+from advgym.rundir import EvaluationInputs, default_out_dir, find_run_dir, resolve_inputs
 from advgym.selection import SelectionResult, checkpoints_from_index
+
+__all__ = [
+    "Evaluation",
+    "EvaluationInputs",
+    "default_out_dir",
+    "evaluate",
+    "find_run_dir",
+    "resolve_inputs",
+]
 
 MODES = ("search", "estimate", "both", "select")
 #: Default episode budget per method (each adversary's search, each estimator), by env id: what a
@@ -43,90 +52,6 @@ DEFAULT_EPISODES = {"advgym/CartPole-v0": 500, "advgym/Highway-v0": 200, "advgym
 FALLBACK_EPISODES = 300
 EPISODE_LOG = "episodes.jsonl"
 AVF_DIR = "avf"
-
-
-@dataclass
-class EvaluationInputs:
-    """What is evaluated, and where its env and data came from."""
-
-    policy: Path
-    env_id: str
-    env_config: dict[str, Any]
-    run_dir: Path | None = None
-    """The training run directory the policy sits in (None: a lone zip)."""
-    data_dir: Path | None = None
-    avf_path: Path | None = None
-    theta: np.ndarray | None = None
-    """θ the AVF is queried at (None: the final agent)."""
-    theta_source: str = "final agent (progress 1, noise 0)"
-
-
-def find_run_dir(policy: Path) -> Path | None:
-    """Return the run directory of ``policy``: its directory or the parent of ``checkpoints/``, if it has data."""
-    candidates = [policy.parent]
-    if policy.parent.name == "checkpoints":
-        candidates.append(policy.parent.parent)
-    for candidate in candidates:
-        if (candidate / "dataset" / "meta.json").is_file() or (candidate / "checkpoints" / "index.json").is_file():
-            return candidate
-    return None
-
-
-def resolve_inputs(
-    policy: str | os.PathLike[str],
-    env: str | None = None,
-    env_config: dict[str, Any] | None = None,
-    data: str | os.PathLike[str] | None = None,
-    avf: str | os.PathLike[str] | None = None,
-) -> EvaluationInputs:
-    """Fill in what is not given from the policy's run directory.
-
-    Raises:
-        FileNotFoundError: the policy, data or AVF path does not exist.
-        ValueError: the env cannot be told, or the data was recorded on another env.
-
-    """
-    policy_path = Path(policy)
-    if not policy_path.is_file():
-        raise FileNotFoundError(f"policy file {policy_path} does not exist; pass the .zip written by model.save()")
-    run_dir = find_run_dir(policy_path.resolve())
-    data_dir = Path(data) if data is not None else None
-    if data_dir is None and run_dir is not None and (run_dir / "dataset" / "meta.json").is_file():
-        data_dir = run_dir / "dataset"
-    if data_dir is not None and not data_dir.is_dir():
-        raise FileNotFoundError(f"dataset directory {data_dir} does not exist; pass the dataset/ of a training run")
-    meta = read_meta(data_dir) if data_dir is not None else None
-    data_env = meta.get("env_id") if meta is not None else None
-    env_id = env or data_env
-    if env_id is None:
-        raise ValueError(
-            f"cannot tell which env {policy_path} was trained on: no run directory with dataset/meta.json beside it; "
-            "pass --env ID (e.g. advgym/CartPole-v0)"
-        )
-    if env_id not in gym.registry:
-        known = ", ".join(sorted(i for i in gym.registry if i.startswith("advgym/")))
-        raise ValueError(f"unknown env id {env_id!r}; registered advgym ids: {known}")
-    if data_env is not None and data_env != env_id:
-        raise ValueError(f"the dataset {data_dir} was recorded on {data_env}, not {env_id}; pass data from {env_id}")
-    config = dict(env_config) if env_config is not None else dict((meta or {}).get("env_config") or {})
-    avf_path = Path(avf) if avf is not None else None
-    if avf_path is not None and not avf_path.exists():
-        raise FileNotFoundError(f"AVF {avf_path} does not exist; pass a directory written by AVF.save")
-    inputs = EvaluationInputs(policy_path, env_id, config, run_dir, data_dir, avf_path)
-    if run_dir is not None and (run_dir / "checkpoints" / "index.json").is_file():
-        paths, thetas = checkpoints_from_index(run_dir / "checkpoints")
-        for path, theta in zip(paths, thetas, strict=True):
-            if path.resolve() == policy_path.resolve():
-                inputs.theta = theta
-                inputs.theta_source = f"checkpoints/index.json (progress {theta[0]:g}, noise {theta[1]:g})"
-    return inputs
-
-
-def default_out_dir(inputs: EvaluationInputs, mode: str, seed: int) -> Path:
-    """``advgym-out/<run>-<policy stem>-<mode>-seed<seed>`` (without ``<run>-`` for a lone zip)."""
-    stem = inputs.policy.name.removesuffix(".zip")
-    prefix = f"{inputs.run_dir.name}-" if inputs.run_dir is not None else ""
-    return Path("advgym-out") / f"{prefix}{stem}-{mode}-seed{seed}"
 
 
 @dataclass
