@@ -289,6 +289,9 @@ def default_cache_root(data_dir: Path) -> Path:
     try:
         beside.mkdir(parents=True, exist_ok=True)
         if os.access(beside, os.W_OK):
+            ignore = beside / ".gitignore"
+            if not ignore.exists():  # a cache inside a repository (e.g. a committed agent) stays out of git
+                ignore.write_text("# written by advgym: fitted AVFs cached by advgym-evaluate\n*\n")
             return beside
     except OSError:
         pass
