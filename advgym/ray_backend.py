@@ -75,7 +75,8 @@ def init_ray(address: str | None = None, workers: int | None = None) -> int:
     Args:
         address: ``"auto"`` (the cluster started on this machine with ``ray start --head``),
             ``"HOST:6379"``, or ``"ray://HOST:10001"`` (Ray Client). Default: the ``RAY_ADDRESS``
-            environment variable if set, else a new local instance.
+            environment variable if set, else a new private local instance (also when a cluster runs
+            on this machine: connect to that one with ``"auto"``).
         workers: CPUs of the local instance (default: all); ignored when connecting to a cluster.
 
     Returns:
@@ -91,7 +92,8 @@ def init_ray(address: str | None = None, workers: int | None = None) -> int:
         if address is not None:
             ray.init(address=address)
         else:
-            ray.init(num_cpus=workers, include_dashboard=False)
+            # "local": a new private instance, even if a cluster runs on this machine (that one is "auto").
+            ray.init(address="local", num_cpus=workers, include_dashboard=False)
     return int(ray.cluster_resources().get("CPU", 0))
 
 
