@@ -1,0 +1,346 @@
+"""AVFDataCallback and make_training_env on real (tiny) SB3 training runs.
+
+Every run starts each episode of each sub-env from an x the test chose (through
+``set_next_initial_condition``, which survives SB3's auto-reset) and notes what the callback should
+record when the episode ends, so the dataset is checked row by row against what really happened and
+against what SB3's own ``Monitor`` counted.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import A2C, DQN, PPO, SAC, TD3
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.noise import NormalActionNoise
+from stable_baselines3.common.vec_env import VecEnv
+
+import advgym  # noqa: F401  (registers the advgym/* ids)
+from advgym import AVFDataCallback, FailureDataset, make_training_env
+
+torch.set_num_threads(1)
+
+CARTPOLE, CARTPOLE_KWARGS = "advgym/CartPole-v0", {"horizon": 30}
+HUMANOID, HUMANOID_KWARGS = "advgym/HumanoidStand-v0", {"horizon": 10}
+TINY = {"net_arch": [8]}
+OFF_POLICY = {"learning_starts": 50, "buffer_size": 1000, "batch_size": 32, "train_freq": 4, "gradient_steps": 1}
+TD3_SIGMA = 0.3
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    algorithm: type[BaseAlgorithm]
+    env_id: str
+    env_kwargs: dict[str, Any]
+    n_envs: int
+    total_timesteps: int
+    model_kwargs: dict[str, Any] = field(default_factory=dict)
+    action_noise_sigma: float | None = None
+    checkpoint_freq: int | None = None
+    tensorboard: bool = False
+
+
+RUNS = {
+    "PPO-1": RunSpec(PPO, CARTPOLE, CARTPOLE_KWARGS, 1, 256, {"n_steps": 64, "batch_size": 64, "n_epochs": 1}),
+    "PPO-3": RunSpec(
+        PPO,
+        CARTPOLE,
+        CARTPOLE_KWARGS,
+        3,
+        384,
+        {"n_steps": 32, "batch_size": 96, "n_epochs": 1},
+        checkpoint_freq=96,
+        tensorboard=True,
+    ),
+    "A2C-2": RunSpec(A2C, CARTPOLE, CARTPOLE_KWARGS, 2, 300),
+    # ε falls from 1 to 0.05 over the first half of training, so the recorded noise must follow it.
+    "DQN-2": RunSpec(
+        DQN,
+        CARTPOLE,
+        CARTPOLE_KWARGS,
+        2,
+        400,
+        {**OFF_POLICY, "exploration_fraction": 0.5, "target_update_interval": 100},
+    ),
+    "SAC-1": RunSpec(SAC, HUMANOID, HUMANOID_KWARGS, 1, 120, OFF_POLICY),
+    "TD3-1": RunSpec(TD3, HUMANOID, HUMANOID_KWARGS, 1, 100, OFF_POLICY, action_noise_sigma=TD3_SIGMA),
+    "TD3-2": RunSpec(TD3, HUMANOID, HUMANOID_KWARGS, 2, 160, OFF_POLICY, action_noise_sigma=TD3_SIGMA),
+}
+
+
+class ForceInitialConditions(BaseCallback):
+    """Start episode k of sub-env i from ``xs[i][k]``; note (env index, timestep, ε) of every episode end.
+
+    ``xs[i][0]`` must be set before ``learn`` (its first reset consumes it); the x of episode k + 1 is
+    queued as soon as episode k has started, because SB3's auto-reset passes no options.
+    """
+
+    def __init__(self, xs: np.ndarray) -> None:
+        super().__init__()
+        self.xs = xs
+        self.started = np.zeros(len(xs), dtype=int)
+        self.ends: list[tuple[int, int, float | None]] = []
+
+    def _queue(self, i: int) -> None:
+        self.training_env.env_method("set_next_initial_condition", self.xs[i][self.started[i] + 1], indices=[i])
+
+    def _on_training_start(self) -> None:
+        for i in range(len(self.xs)):
+            self._queue(i)
+
+    def _on_step(self) -> bool:
+        for i in np.flatnonzero(self.locals["dones"]):
+            self.ends.append((int(i), self.num_timesteps, getattr(self.model, "exploration_rate", None)))
+            self.started[i] += 1
+            self._queue(int(i))
+        return True
+
+
+@dataclass
+class Run:
+    spec: RunSpec
+    model: BaseAlgorithm
+    env: VecEnv
+    callback: AVFDataCallback
+    forcer: ForceInitialConditions
+    dataset: FailureDataset
+    directory: Path
+
+    @property
+    def levels(self) -> np.ndarray:
+        return np.linspace(0.0, 0.4, self.spec.n_envs)
+
+
+def _train(spec: RunSpec, directory: Path) -> Run:
+    env = make_training_env(spec.env_id, n_envs=spec.n_envs, seed=0, env_kwargs=spec.env_kwargs)
+    # Each episode lasts >= 1 step, so total_timesteps / n_envs (+ one rollout of overshoot) bounds their number.
+    rng = np.random.default_rng(1234)
+    per_env = spec.total_timesteps // spec.n_envs + 70
+    xs = np.stack(
+        [env.env_method("sample_initial_conditions", per_env, rng, indices=[0])[0] for _ in range(spec.n_envs)]
+    )
+    for i in range(spec.n_envs):
+        env.env_method("set_next_initial_condition", xs[i][0], indices=[i])
+    kwargs = dict(spec.model_kwargs)
+    if spec.action_noise_sigma is not None:
+        dim = env.action_space.shape[0]  # type: ignore[index]
+        kwargs["action_noise"] = NormalActionNoise(np.zeros(dim), spec.action_noise_sigma * np.ones(dim))
+    if spec.tensorboard:
+        kwargs["tensorboard_log"] = str(directory / "tb")
+    # A fresh dict: SB3 stores policy_kwargs without copying and SAC adds use_sde to it.
+    model = spec.algorithm("MlpPolicy", env, policy_kwargs=dict(TINY), seed=0, **kwargs)
+    callback = AVFDataCallback(directory / "run", flush_every=7, checkpoint_freq=spec.checkpoint_freq)
+    forcer = ForceInitialConditions(xs)
+    model.learn(spec.total_timesteps, callback=CallbackList([callback, forcer]))
+    return Run(spec, model, env, callback, forcer, FailureDataset.load(directory / "run" / "dataset"), directory)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> Callable[[str], Run]:
+    """Train each configuration once per module, on first use."""
+    cache: dict[str, Run] = {}
+
+    def get(name: str) -> Run:
+        if name not in cache:
+            cache[name] = _train(RUNS[name], tmp_path_factory.mktemp(name))
+        return cache[name]
+
+    return get
+
+
+def _per_env(values: np.ndarray, env_index: np.ndarray, i: int) -> np.ndarray:
+    return values[env_index == i]
+
+
+@pytest.mark.parametrize("name", RUNS)
+def test_every_episode_is_recorded_once_from_its_initial_condition(runs: Callable[[str], Run], name: str) -> None:
+    run = runs(name)
+    ds = run.dataset
+    monitor_returns = run.env.env_method("get_episode_rewards")
+    monitor_lengths = run.env.env_method("get_episode_lengths")
+    assert len(ds) == sum(len(r) for r in monitor_returns) == len(run.forcer.ends) > 0
+    # Recording order is the order episodes ended in.
+    assert ds.env_index.tolist() == [i for i, _, _ in run.forcer.ends]
+    assert ds.timestep.tolist() == [t for _, t, _ in run.forcer.ends]
+    for i in range(run.spec.n_envs):
+        n = len(monitor_returns[i])
+        assert n > 0
+        np.testing.assert_array_equal(_per_env(ds.x, ds.env_index, i), run.forcer.xs[i][:n])
+        np.testing.assert_allclose(_per_env(ds.episode_return, ds.env_index, i), monitor_returns[i], rtol=0, atol=1e-6)
+        np.testing.assert_array_equal(_per_env(ds.length, ds.env_index, i), monitor_lengths[i])
+
+
+@pytest.mark.parametrize("name", RUNS)
+def test_failure_flag_and_meta(runs: Callable[[str], Run], name: str) -> None:
+    run = runs(name)
+    ds = run.dataset
+    horizon = run.spec.env_kwargs["horizon"]
+    # Both domains: a failure terminates the episode; surviving to the horizon is the only other ending.
+    assert np.all(ds.length[~ds.failure] == horizon)
+    assert np.all(ds.length[ds.failure] <= horizon)
+    names = run.env.env_method("get_wrapper_attr", "initial_condition_names", indices=[0])[0]
+    assert ds.meta["env_id"] == run.spec.env_id
+    assert ds.initial_condition_names == tuple(names)
+    assert ds.meta["env_config"]["horizon"] == horizon
+    assert ds.theta_names == ("progress", "noise")
+    assert ds.meta["total_timesteps"] == run.spec.total_timesteps
+    assert ds.meta["algorithm"] == run.spec.algorithm.__name__
+    assert ds.meta["n_envs"] == run.spec.n_envs
+
+
+def test_cartpole_runs_record_both_outcomes(runs: Callable[[str], Run]) -> None:
+    # So the length/failure check above is exercised on both sides (DQN at ε ≈ 1 alone falls every time).
+    failure = np.concatenate([runs(n).dataset.failure for n, spec in RUNS.items() if spec.env_id == CARTPOLE])
+    assert 0 < failure.sum() < len(failure)
+
+
+@pytest.mark.parametrize("name", RUNS)
+def test_progress_is_the_training_fraction_at_the_episode_end(runs: Callable[[str], Run], name: str) -> None:
+    run = runs(name)
+    progress = run.dataset.theta[:, 0]
+    np.testing.assert_allclose(progress, np.minimum(run.dataset.timestep / run.spec.total_timesteps, 1.0))
+    assert np.all(np.diff(progress) >= 0)
+    assert progress.min() >= 0 and progress.max() <= 1
+    assert progress.min() < 0.5 < progress.max()
+
+
+@pytest.mark.parametrize("name", RUNS)
+def test_noise_is_the_sub_env_level_combined_with_the_algorithm_noise(runs: Callable[[str], Run], name: str) -> None:
+    run = runs(name)
+    ds = run.dataset
+    level = run.levels[ds.env_index]
+    noise = ds.theta[:, 1]
+    if run.spec.algorithm is DQN:
+        eps = np.array([e for _, _, e in run.forcer.ends], dtype=np.float64)
+        assert eps.max() > 0.5 and eps.min() < 0.2  # the schedule moved while episodes were recorded
+        expected = 1.0 - (1.0 - level) * (1.0 - eps)
+    elif run.spec.action_noise_sigma is not None:
+        expected = np.hypot(level, run.spec.action_noise_sigma)
+    else:  # PPO, A2C, SAC explore by sampling their policy, which is not recorded
+        expected = level
+    np.testing.assert_allclose(noise, expected, rtol=0, atol=1e-12)
+    for i in range(run.spec.n_envs):  # every sub-env contributed, with its own level
+        assert np.any(ds.env_index == i)
+
+
+def test_default_noise_levels_spread_from_zero_to_point_four() -> None:
+    env = make_training_env(CARTPOLE, n_envs=5, seed=0)
+    np.testing.assert_allclose(env.get_attr("level"), [0.0, 0.1, 0.2, 0.3, 0.4])
+    env = make_training_env(CARTPOLE, n_envs=2, noise_levels=[0.05, 0.25], seed=0)
+    assert env.get_attr("level") == [0.05, 0.25]
+    with pytest.raises(ValueError, match="noise_levels has 1 entries for n_envs=2"):
+        make_training_env(CARTPOLE, n_envs=2, noise_levels=[0.1])
+    with pytest.raises(ValueError, match="n_envs must be a positive integer"):
+        make_training_env(CARTPOLE, n_envs=0)
+
+
+def test_tensorboard_holds_the_failure_scalars(runs: Callable[[str], Run]) -> None:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run = runs("PPO-3")
+    (event_file,) = (run.directory / "tb").rglob("events.out.tfevents.*")
+    events = EventAccumulator(str(event_file))
+    events.Reload()
+    assert {"advgym/failure_rate", "advgym/episodes", "advgym/failures"} <= set(events.Tags()["scalars"])
+    episodes = [e.value for e in events.Scalars("advgym/episodes")]
+    failures = [e.value for e in events.Scalars("advgym/failures")]
+    rates = [e.value for e in events.Scalars("advgym/failure_rate")]
+    assert episodes == sorted(episodes) and failures == sorted(failures)
+    assert all(0.0 <= r <= 1.0 for r in rates)
+    # PPO logs after each rollout, so the last values count every recorded episode.
+    assert episodes[-1] == len(run.dataset)
+    assert failures[-1] == run.dataset.failure.sum()
+    window = run.dataset.failure[-100:]
+    assert rates[-1] == pytest.approx(window.mean())
+
+
+def test_checkpoints_are_tagged_with_monotone_progress(runs: Callable[[str], Run]) -> None:
+    import json
+
+    run = runs("PPO-3")
+    directory = run.directory / "run" / "checkpoints"
+    index = json.loads((directory / "index.json").read_text())
+    zips = sorted(p.name for p in directory.glob("ckpt-*.zip"))
+    assert [entry["path"] for entry in index] == zips
+    assert len(index) == run.spec.total_timesteps // run.spec.checkpoint_freq  # type: ignore[operator]
+    progress = [entry["progress"] for entry in index]
+    assert progress == sorted(progress) and len(set(progress)) == len(progress)
+    assert all(0 < p <= 1 for p in progress)
+    for entry in index:
+        assert entry["progress"] == pytest.approx(entry["timesteps"] / run.spec.total_timesteps)
+    model = PPO.load(directory / index[0]["path"], device="cpu")
+    assert model.num_timesteps == index[0]["timesteps"]
+
+
+def test_env_without_initial_condition_wrapper_is_refused(tmp_path: Path) -> None:
+    env = make_training_env("CartPole-v1", n_envs=1, seed=0)
+    model = PPO("MlpPolicy", env, n_steps=16, batch_size=16, policy_kwargs=dict(TINY), seed=0)
+    with pytest.raises(ValueError, match=r"needs info\[.initial_condition.\].*InitialConditionWrapper"):
+        model.learn(16, callback=AVFDataCallback(tmp_path / "run"))
+
+
+def test_bad_arguments_are_refused(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="flush_every must be >= 1, got 0"):
+        AVFDataCallback(tmp_path, flush_every=0)
+    with pytest.raises(ValueError, match="checkpoint_freq must be >= 1 or None, got 0"):
+        AVFDataCallback(tmp_path, checkpoint_freq=0)
+
+
+KILL_SCRIPT = """
+import sys
+import torch
+torch.set_num_threads(1)
+from stable_baselines3 import PPO
+from advgym import AVFDataCallback, make_training_env
+
+env = make_training_env("advgym/CartPole-v0", n_envs=2, seed=0, env_kwargs={"horizon": 30})
+model = PPO("MlpPolicy", env, n_steps=32, batch_size=64, n_epochs=1, policy_kwargs={"net_arch": [8]}, seed=0)
+model.learn(10**8, callback=AVFDataCallback(sys.argv[1], flush_every=int(sys.argv[2])))
+"""
+
+
+def test_sigkill_mid_training_leaves_every_flushed_episode(tmp_path: Path) -> None:
+    flush_every, wanted_shards = 5, 3
+    dataset_dir = tmp_path / "run" / "dataset"
+    log = tmp_path / "stderr.txt"
+    with log.open("wb") as stderr:  # a file, not a pipe: a full pipe would stall the child
+        process = subprocess.Popen(
+            [sys.executable, "-c", KILL_SCRIPT, str(tmp_path / "run"), str(flush_every)],
+            stdout=subprocess.DEVNULL,
+            stderr=stderr,
+        )
+    try:
+        deadline = time.monotonic() + 300  # imports alone take ~10 s on a loaded 2-core machine
+        while len(list(dataset_dir.glob("shard-*.npz"))) < wanted_shards:
+            if process.poll() is not None:
+                pytest.fail(f"training exited early ({process.returncode}): {log.read_text()[-2000:]}")
+            if time.monotonic() > deadline:
+                pytest.fail("no shards written within 300 s")
+            time.sleep(0.05)
+        os.kill(process.pid, signal.SIGKILL)
+        assert process.wait(timeout=60) == -signal.SIGKILL
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    shards = sorted(dataset_dir.glob("shard-*.npz"))
+    assert len(shards) >= wanted_shards
+    # No partly written shard is visible: any leftover temp file is hidden and never matches shard-*.npz.
+    for path in dataset_dir.iterdir():
+        assert path.name == "meta.json" or path in shards or (path.name.startswith(".") and path.suffix == ".tmp")
+    ds = FailureDataset.load(dataset_dir)
+    assert len(ds) == flush_every * len(shards)
+    assert np.all(np.diff(ds.timestep) >= 0)
+    assert ds.theta[:, 0].max() < 1e-3  # killed long before the 10^8-step run ended
