@@ -1,0 +1,151 @@
+"""The benchmark's domains and agents: which policy files, their θ, their training data, how big a pool.
+
+An agent is a policy file from a run directory written by an ``examples/train_*.py`` script:
+``<run>/model.zip`` (the final agent, progress 1) or ``<run>/checkpoints/ckpt-*.zip`` (tagged with
+its progress and timesteps in ``checkpoints/index.json``). Its training data is ``<run>/dataset``
+restricted to the episodes recorded up to its timestep, which is all the prioritized-replay and
+AVF adversaries may use for it.
+
+Pool sizes: a pool is built until it holds at least ``min_episodes`` episodes *and*
+``min_failures`` failures (so p is known to ≈ ±1/√min_failures, ±14% at 55), or ``max_episodes``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from advgym.dataset import FailureDataset
+
+REPO = Path(__file__).resolve().parent.parent
+POOLS = REPO / "benchmarks" / "pools"
+
+
+@dataclass(frozen=True)
+class Agent:
+    """One agent under test."""
+
+    name: str
+    policy: str
+    """Policy zip, relative to the repository root."""
+    min_episodes: int = 20_000
+    min_failures: int = 55
+    max_episodes: int = 400_000
+
+
+@dataclass(frozen=True)
+class Domain:
+    """A benchmark domain: an env id, its agents and its pool settings."""
+
+    name: str
+    env_id: str
+    agents: tuple[Agent, ...]
+    block_size: int = 1000
+    pool_seed: int = 0
+    n_candidates: int = 1000
+    """n0 of the AVF adversary (Table 2 varies it by 10×)."""
+    notes: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def _run_agents(run: str, prefix: str, checkpoints: tuple[int, ...], **limits: int) -> tuple[Agent, ...]:
+    agents = [
+        Agent(f"{prefix}-ckpt{t // 1000:03d}k", f"{run}/checkpoints/ckpt-{t:09d}.zip", **limits) for t in checkpoints
+    ]
+    return (*agents, Agent(f"{prefix}-final", f"{run}/model.zip", **limits))
+
+
+DOMAINS: dict[str, Domain] = {
+    # PPO seed 0, 100k steps; checkpoints every 20k steps. p (lead, 100k episodes each): final 2.3e-4,
+    # 80k 6.7e-4, 60k 2.2e-3, 40k 4.5e-3, 20k 6.2e-3.
+    "cartpole": Domain(
+        "cartpole",
+        "advgym/CartPole-v0",
+        _run_agents("examples/agents/cartpole", "s0", (20_000, 40_000, 60_000, 80_000)),
+        block_size=1000,
+    ),
+    # Committed later in the session; built with the same harness (episodes are ≈ 0.3–0.6 s each).
+    "highway": Domain(
+        "highway",
+        "advgym/Highway-v0",
+        _run_agents("examples/agents/highway", "s0", ()),
+        block_size=200,
+        n_candidates=1000,
+    ),
+    "humanoid": Domain(
+        "humanoid",
+        "advgym/HumanoidStand-v0",
+        _run_agents("examples/agents/humanoid", "s0", ()),
+        block_size=200,
+        n_candidates=10_000,
+    ),
+}
+
+
+def get_domain(name: str) -> Domain:
+    if name not in DOMAINS:
+        raise ValueError(f"unknown domain {name!r}; use one of {sorted(DOMAINS)}")
+    return DOMAINS[name]
+
+
+def get_agent(domain: Domain, name: str) -> Agent:
+    for agent in domain.agents:
+        if agent.name == name:
+            return agent
+    raise ValueError(f"domain {domain.name} has no agent {name!r}; its agents are {[a.name for a in domain.agents]}")
+
+
+def pool_dir(domain: str, agent: str) -> Path:
+    return POOLS / domain / agent
+
+
+def agent_info(policy: str | Path) -> dict[str, Any]:
+    """θ, timesteps, run directory and dataset of the agent whose zip is ``policy`` (see the module docstring)."""
+    path = Path(policy)
+    if not path.is_absolute():
+        path = REPO / path
+    if not path.is_file():
+        raise FileNotFoundError(f"policy file {path} does not exist")
+    if path.parent.name == "checkpoints":
+        run = path.parent.parent
+        index = json.loads((path.parent / "index.json").read_text())
+        entry = next((e for e in index if e["path"] == path.name), None)
+        if entry is None:
+            raise ValueError(f"{path.name} is not listed in {path.parent / 'index.json'}")
+        progress, timesteps, noise = float(entry["progress"]), int(entry["timesteps"]), float(entry["noise"])
+    else:
+        run = path.parent
+        config = json.loads((run / "config.json").read_text()) if (run / "config.json").is_file() else {}
+        progress, noise = 1.0, 0.0
+        timesteps = int(config.get("total_timesteps", 0))
+    dataset = run / "dataset"
+    return {
+        "policy": _relative(path),
+        "run_dir": _relative(run),
+        "dataset": _relative(dataset) if dataset.is_dir() else None,
+        "progress": progress,
+        "noise": noise,
+        "timesteps": timesteps,
+    }
+
+
+def _relative(path: Path) -> str:
+    try:
+        return str(path.resolve().relative_to(REPO))
+    except ValueError:
+        return str(path.resolve())
+
+
+def training_data(info: dict[str, Any]) -> FailureDataset:
+    """The agent's training data: its run's dataset up to the agent's timestep (all of it for a final model)."""
+    if info.get("dataset") is None:
+        raise FileNotFoundError(f"agent {info['policy']} has no training dataset beside it (run_dir/dataset)")
+    path = Path(info["dataset"])
+    data = FailureDataset.load(path if path.is_absolute() else REPO / path)
+    if info["timesteps"] <= 0 or info["progress"] >= 1.0:
+        return data
+    return data.subset(np.asarray(data.timestep) <= int(info["timesteps"]))

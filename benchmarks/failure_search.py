@@ -1,0 +1,250 @@
+"""Failure search on outcome pools: the paper's Table 1 (and Table 2, sensitivity to n), by lookup.
+
+For each agent with a pool (P_X := uniform over the pool, p = its failure fraction):
+
+* VMC: the expected episodes to the first failure are 1/p (the paper's convention; drawing the pool
+  without replacement gives (N + 1)/(F + 1), also reported).
+* Prioritized replay (PR): its list is the agent's *own* training failures (episodes recorded up to
+  the agent's checkpoint), least noise first, newest first. Those x are not in the pool, so the list
+  is run for real (each search seed's episode seeds), once, and cached beside the pool
+  (``replay.npz``); when the list is used up, the search falls back to VMC on the pool.
+* AVF adversary (Algorithm 2): an AVF fitted on the agent's training data only, queried at
+  θ = (the agent's progress, noise 0); each step draws ``n`` candidates from the pool entries not
+  yet run in this search and runs the one with the highest f.
+
+PR and AVF costs are averaged over many search seeds. The acceleration factor is VMC / AVF; it is
+bounded by 1/p (an adversary cannot do better than 1 episode), so it is reported beside 1/p.
+Wall-clock: episodes × the measured seconds per episode of the library policy on the domain
+(``meta.json`` of the pool), plus, for the AVF, its fitting and candidate scoring time.
+
+    python benchmarks/failure_search.py --domain cartpole
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from agents import REPO, get_domain
+from fast_policy import pool_policy
+from harness import AgentPool, fit_avf, fit_report, load_agents
+from outcome_pool import sha256
+
+from advgym.adversaries import AVFAdversary, PrioritizedReplayAdversary, VMCAdversary
+from advgym.rollout import RolloutEngine, episode_seeds
+
+RESULTS = REPO / "benchmarks" / "results"
+
+
+def replay_outcomes(agent: AgentPool, seeds: list[int], env_id: str) -> tuple[PrioritizedReplayAdversary, np.ndarray]:
+    """The PR adversary and C of every replay-list entry for each search seed (run for real, cached)."""
+    adversary = PrioritizedReplayAdversary(agent.train)
+    directory = agent.pool.directory
+    cache = None if directory is None else directory / "replay.npz"
+    key = f"{sha256(REPO / agent.info['policy'])}:{len(agent.train)}:{agent.info['timesteps']}"
+    if cache is not None and cache.is_file():
+        with np.load(cache, allow_pickle=False) as data:
+            if str(data["key"]) == key and set(seeds) <= set(data["seeds"].tolist()):
+                row = {int(s): i for i, s in enumerate(data["seeds"])}
+                return adversary, data["failure"][[row[s] for s in seeds]]
+    replay = adversary.replay_list
+    outcomes = np.zeros((len(seeds), len(replay)), dtype=bool)
+    if len(replay):
+        with RolloutEngine(pool_policy(REPO / agent.info["policy"]), env_id, workers=1, progress=False) as engine:
+            for i, s in enumerate(seeds):
+                outcomes[i] = [o.failure for o in engine.run(replay, episode_seeds(s, len(replay)))]
+    if cache is not None:
+        np.savez_compressed(cache, key=np.asarray(key), seeds=np.asarray(seeds), failure=outcomes)
+    return adversary, outcomes
+
+
+def avf_search_cost(agent: AgentPool, n: int, seeds: list[int]) -> dict[str, Any]:
+    """Mean episodes to the first failure of the AVF adversary with n candidates over ``seeds`` (by lookup)."""
+    adversary = AVFAdversary(agent.avf, n_candidates=n)
+    start = time.perf_counter()
+    episodes = np.array([
+        adversary.search_pool(agent.pool.x, agent.pool.failure, seed=s, theta=agent.theta, scores=agent.scores).episodes
+        for s in seeds
+    ])  # fmt: skip
+    return {
+        "n_candidates": n,
+        "mean_episodes": float(episodes.mean()),
+        "std_error": float(episodes.std(ddof=1) / np.sqrt(len(episodes))) if len(episodes) > 1 else 0.0,
+        "median_episodes": float(np.median(episodes)),
+        "searches": len(seeds),
+        "candidates_per_search_over_pool": float(n * episodes.mean() / len(agent.pool)),
+        "replay_seconds": time.perf_counter() - start,
+    }
+
+
+def agent_row(
+    agent: AgentPool, env_id: str, n0: int, search_seeds: int, pr_seeds: int, ns: tuple[int, ...]
+) -> dict[str, Any]:
+    """Every failure-search number for one agent."""
+    pool = agent.pool
+    n_pool, f_pool = len(pool), pool.failures
+    seeds = list(range(search_seeds))
+    vmc_check = np.mean([VMCAdversary().search_pool(pool.x, pool.failure, seed=s).episodes for s in seeds])
+    adversary, outcomes = replay_outcomes(agent, list(range(pr_seeds)), env_id)
+    pr = [
+        adversary.search_pool(pool.x, pool.failure, seed=s, replay_failure=outcomes[s]).episodes
+        for s in range(pr_seeds)
+    ]
+    hits = outcomes.any(axis=1)
+    avf = {n: avf_search_cost(agent, n, seeds) for n in sorted(set(ns) | {n0})}
+    s_ep = agent.seconds_per_episode
+    predict_seconds = agent.score_seconds / n_pool  # AVF cost per candidate scored
+    avf_cost = avf[n0]["mean_episodes"]
+    return {
+        "agent": agent.name,
+        "policy": agent.info["policy"],
+        "progress": agent.info["progress"],
+        "pool_episodes": n_pool,
+        "pool_failures": f_pool,
+        "p": pool.p,
+        "vmc_episodes": 1.0 / pool.p,
+        "vmc_pool_without_replacement": (n_pool + 1) / (f_pool + 1),
+        "vmc_pool_replayed": float(vmc_check),
+        "pr_episodes": float(np.mean(pr)),
+        "pr_list_length": len(adversary.replay_list),
+        "pr_list_found_failure_fraction": float(hits.mean()),
+        "pr_seeds": pr_seeds,
+        "avf": {str(n): v for n, v in avf.items()},
+        "avf_episodes": avf_cost,
+        "acceleration": (1.0 / pool.p) / avf_cost,
+        "acceleration_bound": 1.0 / pool.p,
+        "acceleration_over_bound": 1.0 / avf_cost,
+        "avf_fit": fit_report(agent),
+        "train_episodes": len(agent.train),
+        "train_failures": int(agent.train.failure.sum()),
+        "seconds_per_episode": s_ep,
+        "wall_clock_s": {
+            "vmc": s_ep / pool.p,
+            "pr": s_ep * float(np.mean(pr)),
+            "avf_search": s_ep * avf_cost + predict_seconds * n0 * avf_cost,
+            "avf_fit": agent.fit_seconds,
+            "avf_total": agent.fit_seconds + s_ep * avf_cost + predict_seconds * n0 * avf_cost,
+        },
+    }
+
+
+def _mmm(values: list[float]) -> str:
+    """min/median/max, the paper's cell format."""
+    if not values:
+        return "—"
+    v = np.asarray(values, dtype=float)
+    return "/".join(_fmt(x) for x in (v.min(), float(np.median(v)), v.max()))
+
+
+def _fmt(x: float) -> str:
+    if x >= 10_000:
+        return f"{x / 1000:.0f}K"
+    if x >= 100:
+        return f"{x:.0f}"
+    if x >= 10:
+        return f"{x:.1f}"
+    return f"{x:.2f}"
+
+
+def markdown(domain: str, rows: list[dict[str, Any]], n0: int) -> str:
+    """Table 1 and Table 2 for one domain, then the per-agent detail with p beside every factor."""
+    if not rows:
+        return f"## {domain}: no pools yet\n"
+    ps = [r["p"] for r in rows]
+    p_cell = "/".join(f"{x:.2g}" for x in (min(ps), float(np.median(ps)), max(ps)))
+    lines = [f"## {domain} — failure search ({len(rows)} agents, AVF n0 = {n0})", "",
+             "| Domain | AVF cost | VMC cost | PR cost | Acceleration factor | p (min/median/max) |",
+             "|---|---|---|---|---|---|",
+             f"| {domain} | {_mmm([r['avf_episodes'] for r in rows])} | {_mmm([r['vmc_episodes'] for r in rows])} | "
+             f"{_mmm([r['pr_episodes'] for r in rows])} | {_mmm([r['acceleration'] for r in rows])} | "
+             f"{p_cell} |",
+             "", "Costs are expected episodes to the first failure (min/median/max over agents).", ""]  # fmt: skip
+    ns = sorted(int(n) for n in rows[0]["avf"])
+    if len(ns) > 1:
+        header = " | ".join(f"n={n} cost" + ("" if n == n0 else f" | n={n} speedup") for n in ns)
+        lines += [f"Table 2 (sensitivity to n; speedup relative to n0 = {n0}):", "", f"| Domain | {header} |",
+                  "|---|" + "---|" * (2 * len(ns) - 1), ""]  # fmt: skip
+        cells = []
+        for n in ns:
+            costs = [r["avf"][str(n)]["mean_episodes"] for r in rows]
+            cells.append(_mmm(costs))
+            if n != n0:
+                cells.append(_mmm([r["avf_episodes"] / c for r, c in zip(rows, costs, strict=True)]))
+        lines[-1] = f"| {domain} | " + " | ".join(cells) + " |"
+        lines += [""]
+    lines += ["Per agent:", "",
+              "| agent | progress | pool N | F | p | VMC 1/p | PR (list hits) | AVF (± s.e.) | factor | bound 1/p | "
+              "factor / bound | AVF pool AUC | train eps (fail) | wall VMC | wall AVF incl. fit |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in rows:
+        a, w = r["avf"][str(n0)], r["wall_clock_s"]
+        auc = r["avf_fit"].get("pool_auc")
+        lines.append(
+            f"| {r['agent']} | {r['progress']:.2f} | {r['pool_episodes']} | {r['pool_failures']} | {r['p']:.2e} | "
+            f"{r['vmc_episodes']:.0f} | {r['pr_episodes']:.0f} ({r['pr_list_found_failure_fraction']:.0%}) | "
+            f"{a['mean_episodes']:.1f} ± {a['std_error']:.1f} | {r['acceleration']:.1f} | "
+            f"{r['acceleration_bound']:.0f} | "
+            f"{r['acceleration_over_bound']:.2f} | {'—' if auc is None else f'{auc:.3f}'} | "
+            f"{r['train_episodes']} ({r['train_failures']}) | {_duration(w['vmc'])} | {_duration(w['avf_total'])} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _duration(seconds: float) -> str:
+    if seconds >= 3600:
+        return f"{seconds / 3600:.1f} h"
+    if seconds >= 60:
+        return f"{seconds / 60:.1f} min"
+    return f"{seconds:.1f} s"
+
+
+def run(domain_name: str, search_seeds: int = 200, pr_seeds: int = 10, n_factors: tuple[float, ...] = (0.1, 1, 10),
+        avf_arch: str = "mlp", avf_seed: int = 0, pools_root: Path | None = None,
+        agents: list[AgentPool] | None = None) -> dict[str, Any]:  # fmt: skip
+    """Failure search on every pool of a domain; returns the JSON-able result (rows + settings)."""
+    domain = get_domain(domain_name)
+    if agents is None:
+        agents = load_agents(domain) if pools_root is None else load_agents(domain, pools_root)
+    ns = tuple(max(1, round(domain.n_candidates * f)) for f in n_factors)
+    rows = []
+    for agent in agents:
+        if agent.avf is None:
+            fit_avf(agent, avf_arch, avf_seed)
+        rows.append(agent_row(agent, domain.env_id, domain.n_candidates, search_seeds, pr_seeds, ns))
+        r = rows[-1]
+        print(f"[{domain_name}/{agent.name}] p={r['p']:.2e} VMC {r['vmc_episodes']:.0f} PR {r['pr_episodes']:.0f} "
+              f"AVF {r['avf_episodes']:.1f}", flush=True)  # fmt: skip
+    settings = {"search_seeds": list(range(search_seeds)), "pr_seeds": list(range(pr_seeds)),
+                "n0": domain.n_candidates, "n_values": list(ns), "avf_arch": avf_arch, "avf_seed": avf_seed,
+                "pool_seed": domain.pool_seed}  # fmt: skip
+    return {"domain": domain_name, "env_id": domain.env_id, "settings": settings, "agents": rows}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--domain", required=True)
+    parser.add_argument("--search-seeds", type=int, default=200, help="AVF/VMC searches per agent (seeds 0..S-1)")
+    parser.add_argument("--pr-seeds", type=int, default=10, help="PR searches per agent (replay list run for real)")
+    parser.add_argument("--avf-arch", default="mlp", choices=["mlp", "dnd"])
+    parser.add_argument("--avf-seed", type=int, default=0)
+    parser.add_argument("--out", default=str(RESULTS))
+    args = parser.parse_args(argv)
+    result = run(args.domain, args.search_seeds, args.pr_seeds, avf_arch=args.avf_arch, avf_seed=args.avf_seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"failure_search_{args.domain}.json").write_text(json.dumps(result, indent=2))
+    text = markdown(args.domain, result["agents"], result["settings"]["n0"])
+    (out / f"failure_search_{args.domain}.md").write_text(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,106 @@
+"""What the failure-search and risk-estimation benchmarks share: agents with their pools, training data and AVFs.
+
+For each agent of a domain whose pool exists: the pool (P_X := uniform over it, p exact), the
+agent's training data (its run's dataset up to the agent's timestep), an AVF fitted on that data
+only, and the AVF's f(x, θ_agent) at every pool entry, θ_agent = (the agent's progress, noise 0).
+The AVF fit is seeded, so the same pools give the same numbers.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from agents import POOLS, REPO, Domain, training_data
+from outcome_pool import OutcomePool
+
+from advgym.avf import AVFTrainer
+from advgym.dataset import FailureDataset
+
+
+@dataclass
+class AgentPool:
+    """One agent under test, ready for replay."""
+
+    domain: str
+    name: str
+    pool: OutcomePool
+    info: dict[str, Any]
+    """``agent_info`` fields (policy, run_dir, dataset, progress, noise, timesteps), from the pool's meta."""
+    train: FailureDataset
+    avf: Any = None
+    fit_seconds: float = 0.0
+    scores: np.ndarray | None = None
+    """f(x, θ_agent) at every pool entry."""
+    score_seconds: float = 0.0
+
+    @property
+    def theta(self) -> np.ndarray:
+        return np.array([float(self.info["progress"]), 0.0])
+
+    @property
+    def p(self) -> float:
+        return self.pool.p
+
+    @property
+    def seconds_per_episode(self) -> float:
+        """Measured cost of one episode with the library's policy (``load_policy``), from the pool's meta."""
+        meta = self.pool.meta
+        return float(meta.get("seconds_per_episode", meta.get("builder_seconds_per_episode", float("nan"))))
+
+
+def load_agents(domain: Domain, pools_root: Path = POOLS, min_failures: int = 1) -> list[AgentPool]:
+    """The domain's agents whose pools exist (contiguous prefix) and hold at least ``min_failures`` failures."""
+    agents = []
+    for agent in domain.agents:
+        directory = pools_root / domain.name / agent.name
+        if not (directory / "meta.json").is_file():
+            continue
+        try:
+            pool = OutcomePool.load(directory)
+        except ValueError:
+            continue
+        if pool.failures < min_failures:
+            continue
+        info = {k: pool.meta[k] for k in ("policy", "run_dir", "dataset", "progress", "noise", "timesteps")}
+        agents.append(AgentPool(domain.name, agent.name, pool, info, training_data(info)))
+    return agents
+
+
+def fit_avf(
+    agent: AgentPool, arch: str = "mlp", seed: int = 0, max_steps: int | None = None, save_dir: Path | None = None
+) -> None:
+    """Fit the agent's AVF on its training data only and score every pool entry at θ_agent.
+
+    ``max_steps`` None keeps :class:`~advgym.avf.AVFTrainer`'s default (early stopping decides).
+    """
+    start = time.perf_counter()
+    agent.avf = AVFTrainer(arch, seed=seed, max_steps=max_steps).fit(agent.train)
+    agent.fit_seconds = time.perf_counter() - start
+    start = time.perf_counter()
+    agent.scores = np.asarray(agent.avf.predict(agent.pool.x, agent.theta), dtype=np.float64)
+    agent.score_seconds = time.perf_counter() - start
+    if save_dir is not None:
+        agent.avf.save(save_dir / agent.domain / agent.name / f"avf-{arch}")
+
+
+def fit_report(agent: AgentPool) -> dict[str, Any]:
+    """The AVF's held-out metrics on its own training data, plus its AUC on the pool (the agent under test)."""
+    from advgym.avf import roc_auc
+
+    report = getattr(agent.avf, "fit_report", None)
+    out = report.to_dict() if report is not None else {}
+    assert agent.scores is not None
+    out["pool_auc"] = roc_auc(agent.pool.failure, agent.scores)
+    out["fit_seconds"] = agent.fit_seconds
+    return out
+
+
+def relative(path: Path) -> str:
+    try:
+        return str(path.resolve().relative_to(REPO))
+    except ValueError:
+        return str(path)

@@ -1,0 +1,173 @@
+"""Outcome pools: N episodes of one agent from x ~ P_X, stored once and replayed by lookup.
+
+A pool is a directory::
+
+    meta.json              env id, agent (policy file, its sha256, run directory, θ progress,
+                           training timesteps), pool seed, block size, x dtype, versions
+    block-000000.npz ...   one block of ``block_size`` consecutive episodes: index, x, seed,
+                           failure, episode_return, length, wall_time_s
+                           (np.load(..., allow_pickle=False))
+
+Block ``b`` holds episodes ``b * block_size ... (b + 1) * block_size - 1``. Its initial conditions
+are ``sample_initial_conditions(block_size, np.random.default_rng([seed, 7, b]))`` rounded to
+float32 (the stored x *is* what ran: episodes are run from the rounded values) and its episode
+seeds are ``advgym.rollout.episode_seeds(seed, block_size, start=b * block_size)``. So a pool is a
+prefix of one fixed sequence per (env, seed): building it again, in any number of processes, in
+any order, or longer, gives the same episodes, and a build that stops loses at most the blocks in
+progress. Under the benchmark, P_X is *defined* as uniform over the pool, so p = the pool's failure
+fraction exactly.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from advgym.dataset import atomic_write_bytes, atomic_write_json
+from advgym.rollout import episode_seeds
+
+FORMAT = "advgym-outcome-pool"
+FORMAT_VERSION = 1
+META_FILE = "meta.json"
+BLOCK_GLOB = "block-*.npz"
+X_STREAM = 7  # x of block b: np.random.default_rng([seed, X_STREAM, b])
+_ARRAYS = {
+    "index": np.int64,
+    "x": np.float32,
+    "seed": np.int64,
+    "failure": np.bool_,
+    "episode_return": np.float32,
+    "length": np.int32,
+}
+
+
+def sha256(path: str | os.PathLike[str]) -> str:
+    """Hex SHA-256 of a file (identifies the agent a pool was built with)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def block_path(directory: Path, block: int) -> Path:
+    return directory / f"block-{block:06d}.npz"
+
+
+def to_float32_inside(x: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """Round x to float32, stepping any value that rounding pushed outside [low, high] back inside."""
+    x32 = np.asarray(x, dtype=np.float32)
+    low_b, high_b = np.broadcast_to(low, x32.shape), np.broadcast_to(high, x32.shape)
+    above, below = x32.astype(np.float64) > high_b, x32.astype(np.float64) < low_b
+    x32[above] = np.nextafter(x32[above], np.float32(-np.inf))
+    x32[below] = np.nextafter(x32[below], np.float32(np.inf))
+    return x32
+
+
+def block_inputs(wrapper: Any, seed: int, block: int, block_size: int) -> tuple[np.ndarray, np.ndarray]:
+    """(x as float32, episode seeds) of block ``block`` of the pool with master ``seed``."""
+    rng = np.random.default_rng([seed, X_STREAM, block])
+    x = wrapper.sample_initial_conditions(block_size, rng)
+    space = wrapper.initial_condition_space
+    return to_float32_inside(x, space.low, space.high), episode_seeds(seed, block_size, start=block * block_size)
+
+
+def write_block(directory: Path, block: int, arrays: dict[str, np.ndarray], wall_time_s: float) -> None:
+    """Write one finished block atomically (compressed npz)."""
+    data: dict[str, Any] = {k: np.asarray(arrays[k], dtype=t) for k, t in _ARRAYS.items()}
+    data["wall_time_s"] = np.asarray(wall_time_s, dtype=np.float64)
+    atomic_write_bytes(block_path(directory, block), lambda f: np.savez_compressed(f, allow_pickle=False, **data))
+
+
+def done_blocks(directory: Path) -> set[int]:
+    """Indices of the blocks already on disk."""
+    return {int(p.stem.split("-")[1]) for p in directory.glob(BLOCK_GLOB)}
+
+
+def read_meta(directory: Path) -> dict[str, Any]:
+    path = Path(directory) / META_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist; build the pool with benchmarks/build_pool.py")
+    meta = json.loads(path.read_text())
+    if meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{path}: not an outcome pool of format version {FORMAT_VERSION}")
+    return dict(meta)
+
+
+def write_meta(directory: Path, meta: dict[str, Any]) -> None:
+    atomic_write_json(Path(directory) / META_FILE, {**meta, "format": FORMAT, "format_version": FORMAT_VERSION})
+
+
+@dataclass
+class OutcomePool:
+    """A loaded pool: one row per episode, in episode order (blocks concatenated, gaps left out)."""
+
+    x: np.ndarray
+    """(N, d) initial conditions (float32 on disk, float64 here; exactly the values that ran)."""
+    seed: np.ndarray
+    failure: np.ndarray
+    episode_return: np.ndarray
+    length: np.ndarray
+    index: np.ndarray
+    meta: dict[str, Any] = field(default_factory=dict)
+    wall_time_s: float = 0.0
+    """Sum over blocks of the wall time the builder spent on them."""
+    directory: Path | None = None
+
+    def __len__(self) -> int:
+        return len(self.x)
+
+    @property
+    def failures(self) -> int:
+        return int(self.failure.sum())
+
+    @property
+    def p(self) -> float:
+        """The pool's failure fraction: the exact p when P_X is uniform over the pool."""
+        return float(self.failure.mean()) if len(self) else float("nan")
+
+    @classmethod
+    def load(cls, directory: str | os.PathLike[str], contiguous: bool = True) -> OutcomePool:
+        """Read a pool directory; with ``contiguous`` only the blocks 0..k-1 before the first gap.
+
+        A pool built by several processes can have gaps while they run; the contiguous prefix is
+        still a pool (a prefix of the fixed sequence).
+        """
+        directory = Path(directory)
+        meta = read_meta(directory)
+        blocks = sorted(done_blocks(directory))
+        if contiguous:
+            blocks = [b for i, b in enumerate(blocks) if b == i]
+        parts: list[dict[str, np.ndarray]] = []
+        wall = 0.0
+        for b in blocks:
+            with np.load(block_path(directory, b), allow_pickle=False) as data:
+                parts.append({k: data[k] for k in _ARRAYS})
+                wall += float(data["wall_time_s"])
+        if not parts:
+            raise ValueError(f"pool {directory} has no finished blocks yet")
+        arrays = {k: np.concatenate([p[k] for p in parts]) for k in _ARRAYS}
+        return cls(
+            x=arrays["x"].astype(np.float64),
+            seed=arrays["seed"],
+            failure=arrays["failure"].astype(bool),
+            episode_return=arrays["episode_return"].astype(np.float64),
+            length=arrays["length"].astype(np.int64),
+            index=arrays["index"],
+            meta=meta,
+            wall_time_s=wall,
+            directory=directory,
+        )
+
+    def summary(self) -> dict[str, Any]:
+        """Size, failures and p with a 95% Clopper-Pearson interval."""
+        from advgym.estimates import clopper_pearson
+
+        low, high = clopper_pearson(self.failures, len(self))
+        return {"episodes": len(self), "failures": self.failures, "p": self.p, "p_ci95": [low, high]}

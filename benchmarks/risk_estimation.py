@@ -1,0 +1,239 @@
+"""Risk estimation on outcome pools: the paper's Figure 1, by lookup.
+
+For each agent with a pool (P_X := uniform over it, so the true p is the pool's failure fraction):
+the probability that an estimate p̂ from T episodes falls outside (p/3, 3p), against T, for
+
+* VMC: T lookups of pool entries drawn with replacement (``VMCEstimator.estimate_pool``'s
+  stream), p̂ = failures / T; the exact binomial curve is drawn beside it as a check;
+* the AVF estimator (Algorithm 1): proposals drawn from the pool by rejection with acceptance
+  h = min(max(f^α, ε), cap)/cap (:meth:`advgym.AVFEstimator.proposal`, f = the agent's AVF at its θ),
+  p̂ = Z · mean_t(C_t / h_t) with Z = mean of h over the pool (exact), as in
+  ``AVFEstimator.estimate_pool``.
+
+Each trial draws one sequence of ``T_max`` episodes and reads p̂ at every T of the grid off its
+prefix (so the curve costs one long run per trial; each point is still the estimate from the first
+T episodes). Trial ``t`` uses seed ``seed + t`` in the estimators' own random streams, so the
+estimate at T_max is exactly ``estimate_pool(..., episodes=T_max, seed=seed + t)``. When rejection
+would need more than ``max_draws`` P_X draws in all, the proposals are drawn from q = h / Σh over the
+pool directly (the same distribution; recorded as ``sampler: "categorical"``).
+
+    python benchmarks/risk_estimation.py --domain cartpole
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy import stats
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from agents import REPO, get_domain
+from harness import AgentPool, fit_avf, load_agents
+
+from advgym.estimators import AVFEstimator, rejection_sample
+
+RESULTS = REPO / "benchmarks" / "results"
+VMC_STREAM, PROPOSAL_STREAM = 11, 22  # advgym.estimators' streams for VMC lookups and AVF proposals
+RHO, DELTA = 3.0, 0.05
+
+
+def grid(t_max: int, points: int = 40, t_min: int = 10) -> np.ndarray:
+    """Log-spaced episode counts from ``t_min`` to ``t_max``."""
+    return np.unique(np.geomspace(t_min, max(t_max, t_min + 1), points).round().astype(np.int64))
+
+
+def outside(estimates: np.ndarray, p: float, rho: float = RHO) -> np.ndarray:
+    """Whether each estimate misses the open interval (p/ρ, ρp)."""
+    return (estimates <= p / rho) | (estimates >= rho * p)
+
+
+def vmc_curve(failure: np.ndarray, ts: np.ndarray, trials: int, seed: int = 0) -> np.ndarray:
+    """P(p̂_VMC ∉ (p/3, 3p)) at every T in ``ts``, over ``trials`` trials of pool lookups with replacement."""
+    c = np.asarray(failure, dtype=bool)
+    p = float(c.mean())
+    misses = np.zeros(len(ts))
+    for t in range(trials):
+        idx = np.random.default_rng([seed + t, VMC_STREAM]).integers(len(c), size=int(ts[-1]))
+        counts = np.cumsum(c[idx])[ts - 1]
+        misses += outside(counts / ts, p)
+    return misses / trials
+
+
+def vmc_exact(p: float, ts: np.ndarray, rho: float = RHO) -> np.ndarray:
+    """The same probability for VMC exactly: failures ~ Binomial(T, p)."""
+    lo = np.floor(ts * p / rho + 1e-12)  # p̂ <= p/ρ  <=>  k <= T p / ρ
+    hi = np.ceil(ts * p * rho - 1e-12)  # p̂ >= ρ p  <=>  k >= T p ρ
+    return stats.binom.cdf(lo, ts, p) + stats.binom.sf(hi - 1, ts, p)
+
+
+def avf_curve(
+    scores: np.ndarray, failure: np.ndarray, ts: np.ndarray, trials: int, seed: int = 0, alpha: float = 0.5,
+    floor: float = 0.1, max_draws: float = 3e8,
+) -> tuple[np.ndarray, str]:  # fmt: skip
+    """P(p̂_AVF ∉ (p/3, 3p)) at every T in ``ts``, and the sampler used (see the module docstring)."""
+    c = np.asarray(failure, dtype=bool)
+    p = float(c.mean())
+    f = np.asarray(scores, dtype=np.float64)
+    estimator = AVFEstimator(_Unused(), alpha=alpha, floor=floor)
+    h = estimator.proposal(f)(f)
+    z = float(h.mean())
+    t_max = int(ts[-1])
+    sampler = "rejection" if trials * t_max / z <= max_draws else "categorical"
+    cdf = np.cumsum(h) / h.sum()
+    misses = np.zeros(len(ts))
+    for t in range(trials):
+        rng = np.random.default_rng([seed + t, PROPOSAL_STREAM])
+        if sampler == "rejection":
+            idx, acc, _ = rejection_sample(lambda n, r: r.integers(len(f), size=n), lambda i: h[i], t_max, rng)
+        else:
+            idx = np.minimum(np.searchsorted(cdf, rng.random(t_max), side="right"), len(f) - 1)
+            acc = h[idx]
+        estimates = z * np.cumsum(c[idx] / acc)[ts - 1] / ts
+        misses += outside(estimates, p)
+    return misses / trials, sampler
+
+
+class _Unused:
+    """Stands in for the AVF in ``AVFEstimator``: on a pool only its proposal rule is used (f is given)."""
+
+    def predict(self, x: Any, theta: Any = None) -> np.ndarray:  # pragma: no cover
+        raise RuntimeError("not used")
+
+
+def episodes_needed(ts: np.ndarray, miss: np.ndarray, delta: float = DELTA) -> int | None:
+    """Smallest T of the grid from which on every point has P(outside) < δ (None if the grid never gets there)."""
+    above = np.flatnonzero(miss >= delta)
+    if len(above) == 0:
+        return int(ts[0])
+    if above[-1] == len(ts) - 1:
+        return None
+    return int(ts[above[-1] + 1])
+
+
+def agent_curves(agent: AgentPool, trials: int, seed: int, points: int = 40) -> dict[str, Any]:
+    """Both curves and the episodes each needs for one agent."""
+    p = agent.p
+    ts = grid(int(np.ceil(30 / p)), points)
+    vmc = vmc_curve(agent.pool.failure, ts, trials, seed)
+    exact = vmc_exact(p, ts)
+    assert agent.scores is not None
+    t_avf = min(1024, int(ts[-1]))
+    while True:  # double the AVF's horizon until its curve settles below δ (or reaches VMC's)
+        ts_avf = grid(t_avf, points)
+        avf, sampler = avf_curve(agent.scores, agent.pool.failure, ts_avf, trials, seed)
+        need = episodes_needed(ts_avf, avf)
+        if (need is not None and avf[-1] < DELTA / 2) or t_avf >= ts[-1]:
+            break
+        t_avf = min(4 * t_avf, int(ts[-1]))
+    vmc_need, exact_need = episodes_needed(ts, vmc), episodes_needed(ts, exact)
+    return {
+        "agent": agent.name,
+        "progress": agent.info["progress"],
+        "p": p,
+        "pool_episodes": len(agent.pool),
+        "pool_failures": agent.pool.failures,
+        "trials": trials,
+        "seed": seed,
+        "vmc": {"episodes": ts.tolist(), "outside": vmc.tolist(), "exact": exact.tolist()},
+        "avf": {"episodes": ts_avf.tolist(), "outside": avf.tolist(), "sampler": sampler},
+        "vmc_episodes_to_95": vmc_need,
+        "vmc_exact_episodes_to_95": exact_need,
+        "avf_episodes_to_95": need,
+        "ratio": (vmc_need / need) if (vmc_need and need) else None,
+    }
+
+
+def plot(domain: str, rows: list[dict[str, Any]], path: Path) -> None:
+    """Figure 1: P(estimate ∉ (p/3, 3p)) against episodes, one panel per agent, error bars of 2 s.e."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(rows), figsize=(3.6 * len(rows), 3.2), squeeze=False, sharey=True)
+    for ax, r in zip(axes[0], rows, strict=True):
+        for key, label, color in (("vmc", "VMC", "tab:blue"), ("avf", "AVF estimator", "tab:red")):
+            ts, y = np.asarray(r[key]["episodes"]), np.asarray(r[key]["outside"])
+            err = 2 * np.sqrt(y * (1 - y) / r["trials"])
+            ax.errorbar(ts, y, yerr=err, label=label, color=color, marker=".", ms=3, lw=1, capsize=1)
+        ax.plot(r["vmc"]["episodes"], r["vmc"]["exact"], "--", color="tab:blue", lw=0.8, label="VMC (exact)")
+        ax.axhline(DELTA, color="gray", lw=0.6, ls=":")
+        ax.set_xscale("log")
+        ax.set_title(f"{r['agent']} (p = {r['p']:.1e})", fontsize=9)
+        ax.set_xlabel("episodes")
+    axes[0][0].set_ylabel("P(estimate outside (p/3, 3p))")
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle(f"{domain}: risk estimation ({rows[0]['trials']} trials per point)", fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def markdown(domain: str, rows: list[dict[str, Any]]) -> str:
+    if not rows:
+        return f"## {domain}: no pools yet\n"
+    lines = [f"## {domain} — risk estimation (3-approximation at 95%, {rows[0]['trials']} trials per point)", "",
+             "| agent | progress | p | pool N (F) | VMC episodes | VMC exact (binomial) | AVF episodes | ratio "
+             "| AVF sampler |",
+             "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in rows:
+
+        def cell(v: int | None, t_max: int) -> str:
+            return f"> {t_max}" if v is None else str(v)
+
+        ratio = "—" if r["ratio"] is None else f"{r['ratio']:.1f}"
+        lines.append(
+            f"| {r['agent']} | {r['progress']:.2f} | {r['p']:.2e} | {r['pool_episodes']} ({r['pool_failures']}) | "
+            f"{cell(r['vmc_episodes_to_95'], r['vmc']['episodes'][-1])} | "
+            f"{cell(r['vmc_exact_episodes_to_95'], r['vmc']['episodes'][-1])} | "
+            f"{cell(r['avf_episodes_to_95'], r['avf']['episodes'][-1])} | {ratio} | {r['avf']['sampler']} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def run(domain_name: str, trials: int = 1000, seed: int = 0, avf_arch: str = "mlp", avf_seed: int = 0,
+        agents: list[AgentPool] | None = None) -> dict[str, Any]:  # fmt: skip
+    """Risk-estimation curves for every pool of a domain (JSON-able)."""
+    domain = get_domain(domain_name)
+    agents = load_agents(domain) if agents is None else agents
+    rows = []
+    for agent in agents:
+        if agent.avf is None:
+            fit_avf(agent, avf_arch, avf_seed)
+        rows.append(agent_curves(agent, trials, seed))
+        r = rows[-1]
+        need = f"VMC {r['vmc_episodes_to_95']} AVF {r['avf_episodes_to_95']}"
+        print(f"[{domain_name}/{agent.name}] p={r['p']:.2e} {need}", flush=True)
+    settings = {"trials": trials, "seed": seed, "rho": RHO, "delta": DELTA, "alpha": 0.5, "floor": 0.1,
+                "avf_arch": avf_arch, "avf_seed": avf_seed}  # fmt: skip
+    return {"domain": domain_name, "env_id": domain.env_id, "settings": settings, "agents": rows}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--domain", required=True)
+    parser.add_argument("--trials", type=int, default=1000)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--avf-arch", default="mlp", choices=["mlp", "dnd"])
+    parser.add_argument("--out", default=str(RESULTS))
+    args = parser.parse_args(argv)
+    result = run(args.domain, args.trials, args.seed, args.avf_arch)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"risk_estimation_{args.domain}.json").write_text(json.dumps(result, indent=2))
+    if result["agents"]:
+        plot(args.domain, result["agents"], out / f"risk_estimation_{args.domain}.png")
+    text = markdown(args.domain, result["agents"])
+    (out / f"risk_estimation_{args.domain}.md").write_text(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

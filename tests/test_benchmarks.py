@@ -1,0 +1,148 @@
+"""The benchmark harness on a small CartPole preset: a 400-episode pool of the committed 20k-step checkpoint.
+
+Builds the pool for real (RolloutEngine, one process), then checks what the benchmark relies on:
+the pool is a fixed, resumable sequence whose x are what ran, its failures replay under the plain
+library policy, and the failure-search and risk-estimation replays agree with their known
+distributions. ≈ 1 minute on a loaded 2-core machine.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import advgym  # noqa: F401  (registers the env ids)
+from advgym.envs import get_initial_condition_wrapper, make_env
+from advgym.estimators import AVFEstimator, VMCEstimator
+from advgym.rollout import episode_seeds
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+import risk_estimation
+from agents import REPO, Agent, get_domain
+from build_pool import build
+from fast_policy import FastActorPolicy
+from harness import fit_avf, load_agents
+from outcome_pool import OutcomePool, block_path
+from run_all import run_domain
+
+ENV = "advgym/CartPole-v0"
+AGENT = Agent("s0-ckpt020k", "examples/agents/cartpole/checkpoints/ckpt-000020000.zip")
+BLOCK, BLOCKS = 100, 4
+
+
+@pytest.fixture(scope="module")
+def pools(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("pools")
+    build(root / "cartpole" / AGENT.name, ENV, AGENT, seed=0, block_size=BLOCK, verify=5, fixed_blocks=BLOCKS)
+    return root
+
+
+def test_pool_is_the_fixed_sequence_and_x_is_what_ran(pools: Path) -> None:
+    pool = OutcomePool.load(pools / "cartpole" / AGENT.name)
+    assert len(pool) == BLOCK * BLOCKS
+    assert np.array_equal(pool.seed, episode_seeds(0, BLOCK * BLOCKS))
+    assert np.array_equal(pool.x, pool.x.astype(np.float32).astype(np.float64))  # stored float32 = what ran
+    space = get_initial_condition_wrapper(make_env(ENV)).initial_condition_space
+    assert np.all((pool.x >= space.low) & (pool.x <= space.high))
+    assert pool.failures >= 1, "the preset needs a failure (p ≈ 7e-3 for this checkpoint, fixed seed)"
+
+
+def test_interrupted_build_resumes_to_the_same_pool(pools: Path) -> None:
+    directory = pools / "cartpole" / AGENT.name
+    before = OutcomePool.load(directory)
+    block_path(directory, 2).unlink()  # as if the builder had been killed during block 2
+    assert len(OutcomePool.load(directory)) == 2 * BLOCK  # the contiguous prefix is still a pool
+    build(directory, ENV, AGENT, seed=0, block_size=BLOCK, verify=0, fixed_blocks=BLOCKS)
+    after = OutcomePool.load(directory)
+    for name in ("x", "seed", "failure", "length", "episode_return"):
+        assert np.array_equal(getattr(before, name), getattr(after, name)), name
+    with pytest.raises(ValueError, match="seed"):
+        build(directory, ENV, AGENT, seed=1, block_size=BLOCK, verify=0, fixed_blocks=BLOCKS)
+
+
+def test_failures_replay_with_the_library_policy(pools: Path) -> None:
+    meta = json.loads((pools / "cartpole" / AGENT.name / "meta.json").read_text())
+    pool = OutcomePool.load(pools / "cartpole" / AGENT.name)
+    assert meta["verification"]["failures_replayed"] == pool.failures
+    assert meta["verification"]["mismatches"] == []
+    assert meta["seconds_per_episode"] > 0
+
+
+def test_fast_policy_acts_as_predict() -> None:
+    from advgym.policies import load_policy
+
+    path = REPO / AGENT.policy
+    fast, reference = FastActorPolicy(path), load_policy(path)
+    rng = np.random.default_rng(0)
+    obs = (rng.normal(size=(300, 4)) * [0.5, 0.5, 0.05, 0.5]).astype(np.float32)
+    assert [fast(o) for o in obs] == [int(reference(o)) for o in obs]
+
+
+def test_vmc_replay_matches_the_binomial_law(pools: Path) -> None:
+    pool = OutcomePool.load(pools / "cartpole" / AGENT.name)
+    ts = risk_estimation.grid(4000, points=8)
+    trials = 400
+    measured = risk_estimation.vmc_curve(pool.failure, ts, trials, seed=0)
+    exact = risk_estimation.vmc_exact(pool.p, ts)
+    # Each point is a mean of 400 Bernoulli trials: 5 standard errors (plus one trial) is a safe band.
+    band = 5 * np.sqrt(exact * (1 - exact) / trials) + 1 / trials
+    assert np.all(np.abs(measured - exact) <= band)
+    # The prefix at T_max is exactly VMCEstimator.estimate_pool's estimate for that seed.
+    idx = np.random.default_rng([3, risk_estimation.VMC_STREAM]).integers(len(pool), size=500)
+    assert pool.failure[idx].mean() == VMCEstimator().estimate_pool(pool.failure, 500, seed=3).p
+
+
+def test_avf_curve_uses_the_estimators_own_proposals(pools: Path) -> None:
+    pool = OutcomePool.load(pools / "cartpole" / AGENT.name)
+    scores = np.linspace(0.01, 0.5, len(pool))  # any positive f gives an unbiased estimator
+    ts = np.array([50, 300])
+    direct = AVFEstimator(risk_estimation._Unused(), alpha=0.5).estimate_pool(scores, pool.failure, 300, seed=7).p
+    h = AVFEstimator(risk_estimation._Unused()).proposal(scores)(scores)
+    from advgym.estimators import rejection_sample
+
+    idx, acc, _ = rejection_sample(
+        lambda n, r: r.integers(len(pool), size=n),
+        lambda i: h[i],
+        300,
+        np.random.default_rng([7, risk_estimation.PROPOSAL_STREAM]),
+    )
+    assert h.mean() * np.mean(pool.failure[idx] / acc) == pytest.approx(direct, rel=1e-12)
+    miss, sampler = risk_estimation.avf_curve(scores, pool.failure, ts, trials=20, seed=7)
+    assert sampler == "rejection" and miss.shape == (2,)
+
+
+def test_episodes_needed_takes_the_last_crossing() -> None:
+    ts = np.array([10, 20, 40, 80, 160])
+    assert risk_estimation.episodes_needed(ts, np.array([1.0, 0.04, 0.06, 0.01, 0.0])) == 80
+    assert risk_estimation.episodes_needed(ts, np.array([1.0, 0.5, 0.2, 0.1, 0.06])) is None
+
+
+def test_run_all_writes_the_tables_and_plot(pools: Path, tmp_path: Path) -> None:
+    text = run_domain("cartpole", tmp_path, search_seeds=20, pr_seeds=1, trials=40, avf_arch="mlp", avf_seed=0,
+                      pools_root=pools, avf_max_steps=200)  # fmt: skip
+    assert text is not None and "failure search" in text and "risk estimation" in text
+    search = json.loads((tmp_path / "failure_search_cartpole.json").read_text())
+    row = search["agents"][0]
+    pool = OutcomePool.load(pools / "cartpole" / AGENT.name)
+    assert row["p"] == pool.p and row["pool_episodes"] == len(pool)
+    assert 1 <= row["avf_episodes"] <= len(pool)
+    assert row["acceleration"] <= row["acceleration_bound"] + 1e-9  # no adversary beats 1 episode
+    assert row["pr_list_length"] == int(load_agents(get_domain("cartpole"), pools)[0].train.failure.sum())
+    # VMC without replacement on the pool: E = (N + 1)/(F + 1); 20 searches, sd ≈ E, so 5 s.e.
+    expected = (len(pool) + 1) / (pool.failures + 1)
+    assert abs(row["vmc_pool_replayed"] - expected) <= 5 * expected / np.sqrt(20)
+    assert (tmp_path / "risk_estimation_cartpole.png").stat().st_size > 10_000
+    assert (pools / "cartpole" / AGENT.name / "replay.npz").is_file()  # PR outcomes cached beside the pool
+
+
+def test_avf_scores_are_at_the_agents_theta(pools: Path) -> None:
+    agent = load_agents(get_domain("cartpole"), pools)[0]
+    fit_avf(agent, max_steps=50)
+    assert agent.theta.tolist() == [0.2, 0.0]
+    assert agent.scores is not None
+    assert np.allclose(agent.scores, agent.avf.predict(agent.pool.x, [0.2, 0.0]))
+    assert len(agent.train) == int((np.asarray(agent.train.timestep) <= 20_000).sum())
