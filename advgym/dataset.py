@@ -175,6 +175,8 @@ class FailureDataset:
     def load(cls, path: str | os.PathLike[str]) -> FailureDataset:
         """Read a dataset directory written by :meth:`save` or :class:`~advgym.AVFDataCallback`."""
         directory = Path(path)
+        if directory.is_file():
+            raise FileNotFoundError(f"{str(directory)!r} is a file, not a dataset directory (give its parent)")
         if not directory.is_dir():
             raise FileNotFoundError(f"dataset directory {str(directory)!r} does not exist")
         meta = read_meta(directory)
@@ -203,7 +205,11 @@ def read_meta(directory: Path) -> dict[str, Any]:
     """Read and check ``meta.json`` of a dataset directory."""
     path = directory / META_FILE
     if not path.is_file():
-        raise FileNotFoundError(f"dataset {str(directory)!r} has no {META_FILE}; is it a FailureDataset directory?")
+        if (directory / "dataset" / META_FILE).is_file():  # a run directory of AVFDataCallback
+            hint = f"load {str(directory / 'dataset')!r} instead"
+        else:
+            hint = "is it a FailureDataset directory?"
+        raise FileNotFoundError(f"dataset {str(directory)!r} has no {META_FILE}; {hint}")
     try:
         meta = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
