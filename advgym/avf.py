@@ -151,9 +151,11 @@ class AVFTrainer:
     ) -> None:
         if arch not in ARCHS:
             raise ValueError(f"unknown AVF arch {arch!r}; use one of {ARCHS}")
-        for name, value in [("batch_size", batch_size or 1), ("eval_every", eval_every), ("patience", patience),
-                            ("refresh_every", refresh_every), ("max_eval_points", max_eval_points),
-                            ("n_neighbors", n_neighbors), ("max_steps", max_steps or 1)]:  # fmt: skip
+        batch_size = DEFAULT_BATCH_SIZE[arch] if batch_size is None else batch_size
+        max_steps = DEFAULT_MAX_STEPS[arch] if max_steps is None else max_steps
+        for name, value in [("batch_size", batch_size), ("max_steps", max_steps), ("eval_every", eval_every),
+                            ("patience", patience), ("refresh_every", refresh_every),
+                            ("max_eval_points", max_eval_points), ("n_neighbors", n_neighbors)]:  # fmt: skip
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
         if not learning_rate > 0 or not pos_weight > 0:
@@ -164,8 +166,8 @@ class AVFTrainer:
         self.embedding_hidden = embedding_hidden
         self.n_neighbors = n_neighbors
         self.learning_rate = learning_rate
-        self.batch_size = batch_size or DEFAULT_BATCH_SIZE[arch]
-        self.max_steps = max_steps or DEFAULT_MAX_STEPS[arch]
+        self.batch_size = batch_size
+        self.max_steps = max_steps
         self.eval_every = eval_every
         self.patience = patience
         self.held_out_fraction = held_out_fraction
@@ -199,7 +201,8 @@ class AVFTrainer:
         """Fit an AVF to ``dataset`` and return it with its :class:`FitReport` in ``avf.fit_report``.
 
         Raises:
-            ValueError: the dataset is too small, or its training part holds no failure or no success.
+            ValueError: the dataset is too small, its training part holds no failure or no success,
+                or its x or θ is not finite.
 
         """
         threads = torch.get_num_threads()
@@ -225,6 +228,8 @@ class AVFTrainer:
                 f"held-out part {len(held)} episodes; record more episodes (with both failures and successes)"
             )
         inputs = np.concatenate([train.x, train.theta], axis=1)
+        if not (np.isfinite(inputs).all() and np.isfinite(held.x).all() and np.isfinite(held.theta).all()):
+            raise ValueError("the dataset's x or theta holds NaN or inf; drop those episodes before fitting")
         mean, std = inputs.mean(axis=0), inputs.std(axis=0)
         std = np.where(std > 1e-12, std, 1.0)  # a constant column (e.g. noise never used) stays as it is
         u = torch.from_numpy(standardise(inputs, mean, std))
@@ -281,11 +286,11 @@ class AVFTrainer:
         """Held-out episodes for early stopping: all failures, successes subsampled and re-weighted."""
         fail = np.flatnonzero(held.failure)
         ok = np.flatnonzero(~held.failure)
-        n_ok = max(1, min(len(ok), self.max_eval_points - len(fail)))
+        n_ok = min(len(ok), max(1, self.max_eval_points - len(fail)))
         rng = np.random.default_rng(self.seed)
         chosen = np.sort(np.concatenate([fail, rng.choice(ok, size=n_ok, replace=False)]))
         subset = held.subset(chosen)
-        weight = np.where(subset.failure, 1.0, len(ok) / n_ok)
+        weight = np.where(subset.failure, 1.0, len(ok) / max(n_ok, 1))
         return subset, weight
 
     def _train(
