@@ -52,11 +52,19 @@ class Domain:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def _run_agents(run: str, prefix: str, checkpoints: tuple[int, ...], **limits: int) -> tuple[Agent, ...]:
+def _run_agents(
+    run: str, prefix: str, checkpoints: tuple[int, ...] | None, final_min_failures: int = 55, **limits: int
+) -> tuple[Agent, ...]:
+    """The final model and the given checkpoints (None: every checkpoint in the run's index.json, if any)."""
+    if checkpoints is None:
+        index = REPO / run / "checkpoints" / "index.json"
+        entries = json.loads(index.read_text()) if index.is_file() else []
+        checkpoints = tuple(int(e["timesteps"]) for e in entries if float(e["progress"]) < 1.0)
     agents = [
         Agent(f"{prefix}-ckpt{t // 1000:03d}k", f"{run}/checkpoints/ckpt-{t:09d}.zip", **limits) for t in checkpoints
     ]
-    return (*agents, Agent(f"{prefix}-final", f"{run}/model.zip", **limits))
+    final = Agent(f"{prefix}-final", f"{run}/model.zip", **{**limits, "min_failures": final_min_failures})
+    return (*agents, final)
 
 
 DOMAINS: dict[str, Domain] = {
@@ -65,21 +73,23 @@ DOMAINS: dict[str, Domain] = {
     "cartpole": Domain(
         "cartpole",
         "advgym/CartPole-v0",
-        _run_agents("examples/agents/cartpole", "s0", (20_000, 40_000, 60_000, 80_000)),
+        # The final agent's pool stops at 50 failures (p ≈ 1.6e-4 needs ≈ 310k episodes).
+        _run_agents("examples/agents/cartpole", "s0", (20_000, 40_000, 60_000, 80_000), final_min_failures=50),
         block_size=1000,
     ),
-    # Committed later in the session; built with the same harness (episodes are ≈ 0.3–0.6 s each).
+    # Committed later in the session: the final model and every checkpoint in its index.json (episodes
+    # are ≈ 0.3–0.6 s each on highway, so pools take hours: run them in the background, resumable).
     "highway": Domain(
         "highway",
         "advgym/Highway-v0",
-        _run_agents("examples/agents/highway", "s0", ()),
+        _run_agents("examples/agents/highway", "s0", None),
         block_size=200,
         n_candidates=1000,
     ),
     "humanoid": Domain(
         "humanoid",
         "advgym/HumanoidStand-v0",
-        _run_agents("examples/agents/humanoid", "s0", ()),
+        _run_agents("examples/agents/humanoid", "s0", None),
         block_size=200,
         n_candidates=10_000,
     ),

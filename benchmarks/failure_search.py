@@ -14,8 +14,9 @@ For each agent with a pool (P_X := uniform over the pool, p = its failure fracti
 
 PR and AVF costs are averaged over many search seeds. The acceleration factor is VMC / AVF; it is
 bounded by 1/p (an adversary cannot do better than 1 episode), so it is reported beside 1/p.
-Wall-clock: episodes × the measured seconds per episode of the library policy on the domain
-(``meta.json`` of the pool), plus, for the AVF, its fitting and candidate scoring time.
+Wall-clock: episodes × the measured seconds per episode of the library policy on the domain (the
+median over the domain's pools of ``seconds_per_episode`` in ``meta.json``), plus, for the AVF, its
+fitting and candidate scoring time. Table 2 (n0/10 and 10·n0) uses the first 50 search seeds.
 
     python benchmarks/failure_search.py --domain cartpole
 """
@@ -85,7 +86,14 @@ def avf_search_cost(agent: AgentPool, n: int, seeds: list[int]) -> dict[str, Any
 
 
 def agent_row(
-    agent: AgentPool, env_id: str, n0: int, search_seeds: int, pr_seeds: int, ns: tuple[int, ...]
+    agent: AgentPool,
+    env_id: str,
+    n0: int,
+    search_seeds: int,
+    pr_seeds: int,
+    ns: tuple[int, ...],
+    table2_seeds: int = 50,
+    seconds_per_episode: float | None = None,
 ) -> dict[str, Any]:
     """Every failure-search number for one agent."""
     pool = agent.pool
@@ -98,8 +106,8 @@ def agent_row(
         for s in range(pr_seeds)
     ]
     hits = outcomes.any(axis=1)
-    avf = {n: avf_search_cost(agent, n, seeds) for n in sorted(set(ns) | {n0})}
-    s_ep = agent.seconds_per_episode
+    avf = {n: avf_search_cost(agent, n, seeds if n == n0 else seeds[:table2_seeds]) for n in sorted(set(ns) | {n0})}
+    s_ep = agent.seconds_per_episode if seconds_per_episode is None else seconds_per_episode
     predict_seconds = agent.score_seconds / n_pool  # AVF cost per candidate scored
     avf_cost = avf[n0]["mean_episodes"]
     return {
@@ -213,11 +221,15 @@ def run(domain_name: str, search_seeds: int = 200, pr_seeds: int = 10, n_factors
     if agents is None:
         agents = load_agents(domain) if pools_root is None else load_agents(domain, pools_root)
     ns = tuple(max(1, round(domain.n_candidates * f)) for f in n_factors)
+    # One cost per episode for the domain: the median of the agents' measurements (each taken on a
+    # shared machine whose load varied several-fold while the pools were built).
+    s_ep = float(np.median([a.seconds_per_episode for a in agents])) if agents else float("nan")
     rows = []
     for agent in agents:
         if agent.avf is None:
             fit_avf(agent, avf_arch, avf_seed)
-        rows.append(agent_row(agent, domain.env_id, domain.n_candidates, search_seeds, pr_seeds, ns))
+        rows.append(agent_row(agent, domain.env_id, domain.n_candidates, search_seeds, pr_seeds, ns,
+                              seconds_per_episode=s_ep))  # fmt: skip
         r = rows[-1]
         print(f"[{domain_name}/{agent.name}] p={r['p']:.2e} VMC {r['vmc_episodes']:.0f} PR {r['pr_episodes']:.0f} "
               f"AVF {r['avf_episodes']:.1f}", flush=True)  # fmt: skip
