@@ -31,6 +31,9 @@ class Config:
     max_noise: float = field(default=0.4, metadata={"help": "largest sub-env exploration noise (ε)"})
     seed: int = field(default=0, metadata={"help": "seed of envs, noise and PPO"})
     checkpoint_freq: int = field(default=5_000, metadata={"help": "timesteps between tagged checkpoints"})
+    continue_training: bool = field(
+        default=False, metadata={"help": "continue from <run-dir>/model.zip, appending to its dataset"}
+    )
 
 
 def main(config: Config) -> Path:
@@ -39,6 +42,17 @@ def main(config: Config) -> Path:
     save_config(config, run_dir)
     levels = [config.max_noise * i / max(config.n_envs - 1, 1) for i in range(config.n_envs)]
     env = make_training_env("advgym/Highway-v0", n_envs=config.n_envs, noise_levels=levels, seed=config.seed)
+    if config.continue_training:
+        model = PPO.load(run_dir / "model.zip", env=env, device="cpu")
+        callback = AVFDataCallback(run_dir, flush_every=100, checkpoint_freq=config.checkpoint_freq)
+        callback._last_checkpoint = model.num_timesteps
+        try:
+            model.learn(config.total_timesteps, callback=callback, reset_num_timesteps=False)
+        finally:
+            callback.flush()
+        model.save(run_dir / "model.zip")
+        print(f"continued to {model.num_timesteps} steps: {callback.episodes} more episodes in {run_dir}")
+        return run_dir
     model = PPO(
         "MlpPolicy",
         env,
