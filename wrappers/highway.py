@@ -40,7 +40,8 @@ class HighwayScenario(InitialConditionWrapper):
     x has ``2 + 8 * vehicles_count`` components (50 by default):
 
     * ``ego:lane`` in [-0.5, lanes - 0.5] — lane index, rounded to the nearest integer when the scene
-      is built (lane 0 is the leftmost; lane i covers [i - 0.5, i + 0.5)); ``ego:speed`` in [15, 30] m/s.
+      is built (lane 0 is the leftmost; lane i covers [i - 0.5, i + 0.5)); ``ego:speed`` in [15, 30] m/s
+      (the ego starts tracking the nearest of its target speeds 20/25/30 m/s).
     * for each other vehicle ``car<k>`` (k = 1 … vehicles_count):
       ``car<k>:lane`` (same encoding as the ego's); ``car<k>:gap`` in [-60, 160] m, its position along
       the road minus the ego's (negative: behind); ``car<k>:speed`` in [5, 35] m/s;
