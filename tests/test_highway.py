@@ -201,7 +201,7 @@ def test_hard_scenes_put_their_actors_in_the_first_slots(env: HighwayScenario) -
 def test_hard_scenes_are_harder_for_a_constant_driver() -> None:
     # 16 benign and 16 hard scenes from fixed seeds, driven at constant IDLE. Measured, IDLE fails
     # in 3 % of benign scenes (4/150) and 52 % of hard ones (75/144); with 16 each, P(hard <= benign)
-    # is 0.05 % under those (binomial) rates, so this fixed-seed check is no coin flip.
+    # is 0.02 % under those (binomial) rates, so this fixed-seed check is no coin flip.
     benign_env, hard_env = HighwayScenario(hard_fraction=0.0), HighwayScenario(hard_fraction=1.0)
     failures = {}
     for name, scenario in (("benign", benign_env), ("hard", hard_env)):
