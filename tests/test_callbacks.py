@@ -254,16 +254,19 @@ def test_tensorboard_holds_the_failure_scalars(runs: Callable[[str], Run]) -> No
     events = EventAccumulator(str(event_file))
     events.Reload()
     assert {"advgym/failure_rate", "advgym/episodes", "advgym/failures"} <= set(events.Tags()["scalars"])
-    episodes = [e.value for e in events.Scalars("advgym/episodes")]
-    failures = [e.value for e in events.Scalars("advgym/failures")]
-    rates = [e.value for e in events.Scalars("advgym/failure_rate")]
-    assert episodes == sorted(episodes) and failures == sorted(failures)
-    assert all(0.0 <= r <= 1.0 for r in rates)
-    # PPO logs after each rollout, so the last values count every recorded episode.
-    assert episodes[-1] == len(run.dataset)
-    assert failures[-1] == run.dataset.failure.sum()
-    window = run.dataset.failure[-100:]
-    assert rates[-1] == pytest.approx(window.mean())
+    # PPO writes the logger after each rollout, at step = num_timesteps: each value counts the
+    # episodes recorded by then.
+    # (CartPole's horizon of 30 is shorter than a rollout, so every rollout ends episodes.)
+    ds = run.dataset
+    rollouts = run.spec.total_timesteps // (run.spec.model_kwargs["n_steps"] * run.spec.n_envs)
+    scalars = [events.Scalars(name) for name in ("advgym/episodes", "advgym/failures", "advgym/failure_rate")]
+    assert [len(s) for s in scalars] == [rollouts] * 3
+    for episodes, failures, rate in zip(*scalars, strict=True):
+        so_far = ds.failure[ds.timestep <= episodes.step]
+        assert episodes.value == len(so_far) > 0
+        assert failures.value == so_far.sum()
+        assert rate.value == pytest.approx(so_far[-100:].mean())  # the default window of 100 episodes
+    assert episodes.value == len(ds)
 
 
 def test_checkpoints_are_tagged_with_monotone_progress(runs: Callable[[str], Run]) -> None:
@@ -322,12 +325,13 @@ def test_sigkill_mid_training_leaves_every_flushed_episode(tmp_path: Path) -> No
             stderr=stderr,
         )
     try:
-        deadline = time.monotonic() + 300  # imports alone take ~10 s on a loaded 2-core machine
+        # ~4 s of CPU, but minutes of wall time when the 2 cores are shared with training runs.
+        deadline = time.monotonic() + 600
         while len(list(dataset_dir.glob("shard-*.npz"))) < wanted_shards:
             if process.poll() is not None:
                 pytest.fail(f"training exited early ({process.returncode}): {log.read_text()[-2000:]}")
             if time.monotonic() > deadline:
-                pytest.fail("no shards written within 300 s")
+                pytest.fail(f"fewer than {wanted_shards} shards written within 600 s: {log.read_text()[-2000:]}")
             time.sleep(0.05)
         os.kill(process.pid, signal.SIGKILL)
         assert process.wait(timeout=60) == -signal.SIGKILL
