@@ -167,6 +167,7 @@ def test_p_x_mixes_benign_and_hard_scenes_in_the_configured_share() -> None:
     lanes = xs[:, [0, *range(2, xs.shape[1], 8)]]
     np.testing.assert_array_equal(lanes, np.round(lanes))  # P_X draws exact lane indices
     assert HighwayScenario(hard_fraction=0.0).sample_scenes(50, rng)[1] == ["benign"] * 50
+    assert env.sample_initial_conditions(0, rng).shape == (0, 50)
     assert "benign" not in HighwayScenario(hard_fraction=1.0).sample_scenes(50, rng)[1]
 
 

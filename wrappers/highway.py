@@ -171,7 +171,8 @@ class HighwayScenario(InitialConditionWrapper):
             cars[i, : len(rows)] = rows
             actors[i] = len(rows)
         self._fill_benign(rng, ego_lanes, cars, actors)
-        xs = np.concatenate([ego_lanes[:, None], ego_speeds[:, None], cars.reshape(n, -1)], axis=1)
+        flat_cars = cars.reshape(n, self.vehicles_count * len(CAR_FIELDS))
+        xs = np.concatenate([ego_lanes[:, None], ego_speeds[:, None], flat_cars], axis=1)
         return xs, kinds
 
     def _fill_benign(
