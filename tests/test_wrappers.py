@@ -165,7 +165,7 @@ def test_failure_terminates_and_truncation_is_not_failure(env: gym.Env, env_id: 
     assert steps[-1][4] is True and steps[-1][2] is True and steps[-1][3] is False
     assert not any(step[4] for step in steps[:-1]), "failure is reported from the step it happens on"
     # The invariants hold on every step of random play from P_X too.
-    horizon = {"advgym/CartPole-v0": 200, "advgym/Highway-v0": 20, "advgym/HumanoidStand-v0": 300}[env_id]
+    horizon = {"advgym/CartPole-v0": 200, "advgym/Highway-v0": 20, "advgym/HumanoidStand-v0": 200}[env_id]
     actions = fixed_actions(env, horizon)
     for seed in range(2):
         for _, _, terminated, truncated, failure in rollout(env, None, seed, actions)[1:]:

@@ -26,13 +26,20 @@ class HumanoidStandScenario(InitialConditionWrapper):
 
     P_X: ``x = s * u`` with ``u`` uniform on [-1, 1]^45 and a per-episode scale ``s`` that is
     ``small_scale`` (default 0.02) with probability ``1 - hard_fraction`` and ``large_scale``
-    (default 0.1) with probability ``hard_fraction`` (default 0.1): most starts are small jolts a
+    (default 0.1) with probability ``hard_fraction`` (default 0.01): most starts are small jolts a
     trained stander absorbs, a few are shoves that can topple it.
     ``initial_condition_space`` is the box ±``large_scale``.
 
     Failure C: the torso height leaves (1.0, 2.0) m — the humanoid falls — within ``horizon``
-    steps (default 300 = 4.5 s of simulation). 300 steps is long enough that balance must be held
-    (a passive body falls within ≈ 40 steps) and short enough for ≈ 0.2 s episodes here.
+    steps (default 200 = 3 s of simulation). 200 steps is long enough that balance must be held
+    (a passive body falls within ≈ 40 steps; a shove of scale 0.1 topples the committed agent at a
+    median of ≈ 60 steps) and short enough for ≈ 0.1 s episodes here.
+
+    The committed agent (``examples/agents/humanoid``) was trained with ``horizon=300,
+    hard_fraction=0.1`` (recorded in its dataset's meta). Under that P_X it fell in 102 of 1000
+    episodes, and most falls after step 200 came from a slow drift under small jolts, so the
+    defaults were changed to the shorter horizon and a 1 % share of shoves, under which failures
+    are rare but real.
 
     The observation is Humanoid-v5's 45-dimensional position and velocity part (without cinert,
     cvel, qfrc_actuator and cfrc_ext, ``full_observation=False``), with which PPO learns to stand
@@ -41,10 +48,10 @@ class HumanoidStandScenario(InitialConditionWrapper):
 
     def __init__(
         self,
-        horizon: int = 300,
+        horizon: int = 200,
         small_scale: float = 0.02,
         large_scale: float = 0.1,
-        hard_fraction: float = 0.1,
+        hard_fraction: float = 0.01,
         full_observation: bool = False,
         render_mode: str | None = None,
     ) -> None:
