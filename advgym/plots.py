@@ -36,18 +36,31 @@ def plot_estimates(result: Evaluation, path: Path) -> str | None:
         curves[name] = (running_curve(c, result.plans.get(name), points=200, confidence=est.confidence), est)
     if not curves:
         return None
+    # Rare failures (a final upper end below 5%) are shown on a log scale, where p = 0 has no place: the
+    # estimate is drawn from its first positive value and the interval's lower end clipped to a floor.
+    late_high = [np.array(c["ci_high"])[np.array(c["episodes"]) >= max(1, c["episodes"][-1] // 10)] for c, _ in
+                 curves.values()]  # fmt: skip
+    top = max(float(h.max()) for h in late_high)
+    final_high = max(c["ci_high"][-1] for c, _ in curves.values())
+    log_scale = 0.0 < final_high < 0.05
+    positive = [v for c, _ in curves.values() for v in (*c["p"], *c["ci_low"], *c["ci_high"]) if v > 0]
+    floor = min(positive) / 3 if positive else 1e-6
     fig = Figure(figsize=(7, 4.2))
     ax = fig.add_subplot()
-    top = 0.0
     for name, (curve, est) in curves.items():
         t = np.array(curve["episodes"])
+        p, low, high = (np.array(curve[k], dtype=np.float64) for k in ("p", "ci_low", "ci_high"))
+        if log_scale:
+            p, low = np.where(p > 0, p, np.nan), np.maximum(low, floor)
         color = COLORS.get(name, None)
-        ax.plot(t, curve["p"], color=color, label=f"{name}: p = {est.p:.3g} [{est.ci_low:.3g}, {est.ci_high:.3g}]")
-        ax.fill_between(t, curve["ci_low"], curve["ci_high"], color=color, alpha=0.2, linewidth=0)
-        late = t >= max(1, t[-1] // 10)
-        top = max(top, float(np.max(np.array(curve["ci_high"])[late])))
+        ax.plot(t, p, color=color, label=f"{name}: p = {est.p:.3g} [{est.ci_low:.3g}, {est.ci_high:.3g}]")
+        ax.fill_between(t, low, high, color=color, alpha=0.2, linewidth=0)
     ax.set_xscale("log")
-    ax.set_ylim(0.0, min(1.0, 1.15 * top) if top > 0 else 1.0)
+    if log_scale:
+        ax.set_yscale("log")
+        ax.set_ylim(floor, min(1.0, 100 * final_high))
+    else:
+        ax.set_ylim(0.0, min(1.0, 1.15 * top) if top > 0 else 1.0)
     ax.set_xlabel("episodes")
     ax.set_ylabel("estimated failure probability")
     conf = round(100 * next(iter(result.estimates.values())).confidence)
