@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from advgym.avf import AVFTrainer, roc_auc
+from advgym.avf import AVF, AVFTrainer, roc_auc
 from advgym.dataset import FailureDataset
 
 
@@ -57,23 +57,27 @@ def parse_args() -> Args:
     return Args(**vars(parser.parse_args()))
 
 
+def f_star(x: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """The synthetic run's true failure probability (the same f* as tests/test_avf.py)."""
+    r = 0.5 + 0.55 * theta[:, 0] - 0.3 * theta[:, 1]
+    return 1.0 / (1.0 + np.exp(-50.0 * (np.abs(np.sin(np.pi * x[:, 0]) * np.sin(np.pi * x[:, 1])) - r)))
+
+
 def synthetic_run(n: int, seed: int) -> FailureDataset:
     rng = np.random.default_rng(seed)
     x = rng.uniform(-1.0, 1.0, (n, 4))
     progress = rng.uniform(0.0, 1.0, n)
     theta = np.stack([progress, 0.5 * (1.0 - progress) * rng.uniform(0.0, 1.0, n)], axis=1)
-    r = 0.5 + 0.55 * theta[:, 0] - 0.3 * theta[:, 1]
-    f = 1.0 / (1.0 + np.exp(-50.0 * (np.abs(np.sin(np.pi * x[:, 0]) * np.sin(np.pi * x[:, 1])) - r)))
     meta = {"env_id": "synthetic", "initial_condition_names": ["x0", "x1", "x2", "x3"]}
-    return FailureDataset(x=x, theta=theta, failure=rng.uniform(size=n) < f, meta=meta)
+    return FailureDataset(x=x, theta=theta, failure=rng.uniform(size=n) < f_star(x, theta), meta=meta)
 
 
-def final_agent_auc(avf, seed: int) -> float | None:  # type: ignore[no-untyped-def]
-    """AUC on fresh final-agent episodes of the synthetic run (it has a known f*)."""
+def final_agent_auc(avf: AVF, seed: int) -> float | None:
+    """AUC on 2·10⁵ fresh episodes of the synthetic run's final agent."""
     rng = np.random.default_rng(seed + 1)
     x = rng.uniform(-1.0, 1.0, (200_000, 4))
-    f = 1.0 / (1.0 + np.exp(-50.0 * (np.abs(np.sin(np.pi * x[:, 0]) * np.sin(np.pi * x[:, 1])) - 1.05)))
-    return roc_auc(rng.uniform(size=len(x)) < f, avf.predict(x))
+    failure = rng.uniform(size=len(x)) < f_star(x, np.tile([1.0, 0.0], (len(x), 1)))
+    return roc_auc(failure, avf.predict(x))
 
 
 def main() -> None:
