@@ -38,8 +38,9 @@ class HumanoidStandScenario(InitialConditionWrapper):
     The committed agent (``examples/agents/humanoid``) was trained with ``horizon=300,
     hard_fraction=0.1`` (recorded in its dataset's meta). Under that P_X it fell in 102 of 1000
     episodes, and most falls after step 200 came from a slow drift under small jolts, so the
-    defaults were changed to the shorter horizon and a 1 % share of shoves, under which failures
-    are rare but real.
+    defaults were changed to the shorter horizon and a 1 % share of shoves; under them it falls in
+    69 of 2000 episodes (p ≈ 0.035, ``benchmarks/mc_failure_rate.py``), still above the 1e-2 we
+    aim for: a steadier stander needs longer training.
 
     The observation is Humanoid-v5's 45-dimensional position and velocity part (without cinert,
     cvel, qfrc_actuator and cfrc_ext, ``full_observation=False``), with which PPO learns to stand
