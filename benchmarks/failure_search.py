@@ -223,7 +223,7 @@ def run(domain_name: str, search_seeds: int = 200, pr_seeds: int = 10, n_factors
     ns = tuple(max(1, round(domain.n_candidates * f)) for f in n_factors)
     # One cost per episode for the domain: the median of the agents' measurements (each taken on a
     # shared machine whose load varied several-fold while the pools were built).
-    s_ep = float(np.median([a.seconds_per_episode for a in agents])) if agents else float("nan")
+    s_ep = float(np.nanmedian([a.seconds_per_episode for a in agents])) if agents else float("nan")
     rows = []
     for agent in agents:
         if agent.avf is None:
