@@ -16,6 +16,8 @@ import numpy as np
 from gymnasium import spaces
 
 ALLOWED_RESET_OPTIONS = frozenset({"initial_condition"})
+_P_X_STREAM = 0x1C
+"""Mixed into the reset seed for the P_X draw, so x never shares a stream with the env's own ``np_random``."""
 
 
 class InitialConditionWrapper(gym.Wrapper):
@@ -107,7 +109,7 @@ class InitialConditionWrapper(gym.Wrapper):
                 f"the only option is 'initial_condition'"
             )
         if seed is not None or self._x_rng is None:
-            self._x_rng = np.random.default_rng(seed)
+            self._x_rng = np.random.default_rng(None if seed is None else [seed, _P_X_STREAM])
         if options.get("initial_condition") is not None:
             x = self.validate_initial_condition(options["initial_condition"])
         elif self._next_initial_condition is not None:
