@@ -13,7 +13,7 @@ Pool sizes: a pool is built until it holds at least ``min_episodes`` episodes *a
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -89,7 +89,12 @@ DOMAINS: dict[str, Domain] = {
     "humanoid": Domain(
         "humanoid",
         "advgym/HumanoidStand-v0",
-        _run_agents("examples/agents/humanoid", "s0", None),
+        # ckpt 250k fell in 1000 of its first 1000 episodes (p = 1: nothing to search for), so its
+        # pool stops at 1000 episodes; the others follow the usual rule.
+        tuple(
+            replace(a, min_episodes=1000) if a.name == "s0-ckpt250k" else a
+            for a in _run_agents("examples/agents/humanoid", "s0", None)
+        ),
         block_size=200,
         n_candidates=10_000,
     ),

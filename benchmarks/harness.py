@@ -52,8 +52,14 @@ class AgentPool:
         return float(meta.get("seconds_per_episode", meta.get("builder_seconds_per_episode", float("nan"))))
 
 
-def load_agents(domain: Domain, pools_root: Path = POOLS, min_failures: int = 1) -> list[AgentPool]:
-    """The domain's agents whose pools exist (contiguous prefix) and hold at least ``min_failures`` failures."""
+def load_agents(
+    domain: Domain, pools_root: Path = POOLS, min_failures: int = 1, complete_only: bool = True
+) -> list[AgentPool]:
+    """The domain's agents whose pools exist and hold at least ``min_failures`` failures.
+
+    With ``complete_only`` (default) a pool still being built (its contiguous prefix short of the size
+    rule in its ``meta.json``) is left out, so the tables only use pools whose p is known to ±15%.
+    """
     agents = []
     for agent in domain.agents:
         directory = pools_root / domain.name / agent.name
@@ -63,11 +69,19 @@ def load_agents(domain: Domain, pools_root: Path = POOLS, min_failures: int = 1)
             pool = OutcomePool.load(directory)
         except ValueError:
             continue
-        if pool.failures < min_failures:
+        if pool.failures < min_failures or (complete_only and not is_complete(pool)):
             continue
         info = {k: pool.meta[k] for k in ("policy", "run_dir", "dataset", "progress", "noise", "timesteps")}
         agents.append(AgentPool(domain.name, agent.name, pool, info, training_data(info)))
     return agents
+
+
+def is_complete(pool: OutcomePool) -> bool:
+    """Whether the pool meets its size rule: max_episodes, or min_episodes and min_failures."""
+    meta = pool.meta
+    if len(pool) >= meta.get("max_episodes", float("inf")):
+        return True
+    return len(pool) >= meta.get("min_episodes", 0) and pool.failures >= meta.get("min_failures", 0)
 
 
 def fit_avf(

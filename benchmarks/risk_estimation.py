@@ -155,8 +155,13 @@ def plot(domain: str, rows: list[dict[str, Any]], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(rows), figsize=(3.6 * len(rows), 3.2), squeeze=False, sharey=True)
-    for ax, r in zip(axes[0], rows, strict=True):
+    cols = min(3, len(rows))
+    nrows = -(-len(rows) // cols)
+    fig, axes = plt.subplots(nrows, cols, figsize=(4.2 * cols, 3.3 * nrows), squeeze=False, sharey=True)
+    flat = axes.ravel()
+    for ax in flat[len(rows) :]:
+        ax.set_visible(False)
+    for ax, r in zip(flat, rows, strict=False):
         for key, label, color in (("vmc", "VMC", "tab:blue"), ("avf", "AVF estimator", "tab:red")):
             ts, y = np.asarray(r[key]["episodes"]), np.asarray(r[key]["outside"])
             err = 2 * np.sqrt(y * (1 - y) / r["trials"])
@@ -166,7 +171,8 @@ def plot(domain: str, rows: list[dict[str, Any]], path: Path) -> None:
         ax.set_xscale("log")
         ax.set_title(f"{r['agent']} (p = {r['p']:.1e})", fontsize=9)
         ax.set_xlabel("episodes")
-    axes[0][0].set_ylabel("P(estimate outside (p/3, 3p))")
+    for row in axes:
+        row[0].set_ylabel("P(p̂ outside (p/3, 3p))")
     axes[0][0].legend(fontsize=7)
     fig.suptitle(f"{domain}: risk estimation ({rows[0]['trials']} trials per point)", fontsize=10)
     fig.tight_layout()

@@ -30,7 +30,9 @@ from outcome_pool import OutcomePool, block_path
 from run_all import run_domain
 
 ENV = "advgym/CartPole-v0"
-AGENT = Agent("s0-ckpt020k", "examples/agents/cartpole/checkpoints/ckpt-000020000.zip")
+AGENT = Agent(
+    "s0-ckpt020k", "examples/agents/cartpole/checkpoints/ckpt-000020000.zip", min_episodes=400, min_failures=1
+)
 BLOCK, BLOCKS = 100, 4
 
 
