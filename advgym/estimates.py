@@ -190,6 +190,10 @@ def importance_sampling_estimate(
         warnings.append(f"one failure carries {fw.max() / fw.sum():.0%} of the estimate; the AVF misjudged its x")
     if normalizer_variance > (0.1 * z) ** 2:
         warnings.append("the normalising constant Z is uncertain by more than 10%; raise normalizer_samples")
+    if p > 1.0:
+        # The unbiased weighted mean can exceed 1 with few episodes; a probability cannot.
+        warnings.append(f"the importance-sampling mean {p:.3g} exceeds 1 (too few episodes); p reported as 1")
+        p = 1.0
     return Estimate(
         p,
         math.sqrt(var),
