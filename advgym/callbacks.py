@@ -27,7 +27,15 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.noise import ActionNoise, VectorizedActionNoise
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecNormalize
 
-from advgym.dataset import THETA_NAMES, atomic_write_bytes, atomic_write_json, write_meta, write_shard
+from advgym.dataset import (
+    THETA_NAMES,
+    atomic_write_bytes,
+    atomic_write_json,
+    read_meta,
+    read_shard,
+    write_meta,
+    write_shard,
+)
 from advgym.wrappers.noise import ExplorationNoise
 
 
@@ -290,6 +298,43 @@ class AVFDataCallback(BaseCallback):
         )
         atomic_write_json(index_path, index)
         return path
+
+
+def rescale_progress(run_dir: str | Path, total_timesteps: int) -> int:
+    """Recompute θ progress of a run directory's episodes and checkpoints for a new training length.
+
+    Use it before continuing a run past the ``total_timesteps`` it was started with: progress was
+    recorded as ``timestep / total_timesteps``, so without rescaling the old episodes would claim
+    progress 1.0 where the longer run reaches only part of the way. Every shard (rewritten
+    atomically), ``checkpoints/index.json`` and ``meta.json`` get ``min(timestep / total_timesteps, 1)``.
+    Returns the number of episodes rescaled.
+    """
+    if not isinstance(total_timesteps, (int, np.integer)) or total_timesteps < 1:
+        raise ValueError(f"total_timesteps must be a positive integer, got {total_timesteps!r}")
+    run_dir = Path(run_dir)
+    dataset_dir = run_dir / "dataset"
+    meta = read_meta(dataset_dir)
+    column = list(meta["theta_names"]).index("progress")
+    episodes = 0
+    for shard in sorted(dataset_dir.glob("shard-*.npz")):
+        arrays = read_shard(shard, meta)
+        with np.load(shard, allow_pickle=False) as data:
+            arrays.update({k: data[k] for k in data.files if k not in arrays})
+        if "timestep" not in arrays:
+            raise ValueError(f"{shard}: shard has no 'timestep' array, so its progress cannot be rescaled")
+        arrays["theta"] = arrays["theta"].copy()
+        arrays["theta"][:, column] = np.minimum(arrays["timestep"] / total_timesteps, 1.0)
+        write_shard(shard, arrays)
+        episodes += len(arrays["theta"])
+    index_path = run_dir / "checkpoints" / "index.json"
+    if index_path.is_file():
+        index = json.loads(index_path.read_text())
+        for entry in index:
+            entry["progress"] = min(entry["timesteps"] / total_timesteps, 1.0)
+        atomic_write_json(index_path, index)
+    meta.pop("format_version", None)
+    write_meta(dataset_dir, {**meta, "total_timesteps": int(total_timesteps)})
+    return episodes
 
 
 def save_obs_normalization(vec_normalize: VecNormalize | None, model_path: str | Path) -> Path | None:

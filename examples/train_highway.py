@@ -6,11 +6,13 @@ progress), ``dataset/`` (the training-time FailureDataset) and ``tb/`` (TensorBo
     python examples/train_highway.py --run-dir runs/highway --seed 0
 
 highway-env is slow (≈ 50–150 steps/s here), so this takes tens of minutes; the hyperparameters
-(n_steps 512 per update, lr 5e-4, γ 0.8) are the ones that learn highway-fast quickly.
+(n_steps 512 per update, lr 5e-4) are the ones that learn highway-fast quickly; γ is 0.9 rather
+than their 0.8 so that a crash 5–10 s ahead still weighs on the decision.
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -31,6 +33,10 @@ class Config:
     max_noise: float = field(default=0.4, metadata={"help": "largest sub-env exploration noise (ε)"})
     seed: int = field(default=0, metadata={"help": "seed of envs, noise and PPO"})
     checkpoint_freq: int = field(default=5_000, metadata={"help": "timesteps between tagged checkpoints"})
+    gamma: float = field(default=0.9, metadata={"help": "PPO discount (0.9: about 10 s of look-ahead at 1 Hz)"})
+    env_config: str = field(
+        default="{}", metadata={"help": "JSON domain configuration, e.g. '{\"collision_reward\": -5}'"}
+    )
     continue_training: bool = field(
         default=False, metadata={"help": "continue from <run-dir>/model.zip, appending to its dataset"}
     )
@@ -41,7 +47,13 @@ def main(config: Config) -> Path:
     run_dir = Path(config.run_dir)
     save_config(config, run_dir)
     levels = [config.max_noise * i / max(config.n_envs - 1, 1) for i in range(config.n_envs)]
-    env = make_training_env("advgym/Highway-v0", n_envs=config.n_envs, noise_levels=levels, seed=config.seed)
+    env = make_training_env(
+        "advgym/Highway-v0",
+        n_envs=config.n_envs,
+        noise_levels=levels,
+        seed=config.seed,
+        env_kwargs=json.loads(config.env_config),
+    )
     if config.continue_training:
         model = PPO.load(run_dir / "model.zip", env=env, device="cpu")
         callback = AVFDataCallback(run_dir, flush_every=100, checkpoint_freq=config.checkpoint_freq)

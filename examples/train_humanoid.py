@@ -6,6 +6,9 @@ after an interruption and it continues from the last saved state (``resume/``).
 
     python examples/train_humanoid.py --run-dir runs/humanoid --total-timesteps 3000000
 
+To train a finished run longer, run it again with a larger ``--total-timesteps``: the recorded
+episodes' and checkpoints' θ progress is rescaled to the new length (``rescale_progress``).
+
 The recipe (45-dim observation, VecNormalize, PPO [256, 256] tanh, log_std_init -1) is the one that
 learned to stand on this kind of machine (see ECOSYSTEM-NOTES); ≈ 1,000–1,500 steps/s on one core.
 """
@@ -25,7 +28,8 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.vec_env import VecNormalize
 
 from advgym import AVFDataCallback, make_training_env
-from advgym.callbacks import save_obs_normalization
+from advgym.callbacks import rescale_progress, save_obs_normalization
+from advgym.dataset import read_meta
 
 
 @dataclass
@@ -39,6 +43,27 @@ class Config:
     seed: int = field(default=0, metadata={"help": "seed of envs, noise and PPO"})
     checkpoint_freq: int = field(default=250_000, metadata={"help": "timesteps between tagged checkpoints"})
     resume_every: int = field(default=100_000, metadata={"help": "timesteps between resumable saves"})
+    learning_rate: float = field(default=3e-4, metadata={"help": "PPO learning rate"})
+    anneal_from: int = field(
+        default=0, metadata={"help": "timestep from which the learning rate decays linearly to 0 (0: constant)"}
+    )
+    env_config: str = field(
+        default="{}", metadata={"help": "JSON domain configuration (a resumed run keeps its recorded one)"}
+    )
+
+
+class LearningRate:
+    """``learning_rate`` until timestep ``anneal_from``, then linear decay to 0 at ``total_timesteps``."""
+
+    def __init__(self, learning_rate: float, anneal_from: int, total_timesteps: int) -> None:
+        self.learning_rate, self.anneal_from, self.total_timesteps = learning_rate, anneal_from, total_timesteps
+
+    def __call__(self, progress_remaining: float) -> float:
+        timestep = (1.0 - progress_remaining) * self.total_timesteps
+        if self.anneal_from <= 0 or timestep <= self.anneal_from:
+            return self.learning_rate
+        remaining = max(self.total_timesteps - timestep, 0.0)
+        return self.learning_rate * remaining / (self.total_timesteps - self.anneal_from)
 
 
 class ResumeSaver(BaseCallback):
@@ -69,26 +94,35 @@ def main(config: Config) -> None:
     torch.set_num_threads(1)
     run_dir = Path(config.run_dir)
     save_config(config, run_dir)
+    resume_dir = run_dir / "resume"
+    resuming = (resume_dir / "state.json").is_file()
+    env_config = json.loads(config.env_config)
+    if resuming:  # continue under the P_X the run was started with
+        env_config = read_meta(run_dir / "dataset")["env_config"]
     env = VecNormalize(
         make_training_env(
             "advgym/HumanoidStand-v0",
             n_envs=config.n_envs,
             noise_levels=np.linspace(0.0, config.max_noise, config.n_envs),
             seed=config.seed,
+            env_kwargs=env_config,
         )
     )
-    resume_dir = run_dir / "resume"
+    learning_rate = LearningRate(config.learning_rate, config.anneal_from, config.total_timesteps)
     data_callback = AVFDataCallback(run_dir, flush_every=500, checkpoint_freq=config.checkpoint_freq)
     data_callback.total_timesteps_override = config.total_timesteps
-    if (resume_dir / "state.json").is_file():
+    if resuming:
         state = json.loads((resume_dir / "state.json").read_text())
-        model = PPO.load(resume_dir / "model.zip", env=env, device="cpu")
+        schedule = {"learning_rate": learning_rate, "lr_schedule": learning_rate}
+        model = PPO.load(resume_dir / "model.zip", env=env, device="cpu", custom_objects=schedule)
         load_vec_normalize(env, resume_dir / "vec_normalize.npz")
         data_callback._last_checkpoint = state["last_checkpoint"]
         remaining = config.total_timesteps - state["num_timesteps"]
         print(f"resuming at {state['num_timesteps']} timesteps, {remaining} to go")
         # Episodes recorded after the last resumable save would be recorded twice: drop them.
         _drop_shards_after(run_dir / "dataset", state["num_timesteps"])
+        if read_meta(run_dir / "dataset")["total_timesteps"] != config.total_timesteps:  # a longer run
+            rescale_progress(run_dir, config.total_timesteps)
     else:
         model = PPO(
             "MlpPolicy",
@@ -96,7 +130,7 @@ def main(config: Config) -> None:
             n_steps=512,
             batch_size=512,
             n_epochs=10,
-            learning_rate=3e-4,
+            learning_rate=learning_rate,
             policy_kwargs=dict(
                 net_arch=dict(pi=[256, 256], vf=[256, 256]), activation_fn=torch.nn.Tanh, log_std_init=-1
             ),

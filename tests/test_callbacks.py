@@ -287,6 +287,29 @@ def test_checkpoints_are_tagged_with_monotone_progress(runs: Callable[[str], Run
     assert model.num_timesteps == index[0]["timesteps"]
 
 
+def test_rescale_progress_prepares_a_run_for_training_longer(runs: Callable[[str], Run], tmp_path: Path) -> None:
+    import json
+    import shutil
+
+    from advgym.callbacks import rescale_progress
+
+    run = runs("PPO-3")
+    directory = tmp_path / "run"
+    shutil.copytree(run.directory / "run", directory)
+    longer = 4 * run.spec.total_timesteps
+    assert rescale_progress(directory, longer) == len(run.dataset)
+    rescaled = FailureDataset.load(directory / "dataset")
+    np.testing.assert_allclose(rescaled.theta[:, 0], run.dataset.theta[:, 0] * run.spec.total_timesteps / longer)
+    np.testing.assert_array_equal(rescaled.theta[:, 1], run.dataset.theta[:, 1])
+    np.testing.assert_array_equal(rescaled.x, run.dataset.x)
+    np.testing.assert_array_equal(rescaled.failure, run.dataset.failure)
+    assert rescaled.meta["total_timesteps"] == longer
+    index = json.loads((directory / "checkpoints" / "index.json").read_text())
+    assert [e["progress"] for e in index] == pytest.approx([e["timesteps"] / longer for e in index])
+    with pytest.raises(ValueError, match="total_timesteps must be a positive integer"):
+        rescale_progress(directory, 0)
+
+
 def test_env_without_initial_condition_wrapper_is_refused(tmp_path: Path) -> None:
     env = make_training_env("CartPole-v1", n_envs=1, seed=0)
     model = PPO("MlpPolicy", env, n_steps=16, batch_size=16, policy_kwargs=dict(TINY), seed=0)

@@ -81,11 +81,14 @@ def test_scene_is_built_exactly_from_x(env: HighwayScenario) -> None:
         assert (car.speed, car.target_speed) == (row[2], row[3])
         assert (car.POLITENESS, car.DELTA, car.TIME_WANTED, car.LANE_CHANGE_MAX_BRAKING_IMPOSED) == tuple(row[4:])
     assert vehicles[2].lane_index[2] == 2  # 2.4 rounds to lane 2
-    # The observation is the Kinematics view of this scene: ego first, then car1 (30 m ahead, one lane right).
+    # The observation is the Kinematics view of this scene, nearest first: the ego, car2 (20 m behind,
+    # two lanes right), then car1 (30 m ahead, one lane right).
     np.testing.assert_allclose(obs, highway.observation_type.observe())
-    assert obs[0][0] == 1.0 and obs[1][0] == 1.0
-    assert obs[1][1] == pytest.approx(30.0 / 200.0)  # x is normalised by 5 * MAX_SPEED = 200 m
-    assert obs[1][2] == pytest.approx(4.0 / 12.0)  # one lane width (4 m) over the y range (3 lanes * 4 m)
+    assert obs[0][0] == 1.0 and obs[1][0] == 1.0 and obs[2][0] == 1.0
+    assert obs[1][1] == pytest.approx(-20.0 / 200.0)  # x is normalised by 5 * MAX_SPEED = 200 m
+    assert obs[1][2] == pytest.approx(8.0 / 12.0)  # two lane widths (4 m each) over the y range (3 lanes * 4 m)
+    assert obs[2][1] == pytest.approx(30.0 / 200.0)
+    assert obs[2][2] == pytest.approx(4.0 / 12.0)
 
 
 @pytest.mark.parametrize(("value", "lane"), [(-0.5, 0), (0.0, 0), (0.49, 0), (0.5, 1), (1.49, 1), (1.5, 2), (2.5, 2)])
@@ -125,7 +128,13 @@ def test_reaching_the_time_limit_is_not_a_failure() -> None:
 def test_gym_make_passes_the_config() -> None:
     env = gym.make("advgym/Highway-v0", vehicles_count=4, duration=3, hard_fraction=0.5)
     config = env.get_wrapper_attr("config")()
-    assert config == {"vehicles_count": 4, "lanes_count": 3, "duration": 3, "hard_fraction": 0.5}
+    assert config == {
+        "vehicles_count": 4,
+        "lanes_count": 3,
+        "duration": 3,
+        "hard_fraction": 0.5,
+        "collision_reward": -1.0,
+    }
     assert json.loads(json.dumps(config)) == config
     env.reset(seed=0)
     steps = 0
@@ -144,11 +153,26 @@ def test_gym_make_passes_the_config() -> None:
         ({"lanes_count": 1}, "lanes_count"),
         ({"duration": 0}, "duration"),
         ({"hard_fraction": 1.5}, "hard_fraction"),
+        ({"collision_reward": 1.0}, "collision_reward"),
     ],
 )
 def test_bad_config_is_a_value_error(kwargs: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         HighwayScenario(**kwargs)
+
+
+def test_observation_shows_every_vehicle_behind_the_ego_too(env: HighwayScenario) -> None:
+    x = scene(env, (1, 25.0), [{"lane": 1, "gap": -50.0, "speed": 22.0}])
+    obs, _ = env.reset(seed=0, options={"initial_condition": x})
+    assert obs.shape == (env.vehicles_count + 1, 5)
+    assert obs[:, 0].all()  # every car is present in the view, the one 50 m behind included
+    rel_x = obs[1:, 1] * env.unwrapped.observation_type.features_range["x"][1]
+    assert np.isclose(rel_x, -50.0, atol=0.5).any()
+
+
+def test_collision_reward_reaches_highway_env() -> None:
+    env = HighwayScenario(collision_reward=-5.0)
+    assert env.unwrapped.config["collision_reward"] == -5.0 and env.config()["collision_reward"] == -5.0
 
 
 def test_p_x_mixes_benign_and_hard_scenes_in_the_configured_share() -> None:

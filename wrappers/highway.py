@@ -31,10 +31,12 @@ class HighwayScenario(InitialConditionWrapper):
     """highway-env ``highway-fast-v0`` driving from an explicit initial scene x; id ``advgym/Highway-v0``.
 
     The simulator is highway-env's ``HighwayEnvFast`` (5 Hz simulation, 1 Hz policy, other vehicles
-    don't collide with each other, Kinematics observation (5 vehicles × presence, x, y, vx, vy),
+    don't collide with each other, Kinematics observation of the ego and every other vehicle, behind
+    it too (``vehicles_count + 1`` rows × presence, x, y, vx, vy, nearest first),
     ``DiscreteMetaAction``: LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER with target speeds 20/25/30
     m/s) on a straight road of ``lanes_count`` lanes (default 3), with its default reward (speed,
-    right lane, collision penalty; normalised to [0, 1]). The env's own random scene is discarded:
+    right lane, collision penalty ``collision_reward``, default -1; normalised to [0, 1]). The env's
+    own random scene is discarded:
     every reset places the ego and ``vehicles_count`` (default 6) IDM/MOBIL vehicles exactly as x says.
 
     x has ``2 + 8 * vehicles_count`` components (50 by default):
@@ -81,8 +83,9 @@ class HighwayScenario(InitialConditionWrapper):
       A careful hand-written driver (brake or change lanes when the time to collision drops below
       5 s) still crashes in about 10 % of hard scenes; constant IDLE in about half.
 
-    The Kinematics observation shows the ego and the 4 nearest vehicles ahead of it or less than
-    10 m behind (highway-env's ``see_behind=False``).
+    The observation shows the whole scene (highway-env's ``see_behind=True``, one row per vehicle):
+    with ``see_behind=False`` and 5 rows, as highway-fast has it, cars more than 10 m behind are
+    invisible and a lane change in front of one is a crash the agent cannot see coming.
 
     Failure C: the ego collides (``info["crashed"]``), or leaves the road if ``offroad_terminal``
     is set in highway-env's config (it is not by default, and the meta-actions keep the ego on the
@@ -107,6 +110,7 @@ class HighwayScenario(InitialConditionWrapper):
         lanes_count: int = 3,
         duration: int = 20,
         hard_fraction: float = 0.05,
+        collision_reward: float = -1.0,
         render_mode: str | None = None,
     ) -> None:
         for name, value, minimum in (("vehicles_count", vehicles_count, 3), ("lanes_count", lanes_count, 2)):
@@ -117,12 +121,21 @@ class HighwayScenario(InitialConditionWrapper):
         if not 0.0 <= hard_fraction <= 1.0:
             raise ValueError(f"hard_fraction must be in [0, 1], got {hard_fraction!r}")
         # vehicles_count=0: the env's own reset creates only a random ego, which _reset_to replaces.
-        highway_config = {"lanes_count": lanes_count, "vehicles_count": 0, "duration": duration}
+        if not isinstance(collision_reward, (int, float)) or collision_reward >= 0:
+            raise ValueError(f"collision_reward must be a negative number, got {collision_reward!r}")
+        highway_config = {
+            "lanes_count": lanes_count,
+            "vehicles_count": 0,
+            "duration": duration,
+            "collision_reward": float(collision_reward),
+            "observation": {"type": "Kinematics", "vehicles_count": vehicles_count + 1, "see_behind": True},
+        }
         super().__init__(HighwayEnvFast(config=highway_config, render_mode=render_mode))
         self.vehicles_count = vehicles_count
         self.lanes_count = lanes_count
         self.duration = duration
         self.hard_fraction = hard_fraction
+        self.collision_reward = float(collision_reward)
         self.initial_condition_names = (
             "ego:lane",
             "ego:speed",
@@ -141,6 +154,7 @@ class HighwayScenario(InitialConditionWrapper):
             "lanes_count": self.lanes_count,
             "duration": self.duration,
             "hard_fraction": self.hard_fraction,
+            "collision_reward": self.collision_reward,
         }
 
     # -- P_X ------------------------------------------------------------------------------------
