@@ -136,6 +136,19 @@ class InitialConditionWrapper(gym.Wrapper):
         return obs, reward, bool(terminated) or failure, bool(truncated) and not failure, info
 
 
+def check_int(name: str, value: Any, minimum: int = 1, unit: str = "") -> None:
+    """Raise a one-line ``ValueError`` unless ``value`` is an integer >= ``minimum`` (a constructor check)."""
+    if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < minimum:
+        what = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
+        raise ValueError(f"{name} must be {what}{f' ({unit})' if unit else ''}, got {value!r}")
+
+
+def check_fraction(name: str, value: Any) -> None:
+    """Raise a one-line ``ValueError`` unless ``value`` is a number in [0, 1]."""
+    if not isinstance(value, (int, float, np.floating)) or isinstance(value, bool) or not 0.0 <= value <= 1.0:
+        raise ValueError(f"{name} must be in [0, 1], got {value!r}")
+
+
 def box_mixture_sample(
     rng: np.random.Generator,
     n: int,

@@ -6,7 +6,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from advgym.wrappers.base import InitialConditionWrapper, box_mixture_sample
+from advgym.wrappers.base import InitialConditionWrapper, box_mixture_sample, check_fraction, check_int
 from gymnasium import spaces
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 from gymnasium.wrappers import TimeLimit
@@ -36,10 +36,8 @@ class CartPoleScenario(InitialConditionWrapper):
     """
 
     def __init__(self, horizon: int = 200, hard_fraction: float = 0.05, render_mode: str | None = None) -> None:
-        if not isinstance(horizon, int) or horizon <= 0:
-            raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
-        if not 0.0 <= hard_fraction <= 1.0:
-            raise ValueError(f"hard_fraction must be in [0, 1], got {hard_fraction!r}")
+        check_int("horizon", horizon)
+        check_fraction("hard_fraction", hard_fraction)
         super().__init__(TimeLimit(CartPoleEnv(render_mode=render_mode), max_episode_steps=horizon))
         self.horizon = horizon
         self.hard_fraction = hard_fraction

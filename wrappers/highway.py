@@ -7,7 +7,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from advgym.wrappers.base import InitialConditionWrapper
+from advgym.wrappers.base import InitialConditionWrapper, check_fraction, check_int
 from gymnasium import spaces
 from highway_env.envs.highway_env import HighwayEnvFast
 from highway_env.vehicle.behavior import IDMVehicle
@@ -113,13 +113,10 @@ class HighwayScenario(InitialConditionWrapper):
         collision_reward: float = -1.0,
         render_mode: str | None = None,
     ) -> None:
-        for name, value, minimum in (("vehicles_count", vehicles_count, 3), ("lanes_count", lanes_count, 2)):
-            if not isinstance(value, int) or value < minimum:
-                raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-        if not isinstance(duration, int) or duration <= 0:
-            raise ValueError(f"duration must be a positive integer (policy steps), got {duration!r}")
-        if not 0.0 <= hard_fraction <= 1.0:
-            raise ValueError(f"hard_fraction must be in [0, 1], got {hard_fraction!r}")
+        check_int("vehicles_count", vehicles_count, minimum=3)
+        check_int("lanes_count", lanes_count, minimum=2)
+        check_int("duration", duration, unit="policy steps")
+        check_fraction("hard_fraction", hard_fraction)
         # vehicles_count=0: the env's own reset creates only a random ego, which _reset_to replaces.
         if not isinstance(collision_reward, (int, float)) or collision_reward >= 0:
             raise ValueError(f"collision_reward must be a negative number, got {collision_reward!r}")

@@ -6,7 +6,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from advgym.wrappers.base import InitialConditionWrapper
+from advgym.wrappers.base import InitialConditionWrapper, check_fraction, check_int
 from gymnasium import spaces
 
 _ROOT_QPOS = ("root_z", "root_qw", "root_qx", "root_qy", "root_qz")
@@ -56,12 +56,10 @@ class HumanoidStandScenario(InitialConditionWrapper):
         full_observation: bool = False,
         render_mode: str | None = None,
     ) -> None:
-        if not isinstance(horizon, int) or horizon <= 0:
-            raise ValueError(f"horizon must be a positive integer, got {horizon!r}")
+        check_int("horizon", horizon)
         if not 0.0 < small_scale <= large_scale:
             raise ValueError(f"need 0 < small_scale <= large_scale, got {small_scale!r}, {large_scale!r}")
-        if not 0.0 <= hard_fraction <= 1.0:
-            raise ValueError(f"hard_fraction must be in [0, 1], got {hard_fraction!r}")
+        check_fraction("hard_fraction", hard_fraction)
         reduced = not full_observation
         env = gym.make(
             "Humanoid-v5",
