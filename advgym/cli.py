@@ -113,9 +113,9 @@ def evaluate_parser() -> argparse.ArgumentParser:
                    f"others {FALLBACK_EPISODES})")  # fmt: skip
     p.add_argument("--alpha", type=_positive_float, default=0.5, metavar="A",
                    help="exponent of the AVF estimator's proposal q ∝ f^alpha p_X (default: 0.5)")  # fmt: skip
-    p.add_argument(
-        "--workers", type=_positive_int, metavar="N", help="rollout worker processes (default: one per CPU core)"
-    )
+    p.add_argument("--workers", type=_positive_int, metavar="N",
+                   help="rollout worker processes (default: one per CPU core; "
+                   "with --backend ray, one per CPU of the cluster)")  # fmt: skip
     p.add_argument(
         "--seed", type=_non_negative_int, default=0, metavar="S", help="seed of every proposal and episode (default: 0)"
     )

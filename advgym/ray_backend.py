@@ -165,7 +165,7 @@ class RayBackend:
     Args:
         policy: The policy, as :class:`~advgym.rollout.RolloutEngine` holds it.
         spec: How each actor builds its env.
-        workers: Actors to start (each reserves one CPU of the cluster).
+        workers: Actors to start (each reserves one CPU of the cluster); 0: one per CPU of the cluster.
         address: The cluster to connect to if Ray is not yet initialised (see :func:`init_ray`).
         max_attempts: Attempts per chunk before giving up on it.
         chunks_per_actor: Chunks queued on an actor at once (2: the next one is there when one ends).
@@ -187,10 +187,10 @@ class RayBackend:
             raise ValueError(
                 f"need max_attempts >= 1 and chunks_per_actor >= 1, got {max_attempts}, {chunks_per_actor}"
             )
-        self.workers = max(int(workers), 1)
         self.max_attempts = max_attempts
         self.chunks_per_actor = chunks_per_actor
-        cpus = init_ray(address, self.workers)
+        cpus = init_ray(address, workers if workers > 0 else None)
+        self.workers = int(workers) if workers > 0 else max(cpus, 1)  # 0: one actor per CPU of the cluster
         if cpus < self.workers:  # more actors would wait for a CPU, and the chunks sent to them with them
             warnings.warn(
                 f"the Ray cluster has {cpus} CPUs but workers={self.workers}: starting {max(cpus, 1)} actors",

@@ -320,8 +320,8 @@ class RolloutEngine:
         policy: An SB3 model, a path to an SB3 ``.zip``, a callable ``obs -> action`` or a
             :class:`~advgym.policies.Policy`.
         env: An env id, a zero-argument env factory or an env instance (see :mod:`advgym.envs`).
-        workers: Worker processes; default ``os.cpu_count()``. ``1`` (or ``0``) runs episodes in
-            this process, with no start-up cost.
+        workers: Worker processes; default ``os.cpu_count()`` (with ``backend="ray"``: one actor per
+            CPU of the cluster). ``1`` (or ``0``) runs episodes in this process, with no start-up cost.
         deterministic: Deterministic actions (default); otherwise sampled, seeded by each episode's seed.
         progress: Show a tqdm bar with the episode and failure counts.
         backend: ``"local"`` (processes on this machine) or ``"ray"`` (``advgym.ray_backend``).
@@ -354,6 +354,8 @@ class RolloutEngine:
     ) -> None:
         if backend not in ("local", "ray"):
             raise ValueError(f"unknown backend {backend!r}; use 'local' (processes on this machine) or 'ray'")
+        # Ray with workers=None: one actor per CPU of the cluster (known once connected, below).
+        cluster_wide = backend == "ray" and workers is None
         self.workers = (os.cpu_count() or 1) if workers is None else max(int(workers), 1)
         self.policy = load_policy(policy, deterministic=deterministic)
         self.env = make_env(env)
@@ -365,7 +367,8 @@ class RolloutEngine:
         spec = None
         if self.workers > 1 or backend != "local":  # other backends always run episodes elsewhere
             spec = EnvSpec(env_id=env) if isinstance(env, str) else env_spec(env)
-        self._backend = _make_backend(backend, self.policy, self.env, spec, self.workers)
+        self._backend = _make_backend(backend, self.policy, self.env, spec, 0 if cluster_wide else self.workers)
+        self.workers = self._backend.workers
 
     @property
     def backend(self) -> Backend:

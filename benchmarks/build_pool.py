@@ -70,10 +70,12 @@ def prepare(directory: Path, env_id: str, agent: Agent, seed: int, block_size: i
                     f"pool {directory} was built with {key}={meta.get(key)!r}, not {value!r}; "
                     "use another --out directory (or delete the pool to rebuild it)"
                 )
-        limits = {"min_episodes": agent.min_episodes, "min_failures": agent.min_failures,
-                  "max_episodes": agent.max_episodes}  # fmt: skip
-        if any(meta.get(k) != v for k, v in limits.items()):
-            meta.update(limits)
+        # The same policy file may have moved (a final model kept as a checkpoint of a longer run) or
+        # been re-tagged (rescale_progress): its θ and paths follow the agent, not the first build.
+        current = {"agent": agent.name, **info, "min_episodes": agent.min_episodes,
+                   "min_failures": agent.min_failures, "max_episodes": agent.max_episodes}  # fmt: skip
+        if any(meta.get(k) != v for k, v in current.items()):
+            meta.update(current)
             write_meta(directory, meta)
         return meta
     env = make_env(env_id)

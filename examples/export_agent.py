@@ -6,6 +6,7 @@ the resume state. If training was stopped before ``total_timesteps``, progress Î
 against the steps actually trained, so that progress 1 is the exported final model.
 
     python examples/export_agent.py runs/humanoid examples/agents/humanoid --checkpoints 4
+    python examples/export_agent.py runs/humanoid examples/agents/humanoid --keep 250000,1250000,3000000
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import numpy as np
 from advgym.dataset import FailureDataset, write_meta, write_shard
 
 
-def export(run_dir: Path, out_dir: Path, checkpoints: int) -> None:
+def export(run_dir: Path, out_dir: Path, checkpoints: int, keep_timesteps: list[int] | None = None) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     for name in ("model.zip", "model.obs_norm.npz", "config.json"):
         if (run_dir / name).is_file():
@@ -39,8 +40,16 @@ def export(run_dir: Path, out_dir: Path, checkpoints: int) -> None:
     index_path = run_dir / "checkpoints" / "index.json"
     if index_path.is_file() and checkpoints > 0:
         index = json.loads(index_path.read_text())
-        keep = [index[int(i)] for i in np.unique(np.linspace(0, len(index) - 1, checkpoints).round())]
+        if keep_timesteps:
+            missing = sorted(set(keep_timesteps) - {int(e["timesteps"]) for e in index})
+            if missing:
+                raise SystemExit(f"error: {index_path} has no checkpoint at timesteps {missing}")
+            keep = [e for e in index if int(e["timesteps"]) in keep_timesteps]
+        else:
+            keep = [index[int(i)] for i in np.unique(np.linspace(0, len(index) - 1, checkpoints).round())]
         (out_dir / "checkpoints").mkdir(exist_ok=True)
+        for stale in (out_dir / "checkpoints").glob("ckpt-*"):  # from an earlier export
+            stale.unlink()
         for entry in keep:
             entry["progress"] = min(entry["timesteps"] / trained, 1.0)
             for src in (run_dir / "checkpoints").glob(entry["path"].removesuffix(".zip") + ".*"):
@@ -55,5 +64,9 @@ if __name__ == "__main__":
     parser.add_argument("run_dir", type=Path)
     parser.add_argument("out_dir", type=Path)
     parser.add_argument("--checkpoints", type=int, default=4, help="checkpoints kept, spread evenly (default: 4)")
+    parser.add_argument(
+        "--keep", default="", help="comma-separated timesteps of the checkpoints to keep (instead of --checkpoints)"
+    )
     args = parser.parse_args()
-    export(args.run_dir, args.out_dir, args.checkpoints)
+    keep = [int(t) for t in args.keep.split(",") if t.strip()]
+    export(args.run_dir, args.out_dir, args.checkpoints, keep)

@@ -127,7 +127,9 @@ def test_ppo_outcomes_identical_to_local(ray_instance, ppo_zip: Path, tmp_path: 
 
 def test_estimates_identical_to_local(ray_instance) -> None:
     local = RolloutEngine(rate_policy, ENV_ID, workers=1, progress=False)
-    with RolloutEngine(rate_policy, ENV_ID, workers=2, progress=False, backend="ray") as remote:
+    # workers=None: one actor per CPU of the cluster, not of this machine.
+    with RolloutEngine(rate_policy, ENV_ID, progress=False, backend="ray") as remote:
+        assert remote.workers == int(ray_instance.cluster_resources()["CPU"])
         for estimator in (VMCEstimator(), AVFEstimator(EdgeAVF(), pilot_samples=2000)):
             expected = estimator.estimate(rate_policy, ENV_ID, episodes=60, seed=5, engine=local)
             got = estimator.estimate(rate_policy, ENV_ID, episodes=60, seed=5, engine=remote)
