@@ -5,6 +5,9 @@
     <run>/model.zip                      the final agent (the training scripts save it)
     <run>/dataset/meta.json, shard-*.npz the FailureDataset; meta.json names env_id and env_config
     <run>/checkpoints/ckpt-*.zip         checkpoints, tagged with their θ in checkpoints/index.json
+    <run>/evaluation.json                optional: {"env_config": {...}}, the P_X to evaluate under
+                                         when it differs from the one trained on (written by hand or
+                                         by examples/export_agent.py --eval-env-config)
 
 so ``advgym-evaluate --policy <run>/model.zip`` (or a checkpoint) needs nothing else:
 :func:`resolve_inputs` fills in the env id, ``gym.make`` keyword arguments, the data and, for a
@@ -20,6 +23,7 @@ Example:
 
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -59,6 +63,21 @@ def find_run_dir(policy: Path) -> Path | None:
     return None
 
 
+EVALUATION_FILE = "evaluation.json"
+"""A run directory's optional evaluation configuration: ``{"env_config": {...}}``."""
+
+
+def read_evaluation_config(path: Path) -> dict[str, Any]:
+    """The ``env_config`` of a run's ``evaluation.json``, checked."""
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from e
+    if not isinstance(data, dict) or not isinstance(data.get("env_config"), dict):
+        raise ValueError(f'{path}: expected {{"env_config": {{...}}}}, got {data!r}')
+    return dict(data["env_config"])
+
+
 def resolve_inputs(
     policy: str | os.PathLike[str],
     env: str | None = None,
@@ -67,6 +86,9 @@ def resolve_inputs(
     avf: str | os.PathLike[str] | None = None,
 ) -> EvaluationInputs:
     """Fill in what is not given from the policy's run directory.
+
+    The env configuration is ``env_config`` if given, else the run's ``evaluation.json``, else the
+    one the dataset was recorded with.
 
     Raises:
         FileNotFoundError: the policy, data or AVF path does not exist.
@@ -95,7 +117,12 @@ def resolve_inputs(
         raise ValueError(f"unknown env id {env_id!r}; registered advgym ids: {known}")
     if data_env is not None and data_env != env_id:
         raise ValueError(f"the dataset {data_dir} was recorded on {data_env}, not {env_id}; pass data from {env_id}")
-    config = dict(env_config) if env_config is not None else dict((meta or {}).get("env_config") or {})
+    if env_config is not None:
+        config = dict(env_config)
+    elif run_dir is not None and (run_dir / EVALUATION_FILE).is_file():
+        config = read_evaluation_config(run_dir / EVALUATION_FILE)
+    else:
+        config = dict((meta or {}).get("env_config") or {})
     avf_path = Path(avf) if avf is not None else None
     if avf_path is not None and not avf_path.exists():
         raise FileNotFoundError(f"AVF {avf_path} does not exist; pass a directory written by AVF.save")

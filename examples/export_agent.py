@@ -6,7 +6,8 @@ the resume state. If training was stopped before ``total_timesteps``, progress Î
 against the steps actually trained, so that progress 1 is the exported final model.
 
     python examples/export_agent.py runs/humanoid examples/agents/humanoid --checkpoints 4
-    python examples/export_agent.py runs/humanoid examples/agents/humanoid --keep 250000,1250000,3000000
+    python examples/export_agent.py runs/humanoid examples/agents/humanoid --keep 250000,1250000,3000000 \
+        --eval-env-config '{}'   # evaluate under the domain's default P_X, not the training one
 """
 
 from __future__ import annotations
@@ -21,7 +22,13 @@ import numpy as np
 from advgym.dataset import FailureDataset, write_meta, write_shard
 
 
-def export(run_dir: Path, out_dir: Path, checkpoints: int, keep_timesteps: list[int] | None = None) -> None:
+def export(
+    run_dir: Path,
+    out_dir: Path,
+    checkpoints: int,
+    keep_timesteps: list[int] | None = None,
+    eval_env_config: dict | None = None,
+) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     for name in ("model.zip", "model.obs_norm.npz", "config.json"):
         if (run_dir / name).is_file():
@@ -55,6 +62,8 @@ def export(run_dir: Path, out_dir: Path, checkpoints: int, keep_timesteps: list[
             for src in (run_dir / "checkpoints").glob(entry["path"].removesuffix(".zip") + ".*"):
                 shutil.copy2(src, out_dir / "checkpoints" / src.name)
         (out_dir / "checkpoints" / "index.json").write_text(json.dumps(keep, indent=2))
+    if eval_env_config is not None:  # the P_X to evaluate under, when it is not the one trained on
+        (out_dir / "evaluation.json").write_text(json.dumps({"env_config": eval_env_config}, indent=2))
     failures = int(dataset.failure.sum())
     print(f"exported {len(dataset)} episodes ({failures} failures) trained for {trained} steps to {out_dir}")
 
@@ -67,6 +76,11 @@ if __name__ == "__main__":
     parser.add_argument(
         "--keep", default="", help="comma-separated timesteps of the checkpoints to keep (instead of --checkpoints)"
     )
+    parser.add_argument(
+        "--eval-env-config",
+        help="JSON env configuration to evaluate under (written to evaluation.json), e.g. '{}' for the defaults",
+    )
     args = parser.parse_args()
     keep = [int(t) for t in args.keep.split(",") if t.strip()]
-    export(args.run_dir, args.out_dir, args.checkpoints, keep)
+    eval_config = json.loads(args.eval_env_config) if args.eval_env_config is not None else None
+    export(args.run_dir, args.out_dir, args.checkpoints, keep, eval_config)

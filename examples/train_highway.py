@@ -33,6 +33,7 @@ class Config:
     max_noise: float = field(default=0.4, metadata={"help": "largest sub-env exploration noise (ε)"})
     seed: int = field(default=0, metadata={"help": "seed of envs, noise and PPO"})
     checkpoint_freq: int = field(default=5_000, metadata={"help": "timesteps between tagged checkpoints"})
+    anneal_lr: bool = field(default=True, metadata={"help": "decay the learning rate linearly to 0 over the run"})
     gamma: float = field(default=0.9, metadata={"help": "PPO discount (0.9: about 10 s of look-ahead at 1 Hz)"})
     env_config: str = field(
         default="{}", metadata={"help": "JSON domain configuration, e.g. '{\"collision_reward\": -5}'"}
@@ -40,6 +41,16 @@ class Config:
     continue_training: bool = field(
         default=False, metadata={"help": "continue from <run-dir>/model.zip, appending to its dataset"}
     )
+
+
+class LinearSchedule:
+    """``value`` at the start of ``learn``, decaying linearly to 0 at its end (SB3's progress_remaining)."""
+
+    def __init__(self, value: float) -> None:
+        self.value = value
+
+    def __call__(self, progress_remaining: float) -> float:
+        return self.value * progress_remaining
 
 
 def main(config: Config) -> Path:
@@ -71,7 +82,7 @@ def main(config: Config) -> Path:
         n_steps=512 // config.n_envs,
         batch_size=64,
         n_epochs=10,
-        learning_rate=5e-4,
+        learning_rate=LinearSchedule(5e-4) if config.anneal_lr else 5e-4,
         gamma=0.8,
         policy_kwargs=dict(net_arch=dict(pi=[256, 256], vf=[256, 256])),
         tensorboard_log=str(run_dir / "tb"),

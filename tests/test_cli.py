@@ -299,3 +299,17 @@ def test_stochastic_failures_replay_with_their_seed(run_dir: Path, evaluation: t
     command = shlex.split(rows[0]["command"])
     assert "--stochastic" in command
     assert replay_main(command[1:]) == 0
+
+
+def test_evaluation_json_sets_the_p_x_to_evaluate_under(run_dir: Path, tmp_path: Path) -> None:
+    from advgym.rundir import resolve_inputs
+
+    run = tmp_path / "run"
+    shutil.copytree(run_dir, run, ignore=shutil.ignore_patterns("avf-cache"))
+    assert resolve_inputs(run / "model.zip").env_config == {"horizon": 200, "hard_fraction": 0.05}  # trained on
+    (run / "evaluation.json").write_text(json.dumps({"env_config": {"hard_fraction": 0.0}}))
+    assert resolve_inputs(run / "model.zip").env_config == {"hard_fraction": 0.0}
+    assert resolve_inputs(run / "model.zip", env_config={}).env_config == {}  # --env-config wins
+    (run / "evaluation.json").write_text(json.dumps({"hard_fraction": 0.0}))
+    with pytest.raises(ValueError, match=r"evaluation.json: expected"):
+        resolve_inputs(run / "model.zip")
