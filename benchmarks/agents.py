@@ -77,19 +77,30 @@ DOMAINS: dict[str, Domain] = {
         _run_agents("examples/agents/cartpole", "s0", (20_000, 40_000, 60_000, 80_000), final_min_failures=50),
         block_size=1000,
     ),
-    # Committed later in the session: the final model and every checkpoint in its index.json (episodes
-    # are ≈ 0.3–0.6 s each on highway, so pools take hours: run them in the background, resumable).
+    # PPO seed 0, 80k steps, trained with collision_reward -50 and hard_fraction 0.2 (evaluated under
+    # the default P_X). Episodes cost ≈ 0.2–0.35 s here, so these pools stop at 5,000 episodes (not
+    # 20,000; p ≈ 1e-2 is then known to ≈ ±20–30 %), and n0 = 100 keeps 10·n0 candidates per search
+    # episode well inside the pool.
     "highway": Domain(
         "highway",
         "advgym/Highway-v0",
-        _run_agents("examples/agents/highway", "s0", None),
+        _run_agents(
+            "examples/agents/highway",
+            "s0",
+            (10_000, 40_000),
+            final_min_failures=30,
+            min_episodes=5_000,
+            min_failures=30,
+        ),
         block_size=200,
-        n_candidates=1000,
+        n_candidates=100,
     ),
     "humanoid": Domain(
         "humanoid",
         "advgym/HumanoidStand-v0",
-        # ckpt 250k fell in 1000 of its first 1000 episodes (p = 1: nothing to search for), so its
+        # PPO seed 0, 6M steps (3M at a constant learning rate, then 3M annealed to 0), trained under
+        # horizon 300 / 10 % hard shoves and evaluated under the default P_X (200 steps, 1 %).
+        # ckpt 250k fell in 1198 of its first 1200 episodes (p ≈ 1: nothing to search for), so its
         # pool stops at 1000 episodes; the others follow the usual rule.
         tuple(
             replace(a, min_episodes=1000) if a.name == "s0-ckpt250k" else a
