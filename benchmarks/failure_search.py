@@ -45,7 +45,7 @@ RESULTS = REPO / "benchmarks" / "results"
 
 
 def replay_outcomes(agent: AgentPool, seeds: list[int], env_id: str) -> tuple[PrioritizedReplayAdversary, np.ndarray]:
-    """The PR adversary and C of every replay-list entry for each search seed (run for real, cached)."""
+    """The PR adversary and C of the replay list per search seed, up to its first failure (run for real, cached)."""
     adversary = PrioritizedReplayAdversary(agent.train)
     directory = agent.pool.directory
     cache = None if directory is None else directory / "replay.npz"
@@ -60,7 +60,12 @@ def replay_outcomes(agent: AgentPool, seeds: list[int], env_id: str) -> tuple[Pr
     if len(replay):
         with RolloutEngine(pool_policy(REPO / agent.info["policy"]), env_id, workers=1, progress=False) as engine:
             for i, s in enumerate(seeds):
-                outcomes[i] = [o.failure for o in engine.run(replay, episode_seeds(s, len(replay)))]
+                # The search stops at its first failure, so later entries are never needed: they stay
+                # False (a humanoid agent's list holds ~10^4 training failures).
+                for k, o in enumerate(engine.run(replay, episode_seeds(s, len(replay)))):
+                    outcomes[i, k] = o.failure
+                    if o.failure:
+                        break
     if cache is not None:
         np.savez_compressed(cache, key=np.asarray(key), seeds=np.asarray(seeds), failure=outcomes)
     return adversary, outcomes

@@ -49,7 +49,10 @@ class AgentPool:
     def seconds_per_episode(self) -> float:
         """Measured cost of one episode with the library's policy (``load_policy``), from the pool's meta."""
         meta = self.pool.meta
-        return float(meta.get("seconds_per_episode", meta.get("builder_seconds_per_episode", float("nan"))))
+        if "seconds_per_episode" in meta:
+            return float(meta["seconds_per_episode"])
+        # A pool still being built has no verification run yet: its builder's wall time per episode.
+        return float(meta.get("builder_seconds_per_episode", self.pool.wall_time_s / max(len(self.pool), 1)))
 
 
 def load_agents(

@@ -27,16 +27,29 @@ RESULTS = REPO / "benchmarks" / "results"
 
 
 def run_domain(name: str, out: Path, search_seeds: int, pr_seeds: int, trials: int, avf_arch: str,
-               avf_seed: int, pools_root: Path = POOLS, avf_max_steps: int | None = None) -> str | None:  # fmt: skip
-    """Both benchmarks on one domain; returns its Markdown (None if it has no pools)."""
+               avf_seed: int, pools_root: Path = POOLS, avf_max_steps: int | None = None,
+               partial: bool = False) -> str | None:  # fmt: skip
+    """Both benchmarks on one domain; returns its Markdown (None if it has no pools).
+
+    ``partial``: also use pools short of their size rule (their N and F are in the tables).
+    """
     domain = get_domain(name)
-    agents = load_agents(domain, pools_root)
+    agents = load_agents(domain, pools_root, complete_only=not partial)
     if not agents:
         print(f"[{name}] no pools under {pools_root / name}; build them with benchmarks/build_pool.py --domain {name}")
         return None
     start = time.perf_counter()
+    fitted = []
     for agent in agents:
-        fit_avf(agent, avf_arch, avf_seed, avf_max_steps)
+        try:
+            fit_avf(agent, avf_arch, avf_seed, avf_max_steps)
+        except ValueError as e:  # e.g. training data with failures only (an agent that always fails)
+            print(f"[{name}/{agent.name}] left out of the tables: {e}")
+            continue
+        fitted.append(agent)
+    agents = fitted
+    if not agents:
+        return None
     search = failure_search.run(name, search_seeds, pr_seeds, avf_arch=avf_arch, avf_seed=avf_seed, agents=agents)
     risk = risk_estimation.run(name, trials, avf_arch=avf_arch, avf_seed=avf_seed, agents=agents)
     out.mkdir(parents=True, exist_ok=True)
@@ -62,12 +75,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--avf-max-steps", type=int, default=None, help="AVF training steps (default: early stopping)")
     parser.add_argument("--pools", default=str(POOLS), help="root of the pool directories")
     parser.add_argument("--out", default=str(RESULTS))
+    parser.add_argument("--partial", action="store_true",
+                        help="also use pools still short of their size rule (N and F are in the tables)")  # fmt: skip
     args = parser.parse_args(argv)
     out = Path(args.out)
     sections = []
     for name in args.domain or list(DOMAINS):
         text = run_domain(name, out, args.search_seeds, args.pr_seeds, args.trials, args.avf_arch, args.avf_seed,
-                          Path(args.pools), args.avf_max_steps)  # fmt: skip
+                          Path(args.pools), args.avf_max_steps, args.partial)  # fmt: skip
         if text:
             sections.append(text)
     command = " ".join(["python benchmarks/run_all.py", *(argv if argv is not None else sys.argv[1:])])

@@ -6,8 +6,7 @@ progress), ``dataset/`` (the training-time FailureDataset) and ``tb/`` (TensorBo
     python examples/train_highway.py --run-dir runs/highway --seed 0
 
 highway-env is slow (≈ 50–150 steps/s here), so this takes tens of minutes; the hyperparameters
-(n_steps 512 per update, lr 5e-4) are the ones that learn highway-fast quickly; γ is 0.9 rather
-than their 0.8 so that a crash 5–10 s ahead still weighs on the decision.
+(n_steps 512 per update, lr 5e-4, γ 0.8) are the ones that learn highway-fast quickly.
 """
 
 from __future__ import annotations
@@ -34,7 +33,7 @@ class Config:
     seed: int = field(default=0, metadata={"help": "seed of envs, noise and PPO"})
     checkpoint_freq: int = field(default=5_000, metadata={"help": "timesteps between tagged checkpoints"})
     anneal_lr: bool = field(default=True, metadata={"help": "decay the learning rate linearly to 0 over the run"})
-    gamma: float = field(default=0.9, metadata={"help": "PPO discount (0.9: about 10 s of look-ahead at 1 Hz)"})
+    gamma: float = field(default=0.8, metadata={"help": "PPO discount (0.8: about 5 s of look-ahead at 1 Hz)"})
     env_config: str = field(
         default="{}", metadata={"help": "JSON domain configuration, e.g. '{\"collision_reward\": -5}'"}
     )
@@ -83,7 +82,7 @@ def main(config: Config) -> Path:
         batch_size=64,
         n_epochs=10,
         learning_rate=LinearSchedule(5e-4) if config.anneal_lr else 5e-4,
-        gamma=0.8,
+        gamma=config.gamma,
         policy_kwargs=dict(net_arch=dict(pi=[256, 256], vf=[256, 256])),
         tensorboard_log=str(run_dir / "tb"),
         seed=config.seed,
