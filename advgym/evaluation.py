@@ -17,6 +17,7 @@ Example:
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from collections.abc import Callable
@@ -27,11 +28,11 @@ from typing import Any
 import numpy as np
 
 from advgym.adversaries import AVFAdversary, PrioritizedReplayAdversary, SearchResult, VMCAdversary
-from advgym.dataset import FailureDataset
+from advgym.dataset import FailureDataset, atomic_write_json
 from advgym.envs import EnvSpec, get_initial_condition_wrapper
 from advgym.estimators import AVFEstimator, Estimate, ProposalPlan, VMCEstimator, vmc_estimate
 from advgym.policies import Policy, detect_algorithm, load_policy
-from advgym.resume import CachedEngine, EpisodeLog, context_key, file_sha256, load_or_fit_avf
+from advgym.resume import CachedEngine, EpisodeLog, context_key, dataset_fingerprint, file_sha256, load_or_fit_avf
 from advgym.rollout import EpisodeOutcome, RolloutEngine
 from advgym.rundir import EvaluationInputs, default_out_dir, find_run_dir, resolve_inputs
 from advgym.selection import SelectionResult, checkpoints_from_index
@@ -52,6 +53,8 @@ DEFAULT_EPISODES = {"advgym/CartPole-v0": 500, "advgym/Highway-v0": 200, "advgym
 FALLBACK_EPISODES = 300
 EPISODE_LOG = "episodes.jsonl"
 AVF_DIR = "avf"
+AVF_DATA_FILE = "avf-data.json"
+"""Beside ``avf/``: the fingerprint of the data it was fitted on, so a rerun reuses it only for the same data."""
 
 
 @dataclass
@@ -141,6 +144,22 @@ def _check_dataset(dataset: FailureDataset, names: tuple[str, ...], env_id: str,
         )
 
 
+def _data_fingerprint(inputs: EvaluationInputs) -> str | None:
+    return dataset_fingerprint(inputs.data_dir) if inputs.data_dir is not None else None
+
+
+def _saved_avf_data(out_dir: Path) -> str | None:
+    """The data fingerprint a previous run saved beside its AVF ("missing" if it saved none)."""
+    path = out_dir / AVF_DATA_FILE
+    if not path.is_file():
+        return "missing"
+    try:
+        value = json.loads(path.read_text()).get("data_fingerprint")
+    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError):
+        return "missing"
+    return value if value is None or isinstance(value, str) else "missing"
+
+
 def _obtain_avf(
     inputs: EvaluationInputs,
     dataset: FailureDataset | None,
@@ -155,7 +174,7 @@ def _obtain_avf(
     saved = out_dir / AVF_DIR
     if inputs.avf_path is not None:
         return AVF.load(inputs.avf_path, device=device), {"source": "given", "path": str(inputs.avf_path)}
-    if (saved / "avf.json").is_file():
+    if (saved / "avf.json").is_file() and _saved_avf_data(out_dir) == _data_fingerprint(inputs):
         avf = AVF.load(saved, device=device)
         if getattr(avf, "arch", arch) == arch:
             return avf, {"source": "resumed", "path": str(saved)}
@@ -247,7 +266,8 @@ def evaluate(
     result.avf, result.avf_info = avf, info
     out.mkdir(parents=True, exist_ok=True)
     if info["source"] != "resumed":
-        avf.save(out / AVF_DIR)  # a rerun of this evaluation uses exactly this AVF
+        avf.save(out / AVF_DIR)  # a rerun of this evaluation on the same data uses exactly this AVF
+        atomic_write_json(out / AVF_DATA_FILE, {"data_fingerprint": _data_fingerprint(inputs)})
     with EpisodeLog(out / EPISODE_LOG) as log:
         if mode == "select":
             _select(result, policy, env, log, episodes, alpha, seed, workers, deterministic, compare_vmc, device,

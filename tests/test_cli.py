@@ -313,3 +313,23 @@ def test_evaluation_json_sets_the_p_x_to_evaluate_under(run_dir: Path, tmp_path:
     (run / "evaluation.json").write_text(json.dumps({"hard_fraction": 0.0}))
     with pytest.raises(ValueError, match=r"evaluation.json: expected"):
         resolve_inputs(run / "model.zip")
+
+
+def test_rerun_on_other_data_refits_the_avf(evaluation: tuple[Path, list[str], str], run_dir: Path,
+                                            tmp_path: Path) -> None:  # fmt: skip
+    full_out, full_args, _ = evaluation
+    out = tmp_path / "out"
+    shutil.copytree(full_out, out)
+    args = [a if a != str(full_out) else str(out) for a in full_args] + ["--mode", "search"]
+    assert main(args) == 0  # same data: the saved AVF is reused
+    assert json.loads((out / "report.json").read_text())["avf"]["source"] == "resumed"
+    # The run's data changed (here: half of it) since that AVF was fitted: it must not be reused.
+    data = FailureDataset.load(run_dir / "dataset")
+    data.subset(np.arange(len(data)) % 2 == 0).save(tmp_path / "half")
+    assert main([*args, "--data", str(tmp_path / "half")]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["avf"]["source"] in ("fitted", "cache")
+    assert (
+        report["avf"]["fit_report"]["n_train"] + report["avf"]["fit_report"]["n_held_out"]
+        == len(data) // 2 + len(data) % 2
+    )
