@@ -317,12 +317,7 @@ def rescale_progress(run_dir: str | Path, total_timesteps: int) -> int:
     column = list(meta["theta_names"]).index("progress")
     episodes = 0
     for shard in sorted(dataset_dir.glob("shard-*.npz")):
-        arrays = read_shard(shard, meta)
-        with np.load(shard, allow_pickle=False) as data:
-            arrays.update({k: data[k] for k in data.files if k not in arrays})
-        if "timestep" not in arrays:
-            raise ValueError(f"{shard}: shard has no 'timestep' array, so its progress cannot be rescaled")
-        arrays["theta"] = arrays["theta"].copy()
+        arrays = read_shard(shard, meta)  # checked, with every array of the format (timestep included)
         arrays["theta"][:, column] = np.minimum(arrays["timestep"] / total_timesteps, 1.0)
         write_shard(shard, arrays)
         episodes += len(arrays["theta"])
@@ -332,7 +327,6 @@ def rescale_progress(run_dir: str | Path, total_timesteps: int) -> int:
         for entry in index:
             entry["progress"] = min(entry["timesteps"] / total_timesteps, 1.0)
         atomic_write_json(index_path, index)
-    meta.pop("format_version", None)
     write_meta(dataset_dir, {**meta, "total_timesteps": int(total_timesteps)})
     return episodes
 

@@ -144,10 +144,6 @@ def _check_dataset(dataset: FailureDataset, names: tuple[str, ...], env_id: str,
         )
 
 
-def _data_fingerprint(inputs: EvaluationInputs) -> str | None:
-    return dataset_fingerprint(inputs.data_dir) if inputs.data_dir is not None else None
-
-
 def _saved_avf_data(out_dir: Path) -> str | None:
     """The data fingerprint a previous run saved beside its AVF ("missing" if it saved none)."""
     path = out_dir / AVF_DATA_FILE
@@ -163,6 +159,7 @@ def _saved_avf_data(out_dir: Path) -> str | None:
 def _obtain_avf(
     inputs: EvaluationInputs,
     dataset: FailureDataset | None,
+    fingerprint: str | None,
     out_dir: Path,
     arch: str,
     device: str,
@@ -174,7 +171,7 @@ def _obtain_avf(
     saved = out_dir / AVF_DIR
     if inputs.avf_path is not None:
         return AVF.load(inputs.avf_path, device=device), {"source": "given", "path": str(inputs.avf_path)}
-    if (saved / "avf.json").is_file() and _saved_avf_data(out_dir) == _data_fingerprint(inputs):
+    if (saved / "avf.json").is_file() and _saved_avf_data(out_dir) == fingerprint:
         avf = AVF.load(saved, device=device)
         if getattr(avf, "arch", arch) == arch:
             return avf, {"source": "resumed", "path": str(saved)}
@@ -260,14 +257,15 @@ def evaluate(
     timings["setup_s"] = time.perf_counter() - start
     # Every mode uses the AVF: search and estimation with it, selection ranks by its estimates.
     t = time.perf_counter()
-    avf, info = _obtain_avf(inputs, dataset, out, arch, device, progress)
+    fingerprint = dataset_fingerprint(inputs.data_dir) if inputs.data_dir is not None else None
+    avf, info = _obtain_avf(inputs, dataset, fingerprint, out, arch, device, progress)
     avf.check_compatible(names, inputs.env_id)
     timings["avf_s"] = time.perf_counter() - t
     result.avf, result.avf_info = avf, info
     out.mkdir(parents=True, exist_ok=True)
     if info["source"] != "resumed":
         avf.save(out / AVF_DIR)  # a rerun of this evaluation on the same data uses exactly this AVF
-        atomic_write_json(out / AVF_DATA_FILE, {"data_fingerprint": _data_fingerprint(inputs)})
+        atomic_write_json(out / AVF_DATA_FILE, {"data_fingerprint": fingerprint})
     with EpisodeLog(out / EPISODE_LOG) as log:
         if mode == "select":
             _select(result, policy, env, log, episodes, alpha, seed, workers, deterministic, compare_vmc, device,

@@ -32,7 +32,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from advgym.dataset import read_meta
+from advgym.dataset import atomic_write_json, read_meta
 from advgym.selection import checkpoints_from_index
 
 
@@ -76,6 +76,13 @@ def read_evaluation_config(path: Path) -> dict[str, Any]:
     if not isinstance(data, dict) or not isinstance(data.get("env_config"), dict):
         raise ValueError(f'{path}: expected {{"env_config": {{...}}}}, got {data!r}')
     return dict(data["env_config"])
+
+
+def write_evaluation_config(run_dir: str | os.PathLike[str], env_config: dict[str, Any]) -> Path:
+    """Write ``<run_dir>/evaluation.json``: evaluate the run's policies under ``env_config``."""
+    path = Path(run_dir) / EVALUATION_FILE
+    atomic_write_json(path, {"env_config": dict(env_config)})
+    return path
 
 
 def resolve_inputs(

@@ -29,18 +29,21 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
-from stable_baselines3 import PPO
 
 import advgym
 from advgym.envs import get_initial_condition_wrapper
 from advgym.ray_backend import init_ray
 from advgym.rollout import EpisodeOutcome, RolloutEngine, episode_seeds
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_rollout import format_row, make_model
 
 DEFAULT_EPISODES = {"advgym/CartPole-v0": 200, "advgym/Highway-v0": 24}
 TRAIN_STEPS = {"advgym/CartPole-v0": 2048, "advgym/Highway-v0": 0}  # untrained PPO drives (and crashes) too
@@ -49,16 +52,6 @@ CONFIGS = [("local", 1), ("local", 2), ("ray", 1), ("ray", 2)]
 
 def constant_action(obs: np.ndarray) -> int:
     return 0
-
-
-def make_model(env_id: str, directory: Path) -> Path:
-    """PPO with the default MlpPolicy (64x64), trained briefly so that CartPole episodes are long."""
-    model = PPO("MlpPolicy", gym.make(env_id), n_steps=512, batch_size=64, seed=0, device="cpu")
-    if TRAIN_STEPS.get(env_id, 0):
-        model.learn(TRAIN_STEPS[env_id])
-    path = directory / f"{env_id.replace('/', '_')}.zip"
-    model.save(path)
-    return path
 
 
 def timed_run(
@@ -78,7 +71,7 @@ def timed_run(
 
 
 def bench_env(env_id: str, episodes: int, directory: Path) -> dict:
-    path = make_model(env_id, directory)
+    path = make_model(env_id, directory, TRAIN_STEPS)
     env = gym.make(env_id)
     xs = get_initial_condition_wrapper(env).sample_initial_conditions(episodes, np.random.default_rng(0))
     seeds = episode_seeds(0, episodes)
@@ -144,12 +137,11 @@ def main() -> None:
     cpus = init_ray(workers=2)
     print(f"Ray ({cpus} CPUs) ready in {time.perf_counter() - start:.1f} s", flush=True)
     rows = [bench_overhead(args.overhead_episodes)]
-    print("  ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in rows[-1].items()), flush=True)
+    print(format_row(rows[-1]), flush=True)
     with tempfile.TemporaryDirectory() as tmp:
         for env_id in env_ids:
             rows.append(bench_env(env_id, args.episodes or DEFAULT_EPISODES.get(env_id, 100), Path(tmp)))
-            parts = [f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in rows[-1].items()]
-            print("  ".join(parts), flush=True)
+            print(format_row(rows[-1]), flush=True)
     print(f"load average after {os.getloadavg()}")
     print("eps_per_s: wall-clock episodes/s, pool started; overhead: Ray's extra wall-clock time per episode")
     if args.out:

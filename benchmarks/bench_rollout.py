@@ -36,14 +36,19 @@ DEFAULT_EPISODES = {"advgym/CartPole-v0": 200, "advgym/Highway-v0": 60}
 TRAIN_STEPS = {"advgym/CartPole-v0": 4096, "advgym/Highway-v0": 0}  # untrained PPO drives (and crashes) too
 
 
-def make_model(env_id: str, directory: Path) -> Path:
+def make_model(env_id: str, directory: Path, train_steps: dict[str, int] = TRAIN_STEPS) -> Path:
     """PPO with the default MlpPolicy (64x64), trained briefly so that CartPole episodes are long."""
     model = PPO("MlpPolicy", gym.make(env_id), n_steps=512, batch_size=64, seed=0, device="cpu")
-    if TRAIN_STEPS.get(env_id, 0):
-        model.learn(TRAIN_STEPS[env_id])
+    if train_steps.get(env_id, 0):
+        model.learn(train_steps[env_id])
     path = directory / f"{env_id.replace('/', '_')}.zip"
     model.save(path)
     return path
+
+
+def format_row(row: dict) -> str:
+    """One result row as ``key=value`` pairs, floats to 3 significant digits."""
+    return "  ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items())
 
 
 def raw_loop(model: PPO, env: gym.Env, xs: np.ndarray, seeds: np.ndarray) -> list[tuple[bool, float, int]]:
@@ -125,8 +130,7 @@ def main() -> None:
         for env_id in env_ids:
             row = bench_env(env_id, args.episodes or DEFAULT_EPISODES.get(env_id, 100), args.workers, Path(tmp))
             rows.append(row)
-            parts = [f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()]
-            print("  ".join(parts), flush=True)
+            print(format_row(row), flush=True)
     print(f"load average after {os.getloadavg()}")
     print("eps_per_s: wall-clock episodes/s; cpu_ms_per_ep: CPU time per episode over all our processes")
     if args.out:

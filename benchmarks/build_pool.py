@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from advgym.envs import get_initial_condition_wrapper, make_env
+from advgym.resume import file_sha256
 from advgym.rollout import RolloutEngine
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -42,7 +43,6 @@ from outcome_pool import (
     block_inputs,
     done_blocks,
     read_meta,
-    sha256,
     write_block,
     write_meta,
 )
@@ -60,7 +60,7 @@ def _versions() -> dict[str, str]:
 def prepare(directory: Path, env_id: str, agent: Agent, seed: int, block_size: int) -> dict[str, Any]:
     """Write meta.json for a new pool, or check an existing one was built with the same agent and settings."""
     info = agent_info(agent.policy)
-    digest = sha256(REPO / info["policy"])
+    digest = file_sha256(REPO / info["policy"])
     wanted = {"env_id": env_id, "policy_sha256": digest, "seed": seed, "block_size": block_size}
     if (directory / META_FILE).is_file():
         meta = read_meta(directory)

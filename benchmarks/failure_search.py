@@ -36,9 +36,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from agents import REPO, get_domain
 from fast_policy import pool_policy
 from harness import AgentPool, fit_avf, fit_report, load_agents
-from outcome_pool import sha256
 
 from advgym.adversaries import AVFAdversary, PrioritizedReplayAdversary, VMCAdversary
+from advgym.resume import file_sha256
 from advgym.rollout import RolloutEngine, episode_seeds
 
 RESULTS = REPO / "benchmarks" / "results"
@@ -49,7 +49,7 @@ def replay_outcomes(agent: AgentPool, seeds: list[int], env_id: str) -> tuple[Pr
     adversary = PrioritizedReplayAdversary(agent.train)
     directory = agent.pool.directory
     cache = None if directory is None else directory / "replay.npz"
-    key = f"{sha256(REPO / agent.info['policy'])}:{len(agent.train)}:{agent.info['timesteps']}"
+    key = f"{file_sha256(REPO / agent.info['policy'])}:{len(agent.train)}:{agent.info['timesteps']}"
     if cache is not None and cache.is_file():
         with np.load(cache, allow_pickle=False) as data:
             if str(data["key"]) == key and set(seeds) <= set(data["seeds"].tolist()):

@@ -52,7 +52,7 @@ class AgentPool:
         if "seconds_per_episode" in meta:
             return float(meta["seconds_per_episode"])
         # A pool still being built has no verification run yet: its builder's wall time per episode.
-        return float(meta.get("builder_seconds_per_episode", self.pool.wall_time_s / max(len(self.pool), 1)))
+        return self.pool.wall_time_s / max(len(self.pool), 1)
 
 
 def load_agents(

@@ -20,7 +20,6 @@ fraction exactly.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from dataclasses import dataclass, field
@@ -45,15 +44,6 @@ _ARRAYS = {
     "episode_return": np.float32,
     "length": np.int32,
 }
-
-
-def sha256(path: str | os.PathLike[str]) -> str:
-    """Hex SHA-256 of a file (identifies the agent a pool was built with)."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def block_path(directory: Path, block: int) -> Path:

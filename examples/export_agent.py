@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from advgym.dataset import FailureDataset, write_meta, write_shard
+from advgym.rundir import write_evaluation_config
 
 
 def export(
@@ -63,7 +64,7 @@ def export(
                 shutil.copy2(src, out_dir / "checkpoints" / src.name)
         (out_dir / "checkpoints" / "index.json").write_text(json.dumps(keep, indent=2))
     if eval_env_config is not None:  # the P_X to evaluate under, when it is not the one trained on
-        (out_dir / "evaluation.json").write_text(json.dumps({"env_config": eval_env_config}, indent=2))
+        write_evaluation_config(out_dir, eval_env_config)
     failures = int(dataset.failure.sum())
     print(f"exported {len(dataset)} episodes ({failures} failures) trained for {trained} steps to {out_dir}")
 

@@ -18,6 +18,7 @@ from pathlib import Path
 import torch
 from _common import parse_config, save_config
 from stable_baselines3 import PPO
+from stable_baselines3.common.utils import LinearSchedule
 
 from advgym import AVFDataCallback, make_training_env
 
@@ -40,16 +41,6 @@ class Config:
     continue_training: bool = field(
         default=False, metadata={"help": "continue from <run-dir>/model.zip, appending to its dataset"}
     )
-
-
-class LinearSchedule:
-    """``value`` at the start of ``learn``, decaying linearly to 0 at its end (SB3's progress_remaining)."""
-
-    def __init__(self, value: float) -> None:
-        self.value = value
-
-    def __call__(self, progress_remaining: float) -> float:
-        return self.value * progress_remaining
 
 
 def main(config: Config) -> Path:
@@ -81,7 +72,7 @@ def main(config: Config) -> Path:
         n_steps=512 // config.n_envs,
         batch_size=64,
         n_epochs=10,
-        learning_rate=LinearSchedule(5e-4) if config.anneal_lr else 5e-4,
+        learning_rate=LinearSchedule(5e-4, 0.0, 1.0) if config.anneal_lr else 5e-4,
         gamma=config.gamma,
         policy_kwargs=dict(net_arch=dict(pi=[256, 256], vf=[256, 256])),
         tensorboard_log=str(run_dir / "tb"),

@@ -96,9 +96,9 @@ def main(config: Config) -> None:
     save_config(config, run_dir)
     resume_dir = run_dir / "resume"
     resuming = (resume_dir / "state.json").is_file()
-    env_config = json.loads(config.env_config)
-    if resuming:  # continue under the P_X the run was started with
-        env_config = read_meta(run_dir / "dataset")["env_config"]
+    recorded = read_meta(run_dir / "dataset") if resuming else None
+    # A resumed run continues under the P_X it was started with.
+    env_config = recorded["env_config"] if recorded is not None else json.loads(config.env_config)
     env = VecNormalize(
         make_training_env(
             "advgym/HumanoidStand-v0",
@@ -121,7 +121,7 @@ def main(config: Config) -> None:
         print(f"resuming at {state['num_timesteps']} timesteps, {remaining} to go")
         # Episodes recorded after the last resumable save would be recorded twice: drop them.
         _drop_shards_after(run_dir / "dataset", state["num_timesteps"])
-        if read_meta(run_dir / "dataset")["total_timesteps"] != config.total_timesteps:  # a longer run
+        if recorded["total_timesteps"] != config.total_timesteps:  # a longer run
             rescale_progress(run_dir, config.total_timesteps)
     else:
         model = PPO(

@@ -302,12 +302,12 @@ def test_stochastic_failures_replay_with_their_seed(run_dir: Path, evaluation: t
 
 
 def test_evaluation_json_sets_the_p_x_to_evaluate_under(run_dir: Path, tmp_path: Path) -> None:
-    from advgym.rundir import resolve_inputs
+    from advgym.rundir import resolve_inputs, write_evaluation_config
 
     run = tmp_path / "run"
     shutil.copytree(run_dir, run, ignore=shutil.ignore_patterns("avf-cache"))
     assert resolve_inputs(run / "model.zip").env_config == {"horizon": 200, "hard_fraction": 0.05}  # trained on
-    (run / "evaluation.json").write_text(json.dumps({"env_config": {"hard_fraction": 0.0}}))
+    write_evaluation_config(run, {"hard_fraction": 0.0})
     assert resolve_inputs(run / "model.zip").env_config == {"hard_fraction": 0.0}
     assert resolve_inputs(run / "model.zip", env_config={}).env_config == {}  # --env-config wins
     (run / "evaluation.json").write_text(json.dumps({"hard_fraction": 0.0}))
