@@ -78,20 +78,11 @@ DOMAINS: dict[str, Domain] = {
         block_size=1000,
     ),
     # PPO seed 0, 80k steps, trained with collision_reward -50 and hard_fraction 0.2 (evaluated under
-    # the default P_X). Episodes cost ≈ 0.2–0.35 s here, so these pools stop at 5,000 episodes (not
-    # 20,000; p ≈ 1e-2 is then known to ≈ ±20–30 %), and n0 = 100 keeps 10·n0 candidates per search
-    # episode well inside the pool.
+    # the default P_X). n0 = 100 keeps 10·n0 candidates per search episode well inside the pool.
     "highway": Domain(
         "highway",
         "advgym/Highway-v0",
-        _run_agents(
-            "examples/agents/highway",
-            "s0",
-            (10_000, 40_000),
-            final_min_failures=30,
-            min_episodes=5_000,
-            min_failures=30,
-        ),
+        _run_agents("examples/agents/highway", "s0", (10_000, 40_000)),
         block_size=200,
         n_candidates=100,
     ),

@@ -157,7 +157,8 @@ def build(
                   f"{wall / block_size * 1e3:.1f} ms/episode", flush=True)  # fmt: skip
     pool = OutcomePool.load(directory)
     print(f"[{agent.name}] {pool.summary()}", flush=True)
-    if verify and part == 0 and "verification" not in read_meta(directory):
+    verified = read_meta(directory).get("verification", {}).get("pool_episodes", 0)
+    if verify and part == 0 and verified < len(pool):
         record_verification(directory, pool, env_id, verify, seed)
     return pool
 
@@ -179,6 +180,7 @@ def record_verification(directory: Path, pool: OutcomePool, env_id: str, success
                 if o.failure != pool.failure[r] or o.length != pool.length[r]]  # fmt: skip
     steps = int(sum(o.length for o in outcomes))
     meta["verification"] = {
+        "pool_episodes": len(pool),
         "replayed": len(rows),
         "failures_replayed": len(fails),
         "mismatches": mismatch,

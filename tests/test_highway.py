@@ -7,7 +7,8 @@ import json
 import gymnasium as gym
 import numpy as np
 import pytest
-from advgym.wrappers.highway import CAR_FIELDS, EGO_POSITION, SCENE_KINDS, HighwayScenario
+from advgym.wrappers.highway import CAR_FIELDS, EGO_POSITION, SCENE_KINDS, FastKinematicObservation, HighwayScenario
+from highway_env.envs.common.observation import KinematicObservation
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import MDPVehicle
 
@@ -233,3 +234,35 @@ def test_hard_scenes_are_harder_for_a_constant_driver() -> None:
         xs = scenario.sample_initial_conditions(16, np.random.default_rng(3))
         failures[name] = sum(run(scenario, x, seed=i, steps=20)[-1][4]["failure"] for i, x in enumerate(xs))
     assert failures["hard"] > failures["benign"]
+
+
+@pytest.mark.parametrize("lanes_count", [2, 3, 4])
+def test_fast_observation_equals_highway_envs_bit_for_bit(lanes_count: int) -> None:
+    # FastKinematicObservation replaces highway-env's pandas code; episodes (and committed pools and
+    # datasets) depend on it giving exactly the same float32 observation, on every step.
+    env = gym.make("advgym/Highway-v0", lanes_count=lanes_count, hard_fraction=0.6)
+    highway = env.unwrapped
+    assert type(highway.observation_type) is FastKinematicObservation
+    rng = np.random.default_rng(lanes_count)
+    xs = env.get_wrapper_attr("sample_initial_conditions")(12, rng)
+    compared = 0
+    for i, x in enumerate(xs):
+        obs, _ = env.reset(seed=i, options={"initial_condition": x})
+        done = False
+        while not done:
+            reference = KinematicObservation.observe(highway.observation_type)
+            assert obs.dtype == reference.dtype == np.float32
+            assert obs.tobytes() == reference.tobytes()
+            compared += 1
+            obs, _, terminated, truncated, _ = env.step(int(rng.integers(5)))
+            done = terminated or truncated
+    assert compared > 12 * 5
+
+
+def test_fast_observation_falls_back_for_other_features() -> None:
+    env = HighwayScenario()
+    highway = env.unwrapped
+    env.reset(seed=0)
+    observation = FastKinematicObservation(highway, features=["presence", "x", "heading"], vehicles_count=7)
+    reference = KinematicObservation(highway, features=["presence", "x", "heading"], vehicles_count=7)
+    assert np.array_equal(observation.observe(), reference.observe())

@@ -9,8 +9,12 @@ import gymnasium as gym
 import numpy as np
 from advgym.wrappers.base import InitialConditionWrapper, check_fraction, check_int
 from gymnasium import spaces
+from highway_env import utils
+from highway_env.envs.common.observation import KinematicObservation, ObservationType
 from highway_env.envs.highway_env import HighwayEnvFast
+from highway_env.road.lane import AbstractLane
 from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.kinematics import Vehicle
 
 CAR_FIELDS = ("lane", "gap", "speed", "target_speed", "politeness", "delta", "time_wanted", "max_braking_imposed")
 """The components of x that describe one other vehicle, in order."""
@@ -85,7 +89,9 @@ class HighwayScenario(InitialConditionWrapper):
 
     The observation shows the whole scene (highway-env's ``see_behind=True``, one row per vehicle):
     with ``see_behind=False`` and 5 rows, as highway-fast has it, cars more than 10 m behind are
-    invisible and a lane change in front of one is a crash the agent cannot see coming.
+    invisible and a lane change in front of one is a crash the agent cannot see coming. It is
+    computed by :class:`FastKinematicObservation`: highway-env's numbers, bit for bit, without
+    pandas, which makes an episode about twice as fast.
 
     Failure C: the ego collides (``info["crashed"]``), or leaves the road if ``offroad_terminal``
     is set in highway-env's config (it is not by default, and the meta-actions keep the ego on the
@@ -127,7 +133,7 @@ class HighwayScenario(InitialConditionWrapper):
             "collision_reward": float(collision_reward),
             "observation": {"type": "Kinematics", "vehicles_count": vehicles_count + 1, "see_behind": True},
         }
-        super().__init__(HighwayEnvFast(config=highway_config, render_mode=render_mode))
+        super().__init__(_HighwayFast(config=highway_config, render_mode=render_mode))
         self.vehicles_count = vehicles_count
         self.lanes_count = lanes_count
         self.duration = duration
@@ -318,6 +324,84 @@ def _aggressive_behaviour(rng: np.random.Generator) -> dict[str, float]:
 
 # A driver who practically never changes lanes (it imposes no more than 0.5 m/s² braking on anyone).
 _KEEP_LANE = {"politeness": 1.0, "delta": 4.0, "time_wanted": 1.5, "max_braking_imposed": 0.5}
+
+
+class FastKinematicObservation(KinematicObservation):
+    """highway-env's ``KinematicObservation`` computed with numpy instead of pandas: the same observation, bit for bit.
+
+    highway-env builds each observation as pandas DataFrames (one dict per vehicle, then a linear
+    map and a clip per column), which took about two thirds of an ``advgym/Highway-v0`` step here.
+    This does the same float64 arithmetic in the same order (``utils.lmap``, then ``np.clip``) on an
+    array and casts to float32 as highway-env does, so observations, and so episodes, are
+    unchanged (``tests/test_highway.py`` compares the two). Configurations it does not cover
+    (features other than presence/x/y/vx/vy, shuffled order) fall back to highway-env's code.
+    """
+
+    features_range: dict[str, list[float]] | None
+
+    def observe(self) -> np.ndarray:
+        if not set(self.features) <= set(KinematicObservation.FEATURES) or self.order != "sorted":
+            return super().observe()
+        if not self.env.road:
+            return np.zeros(self.space().shape)
+        ego = self.observer_vehicle
+        close = self.env.road.close_objects_to(
+            ego,
+            self.env.PERCEPTION_DISTANCE,
+            count=self.vehicles_count - 1,
+            see_behind=self.see_behind,
+            sort=True,
+            vehicles_only=not self.include_obstacles,
+        )
+        origin = None if self.absolute else ego
+        rows = [self._row(ego, None)] + [self._row(v, origin) for v in close[-self.vehicles_count + 1 :]]
+        values = np.array(rows, dtype=np.float64)
+        if self.normalize:
+            for feature, f_range in self._features_range().items():
+                if feature in self.features:
+                    j = self.features.index(feature)
+                    values[:, j] = utils.lmap(values[:, j], [f_range[0], f_range[1]], [-1, 1])
+                    if self.clip:
+                        values[:, j] = np.clip(values[:, j], -1, 1)
+        obs = np.zeros((self.vehicles_count, len(self.features)))
+        obs[: len(values)] = values[: self.vehicles_count]
+        return obs.astype(self.space().dtype)
+
+    def _row(self, vehicle: Any, origin: Any) -> list[float]:
+        """The vehicle's ``to_dict(origin)`` features, computed as highway-env computes them."""
+        d = {"presence": 1.0, "x": vehicle.position[0], "y": vehicle.position[1]}
+        d["vx"], d["vy"] = vehicle.velocity
+        if origin is not None:
+            d["x"] -= origin.position[0]
+            d["y"] -= origin.position[1]
+            origin_velocity = origin.velocity
+            d["vx"] -= origin_velocity[0]
+            d["vy"] -= origin_velocity[1]
+        return [d[feature] for feature in self.features]
+
+    def _features_range(self) -> dict[str, list[float]]:
+        """highway-env's default ranges, fixed at the episode's first observation (as ``normalize_obs`` does)."""
+        if not self.features_range:
+            side_lanes = self.env.road.network.all_side_lanes(self.observer_vehicle.lane_index)
+            self.features_range = {
+                "x": [-5.0 * Vehicle.MAX_SPEED, 5.0 * Vehicle.MAX_SPEED],
+                "y": [-AbstractLane.DEFAULT_WIDTH * len(side_lanes), AbstractLane.DEFAULT_WIDTH * len(side_lanes)],
+                "vx": [-2 * Vehicle.MAX_SPEED, 2 * Vehicle.MAX_SPEED],
+                "vy": [-2 * Vehicle.MAX_SPEED, 2 * Vehicle.MAX_SPEED],
+            }
+        return self.features_range
+
+
+class _HighwayFast(HighwayEnvFast):
+    """``HighwayEnvFast`` whose Kinematics observation is :class:`FastKinematicObservation`."""
+
+    observation_type: ObservationType
+
+    def define_spaces(self) -> None:
+        super().define_spaces()
+        if type(self.observation_type) is KinematicObservation:
+            self.observation_type = FastKinematicObservation(self, **self.config["observation"])
+            self.observation_space = self.observation_type.space()
 
 
 def make_highway(**kwargs: Any) -> gym.Env:
