@@ -186,20 +186,27 @@ def markdown(domain: str, rows: list[dict[str, Any]]) -> str:
         return f"## {domain}: no pools yet\n"
     lines = [f"## {domain} — risk estimation (3-approximation at 95%, {rows[0]['trials']} trials per point)", "",
              "| agent | progress | p | pool N (F) | VMC episodes | VMC exact (binomial) | AVF episodes | ratio "
-             "| AVF sampler |",
-             "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+             "| component-only limit | AVF sampler |",
+             "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
 
         def cell(v: int | None, t_max: int) -> str:
             return f"> {t_max}" if v is None else str(v)
 
         ratio = "—" if r["ratio"] is None else f"{r['ratio']:.1f}"
+        limit = r.get("component_only_limit")
+        limit_cell = "—" if limit is None else f"{limit:.1f}"
         lines.append(
             f"| {r['agent']} | {r['progress']:.2f} | {r['p']:.2e} | {r['pool_episodes']} ({r['pool_failures']}) | "
             f"{cell(r['vmc_episodes_to_95'], r['vmc']['episodes'][-1])} | "
             f"{cell(r['vmc_exact_episodes_to_95'], r['vmc']['episodes'][-1])} | "
-            f"{cell(r['avf_episodes_to_95'], r['avf']['episodes'][-1])} | {ratio} | {r['avf']['sampler']} |"
+            f"{cell(r['avf_episodes_to_95'], r['avf']['episodes'][-1])} | {ratio} | {limit_cell} | "
+            f"{r['avf']['sampler']} |"
         )
+    lines += ["", "ratio: VMC episodes / AVF episodes. Component-only limit: the variance ratio an importance "
+              "sampler reaches at best when its proposal knows only which P_X component x came from "
+              "(`strata.py`); a ratio above it means the AVF tells failing from safe x within a "
+              "component."]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 

@@ -5,7 +5,8 @@
 
 For each domain: load its pools, fit each agent's AVF on that agent's training data (seeded), then
 write ``benchmarks/results/failure_search_<domain>.{md,json}`` (Tables 1 and 2),
-``risk_estimation_<domain>.{md,json,png}`` (Figure 1) and ``summary.md`` (all domains). The only
+``risk_estimation_<domain>.{md,json,png}`` (Figure 1), ``strata_<domain>.{md,json}`` (failures by
+P_X component, ``strata.py``) and ``summary.md`` (all domains). The only
 episodes run are the prioritized-replay lists, once per agent, cached beside the pools.
 """
 
@@ -20,6 +21,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import failure_search
 import risk_estimation
+import strata
 from agents import DOMAINS, POOLS, REPO, get_domain
 from harness import fit_avf, load_agents
 
@@ -52,6 +54,9 @@ def run_domain(name: str, out: Path, search_seeds: int, pr_seeds: int, trials: i
         return None
     search = failure_search.run(name, search_seeds, pr_seeds, avf_arch=avf_arch, avf_seed=avf_seed, agents=agents)
     risk = risk_estimation.run(name, trials, avf_arch=avf_arch, avf_seed=avf_seed, agents=agents)
+    components = strata.run(name, pools={agent.name: agent.pool for agent in agents})
+    for row in risk["agents"]:
+        row["component_only_limit"] = components[row["agent"]]["component_only_limit"]
     out.mkdir(parents=True, exist_ok=True)
     (out / f"failure_search_{name}.json").write_text(json.dumps(search, indent=2))
     (out / f"risk_estimation_{name}.json").write_text(json.dumps(risk, indent=2))
@@ -60,8 +65,12 @@ def run_domain(name: str, out: Path, search_seeds: int, pr_seeds: int, trials: i
     (out / f"failure_search_{name}.md").write_text(text)
     risk_text = risk_estimation.markdown(name, risk["agents"])
     (out / f"risk_estimation_{name}.md").write_text(risk_text)
+    strata_text = strata.markdown(name, components)
+    (out / f"strata_{name}.json").write_text(json.dumps(components, indent=2))
+    (out / f"strata_{name}.md").write_text(strata_text)
     print(f"[{name}] done in {time.perf_counter() - start:.0f} s")
-    return text + "\n" + risk_text + f"\n![risk estimation, {name}](risk_estimation_{name}.png)\n"
+    plot = f"\n![risk estimation, {name}](risk_estimation_{name}.png)\n"
+    return text + "\n" + risk_text + plot + "\n" + strata_text
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -22,6 +23,7 @@ from advgym.rollout import episode_seeds
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
 import risk_estimation
+import strata
 from agents import REPO, Agent, get_domain
 from build_pool import build
 from fast_policy import FastActorPolicy
@@ -139,6 +141,10 @@ def test_run_all_writes_the_tables_and_plot(pools: Path, tmp_path: Path) -> None
     assert abs(row["vmc_pool_replayed"] - expected) <= 5 * expected / np.sqrt(20)
     assert (tmp_path / "risk_estimation_cartpole.png").stat().st_size > 10_000
     assert (pools / "cartpole" / AGENT.name / "replay.npz").is_file()  # PR outcomes cached beside the pool
+    components = json.loads((tmp_path / "strata_cartpole.json").read_text())[AGENT.name]
+    assert sum(c["failures"] for c in components["components"]) == pool.failures
+    risk = json.loads((tmp_path / "risk_estimation_cartpole.json").read_text())["agents"][0]
+    assert risk["component_only_limit"] == components["component_only_limit"] and "by P_X component" in text
 
 
 def test_avf_scores_are_at_the_agents_theta(pools: Path) -> None:
@@ -166,3 +172,28 @@ def test_committed_pool_episodes_replay_exactly(domain: str, agent: str) -> None
     assert [o.length for o in outcomes] == list(pool.length[rows])
     returns = np.array([o.episode_return for o in outcomes], dtype=np.float32)  # as pools store them
     assert np.array_equal(returns, pool.episode_return[rows])
+
+
+def test_components_are_recovered_from_the_pool_seed(pools: Path) -> None:
+    pool = OutcomePool.load(pools / "cartpole" / AGENT.name)
+    labels = strata.components(pool)
+    nominal = labels == "nominal"
+    assert set(labels) == {"nominal", "hard"}
+    assert np.all(np.abs(pool.x[nominal]) <= 0.05 + 1e-6)  # the nominal box of CartPole's P_X
+    assert np.all(np.abs(pool.x[~nominal]).max(axis=1) > 0.05)  # wide-box draws (inside the nominal box w.p. 1e-4)
+    pool.x[0] += 0.01  # an x that its seed does not give
+    with pytest.raises(ValueError, match="does not re-draw"):
+        strata.components(pool)
+
+
+def test_component_only_limit_is_the_best_stratified_sampler() -> None:
+    failure = np.zeros(1000, dtype=bool)
+    failure[:18] = failure[900:950] = True  # component "a": 90% of P_X, p_a = 0.02; "b": 10%, p_b = 0.5
+    labels = np.array(["a"] * 900 + ["b"] * 100, dtype=object)
+    p = failure.mean()
+    table = strata.component_table(SimpleNamespace(p=p, failure=failure, failures=int(failure.sum())), labels)
+    # Brute force over proposals q = (1 - q_b, q_b): IS variance per episode Σ π_c² p_c / q_c - p².
+    q_b = np.linspace(1e-4, 1 - 1e-4, 99_999)
+    best = np.min(0.9**2 * 0.02 / (1 - q_b) + 0.1**2 * 0.5 / q_b - p**2)
+    assert table["component_only_limit"] == pytest.approx(p * (1 - p) / best, rel=1e-6)
+    assert [c["share_of_failures"] for c in table["components"]] == pytest.approx([18 / 68, 50 / 68])

@@ -1,0 +1,118 @@
+"""Where an agent's failures come from in P_X's mixture, and what that allows an importance sampler.
+
+Every P_X here is a mixture: CartPole's and the humanoid's of a nominal and a wide ("hard") box,
+highway's of a benign scene generator and three hard ones. The pool's x are reproducible from its
+seed (``outcome_pool.block_inputs``), so the component each x was drawn from can be recovered
+exactly; this module does that and reports, per component c, its share π_c of the pool, its
+failures and failure rate p_c.
+
+From them follows the *component-only limit*: the variance of VMC's per-episode estimate,
+p(1 - p), over the smallest variance an importance sampler can reach when its proposal depends on
+the component only, (Σ_c π_c √p_c)² - p² (proposal q_c ∝ π_c √p_c). An AVF that only learns which
+component x came from cannot beat it; beating it needs f to separate failing from safe x *within*
+a component. The variance ratio is about the ratio of episodes to a given accuracy.
+
+    python benchmarks/strata.py --domain humanoid
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from agents import DOMAINS, POOLS, get_domain
+from outcome_pool import X_STREAM, OutcomePool, block_inputs
+
+import advgym  # noqa: F401  (registers the env ids)
+from advgym.envs import get_initial_condition_wrapper, make_env
+
+
+def components(pool: OutcomePool) -> np.ndarray:
+    """The P_X component each pool entry was drawn from (e.g. ``"benign"``, ``"cut_in"``; ``"nominal"``, ``"hard"``).
+
+    Re-draws every block from its seed and checks that it gives the pool's x, so a label is never
+    attached to an x it was not drawn with.
+    """
+    meta = pool.meta
+    env = make_env(gym.make(meta["env_id"], **(meta.get("env_config") or {})))
+    wrapper = get_initial_condition_wrapper(env)
+    seed, size = int(meta["seed"]), int(meta["block_size"])
+    labels = np.empty(len(pool), dtype=object)
+    blocks = pool.index // size
+    for block in np.unique(blocks):
+        rows = np.flatnonzero(blocks == block)
+        x, _ = block_inputs(wrapper, seed, int(block), size)
+        offsets = pool.index[rows] - block * size
+        if not np.array_equal(x[offsets], pool.x[rows].astype(np.float32)):
+            raise ValueError(f"pool {meta.get('agent')}: block {block} does not re-draw to its x")
+        rng = np.random.default_rng([seed, X_STREAM, int(block)])
+        if hasattr(wrapper, "sample_scenes"):
+            kinds = np.array(wrapper.sample_scenes(size, rng)[1], dtype=object)
+        else:  # box mixtures draw the component flags first (advgym.wrappers.base.box_mixture_sample)
+            kinds = np.where(rng.random(size) < wrapper.hard_fraction, "hard", "nominal").astype(object)
+        labels[rows] = kinds[offsets]
+    env.close()
+    return labels
+
+
+def component_table(pool: OutcomePool, labels: np.ndarray) -> dict[str, Any]:
+    """Per component: share, episodes, failures, failure rate; and the component-only limit (JSON-able)."""
+    p = pool.p
+    rows, root_sum = [], 0.0
+    for kind in sorted(set(labels), key=lambda k: -int(np.sum(labels == k))):
+        member = labels == kind
+        share, rate = float(member.mean()), float(pool.failure[member].mean())
+        failures = int(pool.failure[member].sum())
+        rows.append({"component": kind, "share": share, "episodes": int(member.sum()), "failures": failures,
+                     "p": rate, "share_of_failures": failures / max(pool.failures, 1)})  # fmt: skip
+        root_sum += share * np.sqrt(rate)
+    best = root_sum**2 - p**2
+    limit = p * (1 - p) / best if best > 0 else None
+    return {"p": p, "components": rows, "component_only_limit": limit}
+
+
+def markdown(domain: str, tables: dict[str, dict[str, Any]]) -> str:
+    lines = [f"## {domain} — failures by P_X component", "",
+             "| agent | p | component: share of P_X, failures (share of all), p_c | component-only limit |",
+             "|---|---|---|---|"]  # fmt: skip
+    for agent, t in tables.items():
+        cells = "; ".join(
+            f"{c['component']}: {c['share']:.1%}, {c['failures']} ({c['share_of_failures']:.0%}), {c['p']:.2e}"
+            for c in t["components"]
+        )
+        limit = "—" if t["component_only_limit"] is None else f"{t['component_only_limit']:.1f}×"
+        lines.append(f"| {agent} | {t['p']:.2e} | {cells} | {limit} |")
+    lines += ["", "Component-only limit: VMC's per-episode variance over the least an importance sampler reaches "
+              "with a proposal that knows only the component (see `benchmarks/strata.py`)."]  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def run(domain_name: str, pools_root: Path = POOLS, pools: dict[str, OutcomePool] | None = None) -> dict[str, Any]:
+    """The component table of every pool of a domain (or of the given pools)."""
+    domain = get_domain(domain_name)
+    if pools is None:
+        pools = {}
+        for agent in domain.agents:
+            directory = pools_root / domain.name / agent.name
+            if (directory / "meta.json").is_file():
+                pools[agent.name] = OutcomePool.load(directory)
+    return {name: component_table(pool, components(pool)) for name, pool in pools.items() if len(pool)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--domain", action="append", help="only this domain (repeatable); default: all")
+    args = parser.parse_args(argv)
+    for name in args.domain or list(DOMAINS):
+        print(markdown(name, run(name)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
