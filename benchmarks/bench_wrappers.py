@@ -61,8 +61,13 @@ def _highway() -> Domain:
     from highway_env.envs.highway_env import HighwayEnvFast
 
     def raw() -> gym.Env:
-        # highway-fast with the same road, vehicle count and duration, and its own random scenes.
-        return HighwayEnvFast(config={"lanes_count": 3, "vehicles_count": 6, "duration": 20})
+        # highway-fast with the same road, vehicle count, duration and observation (highway-env's own
+        # pandas Kinematics code, which the wrapper replaces by FastKinematicObservation), and its own
+        # random scenes.
+        observation = {"type": "Kinematics", "vehicles_count": 7, "see_behind": True}
+        return HighwayEnvFast(
+            config={"lanes_count": 3, "vehicles_count": 6, "duration": 20, "observation": observation}
+        )
 
     return Domain("advgym/Highway-v0", lambda: HighwayScenario(), raw, lambda space: 1, "IDLE", 400, 100)
 

@@ -91,7 +91,8 @@ class HighwayScenario(InitialConditionWrapper):
     with ``see_behind=False`` and 5 rows, as highway-fast has it, cars more than 10 m behind are
     invisible and a lane change in front of one is a crash the agent cannot see coming. It is
     computed by :class:`FastKinematicObservation`: highway-env's numbers, bit for bit, without
-    pandas, which makes an episode about twice as fast.
+    pandas, which makes a step about 3× cheaper (196 against 67 random-action steps per CPU
+    second, ``python benchmarks/bench_wrappers.py --domains highway``).
 
     Failure C: the ego collides (``info["crashed"]``), or leaves the road if ``offroad_terminal``
     is set in highway-env's config (it is not by default, and the meta-actions keep the ego on the
