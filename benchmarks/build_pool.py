@@ -21,6 +21,7 @@ A single agent outside the domain table: ``--policy ZIP --env ID --out DIR --epi
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import sys
 import time
@@ -186,7 +187,8 @@ def record_verification(directory: Path, pool: OutcomePool, env_id: str, success
         "mismatches": mismatch,
         "policy": "advgym.policies.load_policy (model.predict)",
         "seconds_per_step": wall / max(steps, 1),
-        "note": "one process on a shared, oversubscribed 2-core machine",
+        "load_average": os.getloadavg()[0],
+        "cpus": os.cpu_count(),
     }
     meta["seconds_per_episode"] = float(wall / max(steps, 1) * pool.length.mean())
     meta["builder_seconds_per_episode"] = pool.wall_time_s / len(pool)
