@@ -71,6 +71,12 @@ def vmc_exact(p: float, ts: np.ndarray, rho: float = RHO) -> np.ndarray:
     return stats.binom.cdf(lo, ts, p) + stats.binom.sf(hi - 1, ts, p)
 
 
+def proposal_weights(scores: np.ndarray, alpha: float = 0.5, floor: float = 0.1) -> np.ndarray:
+    """h at every pool entry: the AVF estimator's acceptance probability, so its proposal is q ∝ h · P_X."""
+    f = np.asarray(scores, dtype=np.float64)
+    return AVFEstimator(_Unused(), alpha=alpha, floor=floor).proposal(f)(f)
+
+
 def avf_curve(
     scores: np.ndarray, failure: np.ndarray, ts: np.ndarray, trials: int, seed: int = 0, alpha: float = 0.5,
     floor: float = 0.1, max_draws: float = 3e8,
@@ -78,14 +84,13 @@ def avf_curve(
     """P(p̂_AVF ∉ (p/3, 3p)) at every T in ``ts``, and the sampler used (see the module docstring)."""
     c = np.asarray(failure, dtype=bool)
     p = float(c.mean())
-    f = np.asarray(scores, dtype=np.float64)
-    estimator = AVFEstimator(_Unused(), alpha=alpha, floor=floor)
-    h = estimator.proposal(f)(f)
+    h = proposal_weights(scores, alpha, floor)
     z = float(h.mean())
     t_max = int(ts[-1])
     sampler = "rejection" if trials * t_max / z <= max_draws else "categorical"
     cdf = np.cumsum(h) / h.sum()
     misses = np.zeros(len(ts))
+    f = np.asarray(scores, dtype=np.float64)
     for t in range(trials):
         rng = np.random.default_rng([seed + t, PROPOSAL_STREAM])
         if sampler == "rejection":

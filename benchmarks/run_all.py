@@ -54,7 +54,8 @@ def run_domain(name: str, out: Path, search_seeds: int, pr_seeds: int, trials: i
         return None
     search = failure_search.run(name, search_seeds, pr_seeds, avf_arch=avf_arch, avf_seed=avf_seed, agents=agents)
     risk = risk_estimation.run(name, trials, avf_arch=avf_arch, avf_seed=avf_seed, agents=agents)
-    components = strata.run(name, pools={agent.name: agent.pool for agent in agents})
+    proposals = {agent.name: risk_estimation.proposal_weights(agent.scores) for agent in agents}
+    components = strata.run(name, pools={agent.name: agent.pool for agent in agents}, proposals=proposals)
     for row in risk["agents"]:
         row["component_only_limit"] = components[row["agent"]]["component_only_limit"]
     out.mkdir(parents=True, exist_ok=True)

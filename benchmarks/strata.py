@@ -61,17 +61,25 @@ def components(pool: OutcomePool) -> np.ndarray:
     return labels
 
 
-def component_table(pool: OutcomePool, labels: np.ndarray) -> dict[str, Any]:
-    """Per component: share, episodes, failures, failure rate; and the component-only limit (JSON-able)."""
+def component_table(pool: OutcomePool, labels: np.ndarray, proposal: np.ndarray | None = None) -> dict[str, Any]:
+    """Per component: share, episodes, failures, failure rate; and the component-only limit (JSON-able).
+
+    ``proposal``: the AVF estimator's weights h over the pool (q ∝ h), to report the share of its
+    proposals that falls in each component beside the share the component-only optimum gives it.
+    """
     p = pool.p
-    rows, root_sum = [], 0.0
-    for kind in sorted(set(labels), key=lambda k: -int(np.sum(labels == k))):
+    kinds = sorted(set(labels), key=lambda k: -int(np.sum(labels == k)))
+    root = {k: float((labels == k).mean() * np.sqrt(pool.failure[labels == k].mean())) for k in kinds}
+    rows, root_sum = [], sum(root.values())
+    for kind in kinds:
         member = labels == kind
         share, rate = float(member.mean()), float(pool.failure[member].mean())
         failures = int(pool.failure[member].sum())
         rows.append({"component": kind, "share": share, "episodes": int(member.sum()), "failures": failures,
-                     "p": rate, "share_of_failures": failures / max(pool.failures, 1)})  # fmt: skip
-        root_sum += share * np.sqrt(rate)
+                     "p": rate, "share_of_failures": failures / max(pool.failures, 1),
+                     "optimal_proposal_share": root[kind] / root_sum if root_sum > 0 else None})  # fmt: skip
+        if proposal is not None:
+            rows[-1]["avf_proposal_share"] = float(proposal[member].sum() / proposal.sum())
     best = root_sum**2 - p**2
     limit = p * (1 - p) / best if best > 0 else None
     return {"p": p, "components": rows, "component_only_limit": limit}
@@ -79,22 +87,35 @@ def component_table(pool: OutcomePool, labels: np.ndarray) -> dict[str, Any]:
 
 def markdown(domain: str, tables: dict[str, dict[str, Any]]) -> str:
     lines = [f"## {domain} — failures by P_X component", "",
-             "| agent | p | component: share of P_X, failures (share of all), p_c | component-only limit |",
+             "| agent | p | component: share of P_X, failures (share of all), p_c; proposal share: optimal, AVF "
+             "| component-only limit |",
              "|---|---|---|---|"]  # fmt: skip
     for agent, t in tables.items():
         cells = "; ".join(
-            f"{c['component']}: {c['share']:.1%}, {c['failures']} ({c['share_of_failures']:.0%}), {c['p']:.2e}"
+            f"{c['component']}: {c['share']:.1%}, {c['failures']} ({c['share_of_failures']:.0%}), {c['p']:.2e}; "
+            f"{_percent(c['optimal_proposal_share'])}, {_percent(c.get('avf_proposal_share'))}"
             for c in t["components"]
         )
         limit = "—" if t["component_only_limit"] is None else f"{t['component_only_limit']:.1f}×"
         lines.append(f"| {agent} | {t['p']:.2e} | {cells} | {limit} |")
     lines += ["", "Component-only limit: VMC's per-episode variance over the least an importance sampler reaches "
-              "with a proposal that knows only the component (see `benchmarks/strata.py`)."]  # fmt: skip
+              "with a proposal that knows only the component (see `benchmarks/strata.py`). Proposal share: "
+              "the share of that optimal proposal's episodes in the component, and of the AVF estimator's "
+              "(q ∝ h, `risk_estimation.proposal_weights`)."]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
-def run(domain_name: str, pools_root: Path = POOLS, pools: dict[str, OutcomePool] | None = None) -> dict[str, Any]:
-    """The component table of every pool of a domain (or of the given pools)."""
+def _percent(value: float | None) -> str:
+    return "—" if value is None else f"{value:.1%}"
+
+
+def run(
+    domain_name: str,
+    pools_root: Path = POOLS,
+    pools: dict[str, OutcomePool] | None = None,
+    proposals: dict[str, np.ndarray] | None = None,
+) -> dict[str, Any]:
+    """The component table of every pool of a domain (or of the given pools, with their AVF proposals)."""
     domain = get_domain(domain_name)
     if pools is None:
         pools = {}
@@ -102,7 +123,10 @@ def run(domain_name: str, pools_root: Path = POOLS, pools: dict[str, OutcomePool
             directory = pools_root / domain.name / agent.name
             if (directory / "meta.json").is_file():
                 pools[agent.name] = OutcomePool.load(directory)
-    return {name: component_table(pool, components(pool)) for name, pool in pools.items() if len(pool)}
+    proposals = proposals or {}
+    return {
+        name: component_table(pool, components(pool), proposals.get(name)) for name, pool in pools.items() if len(pool)
+    }
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -143,6 +143,7 @@ def test_run_all_writes_the_tables_and_plot(pools: Path, tmp_path: Path) -> None
     assert (pools / "cartpole" / AGENT.name / "replay.npz").is_file()  # PR outcomes cached beside the pool
     components = json.loads((tmp_path / "strata_cartpole.json").read_text())[AGENT.name]
     assert sum(c["failures"] for c in components["components"]) == pool.failures
+    assert sum(c["avf_proposal_share"] for c in components["components"]) == pytest.approx(1.0)
     risk = json.loads((tmp_path / "risk_estimation_cartpole.json").read_text())["agents"][0]
     assert risk["component_only_limit"] == components["component_only_limit"] and "by P_X component" in text
 
@@ -196,4 +197,6 @@ def test_component_only_limit_is_the_best_stratified_sampler() -> None:
     q_b = np.linspace(1e-4, 1 - 1e-4, 99_999)
     best = np.min(0.9**2 * 0.02 / (1 - q_b) + 0.1**2 * 0.5 / q_b - p**2)
     assert table["component_only_limit"] == pytest.approx(p * (1 - p) / best, rel=1e-6)
+    variance = 0.9**2 * 0.02 / (1 - q_b) + 0.1**2 * 0.5 / q_b
+    assert table["components"][1]["optimal_proposal_share"] == pytest.approx(q_b[np.argmin(variance)], abs=1e-4)
     assert [c["share_of_failures"] for c in table["components"]] == pytest.approx([18 / 68, 50 / 68])
