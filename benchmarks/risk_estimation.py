@@ -120,21 +120,42 @@ def episodes_needed(ts: np.ndarray, miss: np.ndarray, delta: float = DELTA) -> i
     return int(ts[above[-1] + 1])
 
 
-def agent_curves(agent: AgentPool, trials: int, seed: int, points: int = 40) -> dict[str, Any]:
-    """Both curves and the episodes each needs for one agent."""
+SENSITIVITY_ALPHAS = (0.25, 1.0)
+"""The AVF estimator is also replayed with these α (the headline uses the paper's ½)."""
+
+
+def avf_episodes(
+    scores: np.ndarray, failure: np.ndarray, t_cap: int, trials: int, seed: int, points: int, alpha: float = 0.5
+) -> tuple[np.ndarray, np.ndarray, str, int | None]:
+    """The AVF estimator's curve on a grid whose horizon grows 4× at a time until the curve settles below δ.
+
+    Returns the grid, the curve, the sampler and the episodes to 95 % (None if not reached by ``t_cap``).
+    """
+    t_avf = min(1024, t_cap)
+    while True:
+        ts_avf = grid(t_avf, points)
+        avf, sampler = avf_curve(scores, failure, ts_avf, trials, seed, alpha=alpha)
+        need = episodes_needed(ts_avf, avf)
+        if (need is not None and avf[-1] < DELTA / 2) or t_avf >= t_cap:
+            return ts_avf, avf, sampler, need
+        t_avf = min(4 * t_avf, t_cap)
+
+
+def agent_curves(
+    agent: AgentPool, trials: int, seed: int, points: int = 40, alphas: tuple[float, ...] = SENSITIVITY_ALPHAS
+) -> dict[str, Any]:
+    """Both curves and the episodes each needs for one agent, and the AVF's episodes at the other ``alphas``."""
     p = agent.p
     ts = grid(int(np.ceil(30 / p)), points)
     vmc = vmc_curve(agent.pool.failure, ts, trials, seed)
     exact = vmc_exact(p, ts)
     assert agent.scores is not None
-    t_avf = min(1024, int(ts[-1]))
-    while True:  # double the AVF's horizon until its curve settles below δ (or reaches VMC's)
-        ts_avf = grid(t_avf, points)
-        avf, sampler = avf_curve(agent.scores, agent.pool.failure, ts_avf, trials, seed)
-        need = episodes_needed(ts_avf, avf)
-        if (need is not None and avf[-1] < DELTA / 2) or t_avf >= ts[-1]:
-            break
-        t_avf = min(4 * t_avf, int(ts[-1]))
+    ts_avf, avf, sampler, need = avf_episodes(agent.scores, agent.pool.failure, int(ts[-1]), trials, seed, points)
+    sensitivity: dict[str, int | None] = {"0.5": need}
+    for alpha in alphas:
+        sensitivity[str(alpha)] = avf_episodes(
+            agent.scores, agent.pool.failure, int(ts[-1]), trials, seed, points, alpha
+        )[3]
     vmc_need, exact_need = episodes_needed(ts, vmc), episodes_needed(ts, exact)
     return {
         "agent": agent.name,
@@ -150,6 +171,7 @@ def agent_curves(agent: AgentPool, trials: int, seed: int, points: int = 40) -> 
         "vmc_exact_episodes_to_95": exact_need,
         "avf_episodes_to_95": need,
         "ratio": (vmc_need / need) if (vmc_need and need) else None,
+        "avf_episodes_to_95_by_alpha": sensitivity,
     }
 
 
@@ -212,6 +234,19 @@ def markdown(domain: str, rows: list[dict[str, Any]]) -> str:
               "sampler reaches at best when its proposal knows only which P_X component x came from "
               "(`strata.py`); a ratio above it means the AVF tells failing from safe x within a "
               "component."]  # fmt: skip
+    alphas = sorted(rows[0].get("avf_episodes_to_95_by_alpha", {}), key=float)
+    if alphas:
+        lines += ["", "Sensitivity to the proposal's exponent α (q ∝ f^α; AVF episodes to 95 %, and VMC / AVF):", "",
+                  "| agent | " + " | ".join(f"α = {a}" for a in alphas) + " |",
+                  "|---|" + "---|" * len(alphas)]  # fmt: skip
+        for r in rows:
+            cells = []
+            for a in alphas:
+                n = r["avf_episodes_to_95_by_alpha"][a]
+                vmc = r["vmc_episodes_to_95"]
+                cells.append(f"> {r['vmc']['episodes'][-1]}" if n is None else
+                             f"{n} ({vmc / n:.1f})" if vmc else str(n))  # fmt: skip
+            lines.append(f"| {r['agent']} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -229,6 +264,7 @@ def run(domain_name: str, trials: int = 1000, seed: int = 0, avf_arch: str = "ml
         need = f"VMC {r['vmc_episodes_to_95']} AVF {r['avf_episodes_to_95']}"
         print(f"[{domain_name}/{agent.name}] p={r['p']:.2e} {need}", flush=True)
     settings = {"trials": trials, "seed": seed, "rho": RHO, "delta": DELTA, "alpha": 0.5, "floor": 0.1,
+                "sensitivity_alphas": list(SENSITIVITY_ALPHAS),
                 "avf_arch": avf_arch, "avf_seed": avf_seed}  # fmt: skip
     return {"domain": domain_name, "env_id": domain.env_id, "settings": settings, "agents": rows}
 

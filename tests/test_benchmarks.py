@@ -146,6 +146,8 @@ def test_run_all_writes_the_tables_and_plot(pools: Path, tmp_path: Path) -> None
     assert sum(c["avf_proposal_share"] for c in components["components"]) == pytest.approx(1.0)
     risk = json.loads((tmp_path / "risk_estimation_cartpole.json").read_text())["agents"][0]
     assert risk["component_only_limit"] == components["component_only_limit"] and "by P_X component" in text
+    assert set(risk["avf_episodes_to_95_by_alpha"]) == {"0.25", "0.5", "1.0"}
+    assert risk["avf_episodes_to_95_by_alpha"]["0.5"] == risk["avf_episodes_to_95"]
 
 
 def test_avf_scores_are_at_the_agents_theta(pools: Path) -> None:
