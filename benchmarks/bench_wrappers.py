@@ -7,7 +7,8 @@ For every domain this prints
   * CPU (and wall) seconds per episode of the wrapped env under each policy;
   * the failure rate under P_X of a uniformly random policy and of a constant one (CartPole: push
     left; Highway: IDLE; Humanoid: zero torques), with the episode counts and a 95 % Wilson interval.
-    For Highway the rate is also broken down by scene generator.
+    The rate is also broken down by P_X component (``sample_components``: Highway's scene
+    generators, CartPole's and the humanoid's nominal and hard starts).
 
     python benchmarks/bench_wrappers.py                # all domains, default counts
     python benchmarks/bench_wrappers.py --domains highway --episodes 0.5
@@ -165,10 +166,7 @@ def bench(domain: Domain, rounds: int, episode_scale: float, seed: int) -> None:
 
     n = max(1, round(domain.episodes * episode_scale))
     rng = np.random.default_rng(seed)
-    if hasattr(wrapped, "sample_scenes"):
-        xs, kinds = wrapped.sample_scenes(n, rng)
-    else:
-        xs, kinds = wrapped.sample_initial_conditions(n, rng), ["all"] * n
+    xs, kinds = wrapped.sample_components(n, rng)
     wrapped.action_space.seed(seed)
     policies = {
         "random": wrapped.action_space.sample,

@@ -62,10 +62,16 @@ def to_float32_inside(x: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.nd
 
 def block_inputs(wrapper: Any, seed: int, block: int, block_size: int) -> tuple[np.ndarray, np.ndarray]:
     """(x as float32, episode seeds) of block ``block`` of the pool with master ``seed``."""
+    x, _ = block_components(wrapper, seed, block, block_size)
+    return x, episode_seeds(seed, block_size, start=block * block_size)
+
+
+def block_components(wrapper: Any, seed: int, block: int, block_size: int) -> tuple[np.ndarray, np.ndarray]:
+    """(x as float32, the P_X component of each x) of block ``block`` (``wrapper.sample_components``)."""
     rng = np.random.default_rng([seed, X_STREAM, block])
-    x = wrapper.sample_initial_conditions(block_size, rng)
+    x, kinds = wrapper.sample_components(block_size, rng)
     space = wrapper.initial_condition_space
-    return to_float32_inside(x, space.low, space.high), episode_seeds(seed, block_size, start=block * block_size)
+    return to_float32_inside(x, space.low, space.high), kinds
 
 
 def write_block(directory: Path, block: int, arrays: dict[str, np.ndarray], wall_time_s: float) -> None:

@@ -2,9 +2,9 @@
 
 Every P_X here is a mixture: CartPole's and the humanoid's of a nominal and a wide ("hard") box,
 highway's of a benign scene generator and three hard ones. The pool's x are reproducible from its
-seed (``outcome_pool.block_inputs``), so the component each x was drawn from can be recovered
-exactly; this module does that and reports, per component c, its share π_c of the pool, its
-failures and failure rate p_c.
+seed and each wrapper names the component of every x it draws (``sample_components``), so the
+component each x was drawn from can be recovered exactly; this module does that and reports, per
+component c, its share π_c of the pool, its failures and failure rate p_c.
 
 From them follows the *component-only limit*: the variance of VMC's per-episode estimate,
 p(1 - p), over the smallest variance an importance sampler can reach when its proposal depends on
@@ -27,7 +27,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from agents import DOMAINS, POOLS, get_domain
-from outcome_pool import X_STREAM, OutcomePool, block_inputs
+from outcome_pool import OutcomePool, block_components
 
 import advgym  # noqa: F401  (registers the env ids)
 from advgym.envs import get_initial_condition_wrapper, make_env
@@ -36,8 +36,9 @@ from advgym.envs import get_initial_condition_wrapper, make_env
 def components(pool: OutcomePool) -> np.ndarray:
     """The P_X component each pool entry was drawn from (e.g. ``"benign"``, ``"cut_in"``; ``"nominal"``, ``"hard"``).
 
-    Re-draws every block from its seed and checks that it gives the pool's x, so a label is never
-    attached to an x it was not drawn with.
+    Re-draws every block from its seed (``block_components``, i.e. the wrapper's
+    ``sample_components``) and checks that it gives the pool's x, so a label is never attached to an
+    x it was not drawn with.
     """
     meta = pool.meta
     env = make_env(gym.make(meta["env_id"], **(meta.get("env_config") or {})))
@@ -47,15 +48,10 @@ def components(pool: OutcomePool) -> np.ndarray:
     blocks = pool.index // size
     for block in np.unique(blocks):
         rows = np.flatnonzero(blocks == block)
-        x, _ = block_inputs(wrapper, seed, int(block), size)
+        x, kinds = block_components(wrapper, seed, int(block), size)
         offsets = pool.index[rows] - block * size
         if not np.array_equal(x[offsets], pool.x[rows].astype(np.float32)):
             raise ValueError(f"pool {meta.get('agent')}: block {block} does not re-draw to its x")
-        rng = np.random.default_rng([seed, X_STREAM, int(block)])
-        if hasattr(wrapper, "sample_scenes"):
-            kinds = np.array(wrapper.sample_scenes(size, rng)[1], dtype=object)
-        else:  # box mixtures draw the component flags first (advgym.wrappers.base.box_mixture_sample)
-            kinds = np.where(rng.random(size) < wrapper.hard_fraction, "hard", "nominal").astype(object)
         labels[rows] = kinds[offsets]
     env.close()
     return labels

@@ -103,6 +103,20 @@ def test_samples_lie_in_space_and_are_reproducible(env: gym.Env) -> None:
     assert not np.array_equal(xs, sample(200, np.random.default_rng(1)))
 
 
+def test_components_come_with_the_same_draw(env: gym.Env) -> None:
+    # sample_components must consume the rng exactly as sample_initial_conditions does: outcome
+    # pools re-draw their x through it (benchmarks/strata.py, outcome_pool.block_components).
+    xs, kinds = attr(env, "sample_components")(2000, np.random.default_rng(3))
+    np.testing.assert_array_equal(xs, attr(env, "sample_initial_conditions")(2000, np.random.default_rng(3)))
+    assert kinds.shape == (2000,) and kinds.dtype == object
+    hard_fraction = attr(env, "hard_fraction")
+    hard = kinds != ("benign" if "benign" in set(kinds) else "nominal")
+    # 2000 draws: the hard share is binomial, sd ≈ √(2000 · 0.05) / 2000 ≈ 0.005; allow 5 sd.
+    assert abs(hard.mean() - hard_fraction) < 5 * np.sqrt(hard_fraction * (1 - hard_fraction) / 2000)
+    if "nominal" in set(kinds):  # box mixtures: every nominal x is inside the small box, every hard one (here) outside
+        assert np.abs(xs[~hard]).max() < np.abs(xs[hard]).max(axis=1).min()
+
+
 def test_same_x_and_seed_give_the_same_episode(env: gym.Env, env_id: str) -> None:
     x = attr(env, "sample_initial_conditions")(1, np.random.default_rng(3))[0]
     actions = fixed_actions(env, n_steps(env_id))

@@ -50,6 +50,14 @@ class InitialConditionWrapper(gym.Wrapper):
         """Draw ``n`` i.i.d. initial conditions from ``P_X``; returns shape ``(n, d)``."""
         raise NotImplementedError
 
+    def sample_components(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Draw as :meth:`sample_initial_conditions` does, with each x's mixture component of ``P_X``.
+
+        The same ``rng`` gives the same x; the names are an object array of shape ``(n,)``. A
+        ``P_X`` that is not a mixture has one component, ``"P_X"``; mixtures override this.
+        """
+        return self.sample_initial_conditions(n, rng), np.full(n, "P_X", dtype=object)
+
     def _reset_to(self, initial_condition: np.ndarray, seed: int | None) -> tuple[Any, dict]:
         """Reset the inner env with ``seed`` and put it exactly at ``initial_condition``."""
         raise NotImplementedError
@@ -159,7 +167,20 @@ def box_mixture_sample(
     hard_fraction: float,
 ) -> np.ndarray:
     """Draw ``n`` points from a mixture of two uniform boxes: nominal w.p. 1 - hard_fraction, else wide."""
+    return box_mixture_components(rng, n, nominal_low, nominal_high, wide_low, wide_high, hard_fraction)[0]
+
+
+def box_mixture_components(
+    rng: np.random.Generator,
+    n: int,
+    nominal_low: np.ndarray,
+    nominal_high: np.ndarray,
+    wide_low: np.ndarray,
+    wide_high: np.ndarray,
+    hard_fraction: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`box_mixture_sample`'s points and the box each came from (``"nominal"`` or ``"hard"``)."""
     hard = rng.random(n) < hard_fraction
     nominal = rng.uniform(nominal_low, nominal_high, size=(n, len(nominal_low)))
     wide = rng.uniform(wide_low, wide_high, size=(n, len(wide_low)))
-    return np.where(hard[:, None], wide, nominal)
+    return np.where(hard[:, None], wide, nominal), np.where(hard, "hard", "nominal").astype(object)

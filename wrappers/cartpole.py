@@ -6,7 +6,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from advgym.wrappers.base import InitialConditionWrapper, box_mixture_sample, check_fraction, check_int
+from advgym.wrappers.base import InitialConditionWrapper, box_mixture_components, check_fraction, check_int
 from gymnasium import spaces
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 from gymnasium.wrappers import TimeLimit
@@ -50,7 +50,12 @@ class CartPoleScenario(InitialConditionWrapper):
         return {"horizon": self.horizon, "hard_fraction": self.hard_fraction}
 
     def sample_initial_conditions(self, n: int, rng: np.random.Generator) -> np.ndarray:
-        return box_mixture_sample(rng, n, -self._nominal, self._nominal, -self._wide, self._wide, self.hard_fraction)
+        return self.sample_components(n, rng)[0]
+
+    def sample_components(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        return box_mixture_components(
+            rng, n, -self._nominal, self._nominal, -self._wide, self._wide, self.hard_fraction
+        )
 
     def _reset_to(self, initial_condition: np.ndarray, seed: int | None) -> tuple[Any, dict]:
         _, info = self.env.reset(seed=seed)

@@ -165,6 +165,11 @@ class HighwayScenario(InitialConditionWrapper):
     def sample_initial_conditions(self, n: int, rng: np.random.Generator) -> np.ndarray:
         return self.sample_scenes(n, rng)[0]
 
+    def sample_components(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`sample_scenes`, with the generator names as an object array (components of P_X)."""
+        xs, kinds = self.sample_scenes(n, rng)
+        return xs, np.array(kinds, dtype=object)
+
     def sample_scenes(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, list[str]]:
         """Draw ``n`` scenes from P_X; returns x of shape ``(n, d)`` and each scene's generator name.
 

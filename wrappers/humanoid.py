@@ -98,9 +98,14 @@ class HumanoidStandScenario(InitialConditionWrapper):
         }
 
     def sample_initial_conditions(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        return self.sample_components(n, rng)[0]
+
+    def sample_components(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Draw x and its component: ``"hard"`` (a shove, scale ``large_scale``) or ``"nominal"`` (a small jolt)."""
         d = len(self.initial_condition_names)
-        scale = np.where(rng.random(n) < self.hard_fraction, self.large_scale, self.small_scale)
-        return scale[:, None] * rng.uniform(-1.0, 1.0, size=(n, d))
+        hard = rng.random(n) < self.hard_fraction
+        scale = np.where(hard, self.large_scale, self.small_scale)
+        return scale[:, None] * rng.uniform(-1.0, 1.0, size=(n, d)), np.where(hard, "hard", "nominal").astype(object)
 
     def _reset_to(self, initial_condition: np.ndarray, seed: int | None) -> tuple[Any, dict]:
         _, info = self.env.reset(seed=seed)
