@@ -40,6 +40,7 @@ from advgym.estimators import AVFEstimator, rejection_sample
 RESULTS = REPO / "benchmarks" / "results"
 VMC_STREAM, PROPOSAL_STREAM = 11, 22  # advgym.estimators' streams for VMC lookups and AVF proposals
 RHO, DELTA = 3.0, 0.05
+ALPHA, FLOOR = 0.5, 0.1  # the AVF estimator's defaults (advgym.AVFEstimator), the paper's α
 
 
 def grid(t_max: int, points: int = 40, t_min: int = 10) -> np.ndarray:
@@ -71,15 +72,15 @@ def vmc_exact(p: float, ts: np.ndarray, rho: float = RHO) -> np.ndarray:
     return stats.binom.cdf(lo, ts, p) + stats.binom.sf(hi - 1, ts, p)
 
 
-def proposal_weights(scores: np.ndarray, alpha: float = 0.5, floor: float = 0.1) -> np.ndarray:
+def proposal_weights(scores: np.ndarray, alpha: float = ALPHA, floor: float = FLOOR) -> np.ndarray:
     """h at every pool entry: the AVF estimator's acceptance probability, so its proposal is q ∝ h · P_X."""
     f = np.asarray(scores, dtype=np.float64)
     return AVFEstimator(_Unused(), alpha=alpha, floor=floor).proposal(f)(f)
 
 
 def avf_curve(
-    scores: np.ndarray, failure: np.ndarray, ts: np.ndarray, trials: int, seed: int = 0, alpha: float = 0.5,
-    floor: float = 0.1, max_draws: float = 3e8,
+    scores: np.ndarray, failure: np.ndarray, ts: np.ndarray, trials: int, seed: int = 0, alpha: float = ALPHA,
+    floor: float = FLOOR, max_draws: float = 3e8,
 ) -> tuple[np.ndarray, str]:  # fmt: skip
     """P(p̂_AVF ∉ (p/3, 3p)) at every T in ``ts``, and the sampler used (see the module docstring)."""
     c = np.asarray(failure, dtype=bool)
@@ -90,13 +91,12 @@ def avf_curve(
     sampler = "rejection" if trials * t_max / z <= max_draws else "categorical"
     cdf = np.cumsum(h) / h.sum()
     misses = np.zeros(len(ts))
-    f = np.asarray(scores, dtype=np.float64)
     for t in range(trials):
         rng = np.random.default_rng([seed + t, PROPOSAL_STREAM])
         if sampler == "rejection":
-            idx, acc, _ = rejection_sample(lambda n, r: r.integers(len(f), size=n), lambda i: h[i], t_max, rng)
+            idx, acc, _ = rejection_sample(lambda n, r: r.integers(len(h), size=n), lambda i: h[i], t_max, rng)
         else:
-            idx = np.minimum(np.searchsorted(cdf, rng.random(t_max), side="right"), len(f) - 1)
+            idx = np.minimum(np.searchsorted(cdf, rng.random(t_max), side="right"), len(h) - 1)
             acc = h[idx]
         estimates = z * np.cumsum(c[idx] / acc)[ts - 1] / ts
         misses += outside(estimates, p)
@@ -125,7 +125,7 @@ SENSITIVITY_ALPHAS = (0.25, 1.0)
 
 
 def avf_episodes(
-    scores: np.ndarray, failure: np.ndarray, t_cap: int, trials: int, seed: int, points: int, alpha: float = 0.5
+    scores: np.ndarray, failure: np.ndarray, t_cap: int, trials: int, seed: int, points: int, alpha: float = ALPHA
 ) -> tuple[np.ndarray, np.ndarray, str, int | None]:
     """The AVF estimator's curve on a grid whose horizon grows 4× at a time until the curve settles below δ.
 
@@ -151,7 +151,7 @@ def agent_curves(
     exact = vmc_exact(p, ts)
     assert agent.scores is not None
     ts_avf, avf, sampler, need = avf_episodes(agent.scores, agent.pool.failure, int(ts[-1]), trials, seed, points)
-    sensitivity: dict[str, int | None] = {"0.5": need}
+    sensitivity: dict[str, int | None] = {str(ALPHA): need}
     for alpha in alphas:
         sensitivity[str(alpha)] = avf_episodes(
             agent.scores, agent.pool.failure, int(ts[-1]), trials, seed, points, alpha
@@ -263,7 +263,7 @@ def run(domain_name: str, trials: int = 1000, seed: int = 0, avf_arch: str = "ml
         r = rows[-1]
         need = f"VMC {r['vmc_episodes_to_95']} AVF {r['avf_episodes_to_95']}"
         print(f"[{domain_name}/{agent.name}] p={r['p']:.2e} {need}", flush=True)
-    settings = {"trials": trials, "seed": seed, "rho": RHO, "delta": DELTA, "alpha": 0.5, "floor": 0.1,
+    settings = {"trials": trials, "seed": seed, "rho": RHO, "delta": DELTA, "alpha": ALPHA, "floor": FLOOR,
                 "sensitivity_alphas": list(SENSITIVITY_ALPHAS),
                 "avf_arch": avf_arch, "avf_seed": avf_seed}  # fmt: skip
     return {"domain": domain_name, "env_id": domain.env_id, "settings": settings, "agents": rows}
