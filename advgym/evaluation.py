@@ -144,16 +144,16 @@ def _check_dataset(dataset: FailureDataset, names: tuple[str, ...], env_id: str,
         )
 
 
-def _saved_avf_data(out_dir: Path) -> str | None:
-    """The data fingerprint a previous run saved beside its AVF ("missing" if it saved none)."""
+def _saved_avf_fits(out_dir: Path, fingerprint: str | None) -> bool:
+    """Whether a previous run saved, beside its AVF, that it was fitted on the data with ``fingerprint``."""
     path = out_dir / AVF_DATA_FILE
     if not path.is_file():
-        return "missing"
+        return False
     try:
-        value = json.loads(path.read_text()).get("data_fingerprint")
-    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError):
-        return "missing"
-    return value if value is None or isinstance(value, str) else "missing"
+        saved = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return False
+    return isinstance(saved, dict) and "data_fingerprint" in saved and saved["data_fingerprint"] == fingerprint
 
 
 def _obtain_avf(
@@ -171,7 +171,7 @@ def _obtain_avf(
     saved = out_dir / AVF_DIR
     if inputs.avf_path is not None:
         return AVF.load(inputs.avf_path, device=device), {"source": "given", "path": str(inputs.avf_path)}
-    if (saved / "avf.json").is_file() and _saved_avf_data(out_dir) == fingerprint:
+    if (saved / "avf.json").is_file() and _saved_avf_fits(out_dir, fingerprint):
         avf = AVF.load(saved, device=device)
         if getattr(avf, "arch", arch) == arch:
             return avf, {"source": "resumed", "path": str(saved)}

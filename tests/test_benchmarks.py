@@ -197,8 +197,8 @@ def test_component_only_limit_is_the_best_stratified_sampler() -> None:
     table = strata.component_table(SimpleNamespace(p=p, failure=failure, failures=int(failure.sum())), labels)
     # Brute force over proposals q = (1 - q_b, q_b): IS variance per episode Σ π_c² p_c / q_c - p².
     q_b = np.linspace(1e-4, 1 - 1e-4, 99_999)
-    best = np.min(0.9**2 * 0.02 / (1 - q_b) + 0.1**2 * 0.5 / q_b - p**2)
+    second_moment = 0.9**2 * 0.02 / (1 - q_b) + 0.1**2 * 0.5 / q_b
+    best = second_moment.min() - p**2
     assert table["component_only_limit"] == pytest.approx(p * (1 - p) / best, rel=1e-6)
-    variance = 0.9**2 * 0.02 / (1 - q_b) + 0.1**2 * 0.5 / q_b
-    assert table["components"][1]["optimal_proposal_share"] == pytest.approx(q_b[np.argmin(variance)], abs=1e-4)
+    assert table["components"][1]["optimal_proposal_share"] == pytest.approx(q_b[np.argmin(second_moment)], abs=1e-4)
     assert [c["share_of_failures"] for c in table["components"]] == pytest.approx([18 / 68, 50 / 68])
