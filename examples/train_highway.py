@@ -6,7 +6,7 @@ progress), ``dataset/`` (the training-time FailureDataset) and ``tb/`` (TensorBo
     python examples/train_highway.py --run-dir runs/highway --seed 0
 
 PPO trains at ≈ 220 steps/s here (TensorBoard ``time/fps``, 4 envs; highway-env itself is the
-bottleneck), so the committed 80k-step run takes about 6 minutes on a quiet machine; the
+bottleneck), so the committed 80k-step run takes 6–7 minutes on a quiet machine; the
 hyperparameters (n_steps 512 per update, lr 5e-4, γ 0.8) are the ones that learn highway-fast quickly.
 """
 
