@@ -157,19 +157,6 @@ def check_fraction(name: str, value: Any) -> None:
         raise ValueError(f"{name} must be in [0, 1], got {value!r}")
 
 
-def box_mixture_sample(
-    rng: np.random.Generator,
-    n: int,
-    nominal_low: np.ndarray,
-    nominal_high: np.ndarray,
-    wide_low: np.ndarray,
-    wide_high: np.ndarray,
-    hard_fraction: float,
-) -> np.ndarray:
-    """Draw ``n`` points from a mixture of two uniform boxes: nominal w.p. 1 - hard_fraction, else wide."""
-    return box_mixture_components(rng, n, nominal_low, nominal_high, wide_low, wide_high, hard_fraction)[0]
-
-
 def box_mixture_components(
     rng: np.random.Generator,
     n: int,
@@ -179,7 +166,10 @@ def box_mixture_components(
     wide_high: np.ndarray,
     hard_fraction: float,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`box_mixture_sample`'s points and the box each came from (``"nominal"`` or ``"hard"``)."""
+    """Draw ``n`` points from a mixture of two uniform boxes, and the box each came from.
+
+    Nominal (``"nominal"``) w.p. ``1 - hard_fraction``, else wide (``"hard"``).
+    """
     hard = rng.random(n) < hard_fraction
     nominal = rng.uniform(nominal_low, nominal_high, size=(n, len(nominal_low)))
     wide = rng.uniform(wide_low, wide_high, size=(n, len(wide_low)))
