@@ -183,6 +183,9 @@ class AVFDataCallback(BaseCallback):
         self.episodes = 0
         self.failures = 0
         self.meta: dict[str, Any] = {}
+        self.source_of: Callable[[int, np.ndarray], int] | None = None
+        """``source_of(i, x)``: the ``source`` (dataset.SOURCE_NAMES) of sub-env i's finished episode
+        from x; set by :class:`~advgym.curriculum.AVFCurriculumCallback`. None: every x is from P_X (0)."""
 
     # -- SB3 hooks --------------------------------------------------------------------------------
     def _init_callback(self) -> None:
@@ -249,15 +252,17 @@ class AVFDataCallback(BaseCallback):
             raise ValueError(_NOT_A_DOMAIN)
         monitor = info.get("episode")
         failure = bool(info["failure"])
+        x = np.asarray(info["initial_condition"], dtype=np.float64)
         self._pending.append(
             {
-                "x": np.asarray(info["initial_condition"], dtype=np.float64),
+                "x": x,
                 "theta": np.array([min(self.num_timesteps / self._total_timesteps(), 1.0), self._noise(info)]),
                 "failure": failure,
                 "episode_return": float(monitor["r"]) if monitor else float(self._returns[i]),
                 "length": int(monitor["l"]) if monitor else int(self._lengths[i]),
                 "timestep": self.num_timesteps,
                 "env_index": i,
+                "source": 0 if self.source_of is None else int(self.source_of(i, x)),
             }
         )
         self._returns[i], self._lengths[i] = 0.0, 0

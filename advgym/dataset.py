@@ -4,7 +4,7 @@ On disk a dataset is a directory::
 
     meta.json                 env id, wrapper config, x and θ names, versions, total timesteps
     shard-000000.npz ...      one or more shards; arrays x, theta, failure, episode_return,
-                              length, timestep, env_index (np.load(..., allow_pickle=False))
+                              length, timestep, env_index, source (np.load(..., allow_pickle=False))
 
 so a newcomer can read it with numpy and json alone::
 
@@ -29,7 +29,11 @@ FORMAT_VERSION = 1
 META_FILE = "meta.json"
 SHARD_GLOB = "shard-*.npz"
 THETA_NAMES = ("progress", "noise")
-_EXTRAS = ("episode_return", "length", "timestep", "env_index")
+SOURCE_NAMES = ("P_X", "avf_proposal")
+"""Values of the ``source`` array: which distribution an episode's x was drawn from (see advgym.curriculum)."""
+_EXTRAS = ("episode_return", "length", "timestep", "env_index", "source")
+_OPTIONAL = ("source",)
+"""Arrays a shard may lack (written before they existed); they load as zeros, which is what they were."""
 _DTYPES = {
     "x": np.float64,
     "theta": np.float64,
@@ -38,6 +42,7 @@ _DTYPES = {
     "length": np.int64,
     "timestep": np.int64,
     "env_index": np.int64,
+    "source": np.int8,
 }
 
 
@@ -71,6 +76,9 @@ class FailureDataset:
         failure: (N,) bool, whether the episode ended in a catastrophic failure.
         meta: env id, wrapper config, names, versions, total timesteps (JSON-able).
         episode_return, length, timestep, env_index: per-episode extras (zeros when unknown).
+        source: (N,) index into ``SOURCE_NAMES`` of the distribution x was drawn from: 0 = P_X,
+            1 = an AVF proposal (:class:`~advgym.curriculum.AVFCurriculumCallback`). Zeros when
+            unknown, as in datasets recorded before the field existed (all drawn from P_X).
     """
 
     x: np.ndarray
@@ -81,6 +89,7 @@ class FailureDataset:
     length: np.ndarray | None = None
     timestep: np.ndarray | None = None
     env_index: np.ndarray | None = None
+    source: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.x = np.asarray(self.x, dtype=np.float64)
@@ -232,10 +241,12 @@ def read_shard(path: Path, meta: dict[str, Any]) -> dict[str, np.ndarray]:
             arrays = {k: data[k] for k in _DTYPES if k in data.files}
     except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
         raise ValueError(f"{path}: corrupt or truncated shard ({e})") from e
-    missing = [k for k in _DTYPES if k not in arrays]
+    missing = [k for k in _DTYPES if k not in arrays and k not in _OPTIONAL]
     if missing:
         raise ValueError(f"{path}: shard lacks arrays {missing}")
     n, d, k = len(arrays["x"]), len(meta["initial_condition_names"]), len(meta["theta_names"])
+    for name in _OPTIONAL:
+        arrays.setdefault(name, np.zeros(n, dtype=_DTYPES[name]))
     if arrays["x"].shape != (n, d):
         raise ValueError(f"{path}: x has shape {arrays['x'].shape}, meta.json names {d} components")
     if arrays["theta"].shape != (n, k):
