@@ -50,6 +50,10 @@ class Config:
     env_config: str = field(
         default="{}", metadata={"help": "JSON domain configuration (a resumed run keeps its recorded one)"}
     )
+    init_from: str = field(
+        default="",
+        metadata={"help": "start from this agent's model.zip (+ model.obs_norm.npz) instead of from scratch"},
+    )
 
 
 class LearningRate:
@@ -123,6 +127,15 @@ def main(config: Config) -> None:
         _drop_shards_after(run_dir / "dataset", state["num_timesteps"])
         if recorded["total_timesteps"] != config.total_timesteps:  # a longer run
             rescale_progress(run_dir, config.total_timesteps)
+    elif config.init_from:
+        # A new run (its own dataset, θ progress from 0) that starts from a trained agent's weights
+        # and observation statistics; the return statistics start afresh (the reward may differ).
+        schedule = {"learning_rate": learning_rate, "lr_schedule": learning_rate}
+        model = PPO.load(config.init_from, env=env, device="cpu", custom_objects=schedule)
+        model.tensorboard_log = str(run_dir / "tb")
+        load_obs_normalization(env, config.init_from)
+        model.num_timesteps = 0
+        remaining = config.total_timesteps
     else:
         model = PPO(
             "MlpPolicy",
@@ -150,6 +163,14 @@ def main(config: Config) -> None:
     save_obs_normalization(env, run_dir / "model.zip")
     episodes, failures = data_callback.episodes, data_callback.failures
     print(f"done: {episodes} episodes, {failures} failures recorded; {dataclasses.asdict(config)}")
+
+
+def load_obs_normalization(vec_normalize: VecNormalize, model_path: str) -> None:
+    """Copy the observation statistics saved beside ``model_path`` into ``vec_normalize``."""
+    stem = model_path[: -len(".zip")] if model_path.endswith(".zip") else model_path
+    with np.load(f"{stem}.obs_norm.npz", allow_pickle=False) as data:
+        vec_normalize.obs_rms.mean, vec_normalize.obs_rms.var = data["mean"].copy(), data["var"].copy()
+        vec_normalize.obs_rms.count = 1e6  # a trained agent's statistics: let new data move them slowly
 
 
 def _drop_shards_after(dataset_dir: Path, num_timesteps: int) -> None:

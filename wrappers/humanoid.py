@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
@@ -41,6 +41,11 @@ class HumanoidStandScenario(InitialConditionWrapper):
     episodes (p ≈ 0.016): 186 falls come from small jolts (p ≈ 0.009 there), 125 from the 1 % of
     shoves (p ≈ 0.64) (``python benchmarks/strata.py --domain humanoid``, on the committed pools).
 
+    ``stance_cost_weight`` (default 0, off) is a training aid: the reward also pays
+    ``stance_cost_weight ×`` :func:`stance_cost` per step (torso linear and angular velocity and
+    joint velocities), a reward for a body that comes to rest. It changes the reward only, never
+    x, P_X or C, so an agent trained with it is evaluated under the same domain.
+
     The observation is Humanoid-v5's 45-dimensional position and velocity part (without cinert,
     cvel, qfrc_actuator and cfrc_ext, ``full_observation=False``), with which PPO learns to stand
     here; ``full_observation=True`` gives the stock 348 dimensions.
@@ -53,9 +58,14 @@ class HumanoidStandScenario(InitialConditionWrapper):
         large_scale: float = 0.1,
         hard_fraction: float = 0.01,
         full_observation: bool = False,
+        stance_cost_weight: float = 0.0,
         render_mode: str | None = None,
     ) -> None:
         check_int("horizon", horizon)
+        if not isinstance(stance_cost_weight, (int, float)) or isinstance(stance_cost_weight, bool):
+            raise TypeError(f"stance_cost_weight must be a number, got {type(stance_cost_weight).__name__}")
+        if not 0.0 <= stance_cost_weight < np.inf:
+            raise ValueError(f"stance_cost_weight must be finite and >= 0, got {stance_cost_weight!r}")
         if not 0.0 < small_scale <= large_scale:
             raise ValueError(f"need 0 < small_scale <= large_scale, got {small_scale!r}, {large_scale!r}")
         check_fraction("hard_fraction", hard_fraction)
@@ -78,6 +88,7 @@ class HumanoidStandScenario(InitialConditionWrapper):
         self.large_scale = large_scale
         self.hard_fraction = hard_fraction
         self.full_observation = full_observation
+        self.stance_cost_weight = float(stance_cost_weight)
         model = env.unwrapped.model  # type: ignore[attr-defined]
         joints = [model.joint(j).name for j in range(1, model.njnt)]
         self.initial_condition_names = tuple(f"qpos:{n}" for n in _ROOT_QPOS + tuple(joints)) + tuple(
@@ -95,6 +106,7 @@ class HumanoidStandScenario(InitialConditionWrapper):
             "large_scale": self.large_scale,
             "hard_fraction": self.hard_fraction,
             "full_observation": self.full_observation,
+            "stance_cost_weight": self.stance_cost_weight,
         }
 
     def sample_initial_conditions(self, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -118,8 +130,28 @@ class HumanoidStandScenario(InitialConditionWrapper):
         mujoco_env.set_state(qpos, qvel)  # type: ignore[attr-defined]
         return mujoco_env._get_obs(), info  # type: ignore[attr-defined]
 
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        """Step; with ``stance_cost_weight`` > 0 the reward also pays for moving (a training aid)."""
+        obs, reward, terminated, truncated, info = super().step(action)
+        if self.stance_cost_weight > 0.0:
+            qvel = self.env.unwrapped.data.qvel  # type: ignore[attr-defined]
+            cost = self.stance_cost_weight * stance_cost(qvel)
+            info["stance_cost"] = cost
+            reward = float(reward) - cost
+        return obs, reward, terminated, truncated, info
+
     def _is_failure(self, obs: Any, terminated: bool, truncated: bool, info: dict) -> bool:
         return terminated
+
+
+def stance_cost(qvel: np.ndarray) -> float:
+    """How far the body is from a settled stance: ``|v_torso|² + |ω_torso|² + 0.1 |q̇_joints|²``.
+
+    The committed agent's falls under small jolts are slow drifts of a body that never comes to
+    rest; this is the cost that pays for resting. It changes the reward only, never x, P_X or C.
+    """
+    root, joints = qvel[:6], qvel[6:]
+    return float(root @ root + 0.1 * (joints @ joints))
 
 
 def make_humanoid_stand(**kwargs: Any) -> gym.Env:
