@@ -16,7 +16,6 @@ Nothing is pickled; the JSON can be read by hand and the weights with ``safetens
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -28,6 +27,7 @@ import safetensors.torch
 import torch
 
 from advgym.avf_networks import DNDNetwork, MLPNetwork
+from advgym.hashing import file_sha256
 
 #: Predictions are clipped to [EPS, 1 - EPS] so that they are strictly inside (0, 1).
 EPS = 1e-6
@@ -360,7 +360,7 @@ class NeuralAVF(AVF):
             },
             "fit_report": None if self.fit_report is None else self.fit_report.to_dict(),
             "weights": WEIGHTS_NAME,
-            "weights_sha256": _sha256(weights),
+            "weights_sha256": file_sha256(weights),
         }
         (path / JSON_NAME).write_text(json.dumps(meta, indent=2) + "\n")
         return path
@@ -393,7 +393,7 @@ class NeuralAVF(AVF):
         weights = json_path.parent / str(meta.get("weights", WEIGHTS_NAME))
         if not weights.is_file():
             raise FileNotFoundError(f"AVF weights {weights} not found (named in {json_path})")
-        if "weights_sha256" in meta and _sha256(weights) != meta["weights_sha256"]:
+        if "weights_sha256" in meta and file_sha256(weights) != meta["weights_sha256"]:
             raise ValueError(f"{weights} does not match the checksum in {json_path}: it is truncated or corrupt")
         try:
             tensors = safetensors.torch.load_file(str(weights))
@@ -423,11 +423,3 @@ class NeuralAVF(AVF):
             raise ValueError(f"{json_path} lacks or mangles the entry {e}; the AVF file is corrupt") from e
         except RuntimeError as e:  # load_state_dict: missing, unexpected or mis-shaped tensors
             raise ValueError(f"{weights} does not hold the network described in {json_path}: {e}") from e
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()

@@ -28,11 +28,13 @@ from typing import Any
 import numpy as np
 
 from advgym.adversaries import AVFAdversary, PrioritizedReplayAdversary, SearchResult, VMCAdversary
+from advgym.avf_cache import dataset_fingerprint, load_or_fit_avf
 from advgym.dataset import FailureDataset, atomic_write_json
 from advgym.envs import EnvSpec, get_initial_condition_wrapper
+from advgym.episode_log import CachedEngine, EpisodeLog, context_key
 from advgym.estimators import AVFEstimator, Estimate, ProposalPlan, VMCEstimator, vmc_estimate
+from advgym.hashing import file_sha256
 from advgym.policies import Policy, detect_algorithm, load_policy
-from advgym.resume import CachedEngine, EpisodeLog, context_key, dataset_fingerprint, file_sha256, load_or_fit_avf
 from advgym.rollout import EpisodeOutcome, RolloutEngine
 from advgym.rundir import EvaluationInputs, default_out_dir, find_run_dir, resolve_inputs
 from advgym.selection import SelectionResult, checkpoints_from_index

@@ -22,7 +22,7 @@ from stable_baselines3 import PPO
 import advgym
 from advgym import AVFDataCallback, AVFTrainer, FailureDataset, make_training_env
 from advgym.cli import main, replay_main
-from advgym.resume import EpisodeLog
+from advgym.episode_log import EpisodeLog
 
 ENV_ID = "advgym/CartPole-v0"
 EPISODES = 24  # per method; small, because each CartPole episode costs up to 200 policy calls
