@@ -15,6 +15,7 @@ __version__ = "0.1.0"
 
 _EXPORTS = {
     "AVFDataCallback": "advgym.callbacks",
+    "AVFCurriculumCallback": "advgym.curriculum",
     "make_training_env": "advgym.callbacks",
     "FailureDataset": "advgym.dataset",
     "AVF": "advgym.avf",
