@@ -27,18 +27,10 @@ from scipy.stats import rankdata
 from torch.nn import functional as F
 from tqdm.auto import tqdm
 
-from advgym.avf_model import (
-    AVF,
-    EPS,
-    THETA_NAMES,
-    CallableAVF,
-    FitReport,
-    NeuralAVF,
-    build_network,
-    standardise,
-)
+from advgym.avf_model import AVF, EPS, CallableAVF, FitReport, NeuralAVF, build_network, standardise
 from advgym.avf_networks import DNDNetwork
 from advgym.dataset import FailureDataset
+from advgym.theta import theta_column
 
 __all__ = ["AVF", "AVFTrainer", "CallableAVF", "FitReport", "NeuralAVF", "brier_score", "log_loss", "roc_auc"]
 
@@ -215,11 +207,11 @@ class AVFTrainer:
 
     def _fit(self, dataset: FailureDataset) -> NeuralAVF:
         start = time.perf_counter()
-        theta_names = tuple(dataset.meta.get("theta_names", THETA_NAMES[: dataset.theta.shape[1]]))
+        theta_names = dataset.theta_names
         if self.min_progress > 0:
             if "progress" not in theta_names:
                 raise ValueError(f"min_progress needs a 'progress' column in theta, got theta names {theta_names}")
-            dataset = dataset.subset(dataset.theta[:, theta_names.index("progress")] >= self.min_progress)
+            dataset = dataset.subset(theta_column(dataset.theta, theta_names, "progress") >= self.min_progress)
         train, held = dataset.split(self.held_out_fraction, seed=self.seed)
         n_fail = int(train.failure.sum())
         if len(held) == 0 or n_fail == 0 or n_fail == len(train):

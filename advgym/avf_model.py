@@ -28,13 +28,10 @@ import torch
 
 from advgym.avf_networks import DNDNetwork, MLPNetwork
 from advgym.hashing import file_sha256
+from advgym.theta import THETA_NAMES, final_theta
 
 #: Predictions are clipped to [EPS, 1 - EPS] so that they are strictly inside (0, 1).
 EPS = 1e-6
-#: θ columns recorded by :class:`~advgym.AVFDataCallback`.
-THETA_NAMES = ("progress", "noise")
-#: θ of the agent under test when ``theta=None``: fully trained, no exploration noise.
-FINAL_THETA = {"progress": 1.0, "noise": 0.0}
 #: Standardised inputs are clamped to ±this, so absurdly large x still give finite predictions.
 STANDARDISED_LIMIT = 1e3
 #: Rows per forward pass in :meth:`AVF.predict`.
@@ -74,14 +71,6 @@ class FitReport:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> FitReport:
         return cls(**{f.name: data[f.name] for f in dataclasses.fields(cls)})
-
-
-def final_theta(theta_names: Sequence[str]) -> np.ndarray:
-    """θ of the final agent for these θ names (progress 1, noise 0); ValueError for other names."""
-    unknown = [name for name in theta_names if name not in FINAL_THETA]
-    if unknown:
-        raise ValueError(f"no default final value for theta components {unknown}; pass theta_default explicitly")
-    return np.array([FINAL_THETA[name] for name in theta_names], dtype=np.float64)
 
 
 class AVF:

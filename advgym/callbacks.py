@@ -28,7 +28,6 @@ from stable_baselines3.common.noise import ActionNoise, VectorizedActionNoise
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecNormalize
 
 from advgym.dataset import (
-    THETA_NAMES,
     atomic_write_bytes,
     atomic_write_json,
     read_meta,
@@ -36,6 +35,7 @@ from advgym.dataset import (
     write_meta,
     write_shard,
 )
+from advgym.theta import THETA_NAMES, theta_index, theta_vector
 from advgym.wrappers.noise import ExplorationNoise
 
 
@@ -256,7 +256,7 @@ class AVFDataCallback(BaseCallback):
         self._pending.append(
             {
                 "x": x,
-                "theta": np.array([min(self.num_timesteps / self._total_timesteps(), 1.0), self._noise(info)]),
+                "theta": theta_vector(min(self.num_timesteps / self._total_timesteps(), 1.0), self._noise(info)),
                 "failure": failure,
                 "episode_return": float(monitor["r"]) if monitor else float(self._returns[i]),
                 "length": int(monitor["l"]) if monitor else int(self._lengths[i]),
@@ -319,7 +319,7 @@ def rescale_progress(run_dir: str | Path, total_timesteps: int) -> int:
     run_dir = Path(run_dir)
     dataset_dir = run_dir / "dataset"
     meta = read_meta(dataset_dir)
-    column = list(meta["theta_names"]).index("progress")
+    column = theta_index(meta["theta_names"], "progress")
     episodes = 0
     for shard in sorted(dataset_dir.glob("shard-*.npz")):
         arrays = read_shard(shard, meta)  # checked, with every array of the format (timestep included)

@@ -25,10 +25,11 @@ from typing import Any
 
 import numpy as np
 
+from advgym.theta import THETA_NAMES
+
 FORMAT_VERSION = 1
 META_FILE = "meta.json"
 SHARD_GLOB = "shard-*.npz"
-THETA_NAMES = ("progress", "noise")
 SOURCE_NAMES = ("P_X", "avf_proposal")
 """Values of the ``source`` array: which distribution an episode's x was drawn from (see advgym.curriculum)."""
 _EXTRAS = ("episode_return", "length", "timestep", "env_index", "source")

@@ -21,6 +21,7 @@ import numpy as np
 
 from advgym.dataset import FailureDataset, write_meta, write_shard
 from advgym.rundir import write_evaluation_config
+from advgym.theta import theta_index
 
 
 def export(
@@ -36,7 +37,7 @@ def export(
             shutil.copy2(run_dir / name, out_dir / name)
     dataset = FailureDataset.load(run_dir / "dataset")
     trained = int(dataset.timestep.max())
-    dataset.theta[:, 0] = np.minimum(dataset.timestep / trained, 1.0)
+    dataset.theta[:, theta_index(dataset.theta_names, "progress")] = np.minimum(dataset.timestep / trained, 1.0)
     dataset.meta["total_timesteps"] = trained
     arrays = dataset.arrays()
     arrays["x"] = arrays["x"].astype(np.float32)

@@ -1,0 +1,25 @@
+import numpy as np
+import pytest
+
+from advgym.theta import THETA_NAMES, final_theta, theta_column, theta_index, theta_vector
+
+
+def test_theta_is_built_and_read_by_name_in_any_column_order():
+    assert theta_vector(0.25, 0.1).tolist() == [0.25, 0.1]
+    flipped = theta_vector(progress=0.25, noise=0.1, names=("noise", "progress"))
+    assert flipped.tolist() == [0.1, 0.25]
+    rows = np.stack([theta_vector(0.5, 0.0), theta_vector(1.0, 0.3)])
+    assert theta_column(rows, THETA_NAMES, "noise").tolist() == [0.0, 0.3]
+    assert float(theta_column(flipped, ("noise", "progress"), "progress")) == 0.25
+    assert final_theta(("noise", "progress")).tolist() == [0.0, 1.0]
+
+
+def test_unknown_components_and_wrong_widths_are_refused():
+    with pytest.raises(ValueError, match="no 'temperature' component"):
+        theta_index(THETA_NAMES, "temperature")
+    with pytest.raises(ValueError, match=r"expected \(\.\.\., 2\)"):
+        theta_column(np.zeros((4, 3)), THETA_NAMES, "noise")
+    with pytest.raises(ValueError, match="not progress or noise"):
+        theta_vector(0.5, names=("progress", "temperature"))
+    with pytest.raises(ValueError, match="pass theta_default"):
+        final_theta(("temperature",))
