@@ -30,9 +30,13 @@ class CartPoleScenario(InitialConditionWrapper):
     Example:
         >>> import gymnasium as gym, advgym
         >>> env = gym.make("advgym/CartPole-v0")
-        >>> obs, info = env.reset(seed=0, options={"initial_condition": [0.0, 0.0, 0.1, 0.0]})
-        >>> info["initial_condition"].tolist()
-        [0.0, 0.0, 0.1, 0.0]
+        >>> obs, info = env.reset(seed=0, options={"initial_condition": [0.0, 0.0, 0.05, 0.0]})
+        >>> info["initial_condition"].tolist(), info["failure"]
+        ([0.0, 0.0, 0.05, 0.0], False)
+        >>> env.reset(seed=0, options={"initial_condition": [0.0, 0.0, 0.1, 0.0]})
+        Traceback (most recent call last):
+            ...
+        ValueError: initial_condition component 'pole_angle' (index 2) = 0.1 lies outside [-0.06, 0.06]
     """
 
     def __init__(self, horizon: int = 200, hard_fraction: float = 0.05, render_mode: str | None = None) -> None:
