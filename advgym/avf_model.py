@@ -29,6 +29,7 @@ import torch
 from advgym.avf_networks import DNDNetwork, MLPNetwork
 from advgym.hashing import file_sha256
 from advgym.theta import THETA_NAMES, final_theta
+from advgym.versions import versions
 
 #: Predictions are clipped to [EPS, 1 - EPS] so that they are strictly inside (0, 1).
 EPS = 1e-6
@@ -327,8 +328,6 @@ class NeuralAVF(AVF):
         weights = path / WEIGHTS_NAME
         tensors = {name: t.detach().cpu().contiguous() for name, t in self.network.state_dict().items()}
         safetensors.torch.save_file(tensors, str(weights), metadata={"format": "pt"})
-        import advgym
-
         meta = {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
@@ -341,12 +340,7 @@ class NeuralAVF(AVF):
             "theta_default": self.theta_default.tolist(),
             "env_id": self.env_id,
             "env_config": self.env_config,
-            "versions": {
-                "advgym": advgym.__version__,
-                "torch": torch.__version__,
-                "numpy": np.__version__,
-                "safetensors": safetensors.__version__,
-            },
+            "versions": versions(("advgym", "torch", "numpy", "safetensors")),
             "fit_report": None if self.fit_report is None else self.fit_report.to_dict(),
             "weights": WEIGHTS_NAME,
             "weights_sha256": file_sha256(weights),

@@ -36,23 +36,8 @@ from advgym.dataset import (
     write_shard,
 )
 from advgym.theta import THETA_NAMES, theta_index, theta_vector
+from advgym.versions import versions
 from advgym.wrappers.noise import ExplorationNoise
-
-
-def versions() -> dict[str, str]:
-    """Versions of advgym and the libraries whose behaviour the data depends on."""
-    import stable_baselines3
-    import torch
-
-    import advgym
-
-    return {
-        "advgym": advgym.__version__,
-        "stable_baselines3": stable_baselines3.__version__,
-        "gymnasium": gym.__version__,
-        "torch": torch.__version__,
-        "numpy": np.__version__,
-    }
 
 
 class _TrainingEnvFactory:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import csv
 import datetime
 import json
-import platform
 import shlex
 from pathlib import Path
 from typing import Any
@@ -21,15 +20,9 @@ import numpy as np
 from advgym.estimators import Estimate, vmc_estimate
 from advgym.evaluation import Evaluation, _truncated_plan_estimate
 from advgym.rollout import EpisodeOutcome
+from advgym.versions import versions
 
 REPORT_VERSION = 1
-
-
-def versions() -> dict[str, str]:
-    """Versions of Python and of every library the numbers depend on."""
-    from advgym.callbacks import versions as library_versions
-
-    return {"python": platform.python_version(), **library_versions()}
 
 
 def _fmt_float(v: float) -> str:
@@ -142,7 +135,7 @@ def report_dict(result: Evaluation, command: str = "", files: dict[str, str] | N
         "command": command,
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "seed": result.settings["seed"],
-        "versions": versions(),
+        "versions": versions(python=True),
         "inputs": {
             "policy": str(inputs.policy.resolve()),
             "policy_sha256": result.policy_sha256,
@@ -263,7 +256,7 @@ def _avf_line(result: Evaluation) -> str:
 def _header(result: Evaluation) -> list[str]:
     inputs = result.inputs
     mode = "deterministic" if result.settings["deterministic"] else "stochastic"
-    v = versions()
+    v = versions(python=True)
     return [
         f"policy {inputs.policy} ({result.algorithm}, {mode} actions) on {inputs.env_id} {inputs.env_config}",
         f"seed {result.settings['seed']}; AVF queried at θ: {inputs.theta_source}",
