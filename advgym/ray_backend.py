@@ -44,7 +44,6 @@ from __future__ import annotations
 import copy
 import os
 import queue
-import sys
 import threading
 import warnings
 from collections import deque
@@ -54,8 +53,8 @@ from pathlib import Path
 from typing import Any
 
 from advgym.envs import EnvSpec
+from advgym.episode import EpisodeOutcome, Task, one_torch_thread, run_episode
 from advgym.policies import Policy
-from advgym.rollout import EpisodeOutcome, Task, run_episode
 
 INSTALL_HINT = "install it with pip install 'advgym[ray]', or use backend='local'"
 
@@ -109,13 +108,6 @@ def portable_policy(policy: Policy) -> Policy:
     return portable
 
 
-def _one_torch_thread() -> None:
-    """One torch thread per actor (as in the local workers), if torch is in use; importing it costs seconds."""
-    torch = sys.modules.get("torch")
-    if torch is not None and torch.get_num_threads() != 1:
-        torch.set_num_threads(1)
-
-
 class RolloutActor:
     """A Ray actor holding one env and one policy, running chunks of episodes (as the local workers do)."""
 
@@ -125,11 +117,11 @@ class RolloutActor:
         _ = policy.model  # load the model once per actor (None for a plain callable)
         self._policy = policy
         self._env = spec.make()
-        _one_torch_thread()
+        one_torch_thread()
 
     def run(self, tasks: list[Task]) -> list[EpisodeOutcome]:
         """Run the episodes ``(index, x, seed)`` in ``tasks`` and return their outcomes in that order."""
-        _one_torch_thread()  # again: a callable policy may import torch in its first episode
+        one_torch_thread()  # again: a callable policy may import torch in its first episode
         return [run_episode(self._policy, self._env, x, s, i) for i, x, s in tasks]
 
     def pid(self) -> int:

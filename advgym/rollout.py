@@ -21,17 +21,21 @@ Example:
 
 from __future__ import annotations
 
+import ast
+import inspect
+import linecache
 import multiprocessing
 import os
 import pickle
 import signal
 import sys
 import time
+import warnings
 from collections import deque
 from collections.abc import Iterable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass, field
+from types import FrameType
 from typing import Any, Protocol
 
 import gymnasium as gym
@@ -39,116 +43,21 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from advgym.envs import EnvLike, EnvSpec, env_name, env_spec, get_initial_condition_wrapper, make_env
+from advgym.episode import EpisodeOutcome, Task, episode_seeds, one_torch_thread, run_episode
 from advgym.policies import Policy, load_policy
+from advgym.ray_backend import RayBackend
 
-Task = tuple[int, np.ndarray, int]
-"""One episode to run: ``(index, initial_condition, seed)``."""
-
-
-@dataclass(frozen=True)
-class EpisodeOutcome:
-    """What one episode gave: its index in the request, its x and seed, C, return and length."""
-
-    index: int
-    initial_condition: np.ndarray = field(hash=False)
-    seed: int
-    failure: bool
-    episode_return: float
-    length: int
-
-    def __eq__(self, other: object) -> bool:
-        if not isinstance(other, EpisodeOutcome):
-            return NotImplemented
-        return (self.index, self.seed, self.failure, self.episode_return, self.length) == (
-            other.index,
-            other.seed,
-            other.failure,
-            other.episode_return,
-            other.length,
-        ) and np.array_equal(self.initial_condition, other.initial_condition)
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-able form (x as a list of floats)."""
-        return {
-            "index": int(self.index),
-            "initial_condition": [float(v) for v in self.initial_condition],
-            "seed": int(self.seed),
-            "failure": bool(self.failure),
-            "episode_return": float(self.episode_return),
-            "length": int(self.length),
-        }
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> EpisodeOutcome:
-        """Inverse of :meth:`to_dict`."""
-        return cls(
-            index=int(d["index"]),
-            initial_condition=np.asarray(d["initial_condition"], dtype=np.float64),
-            seed=int(d["seed"]),
-            failure=bool(d["failure"]),
-            episode_return=float(d["episode_return"]),
-            length=int(d["length"]),
-        )
-
-
-_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
-_MIX1 = np.uint64(0xBF58476D1CE4E5B9)
-_MIX2 = np.uint64(0x94D049BB133111EB)
-
-
-def episode_seeds(seed: int, n: int, start: int = 0) -> np.ndarray:
-    """Per-episode seeds for episodes ``start .. start + n - 1``, derived from the master ``seed``.
-
-    Episode ``i``'s seed depends only on ``(seed, i)``, not on ``n`` or ``start``, so asking for more
-    episodes later extends the same sequence, at a cost independent of ``start``. The seed is the
-    SplitMix64 output (Steele, Lea & Flood, 2014) for counter ``i`` under a key drawn from
-    ``np.random.SeedSequence(seed)``, truncated to 32 bits (what every simulator's seeding takes),
-    returned as ``int64``.
-
-    Example:
-        >>> episode_seeds(0, 3).tolist() == episode_seeds(0, 2).tolist() + episode_seeds(0, 1, start=2).tolist()
-        True
-
-    """
-    if n < 0 or start < 0:
-        raise ValueError(f"need n >= 0 and start >= 0, got n={n}, start={start}")
-    key = np.random.SeedSequence(seed).generate_state(1, dtype=np.uint64)[0]
-    with np.errstate(over="ignore"):
-        z = key + (np.arange(start, start + n, dtype=np.uint64) + np.uint64(1)) * _GOLDEN
-        z = (z ^ (z >> np.uint64(30))) * _MIX1
-        z = (z ^ (z >> np.uint64(27))) * _MIX2
-        z = z ^ (z >> np.uint64(31))
-    return (z >> np.uint64(32)).astype(np.int64)
-
-
-def run_episode(
-    policy: Policy | Any, env: gym.Env, initial_condition: Any, seed: int, index: int = 0
-) -> EpisodeOutcome:
-    """Run one episode of ``policy`` in ``env`` from exactly ``initial_condition`` with ``seed``.
-
-    C is True if any step reported ``info["failure"]``.
-    """
-    obs, info = env.reset(seed=int(seed), options={"initial_condition": initial_condition})
-    if isinstance(policy, Policy):
-        policy.reset(int(seed))
-    failure = bool(info.get("failure", False))
-    episode_return = 0.0
-    length = 0
-    done = False
-    while not done:
-        obs, reward, terminated, truncated, info = env.step(policy(obs))
-        episode_return += float(reward)
-        length += 1
-        failure = failure or bool(info.get("failure", False))
-        done = bool(terminated or truncated)
-    return EpisodeOutcome(
-        index=int(index),
-        initial_condition=np.array(info["initial_condition"], dtype=np.float64),
-        seed=int(seed),
-        failure=failure,
-        episode_return=episode_return,
-        length=length,
-    )
+__all__ = [
+    "Backend",
+    "EpisodeOutcome",
+    "InProcessBackend",
+    "ProcessBackend",
+    "RolloutEngine",
+    "Task",
+    "episode_seeds",
+    "run_episode",
+    "run_episodes",
+]
 
 
 # -- backends --------------------------------------------------------------------------------------
@@ -157,8 +66,8 @@ class Backend(Protocol):
 
     The engine keeps at most ``max_in_flight`` chunks submitted and consumes them in order, so a
     backend only has to run chunks; ordering, streaming and early stopping are the engine's. A
-    backend is built as ``Backend(policy, env_spec, workers)``; ``backend="ray"`` loads
-    ``advgym.ray_backend.RayBackend`` with that signature.
+    backend is built as ``Backend(policy, env_spec, workers)``: :class:`ProcessBackend` here,
+    :class:`~advgym.ray_backend.RayBackend` for ``backend="ray"``.
     """
 
     workers: int
@@ -167,17 +76,6 @@ class Backend(Protocol):
     def submit(self, tasks: list[Task]) -> Future[list[EpisodeOutcome]]: ...
 
     def close(self) -> None: ...
-
-
-def _threads_to_one() -> int | None:
-    """Set torch to one thread (if torch is in use) and return the previous count."""
-    if "torch" not in sys.modules:
-        return None
-    import torch
-
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    return previous
 
 
 class InProcessBackend:
@@ -192,7 +90,7 @@ class InProcessBackend:
 
     def submit(self, tasks: list[Task]) -> Future[list[EpisodeOutcome]]:
         future: Future[list[EpisodeOutcome]] = Future()
-        previous = _threads_to_one()  # as in the workers, so results do not depend on the worker count
+        previous = one_torch_thread()  # as in the workers, so results do not depend on the worker count
         try:
             future.set_result([run_episode(self._policy, self._env, x, s, i) for i, x, s in tasks])
         except BaseException as e:
@@ -219,7 +117,7 @@ def _init_worker(policy: Policy, spec: EnvSpec) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     _ = policy.model  # load the model once per worker (None for a plain callable)
-    _threads_to_one()
+    one_torch_thread()
     _worker_state = (policy, spec.make())
 
 
@@ -295,21 +193,109 @@ class ProcessBackend:
 
 def _make_backend(name: str, policy: Policy, env: gym.Env, spec: EnvSpec | None, workers: int) -> Backend:
     if name == "local":
-        if workers <= 1:
-            return InProcessBackend(policy, env)
-        assert spec is not None
-        return ProcessBackend(policy, spec, workers)
+        if workers > 1:
+            assert spec is not None
+            problem = _main_module_problem(policy, spec)
+            if problem is None:
+                return ProcessBackend(policy, spec, workers)
+            _warn_in_process(workers, problem)
+        return InProcessBackend(policy, env)
     if name == "ray":
-        try:
-            from advgym.ray_backend import RayBackend  # type: ignore[import-not-found]
-        except ImportError as e:
-            raise ImportError(
-                f"backend='ray' needs advgym.ray_backend and Ray ({e}); install with pip install 'advgym[ray]', "
-                "or use backend='local'"
-            ) from e
         assert spec is not None
-        return RayBackend(policy, spec, workers)  # type: ignore[no-any-return]
+        return RayBackend(policy, spec, workers)
     raise ValueError(f"unknown backend {name!r}; use 'local' (processes on this machine) or 'ray'")
+
+
+# -- can worker processes start from here? ---------------------------------------------------------
+# forkserver and spawn workers re-create the main module by running the main script again, as
+# `__mp_main__`, so that what the policy refers to in it can be unpickled there (CPython's
+# multiprocessing.spawn; the fork server does it once, for "__main__" in its preload). That run fails
+# when the main module is not a file (`python - < script.py`), and repeats the very call that starts
+# the workers when a script makes it from its top-level code outside the guard. CPython only notices
+# the second case in the child (spawn._check_not_importing_main), as a traceback per worker; here
+# the parent checks before starting any, and runs the episodes in this process instead.
+_GUARD = 'if __name__ == "__main__":'
+_warned_in_process = False
+
+
+def _is_main_guard(test: ast.expr) -> bool:
+    """Whether ``test`` is ``__name__ == "__main__"`` (either way round)."""
+    if not (isinstance(test, ast.Compare) and len(test.ops) == 1 and isinstance(test.ops[0], ast.Eq)):
+        return False
+    sides = (test.left, test.comparators[0])
+    return any(isinstance(e, ast.Name) and e.id == "__name__" for e in sides) and any(
+        isinstance(e, ast.Constant) and e.value == "__main__" for e in sides
+    )
+
+
+def _inside_main_guard(source: str, line: int) -> bool:
+    """Whether ``line`` of the module ``source`` lies in the body of an ``if __name__ == "__main__":``."""
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.If) and _is_main_guard(node.test):
+            last = node.body[-1]
+            if node.body[0].lineno <= line <= (last.end_lineno or last.lineno):
+                return True
+    return False
+
+
+def _main_top_level_frame() -> FrameType | None:
+    """The frame of the main module's top-level code if it is still running (it called us), else None."""
+    main = sys.modules.get("__main__")
+    frame = inspect.currentframe() if main is not None else None
+    while frame is not None and not (frame.f_code.co_name == "<module>" and frame.f_globals is vars(main)):
+        frame = frame.f_back
+    return frame
+
+
+def _main_module_problem(policy: Policy, spec: EnvSpec) -> str | None:
+    """Why worker processes started from this call would fail, with the fix; None if they can start."""
+    main = sys.modules.get("__main__")
+    if main is None:
+        return None
+    path = getattr(main, "__file__", None)
+    if getattr(getattr(main, "__spec__", None), "name", None) is None:  # run as a file, not with -m
+        if path is None:  # an interactive session or `python -c`: the workers do not re-create it
+            try:
+                refers_to_main = b"__main__" in pickle.dumps((policy, spec))
+            except Exception:
+                return None  # not picklable: ProcessBackend says so
+            if refers_to_main:
+                return "the policy or env is defined in __main__, which the workers cannot import; move it to a module"
+            return None
+        if not os.path.isfile(path):
+            return (
+                f"the main script ({path}) is not a file that worker processes can run again; "
+                f"save it to a file, with its code under `{_GUARD}`"
+            )
+    frame = _main_top_level_frame()
+    if frame is None:  # the main module has finished running (e.g. this is a thread it started)
+        return None
+    try:
+        source = "".join(linecache.getlines(frame.f_code.co_filename, vars(main)))
+        guarded = _inside_main_guard(source, frame.f_lineno)
+    except (SyntaxError, ValueError):
+        guarded = False  # cannot read the script: do not risk every worker running it again
+    if guarded:
+        return None
+    return f"this line runs outside `{_GUARD}`, so each worker would run it again; put the script's code under it"
+
+
+def _warn_in_process(workers: int, problem: str) -> None:
+    """Say, once per process, that the episodes run here instead of in ``workers`` processes, and why."""
+    global _warned_in_process
+    if _warned_in_process:
+        return
+    _warned_in_process = True
+    # Point the warning at the main script's line that led here (stacklevel 1 is this function).
+    level, frame, target = 1, inspect.currentframe(), _main_top_level_frame()
+    while target is not None and frame is not None and frame is not target:
+        level, frame = level + 1, frame.f_back
+    warnings.warn(
+        f"advgym runs the episodes in this process, not in {workers} workers: {problem} to use workers "
+        "(workers=1 silences this)",
+        RuntimeWarning,
+        stacklevel=level if frame is not None else 1,
+    )
 
 
 # -- the engine ------------------------------------------------------------------------------------
@@ -336,8 +322,9 @@ class RolloutEngine:
                 if outcome.failure:
                     break
 
-    Scripts that use workers must guard their entry point with ``if __name__ == "__main__":``
-    (workers start with forkserver/spawn and import the main module).
+    Workers start with forkserver (spawn where there is none) and run the main script again, so a
+    script gets them only if it makes this call under ``if __name__ == "__main__":`` and is a file;
+    otherwise the episodes run in this process, with one warning saying so.
 
     """
 

@@ -170,10 +170,9 @@ def test_crashing_chunk_gives_up_and_user_errors_pass_through(ray_instance) -> N
 
 
 def test_missing_ray_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    # RolloutEngine(..., backend="ray") without Ray: tests/test_rollout.py (the fast suite; it needs no Ray).
     monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` now raises ImportError
     from advgym.ray_backend import init_ray
 
-    with pytest.raises(ImportError, match=r"pip install 'advgym\[ray\]'"):
-        RolloutEngine(pd_policy, ENV_ID, workers=2, progress=False, backend="ray")
     with pytest.raises(ImportError, match=r"pip install 'advgym\[ray\]'"):
         init_ray()

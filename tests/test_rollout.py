@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -12,6 +13,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from advgym.wrappers.synthetic import ConstantActionPolicy
 from stable_baselines3 import PPO
 
 import advgym
@@ -241,10 +243,71 @@ def test_bad_input_is_a_one_line_value_error() -> None:
         RolloutEngine(pd_policy, lambda: gym.make(ENV_ID), workers=2)
 
 
-@pytest.mark.skipif(importlib.util.find_spec("advgym.ray_backend") is not None, reason="the Ray backend exists")
-def test_ray_backend_missing_is_a_clear_import_error() -> None:
-    with pytest.raises(ImportError, match=r"advgym\.ray_backend"):
-        RolloutEngine(pd_policy, ENV_ID, workers=2, backend="ray")
+def test_missing_ray_is_a_one_line_import_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` now raises ImportError, as without the extra
+    with pytest.raises(ImportError, match=r"^backend='ray' needs Ray.*pip install 'advgym\[ray\]'") as error:
+        RolloutEngine(pd_policy, ENV_ID, workers=2, progress=False, backend="ray")
+    assert "\n" not in str(error.value)
+
+
+def test_backends_sit_below_the_engine() -> None:
+    # The engine (advgym.rollout) imports its backends; a backend imports only what runs an episode.
+    code = "import sys, advgym.episode, advgym.ray_backend; print(sorted(m for m in sys.modules if 'rollout' in m))"
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0 and run.stdout.strip() == "[]", run.stderr
+
+
+# -- scripts as users write them: workers re-run the main script, so it needs the guard -------------
+SCRIPT = """\
+import json
+from advgym.rollout import RolloutEngine, episode_seeds
+from advgym.wrappers.synthetic import ConstantActionPolicy
+
+xs = [[0.5, 0.5], [0.5 + 0.0165, 0.5], [0.1, 0.1]] * 4  # f* = 1, 1/2, 0: failures that depend on the seed
+with RolloutEngine(ConstantActionPolicy(0), "advgym/Synthetic-v0", workers=2, progress=False) as engine:
+    failures = [o.failure for o in engine.run(xs, episode_seeds(0, len(xs)))]
+print(json.dumps({"workers": engine.workers, "failures": failures}))
+"""
+
+
+def guarded(script: str) -> str:
+    head, body = script.split("\n\n", 1)
+    return head + '\n\nif __name__ == "__main__":\n' + "".join(f"    {line}\n" for line in body.splitlines())
+
+
+@pytest.mark.parametrize(
+    ("how", "workers", "warning"),
+    [
+        ("unguarded file", 1, 'outside `if __name__ == "__main__":`'),
+        ("guarded stdin", 1, "(<stdin>) is not a file"),
+        ("guarded file", 2, None),
+    ],
+)
+def test_scripts_run_as_written(how: str, workers: int, warning: str | None, tmp_path: Path) -> None:
+    source = SCRIPT if how == "unguarded file" else guarded(SCRIPT)
+    script = tmp_path / "evaluate.py"
+    script.write_text(source)
+    command = [sys.executable, "-"] if how.endswith("stdin") else [sys.executable, str(script)]
+    run = subprocess.run(command, input=source if how.endswith("stdin") else None, capture_output=True, text=True,
+                         cwd=tmp_path, timeout=300)  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    xs = [[0.5, 0.5], [0.5 + 0.0165, 0.5], [0.1, 0.1]] * 4
+    expected = run_episodes(ConstantActionPolicy(0), "advgym/Synthetic-v0", xs, episode_seeds(0, 12), workers=1,
+                            progress=False)  # fmt: skip
+    assert json.loads(run.stdout) == {"workers": workers, "failures": [o.failure for o in expected]}
+    lines = run.stderr.splitlines()
+    if warning is None:
+        assert lines == []
+        return
+    # One warning, at the script's line that started the engine; Python echoes that line after it
+    # when it can read the file (not from stdin).
+    assert len(lines) == (2 if how.endswith("file") else 1), run.stderr
+    assert "Traceback" not in run.stderr
+    location = f"{script}:6:" if how.endswith("file") else "<stdin>:7:"
+    assert lines[0].startswith(f"{location} RuntimeWarning: advgym runs the episodes in this process, not in 2")
+    assert warning in lines[0] and "to use workers (workers=1 silences this)" in lines[0]
+    if how.endswith("file"):
+        assert lines[1].strip().startswith("with RolloutEngine(ConstantActionPolicy(0)")
 
 
 def test_lambda_policy_and_factory_work_in_process() -> None:
