@@ -13,10 +13,10 @@ callback to ``model.learn(...)`` and the data is written as training goes, with 
 from __future__ import annotations
 
 import atexit
-import json
 import math
 from collections import deque
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -27,9 +27,9 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.noise import ActionNoise, VectorizedActionNoise
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecNormalize
 
+from advgym.checkpoints import CheckpointEntry, index_path, read_index, write_index
 from advgym.dataset import (
     atomic_write_bytes,
-    atomic_write_json,
     read_meta,
     read_shard,
     write_meta,
@@ -276,17 +276,9 @@ class AVFDataCallback(BaseCallback):
         path = self.checkpoint_dir / f"ckpt-{self.num_timesteps:09d}.zip"
         self.model.save(path)
         save_obs_normalization(self.model.get_vec_normalize_env(), path)
-        index_path = self.checkpoint_dir / "index.json"
-        index = json.loads(index_path.read_text()) if index_path.is_file() else []
-        index.append(
-            {
-                "path": path.name,
-                "timesteps": self.num_timesteps,
-                "progress": min(self.num_timesteps / self._total_timesteps(), 1.0),
-                "noise": 0.0,
-            }
-        )
-        atomic_write_json(index_path, index)
+        entries = read_index(self.checkpoint_dir) if index_path(self.checkpoint_dir).is_file() else []
+        progress = min(self.num_timesteps / self._total_timesteps(), 1.0)
+        write_index(self.checkpoint_dir, [*entries, CheckpointEntry(path.name, self.num_timesteps, progress)])
         return path
 
 
@@ -311,12 +303,10 @@ def rescale_progress(run_dir: str | Path, total_timesteps: int) -> int:
         arrays["theta"][:, column] = np.minimum(arrays["timestep"] / total_timesteps, 1.0)
         write_shard(shard, arrays)
         episodes += len(arrays["theta"])
-    index_path = run_dir / "checkpoints" / "index.json"
-    if index_path.is_file():
-        index = json.loads(index_path.read_text())
-        for entry in index:
-            entry["progress"] = min(entry["timesteps"] / total_timesteps, 1.0)
-        atomic_write_json(index_path, index)
+    checkpoints = run_dir / "checkpoints"
+    if index_path(checkpoints).is_file():
+        entries = read_index(checkpoints)
+        write_index(checkpoints, [replace(e, progress=min(e.timesteps / total_timesteps, 1.0)) for e in entries])
     write_meta(dataset_dir, {**meta, "total_timesteps": int(total_timesteps)})
     return episodes
 

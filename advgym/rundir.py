@@ -32,8 +32,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from advgym.checkpoints import index_path, read_index
 from advgym.dataset import atomic_write_json, read_meta
-from advgym.selection import checkpoints_from_index
 
 
 @dataclass
@@ -58,7 +58,7 @@ def find_run_dir(policy: Path) -> Path | None:
     if policy.parent.name == "checkpoints":
         candidates.append(policy.parent.parent)
     for candidate in candidates:
-        if (candidate / "dataset" / "meta.json").is_file() or (candidate / "checkpoints" / "index.json").is_file():
+        if (candidate / "dataset" / "meta.json").is_file() or index_path(candidate / "checkpoints").is_file():
             return candidate
     return None
 
@@ -134,12 +134,11 @@ def resolve_inputs(
     if avf_path is not None and not avf_path.exists():
         raise FileNotFoundError(f"AVF {avf_path} does not exist; pass a directory written by AVF.save")
     inputs = EvaluationInputs(policy_path, env_id, config, run_dir, data_dir, avf_path)
-    if run_dir is not None and (run_dir / "checkpoints" / "index.json").is_file():
-        paths, thetas = checkpoints_from_index(run_dir / "checkpoints")
-        for path, theta in zip(paths, thetas, strict=True):
-            if path.resolve() == policy_path.resolve():
-                inputs.theta = theta
-                inputs.theta_source = f"checkpoints/index.json (progress {theta[0]:g}, noise {theta[1]:g})"
+    if run_dir is not None and index_path(run_dir / "checkpoints").is_file():
+        for entry in read_index(run_dir / "checkpoints"):
+            if entry.path.resolve() == policy_path.resolve():
+                inputs.theta = entry.theta
+                inputs.theta_source = f"checkpoints/index.json (progress {entry.progress:g}, noise {entry.noise:g})"
     return inputs
 
 

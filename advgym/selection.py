@@ -18,7 +18,6 @@ Example:
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -27,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from advgym.checkpoints import read_index
 from advgym.envs import EnvLike
 from advgym.estimators import AVFEstimator, Estimate, VMCEstimator
 
@@ -52,23 +52,13 @@ class SelectionResult:
 
 
 def checkpoints_from_index(directory: str | os.PathLike[str]) -> tuple[list[Path], list[np.ndarray]]:
-    """Read the checkpoints and their θ = (progress, noise) from ``<directory>/index.json``.
+    """The checkpoints of ``<directory>/index.json`` and their θ = (progress, noise), in index order.
 
-    That index is what :class:`advgym.AVFDataCallback` writes beside its ``ckpt-*.zip`` files.
+    That index is what :class:`advgym.AVFDataCallback` writes beside its ``ckpt-*.zip`` files; see
+    :func:`advgym.checkpoints.read_index` for its checks.
     """
-    index_path = Path(directory) / "index.json"
-    if not index_path.is_file():
-        raise FileNotFoundError(
-            f"{index_path} not found; pass a checkpoint directory written by AVFDataCallback(checkpoint_freq=...) "
-            "or a list of policies with thetas"
-        )
-    try:
-        entries = json.loads(index_path.read_text())
-        paths = [index_path.parent / str(e["path"]) for e in entries]
-        thetas = [np.array([float(e["progress"]), float(e.get("noise", 0.0))]) for e in entries]
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
-        raise ValueError(f"{index_path} is not a checkpoint index (a list of {{path, progress, noise}}): {e}") from e
-    return paths, thetas
+    entries = read_index(directory)
+    return [entry.path for entry in entries], [entry.theta for entry in entries]
 
 
 def select_most_reliable(

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from advgym.checkpoints import index_path, read_index
 from advgym.dataset import FailureDataset
 
 REPO = Path(__file__).resolve().parent.parent
@@ -57,9 +58,9 @@ def _run_agents(
 ) -> tuple[Agent, ...]:
     """The final model and the given checkpoints (None: every checkpoint in the run's index.json, if any)."""
     if checkpoints is None:
-        index = REPO / run / "checkpoints" / "index.json"
-        entries = json.loads(index.read_text()) if index.is_file() else []
-        checkpoints = tuple(int(e["timesteps"]) for e in entries if float(e["progress"]) < 1.0)
+        directory = REPO / run / "checkpoints"
+        entries = read_index(directory) if index_path(directory).is_file() else []
+        checkpoints = tuple(e.timesteps for e in entries if e.progress < 1.0)
     agents = [
         Agent(f"{prefix}-ckpt{t // 1000:03d}k", f"{run}/checkpoints/ckpt-{t:09d}.zip", **limits) for t in checkpoints
     ]
@@ -129,11 +130,10 @@ def agent_info(policy: str | Path) -> dict[str, Any]:
         raise FileNotFoundError(f"policy file {path} does not exist")
     if path.parent.name == "checkpoints":
         run = path.parent.parent
-        index = json.loads((path.parent / "index.json").read_text())
-        entry = next((e for e in index if e["path"] == path.name), None)
+        entry = next((e for e in read_index(path.parent) if e.name == path.name), None)
         if entry is None:
-            raise ValueError(f"{path.name} is not listed in {path.parent / 'index.json'}")
-        progress, timesteps, noise = float(entry["progress"]), int(entry["timesteps"]), float(entry["noise"])
+            raise ValueError(f"{path.name} is not listed in {index_path(path.parent)}")
+        progress, timesteps, noise = entry.progress, entry.timesteps, entry.noise
     else:
         run = path.parent
         config = json.loads((run / "config.json").read_text()) if (run / "config.json").is_file() else {}

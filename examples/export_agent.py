@@ -15,10 +15,12 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
+from advgym.checkpoints import index_path, read_index, write_index
 from advgym.dataset import FailureDataset, write_meta, write_shard
 from advgym.rundir import write_evaluation_config
 from advgym.theta import theta_index
@@ -46,24 +48,23 @@ def export(
         old.unlink()
     write_shard(out_dir / "dataset" / "shard-000000.npz", arrays)
     write_meta(out_dir / "dataset", dataset.meta)
-    index_path = run_dir / "checkpoints" / "index.json"
-    if index_path.is_file() and checkpoints > 0:
-        index = json.loads(index_path.read_text())
+    source = run_dir / "checkpoints"
+    if index_path(source).is_file() and checkpoints > 0:
+        index = read_index(source)
         if keep_timesteps:
-            missing = sorted(set(keep_timesteps) - {int(e["timesteps"]) for e in index})
+            missing = sorted(set(keep_timesteps) - {e.timesteps for e in index})
             if missing:
-                raise SystemExit(f"error: {index_path} has no checkpoint at timesteps {missing}")
-            keep = [e for e in index if int(e["timesteps"]) in keep_timesteps]
+                raise SystemExit(f"error: {index_path(source)} has no checkpoint at timesteps {missing}")
+            keep = [e for e in index if e.timesteps in keep_timesteps]
         else:
             keep = [index[int(i)] for i in np.unique(np.linspace(0, len(index) - 1, checkpoints).round())]
         (out_dir / "checkpoints").mkdir(exist_ok=True)
         for stale in (out_dir / "checkpoints").glob("ckpt-*"):  # from an earlier export
             stale.unlink()
         for entry in keep:
-            entry["progress"] = min(entry["timesteps"] / trained, 1.0)
-            for src in (run_dir / "checkpoints").glob(entry["path"].removesuffix(".zip") + ".*"):
+            for src in source.glob(entry.name.removesuffix(".zip") + ".*"):
                 shutil.copy2(src, out_dir / "checkpoints" / src.name)
-        (out_dir / "checkpoints" / "index.json").write_text(json.dumps(keep, indent=2))
+        write_index(out_dir / "checkpoints", [replace(e, progress=min(e.timesteps / trained, 1.0)) for e in keep])
     if eval_env_config is not None:  # the P_X to evaluate under, when it is not the one trained on
         write_evaluation_config(out_dir, eval_env_config)
     failures = int(dataset.failure.sum())
