@@ -17,10 +17,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from advgym.wrappers.synthetic import SyntheticScenario
 from stable_baselines3 import PPO
 
 import advgym
-from advgym import AVFDataCallback, AVFTrainer, FailureDataset, make_training_env
+from advgym import AVF, AVFDataCallback, AVFTrainer, FailureDataset, make_training_env
 from advgym.cli import main, replay_main
 from advgym.episode_log import EpisodeLog
 
@@ -98,9 +99,9 @@ def test_end_to_end_files_and_numbers(evaluation: tuple[Path, list[str], str], r
         running = est["running"]
         assert running["episodes"][-1] == EPISODES
         assert running["p"][-1] == pytest.approx(est["p"]) and running["ci_high"][-1] == pytest.approx(est["ci_high"])
-    for search in report["search"].values():
-        if search["found"]:
-            assert 1 <= search["episodes_to_first_failure"] <= EPISODES
+    for search in report["search"].values():  # CartPole may or may not fail in 24 episodes; see the synthetic test
+        first = search["episodes_to_first_failure"]
+        assert (1 <= first <= EPISODES) if search["found"] else first is None
     # Every logged episode is one line; the phases account for all of them.
     lines = (out / "episodes.jsonl").read_text().splitlines()
     assert (
@@ -108,6 +109,53 @@ def test_end_to_end_files_and_numbers(evaluation: tuple[Path, list[str], str], r
     )
     md = (out / "report.md").read_text()
     assert "| avf |" in md and "Risk estimation" in md and "seed 3" in md
+
+
+# Synthetic-v0 with both actions scaled 1: any agent fails with probability f*(x) at x, so with a disc
+# of radius 0.2 its failure probability is exactly p = SyntheticScenario(**SYNTHETIC).true_failure_probability()
+# ≈ 0.126, whatever it learned. Episodes are one step: a search budget of 200 costs nothing.
+SYNTHETIC = {"radius": 0.2, "width": 0.005, "action_scales": [1.0, 1.0]}
+
+
+@pytest.fixture(scope="session")
+def synthetic_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A run directory on Synthetic-v0: PPO with the callback for 2048 one-step episodes, and a fitted AVF (≈ 5 s)."""
+    torch.set_num_threads(1)
+    run = tmp_path_factory.mktemp("synthetic-run")
+    env = make_training_env("advgym/Synthetic-v0", n_envs=8, seed=0, env_kwargs=SYNTHETIC)
+    model = PPO("MlpPolicy", env, n_steps=32, batch_size=256, n_epochs=1, seed=0, device="cpu",
+                policy_kwargs={"net_arch": [8]})  # fmt: skip
+    model.learn(2048, callback=AVFDataCallback(run))
+    model.save(run / "model.zip")
+    AVFTrainer("mlp", max_steps=300, seed=0).fit(FailureDataset.load(run / "dataset")).save(run / "avf")
+    return run
+
+
+def test_every_adversary_finds_a_failure_where_one_is_certain(synthetic_run: Path, tmp_path: Path) -> None:
+    budget = 200
+    out = tmp_path / "out"
+    args = ["--policy", str(synthetic_run / "model.zip"), "--avf", str(synthetic_run / "avf"), "--mode", "search",
+            "--episodes", str(budget), "--compare-vmc", "--workers", "1", "--seed", "0", "--no-progress",
+            "--out", str(out)]  # fmt: skip
+    assert main(args) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["inputs"]["env_config"] == {**SYNTHETIC, "center": [0.5, 0.5], "dim": 2}
+    truth = SyntheticScenario(**SYNTHETIC)
+    p = truth.true_failure_probability()
+    # Why each must find one within the budget: VMC misses with probability (1 - p)^200 < 1e-11; prioritized
+    # replay first replays the training failures (291 of them, nearly all from x where f* ≈ 1); the AVF
+    # adversary runs the AVF's argmax of 1000 draws from P_X, where f* is near 1 for this AVF:
+    xs = np.random.default_rng(1).random((100, 1000, 2))
+    best = xs[np.arange(100), AVF.load(synthetic_run / "avf").predict(xs.reshape(-1, 2)).reshape(100, 1000).argmax(1)]
+    assert (1 - p) ** budget < 1e-11 and truth.failure_probability(best).mean() > 0.9
+    assert set(report["search"]) == {"avf", "prioritized_replay", "vmc"}
+    for name, search in report["search"].items():
+        assert search["found"], name
+        assert 1 <= search["episodes_to_first_failure"] <= budget
+        x, seed = search["initial_condition"], search["seed"]
+        replay = ["--policy", str(synthetic_run / "model.zip"), "--seed", str(seed),
+                  "--initial-condition=" + ",".join(map(repr, x))]  # fmt: skip
+        assert replay_main(replay) == 0, name  # the reported failure fails again
 
 
 def test_found_failure_replays_as_a_failure(evaluation: tuple[Path, list[str], str], tmp_path: Path) -> None:
