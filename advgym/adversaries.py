@@ -7,11 +7,16 @@ Three adversaries (Uesato et al., 2019, Sections 3.1 and 4.1, Algorithm 2, Appen
   exploration noise first, then most recent first), then fall back to VMC.
 * :class:`AVFAdversary` — draw n candidates from P_X, run the one the AVF rates most likely to fail.
 
-Proposing and simulating are separate: :meth:`Adversary.proposals` is a stream of x drawn from a
-sampler, :meth:`Adversary.pool_proposals` a stream of indices into a finite outcome pool, and
-:func:`run_search` runs any stream against any ``evaluate(xs, seeds) -> C`` (the rollout engine,
-or a lookup). The count of episodes to the first failure is its position in proposal order, so it
-does not depend on how many workers run episodes at once.
+Each runs on the seam of :mod:`advgym.sampling`: :meth:`Adversary.proposals` is a stream of items
+drawn with ``sample(n, rng)``, and :meth:`Adversary.run` runs it against ``evaluate(items, seeds)``
+(the rollout engine, the resumable episode log, or a lookup in a stored outcome pool);
+:meth:`Adversary.search` is ``run`` on a live engine. The count of episodes to the first failure is
+its position in proposal order, so it does not depend on how many workers run episodes at once.
+
+A finite P_X whose stored outcomes never change (an outcome pool) should hand out each entry at
+most once per search (draw from the entries not yet evaluated), the analogue of the fresh episode
+randomness every live episode gets; with ``lookahead=1`` each proposal is evaluated before the
+next is drawn.
 
 Example:
     >>> import advgym
@@ -28,7 +33,7 @@ from __future__ import annotations
 
 import time
 import warnings
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from itertools import islice
 from typing import Any
@@ -37,13 +42,18 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from advgym.dataset import FailureDataset
-from advgym.envs import EnvLike, get_initial_condition_wrapper
-from advgym.rollout import RolloutEngine, episode_seeds
-
-Sampler = Callable[[int, np.random.Generator], np.ndarray]
-"""``sample(n, rng)``: n i.i.d. draws from P_X, shape (n, d)."""
-Evaluate = Callable[[np.ndarray, np.ndarray], Iterable[Any]]
-"""``evaluate(xs, seeds)``: the failure flags (or outcomes with ``.failure``) of those episodes, in order."""
+from advgym.envs import EnvLike
+from advgym.rollout import episode_seeds
+from advgym.sampling import (
+    Evaluator,
+    Sampler,
+    Scorer,
+    avf_scorer,
+    check_initial_condition_names,
+    check_run_args,
+    checked_probabilities,
+    live,
+)
 
 _ADVERSARY_STREAM = 31  # proposals use np.random.default_rng([seed, _ADVERSARY_STREAM])
 
@@ -63,8 +73,6 @@ class SearchResult:
     failures: list[tuple[np.ndarray, int, int]] = field(default_factory=list)
     """Every failure met: (x, seed, episode number counted from 1)."""
     method: str = ""
-    pool_index: int | None = None
-    """With :meth:`Adversary.search_pool`: the first failure's index in the pool."""
 
     def __str__(self) -> str:
         if not self.found:
@@ -85,13 +93,12 @@ class SearchResult:
             "wall_time_s": self.wall_time_s,
             "failures": [{"initial_condition": x.tolist(), "seed": s, "episode": k} for x, s, k in self.failures],
             "method": self.method,
-            "pool_index": self.pool_index,
         }
 
 
 def run_search(
     proposals: Iterable[Any],
-    evaluate: Evaluate,
+    evaluate: Evaluator,
     seed: int,
     max_episodes: int,
     batch_size: int = 1,
@@ -106,10 +113,7 @@ def run_search(
     reading at the first failure (closing ``evaluate``'s iterator cancels the rest of the batch).
     With ``stop_at_first=False`` it runs all ``max_episodes`` and records every failure.
     """
-    if not isinstance(max_episodes, (int, np.integer)) or max_episodes < 1:
-        raise ValueError(f"max_episodes must be a positive integer, got {max_episodes!r}")
-    if not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    check_run_args(max_episodes, seed, "max_episodes")
     start = time.perf_counter()
     stream = iter(proposals)
     seed_buffer = np.zeros(0, dtype=np.int64)  # episode_seeds(seed, n) regrown by doubling: O(total) work
@@ -154,43 +158,71 @@ def run_search(
 
 
 class Adversary:
-    """What every adversary shares: proposal streams and the two ways to run them."""
+    """What every adversary shares: a proposal stream, run on the seam (:meth:`run`) or live (:meth:`search`)."""
 
     name = "adversary"
 
-    def proposals(self, sample: Sampler, rng: np.random.Generator, theta: Any = None) -> Iterator[np.ndarray]:
-        """Yield initial conditions to try, in order, without end."""
+    def proposals(self, sample: Sampler, rng: np.random.Generator, score: Scorer | None = None) -> Iterator[Any]:
+        """Yield items to try, in order, drawn with ``sample``; ``score`` is the AVF's f (AVF adversary only)."""
         raise NotImplementedError
 
-    def pool_proposals(
-        self, candidates: np.ndarray, rng: np.random.Generator, theta: Any = None, scores: np.ndarray | None = None
-    ) -> Iterator[int]:
-        """Yield indices into the pool ``candidates`` (P_X = uniform over it), each at most once.
+    def _check(self, wrapper: Any) -> Adversary:
+        """Check the adversary's inputs fit the env behind ``wrapper``; return the adversary to run there."""
+        return self
 
-        An entry's stored outcome never changes, so trying it twice cannot help (this is the pool
-        analogue of fresh episode randomness); the stream ends when the pool is used up.
+    def _scorer(self, theta: Any) -> Scorer | None:
+        """The default ``score`` for :meth:`run` (None for adversaries that use no AVF)."""
+        return None
+
+    def run(
+        self,
+        sample: Sampler,
+        evaluate: Evaluator,
+        *,
+        max_episodes: int,
+        seed: int = 0,
+        score: Scorer | None = None,
+        theta: Any = None,
+        lookahead: int = 1,
+        stop_at_first: bool = True,
+        progress: bool = False,
+    ) -> SearchResult:
+        """Search with proposals drawn by ``sample`` and episodes run by ``evaluate`` (the seam).
+
+        Args:
+            sample: P_X (``sample(n, rng)``); the proposals use ``np.random.default_rng([seed, 31])``.
+            evaluate: Runs episodes (``evaluate(items, seeds)``).
+            max_episodes: Budget of episodes.
+            seed: Fixes the proposals and every episode seed (proposal k runs with
+                ``episode_seeds(seed, k + 1)[k]``).
+            score: The AVF's f at each item (AVF adversary; default: its AVF at ``theta``).
+            theta: The agent's θ for the AVF (None: the final agent); ignored with ``score``.
+            lookahead: Proposals sent to ``evaluate`` at once.
+            stop_at_first: Stop at the first failure (else use the whole budget and report all failures).
+            progress: Show a progress bar.
+
         """
-        raise NotImplementedError
-
-    def _stream(self, wrapper: Any, rng: np.random.Generator, theta: Any) -> Iterator[np.ndarray]:
-        """Return the proposals for the env behind ``wrapper``, checking the adversary's inputs fit it."""
-        return self.proposals(wrapper.sample_initial_conditions, rng, theta)
+        rng = np.random.default_rng([seed, _ADVERSARY_STREAM])
+        stream = self.proposals(sample, rng, self._scorer(theta) if score is None else score)
+        return run_search(stream, evaluate, seed, max_episodes, max(int(lookahead), 1), stop_at_first, self.name,
+                          progress)  # fmt: skip
 
     def search(
         self,
         policy: Any,
         env: EnvLike,
+        *,
         max_episodes: int = 10_000,
         seed: int = 0,
         workers: int | None = None,
         theta: Any = None,
         progress: bool = True,
-        engine: RolloutEngine | None = None,
+        engine: Any = None,
         stop_at_first: bool = True,
         lookahead: int | None = None,
         backend: str = "local",
     ) -> SearchResult:
-        """Search for a failure of ``policy`` in ``env`` within ``max_episodes`` episodes.
+        """Search for a failure of ``policy`` in ``env`` within ``max_episodes`` episodes (:meth:`run`, live).
 
         Args:
             policy: An SB3 model, a path to an SB3 ``.zip`` or a callable ``obs -> action``.
@@ -200,58 +232,18 @@ class Adversary:
             workers: Worker processes (default: one per core); ignored when ``engine`` is given.
             theta: The agent's features for the AVF (None: the final agent).
             progress: Show a progress bar.
-            engine: A running :class:`~advgym.rollout.RolloutEngine` to reuse (not closed here).
+            engine: A running :class:`~advgym.rollout.RolloutEngine` (or a caching one) to reuse, not closed here.
             stop_at_first: Stop at the first failure (else use the whole budget and report all failures).
             lookahead: Proposals sent to the engine at once; default 4 × workers (1 with one worker).
             backend: Where a new engine runs episodes: ``"local"`` or ``"ray"`` (ignored with ``engine``).
 
         """
-        eng = (
-            engine
-            if engine is not None
-            else RolloutEngine(policy, env, workers=workers, progress=False, backend=backend)
-        )
-        try:
-            rng = np.random.default_rng([seed, _ADVERSARY_STREAM])
-            stream = self._stream(get_initial_condition_wrapper(eng.env), rng, theta)
-            batch = lookahead or (4 * eng.workers if eng.workers > 1 else 1)
-            return run_search(stream, eng.run, seed, max_episodes, batch, stop_at_first, self.name, progress)
-        finally:
-            if engine is None:
-                eng.close()
-
-    def search_pool(
-        self,
-        candidates: np.ndarray,
-        failure: np.ndarray,
-        max_episodes: int | None = None,
-        seed: int = 0,
-        seeds: np.ndarray | None = None,
-        theta: Any = None,
-        stop_at_first: bool = True,
-        scores: np.ndarray | None = None,
-    ) -> SearchResult:
-        """Search an outcome pool by lookup: entry i is x = ``candidates[i]`` with stored outcome ``failure[i]``.
-
-        ``seeds[i]`` (if given) is the entry's episode seed, reported with each failure. The
-        episode count is the number of lookups, in proposal order. ``scores`` (AVF adversary only):
-        the AVF's f at every entry, computed once and reused across searches (else computed here).
-        """
-        candidates = np.asarray(candidates, dtype=np.float64)
-        failure = np.asarray(failure, dtype=bool)
-        if candidates.ndim != 2 or failure.shape != (len(candidates),):
-            raise ValueError(f"need candidates (N, d) and failure (N,), got {candidates.shape} and {failure.shape}")
-        rng = np.random.default_rng([seed, _ADVERSARY_STREAM])
-        stream = self.pool_proposals(candidates, rng, theta, scores)
-        budget = len(candidates) if max_episodes is None else max_episodes
-        result = run_search(stream, lambda idx, _: failure[idx], seed, budget, 256, stop_at_first, self.name)
-        pool_seeds = np.full(len(candidates), -1, dtype=np.int64) if seeds is None else np.asarray(seeds)
-        if result.found:
-            result.pool_index = int(result.failures[0][0])
-        result.failures = [(candidates[int(i)], int(pool_seeds[int(i)]), k) for i, _, k in result.failures]
-        if result.found:
-            result.initial_condition, result.seed = result.failures[0][0], result.failures[0][1]
-        return result
+        check_run_args(max_episodes, seed, "max_episodes")
+        with live(policy, env, workers=workers, backend=backend, engine=engine) as seam:
+            adversary = self._check(seam.wrapper)
+            batch = lookahead or (4 * seam.workers if seam.workers > 1 else 1)
+            return adversary.run(seam.sample, seam.evaluate, max_episodes=max_episodes, seed=seed, theta=theta,
+                                 lookahead=batch, stop_at_first=stop_at_first, progress=progress)  # fmt: skip
 
 
 class VMCAdversary(Adversary):
@@ -259,15 +251,12 @@ class VMCAdversary(Adversary):
 
     name = "vmc"
 
-    def proposals(self, sample: Sampler, rng: np.random.Generator, theta: Any = None) -> Iterator[np.ndarray]:
+    def proposals(self, sample: Sampler, rng: np.random.Generator, score: Scorer | None = None) -> Iterator[Any]:
         while True:
-            yield from sample(1024, rng)
-
-    def pool_proposals(
-        self, candidates: np.ndarray, rng: np.random.Generator, theta: Any = None, scores: np.ndarray | None = None
-    ) -> Iterator[int]:
-        # Without replacement: a uniformly random order of the pool, so the expected cost is (N + 1) / (F + 1).
-        yield from (int(i) for i in rng.permutation(len(candidates)))
+            batch = sample(1024, rng)
+            if len(batch) == 0:
+                return  # a finite P_X with nothing left
+            yield from batch
 
 
 class PrioritizedReplayAdversary(Adversary):
@@ -302,134 +291,68 @@ class PrioritizedReplayAdversary(Adversary):
         order = np.lexsort((-rows, -recency, noise))  # primary key last: noise ascending, then newest
         self.replay_list = dataset.x[rows[order]]
         """The training failures' x, in the order they are replayed."""
+        self.replay_items: np.ndarray = self.replay_list
+        """What :meth:`proposals` yields for the list: its x (see :meth:`with_replay_items`)."""
 
-    def _stream(self, wrapper: Any, rng: np.random.Generator, theta: Any) -> Iterator[np.ndarray]:
+    def with_replay_items(self, items: np.ndarray) -> PrioritizedReplayAdversary:
+        """A copy that proposes ``items`` for the replay list: e.g. the list's rows in a table of stored outcomes."""
+        copy = PrioritizedReplayAdversary.__new__(PrioritizedReplayAdversary)
+        copy.__dict__.update(self.__dict__)
+        copy.replay_items = np.asarray(items)
+        return copy
+
+    def _check(self, wrapper: Any) -> Adversary:
         names = tuple(wrapper.initial_condition_names)
-        if self.dataset.initial_condition_names != names:
-            raise ValueError(
-                f"the dataset's initial conditions {self.dataset.initial_condition_names} "
-                f"do not match the env's {names}"
-            )
+        check_initial_condition_names(self.dataset.initial_condition_names, names, "the training dataset")
         inside = np.array([wrapper.initial_condition_space.contains(x) for x in self.replay_list], dtype=bool)
-        if not inside.all():
-            message = f"skipping {int((~inside).sum())} training failures outside the env's initial-condition space"
-            warnings.warn(message, stacklevel=3)
-        return self.proposals(wrapper.sample_initial_conditions, rng, theta, self.replay_list[inside])
+        if inside.all():
+            return self
+        message = f"skipping {int((~inside).sum())} training failures outside the env's initial-condition space"
+        warnings.warn(message, stacklevel=4)
+        return self.with_replay_items(self.replay_list[inside])
 
-    def proposals(
-        self, sample: Sampler, rng: np.random.Generator, theta: Any = None, replay_list: np.ndarray | None = None
-    ) -> Iterator[np.ndarray]:
-        yield from self.replay_list if replay_list is None else replay_list
+    def proposals(self, sample: Sampler, rng: np.random.Generator, score: Scorer | None = None) -> Iterator[Any]:
+        yield from self.replay_items
         yield from VMCAdversary().proposals(sample, rng)
-
-    def search_pool(  # type: ignore[override]
-        self,
-        candidates: np.ndarray,
-        failure: np.ndarray,
-        max_episodes: int | None = None,
-        seed: int = 0,
-        seeds: np.ndarray | None = None,
-        theta: Any = None,
-        stop_at_first: bool = True,
-        replay_failure: np.ndarray | None = None,
-    ) -> SearchResult:
-        """Pool search: ``replay_failure[j]`` is the outcome of replaying ``replay_list[j]`` (run for real).
-
-        The replay list is a fixed sequence, so its outcomes are simulated once per agent, with seeds
-        ``episode_seeds(seed, len(replay_list))`` (what :meth:`search` uses); the VMC fallback then
-        draws from the pool.
-        """
-        replay = np.asarray([] if replay_failure is None else replay_failure, dtype=bool).reshape(-1)
-        if len(replay) != len(self.replay_list):
-            raise ValueError(
-                f"replay_failure needs the outcomes of all {len(self.replay_list)} replayed x, got {len(replay)}"
-            )
-        replay_seeds = episode_seeds(seed, len(replay))
-        hits = [(self.replay_list[k], int(replay_seeds[k]), k + 1) for k in np.flatnonzero(replay)]
-        budget = len(candidates) + len(replay) if max_episodes is None else max_episodes
-        if (hits and stop_at_first) or budget <= len(replay):
-            hits = hits[:1] if stop_at_first else [h for h in hits if h[2] <= budget]
-            episodes = hits[0][2] if (hits and stop_at_first) else min(budget, len(replay))
-            x, s = (hits[0][0], hits[0][1]) if hits else (None, None)
-            return SearchResult(bool(hits), x, s, episodes, 0.0, hits, self.name)
-        result = VMCAdversary().search_pool(
-            candidates, failure, budget - len(replay), seed, seeds, theta, stop_at_first
-        )
-        result.failures = hits + [(x, s, k + len(replay)) for x, s, k in result.failures]
-        result.episodes += len(replay)
-        result.found = bool(result.failures)
-        if result.found:
-            result.initial_condition, result.seed = result.failures[0][0], result.failures[0][1]
-            if hits:
-                result.pool_index = None
-        result.method = self.name
-        return result
 
 
 class AVFAdversary(Adversary):
     """Algorithm 2: draw ``n_candidates`` x ~ P_X, run the one with the highest f(x, θ), repeat.
 
     With f = f* each episode fails with probability E[f*(argmax)], so the episodes to the first
-    failure are geometric with that mean's inverse. Candidates are scored in batches of
-    ``score_batch`` AVF evaluations.
+    failure are geometric with that mean's inverse.
 
     Args:
-        avf: Any object with ``predict(x, theta=None)`` (an :class:`advgym.AVF`).
+        avf: Any object with ``predict(x, theta=None)`` (an :class:`advgym.AVF`); None when every
+            :meth:`run` is given ``score``.
         n_candidates: n (the paper uses 1000 on Driving, 10 000 on Humanoid).
-        score_batch: AVF evaluations per call.
 
     """
 
     name = "avf"
 
-    def __init__(self, avf: Any, n_candidates: int = 1000, score_batch: int = 65536) -> None:
-        if not callable(getattr(avf, "predict", None)):
+    def __init__(self, avf: Any, n_candidates: int = 1000) -> None:
+        if avf is not None and not callable(getattr(avf, "predict", None)):
             raise ValueError(f"avf must have a predict(x, theta=None) method (an advgym.AVF), got {avf!r}")
         if not isinstance(n_candidates, (int, np.integer)) or n_candidates < 1:
             raise ValueError(f"n_candidates must be a positive integer, got {n_candidates!r}")
-        self.avf, self.n_candidates, self.score_batch = avf, int(n_candidates), int(score_batch)
+        self.avf, self.n_candidates = avf, int(n_candidates)
 
-    def _stream(self, wrapper: Any, rng: np.random.Generator, theta: Any) -> Iterator[np.ndarray]:
+    def _check(self, wrapper: Any) -> Adversary:
         names = getattr(self.avf, "initial_condition_names", None)
-        if names is not None and tuple(names) != tuple(wrapper.initial_condition_names):
-            raise ValueError(f"the AVF was trained on {tuple(names)}, the env has {wrapper.initial_condition_names}")
-        return self.proposals(wrapper.sample_initial_conditions, rng, theta)
+        check_initial_condition_names(names, wrapper.initial_condition_names, "the AVF")
+        return self
 
-    def _score(self, x: np.ndarray, theta: Any) -> np.ndarray:
-        f = np.asarray(self.avf.predict(x, theta), dtype=np.float64).reshape(-1)
-        if f.shape != (len(x),):
-            raise ValueError(f"avf.predict returned shape {f.shape} for {len(x)} initial conditions")
-        return f
+    def _scorer(self, theta: Any) -> Scorer | None:
+        if self.avf is None:
+            raise ValueError("this AVFAdversary has no AVF; pass score= (the AVF's f at each item)")
+        return avf_scorer(self.avf, theta)
 
-    def proposals(self, sample: Sampler, rng: np.random.Generator, theta: Any = None) -> Iterator[np.ndarray]:
-        n, groups = self.n_candidates, 1
-        while True:  # score 1, 2, 4, ... rounds at once: short searches waste few AVF calls
-            candidates = sample(groups * n, rng)
-            best = self._score(candidates, theta).reshape(groups, n).argmax(axis=1)
-            yield from candidates[np.arange(groups) * n + best]
-            groups = min(2 * groups, max(1, self.score_batch // n))
-
-    def pool_proposals(
-        self, candidates: np.ndarray, rng: np.random.Generator, theta: Any = None, scores: np.ndarray | None = None
-    ) -> Iterator[int]:
-        if scores is None:
-            scores = np.concatenate(
-                [
-                    self._score(candidates[i : i + self.score_batch], theta)
-                    for i in range(0, len(candidates), self.score_batch)
-                ]
-            )
-        f = np.asarray(scores, dtype=np.float64).reshape(-1)
-        if f.shape != (len(candidates),):
-            raise ValueError(f"scores has shape {f.shape}, expected ({len(candidates)},): one f per pool entry")
-        return self._pool_stream(f, rng)
-
-    def _pool_stream(self, f: np.ndarray, rng: np.random.Generator) -> Iterator[int]:
-        available = np.arange(len(f))  # entries not yet run: available[:left]
-        left = len(f)
-        while left:
-            pick = rng.choice(left, size=min(self.n_candidates, left), replace=False)
-            j = int(pick[np.argmax(f[available[pick]])])
-            yield int(available[j])
-            left -= 1
-            available[j], available[left] = available[left], available[j]
+    def proposals(self, sample: Sampler, rng: np.random.Generator, score: Scorer | None = None) -> Iterator[Any]:
+        if score is None:
+            raise ValueError("the AVF adversary needs score (the AVF's f at each item)")
+        while True:
+            candidates = sample(self.n_candidates, rng)
+            if len(candidates) == 0:
+                return  # a finite P_X with nothing left
+            yield candidates[int(np.argmax(checked_probabilities(score(candidates), len(candidates))))]

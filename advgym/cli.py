@@ -193,7 +193,7 @@ def _evaluate(argv: list[str]) -> int:
         if args.backend != "ray":
             raise UsageError("--ray-address needs --backend ray")
         os.environ["RAY_ADDRESS"] = args.ray_address  # ray.init() connects to it
-    from advgym.evaluation import default_out_dir, evaluate, resolve_inputs
+    from advgym.evaluation import EvaluationSettings, default_out_dir, evaluate, resolve_inputs
     from advgym.report import command_line, summary, write_report
 
     inputs = resolve_inputs(args.policy, env=args.env, env_config=args.env_config, data=args.data, avf=args.avf)
@@ -203,11 +203,12 @@ def _evaluate(argv: list[str]) -> int:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # SB3/Gymnasium chatter about spaces and seeding
-            result = evaluate(
-                inputs, out, mode=args.mode, episodes=args.episodes, alpha=args.alpha, arch=args.arch,
-                workers=args.workers, seed=args.seed, deterministic=args.deterministic,
-                compare_vmc=args.compare_vmc, device=args.device, backend=args.backend, progress=args.progress,
+            settings = EvaluationSettings(
+                mode=args.mode, episodes=args.episodes, alpha=args.alpha, arch=args.arch, workers=args.workers,
+                seed=args.seed, deterministic=args.deterministic, compare_vmc=args.compare_vmc, device=args.device,
+                backend=args.backend,
             )  # fmt: skip
+            result = evaluate(inputs, out, settings, progress=args.progress)
     except KeyboardInterrupt:
         log = out / "episodes.jsonl"
         done = sum(1 for _ in open(log, encoding="utf-8")) if log.is_file() else 0

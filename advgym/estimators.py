@@ -6,9 +6,12 @@ Two estimators (Uesato et al., 2019, Section 3.2 and Algorithm 1):
 * :class:`AVFEstimator` — importance sampling with the proposal q ∝ f(x)^α p_X(x) built from an
   AVF f, sampled by rejection from P_X; unbiased for *any* f.
 
-Both also work on arrays (:mod:`advgym.estimates`: :func:`vmc_estimate`,
-:func:`importance_sampling_estimate`; and ``estimate_pool``), so benchmarks can replay them against
-a stored outcome pool by lookup.
+Each runs on the seam of :mod:`advgym.sampling`: ``run(sample, evaluate, ...)`` draws its initial
+conditions with ``sample(n, rng)``, runs them with ``evaluate(items, seeds)`` and returns an
+:class:`EstimationRecord` (what ran, its outcomes, the proposal probabilities and the
+:class:`Estimate`). ``estimate(policy, env, ...)`` is ``run`` on a live engine; benchmarks pass a
+stored outcome pool as both sampler and evaluator. The arithmetic on outcomes is in
+:mod:`advgym.estimates` (:func:`vmc_estimate`, :func:`importance_sampling_estimate`).
 
 Example:
     >>> import advgym
@@ -29,13 +32,25 @@ from typing import Any
 
 import numpy as np
 
-from advgym.envs import EnvLike, get_initial_condition_wrapper, make_env
+from advgym.envs import EnvLike
 from advgym.estimates import Estimate, check_confidence, clopper_pearson, importance_sampling_estimate, vmc_estimate
-from advgym.rollout import RolloutEngine, episode_seeds
+from advgym.rollout import episode_seeds
+from advgym.sampling import (
+    Evaluator,
+    Sampler,
+    Scorer,
+    avf_scorer,
+    check_initial_condition_names,
+    check_run_args,
+    checked_probabilities,
+    failure_flags,
+    live,
+)
 
 __all__ = [
     "AVFEstimator",
     "Estimate",
+    "EstimationRecord",
     "Proposal",
     "ProposalPlan",
     "VMCEstimator",
@@ -44,9 +59,6 @@ __all__ = [
     "rejection_sample",
     "vmc_estimate",
 ]
-
-Sampler = Callable[[int, np.random.Generator], np.ndarray]
-"""``sample(n, rng)``: n i.i.d. draws from P_X (rows of x, or indices into an outcome pool)."""
 
 # Independent random streams derived from the user's seed: np.random.default_rng([seed, stream]).
 _VMC_STREAM, _PILOT_STREAM, _PROPOSAL_STREAM, _NORMALIZER_STREAM = 11, 21, 22, 23
@@ -92,17 +104,74 @@ class ProposalPlan:
     proposal_draws: int
 
     def estimate(self, failure: np.ndarray, confidence: float = 0.95) -> Estimate:
-        """:func:`importance_sampling_estimate` for the outcomes C_t of the planned episodes."""
+        """:func:`importance_sampling_estimate` from the outcomes C_t of the first ``len(failure)`` planned episodes.
+
+        A prefix is the estimate the first t episodes give (for running estimates and curves).
+        """
+        c = np.asarray(failure, dtype=bool).reshape(-1)
+        if len(c) > len(self.acceptance):
+            raise ValueError(f"got {len(c)} outcomes for a plan of {len(self.acceptance)} episodes")
+        complete = len(c) == len(self.acceptance)
         return importance_sampling_estimate(
-            failure,
-            self.acceptance,
+            c,
+            self.acceptance[: len(c)],
             self.normalizer,
             self.normalizer_variance,
             min_acceptance=self.proposal.min_acceptance,
             confidence=confidence,
             normalizer_samples=self.normalizer_samples,
-            proposal_draws=self.proposal_draws,
+            proposal_draws=self.proposal_draws if complete else None,
         )
+
+
+@dataclass
+class EstimationRecord:
+    """What one run of an estimator did: every episode in order, its outcome, and the estimate."""
+
+    method: str
+    initial_conditions: np.ndarray
+    """The items that ran (rows of x, or what the sampler hands out), in episode order."""
+    seeds: np.ndarray
+    failure: np.ndarray
+    """C of each episode."""
+    estimate: Estimate
+    acceptance: np.ndarray | None = None
+    """h(x_t): each proposal's probability under q, up to the normaliser Z (importance sampling only)."""
+    plan: ProposalPlan | None = None
+    safeguard: EstimationRecord | None = None
+    """The VMC half of a safeguarded AVF estimate."""
+
+    def running_p(self) -> np.ndarray:
+        """p̂ after each episode: entry t - 1 is the estimate the first t episodes give (the point estimate only).
+
+        VMC: the failure fraction so far; importance sampling: Ẑ · mean_{s ≤ t}(C_s / h_s), with the
+        plan's Ẑ. What ``plan.estimate(failure[:t]).p`` gives, for every t at once.
+        """
+        t = np.arange(1, len(self.failure) + 1)
+        if self.acceptance is None or self.plan is None:
+            return np.cumsum(self.failure) / t
+        return self.plan.normalizer * np.cumsum(self.failure / self.acceptance) / t
+
+
+def _run_episodes(evaluate: Evaluator, items: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+    """C of every episode, in order, checking that ``evaluate`` answered all of them."""
+    c = failure_flags(evaluate(items, seeds))
+    if len(c) != len(items):
+        raise RuntimeError(f"evaluate returned {len(c)} outcomes for {len(items)} episodes")
+    return c
+
+
+def _observed(evaluate: Evaluator, on_outcome: Callable[[Any], None] | None) -> Evaluator:
+    """``evaluate`` that also hands each outcome to ``on_outcome`` as it arrives."""
+    if on_outcome is None:
+        return evaluate
+
+    def observed(items: np.ndarray, seeds: np.ndarray) -> Iterator[Any]:
+        for outcome in evaluate(items, seeds):
+            on_outcome(outcome)
+            yield outcome
+
+    return observed
 
 
 def rejection_sample(
@@ -139,53 +208,6 @@ def rejection_sample(
     return np.concatenate(kept), np.concatenate(kept_h), draws
 
 
-def _checked(f: np.ndarray, n: int) -> np.ndarray:
-    f = np.asarray(f, dtype=np.float64).reshape(-1)
-    if f.shape != (n,) or not np.all(np.isfinite(f)) or f.min() < 0.0 or f.max() > 1.0:
-        raise ValueError(
-            f"the AVF must return {n} probabilities in [0, 1], got shape {f.shape}, range "
-            f"[{np.nanmin(f) if f.size else 'n/a'}, {np.nanmax(f) if f.size else 'n/a'}]"
-        )
-    return f
-
-
-def _run_failures(
-    policy: Any,
-    env: Any,
-    xs: np.ndarray,
-    seeds: np.ndarray,
-    workers: int | None,
-    progress: bool,
-    engine: Any,
-    on_outcome: Callable[[Any], None] | None,
-    backend: str = "local",
-) -> np.ndarray:
-    """Run the episodes (through ``engine`` or a new RolloutEngine) and return C in input order."""
-
-    def outcomes(eng: Any) -> Iterator[Any]:
-        for outcome in eng.run(xs, seeds):
-            if on_outcome is not None:
-                on_outcome(outcome)
-            yield outcome
-
-    if engine is not None:
-        return np.array([o.failure for o in outcomes(engine)], dtype=bool)
-    with RolloutEngine(policy, env, workers=workers, progress=progress, backend=backend) as eng:
-        return np.array([o.failure for o in outcomes(eng)], dtype=bool)
-
-
-def _domain(env: EnvLike, engine: Any) -> Any:
-    """Return the InitialConditionWrapper of the env the episodes run in (the engine's, if given)."""
-    return get_initial_condition_wrapper(engine.env if engine is not None else make_env(env))
-
-
-def _check_run_args(episodes: int, seed: int) -> None:
-    if not isinstance(episodes, (int, np.integer)) or episodes < 1:
-        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
-    if not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-
-
 # -- the estimators --------------------------------------------------------------------------------
 class VMCEstimator:
     """Vanilla Monte Carlo: run ``episodes`` episodes from x ~ P_X and report the failure fraction.
@@ -195,14 +217,31 @@ class VMCEstimator:
     failure at 95% confidence (Section 4.2 of the paper).
     """
 
+    name = "vmc"
+
     def __init__(self, confidence: float = 0.95) -> None:
         check_confidence(confidence)
         self.confidence = confidence
+
+    def run(
+        self, sample: Sampler, evaluate: Evaluator, *, episodes: int, seed: int = 0, seed_start: int = 0
+    ) -> EstimationRecord:
+        """Draw ``episodes`` items with ``sample``, run them with ``evaluate`` and estimate p (the seam).
+
+        The items come from ``np.random.default_rng([seed, 11])``; episode i runs with
+        ``episode_seeds(seed, episodes, start=seed_start)[i]``.
+        """
+        check_run_args(episodes, seed)
+        items = sample(int(episodes), np.random.default_rng([seed, _VMC_STREAM]))
+        seeds = episode_seeds(seed, int(episodes), start=seed_start)
+        c = _run_episodes(evaluate, items, seeds)
+        return EstimationRecord(self.name, items, seeds, c, vmc_estimate(c, self.confidence))
 
     def estimate(
         self,
         policy: Any,
         env: EnvLike,
+        *,
         episodes: int,
         seed: int = 0,
         workers: int | None = None,
@@ -210,25 +249,17 @@ class VMCEstimator:
         progress: bool = True,
         engine: Any = None,
         on_outcome: Callable[[Any], None] | None = None,
-        *,
-        seed_start: int = 0,
         backend: str = "local",
     ) -> Estimate:
-        """Estimate p for ``policy`` in ``env``; ``theta`` is accepted for a uniform signature and ignored.
+        """Estimate p for ``policy`` in ``env`` (:meth:`run` on a live engine).
 
-        ``backend`` (``"local"`` or ``"ray"``) is where a new engine runs the episodes (ignored with ``engine``).
+        ``theta`` is accepted for a signature uniform with the AVF estimator's and ignored; ``engine``
+        reuses a running engine (not closed here), else a new one runs on ``backend`` (``"local"`` or
+        ``"ray"``) with ``workers``.
         """
-        _check_run_args(episodes, seed)
-        xs = _domain(env, engine).sample_initial_conditions(episodes, np.random.default_rng([seed, _VMC_STREAM]))
-        seeds = episode_seeds(seed, episodes, start=seed_start)
-        c = _run_failures(policy, env, xs, seeds, workers, progress, engine, on_outcome, backend)
-        return vmc_estimate(c, self.confidence)
-
-    def estimate_pool(self, failure: np.ndarray, episodes: int, seed: int = 0) -> Estimate:
-        """VMC against an outcome pool (P_X = uniform over it): ``episodes`` lookups with replacement."""
-        c = np.asarray(failure, dtype=bool)
-        idx = np.random.default_rng([seed, _VMC_STREAM]).integers(len(c), size=episodes)
-        return vmc_estimate(c[idx], self.confidence)
+        with live(policy, env, workers=workers, backend=backend, engine=engine, progress=progress) as seam:
+            evaluate = _observed(seam.evaluate, on_outcome)
+            return self.run(seam.sample, evaluate, episodes=episodes, seed=seed).estimate
 
 
 class AVFEstimator:
@@ -266,6 +297,8 @@ class AVFEstimator:
 
     """
 
+    name = "avf"
+
     def __init__(
         self,
         avf: Any,
@@ -278,7 +311,7 @@ class AVFEstimator:
         safeguard_failures: int = 10,
         batch_size: int = 65536,
     ) -> None:
-        if not callable(getattr(avf, "predict", None)):
+        if avf is not None and not callable(getattr(avf, "predict", None)):
             raise ValueError(f"avf must have a predict(x, theta=None) method (an advgym.AVF), got {avf!r}")
         if not alpha > 0.0:
             raise ValueError(f"alpha must be positive (0.5 is variance-optimal for an exact AVF), got {alpha!r}")
@@ -290,15 +323,15 @@ class AVFEstimator:
         self.confidence, self.batch_size = confidence, int(batch_size)
         self.safeguard, self.safeguard_failures = safeguard, int(safeguard_failures)
 
-    def _f(self, predict: Callable[[np.ndarray], np.ndarray], items: np.ndarray) -> np.ndarray:
+    def _f(self, score: Scorer, items: np.ndarray) -> np.ndarray:
         parts = [
-            _checked(predict(items[i : i + self.batch_size]), len(items[i : i + self.batch_size]))
+            checked_probabilities(score(items[i : i + self.batch_size]), len(items[i : i + self.batch_size]))
             for i in range(0, len(items), self.batch_size)
         ]
         return np.concatenate(parts) if parts else np.zeros(0)
 
     def proposal(self, f_pilot: np.ndarray) -> Proposal:
-        """Fix the acceptance function h from AVF values on a pilot sample of P_X (or a whole pool)."""
+        """Fix the acceptance function h from AVF values on a pilot sample of P_X."""
         g = np.power(f_pilot, self.alpha)
         epsilon = self.floor * float(g.mean())
         cap = float(np.maximum(g, epsilon).max())
@@ -316,33 +349,93 @@ class AVFEstimator:
         needed = float(h_pilot.var()) / (0.02 * mean) ** 2 if mean > 0 else 0.0
         return int(min(max(needed, 100 * episodes, 100_000), 10_000_000))
 
-    def plan(
-        self, sample: Sampler, predict: Callable[[np.ndarray], np.ndarray], episodes: int, seed: int = 0
-    ) -> ProposalPlan:
+    def scorer(self, theta: Any = None) -> Scorer:
+        """``score(x)``: this estimator's AVF at θ (None: the final agent)."""
+        if self.avf is None:
+            raise ValueError("this AVFEstimator has no AVF; pass score= (the AVF's f at each item)")
+        return avf_scorer(self.avf, theta)
+
+    def plan(self, sample: Sampler, score: Scorer, episodes: int, seed: int = 0) -> ProposalPlan:
         """Fix h from a pilot, draw ``episodes`` proposals from q and estimate Z (the seed fixes all three)."""
+        check_run_args(episodes, seed)
         pilot = sample(self.pilot_samples, np.random.default_rng([seed, _PILOT_STREAM]))
-        f_pilot = self._f(predict, pilot)
+        f_pilot = self._f(score, pilot)
         h = self.proposal(f_pilot)
         items, acceptance, draws = rejection_sample(
             sample,
-            lambda y: h(self._f(predict, y)),
-            episodes,
+            lambda y: h(self._f(score, y)),
+            int(episodes),
             np.random.default_rng([seed, _PROPOSAL_STREAM]),
             batch_size=self.batch_size,
         )
         m = self.normalizer_samples or self.default_normalizer_samples(h(f_pilot), episodes)
         rng, total, total_sq, done = np.random.default_rng([seed, _NORMALIZER_STREAM]), 0.0, 0.0, 0
         while done < m:
-            hv = h(self._f(predict, sample(min(self.batch_size, m - done), rng)))
+            hv = h(self._f(score, sample(min(self.batch_size, m - done), rng)))
             total, total_sq, done = total + float(hv.sum()), total_sq + float((hv * hv).sum()), done + len(hv)
         z = total / m
         var_z = max(total_sq / m - z * z, 0.0) / max(m - 1, 1)  # sample variance of h, over m
         return ProposalPlan(items, acceptance, h, z, var_z, m, draws)
 
+    def run(
+        self,
+        sample: Sampler,
+        evaluate: Evaluator,
+        *,
+        episodes: int,
+        seed: int = 0,
+        score: Scorer | None = None,
+        theta: Any = None,
+        plan: ProposalPlan | None = None,
+    ) -> EstimationRecord:
+        """Plan ``episodes`` proposals from q ∝ h · P_X, run them with ``evaluate`` and estimate p (the seam).
+
+        Args:
+            sample: P_X (``sample(n, rng)``).
+            evaluate: Runs episodes (``evaluate(items, seeds)``).
+            episodes: T (with ``safeguard``, half go to VMC).
+            seed: Fixes the pilot, the proposals, Ẑ and every episode seed.
+            score: f at each item (default: this estimator's AVF at ``theta``).
+            theta: The agent's θ for the AVF (None: the final agent); ignored with ``score``.
+            plan: A plan made before by :meth:`plan` with the same arguments (e.g. to show running
+                estimates while the episodes run); made here otherwise.
+
+        """
+        check_run_args(episodes, seed)
+        score = self.scorer(theta) if score is None else score
+        vmc = None
+        if self.safeguard:
+            n_vmc, episodes = episodes // 2, episodes - episodes // 2
+            if n_vmc > 0:
+                vmc = VMCEstimator(self.confidence).run(
+                    sample, evaluate, episodes=n_vmc, seed=seed, seed_start=episodes
+                )
+                if vmc.estimate.failures >= self.safeguard_failures:
+                    vmc.estimate.method = "vmc (safeguard)"
+                    vmc.estimate.warnings.append(
+                        f"safeguard: VMC saw {vmc.estimate.failures} failures, so its estimate is reported"
+                    )
+                    return vmc
+        plan = self.plan(sample, score, episodes, seed) if plan is None else plan
+        if len(plan.acceptance) != episodes:
+            raise ValueError(f"the plan has {len(plan.acceptance)} episodes, expected {episodes}")
+        seeds = episode_seeds(seed, episodes)
+        c = _run_episodes(evaluate, plan.initial_conditions, seeds)
+        est = plan.estimate(c, self.confidence)
+        if vmc is not None:
+            est.method = "avf (safeguard)"
+            est.warnings.append(
+                f"safeguard: VMC saw {vmc.estimate.failures} failures in {vmc.estimate.episodes} episodes"
+            )
+        return EstimationRecord(
+            self.name, plan.initial_conditions, seeds, c, est, acceptance=plan.acceptance, plan=plan, safeguard=vmc
+        )
+
     def estimate(
         self,
         policy: Any,
         env: EnvLike,
+        *,
         episodes: int,
         seed: int = 0,
         workers: int | None = None,
@@ -350,72 +443,17 @@ class AVFEstimator:
         progress: bool = True,
         engine: Any = None,
         on_outcome: Callable[[Any], None] | None = None,
-        *,
         backend: str = "local",
     ) -> Estimate:
         """Estimate p for ``policy`` in ``env``, the AVF queried at ``theta`` (None: the final agent).
 
-        ``backend`` (``"local"`` or ``"ray"``) is where new engines run the episodes (ignored with ``engine``).
+        :meth:`run` on a live engine: ``engine`` reuses a running one (not closed here), else a new
+        one runs on ``backend`` (``"local"`` or ``"ray"``) with ``workers``.
         """
-        _check_run_args(episodes, seed)
-        wrapper = _domain(env, engine)
-        names = getattr(self.avf, "initial_condition_names", None)
-        if names is not None and tuple(names) != tuple(wrapper.initial_condition_names):
-            raise ValueError(
-                f"the AVF was trained on initial conditions {tuple(names)}, "
-                f"the env has {wrapper.initial_condition_names}"
+        check_run_args(episodes, seed)
+        with live(policy, env, workers=workers, backend=backend, engine=engine, progress=progress) as seam:
+            check_initial_condition_names(
+                getattr(self.avf, "initial_condition_names", None), seam.initial_condition_names, "the AVF"
             )
-        vmc = None
-        if self.safeguard:
-            n_vmc, episodes = episodes // 2, episodes - episodes // 2
-            vmc = VMCEstimator(self.confidence).estimate(
-                policy,
-                env,
-                n_vmc,
-                seed,
-                workers,
-                progress=progress,
-                engine=engine,
-                on_outcome=on_outcome,
-                seed_start=episodes,
-                backend=backend,
-            )
-            if vmc.failures >= self.safeguard_failures:
-                vmc.method = "vmc (safeguard)"
-                vmc.warnings.append(f"safeguard: VMC saw {vmc.failures} failures, so its estimate is reported")
-                return vmc
-        plan = self.plan(wrapper.sample_initial_conditions, lambda x: self.avf.predict(x, theta), episodes, seed)
-        seeds = episode_seeds(seed, episodes)
-        c = _run_failures(policy, env, plan.initial_conditions, seeds, workers, progress, engine, on_outcome, backend)
-        est = plan.estimate(c, self.confidence)
-        if vmc is not None:
-            est.method = "avf (safeguard)"
-            est.warnings.append(f"safeguard: VMC saw {vmc.failures} failures in {vmc.episodes} episodes")
-        return est
-
-    def estimate_pool(self, f_values: np.ndarray, failure: np.ndarray, episodes: int, seed: int = 0) -> Estimate:
-        """Run the AVF estimator against an outcome pool (P_X = uniform over it), by lookup.
-
-        ``f_values[i]`` is the AVF at pool entry i, ``failure[i]`` its stored outcome. h is fixed from
-        the whole pool and Z = mean(h) over the pool is exact, so Var(Ẑ) = 0.
-        """
-        f = _checked(f_values, len(f_values))
-        c = np.asarray(failure, dtype=bool)
-        h = self.proposal(f)
-        hp = h(f)
-        idx, acceptance, draws = rejection_sample(
-            lambda n, rng: rng.integers(len(f), size=n),
-            lambda i: hp[i],
-            episodes,
-            np.random.default_rng([seed, _PROPOSAL_STREAM]),
-            batch_size=self.batch_size,
-        )
-        return importance_sampling_estimate(
-            c[idx],
-            acceptance,
-            float(hp.mean()),
-            0.0,
-            min_acceptance=h.min_acceptance,
-            confidence=self.confidence,
-            proposal_draws=draws,
-        )
+            evaluate = _observed(seam.evaluate, on_outcome)
+            return self.run(seam.sample, evaluate, episodes=episodes, seed=seed, theta=theta).estimate

@@ -17,6 +17,7 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import time
@@ -37,11 +38,13 @@ from advgym.hashing import file_sha256
 from advgym.policies import Policy, detect_algorithm, load_policy
 from advgym.rollout import EpisodeOutcome, RolloutEngine
 from advgym.rundir import EvaluationInputs, default_out_dir, find_run_dir, resolve_inputs
-from advgym.selection import SelectionResult, checkpoints_from_index
+from advgym.sampling import check_initial_condition_names
+from advgym.selection import SelectionResult, checkpoints_from_index, rank
 
 __all__ = [
     "Evaluation",
     "EvaluationInputs",
+    "EvaluationSettings",
     "default_out_dir",
     "evaluate",
     "find_run_dir",
@@ -57,6 +60,48 @@ EPISODE_LOG = "episodes.jsonl"
 AVF_DIR = "avf"
 AVF_DATA_FILE = "avf-data.json"
 """Beside ``avf/``: the fingerprint of the data it was fitted on, so a rerun reuses it only for the same data."""
+
+
+@dataclass(frozen=True)
+class EvaluationSettings:
+    """How ``advgym-evaluate`` evaluates a policy (its options, with the same names)."""
+
+    mode: str = "both"
+    """``"search"``, ``"estimate"``, ``"both"`` or ``"select"`` (rank the run's checkpoints)."""
+    episodes: int | None = None
+    """Episode budget per method (default: :data:`DEFAULT_EPISODES` for the env)."""
+    alpha: float = 0.5
+    """The AVF estimator's exponent α."""
+    arch: str = "mlp"
+    """AVF architecture to fit (``"mlp"`` or ``"dnd"``) when no AVF is given."""
+    workers: int | None = None
+    """Rollout worker processes (default: one per core)."""
+    seed: int = 0
+    """Fixes every proposal and episode seed."""
+    deterministic: bool = True
+    """Deterministic actions (else sampled, seeded per episode)."""
+    compare_vmc: bool = False
+    """Also run VMC on the same budget."""
+    device: str = "cpu"
+    """Torch device for the policy and the AVF."""
+    backend: str = "local"
+    """``"local"`` or ``"ray"``."""
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"unknown mode {self.mode!r}; use one of {', '.join(MODES)}")
+        if self.episodes is not None and (
+            not isinstance(self.episodes, (int, np.integer)) or isinstance(self.episodes, bool) or self.episodes < 1
+        ):
+            raise ValueError(f"episodes must be a positive integer, got {self.episodes!r}")
+        if not isinstance(self.seed, (int, np.integer)) or isinstance(self.seed, bool) or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+        if not self.alpha > 0:
+            raise ValueError(f"alpha must be positive (0.5 is variance-optimal for an exact AVF), got {self.alpha!r}")
+
+    def budget(self, env_id: str) -> int:
+        """The episode budget per method for ``env_id``."""
+        return int(self.episodes) if self.episodes is not None else DEFAULT_EPISODES.get(env_id, FALLBACK_EPISODES)
 
 
 @dataclass
@@ -87,40 +132,16 @@ class Evaluation:
     new_episodes: int = 0
 
 
-class _RecordingAVFEstimator(AVFEstimator):
-    """An :class:`AVFEstimator` that keeps its last proposal plan (for running estimates and the progress bar)."""
-
-    last_plan: ProposalPlan | None = None
-
-    def plan(self, *args: Any, **kwargs: Any) -> ProposalPlan:
-        self.last_plan = super().plan(*args, **kwargs)
-        return self.last_plan
-
-
-def running_avf(estimator: _RecordingAVFEstimator) -> Callable[[np.ndarray], tuple[float, float, float]]:
+def running_avf(plan: ProposalPlan, confidence: float = 0.95) -> Callable[[np.ndarray], tuple[float, float, float]]:
     """Return ``running(c)``: the AVF estimate and interval after the first ``len(c)`` planned episodes."""
 
     def running(c: np.ndarray) -> tuple[float, float, float]:
-        plan = estimator.last_plan
-        if plan is None or len(c) == 0:
+        if len(c) == 0:
             return float("nan"), 0.0, 1.0
-        est = _truncated_plan_estimate(plan, c, estimator.confidence)
+        est = plan.estimate(c, confidence)
         return est.p, est.ci_low, est.ci_high
 
     return running
-
-
-def _truncated_plan_estimate(plan: ProposalPlan, c: np.ndarray, confidence: float) -> Estimate:
-    from advgym.estimators import importance_sampling_estimate
-
-    return importance_sampling_estimate(
-        c,
-        plan.acceptance[: len(c)],
-        plan.normalizer,
-        plan.normalizer_variance,
-        min_acceptance=plan.proposal.min_acceptance,
-        confidence=confidence,
-    )
 
 
 def running_vmc(c: np.ndarray) -> tuple[float, float, float]:
@@ -136,14 +157,6 @@ def _make_env(env_id: str, env_config: dict[str, Any]) -> Any:
         return EnvSpec(env_id=env_id, kwargs=env_config).make()
     except TypeError as e:  # gym.make(**config) with a keyword the env does not take
         raise ValueError(f"env {env_id} does not accept the configuration {env_config}: {e}") from e
-
-
-def _check_dataset(dataset: FailureDataset, names: tuple[str, ...], env_id: str, data_dir: Path) -> None:
-    if dataset.initial_condition_names != names:
-        raise ValueError(
-            f"the dataset {data_dir} has initial conditions {dataset.initial_condition_names} but {env_id} has "
-            f"{names}; pass data recorded on {env_id}"
-        )
 
 
 def _saved_avf_fits(out_dir: Path, fingerprint: str | None) -> bool:
@@ -189,19 +202,11 @@ def _obtain_avf(
 def evaluate(
     inputs: EvaluationInputs,
     out_dir: str | os.PathLike[str],
-    mode: str = "both",
-    episodes: int | None = None,
-    alpha: float = 0.5,
-    arch: str = "mlp",
-    workers: int | None = None,
-    seed: int = 0,
-    deterministic: bool = True,
-    compare_vmc: bool = False,
-    device: str = "cpu",
-    backend: str = "local",
+    settings: EvaluationSettings | None = None,
+    *,
     progress: bool = True,
 ) -> Evaluation:
-    """Run the evaluation ``mode`` of ``inputs.policy``; episodes are logged to ``out_dir/episodes.jsonl``.
+    """Run the evaluation ``settings.mode`` of ``inputs.policy``; episodes are logged to ``out_dir/episodes.jsonl``.
 
     Running it again with the same arguments answers the logged episodes from the log and gives
     the same result as one uninterrupted run.
@@ -209,28 +214,12 @@ def evaluate(
     Args:
         inputs: From :func:`resolve_inputs`.
         out_dir: Output directory (the episode log and the AVF used are kept there).
-        mode: ``"search"``, ``"estimate"``, ``"both"`` or ``"select"`` (rank the run's checkpoints).
-        episodes: Episode budget per method (default: :data:`DEFAULT_EPISODES` for the env).
-        alpha: The AVF estimator's exponent α.
-        arch: AVF architecture to fit (``"mlp"`` or ``"dnd"``) when no AVF is given.
-        workers: Rollout worker processes (default: one per core).
-        seed: Fixes every proposal and episode seed.
-        deterministic: Deterministic actions (else sampled, seeded per episode).
-        compare_vmc: Also run VMC on the same budget.
-        device: Torch device for the policy and the AVF.
-        backend: ``"local"`` or ``"ray"``.
+        settings: What to run and how (default: :class:`EvaluationSettings`' defaults).
         progress: Show progress bars.
 
     """
-    if mode not in MODES:
-        raise ValueError(f"unknown mode {mode!r}; use one of {', '.join(MODES)}")
-    episodes = DEFAULT_EPISODES.get(inputs.env_id, FALLBACK_EPISODES) if episodes is None else episodes
-    if not isinstance(episodes, (int, np.integer)) or episodes < 1:
-        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
-    if not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-    if not alpha > 0:
-        raise ValueError(f"alpha must be positive (0.5 is variance-optimal for an exact AVF), got {alpha!r}")
+    settings = EvaluationSettings() if settings is None else settings
+    episodes = settings.budget(inputs.env_id)
     timings: dict[str, float] = {}
     start = time.perf_counter()
     out = Path(out_dir)
@@ -238,19 +227,15 @@ def evaluate(
     wrapper = get_initial_condition_wrapper(env)
     names = tuple(wrapper.initial_condition_names)
     algorithm = detect_algorithm(inputs.policy)
-    policy = load_policy(inputs.policy, deterministic=deterministic, device=device)
+    policy = load_policy(inputs.policy, deterministic=settings.deterministic, device=settings.device)
     policy.check_spaces(env)  # before any fitting: a mismatch is the user's first thing to hear
     dataset = None
     if inputs.data_dir is not None:
         dataset = FailureDataset.load(inputs.data_dir)
-        _check_dataset(dataset, names, inputs.env_id, inputs.data_dir)
-    settings = {
-        "mode": mode, "episodes": int(episodes), "alpha": float(alpha), "arch": arch, "workers": workers,
-        "seed": int(seed), "deterministic": bool(deterministic), "compare_vmc": bool(compare_vmc),
-        "device": device, "backend": backend,
-    }  # fmt: skip
+        check_initial_condition_names(dataset.initial_condition_names, names, f"the dataset {inputs.data_dir}")
+    recorded = {**dataclasses.asdict(settings), "episodes": episodes}
     result = Evaluation(
-        inputs, settings, out, algorithm, file_sha256(inputs.policy), names, wrapper.sample_initial_conditions
+        inputs, recorded, out, algorithm, file_sha256(inputs.policy), names, wrapper.sample_initial_conditions
     )
     if dataset is not None:
         assert inputs.data_dir is not None
@@ -260,7 +245,7 @@ def evaluate(
     # Every mode uses the AVF: search and estimation with it, selection ranks by its estimates.
     t = time.perf_counter()
     fingerprint = dataset_fingerprint(inputs.data_dir) if inputs.data_dir is not None else None
-    avf, info = _obtain_avf(inputs, dataset, fingerprint, out, arch, device, progress)
+    avf, info = _obtain_avf(inputs, dataset, fingerprint, out, settings.arch, settings.device, progress)
     avf.check_compatible(names, inputs.env_id)
     timings["avf_s"] = time.perf_counter() - t
     result.avf, result.avf_info = avf, info
@@ -269,24 +254,32 @@ def evaluate(
         avf.save(out / AVF_DIR)  # a rerun of this evaluation on the same data uses exactly this AVF
         atomic_write_json(out / AVF_DATA_FILE, {"data_fingerprint": fingerprint})
     with EpisodeLog(out / EPISODE_LOG) as log:
-        if mode == "select":
-            _select(result, policy, env, log, episodes, alpha, seed, workers, deterministic, compare_vmc, device,
-                    backend, progress)  # fmt: skip
+        if settings.mode == "select":
+            _select(result, policy, env, log, settings, episodes, progress)
         else:
-            context = context_key(result.policy_sha256, inputs.env_id, inputs.env_config, deterministic)
-            with RolloutEngine(policy, env, workers=workers, deterministic=deterministic, progress=False,
-                               backend=backend) as engine:  # fmt: skip
+            context = context_key(result.policy_sha256, inputs.env_id, inputs.env_config, settings.deterministic)
+            with _engine(policy, env, settings) as engine:
                 cached = CachedEngine(engine, log, context, progress)
-                if mode in ("search", "both"):
-                    _search(result, cached, dataset, episodes, seed, compare_vmc)
-                if mode in ("estimate", "both"):
-                    _estimate(result, cached, episodes, alpha, seed, compare_vmc)
-                result.records.update(cached.records)
-                result.resumed_episodes += cached.resumed_episodes
-                result.new_episodes += cached.new_episodes
+                if settings.mode in ("search", "both"):
+                    _search(result, cached, dataset, episodes, settings)
+                if settings.mode in ("estimate", "both"):
+                    _estimate(result, cached, episodes, settings)
+                _collect(result, cached)
     result.timings.update(timings)
     result.timings["total_s"] = time.perf_counter() - start
     return result
+
+
+def _engine(policy: Policy, env: Any, settings: EvaluationSettings) -> RolloutEngine:
+    return RolloutEngine(policy, env, workers=settings.workers, deterministic=settings.deterministic, progress=False,
+                         backend=settings.backend)  # fmt: skip
+
+
+def _collect(result: Evaluation, cached: CachedEngine) -> None:
+    """Add the episodes ``cached`` ran or read from the log to ``result``."""
+    result.records.update(cached.records)
+    result.resumed_episodes += cached.resumed_episodes
+    result.new_episodes += cached.new_episodes
 
 
 def _search(
@@ -294,49 +287,51 @@ def _search(
     cached: CachedEngine,
     dataset: FailureDataset | None,
     episodes: int,
-    seed: int,
-    compare_vmc: bool,
+    settings: EvaluationSettings,
 ) -> None:
     adversaries: list[Any] = [AVFAdversary(result.avf)]
     if dataset is not None:
         adversaries.append(PrioritizedReplayAdversary(dataset))
-    if compare_vmc:
+    if settings.compare_vmc:
         adversaries.append(VMCAdversary())
     for adversary in adversaries:
         t = time.perf_counter()
         with cached.phase(f"search/{adversary.name}", episodes):
-            search = adversary.search(
-                cached.engine.policy,
-                cached.env,
-                episodes,
-                seed,
-                theta=result.inputs.theta,
-                progress=False,
-                engine=cached,
-            )
+            search = adversary.search(cached.engine.policy, cached.env, max_episodes=episodes, seed=settings.seed,
+                                      theta=result.inputs.theta, progress=False, engine=cached)  # fmt: skip
         result.search[adversary.name] = search
         result.timings[f"search/{adversary.name}_s"] = time.perf_counter() - t
 
 
-def _estimate(
-    result: Evaluation, cached: CachedEngine, episodes: int, alpha: float, seed: int, compare_vmc: bool
-) -> None:
-    avf_estimator = _RecordingAVFEstimator(result.avf, alpha=alpha)
+def _estimate_with(
+    result: Evaluation, cached: CachedEngine, name: str, theta: Any, episodes: int, settings: EvaluationSettings
+) -> tuple[Estimate, Estimate | None]:
+    """The AVF estimate (and VMC's, with ``compare_vmc``) of the engine's policy, in phases ``<name>/avf``, ``/vmc``."""
+    wrapper = get_initial_condition_wrapper(cached.env)
     t = time.perf_counter()
-    with cached.phase("estimate/avf", episodes, running_avf(avf_estimator)):
-        result.estimates["avf"] = avf_estimator.estimate(
-            cached.engine.policy, cached.env, episodes, seed, theta=result.inputs.theta, progress=False, engine=cached
-        )
-    assert avf_estimator.last_plan is not None
-    result.plans["avf"] = avf_estimator.last_plan
-    result.timings["estimate/avf_s"] = time.perf_counter() - t
-    if compare_vmc:
+    estimator = AVFEstimator(result.avf, alpha=settings.alpha)
+    plan = estimator.plan(wrapper.sample_initial_conditions, estimator.scorer(theta), episodes, settings.seed)
+    result.plans[name] = plan
+    with cached.phase(f"{name}/avf", episodes, running_avf(plan, estimator.confidence)):
+        record = estimator.run(wrapper.sample_initial_conditions, cached.run, episodes=episodes, seed=settings.seed,
+                               plan=plan)  # fmt: skip
+    result.timings[f"{name}/avf_s"] = time.perf_counter() - t
+    vmc = None
+    if settings.compare_vmc:
         t = time.perf_counter()
-        with cached.phase("estimate/vmc", episodes, running_vmc):
-            result.estimates["vmc"] = VMCEstimator().estimate(
-                cached.engine.policy, cached.env, episodes, seed, progress=False, engine=cached
-            )
-        result.timings["estimate/vmc_s"] = time.perf_counter() - t
+        with cached.phase(f"{name}/vmc", episodes, running_vmc):
+            vmc = VMCEstimator().run(wrapper.sample_initial_conditions, cached.run, episodes=episodes,
+                                     seed=settings.seed).estimate  # fmt: skip
+        result.timings[f"{name}/vmc_s"] = time.perf_counter() - t
+    return record.estimate, vmc
+
+
+def _estimate(result: Evaluation, cached: CachedEngine, episodes: int, settings: EvaluationSettings) -> None:
+    avf, vmc = _estimate_with(result, cached, "estimate", result.inputs.theta, episodes, settings)
+    result.plans["avf"] = result.plans.pop("estimate")
+    result.estimates["avf"] = avf
+    if vmc is not None:
+        result.estimates["vmc"] = vmc
 
 
 def _select(
@@ -344,14 +339,8 @@ def _select(
     policy: Policy,
     env: Any,
     log: EpisodeLog,
+    settings: EvaluationSettings,
     episodes: int,
-    alpha: float,
-    seed: int,
-    workers: int | None,
-    deterministic: bool,
-    compare_vmc: bool,
-    device: str,
-    backend: str,
     progress: bool,
 ) -> None:
     """Rank the run's checkpoints (and the policy itself, if not among them) by their AVF estimate."""
@@ -367,34 +356,18 @@ def _select(
         candidates.append((inputs.policy, inputs.theta))
     results = []
     for i, (path, theta) in enumerate(candidates):
-        member = (
-            policy
-            if path.resolve() == inputs.policy.resolve()
-            else load_policy(path, deterministic=deterministic, device=device)
-        )
+        same = path.resolve() == inputs.policy.resolve()
+        member = policy if same else load_policy(path, deterministic=settings.deterministic, device=settings.device)
         member.check_spaces(env)
-        context = context_key(file_sha256(path), inputs.env_id, inputs.env_config, deterministic)
-        estimator = _RecordingAVFEstimator(result.avf, alpha=alpha)
+        context = context_key(file_sha256(path), inputs.env_id, inputs.env_config, settings.deterministic)
         t = time.perf_counter()
         name = path.name.removesuffix(".zip")
-        with RolloutEngine(member, env, workers=workers, deterministic=deterministic, progress=False,
-                           backend=backend) as engine:  # fmt: skip
+        with _engine(member, env, settings) as engine:
             cached = CachedEngine(engine, log, context, progress)
-            with cached.phase(f"select/{name}/avf", episodes, running_avf(estimator)):
-                estimate = estimator.estimate(member, env, episodes, seed, theta=theta, progress=False, engine=cached)
-            if compare_vmc:
-                with cached.phase(f"select/{name}/vmc", episodes, running_vmc):
-                    result.selection_vmc[name] = VMCEstimator().estimate(
-                        member, env, episodes, seed, progress=False, engine=cached
-                    )
-            result.records.update(cached.records)
-            result.resumed_episodes += cached.resumed_episodes
-            result.new_episodes += cached.new_episodes
-        assert estimator.last_plan is not None
-        result.plans[f"select/{name}"] = estimator.last_plan
+            estimate, vmc = _estimate_with(result, cached, f"select/{name}", theta, episodes, settings)
+            _collect(result, cached)
+        if vmc is not None:
+            result.selection_vmc[name] = vmc
         result.timings[f"select/{name}_s"] = time.perf_counter() - t
         results.append(SelectionResult(0, i, path, theta, estimate))
-    results.sort(key=lambda r: (r.estimate.p, r.estimate.ci_high, r.index))  # as select_most_reliable ranks
-    for rank, entry in enumerate(results, start=1):
-        entry.rank = rank
-    result.selection = results
+    result.selection = rank(results)

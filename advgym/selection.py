@@ -61,10 +61,19 @@ def checkpoints_from_index(directory: str | os.PathLike[str]) -> tuple[list[Path
     return [entry.path for entry in entries], [entry.theta for entry in entries]
 
 
+def rank(results: Sequence[SelectionResult]) -> list[SelectionResult]:
+    """Sort by estimated p (ties: the upper end of the interval, then input order) and number the ranks from 1."""
+    ranked = sorted(results, key=lambda r: (r.estimate.p, r.estimate.ci_high, r.index))
+    for position, result in enumerate(ranked, start=1):
+        result.rank = position
+    return ranked
+
+
 def select_most_reliable(
     policies: Sequence[Any] | str | os.PathLike[str],
     avf: Any,
     env: EnvLike,
+    *,
     episodes: int = 1000,
     thetas: Sequence[Any] | None = None,
     seed: int = 0,
@@ -90,9 +99,8 @@ def select_most_reliable(
             :class:`~advgym.estimators.VMCEstimator` (``confidence``).
 
     Returns:
-        One :class:`SelectionResult` per policy, sorted by estimated p (ties: by the upper end of
-        the interval, then input order). Every result carries its interval, so read them together:
-        two agents whose intervals overlap are not shown to differ.
+        One :class:`SelectionResult` per policy, ordered by :func:`rank`. Every result carries its
+        interval, so read them together: two agents whose intervals overlap are not shown to differ.
 
     """
     if isinstance(policies, (str, os.PathLike)):
@@ -108,10 +116,7 @@ def select_most_reliable(
     for i, policy in enumerate(policies):
         theta = None if thetas is None else thetas[i]
         estimate = estimator.estimate(
-            policy, env, episodes, seed=seed, workers=workers, theta=theta, progress=progress, backend=backend
+            policy, env, episodes=episodes, seed=seed, workers=workers, theta=theta, progress=progress, backend=backend
         )
         results.append(SelectionResult(0, i, policy, theta, estimate))
-    results.sort(key=lambda r: (r.estimate.p, r.estimate.ci_high, r.index))
-    for rank, result in enumerate(results, start=1):
-        result.rank = rank
-    return results
+    return rank(results)

@@ -36,8 +36,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from agents import REPO, get_domain
 from fast_policy import pool_policy
 from harness import AgentPool, fit_avf, fit_report, load_agents
+from outcome_pool import SearchSeam
 
-from advgym.adversaries import AVFAdversary, PrioritizedReplayAdversary, VMCAdversary
+from advgym.adversaries import Adversary, AVFAdversary, PrioritizedReplayAdversary, SearchResult, VMCAdversary
 from advgym.resume import file_sha256
 from advgym.rollout import RolloutEngine, episode_seeds
 
@@ -71,14 +72,29 @@ def replay_outcomes(agent: AgentPool, seeds: list[int], env_id: str) -> tuple[Pr
     return adversary, outcomes
 
 
+def pool_search(adversary: Adversary, agent: AgentPool, seed: int, extra: np.ndarray | None = None) -> SearchResult:
+    """The library's search (``adversary.run``) on the agent's pool, by lookup; the budget is the whole pool.
+
+    ``extra``: C of the PR adversary's replay list for this search seed (run for real), proposed
+    as the entries after the pool's.
+    """
+    pool = agent.pool
+    if extra is not None:
+        n = len(pool)
+        adversary = adversary.with_replay_items(np.arange(n, n + len(extra)))  # type: ignore[attr-defined]
+        seam = SearchSeam(pool.failure, extra=lambda item, _seed: bool(extra[item - n]))
+    else:
+        seam = pool.search_seam()
+    score = pool.scorer(agent.scores) if agent.scores is not None else None
+    budget = len(pool) + (0 if extra is None else len(extra))
+    return adversary.run(seam.sample, seam.evaluate, max_episodes=budget, seed=seed, score=score, lookahead=1)
+
+
 def avf_search_cost(agent: AgentPool, n: int, seeds: list[int]) -> dict[str, Any]:
     """Mean episodes to the first failure of the AVF adversary with n candidates over ``seeds`` (by lookup)."""
-    adversary = AVFAdversary(agent.avf, n_candidates=n)
+    adversary = AVFAdversary(None, n_candidates=n)
     start = time.perf_counter()
-    episodes = np.array([
-        adversary.search_pool(agent.pool.x, agent.pool.failure, seed=s, theta=agent.theta, scores=agent.scores).episodes
-        for s in seeds
-    ])  # fmt: skip
+    episodes = np.array([pool_search(adversary, agent, s).episodes for s in seeds])
     return {
         "n_candidates": n,
         "mean_episodes": float(episodes.mean()),
@@ -104,12 +120,9 @@ def agent_row(
     pool = agent.pool
     n_pool, f_pool = len(pool), pool.failures
     seeds = list(range(search_seeds))
-    vmc_check = np.mean([VMCAdversary().search_pool(pool.x, pool.failure, seed=s).episodes for s in seeds])
+    vmc_check = np.mean([pool_search(VMCAdversary(), agent, s).episodes for s in seeds])
     adversary, outcomes = replay_outcomes(agent, list(range(pr_seeds)), env_id)
-    pr = [
-        adversary.search_pool(pool.x, pool.failure, seed=s, replay_failure=outcomes[s]).episodes
-        for s in range(pr_seeds)
-    ]
+    pr = [pool_search(adversary, agent, s, extra=outcomes[s]).episodes for s in range(pr_seeds)]
     hits = outcomes.any(axis=1)
     avf = {n: avf_search_cost(agent, n, seeds if n == n0 else seeds[:table2_seeds]) for n in sorted(set(ns) | {n0})}
     s_ep = agent.seconds_per_episode if seconds_per_episode is None else seconds_per_episode

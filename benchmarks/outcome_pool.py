@@ -16,12 +16,19 @@ prefix of one fixed sequence per (env, seed): building it again, in any number o
 any order, or longer, gives the same episodes, and a build that stops loses at most the blocks in
 progress. Under the benchmark, P_X is *defined* as uniform over the pool, so p = the pool's failure
 fraction exactly.
+
+A pool is the library's seam (:mod:`advgym.sampling`) with lookups for episodes: items are entry
+indices, ``OutcomePool.sample`` draws them uniformly (P_X), ``OutcomePool.evaluate`` answers each
+with its stored outcome and ``OutcomePool.scorer`` reads a precomputed AVF score per entry. A search
+uses ``OutcomePool.search_seam()``: an entry's stored outcome never changes, so each is handed out
+at most once per search (the analogue of the fresh randomness of every live episode).
 """
 
 from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -161,9 +168,68 @@ class OutcomePool:
             directory=directory,
         )
 
+    # -- the seam: P_X = uniform over the entries, episodes answered by lookup ----------------------
+    def sample(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """``n`` entry indices drawn uniformly with replacement: i.i.d. draws from P_X."""
+        return rng.integers(len(self), size=n)
+
+    def evaluate(self, items: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+        """The stored C of entries ``items`` (each ran once with its own stored seed; ``seeds`` is not used)."""
+        return self.failure[np.asarray(items, dtype=np.int64)]
+
+    def scorer(self, f: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+        """``score(items) = f[items]``: an AVF's f at every entry, computed once."""
+        f = np.asarray(f, dtype=np.float64)
+        if f.shape != (len(self),):
+            raise ValueError(f"f has shape {f.shape}, expected ({len(self)},): one score per pool entry")
+        return lambda items: f[np.asarray(items, dtype=np.int64)]
+
+    def search_seam(self) -> SearchSeam:
+        """A sampler and evaluator for one search: entries not yet evaluated, each evaluated at most once."""
+        return SearchSeam(self.failure)
+
     def summary(self) -> dict[str, Any]:
         """Size, failures and p with a 95% Clopper-Pearson interval."""
         from advgym.estimates import clopper_pearson
 
         low, high = clopper_pearson(self.failures, len(self))
         return {"episodes": len(self), "failures": self.failures, "p": self.p, "p_ci95": [low, high]}
+
+
+class SearchSeam:
+    """One search's view of a pool: ``sample`` draws distinct entries among those not yet evaluated.
+
+    ``evaluate`` answers from the stored outcomes and retires the entries it answered, so a search
+    never runs an entry twice; use it with ``lookahead=1`` (each proposal evaluated before the next
+    draw). The state is an array of the entries left, ``available[:left]``, with swap-removal.
+    Indices ``>= len(pool)`` may be answered by ``extra`` (e.g. real replays of a training list):
+    ``extra(index, seed) -> C``.
+    """
+
+    def __init__(self, failure: np.ndarray, extra: Callable[[int, int], bool] | None = None) -> None:
+        self.failure, self.extra = np.asarray(failure, dtype=bool), extra
+        self.available = np.arange(len(self.failure))
+        self.position = np.arange(len(self.failure))
+        self.left = len(self.failure)
+
+    def sample(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        pick = rng.choice(self.left, size=min(n, self.left), replace=False)
+        return self.available[pick]
+
+    def evaluate(self, items: np.ndarray, seeds: np.ndarray) -> list[bool]:
+        out = []
+        for item, seed in zip(np.asarray(items, dtype=np.int64), seeds, strict=True):
+            if item >= len(self.failure):
+                if self.extra is None:
+                    raise ValueError(f"entry {item} is not in the pool of {len(self.failure)}")
+                out.append(bool(self.extra(int(item), int(seed))))
+                continue
+            j = self.position[item]
+            if j >= self.left:
+                raise RuntimeError(f"pool entry {item} was evaluated twice in one search")
+            last = self.available[self.left - 1]
+            self.available[j], self.available[self.left - 1] = last, item
+            self.position[last], self.position[item] = j, self.left - 1
+            self.left -= 1
+            out.append(bool(self.failure[item]))
+        return out

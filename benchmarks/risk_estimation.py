@@ -1,21 +1,20 @@
 """Risk estimation on outcome pools: the paper's Figure 1, by lookup.
 
 For each agent with a pool (P_X := uniform over it, so the true p is the pool's failure fraction):
-the probability that an estimate p̂ from T episodes falls outside (p/3, 3p), against T, for
+the probability that an estimate p̂ from T episodes falls outside (p/3, 3p), against T, for the
+library's own estimators run on the pool as sampler and evaluator (``estimator.run(pool.sample,
+pool.evaluate, ...)``, :mod:`advgym.sampling`):
 
-* VMC: T lookups of pool entries drawn with replacement (``VMCEstimator.estimate_pool``'s
-  stream), p̂ = failures / T; the exact binomial curve is drawn beside it as a check;
-* the AVF estimator (Algorithm 1): proposals drawn from the pool by rejection with acceptance
-  h = min(max(f^α, ε), cap)/cap (:meth:`advgym.AVFEstimator.proposal`, f = the agent's AVF at its θ),
-  p̂ = Z · mean_t(C_t / h_t) with Z = mean of h over the pool (exact), as in
-  ``AVFEstimator.estimate_pool``.
+* VMC (:class:`advgym.VMCEstimator`): T entries drawn with replacement, p̂ = failures / T; the exact
+  binomial curve is drawn beside it as a check;
+* the AVF estimator (:class:`advgym.AVFEstimator`, Algorithm 1) with the agent's AVF at its θ
+  (scores precomputed per entry): its pilot, its rejection sampler and its estimate of Z, from the
+  pool's draws, exactly as a user's run makes them.
 
-Each trial draws one sequence of ``T_max`` episodes and reads p̂ at every T of the grid off its
-prefix (so the curve costs one long run per trial; each point is still the estimate from the first
-T episodes). Trial ``t`` uses seed ``seed + t`` in the estimators' own random streams, so the
-estimate at T_max is exactly ``estimate_pool(..., episodes=T_max, seed=seed + t)``. When rejection
-would need more than ``max_draws`` P_X draws in all, the proposals are drawn from q = h / Σh over the
-pool directly (the same distribution; recorded as ``sampler: "categorical"``).
+Each trial runs one estimate of ``T_max`` episodes and reads p̂ at every T of the grid off its
+prefix (``record.running_p()``: the estimate from the first T episodes, with the normaliser of
+the full plan), so the curve costs one run per trial. Trial ``t`` uses seed ``seed + t``, so the
+estimate at T_max is exactly ``estimator.run(..., episodes=T_max, seed=seed + t).estimate``.
 
     python benchmarks/risk_estimation.py --domain cartpole
 """
@@ -34,13 +33,16 @@ from scipy import stats
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from agents import REPO, get_domain
 from harness import AgentPool, fit_avf, load_agents
+from outcome_pool import OutcomePool
 
-from advgym.estimators import AVFEstimator, rejection_sample
+from advgym.estimators import AVFEstimator, VMCEstimator
 
 RESULTS = REPO / "benchmarks" / "results"
-VMC_STREAM, PROPOSAL_STREAM = 11, 22  # advgym.estimators' streams for VMC lookups and AVF proposals
 RHO, DELTA = 3.0, 0.05
 ALPHA, FLOOR = 0.5, 0.1  # the AVF estimator's defaults (advgym.AVFEstimator), the paper's α
+NORMALIZER_SAMPLES = 100_000
+"""m, the P_X draws behind Ẑ: the floor of the estimator's default (which grows as 100 T), fixed so that
+the long horizons of the rare agents stay affordable; Ẑ's error is then ≈ 0.3-2 %, within the interval."""
 
 
 def grid(t_max: int, points: int = 40, t_min: int = 10) -> np.ndarray:
@@ -53,15 +55,13 @@ def outside(estimates: np.ndarray, p: float, rho: float = RHO) -> np.ndarray:
     return (estimates <= p / rho) | (estimates >= rho * p)
 
 
-def vmc_curve(failure: np.ndarray, ts: np.ndarray, trials: int, seed: int = 0) -> np.ndarray:
-    """P(p̂_VMC ∉ (p/3, 3p)) at every T in ``ts``, over ``trials`` trials of pool lookups with replacement."""
-    c = np.asarray(failure, dtype=bool)
-    p = float(c.mean())
+def vmc_curve(pool: OutcomePool, ts: np.ndarray, trials: int, seed: int = 0) -> np.ndarray:
+    """P(p̂_VMC ∉ (p/3, 3p)) at every T in ``ts``, over ``trials`` runs of the VMC estimator on the pool."""
+    estimator = VMCEstimator()
     misses = np.zeros(len(ts))
     for t in range(trials):
-        idx = np.random.default_rng([seed + t, VMC_STREAM]).integers(len(c), size=int(ts[-1]))
-        counts = np.cumsum(c[idx])[ts - 1]
-        misses += outside(counts / ts, p)
+        record = estimator.run(pool.sample, pool.evaluate, episodes=int(ts[-1]), seed=seed + t)
+        misses += outside(record.running_p()[ts - 1], pool.p)
     return misses / trials
 
 
@@ -73,41 +73,23 @@ def vmc_exact(p: float, ts: np.ndarray, rho: float = RHO) -> np.ndarray:
 
 
 def proposal_weights(scores: np.ndarray, alpha: float = ALPHA, floor: float = FLOOR) -> np.ndarray:
-    """h at every pool entry: the AVF estimator's acceptance probability, so its proposal is q ∝ h · P_X."""
+    """h at every pool entry for the proposal a pilot of the whole pool would fix (q ∝ h · P_X)."""
     f = np.asarray(scores, dtype=np.float64)
-    return AVFEstimator(_Unused(), alpha=alpha, floor=floor).proposal(f)(f)
+    return AVFEstimator(None, alpha=alpha, floor=floor).proposal(f)(f)
 
 
 def avf_curve(
-    scores: np.ndarray, failure: np.ndarray, ts: np.ndarray, trials: int, seed: int = 0, alpha: float = ALPHA,
-    floor: float = FLOOR, max_draws: float = 3e8,
-) -> tuple[np.ndarray, str]:  # fmt: skip
-    """P(p̂_AVF ∉ (p/3, 3p)) at every T in ``ts``, and the sampler used (see the module docstring)."""
-    c = np.asarray(failure, dtype=bool)
-    p = float(c.mean())
-    h = proposal_weights(scores, alpha, floor)
-    z = float(h.mean())
-    t_max = int(ts[-1])
-    sampler = "rejection" if trials * t_max / z <= max_draws else "categorical"
-    cdf = np.cumsum(h) / h.sum()
+    pool: OutcomePool, scores: np.ndarray, ts: np.ndarray, trials: int, seed: int = 0, alpha: float = ALPHA,
+    floor: float = FLOOR,
+) -> np.ndarray:  # fmt: skip
+    """P(p̂_AVF ∉ (p/3, 3p)) at every T in ``ts``, over ``trials`` runs of the AVF estimator on the pool."""
+    estimator = AVFEstimator(None, alpha=alpha, floor=floor, normalizer_samples=NORMALIZER_SAMPLES)
+    score = pool.scorer(scores)
     misses = np.zeros(len(ts))
     for t in range(trials):
-        rng = np.random.default_rng([seed + t, PROPOSAL_STREAM])
-        if sampler == "rejection":
-            idx, acc, _ = rejection_sample(lambda n, r: r.integers(len(h), size=n), lambda i: h[i], t_max, rng)
-        else:
-            idx = np.minimum(np.searchsorted(cdf, rng.random(t_max), side="right"), len(h) - 1)
-            acc = h[idx]
-        estimates = z * np.cumsum(c[idx] / acc)[ts - 1] / ts
-        misses += outside(estimates, p)
-    return misses / trials, sampler
-
-
-class _Unused:
-    """Stands in for the AVF in ``AVFEstimator``: on a pool only its proposal rule is used (f is given)."""
-
-    def predict(self, x: Any, theta: Any = None) -> np.ndarray:  # pragma: no cover
-        raise RuntimeError("not used")
+        record = estimator.run(pool.sample, pool.evaluate, episodes=int(ts[-1]), seed=seed + t, score=score)
+        misses += outside(record.running_p()[ts - 1], pool.p)
+    return misses / trials
 
 
 def episodes_needed(ts: np.ndarray, miss: np.ndarray, delta: float = DELTA) -> int | None:
@@ -125,19 +107,19 @@ SENSITIVITY_ALPHAS = (0.25, 1.0)
 
 
 def avf_episodes(
-    scores: np.ndarray, failure: np.ndarray, t_cap: int, trials: int, seed: int, points: int, alpha: float = ALPHA
-) -> tuple[np.ndarray, np.ndarray, str, int | None]:
+    pool: OutcomePool, scores: np.ndarray, t_cap: int, trials: int, seed: int, points: int, alpha: float = ALPHA
+) -> tuple[np.ndarray, np.ndarray, int | None]:
     """The AVF estimator's curve on a grid whose horizon grows 4× at a time until the curve settles below δ.
 
-    Returns the grid, the curve, the sampler and the episodes to 95 % (None if not reached by ``t_cap``).
+    Returns the grid, the curve and the episodes to 95 % (None if not reached by ``t_cap``).
     """
     t_avf = min(1024, t_cap)
     while True:
         ts_avf = grid(t_avf, points)
-        avf, sampler = avf_curve(scores, failure, ts_avf, trials, seed, alpha=alpha)
+        avf = avf_curve(pool, scores, ts_avf, trials, seed, alpha=alpha)
         need = episodes_needed(ts_avf, avf)
         if (need is not None and avf[-1] < DELTA / 2) or t_avf >= t_cap:
-            return ts_avf, avf, sampler, need
+            return ts_avf, avf, need
         t_avf = min(4 * t_avf, t_cap)
 
 
@@ -147,15 +129,13 @@ def agent_curves(
     """Both curves and the episodes each needs for one agent, and the AVF's episodes at the other ``alphas``."""
     p = agent.p
     ts = grid(int(np.ceil(30 / p)), points)
-    vmc = vmc_curve(agent.pool.failure, ts, trials, seed)
+    vmc = vmc_curve(agent.pool, ts, trials, seed)
     exact = vmc_exact(p, ts)
     assert agent.scores is not None
-    ts_avf, avf, sampler, need = avf_episodes(agent.scores, agent.pool.failure, int(ts[-1]), trials, seed, points)
+    ts_avf, avf, need = avf_episodes(agent.pool, agent.scores, int(ts[-1]), trials, seed, points)
     sensitivity: dict[str, int | None] = {str(ALPHA): need}
     for alpha in alphas:
-        sensitivity[str(alpha)] = avf_episodes(
-            agent.scores, agent.pool.failure, int(ts[-1]), trials, seed, points, alpha
-        )[3]
+        sensitivity[str(alpha)] = avf_episodes(agent.pool, agent.scores, int(ts[-1]), trials, seed, points, alpha)[2]
     vmc_need, exact_need = episodes_needed(ts, vmc), episodes_needed(ts, exact)
     return {
         "agent": agent.name,
@@ -166,7 +146,7 @@ def agent_curves(
         "trials": trials,
         "seed": seed,
         "vmc": {"episodes": ts.tolist(), "outside": vmc.tolist(), "exact": exact.tolist()},
-        "avf": {"episodes": ts_avf.tolist(), "outside": avf.tolist(), "sampler": sampler},
+        "avf": {"episodes": ts_avf.tolist(), "outside": avf.tolist()},
         "vmc_episodes_to_95": vmc_need,
         "vmc_exact_episodes_to_95": exact_need,
         "avf_episodes_to_95": need,
@@ -213,8 +193,8 @@ def markdown(domain: str, rows: list[dict[str, Any]]) -> str:
         return f"## {domain}: no pools yet\n"
     lines = [f"## {domain} — risk estimation (3-approximation at 95%, {rows[0]['trials']} trials per point)", "",
              "| agent | progress | p | pool N (F) | VMC episodes | VMC exact (binomial) | AVF episodes | ratio "
-             "| component-only limit | AVF sampler |",
-             "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+             "| component-only limit |",
+             "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
 
         def cell(v: int | None, t_max: int) -> str:
@@ -227,8 +207,7 @@ def markdown(domain: str, rows: list[dict[str, Any]]) -> str:
             f"| {r['agent']} | {r['progress']:.2f} | {r['p']:.2e} | {r['pool_episodes']} ({r['pool_failures']}) | "
             f"{cell(r['vmc_episodes_to_95'], r['vmc']['episodes'][-1])} | "
             f"{cell(r['vmc_exact_episodes_to_95'], r['vmc']['episodes'][-1])} | "
-            f"{cell(r['avf_episodes_to_95'], r['avf']['episodes'][-1])} | {ratio} | {limit_cell} | "
-            f"{r['avf']['sampler']} |"
+            f"{cell(r['avf_episodes_to_95'], r['avf']['episodes'][-1])} | {ratio} | {limit_cell} |"
         )
     lines += ["", "ratio: VMC episodes / AVF episodes. Component-only limit: the variance ratio an importance "
               "sampler reaches at best when its proposal knows only which P_X component x came from "
@@ -264,6 +243,7 @@ def run(domain_name: str, trials: int = 1000, seed: int = 0, avf_arch: str = "ml
         need = f"VMC {r['vmc_episodes_to_95']} AVF {r['avf_episodes_to_95']}"
         print(f"[{domain_name}/{agent.name}] p={r['p']:.2e} {need}", flush=True)
     settings = {"trials": trials, "seed": seed, "rho": RHO, "delta": DELTA, "alpha": ALPHA, "floor": FLOOR,
+                "normalizer_samples": NORMALIZER_SAMPLES,
                 "sensitivity_alphas": list(SENSITIVITY_ALPHAS),
                 "avf_arch": avf_arch, "avf_seed": avf_seed}  # fmt: skip
     return {"domain": domain_name, "env_id": domain.env_id, "settings": settings, "agents": rows}

@@ -47,10 +47,11 @@ def bernoulli_outcomes(rng):
 
 
 def mean_episodes(adversary, searches, evaluate=seeded_outcomes, batch_size=1, max_episodes=100_000):
-    results = []
-    for k in range(searches):
-        stream = adversary.proposals(ENV.sample_initial_conditions, np.random.default_rng([k, 31]))
-        results.append(run_search(stream, evaluate, k, max_episodes, batch_size=batch_size))
+    results = [
+        adversary.run(ENV.sample_initial_conditions, evaluate, max_episodes=max_episodes, seed=k,
+                      score=ENV.failure_probability, lookahead=batch_size)
+        for k in range(searches)
+    ]  # fmt: skip
     assert all(r.found for r in results)
     return np.mean([r.episodes for r in results])
 
@@ -72,13 +73,13 @@ def test_search_through_the_engine_equals_the_simulation_and_replays():
     with RolloutEngine(AGENT, "advgym/Synthetic-v0", workers=1, progress=False) as engine:
         for seed in range(10):
             result = adversary.search(AGENT, "advgym/Synthetic-v0", max_episodes=200, seed=seed, engine=engine)
-            stream = adversary.proposals(ENV.sample_initial_conditions, np.random.default_rng([seed, 31]))
-            expected = run_search(stream, seeded_outcomes, seed, 200)
+            expected = adversary.run(ENV.sample_initial_conditions, seeded_outcomes, max_episodes=200, seed=seed)
             assert result.found and result.episodes == expected.episodes
             assert np.array_equal(result.initial_condition, expected.initial_condition)
             assert result.seed == int(episode_seeds(seed, 1, start=result.episodes - 1)[0])
             # Lookahead (proposals sent ahead) does not change the count: it is taken in proposal order.
-            ahead = adversary.search(AGENT, "advgym/Synthetic-v0", 200, seed=seed, engine=engine, lookahead=8)
+            ahead = adversary.search(AGENT, "advgym/Synthetic-v0", max_episodes=200, seed=seed, engine=engine,
+                                     lookahead=8)  # fmt: skip
             assert ahead.episodes == result.episodes and ahead.seed == result.seed
     replay = run_episodes(AGENT, "advgym/Synthetic-v0", [result.initial_condition], [result.seed], workers=1,
                           progress=False)  # fmt: skip
@@ -150,64 +151,49 @@ def test_prioritized_replay_skips_x_outside_the_env_and_checks_names():
     with pytest.warns(UserWarning, match="outside"):
         result = adversary.search(AGENT, "advgym/Synthetic-v0", max_episodes=5, seed=0, workers=1, progress=False)
     assert result.episodes == 1
-    with pytest.raises(ValueError, match="do not match"):
+    with pytest.raises(ValueError, match="but the env has"):
         adversary.search(AGENT, lambda: SyntheticScenario(dim=3), max_episodes=5, workers=1, progress=False)
     with pytest.raises(ValueError, match="FailureDataset"):
         PrioritizedReplayAdversary(np.zeros((3, 2)))
 
 
-# -- outcome pools -----------------------------------------------------------------------------------
-def make_pool(n, seed=0):
-    xs = np.random.default_rng(seed).random((n, 2))
-    seeds = episode_seeds(seed, n)
-    return xs, seeds, np.array(seeded_outcomes(xs, seeds))
+# -- a finite P_X through the seam -------------------------------------------------------------------
+def test_run_takes_any_sampler_and_evaluator_and_stops_when_a_finite_sampler_runs_dry():
+    table = np.array([False, False, True, False])  # items are indices into a table of known outcomes
+    left = list(range(4))
+
+    def sample(n, rng):
+        return np.array(left[:n])
+
+    def evaluate(items, seeds):
+        for i in items:
+            left.remove(int(i))
+        return table[np.asarray(items)]
+
+    result = VMCAdversary().run(sample, evaluate, max_episodes=10, seed=0)
+    assert result.found and result.episodes == 3 and int(result.initial_condition) == 2
+    assert result.seed == episode_seeds(0, 3)[2]
+    left[:] = [0, 1, 3]
+    dry = AVFAdversary(None).run(sample, evaluate, max_episodes=10, seed=0, score=lambda i: np.full(len(i), 0.5))
+    assert not dry.found and dry.episodes == 3
+    with pytest.raises(ValueError, match="score"):
+        AVFAdversary(None).run(sample, evaluate, max_episodes=10, seed=0)
 
 
-def test_pool_search_costs_and_replays():
-    xs, seeds, c = make_pool(20_000)
-    f_count = int(c.sum())
-    vmc = [VMCAdversary().search_pool(xs, c, seed=k, seeds=seeds) for k in range(300)]
-    # Without replacement: episodes to the first of F failures among N is (N + 1)/(F + 1) on average,
-    # with standard deviation ≈ the mean; K = 300: 5.8%, so ±20% is 3.4 standard deviations.
-    assert np.mean([r.episodes for r in vmc]) == pytest.approx((len(c) + 1) / (f_count + 1), rel=0.2)
-    scores = ENV.failure_probability(xs)  # computed once, reused by every search
-    avf = [AVFAdversary(EXACT).search_pool(xs, c, seed=k, seeds=seeds, scores=scores) for k in range(50)]
-    assert np.mean([r.episodes for r in avf]) < 5
-    assert AVFAdversary(EXACT).search_pool(xs, c, seed=7).pool_index == avf[7].pool_index
-    for r in vmc[:5] + avf[:5]:
-        i = r.pool_index
-        assert c[i] and np.array_equal(r.initial_condition, xs[i]) and r.seed == seeds[i]
-    replay = run_episodes(AGENT, "advgym/Synthetic-v0", [r.initial_condition for r in avf[:5]],
-                          [r.seed for r in avf[:5]], workers=1, progress=False)  # fmt: skip
-    assert all(o.failure for o in replay)
-
-
-def test_pool_search_tries_each_entry_once_and_stops_when_the_pool_is_used_up():
-    xs, _, _ = make_pool(3000)
-    never = np.zeros(3000, bool)
-    for adversary in (VMCAdversary(), AVFAdversary(EXACT, n_candidates=100)):
-        stream = adversary.pool_proposals(xs, np.random.default_rng(0))
-        assert sorted(stream) == list(range(3000))
-        result = adversary.search_pool(xs, never, seed=1)
-        assert not result.found and result.episodes == 3000 and result.pool_index is None
-
-
-def test_prioritized_replay_pool_search_counts_the_list_first():
-    xs, seeds, c = make_pool(20_000)
+def test_prioritized_replay_proposes_its_items_then_falls_back_to_the_sampler():
     adversary = PrioritizedReplayAdversary(training_data([[0.1, 0.1], [0.9, 0.9]], np.zeros(2), [1.0, 0.0]))
-    missed = adversary.search_pool(xs, c, seed=3, seeds=seeds, replay_failure=np.array([False, False]))
-    plain = VMCAdversary().search_pool(xs, c, seed=3, seeds=seeds)
-    assert missed.episodes == plain.episodes + 2 and missed.pool_index == plain.pool_index
-    hit = adversary.search_pool(xs, c, seed=3, replay_failure=np.array([False, True]))
-    assert hit.episodes == 2 and hit.initial_condition.tolist() == [0.9, 0.9] and hit.pool_index is None
-    with pytest.raises(ValueError, match="replay_failure"):
-        adversary.search_pool(xs, c)
+    stream = adversary.proposals(lambda n, rng: np.full((n, 2), 0.5), np.random.default_rng(0))
+    assert [next(stream).tolist() for _ in range(3)] == [[0.1, 0.1], [0.9, 0.9], [0.5, 0.5]]  # newest first
+    renamed = adversary.with_replay_items(np.array([100, 101]))
+    stream = renamed.proposals(lambda n, rng: np.zeros(n, dtype=int), np.random.default_rng(0))
+    assert [int(next(stream)) for _ in range(3)] == [100, 101, 0]
+    assert adversary.replay_items.shape == (2, 2)  # the original is unchanged
 
 
 def test_search_result_to_dict_and_errors():
     import json
 
-    stream = AVFAdversary(EXACT).proposals(ENV.sample_initial_conditions, np.random.default_rng(0))
+    stream = AVFAdversary(EXACT).proposals(ENV.sample_initial_conditions, np.random.default_rng(0), EXACT.predict)
     result = run_search(stream, seeded_outcomes, 0, 100)
     assert json.loads(json.dumps(result.to_dict()))["episodes"] == result.episodes
     assert str(result).startswith(f"failure after {result.episodes} episodes")

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 import advgym  # noqa: F401  (registers the env ids)
+from advgym.adversaries import AVFAdversary, VMCAdversary
 from advgym.envs import get_initial_condition_wrapper, make_env
 from advgym.estimators import AVFEstimator, VMCEstimator
 from advgym.rollout import episode_seeds
@@ -28,7 +29,7 @@ from agents import REPO, Agent, get_domain
 from build_pool import build
 from fast_policy import FastActorPolicy
 from harness import fit_avf, load_agents
-from outcome_pool import OutcomePool, block_path
+from outcome_pool import OutcomePool, SearchSeam, block_path
 from run_all import run_domain
 
 ENV = "advgym/CartPole-v0"
@@ -90,33 +91,33 @@ def test_vmc_replay_matches_the_binomial_law(pools: Path) -> None:
     pool = OutcomePool.load(pools / "cartpole" / AGENT.name)
     ts = risk_estimation.grid(4000, points=8)
     trials = 400
-    measured = risk_estimation.vmc_curve(pool.failure, ts, trials, seed=0)
+    measured = risk_estimation.vmc_curve(pool, ts, trials, seed=0)
     exact = risk_estimation.vmc_exact(pool.p, ts)
     # Each point is a mean of 400 Bernoulli trials: 5 standard errors (plus one trial) is a safe band.
     band = 5 * np.sqrt(exact * (1 - exact) / trials) + 1 / trials
     assert np.all(np.abs(measured - exact) <= band)
-    # The prefix at T_max is exactly VMCEstimator.estimate_pool's estimate for that seed.
-    idx = np.random.default_rng([3, risk_estimation.VMC_STREAM]).integers(len(pool), size=500)
-    assert pool.failure[idx].mean() == VMCEstimator().estimate_pool(pool.failure, 500, seed=3).p
 
 
-def test_avf_curve_uses_the_estimators_own_proposals(pools: Path) -> None:
+def test_the_benchmark_runs_the_library_estimators_on_the_pool(pools: Path) -> None:
     pool = OutcomePool.load(pools / "cartpole" / AGENT.name)
     scores = np.linspace(0.01, 0.5, len(pool))  # any positive f gives an unbiased estimator
-    ts = np.array([50, 300])
-    direct = AVFEstimator(risk_estimation._Unused(), alpha=0.5).estimate_pool(scores, pool.failure, 300, seed=7).p
-    h = AVFEstimator(risk_estimation._Unused()).proposal(scores)(scores)
-    from advgym.estimators import rejection_sample
+    estimator = AVFEstimator(None, normalizer_samples=risk_estimation.NORMALIZER_SAMPLES)
+    record = estimator.run(pool.sample, pool.evaluate, episodes=300, seed=7, score=pool.scorer(scores))
+    assert np.array_equal(record.failure, pool.failure[record.initial_conditions])
+    # One trial of the curve at seed 7 is that run: its point at T = 300 is the run's estimate.
+    miss = risk_estimation.avf_curve(pool, scores, np.array([50, 300]), trials=1, seed=7)
+    assert miss[-1] == float(risk_estimation.outside(np.array([record.estimate.p]), pool.p)[0])
+    vmc = VMCEstimator().run(pool.sample, pool.evaluate, episodes=500, seed=3)
+    assert vmc.estimate.p == pool.failure[vmc.initial_conditions].mean()
 
-    idx, acc, _ = rejection_sample(
-        lambda n, r: r.integers(len(pool), size=n),
-        lambda i: h[i],
-        300,
-        np.random.default_rng([7, risk_estimation.PROPOSAL_STREAM]),
-    )
-    assert h.mean() * np.mean(pool.failure[idx] / acc) == pytest.approx(direct, rel=1e-12)
-    miss, sampler = risk_estimation.avf_curve(scores, pool.failure, ts, trials=20, seed=7)
-    assert sampler == "rejection" and miss.shape == (2,)
+
+def test_pool_search_hands_out_each_entry_once(pools: Path) -> None:
+    pool = OutcomePool.load(pools / "cartpole" / AGENT.name)
+    for adversary in (VMCAdversary(), AVFAdversary(None, n_candidates=50)):
+        seam = SearchSeam(np.zeros(len(pool), bool))  # a pool that never fails
+        result = adversary.run(seam.sample, seam.evaluate, max_episodes=10 * len(pool), seed=1,
+                               score=lambda i: np.full(len(i), 0.5), lookahead=1)  # fmt: skip
+        assert not result.found and result.episodes == len(pool) and seam.left == 0
 
 
 def test_episodes_needed_takes_the_last_crossing() -> None:

@@ -205,17 +205,34 @@ def test_estimate_to_dict_is_json():
     assert d["p"] == est.p and d["method"] == "avf" and d["proposal_draws"] > 50
 
 
-def test_pool_estimates_are_unbiased_for_the_pool_fraction():
+def test_estimators_run_on_any_sampler_and_evaluator_and_are_unbiased_on_a_finite_p_x():
+    # A finite P_X through the seam: items are indices into a table of stored outcomes (an outcome
+    # pool), sampled uniformly; the AVF is read per item. p is then the table's failure fraction.
     rng = np.random.default_rng(3)
     xs = rng.random((50_000, 2))
     c = simulate(xs, np.arange(50_000))
-    p_pool = c.mean()
-    f_pool = ENV.failure_probability(xs)
-    avf = [AVFEstimator(EXACT).estimate_pool(f_pool, c, episodes=100, seed=k) for k in range(300)]
-    vmc = [VMCEstimator().estimate_pool(c, episodes=5000, seed=k) for k in range(300)]
-    for estimates in (avf, vmc):
-        p_hat = np.array([e.p for e in estimates])
-        assert abs(p_hat.mean() - p_pool) < 4 * p_hat.std(ddof=1) / np.sqrt(len(p_hat))
+    f = ENV.failure_probability(xs)
+
+    def sample(n, rng):
+        return rng.integers(len(c), size=n)
+
+    def evaluate(items, seeds):
+        return c[items]
+
+    avf = [AVFEstimator(None).run(sample, evaluate, episodes=100, seed=k, score=lambda i: f[i]) for k in range(300)]
+    vmc = [VMCEstimator().run(sample, evaluate, episodes=5000, seed=k) for k in range(300)]
+    for records in (avf, vmc):
+        p_hat = np.array([r.estimate.p for r in records])
+        # The mean of 300 unbiased estimates: 4 of its standard errors is a 6e-5 two-sided band.
+        assert abs(p_hat.mean() - c.mean()) < 4 * p_hat.std(ddof=1) / np.sqrt(len(p_hat))
+    record = avf[0]
+    assert np.array_equal(record.failure, c[record.initial_conditions])
+    assert record.estimate.p == record.plan.estimate(record.failure).p
+    prefix = record.plan.estimate(record.failure[:10])  # a prefix: the estimate from the first 10 episodes
+    assert prefix.episodes == 10 and record.running_p()[9] == pytest.approx(prefix.p, rel=1e-12)
+    assert vmc[0].running_p()[-1] == vmc[0].estimate.p
+    with pytest.raises(ValueError, match="score"):
+        AVFEstimator(None).run(sample, evaluate, episodes=10)
 
 
 # -- end to end -------------------------------------------------------------------------------------
