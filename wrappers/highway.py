@@ -13,6 +13,7 @@ from highway_env import utils
 from highway_env.envs.common.observation import KinematicObservation, ObservationType
 from highway_env.envs.highway_env import HighwayEnvFast
 from highway_env.road.lane import AbstractLane
+from highway_env.road.road import Road
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
@@ -124,7 +125,7 @@ class HighwayScenario(InitialConditionWrapper):
         check_int("lanes_count", lanes_count, minimum=2)
         check_int("duration", duration, unit="policy steps")
         check_fraction("hard_fraction", hard_fraction)
-        # vehicles_count=0: the env's own reset creates only a random ego, which _reset_to replaces.
+        # vehicles_count=0: highway-fast's random traffic is never made; _create_vehicles builds the scene x.
         if not isinstance(collision_reward, (int, float)) or collision_reward >= 0:
             raise ValueError(f"collision_reward must be a negative number, got {collision_reward!r}")
         highway_config = {
@@ -135,6 +136,7 @@ class HighwayScenario(InitialConditionWrapper):
             "observation": {"type": "Kinematics", "vehicles_count": vehicles_count + 1, "see_behind": True},
         }
         super().__init__(_HighwayFast(config=highway_config, render_mode=render_mode))
+        self.env.unwrapped.builder = self  # type: ignore[attr-defined]
         self.vehicles_count = vehicles_count
         self.lanes_count = lanes_count
         self.duration = duration
@@ -259,12 +261,18 @@ class HighwayScenario(InitialConditionWrapper):
         return int(min(max(np.floor(value + 0.5), 0), self.lanes_count - 1))
 
     def _reset_to(self, initial_condition: np.ndarray, seed: int | None) -> tuple[Any, dict]:
-        self.env.reset(seed=seed)
         highway = self.env.unwrapped
-        assert isinstance(highway, HighwayEnvFast)
-        road = highway.road
+        assert isinstance(highway, _HighwayFast)
+        highway.scene = initial_condition  # read by _HighwayFast._create_vehicles during the reset
+        try:
+            return self.env.reset(seed=seed)
+        finally:
+            highway.scene = None
+
+    def build_scene(self, road: Road, initial_condition: np.ndarray, ego_class: type) -> list[Vehicle]:
+        """The vehicles of scene x on ``road``: the ego (an ``ego_class``) first, then the IDM/MOBIL cars."""
         lane = road.network.get_lane(("0", "1", self.lane_index(initial_condition[0])))
-        ego = highway.action_type.vehicle_class(
+        ego = ego_class(
             road, lane.position(EGO_POSITION, 0), lane.heading_at(EGO_POSITION), float(initial_condition[1])
         )
         vehicles = [ego]
@@ -280,10 +288,7 @@ class HighwayScenario(InitialConditionWrapper):
             car.LANE_CHANGE_MAX_BRAKING_IMPOSED = float(max_braking)
             car.check_collisions = False  # as in highway-fast: only the ego's collisions are checked
             vehicles.append(car)
-        road.vehicles = vehicles
-        highway.controlled_vehicles = [ego]
-        obs = highway.observation_type.observe()
-        return obs, highway._info(obs, action=None)
+        return vehicles
 
     def _is_failure(self, obs: Any, terminated: bool, truncated: bool, info: dict) -> bool:
         return bool(info.get("crashed", False)) or terminated
@@ -399,9 +404,25 @@ class FastKinematicObservation(KinematicObservation):
 
 
 class _HighwayFast(HighwayEnvFast):
-    """``HighwayEnvFast`` whose Kinematics observation is :class:`FastKinematicObservation`."""
+    """``HighwayEnvFast`` that creates the scene x it is given, observed by :class:`FastKinematicObservation`.
+
+    As highway-env's own scenarios do, the scene is made in ``_create_vehicles`` (called by
+    ``reset`` after ``_create_road``); :class:`HighwayScenario` sets :attr:`scene` for the reset.
+    """
 
     observation_type: ObservationType
+    scene: np.ndarray | None = None
+    """The x of the next reset (None: highway-fast's own random scene)."""
+    builder: Any = None
+    """The :class:`HighwayScenario` that turns x into vehicles (``build_scene``)."""
+
+    def _create_vehicles(self) -> None:
+        if self.scene is None or self.builder is None:
+            super()._create_vehicles()
+            return
+        vehicles = self.builder.build_scene(self.road, self.scene, self.action_type.vehicle_class)
+        self.controlled_vehicles = vehicles[:1]
+        self.road.vehicles = vehicles
 
     def define_spaces(self) -> None:
         super().define_spaces()
