@@ -4,6 +4,9 @@
   from the per-episode outcomes (AVF and, when compared, VMC).
 * ``avf_scores.png`` — the distribution of AVF scores f(x, θ) over P_X, with the scores of the
   initial conditions tried and of those that failed.
+
+:func:`running_curve` is also what ``report.json`` stores as each estimate's ``"running"`` value;
+:mod:`advgym.report` imports it and :func:`write_plots` from here.
 """
 
 from __future__ import annotations
@@ -14,11 +17,33 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from advgym.estimators import ProposalPlan, vmc_estimate
 from advgym.evaluation import Evaluation
-from advgym.report import running_curve
 
 COLORS = {"avf": "tab:blue", "vmc": "tab:orange"}
 _SCORE_STREAM = 41  # P_X draws for the score histogram: np.random.default_rng([seed, _SCORE_STREAM])
+
+
+def running_curve(
+    failure: np.ndarray, plan: ProposalPlan | None = None, points: int = 60, confidence: float = 0.95
+) -> dict[str, list]:
+    """Return the estimate and interval after the first t episodes, for ~``points`` log-spaced t up to all.
+
+    With ``plan`` (an AVF estimator's :class:`~advgym.estimators.ProposalPlan`) the importance-sampling
+    estimate from the plan's acceptance values, else VMC's. The last point is the final estimate.
+    """
+    c = np.asarray(failure, dtype=bool)
+    if len(c) == 0:
+        return {"episodes": [], "p": [], "ci_low": [], "ci_high": []}
+    ts = np.unique(np.geomspace(1, len(c), num=min(points, len(c))).round().astype(int))
+    curve: dict[str, list] = {"episodes": [], "p": [], "ci_low": [], "ci_high": []}
+    for t in ts:
+        est = plan.estimate(c[:t], confidence) if plan is not None else vmc_estimate(c[:t], confidence)
+        curve["episodes"].append(int(t))
+        curve["p"].append(est.p)
+        curve["ci_low"].append(est.ci_low)
+        curve["ci_high"].append(est.ci_high)
+    return curve
 
 
 def _save(fig: Figure, path: Path) -> str:

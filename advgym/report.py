@@ -17,9 +17,11 @@ from typing import Any
 
 import numpy as np
 
-from advgym.estimators import Estimate, vmc_estimate
-from advgym.evaluation import Evaluation, _truncated_plan_estimate
+from advgym.estimators import Estimate
+from advgym.evaluation import Evaluation
+from advgym.plots import running_curve, write_plots
 from advgym.rollout import EpisodeOutcome
+from advgym.theta import THETA_NAMES, theta_column
 from advgym.versions import versions
 
 REPORT_VERSION = 1
@@ -46,26 +48,6 @@ def replay_command(
     if not deterministic:
         parts.append("--stochastic")
     return " ".join(shlex.quote(p) for p in parts)
-
-
-def running_curve(failure: np.ndarray, plan: Any = None, points: int = 60, confidence: float = 0.95) -> dict[str, list]:
-    """Return the estimate and interval after the first t episodes, for ~``points`` log-spaced t up to all.
-
-    With ``plan`` (an AVF estimator's :class:`~advgym.estimators.ProposalPlan`) the importance-sampling
-    estimate from the plan's acceptance values, else VMC's. The last point is the final estimate.
-    """
-    c = np.asarray(failure, dtype=bool)
-    if len(c) == 0:
-        return {"episodes": [], "p": [], "ci_low": [], "ci_high": []}
-    ts = np.unique(np.geomspace(1, len(c), num=min(points, len(c))).round().astype(int))
-    curve: dict[str, list] = {"episodes": [], "p": [], "ci_low": [], "ci_high": []}
-    for t in ts:
-        est = _truncated_plan_estimate(plan, c[:t], confidence) if plan is not None else vmc_estimate(c[:t], confidence)
-        curve["episodes"].append(int(t))
-        curve["p"].append(est.p)
-        curve["ci_low"].append(est.ci_low)
-        curve["ci_high"].append(est.ci_high)
-    return curve
 
 
 def failure_rows(result: Evaluation) -> list[dict[str, Any]]:
@@ -231,9 +213,9 @@ def tables(result: Evaluation, markdown: bool) -> list[str]:
         rows = []
         for s in result.selection:
             name = Path(s.policy).name.removesuffix(".zip")
-            theta = "final" if s.theta is None else f"{float(np.asarray(s.theta)[0]):g}"
+            progress = "final" if s.theta is None else f"{float(theta_column(s.theta, THETA_NAMES, 'progress')):g}"
             vmc = result.selection_vmc.get(name)
-            rows.append([str(s.rank), name, theta, f"{s.estimate.p:.4g}", _ci(s.estimate),
+            rows.append([str(s.rank), name, progress, f"{s.estimate.p:.4g}", _ci(s.estimate),
                          f"{s.estimate.failures}/{s.estimate.episodes}",
                          "" if vmc is None else f"{vmc.p:.3g} {_ci(vmc)}"])  # fmt: skip
         lines += table(["rank", "checkpoint", "progress", "p (AVF)", "95% CI", "failures", "VMC"], rows)
@@ -288,8 +270,6 @@ def write_report(result: Evaluation, command: str = "", plots: bool = True) -> d
     n_failures = write_failures_csv(out / "failures.csv", result)
     plot_files: list[str] = []
     if plots:
-        from advgym.plots import write_plots
-
         plot_files = write_plots(result)
     files = {"report_json": "report.json", "report_md": "report.md", "failures_csv": "failures.csv",
              "episode_log": "episodes.jsonl", "avf": "avf", "plots": [Path(p).name for p in plot_files]}  # fmt: skip
