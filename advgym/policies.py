@@ -19,6 +19,7 @@ import json
 import os
 import sys
 import zipfile
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,13 +50,27 @@ def _read_sb3_data(path: Path) -> dict[str, Any]:
     """Read the JSON ``data`` entry of an SB3 zip without unpickling anything."""
     if not zipfile.is_zipfile(path):
         raise ValueError(
-            f"Error: the file {path} isn't a zip file; expected a Stable-Baselines3 model saved with .save()"
+            f"Error: the file {path} isn't a zip file (or is truncated); expected a Stable-Baselines3 model saved "
+            "with .save()"
         )
+    corrupt = f"Error: the file {path} is corrupt or truncated"
     with zipfile.ZipFile(path) as archive:
+        entries = archive.infolist()
+        if entries and min(e.header_offset for e in entries) > 0:
+            # Its end is the directory of a zip stored inside it (SB3's .pth entries are zips): the
+            # file was cut short. zipfile reads such a file as that inner zip.
+            raise ValueError(f"{corrupt} (its end is a zip stored inside it); save or copy the model again")
         if "data" not in archive.namelist():
             raise ValueError(f"Error: the zip file {path} is not a Stable-Baselines3 model (it has no 'data' entry)")
         try:
-            data = json.loads(archive.read("data").decode("utf-8"))
+            bad = archive.testzip()  # every entry's CRC: SB3 would call a bad one "not a zip-file"
+            raw = archive.read("data")
+        except (zipfile.BadZipFile, zlib.error, EOFError, OSError) as e:  # a cut or mangled entry
+            raise ValueError(f"{corrupt}: {e}; save or copy the model again") from e
+        if bad is not None:
+            raise ValueError(f"{corrupt}: its {bad!r} entry fails its CRC check; save or copy the model again")
+        try:
+            data = json.loads(raw.decode("utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError) as e:
             raise ValueError(
                 f"Error: the 'data' entry of {path} is not JSON; the file is not a Stable-Baselines3 model"
@@ -347,7 +362,7 @@ def load_policy(
     *,
     deterministic: bool = True,
     device: str = "cpu",
-    obs_norm: str | os.PathLike[str] | None = None,
+    obs_norm: str | os.PathLike[str] | ObservationNormalizer | None = None,
 ) -> Policy:
     """Wrap an SB3 model, a path to an SB3 ``.zip`` or a callable ``obs -> action`` in a :class:`Policy`.
 
@@ -365,7 +380,8 @@ def load_policy(
             :class:`Policy` (returned with ``deterministic`` applied).
         deterministic: Act deterministically (default), or sample actions, seeded per episode.
         device: Torch device to load the model on.
-        obs_norm: Path to an observation-normalisation ``.npz``; overrides the one found beside the zip.
+        obs_norm: An :class:`ObservationNormalizer`, or the path to its ``.npz``; overrides the one
+            found beside the zip.
 
     Returns:
         The policy; ``policy(obs)`` gives an action for one observation.
@@ -382,7 +398,9 @@ def load_policy(
 
     """
     normalizer = None
-    if obs_norm is not None:
+    if isinstance(obs_norm, ObservationNormalizer):
+        normalizer = obs_norm
+    elif obs_norm is not None:
         if not Path(obs_norm).is_file():
             raise FileNotFoundError(f"observation normalisation file {obs_norm} does not exist")
         normalizer = ObservationNormalizer.load(obs_norm)

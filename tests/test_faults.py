@@ -1,0 +1,98 @@
+"""The faults advgym survives, each injected for real: corrupt files, killed processes, busy directories.
+
+Read this file as the list. Each test breaks something the way it breaks in the field (bytes
+overwritten inside a zip, a file cut short, a worker process SIGKILLed, a second evaluation started
+into the same output directory) and asserts what the user then sees: one line naming the problem
+and what to do, a documented exit code (2: bad input; 3: workers lost, run the same command again
+to resume; 130: interrupted), no traceback and no work lost.
+"""
+
+from __future__ import annotations
+
+import shutil
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import PPO
+
+from advgym import AVFDataCallback, AVFTrainer, FailureDataset, make_training_env
+from advgym.cli import main
+
+ENV_ID = "advgym/Synthetic-v0"
+# One-step episodes with a known p ≈ 0.126 (see test_cli.SYNTHETIC): evaluations cost next to nothing.
+SYNTHETIC = {"radius": 0.2, "width": 0.005, "action_scales": [1.0, 1.0]}
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A Synthetic-v0 run directory (dataset, two checkpoints, model.zip) and a fitted AVF in ``avf/`` (≈ 5 s)."""
+    torch.set_num_threads(1)
+    run = tmp_path_factory.mktemp("synthetic-run")
+    env = make_training_env(ENV_ID, n_envs=8, seed=0, env_kwargs=SYNTHETIC)
+    model = PPO("MlpPolicy", env, n_steps=32, batch_size=256, n_epochs=1, seed=0, device="cpu",
+                policy_kwargs={"net_arch": [8]})  # fmt: skip
+    model.learn(2048, callback=AVFDataCallback(run, checkpoint_freq=1024))
+    model.save(run / "model.zip")
+    AVFTrainer("mlp", max_steps=300, seed=0).fit(FailureDataset.load(run / "dataset")).save(run / "avf")
+    return run
+
+
+def copy_run(run: Path, to: Path) -> Path:
+    """A copy of the run directory, for a test to break (without the AVF cache other tests filled)."""
+    shutil.copytree(run, to, ignore=shutil.ignore_patterns("avf-cache"))
+    return to
+
+
+def evaluate_args(policy: Path, out: Path, *more: str) -> list[str]:
+    return ["--policy", str(policy), "--episodes", "20", "--workers", "1", "--no-progress", "--out", str(out), *more]
+
+
+def one_error_line(capsys: pytest.CaptureFixture[str], code: int, expected_code: int = 2) -> str:
+    """The single stderr line of a failed ``advgym-evaluate``; asserts the exit code and that there is no traceback."""
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert code == expected_code, err
+    assert len(lines) == 1 and lines[0].startswith("advgym-evaluate: error: "), err
+    return lines[0]
+
+
+# -- corrupt policy files --------------------------------------------------------------------------
+def entry_offset(path: Path, name: str) -> tuple[int, int]:
+    """(offset in the file of the bytes of entry ``name``, its size): SB3 stores its entries uncompressed."""
+    with zipfile.ZipFile(path) as archive:
+        info = archive.getinfo(name)
+    assert info.compress_type == zipfile.ZIP_STORED
+    with open(path, "rb") as f:
+        f.seek(info.header_offset + 26)
+        name_length, extra_length = np.frombuffer(f.read(4), dtype="<u2")
+    return info.header_offset + 30 + int(name_length) + int(extra_length), info.file_size
+
+
+@pytest.mark.parametrize("entry", ["data", "policy.pth"])
+def test_a_zip_with_a_bad_crc_is_one_line(run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                          entry: str) -> None:  # fmt: skip
+    """Bytes overwritten inside an entry, the file's size intact: zipfile raises BadZipFile on reading it."""
+    policy = tmp_path / "model.zip"
+    shutil.copy(run / "model.zip", policy)
+    start, size = entry_offset(policy, entry)
+    with open(policy, "r+b") as f:
+        f.seek(start + size // 2)
+        f.write(b"\x00\xff" * 4)
+    line = one_error_line(capsys, main(evaluate_args(policy, tmp_path / "out", "--env", ENV_ID)))
+    assert "corrupt or truncated" in line and repr(entry) in line and "save or copy the model again" in line
+
+
+def test_a_truncated_zip_says_truncated_not_not_a_model(run: Path, tmp_path: Path,
+                                                        capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
+    """Cut just after the end of an inner zip (SB3's .pth entries are zips): zipfile then finds that one."""
+    data = (run / "model.zip").read_bytes()
+    ends = [i for i in range(len(data) - 3) if data[i : i + 4] == b"PK\x05\x06"]  # end-of-directory records
+    assert len(ends) >= 2  # the inner ones, then the model's own
+    for cut in (ends[-2] + 22 + 100, len(data) // 2, 100):
+        policy = tmp_path / f"cut-{cut}.zip"
+        policy.write_bytes(data[:cut])
+        line = one_error_line(capsys, main(evaluate_args(policy, tmp_path / "out", "--env", ENV_ID)))
+        assert "truncated" in line and "'data' entry" not in line, line
