@@ -37,6 +37,16 @@ def avf_cache_key(data_fingerprint: str, settings: dict[str, Any]) -> str:
     return json_sha256({"data": data_fingerprint, "settings": settings})[:16]
 
 
+def avf_key(data_dir: str | os.PathLike[str], trainer: Any) -> str:
+    """The key of the AVF ``trainer`` fits on the dataset in ``data_dir``: data, trainer settings, advgym version.
+
+    The one rule by which a fitted AVF is reused, by this cache and by ``advgym-evaluate``'s own
+    copy of the AVF in its output directory.
+    """
+    settings = {"trainer": trainer.config(), "network": trainer.network_config(), "advgym": advgym.__version__}
+    return avf_cache_key(dataset_fingerprint(data_dir), settings)
+
+
 def default_cache_root(data_dir: Path) -> Path:
     """``<run>/avf-cache`` beside the dataset, or ``~/.cache/advgym/avf-cache`` if that is not writable."""
     beside = data_dir.resolve().parent / "avf-cache"
@@ -70,8 +80,7 @@ def load_or_fit_avf(
 
     """
     data_dir = Path(data_dir)
-    settings = {"trainer": trainer.config(), "network": trainer.network_config(), "advgym": advgym.__version__}
-    key = avf_cache_key(dataset_fingerprint(data_dir), settings)
+    key = avf_key(data_dir, trainer)
     root = Path(cache_root) if cache_root is not None else default_cache_root(data_dir)
     path = root / key
     if (path / "avf.json").is_file():

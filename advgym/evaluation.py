@@ -3,10 +3,13 @@
 :func:`resolve_inputs` reads what a training run directory (written by
 :class:`~advgym.AVFDataCallback`) says about a policy file: the env id and wrapper configuration,
 the training data, and, for a checkpoint listed in ``checkpoints/index.json``, its θ. :func:`evaluate`
-then runs, through one resumable engine (:mod:`advgym.resume`), the failure search (AVF adversary,
+then runs, through one resumable engine (:mod:`advgym.episode_log`), the failure search (AVF adversary,
 prioritized replay, and VMC with ``compare_vmc``), the risk estimation (AVF estimator, and VMC
 with ``compare_vmc``) or the ranking of the run's checkpoints, and returns an :class:`Evaluation`
-that :mod:`advgym.report` writes out.
+that :mod:`advgym.report` writes out. Without training data or a given AVF it first makes
+continuation data from the policy itself (:mod:`advgym.continuation`), whose episodes count in the
+evaluation's cost; an AVF that fails the quality gate (:mod:`advgym.avf_quality`) gets a
+safeguarded estimate with VMC beside it.
 
 Example:
     >>> from advgym.evaluation import resolve_inputs, evaluate  # doctest: +SKIP
@@ -29,17 +32,21 @@ from typing import Any
 import numpy as np
 
 from advgym.adversaries import AVFAdversary, PrioritizedReplayAdversary, SearchResult, VMCAdversary
-from advgym.avf_cache import dataset_fingerprint, load_or_fit_avf
+from advgym.avf_cache import avf_key, load_or_fit_avf
+from advgym.avf_quality import avf_quality
+from advgym.checkpoints import index_path
+from advgym.continuation import CONTINUATION_DIR, DEFAULT_CONTINUATION_EPISODES, continuation_dataset
 from advgym.dataset import FailureDataset, atomic_write_json
 from advgym.envs import EnvSpec, get_initial_condition_wrapper
 from advgym.episode_log import CachedEngine, EpisodeLog, context_key
 from advgym.estimators import AVFEstimator, Estimate, ProposalPlan, VMCEstimator, vmc_estimate
-from advgym.hashing import file_sha256
+from advgym.hashing import file_sha256, json_sha256
 from advgym.policies import Policy, detect_algorithm, load_policy
 from advgym.rollout import EpisodeOutcome, RolloutEngine
 from advgym.rundir import EvaluationInputs, default_out_dir, find_run_dir, resolve_inputs
 from advgym.sampling import check_initial_condition_names
 from advgym.selection import SelectionResult, checkpoints_from_index, rank
+from advgym.zoo import load_zoo_normalizer
 
 __all__ = [
     "Evaluation",
@@ -59,7 +66,7 @@ FALLBACK_EPISODES = 300
 EPISODE_LOG = "episodes.jsonl"
 AVF_DIR = "avf"
 AVF_DATA_FILE = "avf-data.json"
-"""Beside ``avf/``: the fingerprint of the data it was fitted on, so a rerun reuses it only for the same data."""
+"""Beside ``avf/``: its key (:func:`advgym.avf_cache.avf_key`); a rerun reuses it only under the same key."""
 
 
 @dataclass(frozen=True)
@@ -86,6 +93,8 @@ class EvaluationSettings:
     """Torch device for the policy and the AVF."""
     backend: str = "local"
     """``"local"`` or ``"ray"``."""
+    continuation_episodes: int = DEFAULT_CONTINUATION_EPISODES
+    """Without training data or an AVF: episodes of the policy under exploration noise to fit the AVF on."""
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -98,6 +107,9 @@ class EvaluationSettings:
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
         if not self.alpha > 0:
             raise ValueError(f"alpha must be positive (0.5 is variance-optimal for an exact AVF), got {self.alpha!r}")
+        n = self.continuation_episodes
+        if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 2:
+            raise ValueError(f"continuation_episodes must be an integer >= 2, got {n!r}")
 
     def budget(self, env_id: str) -> int:
         """The episode budget per method for ``env_id``."""
@@ -130,6 +142,10 @@ class Evaluation:
     timings: dict[str, float] = field(default_factory=dict)
     resumed_episodes: int = 0
     new_episodes: int = 0
+    avf_quality: dict[str, Any] = field(default_factory=dict)
+    """The quality gate's decision on the AVF (:func:`advgym.avf_quality.avf_quality`) and how the estimate ran."""
+    cost: dict[str, int] = field(default_factory=dict)
+    """Episodes spent: ``continuation_episodes`` (the AVF's data), ``evaluation_episodes``, ``total_episodes``."""
 
 
 def running_avf(plan: ProposalPlan, confidence: float = 0.95) -> Callable[[np.ndarray], tuple[float, float, float]]:
@@ -159,43 +175,38 @@ def _make_env(env_id: str, env_config: dict[str, Any]) -> Any:
         raise ValueError(f"env {env_id} does not accept the configuration {env_config}: {e}") from e
 
 
-def _saved_avf_fits(out_dir: Path, fingerprint: str | None) -> bool:
-    """Whether a previous run saved, beside its AVF, that it was fitted on the data with ``fingerprint``."""
-    path = out_dir / AVF_DATA_FILE
-    if not path.is_file():
-        return False
+def _saved_avf_key(out_dir: Path) -> str | None:
+    """The cache key (:func:`advgym.avf_cache.avf_key`) a previous run saved beside its AVF, if any."""
     try:
-        saved = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        return False
-    return isinstance(saved, dict) and "data_fingerprint" in saved and saved["data_fingerprint"] == fingerprint
+        saved = json.loads((out_dir / AVF_DATA_FILE).read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError):
+        return None
+    key = saved.get("avf_key") if isinstance(saved, dict) else None
+    return key if isinstance(key, str) else None
 
 
 def _obtain_avf(
-    inputs: EvaluationInputs,
-    dataset: FailureDataset | None,
-    fingerprint: str | None,
-    out_dir: Path,
-    arch: str,
-    device: str,
-    progress: bool,
+    inputs: EvaluationInputs, dataset: FailureDataset | None, out_dir: Path, arch: str, device: str, progress: bool
 ) -> tuple[Any, dict[str, Any]]:
-    """Return the AVF to use: ``--avf``, else the one a previous run of this evaluation saved, else cached or fitted."""
+    """Return the AVF to use: ``--avf``, else the one a previous run of this evaluation saved, else cached or fitted.
+
+    A saved or cached AVF is reused only under the same key (:func:`advgym.avf_cache.avf_key`: the
+    data, the trainer's settings and the advgym version).
+    """
     from advgym.avf import AVF, AVFTrainer
 
-    saved = out_dir / AVF_DIR
     if inputs.avf_path is not None:
         return AVF.load(inputs.avf_path, device=device), {"source": "given", "path": str(inputs.avf_path)}
-    if (saved / "avf.json").is_file() and _saved_avf_fits(out_dir, fingerprint):
-        avf = AVF.load(saved, device=device)
-        if getattr(avf, "arch", arch) == arch:
-            return avf, {"source": "resumed", "path": str(saved)}
     if dataset is None or inputs.data_dir is None:
         raise ValueError(
             f"no training data for {inputs.policy} (no dataset/ in its run directory) and no AVF given; "
             "pass --data DIR (a FailureDataset) or --avf DIR"
         )
     trainer = AVFTrainer(arch, seed=0, device=device, progress=progress)
+    key = avf_key(inputs.data_dir, trainer)
+    saved = out_dir / AVF_DIR
+    if (saved / "avf.json").is_file() and _saved_avf_key(out_dir) == key:
+        return AVF.load(saved, device=device), {"source": "resumed", "path": str(saved), "key": key}
     return load_or_fit_avf(inputs.data_dir, dataset, trainer, device=device)
 
 
@@ -227,37 +238,53 @@ def evaluate(
     wrapper = get_initial_condition_wrapper(env)
     names = tuple(wrapper.initial_condition_names)
     algorithm = detect_algorithm(inputs.policy)
-    policy = load_policy(inputs.policy, deterministic=settings.deterministic, device=settings.device)
+    vecnormalize = inputs.zoo.vecnormalize if inputs.zoo is not None else None
+    normalizer = load_zoo_normalizer(vecnormalize, env) if vecnormalize is not None else None
+    policy = load_policy(inputs.policy, deterministic=settings.deterministic, device=settings.device,
+                         obs_norm=normalizer)  # fmt: skip
     policy.check_spaces(env)  # before any fitting: a mismatch is the user's first thing to hear
-    dataset = None
-    if inputs.data_dir is not None:
-        dataset = FailureDataset.load(inputs.data_dir)
-        check_initial_condition_names(dataset.initial_condition_names, names, f"the dataset {inputs.data_dir}")
+    # What the episodes depend on about the policy: its file, and rl-zoo3's observation statistics.
+    identity = file_sha256(inputs.policy)
+    if vecnormalize is not None:
+        identity = json_sha256([identity, file_sha256(vecnormalize)])
+    dataset, data_dir, continuation = None, inputs.data_dir, 0
+    if data_dir is None and inputs.avf_path is None:  # nothing to learn the AVF from: make continuation data
+        t = time.perf_counter()
+        dataset = continuation_dataset(policy, EnvSpec(env_id=inputs.env_id, kwargs=inputs.env_config), out,
+                                       episodes=int(settings.continuation_episodes), seed=settings.seed,
+                                       deterministic=settings.deterministic, workers=settings.workers,
+                                       backend=settings.backend, progress=progress, policy_key=identity)  # fmt: skip
+        data_dir, continuation = out / CONTINUATION_DIR, len(dataset)
+        timings["continuation_s"] = time.perf_counter() - t
+    elif data_dir is not None:
+        dataset = FailureDataset.load(data_dir)
+        check_initial_condition_names(dataset.initial_condition_names, names, f"the dataset {data_dir}")
     recorded = {**dataclasses.asdict(settings), "episodes": episodes}
     result = Evaluation(
         inputs, recorded, out, algorithm, file_sha256(inputs.policy), names, wrapper.sample_initial_conditions
     )
     if dataset is not None:
-        assert inputs.data_dir is not None
-        result.dataset_info = {"path": str(inputs.data_dir), "episodes": len(dataset),
-                               "failures": int(dataset.failure.sum()), "meta": dataset.meta}  # fmt: skip
+        result.dataset_info = {"path": str(data_dir), "episodes": len(dataset),
+                               "failures": int(dataset.failure.sum()), "meta": dataset.meta,
+                               "source": "continuation" if continuation else "training"}  # fmt: skip
     timings["setup_s"] = time.perf_counter() - start
     # Every mode uses the AVF: search and estimation with it, selection ranks by its estimates.
     t = time.perf_counter()
-    fingerprint = dataset_fingerprint(inputs.data_dir) if inputs.data_dir is not None else None
-    avf, info = _obtain_avf(inputs, dataset, fingerprint, out, settings.arch, settings.device, progress)
+    avf_inputs = dataclasses.replace(inputs, data_dir=data_dir)
+    avf, info = _obtain_avf(avf_inputs, dataset, out, settings.arch, settings.device, progress)
     avf.check_compatible(names, inputs.env_id)
     timings["avf_s"] = time.perf_counter() - t
     result.avf, result.avf_info = avf, info
+    result.avf_quality = avf_quality(getattr(avf, "fit_report", None))
     out.mkdir(parents=True, exist_ok=True)
     if info["source"] != "resumed":
         avf.save(out / AVF_DIR)  # a rerun of this evaluation on the same data uses exactly this AVF
-        atomic_write_json(out / AVF_DATA_FILE, {"data_fingerprint": fingerprint})
+        atomic_write_json(out / AVF_DATA_FILE, {"avf_key": info.get("key")})
     with EpisodeLog(out / EPISODE_LOG) as log:
         if settings.mode == "select":
             _select(result, policy, env, log, settings, episodes, progress)
         else:
-            context = context_key(result.policy_sha256, inputs.env_id, inputs.env_config, settings.deterministic)
+            context = context_key(identity, inputs.env_id, inputs.env_config, settings.deterministic)
             with _engine(policy, env, settings) as engine:
                 cached = CachedEngine(engine, log, context, progress)
                 if settings.mode in ("search", "both"):
@@ -267,6 +294,9 @@ def evaluate(
                 _collect(result, cached)
     result.timings.update(timings)
     result.timings["total_s"] = time.perf_counter() - start
+    spent = sum(len(outcomes) for outcomes in result.records.values())
+    result.cost = {"continuation_episodes": continuation, "evaluation_episodes": spent,
+                   "total_episodes": continuation + spent}  # fmt: skip
     return result
 
 
@@ -305,16 +335,37 @@ def _search(
 
 def _estimate_with(
     result: Evaluation, cached: CachedEngine, name: str, theta: Any, episodes: int, settings: EvaluationSettings
-) -> tuple[Estimate, Estimate | None]:
-    """The AVF estimate (and VMC's, with ``compare_vmc``) of the engine's policy, in phases ``<name>/avf``, ``/vmc``."""
+) -> tuple[Estimate, Estimate | None, Estimate | None]:
+    """The AVF estimate of the engine's policy (phase ``<name>/avf``), and VMC's with ``compare_vmc`` (``/vmc``).
+
+    When the AVF failed the quality gate the estimator runs with the paper's safeguard (Section
+    4.4): half the episodes on VMC first (phase ``<name>/safeguard-vmc``), whose estimate is the one
+    reported if it saw enough failures. Returns (the reported estimate, VMC's with ``compare_vmc``,
+    the safeguard's VMC half).
+    """
     wrapper = get_initial_condition_wrapper(cached.env)
     t = time.perf_counter()
-    estimator = AVFEstimator(result.avf, alpha=settings.alpha)
-    plan = estimator.plan(wrapper.sample_initial_conditions, estimator.scorer(theta), episodes, settings.seed)
+    protect = bool(result.avf_quality.get("protect"))
+    estimator = AVFEstimator(result.avf, alpha=settings.alpha, safeguard=protect)
+    n_guard = episodes // 2 if protect else 0
+    plan = estimator.plan(wrapper.sample_initial_conditions, estimator.scorer(theta), episodes - n_guard,
+                          settings.seed)  # fmt: skip
     result.plans[name] = plan
-    with cached.phase(f"{name}/avf", episodes, running_avf(plan, estimator.confidence)):
-        record = estimator.run(wrapper.sample_initial_conditions, cached.run, episodes=episodes, seed=settings.seed,
-                               plan=plan)  # fmt: skip
+    guard_phase = [(f"{name}/safeguard-vmc", n_guard, running_vmc)] if n_guard else []
+    phases = iter([*guard_phase, (f"{name}/avf", episodes - n_guard, running_avf(plan, estimator.confidence))])
+
+    def evaluate(items: np.ndarray, seeds: np.ndarray) -> Any:  # each call of the estimator is one phase
+        phase, total, running = next(phases)
+        with cached.phase(phase, total, running):
+            yield from cached.run(items, seeds)
+
+    record = estimator.run(wrapper.sample_initial_conditions, evaluate, episodes=episodes, seed=settings.seed,
+                           plan=plan)  # fmt: skip
+    guard = None
+    if record.safeguard is not None:  # the safeguard ran and the AVF half is reported
+        guard = record.safeguard.estimate
+    elif n_guard and record.method == VMCEstimator.name:  # the VMC half saw enough failures and is reported
+        guard = record.estimate
     result.timings[f"{name}/avf_s"] = time.perf_counter() - t
     vmc = None
     if settings.compare_vmc:
@@ -323,13 +374,18 @@ def _estimate_with(
             vmc = VMCEstimator().run(wrapper.sample_initial_conditions, cached.run, episodes=episodes,
                                      seed=settings.seed).estimate  # fmt: skip
         result.timings[f"{name}/vmc_s"] = time.perf_counter() - t
-    return record.estimate, vmc
+    return record.estimate, vmc, guard
 
 
 def _estimate(result: Evaluation, cached: CachedEngine, episodes: int, settings: EvaluationSettings) -> None:
-    avf, vmc = _estimate_with(result, cached, "estimate", result.inputs.theta, episodes, settings)
+    reported, vmc, guard = _estimate_with(result, cached, "estimate", result.inputs.theta, episodes, settings)
     result.plans["avf"] = result.plans.pop("estimate")
-    result.estimates["avf"] = avf
+    if reported is not guard:
+        result.estimates["avf"] = reported
+    if guard is not None:
+        result.estimates["safeguard-vmc"] = guard
+        result.avf_quality["estimate"] = {"safeguard": True, "reported": "avf" if reported is not guard else
+                                          "safeguard-vmc", "safeguard_vmc": guard.to_dict()}  # fmt: skip
     if vmc is not None:
         result.estimates["vmc"] = vmc
 
@@ -345,7 +401,7 @@ def _select(
 ) -> None:
     """Rank the run's checkpoints (and the policy itself, if not among them) by their AVF estimate."""
     inputs = result.inputs
-    if inputs.run_dir is None or not (inputs.run_dir / "checkpoints" / "index.json").is_file():
+    if inputs.run_dir is None or not index_path(inputs.run_dir / "checkpoints").is_file():
         raise FileNotFoundError(
             f"--mode select ranks the checkpoints in checkpoints/index.json of {inputs.policy}'s run directory, "
             "and there is none; train with AVFDataCallback(checkpoint_freq=...)"
@@ -364,7 +420,7 @@ def _select(
         name = path.name.removesuffix(".zip")
         with _engine(member, env, settings) as engine:
             cached = CachedEngine(engine, log, context, progress)
-            estimate, vmc = _estimate_with(result, cached, f"select/{name}", theta, episodes, settings)
+            estimate, vmc, _ = _estimate_with(result, cached, f"select/{name}", theta, episodes, settings)
             _collect(result, cached)
         if vmc is not None:
             result.selection_vmc[name] = vmc

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from advgym.envs import get_initial_condition_wrapper, make_env
-from advgym.resume import file_sha256
+from advgym.hashing import file_sha256
 from advgym.rollout import RolloutEngine
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

@@ -39,7 +39,7 @@ from harness import AgentPool, fit_avf, fit_report, load_agents
 from outcome_pool import SearchSeam
 
 from advgym.adversaries import Adversary, AVFAdversary, PrioritizedReplayAdversary, SearchResult, VMCAdversary
-from advgym.resume import file_sha256
+from advgym.hashing import file_sha256
 from advgym.rollout import RolloutEngine, episode_seeds
 
 RESULTS = REPO / "benchmarks" / "results"
