@@ -211,6 +211,17 @@ def write_meta(directory: Path, meta: dict[str, Any]) -> None:
     atomic_write_json(directory / META_FILE, {**meta, "format_version": FORMAT_VERSION})
 
 
+_META_FIELDS: dict[str, tuple[type, str, int | None]] = {
+    "env_id": (str, "an env id (a string)", None),
+    "env_config": (dict, "an object of gym.make keyword arguments", None),
+    "versions": (dict, "an object of library versions", None),
+    "total_timesteps": (int, "a non-negative integer", 0),
+    "n_envs": (int, "a positive integer", 1),
+    "algorithm": (str, "an algorithm name (a string)", None),
+}
+"""The optional fields of ``meta.json`` that advgym reads: (type, what it is, minimum); each may be absent or null."""
+
+
 def read_meta(directory: Path) -> dict[str, Any]:
     """Read and check ``meta.json`` of a dataset directory."""
     path = directory / META_FILE
@@ -230,8 +241,15 @@ def read_meta(directory: Path) -> dict[str, Any]:
             f"{path}: unknown dataset format_version {version!r}; this advgym reads version {FORMAT_VERSION}"
         )
     for key in ("initial_condition_names", "theta_names"):
-        if not isinstance(meta.get(key), list):
-            raise ValueError(f"{path}: missing or malformed {key!r}")
+        names = meta.get(key)
+        if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+            raise ValueError(f"{path}: missing or malformed {key!r} (a list of names: strings), got {names!r}")
+    for key, (kind, what, minimum) in _META_FIELDS.items():
+        value = meta.get(key)
+        if value is None:
+            continue
+        if not isinstance(value, kind) or isinstance(value, bool) or (minimum is not None and value < minimum):
+            raise ValueError(f"{path}: {key!r} must be {what}, got {value!r}; fix it or record the dataset again")
     return meta
 
 

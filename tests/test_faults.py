@@ -9,6 +9,7 @@ to resume; 130: interrupted), no traceback and no work lost.
 
 from __future__ import annotations
 
+import json
 import shutil
 import zipfile
 from pathlib import Path
@@ -96,3 +97,21 @@ def test_a_truncated_zip_says_truncated_not_not_a_model(run: Path, tmp_path: Pat
         policy.write_bytes(data[:cut])
         line = one_error_line(capsys, main(evaluate_args(policy, tmp_path / "out", "--env", ENV_ID)))
         assert "truncated" in line and "'data' entry" not in line, line
+
+
+# -- corrupt data files ----------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("env_config", [1, 2]), ("env_id", 7), ("initial_condition_names", ["x0", 1]), ("theta_names", "progress"),
+     ("total_timesteps", "2048"), ("total_timesteps", -1), ("versions", [])],
+)  # fmt: skip
+def test_dataset_meta_with_a_field_of_the_wrong_type_is_one_line(
+    run: Path, tmp_path: Path, field: str, value: object, capsys: pytest.CaptureFixture[str]
+) -> None:
+    copy = copy_run(run, tmp_path / "run")
+    meta_path = copy / "dataset" / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    meta[field] = value
+    meta_path.write_text(json.dumps(meta))
+    line = one_error_line(capsys, main(evaluate_args(copy / "model.zip", tmp_path / "out")))
+    assert str(meta_path) in line and repr(field) in line and repr(value) in line
