@@ -245,7 +245,7 @@ def read_meta(directory: Path) -> dict[str, Any]:
         if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
             raise ValueError(f"{path}: missing or malformed {key!r} (a list of names: strings), got {names!r}")
     for key, (kind, what, minimum) in _META_FIELDS.items():
-        value = meta.get(key)
+        value: Any = meta.get(key)
         if value is None:
             continue
         if not isinstance(value, kind) or isinstance(value, bool) or (minimum is not None and value < minimum):
