@@ -245,10 +245,11 @@ def read_meta(directory: Path) -> dict[str, Any]:
         if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
             raise ValueError(f"{path}: missing or malformed {key!r} (a list of names: strings), got {names!r}")
     for key, (kind, what, minimum) in _META_FIELDS.items():
-        value: Any = meta.get(key)
+        value = meta.get(key)
         if value is None:
             continue
-        if not isinstance(value, kind) or isinstance(value, bool) or (minimum is not None and value < minimum):
+        wrong_type = not isinstance(value, kind) or isinstance(value, bool)
+        if wrong_type or (minimum is not None and value < minimum):
             raise ValueError(f"{path}: {key!r} must be {what}, got {value!r}; fix it or record the dataset again")
     return meta
 
