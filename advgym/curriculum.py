@@ -338,7 +338,7 @@ class AVFCurriculumCallback(BaseCallback):
             auc = "n/a" if record.held_out_auc is None else f"{record.held_out_auc:.3f}"
             print(
                 f"AVF refit at {record.timestep} steps: {record.episodes} episodes, {record.failures} failures, "
-                f"{'fitted' if record.fitted else 'too few failures, P_X only'}, held-out AUC {auc}, "
+                f"{'fitted' if record.fitted else 'too few failures or successes, P_X only'}, held-out AUC {auc}, "
                 f"{record.wall_time_s:.2f} s"
             )
         return record
