@@ -294,8 +294,16 @@ class NeuralAVF(AVF):
         width = len(self.initial_condition_names) + len(self.theta_names)
         self.input_mean = np.asarray(input_mean, dtype=np.float64)
         self.input_std = np.asarray(input_std, dtype=np.float64)
-        if self.input_mean.shape != (width,) or self.input_std.shape != (width,) or not (self.input_std > 0).all():
-            raise ValueError(f"input_mean and input_std must be {width} numbers (std > 0) for x and theta")
+        if (
+            self.input_mean.shape != (width,)
+            or self.input_std.shape != (width,)
+            or not np.isfinite(self.input_mean).all()
+            or not (np.isfinite(self.input_std) & (self.input_std > 0)).all()
+        ):
+            raise ValueError(
+                f"input_mean and input_std must be {width} finite numbers (std > 0) for x and theta, got "
+                f"{self.input_mean.tolist()} and {self.input_std.tolist()}"
+            )
         self.arch = arch
         self.network_config = dict(network_config)
         self.training_config = dict(training_config or {})
@@ -373,7 +381,13 @@ class NeuralAVF(AVF):
             raise ValueError(f'{json_path} is not an advgym AVF file (no "format": "{FORMAT}")')
         if meta.get("format_version", 0) > FORMAT_VERSION:
             raise ValueError(f"{json_path} has format_version {meta['format_version']}; upgrade advgym to read it")
-        weights = json_path.parent / str(meta.get("weights", WEIGHTS_NAME))
+        name = meta.get("weights", WEIGHTS_NAME)
+        if not isinstance(name, str) or name in ("", ".", "..") or Path(name).name != name:
+            raise ValueError(
+                f'{json_path}: "weights" must be a file name in the AVF\'s directory, got {name!r}; '
+                "an AVF reads only the weights beside its avf.json"
+            )
+        weights = json_path.parent / name
         if not weights.is_file():
             raise FileNotFoundError(f"AVF weights {weights} not found (named in {json_path})")
         if "weights_sha256" in meta and file_sha256(weights) != meta["weights_sha256"]:
@@ -404,5 +418,7 @@ class NeuralAVF(AVF):
             )
         except (KeyError, TypeError) as e:
             raise ValueError(f"{json_path} lacks or mangles the entry {e}; the AVF file is corrupt") from e
+        except ValueError as e:  # e.g. a normalisation that is not finite numbers
+            raise ValueError(f"{json_path}: {e}; the AVF file is corrupt, save or fit it again") from e
         except RuntimeError as e:  # load_state_dict: missing, unexpected or mis-shaped tensors
             raise ValueError(f"{weights} does not hold the network described in {json_path}: {e}") from e

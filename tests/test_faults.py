@@ -73,8 +73,9 @@ def entry_offset(path: Path, name: str) -> tuple[int, int]:
 
 
 @pytest.mark.parametrize("entry", ["data", "policy.pth"])
-def test_a_zip_with_a_bad_crc_is_one_line(run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
-                                          entry: str) -> None:  # fmt: skip
+def test_a_zip_with_a_bad_crc_is_one_line(
+    run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], entry: str
+) -> None:
     """Bytes overwritten inside an entry, the file's size intact: zipfile raises BadZipFile on reading it."""
     policy = tmp_path / "model.zip"
     shutil.copy(run / "model.zip", policy)
@@ -86,8 +87,9 @@ def test_a_zip_with_a_bad_crc_is_one_line(run: Path, tmp_path: Path, capsys: pyt
     assert "corrupt or truncated" in line and repr(entry) in line and "save or copy the model again" in line
 
 
-def test_a_truncated_zip_says_truncated_not_not_a_model(run: Path, tmp_path: Path,
-                                                        capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
+def test_a_truncated_zip_says_truncated_not_not_a_model(
+    run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     """Cut just after the end of an inner zip (SB3's .pth entries are zips): zipfile then finds that one."""
     data = (run / "model.zip").read_bytes()
     ends = [i for i in range(len(data) - 3) if data[i : i + 4] == b"PK\x05\x06"]  # end-of-directory records
@@ -115,3 +117,46 @@ def test_dataset_meta_with_a_field_of_the_wrong_type_is_one_line(
     meta_path.write_text(json.dumps(meta))
     line = one_error_line(capsys, main(evaluate_args(copy / "model.zip", tmp_path / "out")))
     assert str(meta_path) in line and repr(field) in line and repr(value) in line
+
+
+def test_avf_json_weights_outside_the_avf_directory_are_refused(
+    run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """An avf.json naming '../elsewhere/weights.safetensors' must not load (or read) a file outside its directory."""
+    avf = tmp_path / "avf"
+    shutil.copytree(run / "avf", avf)
+    (tmp_path / "elsewhere").mkdir()
+    (avf / "weights.safetensors").rename(tmp_path / "elsewhere" / "weights.safetensors")
+    meta = json.loads((avf / "avf.json").read_text())
+    for name in ("../elsewhere/weights.safetensors", str(tmp_path / "elsewhere" / "weights.safetensors"), ".."):
+        (avf / "avf.json").write_text(json.dumps({**meta, "weights": name}))
+        line = one_error_line(capsys, main(evaluate_args(run / "model.zip", tmp_path / "out", "--avf", str(avf))))
+        assert '"weights" must be a file name' in line and repr(name) in line
+
+
+def test_checkpoint_index_entries_outside_the_run_are_refused(
+    run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--mode select loads (so unpickles) every zip index.json lists: '../../other/model.zip' must not be one."""
+    copy = copy_run(run, tmp_path / "run")
+    (tmp_path / "other").mkdir()
+    shutil.copy(run / "model.zip", tmp_path / "other" / "model.zip")
+    index = copy / "checkpoints" / "index.json"
+    entries = json.loads(index.read_text())
+    entries[0]["path"] = "../../other/model.zip"
+    index.write_text(json.dumps(entries))
+    args = evaluate_args(copy / "model.zip", tmp_path / "out", "--mode", "select", "--avf", str(run / "avf"))
+    line = one_error_line(capsys, main(args))
+    assert "must be a file name in the index's directory" in line and "../../other/model.zip" in line
+
+
+def test_an_avf_with_a_nan_in_its_normalisation_is_one_line(
+    run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    avf = tmp_path / "avf"
+    shutil.copytree(run / "avf", avf)
+    meta = json.loads((avf / "avf.json").read_text())
+    meta["normalisation"]["mean"][0] = float("nan")
+    (avf / "avf.json").write_text(json.dumps(meta))  # json writes NaN, and reads it back
+    line = one_error_line(capsys, main(evaluate_args(run / "model.zip", tmp_path / "out", "--avf", str(avf))))
+    assert "finite" in line and str(avf / "avf.json") in line  # and no numpy RuntimeWarning line before it
