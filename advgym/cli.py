@@ -83,6 +83,7 @@ def _add_action_mode(parser: argparse.ArgumentParser) -> None:
 
 def evaluate_parser() -> argparse.ArgumentParser:
     """Build the ``advgym-evaluate`` argument parser."""
+    from advgym.continuation import DEFAULT_CONTINUATION_EPISODES, NOISE_LEVELS
     from advgym.evaluation import DEFAULT_EPISODES, FALLBACK_EPISODES, MODES
 
     budgets = ", ".join(f"{k.split('/')[-1]} {v}" for k, v in DEFAULT_EPISODES.items())
@@ -105,6 +106,10 @@ def evaluate_parser() -> argparse.ArgumentParser:
         "--avf", metavar="DIR", help="fitted AVF directory (default: fit one on the data, cached in <run>/avf-cache)"
     )
     p.add_argument("--arch", choices=("mlp", "dnd"), default="mlp", help="AVF architecture to fit (default: mlp)")
+    p.add_argument("--continuation-episodes", type=_positive_int, default=DEFAULT_CONTINUATION_EPISODES, metavar="N",
+                   help="without training data or --avf: run the policy itself N episodes under exploration noise "
+                   f"(levels {', '.join(f'{v:g}' for v in NOISE_LEVELS)} in turn) to fit the AVF on; they count in "
+                   f"the cost (default: {DEFAULT_CONTINUATION_EPISODES})")  # fmt: skip
     p.add_argument("--mode", choices=MODES, default="both",
                    help="search: find a failure; estimate: failure probability; both (default); "
                    "select: rank the run's checkpoints (checkpoints/index.json)")  # fmt: skip
@@ -206,7 +211,7 @@ def _evaluate(argv: list[str]) -> int:
             settings = EvaluationSettings(
                 mode=args.mode, episodes=args.episodes, alpha=args.alpha, arch=args.arch, workers=args.workers,
                 seed=args.seed, deterministic=args.deterministic, compare_vmc=args.compare_vmc, device=args.device,
-                backend=args.backend,
+                backend=args.backend, continuation_episodes=args.continuation_episodes,
             )  # fmt: skip
             result = evaluate(inputs, out, settings, progress=args.progress)
     except KeyboardInterrupt:

@@ -35,7 +35,7 @@ from advgym.adversaries import AVFAdversary, PrioritizedReplayAdversary, SearchR
 from advgym.avf_cache import avf_key, load_or_fit_avf
 from advgym.avf_quality import avf_quality
 from advgym.checkpoints import index_path
-from advgym.continuation import CONTINUATION_DIR, DEFAULT_CONTINUATION_EPISODES, continuation_dataset
+from advgym.continuation import CONTINUATION_DIR, DEFAULT_CONTINUATION_EPISODES, continuation_dataset, unusable_reason
 from advgym.dataset import FailureDataset, atomic_write_json
 from advgym.envs import EnvSpec, get_initial_condition_wrapper
 from advgym.episode_log import CachedEngine, EpisodeLog, context_key
@@ -255,6 +255,8 @@ def evaluate(
                                        deterministic=settings.deterministic, workers=settings.workers,
                                        backend=settings.backend, progress=progress, policy_key=identity)  # fmt: skip
         data_dir, continuation = out / CONTINUATION_DIR, len(dataset)
+        if (problem := unusable_reason(dataset)) is not None:
+            raise ValueError(f"cannot fit an AVF for {inputs.policy}: {problem}")
         timings["continuation_s"] = time.perf_counter() - t
     elif data_dir is not None:
         dataset = FailureDataset.load(data_dir)

@@ -11,7 +11,10 @@
 
 so ``advgym-evaluate --policy <run>/model.zip`` (or a checkpoint) needs nothing else:
 :func:`resolve_inputs` fills in the env id, ``gym.make`` keyword arguments, the data and, for a
-listed checkpoint, the θ the AVF is queried at.
+listed checkpoint, the θ the AVF is queried at. A zip inside an rl-zoo3 run folder
+(``logs/<algo>/<Env>_<n>/``, :mod:`advgym.zoo`) gives its env id (mapped to the advgym domain that
+wraps it) and its observation normalisation instead; it has no training data, so the evaluation
+makes continuation data (:mod:`advgym.continuation`).
 
 Example:
     >>> from advgym.rundir import resolve_inputs
@@ -34,6 +37,7 @@ import numpy as np
 
 from advgym.checkpoints import index_path, read_index
 from advgym.dataset import atomic_write_json, read_meta
+from advgym.zoo import ZooRun, advgym_env_for, find_zoo_run
 
 
 @dataclass
@@ -50,6 +54,8 @@ class EvaluationInputs:
     theta: np.ndarray | None = None
     """θ the AVF is queried at (None: the final agent)."""
     theta_source: str = "final agent (progress 1, noise 0)"
+    zoo: ZooRun | None = None
+    """The rl-zoo3 run folder the policy sits in (its env id and ``vecnormalize.pkl``), if it does."""
 
 
 def find_run_dir(policy: Path) -> Path | None:
@@ -113,11 +119,13 @@ def resolve_inputs(
         raise FileNotFoundError(f"dataset directory {data_dir} does not exist; pass the dataset/ of a training run")
     meta = read_meta(data_dir) if data_dir is not None else None
     data_env = meta.get("env_id") if meta is not None else None
-    env_id = env or data_env
+    zoo = find_zoo_run(policy_path) if run_dir is None else None
+    zoo_env = advgym_env_for(zoo.env_id) if zoo is not None and env is None and data_env is None else None
+    env_id = env or data_env or (zoo_env[0] if zoo_env is not None else None)
     if env_id is None:
         raise ValueError(
-            f"cannot tell which env {policy_path} was trained on: no run directory with dataset/meta.json beside it; "
-            "pass --env ID (e.g. advgym/CartPole-v0)"
+            f"cannot tell which env {policy_path} was trained on: no run directory with dataset/meta.json beside it "
+            "and no rl-zoo3 args.yml; pass --env ID (e.g. advgym/CartPole-v0)"
         )
     if env_id not in gym.registry:
         known = ", ".join(sorted(i for i in gym.registry if i.startswith("advgym/")))
@@ -128,12 +136,14 @@ def resolve_inputs(
         config = dict(env_config)
     elif run_dir is not None and (run_dir / EVALUATION_FILE).is_file():
         config = read_evaluation_config(run_dir / EVALUATION_FILE)
+    elif zoo_env is not None:
+        config = zoo_env[1]
     else:
         config = dict((meta or {}).get("env_config") or {})
     avf_path = Path(avf) if avf is not None else None
     if avf_path is not None and not avf_path.exists():
         raise FileNotFoundError(f"AVF {avf_path} does not exist; pass a directory written by AVF.save")
-    inputs = EvaluationInputs(policy_path, env_id, config, run_dir, data_dir, avf_path)
+    inputs = EvaluationInputs(policy_path, env_id, config, run_dir, data_dir, avf_path, zoo=zoo)
     if run_dir is not None and index_path(run_dir / "checkpoints").is_file():
         for entry in read_index(run_dir / "checkpoints"):
             if entry.path.resolve() == policy_path.resolve():
@@ -145,5 +155,6 @@ def resolve_inputs(
 def default_out_dir(inputs: EvaluationInputs, mode: str, seed: int) -> Path:
     """``advgym-out/<run>-<policy stem>-<mode>-seed<seed>`` (without ``<run>-`` for a lone zip)."""
     stem = inputs.policy.name.removesuffix(".zip")
-    prefix = f"{inputs.run_dir.name}-" if inputs.run_dir is not None else ""
+    run = inputs.run_dir if inputs.run_dir is not None else inputs.zoo.run_dir if inputs.zoo is not None else None
+    prefix = f"{run.name}-" if run is not None else ""
     return Path("advgym-out") / f"{prefix}{stem}-{mode}-seed{seed}"

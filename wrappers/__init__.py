@@ -11,6 +11,7 @@ from advgym.wrappers.base import InitialConditionWrapper
 from advgym.wrappers.noise import ExplorationNoise
 
 __all__ = [
+    "WRAPPED_ENVS",
     "CartPoleScenario",
     "ExplorationNoise",
     "HighwayScenario",
@@ -25,6 +26,22 @@ ENTRY_POINTS = {
     "advgym/HumanoidStand-v0": "advgym.wrappers.humanoid:make_humanoid_stand",
     "advgym/Synthetic-v0": "advgym.wrappers.synthetic:make_synthetic",
 }
+
+WRAPPED_ENVS: dict[str, tuple[str, dict[str, object]]] = {
+    "CartPole-v0": ("advgym/CartPole-v0", {}),
+    "CartPole-v1": ("advgym/CartPole-v0", {}),
+    "Humanoid-v5": ("advgym/HumanoidStand-v0", {"full_observation": True}),
+}
+"""The stock Gymnasium id each advgym domain wraps -> (its advgym id, ``gym.make`` keyword arguments).
+
+The one place a policy trained on a stock env (e.g. by rl-zoo3) is matched to the domain that
+gives it initial conditions and failure flags with the same observations and actions. The
+domain's own P_X and failure definition apply (CartPole-v1's 500-step limit becomes the domain's
+horizon; HumanoidStand keeps Humanoid-v5's 348-dim observation but turns the forward reward off).
+highway-env's ``highway-fast-v0`` is not listed: ``advgym/Highway-v0`` observes every vehicle, behind
+the ego too (``see_behind=True``, one row per vehicle), so a stock highway policy would see other
+observations than it was trained on.
+"""
 
 
 def register_envs() -> None:
