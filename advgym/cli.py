@@ -172,7 +172,20 @@ def _one_line(e: BaseException) -> str:
     return " ".join((str(e) or type(e).__name__).split())
 
 
+def _warning_printer(prog: str) -> Any:
+    def show(message: Warning | str, *_: Any, **__: Any) -> None:  # as warnings.showwarning is called
+        print(f"{prog}: warning: {' '.join(str(message).split())}", file=sys.stderr)
+
+    return show
+
+
 def _run(prog: str, body: Any, argv: list[str]) -> int:
+    with warnings.catch_warnings():
+        warnings.showwarning = _warning_printer(prog)  # one line each, without the source line
+        return _run_body(prog, body, argv)
+
+
+def _run_body(prog: str, body: Any, argv: list[str]) -> int:
     try:
         return int(body(argv))
     except UsageError as e:
@@ -226,6 +239,14 @@ def _evaluate(argv: list[str]) -> int:
     report = write_report(result, command)
     print()
     print(summary(result))
+    cost = result.cost
+    if cost.get("continuation_episodes"):
+        print(
+            f"\ncost: {cost['continuation_episodes']} continuation episodes (the AVF's data: the policy under "
+            f"exploration noise) + {cost['evaluation_episodes']} evaluation episodes = {cost['total_episodes']}"
+        )
+    if result.avf_quality.get("decision") != "ok":
+        print(f"\n{result.avf_quality.get('message', '')}")
     print(
         f"\nwrote {out}/report.json, report.md, failures.csv ({report['failures']['count']} failures), "
         + ", ".join(report["files"]["plots"])

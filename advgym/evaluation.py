@@ -299,6 +299,8 @@ def evaluate(
     spent = sum(len(outcomes) for outcomes in result.records.values())
     result.cost = {"continuation_episodes": continuation, "evaluation_episodes": spent,
                    "total_episodes": continuation + spent}  # fmt: skip
+    # report.json's "avf" block says what the AVF cost and what the gate decided.
+    result.avf_info.update({"cost": result.cost, "quality": result.avf_quality})
     return result
 
 

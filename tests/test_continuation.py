@@ -16,7 +16,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 import advgym
-from advgym import FailureDataset
+from advgym import AVFTrainer, FailureDataset
 from advgym.avf_model import FitReport
 from advgym.avf_quality import avf_quality
 from advgym.cli import main
@@ -91,6 +91,31 @@ def lone_model(path: Path, env_id: str = SYNTHETIC, **env_kwargs: object) -> Pat
     return path
 
 
+def test_evaluate_without_data_makes_continuation_data_and_counts_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:  # fmt: skip
+    model = lone_model(tmp_path / "lone" / "model.zip", **SCALES)
+    out = tmp_path / "out"
+    args = ["--policy", str(model), "--env", SYNTHETIC, "--env-config", json.dumps(SCALES), "--episodes", "50",
+            "--continuation-episodes", "300", "--workers", "1", "--no-progress", "--out", str(out)]  # fmt: skip
+    assert main(args) == 0
+    stdout = capsys.readouterr().out
+    report = json.loads((out / "report.json").read_text())
+    assert report["dataset"]["source"] == "continuation" and report["dataset"]["episodes"] == 300
+    cost = report["avf"]["cost"]
+    assert cost["continuation_episodes"] == 300 and cost["evaluation_episodes"] > 0
+    assert cost["total_episodes"] == 300 + cost["evaluation_episodes"]
+    assert "300 continuation episodes" in stdout
+    assert FailureDataset.load(out / CONTINUATION_DIR).meta["continuation"]["episodes"] == 300
+    # A rerun reuses the data and the AVF: nothing new is run.
+    lines = len((out / "episodes.jsonl").read_text().splitlines())
+    assert main(args) == 0
+    again = json.loads((out / "report.json").read_text())
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == lines
+    assert again["episodes"]["run"] == 0 and again["avf"]["source"] == "resumed"
+    assert again["estimates"]["avf"]["p"] == report["estimates"]["avf"]["p"]
+
+
 # -- the AVF quality gate --------------------------------------------------------------------------------------
 def fit_report(auc: float | None, loss: float, constant: float = 0.5, failures: int = 40) -> FitReport:
     return FitReport("mlp", 900, 100, 360, failures, loss, constant, auc, 0.2, 100, 50, True, 1.0)
@@ -105,6 +130,35 @@ def test_quality_gate_decisions() -> None:
     assert "AUC 0.600" in poor["message"] and "safeguard" in poor["message"]
     assert avf_quality(fit_report(None, 0.3, failures=0))["decision"] == "poor"  # nothing to check the ranking on
     assert avf_quality(None)["decision"] == "unchecked"
+
+
+def test_a_useless_avf_is_reported_and_the_estimate_protected(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:  # fmt: skip
+    # Labels drawn independently of x: the AVF can learn nothing, and the gate must say so.
+    rng = np.random.default_rng(0)
+    useless = FailureDataset(
+        x=rng.random((600, 2)), theta=np.tile([1.0, 0.0], (600, 1)), failure=rng.random(600) < 0.3,
+        meta={"env_id": SYNTHETIC, "env_config": SCALES, "initial_condition_names": ["x0", "x1"],
+              "theta_names": ["progress", "noise"]},
+    )  # fmt: skip
+    avf = AVFTrainer("mlp", max_steps=300, seed=0).fit(useless)
+    assert avf_quality(avf.fit_report)["decision"] == "poor"
+    avf.save(tmp_path / "avf")
+    model = lone_model(tmp_path / "lone" / "model.zip", **SCALES)
+    out = tmp_path / "out"
+    args = ["--policy", str(model), "--env", SYNTHETIC, "--env-config", json.dumps(SCALES), "--avf",
+            str(tmp_path / "avf"), "--mode", "estimate", "--episodes", "60", "--workers", "1", "--no-progress",
+            "--out", str(out)]  # fmt: skip
+    assert main(args) == 0
+    stdout = capsys.readouterr().out
+    report = json.loads((out / "report.json").read_text())
+    gate = report["avf"]["quality"]
+    assert gate["decision"] == "poor" and gate["protect"] and gate["estimate"]["safeguard"]
+    assert "safeguard-vmc" in report["estimates"]  # VMC beside the protected estimate
+    assert report["estimates"]["safeguard-vmc"]["episodes"] == 30
+    assert "POOR" in stdout and "safeguard" in stdout
+    assert report["avf"]["cost"]["continuation_episodes"] == 0 and report["avf"]["cost"]["evaluation_episodes"] >= 30
 
 
 # -- rl-zoo3 run folders ---------------------------------------------------------------------------------------
