@@ -18,11 +18,13 @@ import os
 import shutil
 import tempfile
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
 import advgym
 from advgym.avf_model import NeuralAVF
+from advgym.dataset import default_mode
 from advgym.hashing import files_sha256, json_sha256
 
 
@@ -75,6 +77,9 @@ def load_or_fit_avf(
     advgym version; the AVF is written to a temporary directory and renamed into place, so a
     half-written AVF is never read and two evaluations can fit at once.
 
+    If the cache cannot be written (a read-only run directory, and no writable home cache), it
+    warns (``RuntimeWarning``) and returns the fitted AVF uncached, with ``path`` None.
+
     Returns:
         (the AVF, ``{"source": "cache" | "fitted", "path", "key", "fit_time_s"}``).
 
@@ -88,19 +93,44 @@ def load_or_fit_avf(
     start = time.perf_counter()
     avf = trainer.fit(dataset)
     fit_time = time.perf_counter() - start
-    root.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{key}-", dir=root))
     try:
-        avf.save(tmp)
-        try:
-            os.replace(tmp, path)
-        except OSError:  # another evaluation put the same AVF there first
-            pass
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        _store(avf, root, key)
+    except OSError as e:  # a read-only run directory and home: the fit is not lost, only not cached
+        warnings.warn(
+            f"cannot cache the fitted AVF in {root} ({e}); going on without the cache "
+            "(the next evaluation of this data fits it again)",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        return _read_back(avf, device), _info("fitted", None, key, fit_time)
     # Use the AVF as read back from disk, so a rerun (which loads it) behaves bit for bit the same.
     return NeuralAVF.load(path, device=device), _info("fitted", path, key, fit_time)
 
 
-def _info(source: str, path: Path, key: str, fit_time_s: float) -> dict[str, Any]:
-    return {"source": source, "path": str(path), "key": key, "fit_time_s": fit_time_s}
+def _store(avf: NeuralAVF, root: Path, key: str) -> None:
+    """Save ``avf`` as ``root/key`` through a temporary directory renamed into place."""
+    root.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{key}-", dir=root))
+    try:
+        os.chmod(tmp, default_mode(directory=True))  # mkdtemp makes it 0o700 whatever the umask
+        avf.save(tmp)
+        try:
+            os.replace(tmp, root / key)
+        except OSError:  # another evaluation put the same AVF there first
+            if not (root / key / "avf.json").is_file():
+                raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _read_back(avf: NeuralAVF, device: str) -> NeuralAVF:
+    """``avf`` saved and loaded again (as a cached one would be), or as it is if there is no temporary directory."""
+    try:
+        with tempfile.TemporaryDirectory(prefix="advgym-avf-") as tmp:
+            return NeuralAVF.load(avf.save(tmp), device=device)
+    except OSError:
+        return avf
+
+
+def _info(source: str, path: Path | None, key: str, fit_time_s: float) -> dict[str, Any]:
+    return {"source": source, "path": None if path is None else str(path), "key": key, "fit_time_s": fit_time_s}

@@ -27,6 +27,7 @@ import safetensors.torch
 import torch
 
 from advgym.avf_networks import DNDNetwork, MLPNetwork
+from advgym.dataset import atomic_write_bytes
 from advgym.hashing import file_sha256
 from advgym.theta import THETA_NAMES, final_theta
 from advgym.versions import versions
@@ -335,7 +336,8 @@ class NeuralAVF(AVF):
         path.mkdir(parents=True, exist_ok=True)
         weights = path / WEIGHTS_NAME
         tensors = {name: t.detach().cpu().contiguous() for name, t in self.network.state_dict().items()}
-        safetensors.torch.save_file(tensors, str(weights), metadata={"format": "pt"})
+        data = safetensors.torch.save(tensors, metadata={"format": "pt"})  # save_file makes it 0o600
+        atomic_write_bytes(weights, lambda f: f.write(data))
         meta = {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
@@ -353,7 +355,7 @@ class NeuralAVF(AVF):
             "weights": WEIGHTS_NAME,
             "weights_sha256": file_sha256(weights),
         }
-        (path / JSON_NAME).write_text(json.dumps(meta, indent=2) + "\n")
+        atomic_write_bytes(path / JSON_NAME, lambda f: f.write((json.dumps(meta, indent=2) + "\n").encode()))
         return path
 
     @classmethod

@@ -14,6 +14,7 @@ so a newcomer can read it with numpy and json alone::
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import tempfile
@@ -47,11 +48,38 @@ _DTYPES = {
 }
 
 
+def _umask() -> int:
+    """The process's umask: read from ``/proc/self/status`` where there is one, else set and restored."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)  # the portable way, not thread-safe: another thread's file may get 0o022 meanwhile
+    os.umask(mask)
+    return mask
+
+
+def default_mode(directory: bool = False) -> int:
+    """The permissions ``open`` (0o666) or ``mkdir`` (0o777) give a new file or directory under the umask.
+
+    ``tempfile`` creates its files 0o600 and directories 0o700 whatever the umask; what advgym
+    writes through them is chmod-ed to this, so another user of a shared run directory can read it.
+    """
+    return (0o777 if directory else 0o666) & ~_umask()
+
+
 def atomic_write_bytes(path: Path, write: Any) -> None:
-    """Write a file atomically: ``write(fileobj)`` into a temp file beside ``path``, fsync, rename."""
+    """Write a file atomically: ``write(fileobj)`` into a temp file beside ``path``, fsync, rename.
+
+    The file gets the permissions a plain ``open(path, "w")`` would (:func:`default_mode`).
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        with contextlib.suppress(OSError):  # a file system without permissions keeps its own
+            os.chmod(tmp, default_mode())
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()

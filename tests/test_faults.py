@@ -10,8 +10,10 @@ to resume; 130: interrupted), no traceback and no work lost.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import zipfile
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -160,3 +162,74 @@ def test_an_avf_with_a_nan_in_its_normalisation_is_one_line(
     (avf / "avf.json").write_text(json.dumps(meta))  # json writes NaN, and reads it back
     line = one_error_line(capsys, main(evaluate_args(run / "model.zip", tmp_path / "out", "--avf", str(avf))))
     assert "finite" in line and str(avf / "avf.json") in line  # and no numpy RuntimeWarning line before it
+
+
+# -- permissions and read-only places --------------------------------------------------------------
+@pytest.fixture
+def umask(request: pytest.FixtureRequest) -> Iterator[int]:
+    """Run the test under the umask ``request.param``, restoring the process's own afterwards."""
+    previous = os.umask(request.param)
+    yield request.param
+    os.umask(previous)
+
+
+def modes(root: Path) -> dict[str, int]:
+    return {str(p.relative_to(root)): p.stat().st_mode & 0o777 for p in root.rglob("*")}
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o002], indirect=True)
+def test_files_and_directories_are_written_as_the_umask_says(run: Path, tmp_path: Path, umask: int) -> None:
+    """tempfile makes files 0o600 and directories 0o700: data written through it was unreadable by the group."""
+    from advgym.avf_cache import load_or_fit_avf
+    from advgym.checkpoints import read_index, write_index
+
+    data = FailureDataset.load(run / "dataset")
+    data.save(tmp_path / "dataset")  # meta.json and a shard
+    write_index(tmp_path / "checkpoints", read_index(run / "checkpoints"))
+    load_or_fit_avf(tmp_path / "dataset", data, AVFTrainer("mlp", max_steps=20, eval_every=10, seed=0),
+                    cache_root=tmp_path / "avf-cache")  # fmt: skip
+    # An evaluation: avf/, avf-data.json, episodes.jsonl and the report.
+    assert main(evaluate_args(run / "model.zip", tmp_path / "out", "--avf", str(run / "avf"), "--mode", "search")) == 0
+    found = modes(tmp_path)
+    assert {"dataset/meta.json", "checkpoints/index.json", "out/avf-data.json", "out/avf/weights.safetensors"} <= set(
+        found
+    )
+    assert any(name.startswith("avf-cache/") and name.endswith("weights.safetensors") for name in found)
+    wrong = {name: oct(mode) for name, mode in found.items()
+             if mode != (0o777 if (tmp_path / name).is_dir() else 0o666) & ~umask}  # fmt: skip
+    assert not wrong, f"not as umask {umask:o} says: {wrong}"
+
+
+def block(path: Path) -> None:
+    """Make ``path`` impossible to create as a directory, even for root: a file stands where it would go."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("in the way\n")
+
+
+@pytest.mark.parametrize("how", ["read-only", "blocked"])
+def test_an_unwritable_avf_cache_warns_and_the_evaluation_goes_on(
+    run: Path, tmp_path: Path, how: str, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The run directory and the home cache both unwritable, --out writable: fit, warn once, evaluate."""
+    copy = copy_run(run, tmp_path / "run")
+    if how == "read-only":
+        if os.geteuid() == 0:
+            pytest.skip("root writes into read-only directories; the 'blocked' case covers it")
+        home = tmp_path / "home"
+        home.mkdir()
+        for directory in (copy, home):
+            directory.chmod(0o555)
+        monkeypatch.setenv("XDG_CACHE_HOME", str(home / ".cache"))
+    else:
+        block(copy / "avf-cache")
+        block(tmp_path / "home")
+        monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "home" / ".cache"))
+    try:
+        code = main(evaluate_args(copy / "model.zip", tmp_path / "out", "--mode", "search"))
+    finally:
+        copy.chmod(0o755)
+    err = capsys.readouterr().err
+    assert code == 0, err
+    assert "cannot cache the fitted AVF" in err and "going on without the cache" in err
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["avf"]["source"] == "fitted" and report["avf"]["path"] is None
