@@ -58,8 +58,8 @@ def _positive_float(text: str) -> float:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be positive, got {value}")
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite positive number, got {value}")
     return value
 
 
@@ -205,13 +205,25 @@ def main(argv: list[str] | None = None) -> int:
     return _run(EVALUATE, _evaluate, argv)
 
 
+def _logged_episodes(out: Path) -> int:
+    """The episodes in ``out``'s episode log so far (0 if there is none)."""
+    from advgym.evaluation import EPISODE_LOG
+
+    try:
+        with open(out / EPISODE_LOG, encoding="utf-8", errors="replace") as f:
+            return sum(1 for line in f if line.strip())
+    except OSError:
+        return 0
+
+
 def _evaluate(argv: list[str]) -> int:
     args = evaluate_parser().parse_args(argv)
     if args.ray_address is not None:
         if args.backend != "ray":
             raise UsageError("--ray-address needs --backend ray")
         os.environ["RAY_ADDRESS"] = args.ray_address  # ray.init() connects to it
-    from advgym.evaluation import EvaluationSettings, default_out_dir, evaluate, resolve_inputs
+    from advgym.evaluation import EPISODE_LOG, EvaluationSettings, default_out_dir, evaluate, resolve_inputs
+    from advgym.output_lock import output_lock
     from advgym.report import command_line, summary, write_report
 
     inputs = resolve_inputs(args.policy, env=args.env, env_config=args.env_config, data=args.data, avf=args.avf)
@@ -219,24 +231,24 @@ def _evaluate(argv: list[str]) -> int:
     command = command_line(EVALUATE, argv)
     print(f"{EVALUATE}: {inputs.policy} on {inputs.env_id}, mode {args.mode}, seed {args.seed}; output in {out}")
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # SB3/Gymnasium chatter about spaces and seeding
-            settings = EvaluationSettings(
-                mode=args.mode, episodes=args.episodes, alpha=args.alpha, arch=args.arch, workers=args.workers,
-                seed=args.seed, deterministic=args.deterministic, compare_vmc=args.compare_vmc, device=args.device,
-                backend=args.backend, continuation_episodes=args.continuation_episodes,
-            )  # fmt: skip
-            result = evaluate(inputs, out, settings, progress=args.progress)
+        with output_lock(out):  # one writer per output directory, from the first episode to the report
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)  # SB3/Gymnasium chatter about spaces and seeding
+                settings = EvaluationSettings(
+                    mode=args.mode, episodes=args.episodes, alpha=args.alpha, arch=args.arch, workers=args.workers,
+                    seed=args.seed, deterministic=args.deterministic, compare_vmc=args.compare_vmc,
+                    device=args.device, backend=args.backend, continuation_episodes=args.continuation_episodes,
+                )  # fmt: skip
+                result = evaluate(inputs, out, settings, progress=args.progress)
+            report = write_report(result, command)
     except KeyboardInterrupt:
-        log = out / "episodes.jsonl"
-        done = sum(1 for _ in open(log, encoding="utf-8")) if log.is_file() else 0
+        done = _logged_episodes(out)
+        saved = f"{done} finished episodes are saved in {out / EPISODE_LOG}" if done else "no episode had finished yet"
         print(
-            f"\n{EVALUATE}: interrupted; {done} finished episodes are saved in {log}.\n"
-            f"Run the same command again to resume where it stopped:\n  {command}",
+            f"\n{EVALUATE}: interrupted; {saved}.\nRun the same command again to resume where it stopped:\n  {command}",
             file=sys.stderr,
         )
         return 130
-    report = write_report(result, command)
     print()
     print(summary(result))
     cost = result.cost

@@ -41,6 +41,7 @@ from advgym.envs import EnvSpec, get_initial_condition_wrapper
 from advgym.episode_log import CachedEngine, EpisodeLog, context_key
 from advgym.estimators import AVFEstimator, Estimate, ProposalPlan, VMCEstimator, vmc_estimate
 from advgym.hashing import file_sha256, json_sha256
+from advgym.output_lock import output_lock
 from advgym.policies import Policy, detect_algorithm, load_policy
 from advgym.rollout import EpisodeOutcome, RolloutEngine
 from advgym.rundir import EvaluationInputs, default_out_dir, find_run_dir, resolve_inputs
@@ -105,8 +106,10 @@ class EvaluationSettings:
             raise ValueError(f"episodes must be a positive integer, got {self.episodes!r}")
         if not isinstance(self.seed, (int, np.integer)) or isinstance(self.seed, bool) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
-        if not self.alpha > 0:
-            raise ValueError(f"alpha must be positive (0.5 is variance-optimal for an exact AVF), got {self.alpha!r}")
+        if not 0 < self.alpha < float("inf"):
+            raise ValueError(
+                f"alpha must be a finite positive number (0.5 is variance-optimal for an exact AVF), got {self.alpha!r}"
+            )
         n = self.continuation_episodes
         if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 2:
             raise ValueError(f"continuation_episodes must be an integer >= 2, got {n!r}")
@@ -228,12 +231,18 @@ def evaluate(
         settings: What to run and how (default: :class:`EvaluationSettings`' defaults).
         progress: Show progress bars.
 
+    Raises:
+        OutputInUseError: another evaluation is writing to ``out_dir`` (see :mod:`advgym.output_lock`).
+
     """
-    settings = EvaluationSettings() if settings is None else settings
+    with output_lock(out_dir) as out:
+        return _evaluate(inputs, out, EvaluationSettings() if settings is None else settings, progress)
+
+
+def _evaluate(inputs: EvaluationInputs, out: Path, settings: EvaluationSettings, progress: bool) -> Evaluation:
     episodes = settings.budget(inputs.env_id)
     timings: dict[str, float] = {}
     start = time.perf_counter()
-    out = Path(out_dir)
     env = _make_env(inputs.env_id, inputs.env_config)
     wrapper = get_initial_condition_wrapper(env)
     names = tuple(wrapper.initial_condition_names)

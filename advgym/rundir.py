@@ -115,6 +115,9 @@ def resolve_inputs(
     data_dir = Path(data) if data is not None else None
     if data_dir is None and run_dir is not None and (run_dir / "dataset" / "meta.json").is_file():
         data_dir = run_dir / "dataset"
+    if data_dir is not None and data_dir.is_file():
+        hint = f"pass its directory, {data_dir.parent}" if data_dir.name == "meta.json" else "pass its directory"
+        raise NotADirectoryError(f"the data {data_dir} is a file; a dataset is a directory (meta.json, shards): {hint}")
     if data_dir is not None and not data_dir.is_dir():
         raise FileNotFoundError(f"dataset directory {data_dir} does not exist; pass the dataset/ of a training run")
     meta = read_meta(data_dir) if data_dir is not None else None

@@ -12,6 +12,10 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 import zipfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -233,3 +237,68 @@ def test_an_unwritable_avf_cache_warns_and_the_evaluation_goes_on(
     assert "cannot cache the fitted AVF" in err and "going on without the cache" in err
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert report["avf"]["source"] == "fitted" and report["avf"]["path"] is None
+
+
+# -- misleading messages ---------------------------------------------------------------------------
+def test_bad_numbers_and_paths_get_messages_about_themselves(
+    run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = evaluate_args(run / "model.zip", tmp_path / "out", "--avf", str(run / "avf"))
+    for alpha in ("inf", "nan", "-inf"):
+        line = one_error_line(capsys, main([*args, f"--alpha={alpha}"]))
+        assert "--alpha" in line and "finite positive number" in line and "floor" not in line
+    line = one_error_line(capsys, main([*args, "--data", str(run / "dataset" / "meta.json")]))
+    assert "is a file" in line and str(run / "dataset") in line and "does not exist" not in line
+    assert not (tmp_path / "out").exists()
+
+
+def test_ctrl_c_before_the_first_episode_points_to_no_missing_file(
+    run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from advgym.avf import AVFTrainer as Trainer
+
+    def interrupted_fit(*_: object, **__: object) -> None:
+        raise KeyboardInterrupt  # Ctrl-C while the AVF is being fitted
+
+    monkeypatch.setattr(Trainer, "fit", interrupted_fit)
+    copy = copy_run(run, tmp_path / "run")
+    assert main(evaluate_args(copy / "model.zip", tmp_path / "out")) == 130
+    err = capsys.readouterr().err
+    assert (
+        "no episode had finished yet" in err and "episodes.jsonl" not in err and "run the same command" in err.lower()
+    )
+    assert not (tmp_path / "out").exists()  # nothing was written there: the directory it created is gone again
+
+
+# -- concurrent runs -------------------------------------------------------------------------------
+def evaluate_process(args: list[str]) -> subprocess.Popen[str]:
+    """``advgym-evaluate args`` in a new process (its own session, so its worker processes can be found)."""
+    return subprocess.Popen([sys.executable, "-m", "advgym.cli", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)  # fmt: skip
+
+
+def wait_for(condition: object, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():  # type: ignore[operator]
+        assert time.monotonic() < deadline, f"timed out after {timeout} s waiting for {what}"
+        time.sleep(0.1)
+
+
+def test_a_second_evaluation_into_the_same_out_is_refused(
+    run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Two evaluations into one directory each ran every episode and doubled the log; now the second is refused."""
+    out = tmp_path / "out"
+    first = evaluate_process(evaluate_args(run / "model.zip", out, "--avf", str(run / "avf"), "--mode", "estimate",
+                                           "--episodes", "1000000"))  # fmt: skip
+    try:
+        lock = out / ".lock"
+        wait_for(lambda: lock.is_file() and lock.read_text().strip() == str(first.pid), 120, "the first to lock")
+        line = one_error_line(capsys, main(evaluate_args(run / "model.zip", out, "--avf", str(run / "avf"))))
+        assert f"another evaluation (process {first.pid}) is writing to {out}" in line and "--out" in line
+        os.kill(first.pid, signal.SIGKILL)  # the kernel releases a dead process's lock: no stale lock
+        first.wait(timeout=60)
+    finally:
+        first.kill()
+        first.communicate()
+    assert main(evaluate_args(run / "model.zip", out, "--avf", str(run / "avf"), "--mode", "search")) == 0
