@@ -249,6 +249,23 @@ def _header(result: Evaluation) -> list[str]:
     ]
 
 
+def _cost_and_quality(result: Evaluation) -> list[str]:
+    """The continuation's cost (when the AVF's data was made here) and the AVF quality gate's verdict.
+
+    ``advgym-evaluate`` prints the same after its summary.
+    """
+    lines = []
+    cost = result.cost
+    if cost.get("continuation_episodes"):
+        lines.append(
+            f"cost: {cost['continuation_episodes']} continuation episodes (the AVF's data: the policy under "
+            f"exploration noise) + {cost['evaluation_episodes']} evaluation episodes = {cost['total_episodes']}"
+        )
+    if result.avf_quality.get("message"):
+        lines.append(str(result.avf_quality["message"]))
+    return lines
+
+
 def summary(result: Evaluation) -> str:
     """Return the plain-text summary printed at the end of ``advgym-evaluate``."""
     return "\n".join(_header(result) + tables(result, markdown=False))
@@ -256,7 +273,8 @@ def summary(result: Evaluation) -> str:
 
 def markdown(result: Evaluation, command: str, n_failures: int, plots: list[str]) -> str:
     """``report.md``."""
-    lines = ["# advgym evaluation", "", f"`{command}`", ""] + [f"- {line}" for line in _header(result)]
+    header = _header(result) + _cost_and_quality(result)
+    lines = ["# advgym evaluation", "", f"`{command}`", ""] + [f"- {line}" for line in header]
     lines += tables(result, markdown=True)
     lines += ["", f"{n_failures} failing episodes are listed, with the command that replays each, in `failures.csv`."]
     lines += [""] + [f"![{Path(p).stem}]({Path(p).name})" for p in plots]

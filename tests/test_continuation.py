@@ -105,7 +105,7 @@ def test_evaluate_without_data_makes_continuation_data_and_counts_it(
     cost = report["avf"]["cost"]
     assert cost["continuation_episodes"] == 300 and cost["evaluation_episodes"] > 0
     assert cost["total_episodes"] == 300 + cost["evaluation_episodes"]
-    assert "300 continuation episodes" in stdout
+    assert "300 continuation episodes" in stdout and "300 continuation episodes" in (out / "report.md").read_text()
     assert FailureDataset.load(out / CONTINUATION_DIR).meta["continuation"]["episodes"] == 300
     # A rerun reuses the data and the AVF: nothing new is run.
     lines = len((out / "episodes.jsonl").read_text().splitlines())
@@ -157,7 +157,7 @@ def test_a_useless_avf_is_reported_and_the_estimate_protected(
     assert gate["decision"] == "poor" and gate["protect"] and gate["estimate"]["safeguard"]
     assert "safeguard-vmc" in report["estimates"]  # VMC beside the protected estimate
     assert report["estimates"]["safeguard-vmc"]["episodes"] == 30
-    assert "POOR" in stdout and "safeguard" in stdout
+    assert "POOR" in stdout and "safeguard" in stdout and "AVF quality: POOR" in (out / "report.md").read_text()
     assert report["avf"]["cost"]["continuation_episodes"] == 0 and report["avf"]["cost"]["evaluation_episodes"] >= 30
 
 
