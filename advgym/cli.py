@@ -3,6 +3,9 @@
 Thin by design: it parses, calls :mod:`advgym.evaluation`, :mod:`advgym.report` and
 :mod:`advgym.replay`, and prints. Bad input ends with one line ``<prog>: error: <problem>`` on
 stderr and exit code 2, never a traceback; Ctrl-C ends with exit code 130 and says how to resume.
+Exit codes of ``advgym-evaluate`` (:data:`EXIT_CODES`): 0 done; 2 bad input or an output directory
+another evaluation is writing to; 3 a worker process died or Ray did not start (the finished
+episodes are kept: run the same command again to resume); 130 interrupted.
 
     advgym-evaluate --policy runs/cartpole/model.zip
     advgym-replay --failures advgym-out/cartpole-model-both-seed0/failures.csv --row 1 --video failure.gif
@@ -22,6 +25,16 @@ import gymnasium as gym
 
 EVALUATE = "advgym-evaluate"
 REPLAY = "advgym-replay"
+EXIT_CODES = {
+    0: "done",
+    2: "bad input (a missing or corrupt file, a bad value) or an --out another evaluation is writing to: nothing ran",
+    3: "a worker process died or Ray did not start: the finished episodes are saved, run the same command again to "
+    "resume",
+    130: "interrupted (Ctrl-C): run the same command again to resume",
+}
+"""What each exit code of ``advgym-evaluate`` means (also in its ``--help``)."""
+WORKERS_LOST = 3
+"""The exit code when the episodes' worker processes died or could not start (:class:`~advgym.rollout.WorkerError`)."""
 
 
 class UsageError(Exception):
@@ -93,7 +106,9 @@ def evaluate_parser() -> argparse.ArgumentParser:
         "(Uesato et al., ICLR 2019). With a policy inside a training run directory written by "
         "advgym.AVFDataCallback, nothing else is needed.",
         epilog="Every finished episode is appended to DIR/episodes.jsonl: after Ctrl-C or a crash, run the same "
-        "command again and it continues where it stopped, with the same final result.",
+        "command again and it continues where it stopped, with the same final result. Exit codes: "
+        + "; ".join(f"{code} {meaning}" for code, meaning in EXIT_CODES.items())
+        + ".",
     )
     p.add_argument(
         "--policy", required=True, metavar="ZIP", help="SB3 .zip to evaluate (the algorithm is read from the file)"
@@ -200,7 +215,7 @@ def _run_body(prog: str, body: Any, argv: list[str]) -> int:
 
 # -- advgym-evaluate -------------------------------------------------------------------------------
 def main(argv: list[str] | None = None) -> int:
-    """``advgym-evaluate``: returns the exit code (0 done, 2 bad input, 130 interrupted)."""
+    """``advgym-evaluate``: returns the exit code (:data:`EXIT_CODES`: 0 done, 2 bad input, 3 workers lost, 130)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     return _run(EVALUATE, _evaluate, argv)
 
@@ -225,6 +240,7 @@ def _evaluate(argv: list[str]) -> int:
     from advgym.evaluation import EPISODE_LOG, EvaluationSettings, default_out_dir, evaluate, resolve_inputs
     from advgym.output_lock import output_lock
     from advgym.report import command_line, summary, write_report
+    from advgym.rollout import WorkerError
 
     inputs = resolve_inputs(args.policy, env=args.env, env_config=args.env_config, data=args.data, avf=args.avf)
     out = Path(args.out) if args.out else default_out_dir(inputs, args.mode, args.seed)
@@ -249,6 +265,12 @@ def _evaluate(argv: list[str]) -> int:
             file=sys.stderr,
         )
         return 130
+    except WorkerError as e:  # not the input's fault, and nothing finished is lost: one line and how to go on
+        done = _logged_episodes(out)
+        saved = f"the {done} finished episodes are saved in {out / EPISODE_LOG}" if done else "no episode had finished"
+        print(f"{EVALUATE}: error: {_one_line(e)}; {saved}; to resume, run the same command again: {command}",
+              file=sys.stderr)  # fmt: skip
+        return WORKERS_LOST
     print()
     print(summary(result))
     cost = result.cost

@@ -25,10 +25,31 @@ import numpy as np
 
 from advgym.policies import Policy
 
-__all__ = ["EpisodeOutcome", "Task", "episode_seeds", "one_torch_thread", "run_episode"]
+__all__ = ["EpisodeOutcome", "Task", "WorkerError", "episode_seeds", "one_torch_thread", "run_episode"]
 
 Task = tuple[int, np.ndarray, int]
 """One episode to run: ``(index, initial_condition, seed)``."""
+
+
+class WorkerError(RuntimeError):
+    """The processes running the episodes died or could not start: not an error of the policy or env.
+
+    A worker killed (out of memory, by hand) or crashed, a Ray node lost, a Ray instance that did
+    not start. Episodes that finished before it are kept (an evaluation's episode log has them), so
+    running the same evaluation again resumes.
+
+    Attributes:
+        reason: What happened, e.g. ``"a rollout worker process died (killed by SIGKILL: ...)"``.
+        episodes: ``(first, last)``: the episodes being run when it happened, if known.
+        where: What ``episodes`` number, e.g. ``"on advgym/CartPole-v0"`` (indexes of the request).
+        hint: What to do about it, or ``""``.
+
+    """
+
+    def __init__(self, reason: str, episodes: tuple[int, int] | None = None, where: str = "", hint: str = "") -> None:
+        self.reason, self.episodes, self.where, self.hint = reason, episodes, where, hint
+        span = "" if episodes is None else f" while running episodes {episodes[0]}..{episodes[1]}"
+        super().__init__(f"{reason}{span}{' ' + where if where else ''}{'; ' + hint if hint else ''}")
 
 
 @dataclass(frozen=True)

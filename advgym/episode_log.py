@@ -35,7 +35,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from advgym.hashing import json_sha256
-from advgym.rollout import EpisodeOutcome, RolloutEngine
+from advgym.rollout import EpisodeOutcome, RolloutEngine, WorkerError
 
 RunningEstimate = Callable[[np.ndarray], tuple[float, float, float]]
 """``running(failures_so_far) -> (p, ci_low, ci_high)``, shown in a phase's progress bar."""
@@ -233,6 +233,8 @@ class CachedEngine:
             while j < len(xs) and self.log.lookup(self.context, xs[j], int(seed_array[j])) is None:
                 j += 1
             block = self.engine.run(xs[i:j], seed_array[i:j])
+            # The block's episode t is the phase's episode number `first + t` (as in the log's "episode").
+            first = len(self._phase.outcomes) + 1 if self._phase is not None else i + 1
             try:
                 for outcome in block:
                     k = i + outcome.index
@@ -244,6 +246,12 @@ class CachedEngine:
                         EpisodeOutcome(k, xs[k], outcome.seed, outcome.failure, outcome.episode_return, outcome.length),
                         False,
                     )
+            except WorkerError as e:
+                if e.episodes is None:
+                    raise
+                where = f"of {self._phase.name}" if self._phase is not None else "of this run"
+                lost = (first + e.episodes[0], first + e.episodes[1])
+                raise WorkerError(e.reason, lost, where, e.hint) from e
             finally:
                 close = getattr(block, "close", None)
                 if close is not None:

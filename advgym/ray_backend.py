@@ -53,7 +53,7 @@ from pathlib import Path
 from typing import Any
 
 from advgym.envs import EnvSpec
-from advgym.episode import EpisodeOutcome, Task, one_torch_thread, run_episode
+from advgym.episode import EpisodeOutcome, Task, WorkerError, one_torch_thread, run_episode
 from advgym.policies import Policy
 
 INSTALL_HINT = "install it with pip install 'advgym[ray]', or use backend='local'"
@@ -83,6 +83,7 @@ def init_ray(address: str | None = None, workers: int | None = None) -> int:
 
     Raises:
         ImportError: if Ray is not installed.
+        WorkerError: if a local instance did not start, twice (its raylet missed the start-up deadline).
 
     """
     ray = _import_ray()
@@ -91,9 +92,36 @@ def init_ray(address: str | None = None, workers: int | None = None) -> int:
         if address is not None:
             ray.init(address=address)
         else:
+            _start_local_ray(ray, workers)
+    return int(ray.cluster_resources().get("CPU", 0))
+
+
+LOCAL_START_ATTEMPTS = 2
+"""Tries to start a local Ray instance: its raylet can miss its start-up deadline on a busy machine."""
+
+
+def _start_local_ray(ray: Any, workers: int | None) -> None:
+    """Start a private local Ray instance, once more if the first attempt fails; a ``WorkerError`` if both do."""
+    for attempt in range(1, LOCAL_START_ATTEMPTS + 1):
+        try:
             # "local": a new private instance, even if a cluster runs on this machine (that one is "auto").
             ray.init(address="local", num_cpus=workers, include_dashboard=False)
-    return int(ray.cluster_resources().get("CPU", 0))
+            return
+        except (TypeError, ValueError):  # our own arguments: not a start-up failure
+            raise
+        except Exception as e:  # e.g. "The current node timed out during startup" under load
+            problem = " ".join(str(e).split()) or type(e).__name__
+            try:
+                ray.shutdown()  # what the failed attempt started
+            except Exception:
+                pass
+            if attempt == LOCAL_START_ATTEMPTS:
+                raise WorkerError(
+                    f"Ray could not start a local instance ({attempt} attempts; last: {problem})",
+                    hint="the machine may be too busy: start one with `ray start --head` and pass --ray-address "
+                    "auto (ray_address='auto'), or use --backend local",
+                ) from e
+            warnings.warn(f"Ray did not start ({problem}); trying once more", RuntimeWarning, stacklevel=3)
 
 
 def portable_policy(policy: Policy) -> Policy:
@@ -278,10 +306,12 @@ class RayBackend:
                 self._pending.appendleft(chunk)  # re-run whole; the dead attempt returned nothing
                 return
             first, last = chunk.tasks[0][0], chunk.tasks[-1][0]
-            error = RuntimeError(
-                f"Ray workers died {chunk.attempts} times running episodes {first}..{last} (crash, out of "
-                "memory, a failing env/policy set-up or a lost node); run with backend='local', workers=1 "
-                "to see the error in this process"
+            error = WorkerError(
+                f"Ray workers died {chunk.attempts} times (crash, out of memory, a failing env/policy set-up or a "
+                "lost node)",
+                (first, last),
+                hint="run with backend='local', workers=1 (--backend local --workers 1) to see any error in the main "
+                "process",
             )
             error.__cause__ = e
             chunk.future.set_exception(error)

@@ -43,7 +43,8 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from advgym.envs import EnvLike, EnvSpec, env_name, env_spec, get_initial_condition_wrapper, make_env
-from advgym.episode import EpisodeOutcome, Task, episode_seeds, one_torch_thread, run_episode
+from advgym.episode import EpisodeOutcome, Task, WorkerError, episode_seeds, one_torch_thread, run_episode
+from advgym.parent_death import exit_with_parent
 from advgym.policies import Policy, load_policy
 from advgym.ray_backend import RayBackend
 
@@ -54,6 +55,7 @@ __all__ = [
     "ProcessBackend",
     "RolloutEngine",
     "Task",
+    "WorkerError",
     "episode_seeds",
     "run_episode",
     "run_episodes",
@@ -109,8 +111,9 @@ class InProcessBackend:
 _worker_state: tuple[Policy, gym.Env] | None = None
 
 
-def _init_worker(policy: Policy, spec: EnvSpec) -> None:
+def _init_worker(policy: Policy, spec: EnvSpec, owner_pid: int) -> None:
     global _worker_state
+    exit_with_parent(owner_pid)  # a SIGKILLed evaluation leaves no worker behind
     import advgym  # noqa: F401  (registers the advgym/* ids in this process)
 
     # Ctrl-C is the caller's to handle: it cancels the run and closes the pool.
@@ -160,7 +163,7 @@ class ProcessBackend:
                 max_workers=self.workers,
                 mp_context=context,
                 initializer=_init_worker,
-                initargs=self._initargs,
+                initargs=(*self._initargs, os.getpid()),
             )
         return self._executor
 
@@ -173,6 +176,18 @@ class ProcessBackend:
             return []
         processes = getattr(self._executor, "_processes", None) or {}
         return sorted(int(pid) for pid in processes)
+
+    def death(self) -> tuple[str, str]:
+        """How the first dead worker ended and what to do: ``("killed by SIGKILL: out of memory, ...", "")``."""
+        processes = (getattr(self._executor, "_processes", None) or {}).values()
+        codes = [p.exitcode for p in processes if p.exitcode not in (None, 0, -signal.SIGTERM)]  # SIGTERM: the pool's
+        see = "run with workers=1 (--workers 1) to see any error in the main process"
+        if not codes:
+            return "crash, out of memory or a failing env/policy set-up", see
+        if codes[0] == -signal.SIGKILL:
+            return "killed by SIGKILL: out of memory, or killed from outside", ""
+        how = f"killed by {signal.Signals(-codes[0]).name}" if codes[0] < 0 else f"exit code {codes[0]}"
+        return f"{how}: a crash in the env or policy, or in their set-up", see
 
     def close(self, timeout: float = 30.0) -> None:
         """Cancel queued chunks, let running ones finish for up to ``timeout`` s, then kill the workers."""
@@ -413,7 +428,7 @@ class RolloutEngine:
         Raises:
             ValueError: if the shapes are wrong, a seed is negative or an x lies outside the env's
                 initial-condition space (checked before any episode runs).
-            RuntimeError: if a worker process dies.
+            WorkerError: if a worker process dies (a ``RuntimeError``).
 
         """
         tasks = self._tasks(initial_conditions, list(seeds) if not isinstance(seeds, np.ndarray) else seeds)
@@ -431,12 +446,10 @@ class RolloutEngine:
                 try:
                     outcomes = future.result()
                 except BrokenProcessPool as e:
+                    how, hint = getattr(self._backend, "death", lambda: ("", ""))()
                     self._backend.close()
-                    raise RuntimeError(
-                        f"a rollout worker process died while running episodes {chunk[0][0]}..{chunk[-1][0]} "
-                        f"on {self.env_name} (crash, out of memory or a failing env/policy set-up); "
-                        "run with workers=1 to see the error in this process"
-                    ) from e
+                    reason = f"a rollout worker process died ({how})" if how else "a rollout worker process died"
+                    raise WorkerError(reason, (chunk[0][0], chunk[-1][0]), f"on {self.env_name}", hint) from e
                 for outcome in outcomes:
                     failures += outcome.failure
                     bar.update(1)

@@ -9,6 +9,7 @@ to resume; 130: interrupted), no traceback and no work lost.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -302,3 +303,166 @@ def test_a_second_evaluation_into_the_same_out_is_refused(
         first.kill()
         first.communicate()
     assert main(evaluate_args(run / "model.zip", out, "--avf", str(run / "avf"), "--mode", "search")) == 0
+
+
+# -- killed processes ------------------------------------------------------------------------------
+def test_a_killed_worker_is_one_line_exit_3_and_the_rerun_resumes(
+    run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """SIGKILL of a real rollout worker mid-phase: it was a 76-line traceback, exit 1, 'episodes 0..0'."""
+    from advgym.episode_log import EpisodeLog
+    from advgym.rollout import ProcessBackend
+
+    backends: list[ProcessBackend] = []
+    submit, append = ProcessBackend.submit, EpisodeLog.append
+
+    def recording_submit(self: ProcessBackend, tasks: list) -> object:
+        backends.append(self)
+        return submit(self, tasks)
+
+    def append_then_kill(self: EpisodeLog, *args: object, **kwargs: object) -> None:
+        append(self, *args, **kwargs)  # type: ignore[arg-type]
+        if len(self) == 5:
+            os.kill(backends[-1].worker_pids()[0], signal.SIGKILL)
+
+    monkeypatch.setattr(ProcessBackend, "submit", recording_submit)
+    monkeypatch.setattr(EpisodeLog, "append", append_then_kill)
+    out = tmp_path / "out"
+    args = evaluate_args(run / "model.zip", out, "--avf", str(run / "avf"), "--mode", "estimate", "--episodes", "2000")
+    args[args.index("--workers") + 1] = "2"
+    code = main(args)
+    err = capsys.readouterr().err
+    assert code == 3, err
+    (line,) = err.strip().splitlines()
+    assert line.startswith("advgym-evaluate: error: a rollout worker process died (killed by SIGKILL")
+    first, last = (int(n) for n in line.split(" while running episodes ")[1].split(" ")[0].split(".."))
+    assert 6 <= first <= last <= 2000 and " of estimate/avf" in line  # the phase's own episode numbers
+    logged = [json.loads(entry) for entry in (out / "episodes.jsonl").read_text().splitlines()]
+    assert f"the {len(logged)} finished episodes are saved" in line and "run the same command again" in line
+    assert line.endswith("--out " + str(out) + " --mode estimate --episodes 2000") or str(out) in line
+    assert max(e["episode"] for e in logged) < first  # nothing at or after the lost episodes was logged
+    # Run again, as it says: the logged episodes are not run again.
+    monkeypatch.setattr(EpisodeLog, "append", append)
+    assert main(args) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["episodes"]["resumed_from_log"] == len(logged) and report["estimates"]["avf"]["episodes"] == 2000
+    keys = [(e["initial_condition"], e["seed"]) for e in map(json.loads, (out / "episodes.jsonl").open())]
+    assert len(keys) == len({(tuple(x), s) for x, s in keys})  # no episode logged twice
+
+
+def descendants(pid: int) -> set[int]:
+    """Every process below ``pid`` (read from /proc): its children, theirs, and so on."""
+    parents = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                parents[int(entry.name)] = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                pass
+    found, frontier = set(), {pid}
+    while frontier:
+        frontier = {child for child, parent in parents.items() if parent in frontier} - found
+        found |= frontier
+    return found
+
+
+def running(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+ENGINE_FOREVER = """
+import sys
+import numpy as np
+from advgym.rollout import RolloutEngine
+from advgym.wrappers.synthetic import ConstantActionPolicy
+
+with RolloutEngine(ConstantActionPolicy(0), "advgym/Synthetic-v0", workers=2, progress=False, chunk_size=1) as engine:
+    xs, seeds = np.full((200, 2), 0.5), np.arange(200)
+    list(engine.run(xs, seeds))
+    print(*engine.backend.worker_pids(), flush=True)
+    while True:
+        list(engine.run(xs, seeds))
+"""
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process tree from /proc")
+def test_sigkill_of_the_main_process_leaves_no_orphans() -> None:
+    """Its workers, fork server and resource tracker stayed alive (≈ 1 GB each killed run, 13 minutes later)."""
+    parent = subprocess.Popen([sys.executable, "-c", ENGINE_FOREVER], stdout=subprocess.PIPE, text=True)
+    children: set[int] = set()
+    try:
+        assert parent.stdout is not None
+        workers = {int(pid) for pid in parent.stdout.readline().split()}
+        children = descendants(parent.pid)
+        assert len(workers) == 2 and workers <= children and len(children) >= 4  # + fork server, resource tracker
+        parent.kill()
+        parent.wait(timeout=30)
+        wait_for(lambda: not any(running(pid) for pid in children), 10, "the workers to exit")
+    finally:
+        parent.kill()
+        for pid in children:  # leave nothing behind, even when the test fails
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+
+
+# -- Ray -------------------------------------------------------------------------------------------
+class FakeRay:
+    """Just enough of ``ray`` to start an instance that fails ``failures`` times, and to build a backend."""
+
+    def __init__(self, failures: int, cpus: int = 7) -> None:
+        self.failures, self.cpus, self.inits, self.shutdowns, self.initialized = failures, cpus, 0, 0, False
+
+    def is_initialized(self) -> bool:
+        return self.initialized
+
+    def init(self, **kwargs: object) -> None:
+        self.inits += 1
+        if self.inits <= self.failures:  # what ray.init raised under load (ray/_private/node.py)
+            raise Exception("The current node timed out during startup. This could happen because some of the "
+                            "raylet failed to startup or the GCS has become overloaded.")  # fmt: skip
+        self.initialized = True
+
+    def shutdown(self) -> None:
+        self.shutdowns += 1
+
+    def cluster_resources(self) -> dict[str, float]:
+        return {"CPU": float(self.cpus)}
+
+    def put(self, value: object) -> object:
+        return value
+
+    def remote(self, **kwargs: object) -> object:
+        return lambda cls: cls
+
+
+def test_a_raylet_that_misses_its_start_up_deadline_is_retried_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    from advgym.wrappers.synthetic import ConstantActionPolicy
+
+    from advgym import ray_backend
+    from advgym.rollout import RolloutEngine
+
+    ray = FakeRay(failures=1, cpus=7)
+    monkeypatch.setattr(ray_backend, "_import_ray", lambda: ray)
+    with pytest.warns(RuntimeWarning, match="trying once more"):
+        engine = RolloutEngine(ConstantActionPolicy(0), ENV_ID, backend="ray", progress=False)
+    assert (ray.inits, ray.shutdowns) == (2, 1)
+    assert engine.workers == 7 != os.cpu_count()  # workers=None with Ray: the cluster's CPUs, not this machine's
+
+
+def test_a_ray_that_does_not_start_is_one_line_exit_3(
+    run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from advgym import ray_backend
+
+    monkeypatch.setattr(ray_backend, "_import_ray", lambda: FakeRay(failures=2))
+    args = evaluate_args(run / "model.zip", tmp_path / "out", "--avf", str(run / "avf"), "--backend", "ray")
+    code = main(args)
+    err = capsys.readouterr().err
+    assert code == 3, err
+    line = err.strip().splitlines()[-1]  # after the one-line warning of the first attempt
+    assert line.startswith("advgym-evaluate: error: Ray could not start a local instance (2 attempts")
+    assert "timed out during startup" in line and "ray start --head" in line and "run the same command again" in line
+    assert len(err.strip().splitlines()) == 2 and "warning: Ray did not start" in err

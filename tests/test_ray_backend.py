@@ -162,7 +162,7 @@ def test_crashing_chunk_gives_up_and_user_errors_pass_through(ray_instance) -> N
     with RolloutEngine(ScriptedFaultPolicy(), ENV_ID, workers=1, progress=False, backend="ray") as engine:
         assert engine.backend.max_attempts == 3
         assert [o.seed for o in engine.run(x, [0])] == [0]
-        with pytest.raises(RuntimeError, match=r"Ray workers died 3 times running episodes 0\.\.0"):
+        with pytest.raises(RuntimeError, match=r"Ray workers died 3 times .* episodes 0\.\.0"):
             list(engine.run(x, [1]))
         with pytest.raises(ValueError, match="cannot act in episode 2"):
             list(engine.run(x, [2]))
