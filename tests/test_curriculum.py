@@ -22,7 +22,7 @@ from stable_baselines3 import DQN, PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import DummyVecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 import advgym  # noqa: F401  (registers the advgym/* ids)
 from advgym import AVF, AVFCurriculumCallback, AVFDataCallback, FailureDataset, make_training_env
@@ -41,7 +41,8 @@ TINY = {"net_arch": [8]}
 
 
 def _ppo(env: Any, **kwargs: Any) -> PPO:
-    return PPO("MlpPolicy", env, n_steps=16, batch_size=64, n_epochs=1, policy_kwargs=dict(TINY), seed=0, **kwargs)
+    settings = {"n_steps": 16, "batch_size": 64, "n_epochs": 1, **kwargs}
+    return PPO("MlpPolicy", env, policy_kwargs=dict(TINY), seed=0, **settings)
 
 
 def _synthetic_env() -> Any:
@@ -256,3 +257,21 @@ def test_bad_arguments_and_double_registration_are_refused(tmp_path: Path) -> No
     model = _ppo(_synthetic_env())
     with pytest.raises(ValueError, match="pass it to AVFCurriculumCallback only"):
         model.learn(256, callback=CallbackList([AVFCurriculumCallback(data), data]))
+
+
+def test_subprocess_sub_envs_get_fresh_proposals(tmp_path: Path) -> None:
+    # SubprocVecEnv pickles env_method's arguments: a generator passed as is would be copied, never
+    # advanced, and every rejection-sampling batch would repeat the last one.
+    env = make_training_env(SYNTHETIC, n_envs=2, seed=0, env_kwargs=SYNTHETIC_KWARGS, vec_env_cls=SubprocVecEnv)
+    try:
+        model = _ppo(env, batch_size=32)
+        callback = AVFCurriculumCallback(
+            tmp_path / "run", beta=BETA, refit_every=200, min_failures=5, proposals_per_draw=8, seed=0
+        )
+        model.learn(800, callback=callback)
+    finally:
+        env.close()
+    ds = FailureDataset.load(tmp_path / "run" / "dataset")
+    proposals = ds.x[ds.source == 1]
+    assert len(proposals) > 50
+    assert len(np.unique(proposals, axis=0)) == len(proposals)
