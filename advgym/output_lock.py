@@ -66,7 +66,13 @@ def output_lock(directory: str | os.PathLike[str]) -> Iterator[Path]:
             yield path
             return
         created = not path.exists()
-        path.mkdir(parents=True, exist_ok=True)
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+        except (FileExistsError, NotADirectoryError) as e:  # a file where the directory (or a parent) would go
+            blocker = next((q for q in (path, *path.parents) if q.exists() and not q.is_dir()), path)
+            raise NotADirectoryError(
+                f"cannot make the output directory {path}: {blocker} is a file; choose another output directory"
+            ) from e
         fd = _acquire(path)
         try:
             yield path

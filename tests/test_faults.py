@@ -251,6 +251,10 @@ def test_bad_numbers_and_paths_get_messages_about_themselves(
     line = one_error_line(capsys, main([*args, "--data", str(run / "dataset" / "meta.json")]))
     assert "is a file" in line and str(run / "dataset") in line and "does not exist" not in line
     assert not (tmp_path / "out").exists()
+    block(tmp_path / "file")
+    for out in (tmp_path / "file", tmp_path / "file" / "out"):
+        line = one_error_line(capsys, main([*args, "--out", str(out)]))
+        assert f"cannot make the output directory {out}: {tmp_path / 'file'} is a file" in line
 
 
 def test_ctrl_c_before_the_first_episode_points_to_no_missing_file(
