@@ -102,6 +102,10 @@ class ProposalPlan:
     normalizer_variance: float
     normalizer_samples: int
     proposal_draws: int
+    floor_mass: float | None = None
+    """Share of the normaliser draws at the floor, h = h_min: P_X's mass where the AVF is below its floor."""
+    normalizer_min_acceptance: float | None = None
+    """The smallest h among the normaliser draws (the certified bound's range is 1 / this)."""
 
     def estimate(self, failure: np.ndarray, confidence: float = 0.95) -> Estimate:
         """:func:`importance_sampling_estimate` from the outcomes C_t of the first ``len(failure)`` planned episodes.
@@ -121,6 +125,8 @@ class ProposalPlan:
             confidence=confidence,
             normalizer_samples=self.normalizer_samples,
             proposal_draws=self.proposal_draws if complete else None,
+            floor_mass=self.floor_mass,
+            normalizer_min_acceptance=self.normalizer_min_acceptance,
         )
 
 
@@ -277,11 +283,16 @@ class AVFEstimator:
     rather than mix in P_X (Hesterberg 1995) because a mixture's weight depends on Z non-linearly,
     and the plug-in Ẑ would then bias p̂. α = 1/2 is variance-optimal when f = f* (Prop. 3.2).
 
-    The interval (:func:`importance_sampling_estimate`) is asymptotic. Where f under-rates part of
-    the failure region, failures there are rare under q and carry large weights, and until some are
-    seen the interval is too narrow: on Synthetic-v0 with an AVF bump three radii off the truth it
-    covered 80% at T = 100 and ≈ 90% at T = 1000 (≥ 96% for the exact, a blurred and a constant
-    AVF). The ``warnings`` flag few effective failures and dominant weights.
+    Two upper ends (:func:`importance_sampling_estimate`). The headline interval [ci_low, ci_high]
+    allows for failures the AVF under-rates (rare under q, heavy, mostly unseen) through its "one
+    more failure" — up to 5× the heaviest failure seen, and below the AVF's floor what its
+    calibration trend allows — and so rests on the AVF covering the failure regions
+    (``Estimate.assumption``); it covers p in ≥ 95 % of trials on every committed agent's pool and
+    on Synthetic-v0 with an exact, a blurred, a misplaced and a constant AVF
+    (``benchmarks/results/coverage.md``), but not where the AVF misses a failure mode entirely.
+    ``certified_high`` (:func:`~advgym.estimates.certified_upper_bound`, a betting bound on the
+    weights the floor bounds) holds for any AVF at any T, and is wide when failures are rare. The
+    ``warnings`` flag few effective failures and dominant weights.
 
     Args:
         avf: Any object with ``predict(x, theta=None)`` returning probabilities in [0, 1].
@@ -370,12 +381,14 @@ class AVFEstimator:
         )
         m = self.normalizer_samples or self.default_normalizer_samples(h(f_pilot), episodes)
         rng, total, total_sq, done = np.random.default_rng([seed, _NORMALIZER_STREAM]), 0.0, 0.0, 0
+        floor, lowest, h_min = 0, 1.0, h.min_acceptance
         while done < m:
             hv = h(self._f(score, sample(min(self.batch_size, m - done), rng)))
             total, total_sq, done = total + float(hv.sum()), total_sq + float((hv * hv).sum()), done + len(hv)
+            floor, lowest = floor + int(np.sum(hv <= h_min * (1 + 1e-9))), min(lowest, float(hv.min()))
         z = total / m
         var_z = max(total_sq / m - z * z, 0.0) / max(m - 1, 1)  # sample variance of h, over m
-        return ProposalPlan(items, acceptance, h, z, var_z, m, draws)
+        return ProposalPlan(items, acceptance, h, z, var_z, m, draws, floor / m, lowest)
 
     def run(
         self,

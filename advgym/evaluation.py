@@ -439,4 +439,4 @@ def _select(
             result.selection_vmc[name] = vmc
         result.timings[f"select/{name}_s"] = time.perf_counter() - t
         results.append(SelectionResult(0, i, path, theta, estimate))
-    result.selection = rank(results)
+    result.selection = rank(results, seed=settings.seed)

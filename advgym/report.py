@@ -201,13 +201,20 @@ def tables(result: Evaluation, markdown: bool) -> list[str]:
         conf = round(100 * next(iter(result.estimates.values())).confidence)
         lines += _title("Risk estimation: failure probability p", markdown)
         rows = [
-            [name, f"{e.p:.4g}", _ci(e), f"{e.std_error:.2g}", str(e.episodes), str(e.failures),
+            [name, f"{e.p:.4g}", _ci(e), "" if e.certified_high is None else f"{e.certified_high:.3g}",
+             f"{e.std_error:.2g}", str(e.episodes), str(e.failures),
              "" if e.effective_sample_size is None else f"{e.effective_sample_size:.0f}"]
             for name, e in result.estimates.items()
         ]  # fmt: skip
-        lines += table(["estimator", "p", f"{conf}% CI", "std err", "episodes", "failures", "ESS"], rows)
+        lines += table(["estimator", "p", f"{conf}% CI", f"certified {conf}% bound", "std err", "episodes",
+                        "failures", "ESS"], rows)  # fmt: skip
+        bullet = "- " if markdown else "  "
+        lines.append(f"{bullet}certified bound: p ≤ it with {conf}% confidence whatever the AVF; wide when failures "
+                     "are rare (with none seen ≈ the largest weight × VMC's rule of three)")  # fmt: skip
         for name, e in result.estimates.items():
-            lines += [f"{'- ' if markdown else '  '}{name}: {w}" for w in e.warnings]
+            if e.assumption:
+                lines.append(f"{bullet}{name}: the {conf}% CI {e.assumption}")
+            lines += [f"{bullet}{name}: {w}" for w in e.warnings]
     if result.selection:
         lines += _title("Checkpoint ranking, most reliable first", markdown)
         rows = []
@@ -215,10 +222,16 @@ def tables(result: Evaluation, markdown: bool) -> list[str]:
             name = Path(s.policy).name.removesuffix(".zip")
             progress = "final" if s.theta is None else f"{float(theta_column(s.theta, THETA_NAMES, 'progress')):g}"
             vmc = result.selection_vmc.get(name)
-            rows.append([str(s.rank), name, progress, f"{s.estimate.p:.4g}", _ci(s.estimate),
+            certified = s.estimate.certified_high
+            tied = f" (tied with {len(s.tied) - 1})" if len(s.tied) > 1 else ""
+            rows.append([f"{s.rank}{tied}", name, progress, f"{s.estimate.p:.4g}", _ci(s.estimate),
+                         "" if certified is None else f"{certified:.3g}",
                          f"{s.estimate.failures}/{s.estimate.episodes}",
                          "" if vmc is None else f"{vmc.p:.3g} {_ci(vmc)}"])  # fmt: skip
-        lines += table(["rank", "checkpoint", "progress", "p (AVF)", "95% CI", "failures", "VMC"], rows)
+        lines += table(["rank", "checkpoint", "progress", "p (AVF)", "95% CI", "certified bound", "failures", "VMC"],
+                       rows)  # fmt: skip
+        lines.append(f"{'- ' if markdown else '  '}ranked by the certified bound, smallest first; ties in an order "
+                     "drawn from the seed")  # fmt: skip
     return lines
 
 

@@ -95,6 +95,7 @@ def test_end_to_end_files_and_numbers(evaluation: tuple[Path, list[str], str], r
     assert set(report["estimates"]) == {"avf", "vmc"}
     for est in report["estimates"].values():
         assert 0.0 <= est["ci_low"] <= est["p"] <= est["ci_high"] <= 1.0
+        assert 0.0 < est["certified_high"] <= 1.0
         assert est["episodes"] == EPISODES
         running = est["running"]
         assert running["episodes"][-1] == EPISODES
@@ -109,6 +110,7 @@ def test_end_to_end_files_and_numbers(evaluation: tuple[Path, list[str], str], r
     )
     md = (out / "report.md").read_text()
     assert "| avf |" in md and "Risk estimation" in md and "seed 3" in md
+    assert "certified 95% bound" in md and "avf: the 95% CI assumes the AVF covers the failure regions" in md
 
 
 # Synthetic-v0 with both actions scaled 1: any agent fails with probability f*(x) at x, so with a disc
@@ -326,7 +328,9 @@ def test_select_ranks_the_run_checkpoints(
     ranking = report["selection"]
     assert len(ranking) == len(index) + 1  # the checkpoints and model.zip, which the index does not list
     assert sorted(r["rank"] for r in ranking) == list(range(1, len(ranking) + 1))
-    assert [r["p"] for r in sorted(ranking, key=lambda r: r["rank"])] == sorted(r["p"] for r in ranking)
+    # Ranked by the certified upper bound on p (selection.rank), smallest first.
+    bounds = [r["certified_high"] for r in sorted(ranking, key=lambda r: r["rank"])]
+    assert bounds == sorted(bounds) and all(r["index"] in r["tied"] for r in ranking)
     progress = {Path(e["path"]).stem: e["progress"] for e in index}
     for r in ranking:
         assert 0.0 <= r["ci_low"] <= r["p"] <= r["ci_high"] <= 1.0 and r["episodes"] == 8

@@ -9,7 +9,7 @@ from the same R trials (relative error ≈ 1/√(2R)); we allow 4σ/√R, a fals
 for an unbiased estimator. Coverage: if an interval covered exactly 95%, the number of covering
 trials out of R = 500 would be Binomial(500, 0.95), standard deviation 0.97 percentage points, so
 demanding ≥ 93% (2 standard deviations below nominal) fails an exact 95% interval 2% of the time and
-a conservative one far less often.
+a conservative one far less often; with R = 200, sd 1.54 points, 2 sd below nominal is 92%.
 """
 
 from __future__ import annotations
@@ -22,6 +22,8 @@ from advgym.wrappers.synthetic import ConstantActionPolicy, SyntheticScenario
 from scipy import integrate, stats
 
 import advgym  # noqa: F401
+from advgym.bounds import betting_upper_bound
+from advgym.estimates import AVF_INTERVAL_ASSUMPTION, certified_upper_bound, floor_rate_upper
 from advgym.estimators import (
     AVFEstimator,
     VMCEstimator,
@@ -77,12 +79,14 @@ def default_trials(name):
     return avf_trials(avf, trials=500, episodes=100, normalizer_samples=20_000, pilot_samples=5000)
 
 
-def check_unbiased_and_covering(estimates, min_coverage=0.93):
+def check_unbiased_and_covering(estimates, min_coverage=0.93, p=P):
     p_hat = np.array([e.p for e in estimates])
-    assert abs(p_hat.mean() - P) < 4 * p_hat.std(ddof=1) / np.sqrt(len(p_hat))
-    coverage = np.mean([e.ci_low <= P <= e.ci_high for e in estimates])
+    assert abs(p_hat.mean() - p) < 4 * p_hat.std(ddof=1) / np.sqrt(len(p_hat))
+    coverage = np.mean([e.ci_low <= p <= e.ci_high for e in estimates])
     if min_coverage is not None:
         assert coverage >= min_coverage
+        # The certified bound is one-sided at the same level: the same tolerance applies.
+        assert np.mean([p <= e.certified_high for e in estimates]) >= min_coverage
     return p_hat, coverage
 
 
@@ -139,9 +143,12 @@ def test_rejection_sampler_draws_from_q():
 
 
 # -- the AVF estimator: bias and coverage --------------------------------------------------------------
-@pytest.mark.parametrize("name", ["exact", "blurred", "constant"])
+@pytest.mark.parametrize("name", ["exact", "blurred", "constant", "misplaced"])
 def test_avf_estimator_is_unbiased_and_its_intervals_cover(name):
+    # The misplaced AVF puts the true failures below its floor: the interval allows for them through
+    # the floor's P_X mass and the AVF's calibration trend, so it covers too (wide: ≈ 500 p at T = 100).
     check_unbiased_and_covering(default_trials(name))
+    assert all(e.assumption == AVF_INTERVAL_ASSUMPTION for e in default_trials(name))
 
 
 def test_avf_estimator_with_the_exact_avf_beats_vmc():
@@ -153,20 +160,71 @@ def test_avf_estimator_with_the_exact_avf_beats_vmc():
     assert np.median([e.failure_effective_sample_size for e in estimates]) > 10
 
 
-def test_avf_estimator_is_unbiased_for_a_misplaced_avf():
-    estimates = default_trials("misplaced")
-    check_unbiased_and_covering(estimates, min_coverage=None)
+def test_avf_estimator_warns_about_a_misplaced_avf():
     # Its failures carry very uneven weights, and the estimator says so.
-    assert np.mean([bool(e.warnings) for e in estimates]) > 0.5
+    assert np.mean([bool(e.warnings) for e in default_trials("misplaced")]) > 0.5
+
+
+# A second failure mode at (0.25, 0.25), worth 30% of p, that the exact AVF of the main one does not know:
+# the proposal meets it only through the floor, so its failures are rarely seen at T = 1000.
+_SIDE = SyntheticScenario(center=(0.25, 0.25), radius=0.0165 * np.sqrt(0.43), width=0.004 * np.sqrt(0.43))
+P_TWO_MODES = P + _SIDE.true_failure_probability()
+
+
+def test_certified_bound_holds_for_an_avf_that_misses_a_failure_region_entirely():
+    estimator = AVFEstimator(EXACT, normalizer_samples=20_000, pilot_samples=5000)
+    estimates = []
+    for trial in range(200):
+        plan = estimator.plan(ENV.sample_initial_conditions, EXACT.predict, 1000, seed=trial)
+        u = np.array([np.random.default_rng(int(s)).random() for s in episode_seeds(trial, 1000)])
+        f = ENV.failure_probability(plan.initial_conditions) + _SIDE.failure_probability(plan.initial_conditions)
+        estimates.append(plan.estimate(u < f))
+    assert _SIDE.true_failure_probability() / P_TWO_MODES == pytest.approx(0.3, abs=0.01)
+    # Unbiased still (the floor keeps the missed mode in q's support) ...
+    _, coverage = check_unbiased_and_covering(estimates, min_coverage=None, p=P_TWO_MODES)
+    # ... but the headline interval's assumption fails: it misses p most of the time, from below.
+    assert coverage < 0.6 and np.mean([e.ci_high < P_TWO_MODES for e in estimates]) > 0.4
+    # The certified bound assumes nothing about where failures are: Binomial(200, 0.95) has sd 1.5
+    # points, so 92% is 2 sd below nominal.
+    assert np.mean([P_TWO_MODES <= e.certified_high for e in estimates]) >= 0.92
+
+
+def test_certified_bound_arithmetic():
+    # No failures: the betting bound on y = C h_min / h = 0, scaled by Z / h_min (exact Z: all of δ to it).
+    h = np.full(500, 0.5)
+    bound = certified_upper_bound(np.zeros(500, bool), h, 0.2, min_acceptance=0.01)
+    assert bound == pytest.approx(0.2 / 0.01 * betting_upper_bound(np.zeros(500), 0.05))
+    # ≈ w_max × the rule of three: wide in the rare regime, as documented.
+    assert 20 * np.log(20) / 500 < bound < 20 * 1.05 * np.log(20) / (0.9 * 500)
+    # With an estimated Z it is larger (0.1 δ goes to Z's empirical-Bernstein bound).
+    assert certified_upper_bound(np.zeros(500, bool), h, 0.2, 1e-6, min_acceptance=0.01,
+                                 normalizer_samples=100_000) > bound  # fmt: skip
+    # Normaliser draws that never reached the floor shrink the range to 1 / (their smallest h).
+    narrow = certified_upper_bound(np.zeros(500, bool), h, 0.2, 1e-6, min_acceptance=0.01,
+                                   normalizer_samples=100_000, normalizer_min_acceptance=0.1)  # fmt: skip
+    assert narrow < 0.15 * bound
+    # No floor, no finite bound.
+    assert certified_upper_bound(np.zeros(5, bool), np.ones(5), 1.0, min_acceptance=0.0) == 1.0
+    # VMC: the one-sided exact bound.
+    assert vmc_estimate(np.zeros(1000, bool)).certified_high == pytest.approx(1 - 0.05 ** (1 / 1000))
+
+
+def test_floor_rate_follows_the_avfs_calibration_trend():
+    rng = np.random.default_rng(0)
+    h = np.exp(rng.uniform(np.log(0.01), 0.0, 5000))  # acceptances spread over two decades above the floor
+    sharp = rng.random(5000) < h**2  # failure rate falls as h²: the floor's rate is ~1e-6
+    flat = rng.random(5000) < 0.05  # no trend: the floor fails as often as anywhere
+    assert floor_rate_upper(sharp, h, 0.001) < 1e-3
+    assert 0.04 < floor_rate_upper(flat, h, 0.001) < 0.2
+    assert floor_rate_upper(np.zeros(5000, bool), h, 0.001) == 1.0  # no failure, no trend: assume nothing
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("avf", [EXACT, BLURRED, CONSTANT, MISPLACED], ids=["exact", "blurred", "constant", "wrong"])
 def test_avf_estimator_unbiased_and_covering_many_trials(avf):
-    # Bin(1000, 0.95) has sd 0.69 points: 93.5% is 2.2 sd below nominal. The misplaced AVF's interval
-    # is asymptotic and under-covers at this budget (measured ≈ 0.90 at T = 1000): checked for bias only.
+    # Bin(1000, 0.95) has sd 0.69 points: 93.5% is 2.2 sd below nominal.
     estimates = avf_trials(avf, trials=1000, episodes=1000, normalizer_samples=200_000)
-    check_unbiased_and_covering(estimates, min_coverage=None if avf is MISPLACED else 0.935)
+    check_unbiased_and_covering(estimates, min_coverage=0.935)
 
 
 # -- the AVF estimator: arrays, diagnostics ------------------------------------------------------------
@@ -203,6 +261,7 @@ def test_estimate_to_dict_is_json():
     est = avf_trials(EXACT, trials=1, episodes=50, normalizer_samples=10_000)[0]
     d = json.loads(json.dumps(est.to_dict()))
     assert d["p"] == est.p and d["method"] == "avf" and d["proposal_draws"] > 50
+    assert d["certified_high"] == est.certified_high > 0 and d["assumption"] == AVF_INTERVAL_ASSUMPTION
 
 
 def test_estimators_run_on_any_sampler_and_evaluator_and_are_unbiased_on_a_finite_p_x():

@@ -9,7 +9,9 @@ import pytest
 from advgym.wrappers.synthetic import ConstantActionPolicy, SyntheticScenario
 
 import advgym  # noqa: F401
-from advgym.selection import SelectionResult, checkpoints_from_index, select_most_reliable
+from advgym.estimates import vmc_estimate
+from advgym.estimators import AVFEstimator
+from advgym.selection import SelectionResult, checkpoints_from_index, fresh_seed, rank, select_most_reliable
 
 ENV = SyntheticScenario()  # action_scales (1, 0.5, 0.25, 0.1)
 AGENTS = [ConstantActionPolicy(a) for a in range(4)]
@@ -26,7 +28,8 @@ class AgentAwareAVF:
 
 def test_ranks_agents_by_avf_estimated_failure_probability():
     ranking = select_most_reliable(AGENTS, AgentAwareAVF(), "advgym/Synthetic-v0", episodes=300,
-                                   thetas=[[a] for a in range(4)], seed=1, workers=1, progress=False)  # fmt: skip
+                                   thetas=[[a] for a in range(4)], seed=1, workers=1, progress=False,
+                                   reestimate=False)  # fmt: skip
     # Adjacent agents differ by 2-2.5× in p; with the exact AVF the estimates' relative standard
     # error at 300 episodes is ≈ 8% (test_estimators), so the order is recovered with room to spare.
     assert [r.index for r in ranking] == [3, 2, 1, 0]
@@ -38,13 +41,63 @@ def test_ranks_agents_by_avf_estimated_failure_probability():
     assert json.loads(json.dumps(ranking[0].to_dict()))["theta"] == [3.0]
 
 
-def test_vmc_ranking_breaks_ties_by_the_upper_bound_then_order():
-    ranking = select_most_reliable(AGENTS[::-1], None, "advgym/Synthetic-v0", episodes=200, seed=0, workers=1,
-                                   progress=False)  # fmt: skip
-    zero = [r for r in ranking if r.estimate.failures == 0]
-    assert len(zero) >= 2  # 200 episodes at p ≤ 1e-3: VMC cannot tell these agents apart
-    assert [r.index for r in zero] == sorted(r.index for r in zero)
-    assert all(r.estimate.method == "vmc" for r in ranking)
+def _result(index, failures, episodes=200):
+    return SelectionResult(0, index, f"ckpt-{index}", None, vmc_estimate(np.arange(episodes) < failures))
+
+
+def test_rank_orders_by_the_upper_bound_and_draws_the_order_of_ties_from_the_seed():
+    # Indices 0-2 have no failure in 200 episodes (the same Clopper–Pearson upper end), 3 has one.
+    results = [_result(0, 0), _result(1, 0), _result(2, 0), _result(3, 1)]
+    firsts = set()
+    for seed in range(20):
+        ranking = rank(results, seed=seed)
+        assert [r.rank for r in ranking] == [1, 2, 3, 4]
+        assert ranking[-1].index == 3 and ranking[-1].tied == [3]
+        assert all(r.tied == [0, 1, 2] for r in ranking[:3])
+        assert [r.index for r in rank(results, seed=seed)] == [r.index for r in ranking]  # the seed fixes it
+        firsts.add(ranking[0].index)
+    # Each tied index comes first with probability 1/3: all three appear in 20 draws unless an event of
+    # probability 3 (2/3)^20 < 1e-3 happened (the seeds are fixed, so the test is deterministic anyway).
+    assert firsts == {0, 1, 2}
+    with pytest.raises(ValueError, match="ranking"):
+        rank(results, by="median")
+
+
+def test_the_earliest_of_several_zero_failure_checkpoints_is_the_worst():
+    # Checkpoints in training order, each more reliable than the one before: p = 1e-3, 5e-4, 2.5e-4, 1e-4.
+    # With 100 VMC episodes each, none fails (seed 0; P(no failure at all) ≈ 0.82): the data cannot
+    # tell them apart. Sorting by p̂ and then input order picked the first, the worst; now they are
+    # a tied set in a seeded random order.
+    ranking = select_most_reliable(AGENTS, None, "advgym/Synthetic-v0", episodes=100, seed=0, workers=1,
+                                   progress=False, reestimate=False)  # fmt: skip
+    assert all(r.estimate.failures == 0 for r in ranking)
+    assert all(r.tied == [0, 1, 2, 3] for r in ranking)
+    chosen = {select_most_reliable(AGENTS, None, "advgym/Synthetic-v0", episodes=100, seed=s, workers=1,
+                                   progress=False, reestimate=False)[0].index for s in range(6)}  # fmt: skip
+    assert len(chosen) >= 2  # not always the earliest
+    # The AVF estimator, queried at each checkpoint's θ, finds the weak ones' failures and separates them.
+    ranking = select_most_reliable(AGENTS, AgentAwareAVF(), "advgym/Synthetic-v0", episodes=300,
+                                   thetas=[[a] for a in range(4)], seed=1, workers=1, progress=False)  # fmt: skip
+    assert ranking[0].index == 3 and ranking[-1].index == 0 and ranking[0].tied == [3]
+
+
+def test_the_chosen_policy_is_estimated_again_on_fresh_episodes():
+    ranking = select_most_reliable(AGENTS, AgentAwareAVF(), "advgym/Synthetic-v0", episodes=200,
+                                   thetas=[[a] for a in range(4)], seed=2, workers=1, progress=False,
+                                   reestimate_episodes=300)  # fmt: skip
+    best = ranking[0]
+    again = best.reestimate
+    assert again is not None and again.episodes == 300 and again.method == "avf"
+    assert all(r.reestimate is None for r in ranking[1:])
+    assert fresh_seed(2) != 2
+    # The re-estimate is the estimator's own run at the fresh seed: nothing of the ranking's draws is reused.
+    direct = AVFEstimator(AgentAwareAVF()).estimate(best.policy, "advgym/Synthetic-v0", episodes=300,
+                                                    seed=fresh_seed(2), theta=best.theta, workers=1,
+                                                    progress=False)  # fmt: skip
+    assert again.p == direct.p and again.failures == direct.failures
+    # Its 95 % interval holds the true p (a 1-in-20 event otherwise, fixed seed).
+    assert again.ci_low <= TRUE_P[best.index] <= again.ci_high
+    assert json.loads(json.dumps(best.to_dict()))["reestimate"]["episodes"] == 300
 
 
 def test_reads_checkpoints_and_thetas_from_the_callbacks_index(tmp_path):
