@@ -63,7 +63,7 @@ class Estimate:
     warnings: list[str] = field(default_factory=list)
     certified_high: float | None = None
     """An upper bound on p that holds with probability ≥ ``confidence`` for any AVF at this T, with no
-    asymptotics (:func:`certified_upper_bound`; VMC: the one-sided Clopper–Pearson bound). Wide when
+    asymptotics (:func:`certified_upper_bound`; VMC: the Clopper–Pearson upper end). Wide when
     failures are rare: with none seen it is ≈ w_max × VMC's rule of three."""
     assumption: str | None = None
     """What the headline interval [ci_low, ci_high] rests on, in one line (None: nothing beyond
@@ -101,8 +101,8 @@ def vmc_estimate(failure: np.ndarray, confidence: float = 0.95) -> Estimate:
     """VMC on outcomes C_1..C_n of episodes from x ~ P_X: p̂ = mean(C), exact Clopper–Pearson interval.
 
     Unbiased, assuming the episodes are independent draws from P_X; std_error = sqrt(p̂(1 - p̂)/n).
-    ``certified_high`` is the one-sided Clopper–Pearson bound at ``confidence`` (exact, so it is also
-    below ``ci_high``, the two-sided interval's upper end).
+    ``certified_high`` is ``ci_high``: the Clopper–Pearson upper end is already an exact bound (at
+    1 - δ/2 one-sided, so it holds with probability ≥ ``confidence``).
     """
     c = np.asarray(failure, dtype=bool).ravel()
     n, k = len(c), int(c.sum())
@@ -110,10 +110,9 @@ def vmc_estimate(failure: np.ndarray, confidence: float = 0.95) -> Estimate:
         raise ValueError("vmc_estimate needs at least one episode, got an empty failure array")
     p = k / n
     low, high = clopper_pearson(k, n, confidence)
-    certified = 1.0 if k == n else float(stats.beta.ppf(confidence, k + 1, n - k))
     warnings = [] if k else [f"no failures in {n} episodes: ci_high = {high:.3g} is the exact upper bound"]
     return Estimate(p, math.sqrt(p * (1 - p) / n), low, high, confidence, n, k, "vmc", warnings=warnings,
-                    certified_high=certified)  # fmt: skip
+                    certified_high=high)  # fmt: skip
 
 
 def gamma_interval(p: float, var: float, step: float, confidence: float) -> tuple[float, float]:
@@ -139,9 +138,10 @@ def gamma_interval(p: float, var: float, step: float, confidence: float) -> tupl
 #: The headline interval's "one more failure" may weigh up to this many times the heaviest failure
 #: seen. Chosen on a model of the tail, not on the pools: when the failures' share of p is spread
 #: evenly over log-weight (a Pareto tail of index 1 for the weights q samples) between the lightest
-#: failure and a weight 10-1000× heavier, with 3-100 expected failures, 5 is the smallest of
-#: 1, 2, 3, 5, 8 whose interval covers in ≥ 95 % of trials (1 gives 57-97 %, 3 gives 90-99 %);
-#: ``python benchmarks/coverage.py --tail-model`` reproduces the table.
+#: failure and one 10-1000× heavier, with 3-100 expected failures, 5 is the smallest of 1, 2, 3, 5, 8
+#: whose interval covers in ≥ 95 % of trials (1 gives 68-97 %, 3 gives 90-99 %, 5 gives 96.3-99.7 %);
+#: a heavier tail over a 1000× range needs 8. ``python benchmarks/coverage.py --tail-model`` makes
+#: the table (benchmarks/results/coverage_tail_model.md).
 TAIL_FACTOR = 5.0
 
 AVF_INTERVAL_ASSUMPTION = (

@@ -287,9 +287,10 @@ class AVFEstimator:
     allows for failures the AVF under-rates (rare under q, heavy, mostly unseen) through its "one
     more failure" — up to 5× the heaviest failure seen, and below the AVF's floor what its
     calibration trend allows — and so rests on the AVF covering the failure regions
-    (``Estimate.assumption``); it covers p in ≥ 95 % of trials on every committed agent's pool and
-    on Synthetic-v0 with an exact, a blurred, a misplaced and a constant AVF
-    (``benchmarks/results/coverage.md``), but not where the AVF misses a failure mode entirely.
+    (``Estimate.assumption``). Measured over 500 trials per cell (``benchmarks/results/coverage.md``),
+    it covers p in 96.8-99.8 % on every committed agent's pool at its 3-approximation budget and 4×
+    that, and in 95.8-100 % on Synthetic-v0 with an exact, a blurred, a misplaced and a constant AVF;
+    where the AVF misses a failure mode (9 % of p) it falls to 80 % at T = 3000.
     ``certified_high`` (:func:`~advgym.estimates.certified_upper_bound`, a betting bound on the
     weights the floor bounds) holds for any AVF at any T, and is wide when failures are rare. The
     ``warnings`` flag few effective failures and dominant weights.

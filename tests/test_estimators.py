@@ -205,8 +205,8 @@ def test_certified_bound_arithmetic():
     assert narrow < 0.15 * bound
     # No floor, no finite bound.
     assert certified_upper_bound(np.zeros(5, bool), np.ones(5), 1.0, min_acceptance=0.0) == 1.0
-    # VMC: the one-sided exact bound.
-    assert vmc_estimate(np.zeros(1000, bool)).certified_high == pytest.approx(1 - 0.05 ** (1 / 1000))
+    # VMC: the exact Clopper–Pearson upper end.
+    assert vmc_estimate(np.zeros(1000, bool)).certified_high == pytest.approx(1 - 0.025 ** (1 / 1000))
 
 
 def test_floor_rate_follows_the_avfs_calibration_trend():
