@@ -36,8 +36,9 @@ from scipy import optimize
 __all__ = ["betting_upper_bound", "empirical_bernstein_upper_bound"]
 
 #: The largest bet as a fraction of what keeps the capital non-negative (WSR's truncation c; any
-#: c < 1 is valid). 0.9 gave the narrowest bounds on the synthetic domain among 0.5, 0.75 and 0.9
-#: (benchmarks/coverage.py reports them); WSR use 1/2 or 3/4 for general-purpose intervals.
+#: c < 1 is valid). Chosen on Synthetic-v0, where the certified bound's median was 82 / 56 / 47 × p
+#: for c = 0.5 / 0.75 / 0.9 (exact AVF, T = 1000; 8.6 / 6.1 / 5.3 × at T = 10,000); WSR use 1/2 or
+#: 3/4 for general-purpose intervals. Near-Bernoulli data with a small mean, as here, favour large bets.
 BET_TRUNCATION = 0.9
 
 

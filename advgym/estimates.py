@@ -212,9 +212,10 @@ def certified_upper_bound(
     :func:`advgym.bounds.betting_upper_bound` (Waudby-Smith & Ramdas 2023) on y = C h_min / h ∈ [0, 1]
     — and so does Z, the mean of h ∈ [0, 1] over the m normaliser draws
     (:func:`advgym.bounds.empirical_bernstein_upper_bound`); their product bounds p by a union bound,
-    δ split as 0.8 δ for μ and 0.1 δ for Z. When the m draws saw no h below some b > h_min (an AVF
-    that nowhere reaches its floor), the range shrinks to [0, 1 / b] and P_X's mass below b, at
-    most ln(1 / (0.1 δ)) / m (the mass below the minimum of m draws), is added. Nothing is assumed
+    δ split as 0.1 δ for Z (unless it is exact) and the rest for μ. When the m draws saw no h below
+    some b > h_min (an AVF that nowhere reaches its floor), the range shrinks to [0, 1 / b] and P_X's
+    mass below b, at most ln(1 / (0.1 δ)) / m (the mass below the minimum of m draws), is added,
+    with another 0.1 δ. Nothing is assumed
     about where the AVF puts the failures, so an AVF that misses a failure region entirely still
     gets a valid bound.
 
