@@ -87,10 +87,14 @@ class AVFCurriculumCallback(BaseCallback):
     the starts of the failures P_X would produce, in proportion; α = 1/2 is the estimator's
     variance-optimal choice, not a goal here.
 
-    θ at which the AVF is queried (``theta``): ``"current"`` (default) — (progress at the refit, the
-    sub-env's latest recorded noise level): the agent that will play the episode, at the θ the
-    freshest data were recorded at, so the AVF is not extrapolated; ``"final"`` — the AVF's final
-    agent (progress 1, noise 0), which before the end of training is outside the data.
+    θ at which the AVF is queried (``theta``): ``"final"`` (default) — the AVF's final agent
+    (progress 1, noise 0), the agent the hardening is for and the θ the adversary and the estimator
+    query; before the end of training this extrapolates in progress, as the paper's continuation
+    does. ``"current"`` — (progress at the refit, the sub-env's latest recorded noise): the agent that
+    will play the episode, inside the data; with noisy sub-envs it aims at the failures that the
+    exploration noise causes, which the noise-free final agent does not have. On CartPole (PPO 100k
+    steps, β = 0.25, 5 seeds; ``benchmarks/results/hardening_cartpole.md``) ``"final"`` gave final
+    agents with p ≤ 4e-5 under P_X at every seed, ``"current"`` and plain training 0 to 6e-3.
 
     SB3 auto-resets a finished sub-env inside ``step``, so when sub-env i reports ``done`` its next
     episode has already started. The callback therefore decides each episode's start one episode
@@ -133,7 +137,7 @@ class AVFCurriculumCallback(BaseCallback):
         floor: float = 0.1,
         refit_every: int = 10_000,
         min_failures: int = 20,
-        theta: str = "current",
+        theta: str = "final",
         trainer: AVFTrainer | None = None,
         pilot_samples: int = 4096,
         proposals_per_draw: int = 64,

@@ -12,8 +12,8 @@ policy is :func:`fast_policy.pool_policy` (the same deterministic actions as ``m
 
     nice -n 10 python benchmarks/hardening_ablation.py --seeds 0 1 2 3 4 --arms plain current final
 
-Arms: ``plain`` (β = 0), ``current`` (the curriculum with θ = (progress, sub-env noise), the
-default) and ``final`` (θ = the final agent, progress 1 and noise 0). Prints each agent's numbers
+Arms: ``plain`` (β = 0), ``current`` (the curriculum with θ = (progress, sub-env noise)) and
+``final`` (θ = the final agent, progress 1 and noise 0: the default). Prints each agent's numbers
 and writes ``benchmarks/results/hardening_cartpole.md``: the tables are regenerated, a hand-written
 part from ``## Reading`` on is kept. Training runs, each VMC result and ``results.json`` go to
 ``--run-root`` (default ``runs/hardening-ablation``) and are reused, so a rerun with more seeds only

@@ -13,7 +13,8 @@ failure rates on P_X and on proposal episodes, refit time, AVF held-out AUC).
 β = 0 is plain P_X training: the same episodes and weights as with ``AVFDataCallback`` alone
 (``tests/test_curriculum.py`` checks it), so the two commands above are an ablation.
 The PPO hyperparameters default to rl-zoo's for CartPole-v1; give others for other domains
-(``--env-id advgym/Highway-v0 --n-steps 512 --gamma 0.8 ...``). ≈ 2–3 minutes on one core for CartPole.
+(``--env-id advgym/Highway-v0 --n-steps 128 --gamma 0.8 --net-arch '[256, 256]' ...``). ≈ 2–3 minutes
+on one core for CartPole.
 """
 
 from __future__ import annotations
@@ -45,13 +46,14 @@ class Config:
     alpha: float = field(default=1.0, metadata={"help": "exponent of the proposal q ∝ f^alpha P_X"})
     refit_every: int = field(default=10_000, metadata={"help": "timesteps between AVF refits"})
     min_failures: int = field(default=20, metadata={"help": "failures (and successes) needed for the first fit"})
-    theta: str = field(default="current", metadata={"help": "AVF queried at the 'current' or the 'final' agent"})
+    theta: str = field(default="final", metadata={"help": "AVF queried at the 'final' or the 'current' agent"})
     learning_rate: float = field(default=1e-3, metadata={"help": "PPO learning rate, annealed linearly to 0"})
     n_steps: int = field(default=32, metadata={"help": "PPO rollout steps per sub-env"})
     batch_size: int = field(default=256, metadata={"help": "PPO minibatch size"})
     n_epochs: int = field(default=20, metadata={"help": "PPO epochs per rollout"})
     gamma: float = field(default=0.98, metadata={"help": "discount factor"})
     gae_lambda: float = field(default=0.8, metadata={"help": "GAE lambda"})
+    net_arch: str = field(default="[64, 64]", metadata={"help": "JSON hidden layer sizes of the policy and value nets"})
 
 
 def main(config: Config) -> Path:
@@ -66,6 +68,9 @@ def main(config: Config) -> Path:
         seed=config.seed,
         env_kwargs=json.loads(config.env_config),
     )
+    hidden = json.loads(config.net_arch)
+    if not (isinstance(hidden, list) and all(isinstance(h, int) and h > 0 for h in hidden)):
+        raise SystemExit(f"--net-arch must be a JSON list of positive layer sizes, got {config.net_arch!r}")
     model = PPO(
         "MlpPolicy",
         env,
@@ -77,6 +82,7 @@ def main(config: Config) -> Path:
         ent_coef=0.0,
         learning_rate=lambda progress_remaining: config.learning_rate * progress_remaining,
         clip_range=lambda progress_remaining: 0.2 * progress_remaining,
+        policy_kwargs=dict(net_arch=dict(pi=hidden, vf=hidden)),
         tensorboard_log=str(run_dir / "tb"),
         seed=config.seed,
         device="cpu",

@@ -54,6 +54,10 @@ class Config:
         default="",
         metadata={"help": "start from this agent's model.zip (+ model.obs_norm.npz) instead of from scratch"},
     )
+    vf_warmup: int = field(
+        default=0,
+        metadata={"help": "with --init-from: timesteps at the start in which only the value net learns"},
+    )
 
 
 class LearningRate:
@@ -68,6 +72,41 @@ class LearningRate:
             return self.learning_rate
         remaining = max(self.total_timesteps - timestep, 0.0)
         return self.learning_rate * remaining / (self.total_timesteps - self.anneal_from)
+
+
+class ValueWarmup(BaseCallback):
+    """Keep the policy fixed for the first ``timesteps`` while the value net (and return statistics) adapt.
+
+    A run started from a trained agent (``--init-from``) has a value net fitted to the old reward and
+    the old return normalisation; until it is refitted its advantages are mostly its own error, and
+    PPO steps on them move a good policy at random. Freezing the actor's parameters (Adam skips a
+    parameter without a gradient) for a warm-up lets the critic catch up first.
+    """
+
+    def __init__(self, timesteps: int) -> None:
+        super().__init__()
+        self.timesteps, self.frozen = timesteps, False
+
+    def _actor_parameters(self) -> list[torch.nn.Parameter]:
+        policy = self.model.policy
+        return [*policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters(), policy.log_std]
+
+    def _on_training_start(self) -> None:
+        if self.num_timesteps < self.timesteps:
+            for parameter in self._actor_parameters():
+                parameter.requires_grad_(False)
+            self.frozen = True
+            print(f"value warm-up: the policy is fixed until {self.timesteps} timesteps")
+
+    def _on_rollout_end(self) -> None:  # runs just before each PPO update
+        if self.frozen and self.num_timesteps >= self.timesteps:
+            for parameter in self._actor_parameters():
+                parameter.requires_grad_(True)
+            self.frozen = False
+            print(f"value warm-up over at {self.num_timesteps} timesteps: the policy learns")
+
+    def _on_step(self) -> bool:
+        return True
 
 
 class ResumeSaver(BaseCallback):
@@ -153,9 +192,14 @@ def main(config: Config) -> None:
         )
         remaining = config.total_timesteps
     saver = ResumeSaver(resume_dir, config.resume_every, data_callback)
+    callbacks: list[BaseCallback] = [data_callback, saver]
+    if config.vf_warmup > 0:
+        if not config.init_from:
+            raise SystemExit("--vf-warmup needs --init-from: a new agent has no policy worth keeping fixed")
+        callbacks.append(ValueWarmup(config.vf_warmup))
     try:
         if remaining > 0:
-            model.learn(remaining, callback=CallbackList([data_callback, saver]), reset_num_timesteps=False)
+            model.learn(remaining, callback=CallbackList(callbacks), reset_num_timesteps=False)
     finally:
         data_callback.flush()
         saver.save()

@@ -108,7 +108,7 @@ def test_the_dataset_and_the_run_directory_record_the_curriculum(synthetic: Synt
     ds, callback = synthetic.dataset, synthetic.callback
     assert ds.meta["source_names"] == list(SOURCE_NAMES)
     assert ds.meta["curriculum"]["beta"] == BETA
-    assert ds.meta["curriculum"]["theta"] == "current"
+    assert ds.meta["curriculum"]["theta"] == "final"
     assert ds.source.dtype == np.int8 and set(np.unique(ds.source)) == {0, 1}
     assert callback.episodes.tolist() == [int((ds.source == 0).sum()), int((ds.source == 1).sum())]
     assert callback.failures.tolist() == [int(ds.failure[ds.source == s].sum()) for s in (0, 1)]
@@ -183,8 +183,13 @@ class SpiedCartPole:
 @pytest.mark.parametrize(
     ("algorithm", "n_envs", "kwargs", "theta"),
     [
-        (PPO, 3, {"n_steps": 32, "batch_size": 96, "n_epochs": 1}, "current"),
-        (DQN, 2, {"learning_starts": 50, "buffer_size": 1000, "batch_size": 32, "exploration_fraction": 0.5}, "final"),
+        (PPO, 3, {"n_steps": 32, "batch_size": 96, "n_epochs": 1}, "final"),
+        (
+            DQN,
+            2,
+            {"learning_starts": 50, "buffer_size": 1000, "batch_size": 32, "exploration_fraction": 0.5},
+            "current",
+        ),
     ],
 )
 def test_each_recorded_source_is_the_start_the_episode_really_got(
