@@ -46,7 +46,7 @@ from advgym.policies import Policy, detect_algorithm, load_policy
 from advgym.rollout import EpisodeOutcome, RolloutEngine
 from advgym.rundir import EvaluationInputs, default_out_dir, find_run_dir, resolve_inputs
 from advgym.sampling import check_initial_condition_names
-from advgym.selection import SelectionResult, checkpoints_from_index, rank
+from advgym.selection import SelectionResult, checkpoints_from_index, fresh_seed, rank
 from advgym.zoo import load_zoo_normalizer
 
 __all__ = [
@@ -424,19 +424,29 @@ def _select(
     if all(p.resolve() != inputs.policy.resolve() for p in paths):
         candidates.append((inputs.policy, inputs.theta))
     results = []
-    for i, (path, theta) in enumerate(candidates):
+
+    def estimate_member(path: Path, theta: Any, phase: str, member_settings: EvaluationSettings) -> Estimate:
         same = path.resolve() == inputs.policy.resolve()
         member = policy if same else load_policy(path, deterministic=settings.deterministic, device=settings.device)
         member.check_spaces(env)
         context = context_key(file_sha256(path), inputs.env_id, inputs.env_config, settings.deterministic)
         t = time.perf_counter()
-        name = path.name.removesuffix(".zip")
         with _engine(member, env, settings) as engine:
             cached = CachedEngine(engine, log, context, progress)
-            estimate, vmc, _ = _estimate_with(result, cached, f"select/{name}", theta, episodes, settings)
+            estimate, vmc, _ = _estimate_with(result, cached, phase, theta, episodes, member_settings)
             _collect(result, cached)
         if vmc is not None:
-            result.selection_vmc[name] = vmc
-        result.timings[f"select/{name}_s"] = time.perf_counter() - t
+            result.selection_vmc[phase.removeprefix("select/")] = vmc
+        result.timings[f"{phase}_s"] = time.perf_counter() - t
+        return estimate
+
+    for i, (path, theta) in enumerate(candidates):
+        estimate = estimate_member(path, theta, f"select/{path.name.removesuffix('.zip')}", settings)
         results.append(SelectionResult(0, i, path, theta, estimate))
     result.selection = rank(results, seed=settings.seed)
+    # The winner's own estimate is biased low (the smallest of several noisy estimates won): estimate it
+    # again on fresh episodes (seeds from a stream the ranking never used), the number to report for it.
+    best = result.selection[0]
+    fresh = dataclasses.replace(settings, seed=fresh_seed(settings.seed))
+    phase = f"select/{Path(best.policy).name.removesuffix('.zip')}/reestimate"
+    best.reestimate = estimate_member(Path(best.policy), best.theta, phase, fresh)

@@ -232,6 +232,13 @@ def tables(result: Evaluation, markdown: bool) -> list[str]:
                        rows)  # fmt: skip
         lines.append(f"{'- ' if markdown else '  '}ranked by the certified bound, smallest first; ties in an order "
                      "drawn from the seed")  # fmt: skip
+        best = result.selection[0]
+        if best.reestimate is not None:
+            again = best.reestimate
+            bound = "" if again.certified_high is None else f", certified bound {again.certified_high:.3g}"
+            lines.append(f"{'- ' if markdown else '  '}{Path(best.policy).name.removesuffix('.zip')} re-estimated on "
+                         f"{again.episodes} fresh episodes: p = {again.p:.4g}, 95% CI {_ci(again)}{bound} (its "
+                         f"ranking estimate, {best.estimate.p:.4g}, is biased low by the selection)")  # fmt: skip
     return lines
 
 

@@ -336,6 +336,12 @@ def test_select_ranks_the_run_checkpoints(
         assert 0.0 <= r["ci_low"] <= r["p"] <= r["ci_high"] <= 1.0 and r["episodes"] == 8
         if r["name"] in progress:  # the AVF was queried at the checkpoint's own θ
             assert r["theta"] == [progress[r["name"]], 0.0]
+    # The winner is estimated again on fresh episodes (its ranking estimate is biased low by the selection).
+    winner = next(r for r in ranking if r["rank"] == 1)
+    again = winner["reestimate"]
+    assert again is not None and again["episodes"] == 8 and 0.0 <= again["ci_low"] <= again["p"] <= again["ci_high"]
+    assert all(r["reestimate"] is None for r in ranking if r["rank"] != 1)
+    assert "re-estimated on 8 fresh episodes" in (out / "report.md").read_text()
     assert report["avf"]["source"] == "cache"  # fitted once per dataset and setting
 
 
