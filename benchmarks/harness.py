@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from agents import POOLS, REPO, Domain, training_data
+from agents import POOLS, REPO, Domain, agent_info, training_data
 from outcome_pool import OutcomePool
 
 from advgym.avf import AVFTrainer
@@ -74,9 +74,24 @@ def load_agents(
             continue
         if pool.failures < min_failures or (complete_only and not is_complete(pool)):
             continue
-        info = {k: pool.meta[k] for k in ("policy", "run_dir", "dataset", "progress", "noise", "timesteps")}
+        info = pool_agent_info(pool)
         agents.append(AgentPool(domain.name, agent.name, pool, info, training_data(info)))
     return agents
+
+
+def pool_agent_info(pool: OutcomePool) -> dict[str, Any]:
+    """The agent's policy, run, dataset and θ, read from one place: its run's checkpoint index (``agent_info``).
+
+    The pool's ``meta.json`` records the same fields when it is built; a pool whose record disagrees with
+    the index (a run that was extended after the pool was built changes every checkpoint's progress) is
+    an error, not a silent choice between the two.
+    """
+    info = agent_info(pool.meta["policy"])
+    stale = {k: (pool.meta.get(k), v) for k, v in info.items() if pool.meta.get(k) != v}
+    if stale:
+        raise ValueError(f"pool {pool.directory}: meta.json disagrees with the run's checkpoint index on "
+                         f"{stale} (meta, index); correct meta.json from agents.agent_info")  # fmt: skip
+    return info
 
 
 def is_complete(pool: OutcomePool) -> bool:
