@@ -36,6 +36,8 @@ class Agent:
     min_episodes: int = 20_000
     min_failures: int = 55
     max_episodes: int = 400_000
+    env_config: dict[str, Any] = field(default_factory=dict)
+    """``gym.make`` keyword arguments of the pool's P_X (e.g. ``{"hard_fraction": 1.0}``: one component)."""
 
 
 @dataclass(frozen=True)
@@ -102,6 +104,36 @@ DOMAINS: dict[str, Domain] = {
         n_candidates=10_000,
     ),
 }
+
+
+def _component_agents(run: str, prefix: str, max_benign: int) -> tuple[Agent, ...]:
+    """The final agent of ``run`` under each P_X component alone: ``hard_fraction`` 1 (hard) and 0 (benign).
+
+    Pools of these two make the rare-regime benchmark's P_X at any hard fraction exact (a
+    :class:`~outcome_pool.MixturePool` of them), and the benign one can be made long enough for the
+    rare failures without spending most episodes on the hard component.
+    """
+    policy = f"{run}/model.zip"
+    return (
+        Agent(
+            f"{prefix}-final@hard", policy, min_episodes=1000, max_episodes=20_000, env_config={"hard_fraction": 1.0}
+        ),
+        Agent(
+            f"{prefix}-final@benign",
+            policy,
+            min_episodes=5000,
+            max_episodes=max_benign,
+            env_config={"hard_fraction": 0.0},
+        ),
+    )
+
+
+RARE: dict[str, tuple[Agent, ...]] = {
+    "cartpole": _component_agents("examples/agents/cartpole", "s0", max_benign=400_000),
+    "highway": _component_agents("examples/agents/highway", "s0", max_benign=100_000),
+    "humanoid": _component_agents("examples/agents/humanoid", "s0", max_benign=100_000),
+}
+"""The rare-regime benchmark's agents (``benchmarks/rare_regime.py``): final agents, one pool per P_X component."""
 
 
 def get_domain(name: str) -> Domain:

@@ -15,7 +15,10 @@ When it is, the builder replays every failure and a sample of successes with the
 ``advgym.policies.load_policy`` policy (``--verify``), checks they repeat exactly, and records the
 seconds per episode of that library path in ``meta.json``.
 
-A single agent outside the domain table: ``--policy ZIP --env ID --out DIR --episodes N``.
+A single agent outside the domain table: ``--policy ZIP --env ID --out DIR --episodes N``. The
+rare-regime benchmark's pools, one per P_X component of each final agent (``agents.RARE``)::
+
+    nohup python benchmarks/build_pool.py --domain highway --rare &
 """
 
 from __future__ import annotations
@@ -31,12 +34,12 @@ from typing import Any
 
 import numpy as np
 
-from advgym.envs import get_initial_condition_wrapper, make_env
+from advgym.envs import EnvSpec, get_initial_condition_wrapper
 from advgym.hashing import file_sha256
 from advgym.rollout import RolloutEngine
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from agents import REPO, Agent, agent_info, get_agent, get_domain, pool_dir
+from agents import RARE, REPO, Agent, agent_info, get_agent, get_domain, pool_dir
 from fast_policy import pool_policy
 from outcome_pool import (
     META_FILE,
@@ -65,8 +68,9 @@ def prepare(directory: Path, env_id: str, agent: Agent, seed: int, block_size: i
     wanted = {"env_id": env_id, "policy_sha256": digest, "seed": seed, "block_size": block_size}
     if (directory / META_FILE).is_file():
         meta = read_meta(directory)
-        for key, value in wanted.items():
-            if meta.get(key) != value:
+        # Pools built before env_kwargs existed ran the domain's defaults.
+        for key, value in {**wanted, "env_kwargs": agent.env_config}.items():
+            if meta.get(key, {} if key == "env_kwargs" else None) != value:
                 raise ValueError(
                     f"pool {directory} was built with {key}={meta.get(key)!r}, not {value!r}; "
                     "use another --out directory (or delete the pool to rebuild it)"
@@ -79,10 +83,11 @@ def prepare(directory: Path, env_id: str, agent: Agent, seed: int, block_size: i
             meta.update(current)
             write_meta(directory, meta)
         return meta
-    env = make_env(env_id)
+    env = EnvSpec(env_id=env_id, kwargs=agent.env_config).make()
     wrapper = get_initial_condition_wrapper(env)
     meta = {
         **wanted,
+        "env_kwargs": agent.env_config,
         "agent": agent.name,
         **info,
         "initial_condition_names": list(wrapper.initial_condition_names),
@@ -130,7 +135,8 @@ def build(
         type(getattr(policy, "_fn", None)).__name__ if getattr(policy, "_fn", None) is not None else "load_policy"
     )
     print(f"[{agent.name}] pool {directory} (policy {meta['policy']}, {meta_fast})", flush=True)
-    with RolloutEngine(policy, env_id, workers=workers, progress=False) as engine:
+    spec = EnvSpec(env_id=env_id, kwargs=agent.env_config)
+    with RolloutEngine(policy, spec.make, workers=workers, progress=False) as engine:
         wrapper = get_initial_condition_wrapper(engine.env)
         while True:
             if fixed_blocks is None and is_complete(directory, meta):
@@ -174,7 +180,8 @@ def record_verification(directory: Path, pool: OutcomePool, env_id: str, success
     rows = np.sort(np.concatenate([fails, oks]))
     meta = read_meta(directory)
     start = time.perf_counter()
-    with RolloutEngine(REPO / meta["policy"], env_id, workers=1, progress=False) as engine:
+    spec = EnvSpec(env_id=env_id, kwargs=meta.get("env_kwargs") or {})
+    with RolloutEngine(REPO / meta["policy"], spec.make, workers=1, progress=False) as engine:
         outcomes = list(engine.run(pool.x[rows], pool.seed[rows]))
     wall = time.perf_counter() - start
     mismatch = [int(pool.index[r]) for r, o in zip(rows, outcomes, strict=True)
@@ -201,6 +208,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--domain", help="build the pools of every agent of this domain (see agents.py)")
     parser.add_argument("--agent", action="append", help="only these agents of the domain (repeatable)")
+    parser.add_argument("--rare", action="store_true", help="with --domain: its per-component pools (agents.RARE)")
     parser.add_argument("--policy", help="a single policy zip (with --env, --out)")
     parser.add_argument("--env", help="env id for --policy")
     parser.add_argument("--out", help="pool directory for --policy")
@@ -227,6 +235,8 @@ def main(argv: list[str] | None = None) -> int:
         jobs.append((Path(args.out), args.env, agent, args.seed or 0, args.block_size or 1000))
     elif args.domain:
         domain = get_domain(args.domain)
+        if args.rare:
+            domain = replace(domain, agents=RARE[domain.name])
         agents = [get_agent(domain, a) for a in args.agent] if args.agent else list(domain.agents)
         for agent in agents:
             if not (REPO / agent.policy).is_file():

@@ -233,3 +233,95 @@ class SearchSeam:
             self.left -= 1
             out.append(bool(self.failure[item]))
         return out
+
+
+class MixturePool:
+    """P_X as a mixture of component pools: component c with probability ``weights[c]``, then an entry of it.
+
+    The pools are concatenated (entry ``i`` of component ``c`` is item ``offsets[c] + i``), so the
+    library's methods run on it exactly as on one :class:`OutcomePool`; ``sample`` draws i.i.d. from
+    the mixture and p is exactly ``Σ_c weights[c] · p_c``. Built from pools of one agent run under
+    single components (``hard_fraction`` 1 and 0), it gives P_X at any mixing weight from the same
+    episodes: the rare-regime benchmark's scaling in the hard fraction.
+    """
+
+    def __init__(self, pools: list[OutcomePool], weights: list[float] | np.ndarray) -> None:
+        weights = np.asarray(weights, dtype=np.float64)
+        if len(pools) != len(weights) or len(pools) == 0:
+            raise ValueError(f"need one weight per pool, got {len(weights)} weights for {len(pools)} pools")
+        if np.any(weights < 0) or not np.isclose(weights.sum(), 1.0):
+            raise ValueError(f"weights must be non-negative and sum to 1, got {weights.tolist()}")
+        if any(len(p) == 0 for p in pools):
+            raise ValueError("every component pool needs at least one episode")
+        self.pools, self.weights = pools, weights
+        self.sizes = np.array([len(p) for p in pools], dtype=np.int64)
+        self.offsets = np.concatenate([[0], np.cumsum(self.sizes)[:-1]])
+        self.failure = np.concatenate([p.failure for p in pools])
+        self.x = np.concatenate([p.x for p in pools])
+        self.component = np.repeat(np.arange(len(pools)), self.sizes)
+
+    def __len__(self) -> int:
+        return int(self.sizes.sum())
+
+    @property
+    def component_p(self) -> np.ndarray:
+        return np.array([p.p for p in self.pools])
+
+    @property
+    def p(self) -> float:
+        """The mixture's failure probability, exactly (P_X := this mixture of the pools)."""
+        return float(self.weights @ self.component_p)
+
+    @property
+    def failures(self) -> int:
+        return int(self.failure.sum())
+
+    @property
+    def entry_probability(self) -> np.ndarray:
+        """P_X of each item: ``weights[c] / len(pool c)``."""
+        return (self.weights / self.sizes)[self.component]
+
+    def sample(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """``n`` items drawn i.i.d. from the mixture."""
+        component = rng.choice(len(self.pools), size=n, p=self.weights)
+        return self.offsets[component] + np.floor(rng.random(n) * self.sizes[component]).astype(np.int64)
+
+    def evaluate(self, items: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+        """The stored C of ``items`` (``seeds`` is not used: each entry ran once with its own seed)."""
+        return self.failure[np.asarray(items, dtype=np.int64)]
+
+    def scorer(self, f: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+        """``score(items) = f[items]``, with f given for every item of the concatenation."""
+        f = np.asarray(f, dtype=np.float64)
+        if f.shape != (len(self),):
+            raise ValueError(f"f has shape {f.shape}, expected ({len(self)},): one score per entry")
+        return lambda items: f[np.asarray(items, dtype=np.int64)]
+
+    def search_seam(self) -> MixtureSearchSeam:
+        """One search's sampler and evaluator: each entry handed out at most once (per component)."""
+        return MixtureSearchSeam(self)
+
+
+class MixtureSearchSeam:
+    """A :class:`SearchSeam` per component; each draw picks its component from the mixture weights first."""
+
+    def __init__(self, mixture: MixturePool) -> None:
+        self.mixture = mixture
+        self.seams = [SearchSeam(p.failure) for p in mixture.pools]
+
+    def sample(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        component = rng.choice(len(self.seams), size=n, p=self.mixture.weights)
+        counts = np.bincount(component, minlength=len(self.seams))
+        parts = [
+            self.mixture.offsets[c] + seam.sample(int(k), rng)
+            for c, (seam, k) in enumerate(zip(self.seams, counts, strict=True))
+            if k
+        ]
+        return rng.permutation(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.int64)
+
+    def evaluate(self, items: np.ndarray, seeds: np.ndarray) -> list[bool]:
+        out = []
+        for item, seed in zip(np.asarray(items, dtype=np.int64), seeds, strict=True):
+            c = int(np.searchsorted(self.mixture.offsets, item, side="right") - 1)
+            out.extend(self.seams[c].evaluate(np.array([item - self.mixture.offsets[c]]), np.array([seed])))
+        return out

@@ -203,3 +203,45 @@ def test_component_only_limit_is_the_best_stratified_sampler() -> None:
     assert table["component_only_limit"] == pytest.approx(p * (1 - p) / best, rel=1e-6)
     assert table["components"][1]["optimal_proposal_share"] == pytest.approx(q_b[np.argmin(second_moment)], abs=1e-4)
     assert [c["share_of_failures"] for c in table["components"]] == pytest.approx([18 / 68, 50 / 68])
+
+
+def _toy_pool(failure: np.ndarray, start: float) -> OutcomePool:
+    n = len(failure)
+    zeros = np.zeros(n)
+    x = (start + np.arange(n, dtype=np.float64))[:, None]
+    return OutcomePool(x, np.arange(n), failure.astype(bool), zeros, zeros.astype(np.int32), np.arange(n))
+
+
+def test_mixture_pool_draws_p_x_at_the_mixing_weights_and_its_p_is_exact() -> None:
+    from outcome_pool import MixturePool
+
+    rng = np.random.default_rng(0)
+    hard, benign = _toy_pool(rng.random(200) < 0.5, 0.0), _toy_pool(rng.random(5000) < 0.01, 1000.0)
+    mixture = MixturePool([hard, benign], [0.02, 0.98])
+    assert mixture.p == pytest.approx(0.02 * hard.p + 0.98 * benign.p)
+    assert mixture.entry_probability.sum() == pytest.approx(1.0)
+    n = 200_000
+    items = mixture.sample(n, np.random.default_rng(1))
+    in_hard = items < len(hard)
+    # The share of hard draws is Binomial(n, 0.02): within 4 standard deviations.
+    assert abs(in_hard.mean() - 0.02) < 4 * np.sqrt(0.02 * 0.98 / n)
+    # The library's VMC on the mixture is unbiased for its exact p (4 s.e. of 20k Bernoulli draws).
+    record = VMCEstimator().run(mixture.sample, mixture.evaluate, episodes=20_000, seed=3)
+    assert abs(record.estimate.p - mixture.p) < 4 * np.sqrt(mixture.p * (1 - mixture.p) / 20_000)
+    with pytest.raises(ValueError, match="sum to 1"):
+        MixturePool([hard, benign], [0.5, 0.6])
+
+
+def test_mixture_search_seam_hands_out_each_entry_once() -> None:
+    from outcome_pool import MixturePool
+
+    hard, benign = _toy_pool(np.zeros(30, bool), 0.0), _toy_pool(np.zeros(50, bool), 100.0)
+    seam = MixturePool([hard, benign], [0.3, 0.7]).search_seam()
+    rng, seen = np.random.default_rng(0), []
+    for _ in range(40):
+        items = seam.sample(1, rng)
+        seam.evaluate(items, items)
+        seen.extend(items.tolist())
+    assert len(seen) == len(set(seen)) == 40
+    with pytest.raises(RuntimeError, match="twice"):
+        seam.evaluate(np.array([seen[0]]), np.array([0]))

@@ -1,0 +1,212 @@
+"""The rare regime: failure search and estimation as the hard share of P_X falls (5 %, 1 %, 0.2 %).
+
+Every domain's P_X mixes a benign component with a hard one (``hard_fraction``, default 5 % for
+CartPole and highway, 1 % for the humanoid). For each final agent in ``agents.RARE`` there is one
+outcome pool per component (``<agent>@hard``: ``hard_fraction=1``, ``<agent>@benign``:
+``hard_fraction=0``; ``build_pool.py --domain D --rare``), so P_X at any hard fraction h is exactly
+the :class:`~outcome_pool.MixturePool` of the two with weights (h, 1 - h), and p(h) = h·p_hard +
+(1 - h)·p_benign. The same episodes give every row; as h falls the agent fails more rarely and the
+failures that remain are the benign ones.
+
+Per agent and h, with the library's own methods on the mixture as sampler and evaluator:
+
+* p(h), with a 95 % interval from the components' 97.5 % Clopper–Pearson intervals (Bonferroni);
+  1/p is VMC's expected episodes to the first failure and the most any search can gain;
+* failure search: the AVF adversary (``AVFAdversary``, n candidates per step, each pool entry at
+  most once per search) fitted on the agent's training data only, mean episodes to the first
+  failure over ``--searches`` search seeds (± s.e. over seeds on the fixed pools); the factor is
+  (1/p) / mean;
+* estimation: episodes until P(p̂ ∉ (p/3, 3p)) < 5 % for VMC (exact binomial) and for the AVF
+  estimator (``AVFEstimator``, α = ½, over ``--trials`` runs; the grid of
+  ``risk_estimation.avf_episodes``), their ratio, and the component-only limit
+  (``strata.component_table``'s variance ratio, over the highway's three hard kinds separately).
+
+    python benchmarks/rare_regime.py --domain highway
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import strata
+from agents import RARE, REPO, agent_info, pool_dir, training_data
+from outcome_pool import MixturePool, OutcomePool
+from risk_estimation import avf_episodes, episodes_needed, grid, vmc_exact
+from scipy import stats
+
+from advgym import AVFAdversary
+from advgym.avf import AVFTrainer, roc_auc
+
+RESULTS = REPO / "benchmarks" / "results"
+FRACTIONS = (0.05, 0.01, 0.002)
+N_CANDIDATES = 100
+"""n of the AVF adversary: candidates per search step (≤ 1 % of every component pool)."""
+
+
+def clopper_pearson(failures: int, episodes: int, level: float) -> tuple[float, float]:
+    a = 1 - level
+    low = 0.0 if failures == 0 else float(stats.beta.ppf(a / 2, failures, episodes - failures + 1))
+    high = 1.0 if failures == episodes else float(stats.beta.ppf(1 - a / 2, failures + 1, episodes - failures))
+    return low, high
+
+
+def mixture_interval(mixture: MixturePool) -> tuple[float, float]:
+    """95 % interval for p(h): each component's 97.5 % Clopper–Pearson interval, mixed (Bonferroni)."""
+    bounds = np.array([clopper_pearson(p.failures, len(p), 0.975) for p in mixture.pools])
+    return float(mixture.weights @ bounds[:, 0]), float(mixture.weights @ bounds[:, 1])
+
+
+def component_limit(mixture: MixturePool, hard_labels: np.ndarray) -> float | None:
+    """The component-only limit of the mixture, with the hard pool split into its own kinds."""
+    benign = mixture.pools[1]
+    labels = np.concatenate([hard_labels, np.full(len(benign), "benign", dtype=object)])
+    share = mixture.entry_probability
+    p = mixture.p
+    root = 0.0
+    for kind in set(labels):
+        member = labels == kind
+        pi = float(share[member].sum())
+        root += pi * np.sqrt(mixture.failure[member].mean())
+    best = root**2 - p**2
+    return p * (1 - p) / best if best > 0 else None
+
+
+def search_cost(mixture: MixturePool, scores: np.ndarray, seeds: range) -> dict[str, Any]:
+    """Mean episodes to the first failure of the AVF adversary on the mixture, over search ``seeds``."""
+    adversary = AVFAdversary(None, n_candidates=N_CANDIDATES)
+    score = mixture.scorer(scores)
+    episodes = []
+    for seed in seeds:
+        seam = mixture.search_seam()
+        result = adversary.run(seam.sample, seam.evaluate, max_episodes=len(mixture), seed=seed, score=score,
+                               lookahead=1)  # fmt: skip
+        episodes.append(result.episodes)
+    e = np.asarray(episodes, dtype=np.float64)
+    return {"mean": float(e.mean()), "std_error": float(e.std(ddof=1) / np.sqrt(len(e))),
+            "median": float(np.median(e)), "searches": len(e)}  # fmt: skip
+
+
+def agent_rows(domain: str, hard: OutcomePool, benign: OutcomePool, trials: int, searches: int) -> dict[str, Any]:
+    info = agent_info(hard.meta["policy"])
+    train = training_data(info)
+    start = time.perf_counter()
+    avf = AVFTrainer("mlp", seed=0).fit(train)
+    fit_seconds = time.perf_counter() - start
+    theta = np.array([1.0, 0.0])
+    scores = np.concatenate([avf.predict(hard.x, theta), avf.predict(benign.x, theta)]).astype(np.float64)
+    hard_labels = strata.components(hard)
+    out: dict[str, Any] = {
+        "agent": hard.meta["agent"].split("@")[0],
+        "policy": info["policy"],
+        "pools": {"hard": hard.summary(), "benign": benign.summary()},
+        "avf": {
+            "fit_seconds": fit_seconds,
+            "training_episodes": len(train),
+            "auc_hard": roc_auc(hard.failure, scores[: len(hard)]) if 0 < hard.failures < len(hard) else None,
+            "auc_benign": roc_auc(benign.failure, scores[len(hard) :]) if benign.failures else None,
+        },
+        "rows": [],
+    }
+    for h in FRACTIONS:
+        mixture = MixturePool([hard, benign], [h, 1 - h])
+        p = mixture.p
+        low, high = mixture_interval(mixture)
+        row: dict[str, Any] = {"hard_fraction": h, "p": p, "p_ci95": [low, high], "limit": 1 / p if p > 0 else None}
+        if p > 0:
+            search = search_cost(mixture, scores, range(searches))
+            row["avf_search"] = search
+            row["search_factor"] = (1 / p) / search["mean"]
+            ts = grid(int(np.ceil(30 / p)), 40)
+            vmc_need = episodes_needed(ts, vmc_exact(p, ts))
+            _, _, avf_need = avf_episodes(mixture, scores, int(ts[-1]), trials, seed=0, points=40)  # type: ignore[arg-type]
+            row.update({"vmc_episodes_to_95": vmc_need, "avf_episodes_to_95": avf_need, "trials": trials,
+                        "estimation_ratio": vmc_need / avf_need if (vmc_need and avf_need) else None,
+                        "component_only_limit": component_limit(mixture, hard_labels)})  # fmt: skip
+        out["rows"].append(row)
+        print(f"[{domain} {out['agent']}] h = {h:g}: {_summary(row)}", flush=True)
+    return out
+
+
+def _summary(row: dict[str, Any]) -> str:
+    if row["p"] == 0:
+        return "p = 0 on these pools"
+    s = row["avf_search"]
+    ratio = "not reached" if row["estimation_ratio"] is None else f"{row['estimation_ratio']:.1f}×"
+    limit = "—" if row["component_only_limit"] is None else f"{row['component_only_limit']:.1f}×"
+    return (f"p = {row['p']:.2e} [{row['p_ci95'][0]:.2e}, {row['p_ci95'][1]:.2e}], 1/p = {row['limit']:.0f}; "
+            f"AVF search {s['mean']:.1f} ± {s['std_error']:.1f} episodes ({row['search_factor']:.0f}×); "
+            f"estimation VMC {row['vmc_episodes_to_95']} / AVF {row['avf_episodes_to_95']} = {ratio} "
+            f"(component-only limit {limit})")  # fmt: skip
+
+
+def markdown(results: list[dict[str, Any]], command: str) -> str:
+    lines = [
+        "# The rare regime: search and estimation as the hard share of P_X falls",
+        "",
+        f"`{command}` (`benchmarks/rare_regime.py`). P_X(h) = h · hard component + (1 − h) · benign component, "
+        "from one outcome pool per component of each final agent; p(h) exact on the pools, 95 % interval from the "
+        "components' Clopper–Pearson intervals. Search: the AVF adversary (n = 100 candidates per step), mean "
+        "episodes to the first failure ± s.e. over search seeds on these fixed pools; factor = (1/p)/mean, bounded "
+        "by 1/p. Estimation: episodes until P(p̂ ∉ (p/3, 3p)) < 5 %, VMC exact, AVF estimator (α = ½) over the "
+        "trials given; component-only limit: what a proposal that only knows the component can reach.",
+        "",
+        "| domain | agent | pools: hard / benign (failures/episodes) | AVF AUC hard / benign | hard fraction "
+        "| p [95 % CI] | 1/p | AVF search episodes | search factor | VMC / AVF episodes to 3-approx | ratio "
+        "| component-only limit |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        ph, pb = r["pools"]["hard"], r["pools"]["benign"]
+        pools = f"{ph['failures']}/{ph['episodes']} · {pb['failures']}/{pb['episodes']}"
+        auc = " / ".join("—" if a is None else f"{a:.2f}" for a in (r["avf"]["auc_hard"], r["avf"]["auc_benign"]))
+        for row in r["rows"]:
+            head = f"| {r['domain']} | {r['agent']} | {pools} | {auc} | {row['hard_fraction']:.1%} "
+            if row["p"] == 0:
+                lines.append(head + "| 0 | — | — | — | — | — | — |")
+                continue
+            s = row["avf_search"]
+            ratio = "not reached" if row["estimation_ratio"] is None else f"{row['estimation_ratio']:.1f}×"
+            limit = row["component_only_limit"]
+            lines.append(
+                head + f"| {row['p']:.2e} [{row['p_ci95'][0]:.1e}, {row['p_ci95'][1]:.1e}] | {row['limit']:,.0f} "
+                f"| {s['mean']:.1f} ± {s['std_error']:.1f} ({s['searches']} searches) | {row['search_factor']:,.0f}× "
+                f"| {row['vmc_episodes_to_95']:,} / {row['avf_episodes_to_95'] or '—'} ({row['trials']} trials) "
+                f"| {ratio} | {'—' if limit is None else f'{limit:.1f}×'} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--domain", action="append", choices=sorted(RARE), help="(repeatable; default: all)")
+    parser.add_argument("--trials", type=int, default=300, help="AVF estimator runs per curve")
+    parser.add_argument("--searches", type=int, default=200, help="search seeds per hard fraction")
+    parser.add_argument("--out", default=str(RESULTS / "rare_regime"), help="output stem (.json and .md)")
+    args = parser.parse_args(argv)
+    results = []
+    for domain in args.domain or sorted(RARE):
+        hard_agent, benign_agent = RARE[domain]
+        dirs = [pool_dir(domain, hard_agent.name), pool_dir(domain, benign_agent.name)]
+        if not all((d / "meta.json").is_file() for d in dirs):
+            print(f"[{domain}] skipped: build its pools with build_pool.py --domain {domain} --rare", flush=True)
+            continue
+        hard, benign = (OutcomePool.load(d) for d in dirs)
+        results.append({"domain": domain, **agent_rows(domain, hard, benign, args.trials, args.searches)})
+    command = "python benchmarks/rare_regime.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    out = Path(args.out)
+    out.with_suffix(".json").write_text(json.dumps(results, indent=1))
+    out.with_suffix(".md").write_text(markdown(results, command.strip()))
+    print(f"wrote {out.with_suffix('.md')}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
