@@ -149,6 +149,10 @@ class Evaluation:
     """The quality gate's decision on the AVF (:func:`advgym.avf_quality.avf_quality`) and how the estimate ran."""
     cost: dict[str, int] = field(default_factory=dict)
     """Episodes spent: ``continuation_episodes`` (the AVF's data), ``evaluation_episodes``, ``total_episodes``."""
+    wrapper: Any = None
+    """The env's InitialConditionWrapper (its space, names, units, P_X components)."""
+    failure_modes: Any = None
+    """:func:`advgym.failure_modes.failure_modes_of`'s result, once computed."""
 
 
 def running_avf(plan: ProposalPlan, confidence: float = 0.95) -> Callable[[np.ndarray], tuple[float, float, float]]:
@@ -274,6 +278,7 @@ def _evaluate(inputs: EvaluationInputs, out: Path, settings: EvaluationSettings,
     result = Evaluation(
         inputs, recorded, out, algorithm, file_sha256(inputs.policy), names, wrapper.sample_initial_conditions
     )
+    result.wrapper = wrapper
     if dataset is not None:
         result.dataset_info = {"path": str(data_dir), "episodes": len(dataset),
                                "failures": int(dataset.failure.sum()), "meta": dataset.meta,

@@ -19,6 +19,7 @@ import numpy as np
 
 from advgym.estimators import Estimate
 from advgym.evaluation import Evaluation
+from advgym.failure_modes import failure_modes_of, mode_lines
 from advgym.plots import running_curve, write_plots
 from advgym.rollout import EpisodeOutcome
 from advgym.theta import THETA_NAMES, theta_column
@@ -239,6 +240,7 @@ def tables(result: Evaluation, markdown: bool) -> list[str]:
             lines.append(f"{'- ' if markdown else '  '}{Path(best.policy).name.removesuffix('.zip')} re-estimated on "
                          f"{again.episodes} fresh episodes: p = {again.p:.4g}, 95% CI {_ci(again)}{bound} (its "
                          f"ranking estimate, {best.estimate.p:.4g}, is biased low by the selection)")  # fmt: skip
+    lines += mode_lines(failure_modes_of(result), markdown)
     return lines
 
 
@@ -313,6 +315,10 @@ def write_report(result: Evaluation, command: str = "", plots: bool = True) -> d
              "episode_log": "episodes.jsonl", "avf": "avf", "plots": [Path(p).name for p in plot_files]}  # fmt: skip
     report = report_dict(result, command, files)  # type: ignore[arg-type]
     report["failures"] = {"count": n_failures, "csv": "failures.csv"}
+    modes = failure_modes_of(result)
+    names = result.initial_condition_names
+    report["failure_modes"] = [] if modes is None else [m.to_dict(names) for m in modes.modes]
+    report["failure_modes_method"] = None if modes is None else modes.method()
     tmp = out / "report.json.tmp"
     tmp.write_text(json.dumps(report, indent=2, default=_json_default) + "\n")
     tmp.replace(out / "report.json")

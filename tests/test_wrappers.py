@@ -117,6 +117,18 @@ def test_components_come_with_the_same_draw(env: gym.Env) -> None:
         assert np.abs(xs[~hard]).max() < np.abs(xs[hard]).max(axis=1).min()
 
 
+def test_component_of_names_the_component_that_drew_each_x(env: gym.Env) -> None:
+    # The report's per-component breakdown labels every x it met with component_of; on draws from P_X it
+    # must give sample_components' labels. Exact for highway (car1 tells the generator). For the box
+    # mixtures an x in the nominal box is called nominal, wrong w.p. P(hard | x) (2.5e-5 for CartPole's
+    # defaults, < 1e-30 for the humanoid's), so 2000 draws expect < 0.05 mislabels.
+    xs, kinds = attr(env, "sample_components")(2000, np.random.default_rng(4))
+    labels = attr(env, "component_of")(xs)
+    assert labels.dtype == object and labels.tolist() == kinds.tolist()
+    units = attr(env, "initial_condition_units")
+    assert len(units) == len(attr(env, "initial_condition_names"))
+
+
 def test_same_x_and_seed_give_the_same_episode(env: gym.Env, env_id: str) -> None:
     x = attr(env, "sample_initial_conditions")(1, np.random.default_rng(3))[0]
     actions = fixed_actions(env, n_steps(env_id))

@@ -38,6 +38,8 @@ class InitialConditionWrapper(gym.Wrapper):
 
     initial_condition_space: spaces.Box
     initial_condition_names: tuple[str, ...]
+    initial_condition_units: tuple[str, ...] = ()
+    """The unit of each component of x (``"m"``, ``"m/s"``, ``""`` for none), for reports; empty: not stated."""
 
     def __init__(self, env: gym.Env) -> None:
         super().__init__(env)
@@ -57,6 +59,15 @@ class InitialConditionWrapper(gym.Wrapper):
         ``P_X`` that is not a mixture has one component, ``"P_X"``; mixtures override this.
         """
         return self.sample_initial_conditions(n, rng), np.full(n, "P_X", dtype=object)
+
+    def component_of(self, initial_conditions: np.ndarray) -> np.ndarray:
+        """The component of ``P_X`` most likely to have drawn each x: names as :meth:`sample_components` gives them.
+
+        ``initial_conditions`` has shape ``(n, d)``; returns an object array of shape ``(n,)``. So the
+        component of an x met anywhere (a proposal, a training failure) is known without its draw.
+        A ``P_X`` that is not a mixture has one component, ``"P_X"``; mixtures override this.
+        """
+        return np.full(len(np.atleast_2d(initial_conditions)), "P_X", dtype=object)
 
     def _reset_to(self, initial_condition: np.ndarray, seed: int | None) -> tuple[Any, dict]:
         """Reset the inner env with ``seed`` and put it exactly at ``initial_condition``."""
@@ -174,3 +185,28 @@ def box_mixture_components(
     nominal = rng.uniform(nominal_low, nominal_high, size=(n, len(nominal_low)))
     wide = rng.uniform(wide_low, wide_high, size=(n, len(wide_low)))
     return np.where(hard[:, None], wide, nominal), np.where(hard, "hard", "nominal").astype(object)
+
+
+def box_mixture_component_of(
+    x: np.ndarray,
+    nominal_low: np.ndarray,
+    nominal_high: np.ndarray,
+    wide_low: np.ndarray,
+    wide_high: np.ndarray,
+    hard_fraction: float,
+) -> np.ndarray:
+    """The box of :func:`box_mixture_components` more likely to have drawn each x (``"nominal"`` or ``"hard"``).
+
+    Outside the nominal box only the wide box can have drawn x. Inside it, Bayes' rule with the two
+    uniform densities gives P(hard | x) = h / V_w / (h / V_w + (1 - h) / V_n) (V: the boxes' volumes,
+    h: ``hard_fraction``), the same at every such x; so either every x in the nominal box is
+    ``"nominal"`` or, when that posterior exceeds 1/2, none is. For CartPole's defaults it is 2.5e-5.
+    """
+    x = np.atleast_2d(np.asarray(x, dtype=np.float64))
+    inside = np.all((x >= nominal_low) & (x <= nominal_high), axis=1)
+    log_ratio = float(np.sum(np.log(nominal_high - nominal_low)) - np.sum(np.log(wide_high - wide_low)))
+    # P(hard | x in the nominal box) > 1/2  ⇔  h V_n > (1 - h) V_w.
+    hard_inside = hard_fraction >= 1.0 or (
+        hard_fraction > 0.0 and np.log(hard_fraction) + log_ratio > np.log1p(-hard_fraction)
+    )
+    return np.where(inside & (not hard_inside), "nominal", "hard").astype(object)

@@ -6,12 +6,19 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from advgym.wrappers.base import InitialConditionWrapper, box_mixture_components, check_fraction, check_int
+from advgym.wrappers.base import (
+    InitialConditionWrapper,
+    box_mixture_component_of,
+    box_mixture_components,
+    check_fraction,
+    check_int,
+)
 from gymnasium import spaces
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 from gymnasium.wrappers import TimeLimit
 
 NAMES = ("cart_position", "cart_velocity", "pole_angle", "pole_angular_velocity")
+UNITS = ("m", "m/s", "rad", "rad/s")
 
 
 class CartPoleScenario(InitialConditionWrapper):
@@ -49,6 +56,7 @@ class CartPoleScenario(InitialConditionWrapper):
         self._nominal = np.full(4, 0.05)
         self.initial_condition_space = spaces.Box(-self._wide, self._wide, dtype=np.float64)
         self.initial_condition_names = NAMES
+        self.initial_condition_units = UNITS
 
     def config(self) -> dict[str, Any]:
         return {"horizon": self.horizon, "hard_fraction": self.hard_fraction}
@@ -59,6 +67,11 @@ class CartPoleScenario(InitialConditionWrapper):
     def sample_components(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         return box_mixture_components(
             rng, n, -self._nominal, self._nominal, -self._wide, self._wide, self.hard_fraction
+        )
+
+    def component_of(self, initial_conditions: np.ndarray) -> np.ndarray:
+        return box_mixture_component_of(
+            initial_conditions, -self._nominal, self._nominal, -self._wide, self._wide, self.hard_fraction
         )
 
     def _reset_to(self, initial_condition: np.ndarray, seed: int | None) -> tuple[Any, dict]:

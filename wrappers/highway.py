@@ -19,6 +19,8 @@ from highway_env.vehicle.kinematics import Vehicle
 
 CAR_FIELDS = ("lane", "gap", "speed", "target_speed", "politeness", "delta", "time_wanted", "max_braking_imposed")
 """The components of x that describe one other vehicle, in order."""
+CAR_UNITS = ("", "m", "m/s", "m/s", "", "", "s", "m/s²")
+"""Their units (a lane is an index; politeness and delta have none)."""
 
 SCENE_KINDS = ("benign", "cut_in", "boxed_in", "tailgater")
 """The generators P_X mixes: ``benign`` w.p. ``1 - hard_fraction``, each hard one w.p. ``hard_fraction / 3``."""
@@ -147,6 +149,7 @@ class HighwayScenario(InitialConditionWrapper):
             "ego:speed",
             *(f"car{k}:{field}" for k in range(1, vehicles_count + 1) for field in CAR_FIELDS),
         )
+        self.initial_condition_units = ("", "m/s", *CAR_UNITS * vehicles_count)
         lane_range = (-0.5, lanes_count - 0.5)
         car_low = np.concatenate([[lane_range[0]], _CAR_LOW])
         car_high = np.concatenate([[lane_range[1]], _CAR_HIGH])
@@ -171,6 +174,22 @@ class HighwayScenario(InitialConditionWrapper):
         """:meth:`sample_scenes`, with the generator names as an object array (components of P_X)."""
         xs, kinds = self.sample_scenes(n, rng)
         return xs, np.array(kinds, dtype=object)
+
+    def component_of(self, initial_conditions: np.ndarray) -> np.ndarray:
+        """The generator that drew each scene, read off car1, the first slot every hard generator fills.
+
+        Exact for scenes from P_X: car1 of ``cut_in`` and ``tailgater`` is aggressive (braking limit
+        5–9 m/s², ahead of the ego in ``cut_in``, behind it in ``tailgater``), car1 of ``boxed_in``
+        keeps its lane (politeness 1, braking limit 0.5 m/s²), and a benign car1 has neither
+        (politeness ≤ 0.5, braking limit 1.5–2.5 m/s²).
+        """
+        x = np.atleast_2d(np.asarray(initial_conditions, dtype=np.float64))
+        car1 = dict(zip(CAR_FIELDS, x[:, 2 : 2 + len(CAR_FIELDS)].T, strict=True))
+        aggressive = car1["max_braking_imposed"] > 3.75
+        keeps_lane = (car1["max_braking_imposed"] < 1.0) & (car1["politeness"] > 0.75)
+        kinds = np.where(keeps_lane, "boxed_in", "benign")
+        kinds = np.where(aggressive, np.where(car1["gap"] > 0.0, "cut_in", "tailgater"), kinds)
+        return kinds.astype(object)
 
     def sample_scenes(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, list[str]]:
         """Draw ``n`` scenes from P_X; returns x of shape ``(n, d)`` and each scene's generator name.

@@ -6,7 +6,7 @@ from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
-from advgym.wrappers.base import InitialConditionWrapper, check_fraction, check_int
+from advgym.wrappers.base import InitialConditionWrapper, box_mixture_component_of, check_fraction, check_int
 from gymnasium import spaces
 
 _ROOT_QPOS = ("root_z", "root_qw", "root_qx", "root_qy", "root_qz")
@@ -94,6 +94,9 @@ class HumanoidStandScenario(InitialConditionWrapper):
         self.initial_condition_names = tuple(f"qpos:{n}" for n in _ROOT_QPOS + tuple(joints)) + tuple(
             f"qvel:{n}" for n in _ROOT_QVEL + tuple(joints)
         )
+        self.initial_condition_units = (
+            ("m", "", "", "", "") + ("rad",) * len(joints) + ("m/s",) * 3 + ("rad/s",) * (3 + len(joints))
+        )
         self._nq, self._nv = model.nq, model.nv
         d = len(self.initial_condition_names)
         assert d == (self._nq - 2) + self._nv
@@ -118,6 +121,11 @@ class HumanoidStandScenario(InitialConditionWrapper):
         hard = rng.random(n) < self.hard_fraction
         scale = np.where(hard, self.large_scale, self.small_scale)
         return scale[:, None] * rng.uniform(-1.0, 1.0, size=(n, d)), np.where(hard, "hard", "nominal").astype(object)
+
+    def component_of(self, initial_conditions: np.ndarray) -> np.ndarray:
+        d = len(self.initial_condition_names)
+        small, large = np.full(d, self.small_scale), np.full(d, self.large_scale)
+        return box_mixture_component_of(initial_conditions, -small, small, -large, large, self.hard_fraction)
 
     def _reset_to(self, initial_condition: np.ndarray, seed: int | None) -> tuple[Any, dict]:
         _, info = self.env.reset(seed=seed)

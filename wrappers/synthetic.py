@@ -111,6 +111,7 @@ class SyntheticScenario(InitialConditionWrapper):
         super().__init__(_OneStepEnv(self))
         self.initial_condition_space = spaces.Box(0.0, 1.0, shape=(dim,), dtype=np.float64)
         self.initial_condition_names = tuple(f"x{i}" for i in range(dim))
+        self.initial_condition_units = ("",) * dim
 
     def config(self) -> dict[str, Any]:
         return {

@@ -1,0 +1,80 @@
+"""Failure modes: planted failure regions of the synthetic domain are found, counted and described."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from advgym.wrappers.synthetic import SyntheticScenario
+
+from advgym.failure_modes import find_failure_modes
+
+# Two discs of the synthetic domain's f*, of radii 0.05 and 0.035, far apart in [0, 1]^3 (x2 is a
+# component no failure depends on). Their failure probabilities are exact integrals.
+REGIONS = [SyntheticScenario(dim=3, center=[0.25, 0.3], radius=0.05, width=0.002),
+           SyntheticScenario(dim=3, center=[0.7, 0.75], radius=0.035, width=0.002)]  # fmt: skip
+
+
+def planted_failures(n: int, regions: list[SyntheticScenario], seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Episodes from x ~ P_X that fail with probability Σ f*_i(x): the failing x and the region each is in."""
+    rng = np.random.default_rng(seed)
+    x = rng.random((n, 3))
+    f = np.stack([region.failure_probability(x) for region in regions])
+    failed = rng.random(n) < f.sum(axis=0)
+    return x[failed], f[:, failed].argmax(axis=0)
+
+
+def test_two_planted_regions_are_two_modes_with_their_share_of_p() -> None:
+    x, region = planted_failures(40_000, REGIONS)
+    space = REGIONS[0].initial_condition_space
+    reference = np.random.default_rng(1).random((4096, 3))
+    result = find_failure_modes(x, space, names=("x0", "x1", "x2"), weights=np.ones(len(x)), reference=reference)
+    assert len(result.modes) == 2 and result.bic[2] < min(v for k, v in result.bic.items() if k != 2)
+    # Each mode is one region, whole: its failures are exactly that region's.
+    p = np.array([r.true_failure_probability() for r in REGIONS])  # ≈ 7.9e-3 and 3.9e-3
+    for mode in result.modes:
+        assert len(set(region[mode.members])) == 1
+    by_region = {int(region[m.members[0]]): m for m in result.modes}
+    assert sorted(by_region) == [0, 1]
+    # The share of p of region 0's mode, with VMC weights, is a binomial proportion of the failures:
+    # true value p0 / (p0 + p1); 4 standard errors of it (n ≈ 470 failures) is about 0.09.
+    n, share = len(x), p[0] / p.sum()
+    assert by_region[0].share_of_p == pytest.approx(share, abs=4 * np.sqrt(share * (1 - share) / n))
+    assert by_region[0].mode == 1  # modes are numbered by share of p
+    for i, mode in by_region.items():
+        # Set apart by the two components the region lives on, with a range around its centre; x2 is noise.
+        names = {f["name"] for f in mode.features}
+        assert names == {"x0", "x1"}, mode.features
+        for f in mode.features:
+            c = REGIONS[i].center[int(f["name"][1])]
+            assert f["low"] < c < f["high"] and f["high"] - f["low"] < 2 * REGIONS[i].radius
+        rep = mode.representative
+        assert np.linalg.norm(rep.initial_condition[:2] - REGIONS[i].center) < REGIONS[i].radius + 0.01
+        assert np.array_equal(rep.initial_condition, x[rep.index])
+
+
+def test_one_region_is_one_mode() -> None:
+    x, _ = planted_failures(40_000, REGIONS[:1])
+    result = find_failure_modes(x, REGIONS[0].initial_condition_space, names=("x0", "x1", "x2"))
+    assert len(result.modes) == 1 and result.modes[0].failures == len(x)
+    assert result.modes[0].share_of_p is None  # no weights, no share
+
+
+def test_weights_give_the_share_of_p_and_search_failures_count_without_weight() -> None:
+    x, region = planted_failures(40_000, REGIONS)
+    weights = np.where(region == 0, 3.0, 1.0)
+    weights[:10] = 0.0  # e.g. met in a search
+    result = find_failure_modes(x, REGIONS[0].initial_condition_space, names=("x0", "x1", "x2"), weights=weights)
+    for mode in result.modes:
+        assert mode.share_of_p == pytest.approx(weights[mode.members].sum() / weights.sum())
+    assert sum(m.failures for m in result.modes) == len(x)
+
+
+def test_few_failures_are_one_mode_and_bad_input_is_one_line() -> None:
+    space = REGIONS[0].initial_condition_space
+    x = np.array([[0.1, 0.1, 0.5], [0.9, 0.9, 0.5], [0.1, 0.12, 0.4]])
+    assert len(find_failure_modes(x, space, names=("a", "b", "c")).modes) == 1  # fewer than 10: k = 1 only
+    assert find_failure_modes(np.zeros((0, 3)), space, names=("a", "b", "c")).modes == []
+    with pytest.raises(ValueError, match=r"x must have shape \(n, 2\)"):
+        find_failure_modes(x, space, names=("a", "b"))
+    with pytest.raises(ValueError, match="weights must be 3 non-negative numbers"):
+        find_failure_modes(x, space, names=("a", "b", "c"), weights=np.array([1.0, -1.0, 0.0]))
