@@ -47,8 +47,9 @@ from advgym.avf import AVFTrainer, roc_auc
 
 RESULTS = REPO / "benchmarks" / "results"
 FRACTIONS = (0.05, 0.01, 0.002)
-N_CANDIDATES = 100
-"""n of the AVF adversary: candidates per search step (≤ 1 % of every component pool)."""
+N_CANDIDATES = (100, 1000)
+"""n of the AVF adversary, candidates per search step: the headline n = 100 and 10× that. At a hard
+fraction h a step sees about n·h hard candidates, so the rarer the hard share, the more a larger n helps."""
 
 
 def clopper_pearson(failures: int, episodes: int, level: float) -> tuple[float, float]:
@@ -79,9 +80,9 @@ def component_limit(mixture: MixturePool, hard_labels: np.ndarray) -> float | No
     return p * (1 - p) / best if best > 0 else None
 
 
-def search_cost(mixture: MixturePool, scores: np.ndarray, seeds: range) -> dict[str, Any]:
-    """Mean episodes to the first failure of the AVF adversary on the mixture, over search ``seeds``."""
-    adversary = AVFAdversary(None, n_candidates=N_CANDIDATES)
+def search_cost(mixture: MixturePool, scores: np.ndarray, seeds: range, n: int) -> dict[str, Any]:
+    """Mean episodes to the first failure of the AVF adversary (n candidates) on the mixture, over ``seeds``."""
+    adversary = AVFAdversary(None, n_candidates=n)
     score = mixture.scorer(scores)
     episodes = []
     for seed in seeds:
@@ -90,22 +91,74 @@ def search_cost(mixture: MixturePool, scores: np.ndarray, seeds: range) -> dict[
                                lookahead=1)  # fmt: skip
         episodes.append(result.episodes)
     e = np.asarray(episodes, dtype=np.float64)
-    return {"mean": float(e.mean()), "std_error": float(e.std(ddof=1) / np.sqrt(len(e))),
+    return {"n_candidates": n, "mean": float(e.mean()), "std_error": float(e.std(ddof=1) / np.sqrt(len(e))),
             "median": float(np.median(e)), "searches": len(e)}  # fmt: skip
 
 
-def agent_rows(domain: str, hard: OutcomePool, benign: OutcomePool, trials: int, searches: int) -> dict[str, Any]:
-    info = agent_info(hard.meta["policy"])
+BENIGN = {"cartpole": "nominal", "highway": "benign", "humanoid": "nominal"}
+"""The name ``sample_components`` gives each domain's benign component."""
+
+
+def _concat(parts: list[OutcomePool]) -> OutcomePool:
+    def cat(name: str) -> np.ndarray:
+        return np.concatenate([getattr(p, name) for p in parts])
+
+    return OutcomePool(cat("x"), cat("seed"), cat("failure"), cat("episode_return"), cat("length"), cat("index"),
+                       meta=parts[0].meta, wall_time_s=sum(p.wall_time_s for p in parts))  # fmt: skip
+
+
+def _subset(pool: OutcomePool, keep: np.ndarray) -> OutcomePool:
+    return OutcomePool(pool.x[keep], pool.seed[keep], pool.failure[keep], pool.episode_return[keep],
+                       pool.length[keep], pool.index[keep], meta=pool.meta)  # fmt: skip
+
+
+def component_pools(domain: str, prefix: str) -> tuple[OutcomePool, np.ndarray, OutcomePool, list[str]] | None:
+    """The final agent's episodes under each component: (hard pool, its kinds, benign pool, the sources).
+
+    Two sources, both i.i.d. draws from the component, so they are concatenated: the agent's
+    default-P_X pool (``<prefix>-final``) split by the component each x was drawn from
+    (``strata.components``), and its per-component pools (``<prefix>-final@hard``, ``@benign``).
+    """
+    hard_parts, kinds, benign_parts, sources = [], [], [], []
+    default = pool_dir(domain, f"{prefix}-final")
+    if (default / "meta.json").is_file():
+        pool = OutcomePool.load(default)
+        labels = strata.components(pool)
+        benign = labels == BENIGN[domain]
+        hard_parts.append(_subset(pool, ~benign))
+        kinds.append(labels[~benign])
+        benign_parts.append(_subset(pool, benign))
+        sources.append(f"{prefix}-final (split)")
+    for component, parts in (("hard", hard_parts), ("benign", benign_parts)):
+        directory = pool_dir(domain, f"{prefix}-final@{component}")
+        if (directory / "meta.json").is_file():
+            pool = OutcomePool.load(directory)
+            parts.append(pool)
+            if component == "hard":
+                kinds.append(strata.components(pool))
+            sources.append(f"{prefix}-final@{component}")
+    if not hard_parts or not benign_parts:
+        return None
+    return _concat(hard_parts), np.concatenate(kinds), _concat(benign_parts), sources
+
+
+def agent_rows(domain: str, prefix: str, policy: str, trials: int, searches: int) -> dict[str, Any] | None:
+    found = component_pools(domain, prefix)
+    if found is None:
+        return None
+    hard, hard_labels, benign, sources = found
+    info = agent_info(policy)
     train = training_data(info)
     start = time.perf_counter()
     avf = AVFTrainer("mlp", seed=0).fit(train)
     fit_seconds = time.perf_counter() - start
     theta = np.array([1.0, 0.0])
     scores = np.concatenate([avf.predict(hard.x, theta), avf.predict(benign.x, theta)]).astype(np.float64)
-    hard_labels = strata.components(hard)
     out: dict[str, Any] = {
-        "agent": hard.meta["agent"].split("@")[0],
+        "domain": domain,
+        "agent": f"{prefix}-final",
         "policy": info["policy"],
+        "sources": sources,
         "pools": {"hard": hard.summary(), "benign": benign.summary()},
         "avf": {
             "fit_seconds": fit_seconds,
@@ -121,9 +174,8 @@ def agent_rows(domain: str, hard: OutcomePool, benign: OutcomePool, trials: int,
         low, high = mixture_interval(mixture)
         row: dict[str, Any] = {"hard_fraction": h, "p": p, "p_ci95": [low, high], "limit": 1 / p if p > 0 else None}
         if p > 0:
-            search = search_cost(mixture, scores, range(searches))
-            row["avf_search"] = search
-            row["search_factor"] = (1 / p) / search["mean"]
+            row["avf_search"] = [search_cost(mixture, scores, range(searches), n) for n in N_CANDIDATES]
+            row["search_factor"] = [(1 / p) / s["mean"] for s in row["avf_search"]]
             ts = grid(int(np.ceil(30 / p)), 40)
             vmc_need = episodes_needed(ts, vmc_exact(p, ts))
             _, _, avf_need = avf_episodes(mixture, scores, int(ts[-1]), trials, seed=0, points=40)  # type: ignore[arg-type]
@@ -138,11 +190,12 @@ def agent_rows(domain: str, hard: OutcomePool, benign: OutcomePool, trials: int,
 def _summary(row: dict[str, Any]) -> str:
     if row["p"] == 0:
         return "p = 0 on these pools"
-    s = row["avf_search"]
     ratio = "not reached" if row["estimation_ratio"] is None else f"{row['estimation_ratio']:.1f}×"
     limit = "—" if row["component_only_limit"] is None else f"{row['component_only_limit']:.1f}×"
+    search = "; ".join(f"n = {s['n_candidates']}: {s['mean']:.1f} ± {s['std_error']:.1f} episodes ({f:.0f}×)"
+                       for s, f in zip(row["avf_search"], row["search_factor"], strict=True))  # fmt: skip
     return (f"p = {row['p']:.2e} [{row['p_ci95'][0]:.2e}, {row['p_ci95'][1]:.2e}], 1/p = {row['limit']:.0f}; "
-            f"AVF search {s['mean']:.1f} ± {s['std_error']:.1f} episodes ({row['search_factor']:.0f}×); "
+            f"AVF search {search}; "
             f"estimation VMC {row['vmc_episodes_to_95']} / AVF {row['avf_episodes_to_95']} = {ratio} "
             f"(component-only limit {limit})")  # fmt: skip
 
@@ -153,14 +206,15 @@ def markdown(results: list[dict[str, Any]], command: str) -> str:
         "",
         f"`{command}` (`benchmarks/rare_regime.py`). P_X(h) = h · hard component + (1 − h) · benign component, "
         "from one outcome pool per component of each final agent; p(h) exact on the pools, 95 % interval from the "
-        "components' Clopper–Pearson intervals. Search: the AVF adversary (n = 100 candidates per step), mean "
+        "components' Clopper–Pearson intervals. Search: the AVF adversary (n = 100 and 1000 candidates per step), "
+        "mean "
         "episodes to the first failure ± s.e. over search seeds on these fixed pools; factor = (1/p)/mean, bounded "
         "by 1/p. Estimation: episodes until P(p̂ ∉ (p/3, 3p)) < 5 %, VMC exact, AVF estimator (α = ½) over the "
         "trials given; component-only limit: what a proposal that only knows the component can reach.",
         "",
         "| domain | agent | pools: hard / benign (failures/episodes) | AVF AUC hard / benign | hard fraction "
-        "| p [95 % CI] | 1/p | AVF search episodes | search factor | VMC / AVF episodes to 3-approx | ratio "
-        "| component-only limit |",
+        "| p [95 % CI] | 1/p | AVF search episodes, n = 100 · 1000 | search factor, n = 100 · 1000 "
+        "| VMC / AVF episodes to 3-approx | ratio | component-only limit |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
@@ -172,12 +226,13 @@ def markdown(results: list[dict[str, Any]], command: str) -> str:
             if row["p"] == 0:
                 lines.append(head + "| 0 | — | — | — | — | — | — |")
                 continue
-            s = row["avf_search"]
+            search = " · ".join(f"{s['mean']:.1f} ± {s['std_error']:.1f}" for s in row["avf_search"])
+            factor = " · ".join(f"{f:,.0f}×" for f in row["search_factor"])
             ratio = "not reached" if row["estimation_ratio"] is None else f"{row['estimation_ratio']:.1f}×"
             limit = row["component_only_limit"]
             lines.append(
                 head + f"| {row['p']:.2e} [{row['p_ci95'][0]:.1e}, {row['p_ci95'][1]:.1e}] | {row['limit']:,.0f} "
-                f"| {s['mean']:.1f} ± {s['std_error']:.1f} ({s['searches']} searches) | {row['search_factor']:,.0f}× "
+                f"| {search} ({row['avf_search'][0]['searches']} searches each) | {factor} "
                 f"| {row['vmc_episodes_to_95']:,} / {row['avf_episodes_to_95'] or '—'} ({row['trials']} trials) "
                 f"| {ratio} | {'—' if limit is None else f'{limit:.1f}×'} |"
             )
@@ -187,19 +242,19 @@ def markdown(results: list[dict[str, Any]], command: str) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--domain", action="append", choices=sorted(RARE), help="(repeatable; default: all)")
-    parser.add_argument("--trials", type=int, default=300, help="AVF estimator runs per curve")
+    parser.add_argument("--trials", type=int, default=200, help="AVF estimator runs per curve")
     parser.add_argument("--searches", type=int, default=200, help="search seeds per hard fraction")
     parser.add_argument("--out", default=str(RESULTS / "rare_regime"), help="output stem (.json and .md)")
     args = parser.parse_args(argv)
     results = []
     for domain in args.domain or sorted(RARE):
-        hard_agent, benign_agent = RARE[domain]
-        dirs = [pool_dir(domain, hard_agent.name), pool_dir(domain, benign_agent.name)]
-        if not all((d / "meta.json").is_file() for d in dirs):
-            print(f"[{domain}] skipped: build its pools with build_pool.py --domain {domain} --rare", flush=True)
+        final = RARE[domain][0]
+        prefix = final.name.split("@")[0].removesuffix("-final")
+        row = agent_rows(domain, prefix, final.policy, args.trials, args.searches)
+        if row is None:
+            print(f"[{domain}] skipped: no pool for one of its components (build_pool.py --domain {domain} --rare)")
             continue
-        hard, benign = (OutcomePool.load(d) for d in dirs)
-        results.append({"domain": domain, **agent_rows(domain, hard, benign, args.trials, args.searches)})
+        results.append(row)
     command = "python benchmarks/rare_regime.py " + " ".join(argv if argv is not None else sys.argv[1:])
     out = Path(args.out)
     out.with_suffix(".json").write_text(json.dumps(results, indent=1))
