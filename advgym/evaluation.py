@@ -153,6 +153,8 @@ class Evaluation:
     """The env's InitialConditionWrapper (its space, names, units, P_X components)."""
     failure_modes: Any = None
     """:func:`advgym.failure_modes.failure_modes_of`'s result, once computed."""
+    p_by_component: Any = None
+    """:func:`advgym.components.components_of`'s result, once computed."""
 
 
 def running_avf(plan: ProposalPlan, confidence: float = 0.95) -> Callable[[np.ndarray], tuple[float, float, float]]:

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from advgym.components import component_lines, components_of
 from advgym.estimators import Estimate
 from advgym.evaluation import Evaluation
 from advgym.failure_modes import failure_modes_of, mode_lines
@@ -240,6 +241,7 @@ def tables(result: Evaluation, markdown: bool) -> list[str]:
             lines.append(f"{'- ' if markdown else '  '}{Path(best.policy).name.removesuffix('.zip')} re-estimated on "
                          f"{again.episodes} fresh episodes: p = {again.p:.4g}, 95% CI {_ci(again)}{bound} (its "
                          f"ranking estimate, {best.estimate.p:.4g}, is biased low by the selection)")  # fmt: skip
+    lines += component_lines(components_of(result), markdown)
     lines += mode_lines(failure_modes_of(result), markdown)
     return lines
 
@@ -319,6 +321,7 @@ def write_report(result: Evaluation, command: str = "", plots: bool = True) -> d
     names = result.initial_condition_names
     report["failure_modes"] = [] if modes is None else [m.to_dict(names) for m in modes.modes]
     report["failure_modes_method"] = None if modes is None else modes.method()
+    report["p_by_component"] = components_of(result)
     tmp = out / "report.json.tmp"
     tmp.write_text(json.dumps(report, indent=2, default=_json_default) + "\n")
     tmp.replace(out / "report.json")
