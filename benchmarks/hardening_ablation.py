@@ -1,4 +1,4 @@
-"""Ablation of AVF-guided hardening on CartPole: the same PPO run with and without the curriculum.
+"""Ablation of AVF-guided hardening on CartPole and highway: the same PPO run with and without the curriculum.
 
 Both arms are ``examples/train_hardened.py`` with the same seed and step budget; the plain arm has
 β = 0, which is plain P_X training step for step (``tests/test_curriculum.py`` checks that β = 0
@@ -11,6 +11,15 @@ policy is :func:`fast_policy.pool_policy` (the same deterministic actions as ``m
 ≈ 10× faster; ``benchmarks/fast_policy.py``).
 
     nice -n 10 python benchmarks/hardening_ablation.py --seeds 0 1 2 3 4 --arms plain current final
+    python benchmarks/hardening_ablation.py --domain highway --arms plain final --timesteps 200000 \
+        --episodes 10000 --hard-episodes 2000
+
+On highway (``--domain highway``: PPO with ``examples/train_highway.py``'s hyperparameters and its
+collision penalty of 50, 4 sub-envs, checkpoints every 20k steps) an episode costs ≈ 10× a
+CartPole one and nearly all failures start in the 5 % of hard scenes, so p under P_X is measured by
+component: ``--episodes`` on the benign scenes alone (``hard_fraction=0``), ``--hard-episodes`` on
+the hard ones alone (``hard_fraction=1``), p = 0.05 p_hard + 0.95 p_benign with the mixture of the
+components' 97.5 % Clopper–Pearson intervals (a 95 % interval, Bonferroni).
 
 Arms: ``plain`` (β = 0), ``current`` (the curriculum with θ = (progress, sub-env noise)) and
 ``final`` (θ = the final agent, progress 1 and noise 0: the default). Prints each agent's numbers
@@ -42,16 +51,30 @@ from train_hardened import main as train  # noqa: E402
 
 from advgym import FailureDataset, VMCEstimator  # noqa: E402
 from advgym.envs import EnvSpec  # noqa: E402
+from advgym.estimates import clopper_pearson  # noqa: E402
 
-ENV_ID = "advgym/CartPole-v0"
 RESULTS = REPO / "benchmarks" / "results"
+DOMAINS: dict[str, dict[str, Any]] = {
+    "cartpole": {"env_id": "advgym/CartPole-v0", "config": {}, "hard_fraction": 0.05, "by_component": False},
+    "highway": {
+        "env_id": "advgym/Highway-v0",
+        # examples/train_highway.py's PPO (the committed highway agent's recipe) in train_hardened's terms.
+        "config": {"env_id": "advgym/Highway-v0", "env_config": '{"collision_reward": -50}', "n_envs": 4,
+                   "max_noise": 0.4, "checkpoint_freq": 20_000, "learning_rate": 5e-4, "n_steps": 128,
+                   "batch_size": 64, "n_epochs": 10, "gamma": 0.8, "gae_lambda": 0.95, "net_arch": "[256, 256]"},
+        "hard_fraction": 0.05,
+        "by_component": True,
+    },
+}  # fmt: skip
+"""Per domain: the env, the training configuration beyond train_hardened's defaults, P_X's hard share,
+and whether p under P_X is measured by component (see the module docstring)."""
 
 
 def train_arm(config: Config) -> dict[str, Any]:
     """Train one arm (or reuse a finished run directory); return its training-time numbers."""
     run_dir = Path(config.run_dir)
     done = run_dir / "train.json"
-    if done.is_file() and json.loads(done.read_text())["config"] == asdict(config):
+    if done.is_file() and _same_run(json.loads(done.read_text())["config"], asdict(config)):
         return json.loads(done.read_text())
     start = time.perf_counter()
     train(config)
@@ -70,14 +93,22 @@ def train_arm(config: Config) -> dict[str, Any]:
     return summary
 
 
-def measure(model_path: Path, env_kwargs: dict[str, Any], episodes: int, seed: int) -> dict[str, Any]:
-    """VMC of the final agent on CartPole with ``env_kwargs`` (cached beside the model)."""
+def _same_run(recorded: dict[str, Any], wanted: dict[str, Any]) -> bool:
+    """Whether a finished run has these settings (its directory aside; θ does not matter when β = 0)."""
+    ignore = {"run_dir"} | ({"theta"} if wanted["beta"] == 0 else set())
+    return {k: v for k, v in recorded.items() if k not in ignore} == {
+        k: v for k, v in wanted.items() if k not in ignore
+    }
+
+
+def measure(model_path: Path, env_id: str, env_kwargs: dict[str, Any], episodes: int, seed: int) -> dict[str, Any]:
+    """VMC of the final agent on ``env_id`` with ``env_kwargs`` (cached beside the model)."""
     cache = model_path.with_name(f"vmc-{json.dumps(env_kwargs, sort_keys=True)}-{episodes}-{seed}.json")
     if cache.is_file():
         return json.loads(cache.read_text())
     start = time.perf_counter()
     policy = pool_policy(model_path)
-    env = EnvSpec(env_id=ENV_ID, kwargs=env_kwargs).make
+    env = EnvSpec(env_id=env_id, kwargs=env_kwargs).make
     est = VMCEstimator().estimate(policy, env, episodes=episodes, seed=seed, workers=1, progress=False)
     result = {
         "p": est.p,
@@ -95,6 +126,19 @@ def measure(model_path: Path, env_kwargs: dict[str, Any], episodes: int, seed: i
 
 def _fmt(m: dict[str, Any]) -> str:
     return f"{m['p']:.2e} [{m['ci_low']:.2e}, {m['ci_high']:.2e}] ({m['failures']}/{m['episodes']})"
+
+
+def mixed(hard: dict[str, Any], benign: dict[str, Any], hard_fraction: float) -> dict[str, Any]:
+    """p under P_X from its two components, with the mixture of their 97.5 % intervals (95 %, Bonferroni)."""
+    lows, highs = zip(*(clopper_pearson(m["failures"], m["episodes"], 0.975) for m in (hard, benign)), strict=True)
+    w = np.array([hard_fraction, 1 - hard_fraction])
+    return {
+        "p": float(w @ [hard["p"], benign["p"]]),
+        "ci_low": float(w @ lows),
+        "ci_high": float(w @ highs),
+        "failures": f"{hard['failures']}+{benign['failures']}",
+        "episodes": f"{hard['episodes']}+{benign['episodes']}",
+    }
 
 
 def _refit_summary(refits: list[dict[str, Any]]) -> str:
@@ -133,21 +177,39 @@ def _summary(rows: list[dict[str, Any]], arm: str) -> str:
 
 def write_report(rows: list[dict[str, Any]], args: argparse.Namespace, keep: str) -> str:
     arms = " ".join(args.arms)
+    preset = DOMAINS[args.domain]
+    command = (
+        f"`python benchmarks/hardening_ablation.py{'' if args.domain == 'cartpole' else ' --domain ' + args.domain} "
+        f"--seeds {' '.join(map(str, args.seeds))} --arms {arms} --timesteps {args.timesteps} "
+        f"--episodes {args.episodes} --hard-episodes {args.hard_episodes} --beta {args.beta}`"
+    )
+    if args.domain == "cartpole":
+        setting = (
+            f"(PPO with `examples/train_hardened.py`'s defaults: 8 sub-envs, noise 0–0.4, {args.timesteps:,} steps; "
+            f"the curriculum refits every {args.refit_every:,} steps, α = 1, β = {args.beta}). Each seed trains every "
+            "arm with the same seed and budget. p is the final deterministic agent's failure probability by VMC "
+            "with its Clopper–Pearson 95 % interval (failures/episodes): *P_X* is the default P_X (95 % nominal "
+            "box, 5 % wide box), *wide box* its 5 % component alone (`hard_fraction=1`)."
+        )
+        columns = "| seed | arm | p under P_X | p on the wide box |"
+    else:
+        setting = (
+            f"(PPO with `examples/train_highway.py`'s recipe in `train_hardened.py`: {json.dumps(preset['config'])}, "
+            f"{args.timesteps:,} steps; the curriculum refits every {args.refit_every:,} steps, α = 1, "
+            f"β = {args.beta}). Each seed trains every arm with the same seed and budget. p is the final "
+            "deterministic agent's failure probability by VMC per component, with Clopper–Pearson intervals "
+            "(failures/episodes): *hard scenes* (`hard_fraction=1`), *benign scenes* (`hard_fraction=0`), and "
+            f"*P_X* = {preset['hard_fraction']:g} · hard + {1 - preset['hard_fraction']:g} · benign with the "
+            "mixture of the components' 97.5 % intervals (95 %, Bonferroni)."
+        )
+        columns = "| seed | arm | p under P_X | p on the hard scenes | p on the benign scenes |"
     lines = [
-        "# AVF-guided hardening on CartPole: with and without the curriculum",
+        f"# AVF-guided hardening on {args.domain}: with and without the curriculum",
         "",
-        f"`python benchmarks/hardening_ablation.py --seeds {' '.join(map(str, args.seeds))} --arms {arms} "
-        f"--timesteps {args.timesteps} --episodes {args.episodes} --hard-episodes {args.hard_episodes} "
-        f"--beta {args.beta}` (PPO with `examples/train_hardened.py`'s defaults: 8 sub-envs, noise 0–0.4, "
-        f"{args.timesteps:,} steps; the curriculum refits every {args.refit_every:,} steps, α = 1, "
-        f"β = {args.beta}). Each seed trains every arm with the same seed and budget. p is the final "
-        "deterministic agent's failure probability by VMC with its Clopper–Pearson 95 % interval "
-        "(failures/episodes): *P_X* is the default P_X (95 % nominal box, 5 % wide box), *wide box* its "
-        f"5 % component alone (`hard_fraction=1`). Evaluation seed {args.eval_seed}: the same x and "
-        "episode seeds for every agent.",
+        f"{command} {setting} Evaluation seed {args.eval_seed}: the same x and episode seeds for every agent.",
         "",
-        "| seed | arm | p under P_X | p on the wide box | training failures: P_X / proposal | refits | train wall |",
-        "|---|---|---|---|---|---|---|",
+        columns + " training failures: P_X / proposal | refits | train wall |",
+        "|---|---|---|---|" + ("---|" if args.domain != "cartpole" else "") + "---|---|---|",
     ]
     for row in sorted(rows, key=lambda r: (r["seed"], list(ARMS).index(r["arm_key"]))):
         t = row["train"]
@@ -155,8 +217,9 @@ def write_report(rows: list[dict[str, Any]], args: argparse.Namespace, keep: str
         train_cell = f"{fails['p_x']}/{eps['p_x']}" + (
             f" / {fails['proposal']}/{eps['proposal']}" if eps["proposal"] else " / –"
         )
+        benign = f" {_fmt(row['benign'])} |" if "benign" in row else ""
         lines.append(
-            f"| {row['seed']} | {row['arm']} | {_fmt(row['p_x'])} | {_fmt(row['wide'])} | {train_cell} | "
+            f"| {row['seed']} | {row['arm']} | {_fmt(row['p_x'])} | {_fmt(row['wide'])} |{benign} {train_cell} | "
             f"{_refit_summary(t['refits'])} | {t['train_wall_s']:.0f} s |"
         )
     lines += [
@@ -164,7 +227,8 @@ def write_report(rows: list[dict[str, Any]], args: argparse.Namespace, keep: str
         "Over seeds (mean ± standard error across seeds, which is the uncertainty that matters for "
         '"does the curriculum help a PPO run"; the intervals above cover evaluation noise only):',
         "",
-        "| arm | seeds | mean p under P_X | mean p on the wide box | seeds with P_X upper bound < 1e-3 |",
+        f"| arm | seeds | mean p under P_X | mean p on the {'wide box' if args.domain == 'cartpole' else 'hard scenes'}"
+        " | seeds with P_X upper bound < 1e-3 |",
         "|---|---|---|---|---|",
         *[_summary(rows, arm) for arm in args.arms],
     ]
@@ -173,17 +237,25 @@ def write_report(rows: list[dict[str, Any]], args: argparse.Namespace, keep: str
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--domain", choices=sorted(DOMAINS), default="cartpole")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--arms", nargs="+", choices=list(ARMS), default=["plain", "current"])
     parser.add_argument("--timesteps", type=int, default=100_000)
     parser.add_argument("--beta", type=float, default=0.25)
     parser.add_argument("--refit-every", type=int, default=10_000)
-    parser.add_argument("--episodes", type=int, default=50_000, help="VMC episodes under the default P_X")
-    parser.add_argument("--hard-episodes", type=int, default=20_000, help="VMC episodes on the wide box")
+    parser.add_argument(
+        "--episodes", type=int, default=50_000, help="VMC episodes under the default P_X (highway: benign scenes)"
+    )
+    parser.add_argument("--hard-episodes", type=int, default=20_000, help="VMC episodes on the hard component")
     parser.add_argument("--eval-seed", type=int, default=12345)
-    parser.add_argument("--run-root", default=str(REPO / "runs" / "hardening-ablation"))
-    parser.add_argument("--out", default=str(RESULTS / "hardening_cartpole.md"))
+    parser.add_argument("--run-root", default=None, help="default runs/hardening-ablation[-DOMAIN]")
+    parser.add_argument("--out", default=None, help="default benchmarks/results/hardening_DOMAIN.md")
     args = parser.parse_args()
+    preset = DOMAINS[args.domain]
+    suffix = "" if args.domain == "cartpole" else f"-{args.domain}"
+    args.run_root = args.run_root or str(REPO / "runs" / f"hardening-ablation{suffix}")
+    args.out = args.out or str(RESULTS / f"hardening_{args.domain}.md")
+    env_id = preset["env_id"]
     rows = []
     for seed in args.seeds:
         for arm in args.arms:
@@ -192,6 +264,7 @@ def main() -> None:
             name = "plain" if not curriculum else f"beta{beta:g}" + ("-final" if theta == "final" else "")
             config = replace(
                 Config(),
+                **preset["config"],
                 run_dir=str(Path(args.run_root) / f"s{seed}-{name}"),
                 total_timesteps=args.timesteps,
                 seed=seed,
@@ -206,11 +279,15 @@ def main() -> None:
                 "arm": label,
                 "arm_key": arm,
                 "train": summary,
-                "p_x": measure(model, {}, args.episodes, args.eval_seed),
-                "wide": measure(model, {"hard_fraction": 1.0}, args.hard_episodes, args.eval_seed),
+                "wide": measure(model, env_id, {"hard_fraction": 1.0}, args.hard_episodes, args.eval_seed),
             }
+            if preset["by_component"]:
+                row["benign"] = measure(model, env_id, {"hard_fraction": 0.0}, args.episodes, args.eval_seed)
+                row["p_x"] = mixed(row["wide"], row["benign"], preset["hard_fraction"])
+            else:
+                row["p_x"] = measure(model, env_id, {}, args.episodes, args.eval_seed)
             print(
-                f"seed {seed} {label}: P_X {_fmt(row['p_x'])}, wide box {_fmt(row['wide'])}, "
+                f"seed {seed} {label}: P_X {_fmt(row['p_x'])}, hard component {_fmt(row['wide'])}, "
                 f"train {summary['train_wall_s']:.0f} s, {_refit_summary(summary['refits'])}",
                 flush=True,
             )
