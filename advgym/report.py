@@ -22,6 +22,7 @@ from advgym.estimators import Estimate
 from advgym.evaluation import Evaluation
 from advgym.failure_modes import failure_modes_of, mode_lines
 from advgym.plots import running_curve, write_plots
+from advgym.risk_curve import risk_line, write_risk_over_training
 from advgym.rollout import EpisodeOutcome
 from advgym.theta import THETA_NAMES, theta_column
 from advgym.versions import versions
@@ -241,6 +242,7 @@ def tables(result: Evaluation, markdown: bool) -> list[str]:
             lines.append(f"{'- ' if markdown else '  '}{Path(best.policy).name.removesuffix('.zip')} re-estimated on "
                          f"{again.episodes} fresh episodes: p = {again.p:.4g}, 95% CI {_ci(again)}{bound} (its "
                          f"ranking estimate, {best.estimate.p:.4g}, is biased low by the selection)")  # fmt: skip
+    lines += risk_line(result, markdown)
     lines += component_lines(components_of(result), markdown)
     lines += mode_lines(failure_modes_of(result), markdown)
     return lines
@@ -313,6 +315,9 @@ def write_report(result: Evaluation, command: str = "", plots: bool = True) -> d
     plot_files: list[str] = []
     if plots:
         plot_files = write_plots(result)
+    risk = write_risk_over_training(result, plots)
+    if risk is not None and risk["plot"]:
+        plot_files.append(str(out / risk["plot"]))
     files = {"report_json": "report.json", "report_md": "report.md", "failures_csv": "failures.csv",
              "episode_log": "episodes.jsonl", "avf": "avf", "plots": [Path(p).name for p in plot_files]}  # fmt: skip
     report = report_dict(result, command, files)  # type: ignore[arg-type]
@@ -322,6 +327,7 @@ def write_report(result: Evaluation, command: str = "", plots: bool = True) -> d
     report["failure_modes"] = [] if modes is None else [m.to_dict(names) for m in modes.modes]
     report["failure_modes_method"] = None if modes is None else modes.method()
     report["p_by_component"] = components_of(result)
+    report["risk_over_training"] = risk
     tmp = out / "report.json.tmp"
     tmp.write_text(json.dumps(report, indent=2, default=_json_default) + "\n")
     tmp.replace(out / "report.json")
