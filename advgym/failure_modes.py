@@ -11,7 +11,8 @@ modes comes from the data, one mode included. Each mode reports
   the estimated p: Σ_mode w C / Σ w C, the part of p̂ its failures carry;
 * the components of x that set it apart, with the range its failures span (5th–95th percentile) in
   the domain's names and units: those whose distribution in the mode differs most, by the
-  Kolmogorov–Smirnov distance, from P_X's and (with several modes) from the other modes' failures;
+  Kolmogorov–Smirnov distance, from P_X's (P_X's draws from the mode's own component, e.g. all
+  ``cut_in`` scenes, when its failures came from one) and, with several modes, from the other modes';
 * the P_X component its failures came from (``component_of``, e.g. highway's ``cut_in``);
 * a representative: the failure nearest the mode's mean, which replays as a failure.
 
@@ -64,8 +65,10 @@ MAX_FEATURES = 4
 """At most this many components describe a mode."""
 MIN_SEPARATION = 0.4
 """A component describes a mode only if its Kolmogorov–Smirnov distance (averaged as above) is at least this."""
-REFERENCE_SAMPLES = 4096
+REFERENCE_SAMPLES = 16384
 """P_X draws the modes are compared with."""
+MIN_REFERENCE = 100
+"""A mode is compared with its component's draws only when there are at least this many."""
 _REFERENCE_STREAM = 61  # the P_X draws: np.random.default_rng([seed, _REFERENCE_STREAM])
 RULE = (
     f"k = 1 … min({MAX_MODES}, failures / {MIN_FAILURES_PER_MODE}) diagonal Gaussian mixtures on x scaled to the "
@@ -194,6 +197,7 @@ def find_failure_modes(
     weights: np.ndarray | None = None,
     reference: np.ndarray | None = None,
     components: np.ndarray | None = None,
+    reference_components: np.ndarray | None = None,
     seeds: np.ndarray | None = None,
     seed: int = 0,
 ) -> FailureModes:
@@ -208,6 +212,10 @@ def find_failure_modes(
             search); None: no share of p.
         reference: Draws from P_X the modes are compared with (None: compared with each other only).
         components: The P_X component of each failure (``component_of``), or None.
+        reference_components: The component of each ``reference`` draw: a mode whose failures came
+            mostly from component c is then compared with P_X's draws from c (at least
+            :data:`MIN_REFERENCE` of them), i.e. with what that generator usually makes, so its
+            features say what its failing x have that c's x in general do not.
         seeds: Each failure's episode seed, for its representative (default 0).
         seed: Fixes the mixture fits.
 
@@ -240,9 +248,19 @@ def find_failure_modes(
         if len(rows) == 0:
             continue
         inside = u[labels_u == j]
+        component = share = None
+        if components is not None:
+            kinds, counts = np.unique(np.asarray(components, dtype=str)[rows], return_counts=True)
+            component, share = str(kinds[np.argmax(counts)]), float(counts.max() / len(rows))
+        ref_rows = np.arange(0 if reference is None else len(reference))
+        compared_with = "P_X"
+        if component is not None and reference_components is not None:
+            same = np.flatnonzero(np.asarray(reference_components, dtype=str) == component)
+            if len(same) >= MIN_REFERENCE and len(same) < len(ref_rows):
+                ref_rows, compared_with = same, f"P_X's {component} draws"
         scores = []
         if ref_u is not None:
-            scores.append(_ks(inside, ref_u))
+            scores.append(_ks(inside, ref_u[ref_rows]))
         if k > 1:
             scores.append(_ks(inside, u[labels_u != j]))
         separation = np.mean(scores, axis=0) if scores else np.zeros(len(names))
@@ -251,19 +269,16 @@ def find_failure_modes(
             if separation[c] < MIN_SEPARATION or high[c] <= low[c]:
                 continue
             lo, hi = np.percentile(x[rows, c], [5, 95])
-            ref = reference if reference is not None else x
-            ref_lo, ref_hi = np.percentile(np.asarray(ref)[:, c], [5, 95])
             has_ref = reference is not None
+            ref_lo, ref_hi = np.percentile(np.asarray(reference)[ref_rows, c], [5, 95]) if has_ref else (None, None)
             features.append({"name": names[c], "unit": units[c], "low": float(lo), "high": float(hi),
-                             "p_x_low": float(ref_lo) if has_ref else None,
-                             "p_x_high": float(ref_hi) if has_ref else None, "separation": float(separation[c]),
+                             "p_x_low": None if ref_lo is None else float(ref_lo),
+                             "p_x_high": None if ref_hi is None else float(ref_hi),
+                             "compared_with": compared_with if has_ref else "the other modes",
+                             "separation": float(separation[c]),
                              "text": _feature_text(names[c], units[c], lo, hi)})  # fmt: skip
         nearest = np.flatnonzero(labels_u == j)[np.argmin(np.sum((inside - means[j]) ** 2, axis=1))]
         rep = int(first[nearest])
-        component = share = None
-        if components is not None:
-            kinds, counts = np.unique(np.asarray(components, dtype=str)[rows], return_counts=True)
-            component, share = str(kinds[np.argmax(counts)]), float(counts.max() / len(rows))
         share_of_p = None
         if w is not None and total_w:
             share_of_p = float(w[rows].sum() / total_w)
@@ -322,12 +337,13 @@ def evaluation_failure_modes(result: Evaluation, wrapper: Any) -> FailureModes:
     if not xs:
         return FailureModes([], names)
     x = np.stack(xs)
-    reference = wrapper.sample_initial_conditions(
+    reference, reference_components = wrapper.sample_components(
         REFERENCE_SAMPLES, np.random.default_rng([int(result.settings["seed"]), _REFERENCE_STREAM])
     )
     modes = find_failure_modes(
         x, wrapper.initial_condition_space, names=names, units=getattr(wrapper, "initial_condition_units", ()),
         weights=np.array(weights) if headline is not None else None, reference=reference,
+        reference_components=reference_components,
         components=wrapper.component_of(x), seeds=np.array(seeds), seed=int(result.settings["seed"]),
     )  # fmt: skip
     inputs, deterministic = result.inputs, bool(result.settings["deterministic"])

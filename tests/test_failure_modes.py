@@ -78,3 +78,24 @@ def test_few_failures_are_one_mode_and_bad_input_is_one_line() -> None:
         find_failure_modes(x, space, names=("a", "b"))
     with pytest.raises(ValueError, match="weights must be 3 non-negative numbers"):
         find_failure_modes(x, space, names=("a", "b", "c"), weights=np.array([1.0, -1.0, 0.0]))
+
+
+def test_a_mode_is_compared_with_its_own_components_draws() -> None:
+    # P_X: "nominal" x0 ~ U(0, 0.1), "hard" x0 ~ U(0.5, 1); x1 ~ U(0, 1) in both. Failures: hard x with x0 > 0.9.
+    # Against all of P_X every hard x stands out in x0 (and x1 not at all); against the hard draws, only
+    # x0 > 0.9 does, and the reported P_X range is the hard draws' (≈ 0.52–0.98), not the mixture's.
+    rng = np.random.default_rng(5)
+    hard = rng.random(8192) < 0.3
+    reference = np.stack([np.where(hard, rng.uniform(0.5, 1.0, 8192), rng.uniform(0.0, 0.1, 8192)),
+                          rng.random(8192)], axis=1)  # fmt: skip
+    x = np.stack([rng.uniform(0.9, 1.0, 200), rng.random(200)], axis=1)
+    space = SyntheticScenario(dim=2).initial_condition_space
+    kinds = np.where(hard, "hard", "nominal").astype(object)
+    result = find_failure_modes(x, space, names=("x0", "x1"), reference=reference,
+                                components=np.full(200, "hard", dtype=object), reference_components=kinds)  # fmt: skip
+    (mode,) = result.modes
+    assert mode.component == "hard" and mode.component_share == 1.0
+    (feature,) = mode.features
+    assert feature["name"] == "x0" and feature["compared_with"] == "P_X's hard draws"
+    assert 0.5 < feature["p_x_low"] < 0.6 and 0.9 < feature["low"] < feature["high"] <= 1.0
+    assert mode.description().startswith("hard: x0 0.9")
