@@ -11,8 +11,9 @@ modes comes from the data, one mode included. Each mode reports
   the estimated p: Σ_mode w C / Σ w C, the part of p̂ its failures carry;
 * the components of x that set it apart, with the range its failures span (5th–95th percentile) in
   the domain's names and units: those whose distribution in the mode differs most, by the
-  Kolmogorov–Smirnov distance, from P_X's (P_X's draws from the mode's own component, e.g. all
-  ``cut_in`` scenes, when its failures came from one) and, with several modes, from the other modes';
+  Kolmogorov–Smirnov distance, from P_X's — from P_X's draws of the mode's own component (e.g. all
+  ``cut_in`` scenes) when its failures came mostly from one — or, without P_X draws, from the other
+  modes';
 * the P_X component its failures came from (``component_of``, e.g. highway's ``cut_in``);
 * a representative: the failure nearest the mode's mean, which replays as a failure.
 
@@ -115,9 +116,9 @@ class FailureMode:
     """Rows of the failures given that belong to it."""
 
     def description(self) -> str:
-        """One line, e.g. ``cut_in: car1:max_braking_imposed 5.2–8.8 m/s², car1:gap 16–29 m``."""
+        """One line, e.g. ``cut_in: car2:speed 11–17 m/s, car1:gap 16–20 m`` (no prefix for a P_X of one component)."""
         parts = ", ".join(f["text"] for f in self.features) or "no component sets it apart"
-        return f"{self.component}: {parts}" if self.component else parts
+        return f"{self.component}: {parts}" if self.component and self.component != "P_X" else parts
 
     def to_dict(self, names: Sequence[str]) -> dict[str, Any]:
         return {
@@ -210,7 +211,7 @@ def find_failure_modes(
         units: Their units (empty: none stated).
         weights: Each failure's importance weight in the estimate of p (0 for one met only in a
             search); None: no share of p.
-        reference: Draws from P_X the modes are compared with (None: compared with each other only).
+        reference: Draws from P_X the modes are compared with (None: compared with each other).
         components: The P_X component of each failure (``component_of``), or None.
         reference_components: The component of each ``reference`` draw: a mode whose failures came
             mostly from component c is then compared with P_X's draws from c (at least
@@ -258,12 +259,12 @@ def find_failure_modes(
             same = np.flatnonzero(np.asarray(reference_components, dtype=str) == component)
             if len(same) >= MIN_REFERENCE and len(same) < len(ref_rows):
                 ref_rows, compared_with = same, f"P_X's {component} draws"
-        scores = []
         if ref_u is not None:
-            scores.append(_ks(inside, ref_u[ref_rows]))
-        if k > 1:
-            scores.append(_ks(inside, u[labels_u != j]))
-        separation = np.mean(scores, axis=0) if scores else np.zeros(len(names))
+            separation = _ks(inside, ref_u[ref_rows])
+        elif k > 1:
+            separation, compared_with = _ks(inside, u[labels_u != j]), "the other modes"
+        else:
+            separation = np.zeros(len(names))
         features = []
         for c in np.argsort(-separation)[:MAX_FEATURES]:
             if separation[c] < MIN_SEPARATION or high[c] <= low[c]:
@@ -274,7 +275,7 @@ def find_failure_modes(
             features.append({"name": names[c], "unit": units[c], "low": float(lo), "high": float(hi),
                              "p_x_low": None if ref_lo is None else float(ref_lo),
                              "p_x_high": None if ref_hi is None else float(ref_hi),
-                             "compared_with": compared_with if has_ref else "the other modes",
+                             "compared_with": compared_with,
                              "separation": float(separation[c]),
                              "text": _feature_text(names[c], units[c], lo, hi)})  # fmt: skip
         nearest = np.flatnonzero(labels_u == j)[np.argmin(np.sum((inside - means[j]) ** 2, axis=1))]
@@ -374,11 +375,11 @@ def mode_lines(modes: FailureModes | None, markdown: bool) -> list[str]:
     bullet = "- " if markdown else "  "
     for m in modes.modes:
         share = "" if m.share_of_p is None else f", {m.share_of_p:.0%} of p"
-        origin = "" if m.component is None else f" ({m.component_share:.0%} from {m.component})"
+        origin = "" if m.component in (None, "P_X") else f" ({m.component_share:.0%} from {m.component})"
         lines.append(f"{bullet}mode {m.mode}: {m.failures} failures{share}{origin} — {m.description()}")
         command = f"`{m.representative.replay}`" if markdown else m.representative.replay
         lines.append(f"{'  ' if markdown else '    '}replay: {command}")
     lines.append(f"{bullet}{len(modes.modes)} modes of {modes.distinct_failures} distinct failing x: {modes.rule}; "
-                 "a mode is described by the components whose distribution in it differs most from P_X's "
-                 "(and the other modes'), with its failures' 5–95 % range")  # fmt: skip
+                 "a mode is described by the components whose distribution in it differs most from P_X's (its "
+                 "own component's, if its failures came mostly from one), with its failures' 5–95 % range")  # fmt: skip
     return lines

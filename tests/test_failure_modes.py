@@ -2,10 +2,18 @@
 
 from __future__ import annotations
 
+import json
+import shlex
+from pathlib import Path
+
 import numpy as np
 import pytest
+import torch
 from advgym.wrappers.synthetic import SyntheticScenario
+from stable_baselines3 import PPO
 
+from advgym import AVFDataCallback, AVFTrainer, FailureDataset, make_training_env
+from advgym.cli import main, replay_main
 from advgym.failure_modes import find_failure_modes
 
 # Two discs of the synthetic domain's f*, of radii 0.05 and 0.035, far apart in [0, 1]^3 (x2 is a
@@ -99,3 +107,53 @@ def test_a_mode_is_compared_with_its_own_components_draws() -> None:
     assert feature["name"] == "x0" and feature["compared_with"] == "P_X's hard draws"
     assert 0.5 < feature["p_x_low"] < 0.6 and 0.9 < feature["low"] < feature["high"] <= 1.0
     assert mode.description().startswith("hard: x0 0.9")
+
+
+# Two discs of radius 0.1 planted in Synthetic-v0 (both actions scaled 1, so any agent fails with f*):
+# p = 2 × 0.0315 ≈ 0.063, each disc half of it.
+TWO_DISCS = {"centers": [[0.25, 0.3], [0.7, 0.75]], "radius": 0.1, "width": 0.003, "action_scales": [1.0, 1.0]}
+
+
+@pytest.fixture(scope="module")
+def two_disc_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """PPO with the callback on the two-disc Synthetic-v0 for 2048 one-step episodes, and a fitted AVF (≈ 5 s)."""
+    torch.set_num_threads(1)
+    run = tmp_path_factory.mktemp("two-discs")
+    env = make_training_env("advgym/Synthetic-v0", n_envs=8, seed=0, env_kwargs=TWO_DISCS)
+    model = PPO("MlpPolicy", env, n_steps=32, batch_size=256, n_epochs=1, seed=0, device="cpu",
+                policy_kwargs={"net_arch": [8]})  # fmt: skip
+    model.learn(2048, callback=AVFDataCallback(run))
+    model.save(run / "model.zip")
+    AVFTrainer("mlp", max_steps=300, seed=0).fit(FailureDataset.load(run / "dataset")).save(run / "avf")
+    return run
+
+
+def test_evaluation_reports_the_two_planted_modes(two_disc_run: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    args = ["--policy", str(two_disc_run / "model.zip"), "--avf", str(two_disc_run / "avf"), "--episodes", "300",
+            "--workers", "1", "--seed", "0", "--no-progress", "--out", str(out)]  # fmt: skip
+    assert main(args) == 0
+    report = json.loads((out / "report.json").read_text())
+    modes, truth = report["failure_modes"], SyntheticScenario(**TWO_DISCS)
+    assert report["failure_modes_method"]["modes"] == len(modes) == 2
+    discs = set()
+    for mode in modes:
+        x = np.array(list(mode["representative"]["initial_condition"].values()))
+        (disc,) = np.flatnonzero(np.linalg.norm(truth.centers - x, axis=1) < truth.radius + 0.02)
+        discs.add(int(disc))
+        assert {f["name"] for f in mode["features"]} <= {"x0", "x1"} and mode["features"]
+        # The representative replays as a failure (exit code 0 of advgym-replay).
+        assert replay_main(shlex.split(mode["representative"]["replay"])[1:]) == 0
+    assert discs == {0, 1}
+    # Each disc carries half of p. The share is a weighted proportion of the estimate's failures, so its
+    # standard error is at most √(1/4 / ESS_f) with ESS_f the failures' effective sample size; allow 3.
+    est = report["estimates"]["avf"]
+    assert est["failure_effective_sample_size"] >= 20
+    assert sum(m["share_of_p"] for m in modes) == pytest.approx(1.0)
+    for mode in modes:
+        assert mode["share_of_p"] == pytest.approx(0.5, abs=3 * np.sqrt(0.25 / est["failure_effective_sample_size"]))
+    # Where p comes from: one P_X component, which carries all of p.
+    (row,) = report["p_by_component"]["avf"]
+    assert row["component"] == "P_X" and row["p"] == pytest.approx(est["p"]) and row["episodes"] == 300
+    md = (out / "report.md").read_text()
+    assert "## Failure modes" in md and "## Where p comes from" in md and "mode 2:" in md

@@ -66,6 +66,10 @@ class SyntheticScenario(InitialConditionWrapper):
     The episode's single step fails with probability ``action_scales[a] * f*(x)`` for action
     ``a``; the observation is x itself and the reward is -1 on failure, 0 otherwise.
 
+    ``centers`` (a list of points, instead of ``center``) plants several such discs, disjoint with
+    40 widths to spare, and f* is the sum of their bumps: failure modes with a known share of p each
+    (``true_failure_probability``; ``argmax_failure_probability`` is for one disc only).
+
     Example:
         >>> import gymnasium as gym, advgym
         >>> env = gym.make("advgym/Synthetic-v0")
@@ -83,27 +87,41 @@ class SyntheticScenario(InitialConditionWrapper):
         width: float = 0.004,
         action_scales: Sequence[float] = (1.0, 0.5, 0.25, 0.1),
         render_mode: str | None = None,
+        centers: Sequence[Sequence[float]] | None = None,
     ) -> None:
         if not isinstance(dim, int) or dim < 1:
             raise ValueError(f"dim must be a positive integer, got {dim!r}")
         k = min(dim, 2)
-        center_arr = np.full(k, 0.5) if center is None else np.asarray(center, dtype=np.float64)
-        if center_arr.shape != (k,):
-            raise ValueError(f"center must have {k} components (the bump lives on the first {k}), got {center!r}")
+        if centers is not None and center is not None:
+            raise ValueError("give center (one disc) or centers (several), not both")
+        points = [center] if centers is None else list(centers)
+        if not points:
+            raise ValueError("centers must name at least one point")
+        all_centers = np.array([np.full(k, 0.5) if c is None else np.asarray(c, dtype=np.float64) for c in points])
+        if all_centers.shape != (len(points), k):
+            raise ValueError(f"each center must have {k} components (the bump lives on the first {k}), got {points!r}")
         if not (radius > 0.0 and width > 0.0):
             raise ValueError(f"radius and width must be positive, got radius={radius!r}, width={width!r}")
-        edge = float(np.min(np.minimum(center_arr, 1.0 - center_arr)))
+        edge = float(np.min(np.minimum(all_centers, 1.0 - all_centers)))
         if edge < radius + _TAIL_WIDTHS * width:
             raise ValueError(
-                f"the bump (center {center_arr.tolist()}, radius {radius}, width {width}) must lie inside the unit box "
-                f"with {_TAIL_WIDTHS:.0f} widths to spare (distance to the nearest edge is {edge:.4g}); "
+                f"the bump (center {all_centers.tolist()}, radius {radius}, width {width}) must lie inside the unit "
+                f"box with {_TAIL_WIDTHS:.0f} widths to spare (distance to the nearest edge is {edge:.4g}); "
                 "move the center inwards or shrink radius/width"
             )
+        apart = [np.linalg.norm(a - b) for i, a in enumerate(all_centers) for b in all_centers[i + 1 :]]
+        if apart and min(apart) < 2 * (radius + _TAIL_WIDTHS * width):
+            raise ValueError(
+                f"the discs at {all_centers.tolist()} must be {2 * (radius + _TAIL_WIDTHS * width):.4g} apart "
+                f"(two radii and {_TAIL_WIDTHS:.0f} widths each), the closest are {min(apart):.4g}"
+            )
+        center_arr = all_centers[0]
         scales = np.asarray(action_scales, dtype=np.float64)
         if scales.ndim != 1 or len(scales) == 0 or np.any(scales < 0.0) or np.any(scales > 1.0):
             raise ValueError(f"action_scales must be a non-empty list of numbers in [0, 1], got {action_scales!r}")
         self.dim = dim
         self.center = center_arr
+        self.centers = all_centers
         self.radius = float(radius)
         self.width = float(width)
         self.action_scales = tuple(float(s) for s in scales)
@@ -114,9 +132,10 @@ class SyntheticScenario(InitialConditionWrapper):
         self.initial_condition_units = ("",) * dim
 
     def config(self) -> dict[str, Any]:
+        where = {"center": self.center.tolist()} if len(self.centers) == 1 else {"centers": self.centers.tolist()}
         return {
             "dim": self.dim,
-            "center": self.center.tolist(),
+            **where,
             "radius": self.radius,
             "width": self.width,
             "action_scales": list(self.action_scales),
@@ -145,9 +164,12 @@ class SyntheticScenario(InitialConditionWrapper):
         x = np.asarray(x, dtype=np.float64)
         if x.shape[-1:] != (self.dim,):
             raise ValueError(f"x must have shape (n, {self.dim}) or ({self.dim},), got {x.shape}")
-        offset = x[..., : len(self.center)] - self.center
-        r = np.sqrt(np.einsum("...i,...i->...", offset, offset))
-        return self._scale(action) * _logistic((self.radius - r) / self.width)
+        total = np.zeros(x.shape[:-1])
+        for center in self.centers:  # disjoint discs with 40 widths to spare: the sum stays ≤ 1 + 1e-17
+            offset = x[..., : len(center)] - center
+            r = np.sqrt(np.einsum("...i,...i->...", offset, offset))
+            total = total + _logistic((self.radius - r) / self.width)
+        return self._scale(action) * np.minimum(total, 1.0)
 
     def _ball_measure(self, t: float) -> float:
         """P_X(r ≤ t) for t inside the box: the length 2t (1-D) or the area πt² (2-D)."""
@@ -173,8 +195,8 @@ class SyntheticScenario(InitialConditionWrapper):
         return float(total)
 
     def true_failure_probability(self, action: int = 0) -> float:
-        """P = E_{P_X}[f*(x)] for the agent that takes ``action``, by exact 1-D integration."""
-        return self._scale(action) * self._expected_profile(1)
+        """P = E_{P_X}[f*(x)] for the agent that takes ``action``, by exact 1-D integration (each disc alike)."""
+        return self._scale(action) * len(self.centers) * self._expected_profile(1)
 
     def argmax_failure_probability(self, n_candidates: int, action: int = 0) -> float:
         """E[f*(x̂)] where x̂ maximises f* over ``n_candidates`` i.i.d. draws from P_X (Algorithm 2, f = f*).
@@ -184,6 +206,8 @@ class SyntheticScenario(InitialConditionWrapper):
         """
         if not isinstance(n_candidates, (int, np.integer)) or n_candidates < 1:
             raise ValueError(f"n_candidates must be a positive integer, got {n_candidates!r}")
+        if len(self.centers) > 1:
+            raise ValueError("argmax_failure_probability is computed for one disc; this scenario has several centers")
         return self._scale(action) * self._expected_profile(int(n_candidates))
 
 
@@ -207,8 +231,15 @@ def make_synthetic(
     width: float = 0.004,
     action_scales: Sequence[float] = (1.0, 0.5, 0.25, 0.1),
     render_mode: str | None = None,
+    centers: Sequence[Sequence[float]] | None = None,
 ) -> gym.Env:
     """Entry point of ``advgym/Synthetic-v0``."""
     return SyntheticScenario(
-        dim=dim, center=center, radius=radius, width=width, action_scales=action_scales, render_mode=render_mode
+        dim=dim,
+        center=center,
+        radius=radius,
+        width=width,
+        action_scales=action_scales,
+        render_mode=render_mode,
+        centers=centers,
     )
