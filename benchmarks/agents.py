@@ -101,7 +101,10 @@ DOMAINS: dict[str, Domain] = {
             for a in _run_agents("examples/agents/humanoid", "s0", None)
         ),
         block_size=200,
-        n_candidates=10_000,
+        # n0 = 200, not the paper's 10,000: a search with n candidates is Algorithm 2 only while
+        # N >= 100 n (failure_search.candidates_for); 10,000 on these 20,000-episode pools made every
+        # step the pool's global argmax of f (≈ 4 entries decided the cost). 10,000 needs 10^6 episodes.
+        n_candidates=200,
     ),
 }
 

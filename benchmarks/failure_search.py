@@ -14,6 +14,17 @@ For each agent with a pool (P_X := uniform over the pool, p = its failure fracti
 
 PR and AVF costs are averaged over many search seeds. The acceleration factor is VMC / AVF; it is
 bounded by 1/p (an adversary cannot do better than 1 episode), so it is reported beside 1/p.
+
+Beside the simulated AVF cost: its exact value on the pool for with-replacement candidate draws,
+1/q_pool (``pool_stats.exact_search``), and pool-bootstrap 95 % ranges for it, for VMC's 1/p and for
+the factor (``pool_stats.search_summary``, 1000 replicates): the search seeds' ± s.e. only says how
+well the simulation knows the cost *on this pool*, not how well the pool knows the agent's.
+
+Candidates: a search that draws n candidates per episode from a pool of N is only Algorithm 2 on
+P_X while the argmax is shared by many entries (≈ 2N/n of them, ``effective_entries``); as n
+approaches N every step is the pool's global argmax of f and a handful of entries decide the cost.
+So an agent's table uses n = min(n0, ⌊N/100⌋) (flagged where smaller than n0), and a Table 2 cell
+uses only the agents whose pool holds ≥ 100·n entries.
 Wall-clock: episodes × the measured seconds per episode of the library policy on the domain (the
 median over the domain's pools of ``seconds_per_episode`` in ``meta.json``), plus, for the AVF, its
 fitting and candidate scoring time. Table 2 (n0/10 and 10·n0) uses the first 50 search seeds.
@@ -37,6 +48,7 @@ from agents import REPO, get_domain
 from fast_policy import pool_policy
 from harness import AgentPool, fit_avf, fit_report, load_agents
 from outcome_pool import SearchSeam
+from pool_stats import BOOTSTRAP_REPLICATES, search_summary
 
 from advgym.adversaries import Adversary, AVFAdversary, PrioritizedReplayAdversary, SearchResult, VMCAdversary
 from advgym.hashing import file_sha256
@@ -90,6 +102,15 @@ def pool_search(adversary: Adversary, agent: AgentPool, seed: int, extra: np.nda
     return adversary.run(seam.sample, seam.evaluate, max_episodes=budget, seed=seed, score=score, lookahead=1)
 
 
+MIN_POOL_PER_CANDIDATE = 100
+"""A pool of N supports n candidates per search episode when N >= 100 n (≈ 2N/n >= 200 entries share the argmax)."""
+
+
+def candidates_for(pool_size: int, n0: int) -> int:
+    """The n an agent's table uses: n0, or less where the pool holds fewer than 100·n0 entries."""
+    return max(1, min(n0, pool_size // MIN_POOL_PER_CANDIDATE))
+
+
 def avf_search_cost(agent: AgentPool, n: int, seeds: list[int]) -> dict[str, Any]:
     """Mean episodes to the first failure of the AVF adversary with n candidates over ``seeds`` (by lookup)."""
     adversary = AVFAdversary(None, n_candidates=n)
@@ -115,8 +136,9 @@ def agent_row(
     ns: tuple[int, ...],
     table2_seeds: int = 50,
     seconds_per_episode: float | None = None,
+    bootstrap_replicates: int = BOOTSTRAP_REPLICATES,
 ) -> dict[str, Any]:
-    """Every failure-search number for one agent."""
+    """Every failure-search number for one agent (n = :func:`candidates_for` its pool; Table 2 where N ≥ 100 n)."""
     pool = agent.pool
     n_pool, f_pool = len(pool), pool.failures
     seeds = list(range(search_seeds))
@@ -124,10 +146,16 @@ def agent_row(
     adversary, outcomes = replay_outcomes(agent, list(range(pr_seeds)), env_id)
     pr = [pool_search(adversary, agent, s, extra=outcomes[s]).episodes for s in range(pr_seeds)]
     hits = outcomes.any(axis=1)
-    avf = {n: avf_search_cost(agent, n, seeds if n == n0 else seeds[:table2_seeds]) for n in sorted(set(ns) | {n0})}
+    n_agent = candidates_for(n_pool, n0)
+    # Table 2 cells only where the pool holds >= 100 n entries; the agent's own n with every search seed.
+    table2 = [n for n in ns if n != n_agent and n_pool >= MIN_POOL_PER_CANDIDATE * n]
+    avf = {n: avf_search_cost(agent, n, seeds if n == n_agent else seeds[:table2_seeds])
+           for n in sorted({n_agent, *table2})}  # fmt: skip
+    assert agent.scores is not None
+    exact = search_summary(pool.failure, agent.scores, sorted(avf), replicates=bootstrap_replicates)
     s_ep = agent.seconds_per_episode if seconds_per_episode is None else seconds_per_episode
     predict_seconds = agent.score_seconds / n_pool  # AVF cost per candidate scored
-    avf_cost = avf[n0]["mean_episodes"]
+    avf_cost = avf[n_agent]["mean_episodes"]
     return {
         "agent": agent.name,
         "policy": agent.info["policy"],
@@ -136,13 +164,17 @@ def agent_row(
         "pool_failures": f_pool,
         "p": pool.p,
         "vmc_episodes": 1.0 / pool.p,
+        "vmc_range95": exact["vmc"]["range95"],
         "vmc_pool_without_replacement": (n_pool + 1) / (f_pool + 1),
         "vmc_pool_replayed": float(vmc_check),
         "pr_episodes": float(np.mean(pr)),
         "pr_list_length": len(adversary.replay_list),
         "pr_list_found_failure_fraction": float(hits.mean()),
         "pr_seeds": pr_seeds,
+        "n_candidates": n_agent,
+        "n_candidates_capped": n_agent < n0,
         "avf": {str(n): v for n, v in avf.items()},
+        "avf_exact": exact,
         "avf_episodes": avf_cost,
         "acceleration": (1.0 / pool.p) / avf_cost,
         "acceleration_bound": 1.0 / pool.p,
@@ -154,9 +186,9 @@ def agent_row(
         "wall_clock_s": {
             "vmc": s_ep / pool.p,
             "pr": s_ep * float(np.mean(pr)),
-            "avf_search": s_ep * avf_cost + predict_seconds * n0 * avf_cost,
+            "avf_search": s_ep * avf_cost + predict_seconds * n_agent * avf_cost,
             "avf_fit": agent.fit_seconds,
-            "avf_total": agent.fit_seconds + s_ep * avf_cost + predict_seconds * n0 * avf_cost,
+            "avf_total": agent.fit_seconds + s_ep * avf_cost + predict_seconds * n_agent * avf_cost,
         },
     }
 
@@ -179,47 +211,77 @@ def _fmt(x: float) -> str:
     return f"{x:.2f}"
 
 
-def markdown(domain: str, rows: list[dict[str, Any]], n0: int) -> str:
-    """Table 1 and Table 2 for one domain, then the per-agent detail with p beside every factor."""
+def _range(r: list[float] | None) -> str:
+    return "—" if r is None else f"[{_fmt(r[0])}, {_fmt(r[1])}]"
+
+
+def markdown(domain: str, rows: list[dict[str, Any]], n0: int, ns: list[int] | None = None) -> str:
+    """Table 1 and Table 2 for one domain, then the per-agent detail with p beside every factor.
+
+    ``ns``: Table 2's n (default: every n a row has); a cell aggregates the agents whose pool holds
+    ≥ 100·n entries (those are the only ones simulated there), and says how many when not all.
+    """
     if not rows:
         return f"## {domain}: no pools yet\n"
     ps = [r["p"] for r in rows]
     p_cell = "/".join(f"{x:.2g}" for x in (min(ps), float(np.median(ps)), max(ps)))
-    lines = [f"## {domain} — failure search ({len(rows)} agents, AVF n0 = {n0})", "",
-             "| Domain | AVF cost | VMC cost | PR cost | Acceleration factor | p (min/median/max) |",
-             "|---|---|---|---|---|---|",
-             f"| {domain} | {_mmm([r['avf_episodes'] for r in rows])} | {_mmm([r['vmc_episodes'] for r in rows])} | "
+    exact = [r["avf_exact"]["avf"][str(r["n_candidates"])] for r in rows]
+    capped = [r for r in rows if r["n_candidates"] < n0]
+    n_note = f"; n = min(n0, N/100) per agent, smaller for {len(capped)} of {len(rows)}" if capped else ""
+    lines = [f"## {domain} — failure search ({len(rows)} agents, AVF n0 = {n0}{n_note})", "",
+             "| Domain | AVF cost | AVF exact | VMC cost | PR cost | Acceleration factor | factor (exact) "
+             "| p (min/median/max) |",
+             "|---|---|---|---|---|---|---|---|",
+             f"| {domain} | {_mmm([r['avf_episodes'] for r in rows])} | "
+             f"{_mmm([e['expected_episodes'] for e in exact])} | {_mmm([r['vmc_episodes'] for r in rows])} | "
              f"{_mmm([r['pr_episodes'] for r in rows])} | {_mmm([r['acceleration'] for r in rows])} | "
-             f"{p_cell} |",
-             "", "Costs are expected episodes to the first failure (min/median/max over agents).", ""]  # fmt: skip
-    ns = sorted(int(n) for n in rows[0]["avf"])
+             f"{_mmm([e['factor'] for e in exact])} | {p_cell} |",
+             "", "Costs are expected episodes to the first failure (min/median/max over agents): AVF cost simulated "
+             "(without replacement, mean over search seeds), AVF exact = 1/q_pool for with-replacement candidate "
+             "draws (`pool_stats.py`).", ""]  # fmt: skip
+    ns = sorted({int(n) for r in rows for n in r["avf"]}) if ns is None else sorted(int(n) for n in ns)
     if len(ns) > 1:
-        header = " | ".join(f"n={n} cost" + ("" if n == n0 else f" | n={n} speedup") for n in ns)
-        lines += [f"Table 2 (sensitivity to n; speedup relative to n0 = {n0}):", "", f"| Domain | {header} |",
-                  "|---|" + "---|" * (2 * len(ns) - 1), ""]  # fmt: skip
+        header = " | ".join(f"n={n} cost | n={n} speedup" for n in ns)
+        lines += ["Table 2 (sensitivity to n; speedup: the agent's Table 1 cost over the cost at n; only agents "
+                  "whose pool holds ≥ 100·n entries):", "", f"| Domain | {header} |",
+                  "|---|" + "---|" * (2 * len(ns)), ""]  # fmt: skip
         cells = []
         for n in ns:
-            costs = [r["avf"][str(n)]["mean_episodes"] for r in rows]
-            cells.append(_mmm(costs))
-            if n != n0:
-                cells.append(_mmm([r["avf_episodes"] / c for r, c in zip(rows, costs, strict=True)]))
+            have = [r for r in rows if str(n) in r["avf"] and r["pool_episodes"] >= MIN_POOL_PER_CANDIDATE * n]
+            if not have:
+                cells += ["— (no pool ≥ 100·n)", "—"]
+                continue
+            some = "" if len(have) == len(rows) else f" ({len(have)} of {len(rows)})"
+            costs = [r["avf"][str(n)]["mean_episodes"] for r in have]
+            cells.append(_mmm(costs) + some)
+            cells.append(_mmm([r["avf_episodes"] / c for r, c in zip(have, costs, strict=True)]))
         lines[-1] = f"| {domain} | " + " | ".join(cells) + " |"
         lines += [""]
-    lines += ["Per agent:", "",
-              "| agent | progress | pool N | F | p | VMC 1/p | PR (list hits) | AVF (± s.e.) | factor | bound 1/p | "
-              "factor / bound | AVF pool AUC | train eps (fail) | wall VMC | wall AVF incl. fit |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
-    for r in rows:
-        a, w = r["avf"][str(n0)], r["wall_clock_s"]
+    lines += ["Per agent (ranges: pool-bootstrap 95 %, 1000 replicates):", "",
+              "| agent | progress | pool N | F | p | VMC 1/p [range] | PR (list hits) | n | AVF simulated (± s.e.) | "
+              "AVF exact [range] | entries deciding | factor | factor exact [range] | bound 1/p | factor / bound | "
+              "AVF pool AUC | train eps (fail) | wall VMC | wall AVF incl. fit |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r, e in zip(rows, exact, strict=True):
+        a, w = r["avf"][str(r["n_candidates"])], r["wall_clock_s"]
         auc = r["avf_fit"].get("pool_auc")
+        n_cell = f"{r['n_candidates']}" + ("†" if r["n_candidates"] < n0 else "")
         lines.append(
             f"| {r['agent']} | {r['progress']:.2f} | {r['pool_episodes']} | {r['pool_failures']} | {r['p']:.2e} | "
-            f"{r['vmc_episodes']:.0f} | {r['pr_episodes']:.0f} ({r['pr_list_found_failure_fraction']:.0%}) | "
-            f"{a['mean_episodes']:.1f} ± {a['std_error']:.1f} | {r['acceleration']:.1f} | "
-            f"{r['acceleration_bound']:.0f} | "
+            f"{r['vmc_episodes']:.0f} {_range(r['vmc_range95'])} | "
+            f"{r['pr_episodes']:.0f} ({r['pr_list_found_failure_fraction']:.0%}) | {n_cell} | "
+            f"{a['mean_episodes']:.1f} ± {a['std_error']:.1f} | "
+            f"{_fmt(e['expected_episodes'])} {_range(e['range95'])} | "
+            f"{e['effective_entries']:.0f} | {r['acceleration']:.1f} | {_fmt(e['factor'])} "
+            f"{_range(e['factor_range95'])} | {r['acceleration_bound']:.0f} | "
             f"{r['acceleration_over_bound']:.2f} | {'—' if auc is None else f'{auc:.3f}'} | "
             f"{r['train_episodes']} ({r['train_failures']}) | {_duration(w['vmc'])} | {_duration(w['avf_total'])} |"
         )
+    if capped:
+        lines += ["", f"† n below n0 = {n0}: the pool holds fewer than 100·n0 entries (`candidates_for`)."]
+    lines += ["", "Entries deciding: 1/Σ w_i² over the per-entry probabilities w_i that an episode's argmax is "
+              "entry i (≈ 2N/n). The factor's range is the bootstrap distribution of (1/p*)/(1/q*), p and q "
+              "recomputed on the same redrawn pool."]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
@@ -245,7 +307,11 @@ def run(domain_name: str, search_seeds: int = 200, pr_seeds: int = 10, n_factors
     rows = []
     for agent in agents:
         if agent.avf is None:
-            fit_avf(agent, avf_arch, avf_seed)
+            try:
+                fit_avf(agent, avf_arch, avf_seed)
+            except ValueError as e:  # as run_all does: e.g. training data with failures only
+                print(f"[{domain_name}/{agent.name}] left out of the tables: {e}")
+                continue
         rows.append(agent_row(agent, domain.env_id, domain.n_candidates, search_seeds, pr_seeds, ns,
                               seconds_per_episode=s_ep))  # fmt: skip
         r = rows[-1]
@@ -270,7 +336,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / f"failure_search_{args.domain}.json").write_text(json.dumps(result, indent=2))
-    text = markdown(args.domain, result["agents"], result["settings"]["n0"])
+    text = markdown(args.domain, result["agents"], result["settings"]["n0"], result["settings"]["n_values"])
     (out / f"failure_search_{args.domain}.md").write_text(text)
     print(text)
     return 0

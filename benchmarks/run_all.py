@@ -62,7 +62,7 @@ def run_domain(name: str, out: Path, search_seeds: int, pr_seeds: int, trials: i
     (out / f"failure_search_{name}.json").write_text(json.dumps(search, indent=2))
     (out / f"risk_estimation_{name}.json").write_text(json.dumps(risk, indent=2))
     risk_estimation.plot(name, risk["agents"], out / f"risk_estimation_{name}.png")
-    text = failure_search.markdown(name, search["agents"], search["settings"]["n0"])
+    text = failure_search.markdown(name, search["agents"], search["settings"]["n0"], search["settings"]["n_values"])
     (out / f"failure_search_{name}.md").write_text(text)
     risk_text = risk_estimation.markdown(name, risk["agents"])
     (out / f"risk_estimation_{name}.md").write_text(risk_text)
