@@ -30,11 +30,13 @@ from tqdm.auto import tqdm
 from advgym.avf_model import AVF, EPS, CallableAVF, FitReport, NeuralAVF, build_network, standardise
 from advgym.avf_networks import DNDNetwork
 from advgym.dataset import FailureDataset
-from advgym.theta import theta_column
 
 __all__ = ["AVF", "AVFTrainer", "CallableAVF", "FitReport", "NeuralAVF", "brier_score", "log_loss", "roc_auc"]
 
 ARCHS = ("mlp", "dnd")
+HELD_OUT = ("random", "latest")
+MIN_PROGRESS_CANDIDATES = (0.0, 0.25, 0.5)
+"""What ``min_progress="auto"`` tries (the start of training dropped: none, a quarter, a half)."""
 #: Defaults when ``max_steps`` / ``batch_size`` are not given: a DND step searches the whole memory
 #: for every query (≈ 0.3 ms of CPU per query per 10⁵ memory points), so it gets fewer, smaller steps.
 DEFAULT_MAX_STEPS = {"mlp": 5000, "dnd": 2000}
@@ -72,11 +74,19 @@ def roc_auc(failure: np.ndarray, score: np.ndarray) -> float | None:
 class AVFTrainer:
     """Fit an AVF to a :class:`~advgym.FailureDataset` with Adam and binary cross-entropy.
 
-    The dataset is split (stratified by failure) into a training and a held-out part; inputs
-    ``(x, θ)`` are standardised with training statistics stored in the model; mini-batches are
-    drawn uniformly with replacement; every ``eval_every`` steps the held-out loss is measured
-    and training stops after ``patience`` evaluations without improvement (or at ``max_steps``),
-    keeping the best weights. The result carries a :class:`FitReport` on the held-out part.
+    The dataset is split into a training and a held-out part; inputs ``(x, θ)`` are standardised
+    with training statistics stored in the model; mini-batches are drawn uniformly with
+    replacement; every ``eval_every`` steps a validation loss is measured and training stops after
+    ``patience`` evaluations without improvement (or at ``max_steps``), keeping the best weights.
+    The result carries a :class:`FitReport` on the held-out part.
+
+    ``held_out="random"`` holds out a random share (stratified by failure) and uses it both for
+    early stopping and for the report. ``held_out="latest"`` holds out the *latest* episodes
+    (:meth:`~advgym.FailureDataset.recency_order`): the newest ``held_out_fraction`` are the test
+    part the report is computed on, the ``held_out_fraction`` before them the validation part for
+    early stopping and for ``min_progress="auto"``, and the rest is trained on. That measures the
+    extrapolation toward θ_final the AVF is used for, and keeps the reported metrics free of every
+    choice made on validation data; its price is that the fit does not see the latest episodes.
 
     Architectures (Appendix E.1): ``"mlp"`` — ``hidden_sizes`` ReLU layers (4 × 32) and a
     sigmoid; ``"dnd"`` — the simplified Differentiable Neural Dictionary
@@ -97,8 +107,12 @@ class AVFTrainer:
         max_steps: step budget (default 5000 for the MLP, 2000 for the DND).
         eval_every: steps between held-out evaluations.
         patience: evaluations without improvement before stopping.
-        held_out_fraction: share of the data held out (stratified by failure).
-        min_progress: drop episodes with progress below this (the paper skips the start of training).
+        held_out_fraction: share of the data held out (with ``held_out="latest"``: for the test
+            part, and as much again for validation).
+        held_out: ``"random"`` (stratified by failure; the default) or ``"latest"`` (see above).
+        min_progress: drop training episodes with progress below this (the paper skips the start of
+            training, when the agent fails very often), or ``"auto"``: the one of
+            ``MIN_PROGRESS_CANDIDATES`` whose fit has the lowest validation log-loss (one fit each).
         pos_weight: weight of failure episodes in the loss (1 = plain cross-entropy). Up-weighting
             distorts calibration and is only worth it if it improves held-out AUC.
         refresh_every: DND steps between recomputations of the memory embeddings.
@@ -130,7 +144,8 @@ class AVFTrainer:
         eval_every: int = 250,
         patience: int = 8,
         held_out_fraction: float = 0.1,
-        min_progress: float = 0.0,
+        held_out: str = "random",
+        min_progress: float | str = 0.0,
         pos_weight: float = 1.0,
         refresh_every: int = 50,
         max_eval_points: int = 5000,
@@ -150,6 +165,13 @@ class AVFTrainer:
                             ("max_eval_points", max_eval_points), ("n_neighbors", n_neighbors)]:  # fmt: skip
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if held_out not in HELD_OUT:
+            raise ValueError(f"unknown held_out {held_out!r}; use one of {HELD_OUT}")
+        if isinstance(min_progress, str):
+            if min_progress != "auto":
+                raise ValueError(f"min_progress must be a number in [0, 1) or 'auto', got {min_progress!r}")
+        elif not 0.0 <= min_progress < 1.0:
+            raise ValueError(f"min_progress must be in [0, 1) or 'auto', got {min_progress!r}")
         if not learning_rate > 0 or not pos_weight > 0:
             raise ValueError(f"learning_rate and pos_weight must be > 0, got {learning_rate!r} and {pos_weight!r}")
         self.arch = arch
@@ -163,6 +185,7 @@ class AVFTrainer:
         self.eval_every = eval_every
         self.patience = patience
         self.held_out_fraction = held_out_fraction
+        self.held_out = held_out
         self.min_progress = min_progress
         self.pos_weight = pos_weight
         self.refresh_every = refresh_every
@@ -178,7 +201,10 @@ class AVFTrainer:
         """Return the trainer's hyperparameters as JSON-able values (recorded in the AVF file)."""
         keys = ["arch", "learning_rate", "batch_size", "max_steps", "eval_every", "patience", "held_out_fraction",
                 "min_progress", "pos_weight", "refresh_every", "max_eval_points", "seed"]  # fmt: skip
-        return {key: getattr(self, key) for key in keys}
+        config = {key: getattr(self, key) for key in keys}
+        if self.held_out != "random":  # recorded only when not the former behaviour, so old cache keys hold
+            config["held_out"] = self.held_out
+        return config
 
     def network_config(self) -> dict[str, Any]:
         if self.arch == "mlp":
@@ -207,20 +233,60 @@ class AVFTrainer:
 
     def _fit(self, dataset: FailureDataset) -> NeuralAVF:
         start = time.perf_counter()
+        fixed = None if isinstance(self.min_progress, str) else float(self.min_progress)
+        if self.held_out == "random":
+            if fixed is None:
+                raise ValueError("min_progress='auto' chooses on validation data: use held_out='latest'")
+            if fixed > 0:
+                dataset = dataset.since_progress(fixed)
+            train, held = dataset.split(self.held_out_fraction, seed=self.seed)
+            return self._fit_parts(dataset, train, held, held, fixed, start)
+        # oldest ... latest: [train (older) | validation | test], the last two of held_out_fraction each
+        order = dataset.recency_order()
+        n_test = round(self.held_out_fraction * len(dataset))
+        older = dataset.subset(order[: max(len(dataset) - 2 * n_test, 0)])
+        valid = dataset.subset(order[max(len(dataset) - 2 * n_test, 0) : len(dataset) - n_test])
+        test = dataset.subset(order[len(dataset) - n_test :])
+        if fixed is not None:
+            train = older.since_progress(fixed) if fixed > 0 else older
+            return self._fit_parts(dataset, train, valid, test, fixed, start)
+        fits: dict[float, NeuralAVF] = {}
+        for candidate in MIN_PROGRESS_CANDIDATES:
+            train = older.since_progress(candidate) if candidate > 0 else older
+            n_fail = int(train.failure.sum())
+            if n_fail == 0 or n_fail == len(train):
+                continue  # dropping this much leaves one class only
+            fits[candidate] = self._fit_parts(dataset, train, valid, test, candidate, start)
+        if not fits:
+            return self._fit_parts(dataset, older, valid, test, 0.0, start)  # raises the usual message
+        losses = {c: float(a.fit_report.validation_log_loss or np.inf) for c, a in fits.items() if a.fit_report}
+        best = min(losses, key=lambda c: (losses[c], c))
+        avf = fits[best]
+        assert avf.fit_report is not None
+        avf.fit_report.min_progress_validation_log_loss = {str(c): v for c, v in losses.items()}
+        avf.fit_report.wall_time_s = time.perf_counter() - start
+        return avf
+
+    def _fit_parts(
+        self,
+        dataset: FailureDataset,
+        train: FailureDataset,
+        valid: FailureDataset,
+        held: FailureDataset,
+        min_progress: float,
+        start: float,
+    ) -> NeuralAVF:
+        """Fit on ``train``, stop early on ``valid``, report on ``held`` (the test part)."""
         theta_names = dataset.theta_names
-        if self.min_progress > 0:
-            if "progress" not in theta_names:
-                raise ValueError(f"min_progress needs a 'progress' column in theta, got theta names {theta_names}")
-            dataset = dataset.subset(theta_column(dataset.theta, theta_names, "progress") >= self.min_progress)
-        train, held = dataset.split(self.held_out_fraction, seed=self.seed)
         n_fail = int(train.failure.sum())
-        if len(held) == 0 or n_fail == 0 or n_fail == len(train):
+        if len(held) == 0 or len(valid) == 0 or n_fail == 0 or n_fail == len(train):
             raise ValueError(
                 f"cannot fit an AVF: the training part has {len(train)} episodes with {n_fail} failures and the "
                 f"held-out part {len(held)} episodes; record more episodes (with both failures and successes)"
             )
         inputs = np.concatenate([train.x, train.theta], axis=1)
-        if not (np.isfinite(inputs).all() and np.isfinite(held.x).all() and np.isfinite(held.theta).all()):
+        finite = [np.isfinite(part).all() for part in (inputs, held.x, held.theta, valid.x, valid.theta)]
+        if not all(finite):
             raise ValueError("the dataset's x or theta holds NaN or inf; drop those episodes before fitting")
         mean, std = inputs.mean(axis=0), inputs.std(axis=0)
         std = np.where(std > 1e-12, std, 1.0)  # a constant column (e.g. noise never used) stays as it is
@@ -245,11 +311,13 @@ class AVFTrainer:
             theta_default=self.theta_default,
             env_id=dataset.meta.get("env_id"),
             env_config=dataset.meta.get("env_config"),
-            training_config=self.config(),
+            training_config={**self.config(), "min_progress": min_progress},
             device=self.device,
         )
         writer = self._writer()
-        steps, best_step, stopped_early = self._train(avf, u.to(self.device), y.to(self.device), held, writer)
+        steps, best_step, stopped_early, best_loss = self._train(
+            avf, u.to(self.device), y.to(self.device), valid, writer
+        )
         p_held = avf.predict(held.x, held.theta)
         base_rate = float(train.failure.mean())
         avf.fit_report = FitReport(
@@ -266,6 +334,10 @@ class AVFTrainer:
             best_step=best_step,
             stopped_early=stopped_early,
             wall_time_s=time.perf_counter() - start,
+            held_out=self.held_out,
+            min_progress=min_progress,
+            n_validation=len(valid) if valid is not held else 0,
+            validation_log_loss=float(best_loss),
         )
         if writer is not None:
             for key in ("held_out_log_loss", "base_rate_log_loss", "held_out_auc", "held_out_brier"):
@@ -287,8 +359,8 @@ class AVFTrainer:
 
     def _train(
         self, avf: NeuralAVF, u: torch.Tensor, y: torch.Tensor, held: FailureDataset, writer: Any
-    ) -> tuple[int, int, bool]:
-        """Optimise on standardised inputs ``u`` and labels ``y``; return (steps, best step, stopped early)."""
+    ) -> tuple[int, int, bool, float]:
+        """Optimise on ``u``, ``y``; return (steps, best step, stopped early, best validation loss on ``held``)."""
         network = avf.network
         eval_set, eval_weight = self._eval_subset(held)
         optimizer = torch.optim.Adam(network.parameters(), lr=self.learning_rate)
@@ -335,7 +407,7 @@ class AVFTrainer:
         if isinstance(network, DNDNetwork):
             network.forget_memory_embeddings()
         network.eval()
-        return step, best_step, stopped_early
+        return step, best_step, stopped_early, float(best_loss)
 
     def _held_out_loss(self, avf: NeuralAVF, held: FailureDataset, weight: np.ndarray) -> float:
         avf.network.eval()

@@ -66,13 +66,25 @@ class FitReport:
     best_step: int
     stopped_early: bool
     wall_time_s: float
+    held_out: str = "random"
+    """How the held-out part was chosen: ``"random"`` (also the early-stopping set) or ``"latest"``."""
+    min_progress: float = 0.0
+    """Training episodes below this progress were dropped."""
+    n_validation: int = 0
+    """Episodes of the separate validation part (0: early stopping used the held-out part itself)."""
+    validation_log_loss: float | None = None
+    """The early-stopping loss at the kept weights (on the validation part, or the held-out one)."""
+    min_progress_validation_log_loss: dict[str, float] | None = None
+    """With ``min_progress="auto"``: each candidate's validation log-loss (the lowest was kept)."""
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> FitReport:
-        return cls(**{f.name: data[f.name] for f in dataclasses.fields(cls)})
+        fields = dataclasses.fields(cls)
+        required = {f.name for f in fields if f.default is dataclasses.MISSING}
+        return cls(**{f.name: data[f.name] for f in fields if f.name in required or f.name in data})
 
 
 class AVF:

@@ -167,10 +167,24 @@ class FailureDataset:
         """The episodes selected by ``index`` (a boolean mask, integer indices or a slice)."""
         return FailureDataset(meta=self.meta, **{k: v[index] for k, v in self.arrays().items()})
 
-    def split(self, held_out_fraction: float = 0.2, seed: int = 0) -> tuple[FailureDataset, FailureDataset]:
-        """Random (train, held-out) split, stratified by failure so both parts keep failures."""
+    def split(
+        self, held_out_fraction: float = 0.2, seed: int = 0, *, latest: bool = False
+    ) -> tuple[FailureDataset, FailureDataset]:
+        """(train, held-out) split: random and stratified by failure, or with ``latest`` the latest episodes held out.
+
+        The latest episodes (:meth:`recency_order`) are those of the agents nearest the one under
+        test, so a held-out part of them measures how well a fit extrapolates toward θ_final, which
+        a random split (interpolation between episodes of the same agents) does not.
+        """
         if not 0.0 < held_out_fraction < 1.0:
             raise ValueError(f"held_out_fraction must be in (0, 1), got {held_out_fraction!r}")
+        if latest:
+            order = self.recency_order()
+            n_held = round(held_out_fraction * len(self))
+            held_rows = order[len(self) - n_held :]
+            mask = np.zeros(len(self), dtype=bool)
+            mask[held_rows] = True
+            return self.subset(~mask), self.subset(mask)
         rng = np.random.default_rng(seed)
         held = np.zeros(len(self), dtype=bool)
         for label in (False, True):
@@ -178,6 +192,21 @@ class FailureDataset:
             rng.shuffle(idx)
             held[idx[: round(held_out_fraction * len(idx))]] = True
         return self.subset(~held), self.subset(held)
+
+    def recency_order(self) -> np.ndarray:
+        """Row indices from the oldest episode to the latest: by timestep, then training progress, then row."""
+        names = self.theta_names
+        progress = self.theta[:, names.index("progress")] if "progress" in names else np.zeros(len(self))
+        assert self.timestep is not None
+        return np.lexsort((np.arange(len(self)), progress, self.timestep))
+
+    def since_progress(self, min_progress: float) -> FailureDataset:
+        """The episodes recorded at training progress ≥ ``min_progress`` (the paper drops the start of training)."""
+        if "progress" not in self.theta_names:
+            raise ValueError(f"min_progress needs a 'progress' column in theta, got theta names {self.theta_names}")
+        if not 0.0 <= min_progress < 1.0:
+            raise ValueError(f"min_progress must be in [0, 1), got {min_progress!r}")
+        return self.subset(self.theta[:, self.theta_names.index("progress")] >= min_progress)
 
     @staticmethod
     def concatenate(datasets: Sequence[FailureDataset]) -> FailureDataset:

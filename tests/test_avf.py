@@ -298,3 +298,30 @@ def test_metrics_match_their_definitions():
     assert log_loss(np.array([1, 0]), np.array([0.5, 0.5])) == pytest.approx(np.log(2))
     assert log_loss(np.array([1]), np.array([0.0])) == pytest.approx(-np.log(EPS))
     assert brier_score(np.array([1, 0]), np.array([0.75, 0.25])) == pytest.approx(0.0625)
+
+
+def test_latest_held_out_reports_on_the_newest_episodes_and_auto_min_progress_chooses_on_validation():
+    run = training_run(4000, seed=3)
+    run.timestep = np.argsort(np.argsort(run.theta[:, 0])).astype(np.int64)  # recorded in order of progress
+    avf = AVFTrainer("mlp", seed=0, held_out="latest", min_progress="auto", max_steps=300, eval_every=100).fit(run)
+    report = avf.fit_report
+    assert report is not None and report.held_out == "latest"
+    # [train | validation | test], test = the newest 10 %, validation the 10 % before it.
+    assert report.n_held_out == 400 and report.n_validation == 400
+    losses = report.min_progress_validation_log_loss
+    assert losses is not None and set(losses) == {"0.0", "0.25", "0.5"}
+    assert report.min_progress == min(map(float, losses), key=lambda c: (losses[str(c)], c))
+    assert report.n_train == int((np.sort(run.theta[:, 0])[:3200] >= report.min_progress).sum())
+    assert avf.training_config["min_progress"] == report.min_progress
+    assert FitReport.from_dict(json.loads(json.dumps(report.to_dict()))) == report
+    with pytest.raises(ValueError, match="use held_out='latest'"):
+        AVFTrainer("mlp", min_progress="auto").fit(run)
+    with pytest.raises(ValueError, match="unknown held_out"):
+        AVFTrainer("mlp", held_out="newest")
+
+
+def test_a_fit_report_written_before_the_held_out_fields_still_loads(fitted):
+    data = fitted["mlp"].fit_report.to_dict()
+    for key in ("held_out", "min_progress", "n_validation", "validation_log_loss", "min_progress_validation_log_loss"):
+        data.pop(key)
+    assert FitReport.from_dict(data).held_out == "random"

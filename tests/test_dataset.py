@@ -299,3 +299,16 @@ def test_object_array_shard_is_refused_without_unpickling(saved: Path, tmp_path:
         FailureDataset.load(saved)
     assert str(shard) in str(err.value)
     assert not marker.exists()
+
+
+def test_latest_split_holds_out_the_newest_episodes_and_since_progress_drops_the_start() -> None:
+    ds = _dataset(1000)
+    shuffled = ds.subset(np.random.default_rng(0).permutation(1000))  # row order is not time order
+    train, held = shuffled.split(0.1, latest=True)
+    assert len(held) == 100 and len(train) == 900
+    assert held.timestep.min() > train.timestep.max()  # the newest 100 by timestep
+    assert sorted(held.timestep) == sorted(ds.timestep[-100:])
+    late = ds.since_progress(0.5)
+    assert (late.theta[:, 0] >= 0.5).all() and len(late) == int((ds.theta[:, 0] >= 0.5).sum())
+    with pytest.raises(ValueError, match="min_progress must be in"):
+        ds.since_progress(1.0)
