@@ -30,6 +30,7 @@ _EXPORTS = {
     "SearchResult": "advgym.adversaries",
     "VMCEstimator": "advgym.estimators",
     "AVFEstimator": "advgym.estimators",
+    "AdaptiveAVFEstimator": "advgym.stratified",
     "Estimate": "advgym.estimators",
     "select_most_reliable": "advgym.selection",
 }

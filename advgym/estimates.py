@@ -248,6 +248,42 @@ def certified_upper_bound(
     return min(1.0, z_high * mu_high / b + below)
 
 
+def unseen_failure_weight(
+    failure: np.ndarray,
+    acceptance: np.ndarray,
+    normalizer: float,
+    normalizer_variance: float = 0.0,
+    *,
+    min_acceptance: float,
+    floor_mass: float | None = None,
+    normalizer_min_acceptance: float | None = None,
+    confidence: float = 0.95,
+) -> tuple[float, float]:
+    """(w*, w_max): the weight of the headline interval's "one more failure", and the largest possible weight.
+
+    The rule of :func:`importance_sampling_estimate` (which see): with failures, the heaviest seen
+    times :data:`TAIL_FACTOR` (no heavier than the heaviest episode), or what the floor region's
+    calibration trend allows; with none, w_max = Ẑ⁺ / h_min.
+    """
+    c = np.asarray(failure, dtype=bool).ravel()
+    h = np.asarray(acceptance, dtype=np.float64).ravel()
+    t, z = len(c), float(normalizer)
+    w = z / h
+    z_crit = float(stats.norm.ppf(0.5 + confidence / 2))
+    b = min_acceptance if normalizer_min_acceptance is None else max(min_acceptance, normalizer_min_acceptance)
+    w_max = (z + z_crit * math.sqrt(normalizer_variance)) / b
+    if not c.any():
+        return w_max, w_max
+    fw = w[c]
+    w_star = max(float(fw.max()), min(TAIL_FACTOR * float(fw.max()), float(w.max())))
+    at_floor = h <= min_acceptance * (1 + 1e-9)
+    a_floor = float(floor_mass) if floor_mass is not None else z * float(at_floor.sum()) / (t * min_acceptance)
+    if a_floor > 0.0:
+        rate = floor_rate_upper(c, h, min_acceptance, confidence)
+        w_star = max(w_star, min(w_max, t * a_floor * rate))
+    return w_star, w_max
+
+
 def importance_sampling_estimate(
     failure: np.ndarray,
     acceptance: np.ndarray,
@@ -318,18 +354,10 @@ def importance_sampling_estimate(
     var = z * z * var_s + s_bar * s_bar * normalizer_variance + var_s * normalizer_variance
     w = z / h
     fw = w[c]
-    z_crit = float(stats.norm.ppf(0.5 + confidence / 2))
-    b = min_acceptance if normalizer_min_acceptance is None else max(min_acceptance, normalizer_min_acceptance)
-    w_max = (z + z_crit * math.sqrt(normalizer_variance)) / b
-    if k:
-        w_star = max(float(fw.max()), min(TAIL_FACTOR * float(fw.max()), float(w.max())))
-        at_floor = h <= min_acceptance * (1 + 1e-9)
-        a_floor = float(floor_mass) if floor_mass is not None else z * float(at_floor.sum()) / (t * min_acceptance)
-        if a_floor > 0.0:
-            rate = floor_rate_upper(c, h, min_acceptance, confidence)
-            w_star = max(w_star, min(w_max, t * a_floor * rate))
-    else:
-        w_star = w_max
+    w_star, w_max = unseen_failure_weight(
+        c, h, z, normalizer_variance, min_acceptance=min_acceptance, floor_mass=floor_mass,
+        normalizer_min_acceptance=normalizer_min_acceptance, confidence=confidence,
+    )  # fmt: skip
     low, high = gamma_interval(p, var, w_star / t, confidence)
     certified = certified_upper_bound(
         c, h, z, normalizer_variance, min_acceptance=min_acceptance, normalizer_samples=normalizer_samples,

@@ -44,6 +44,10 @@ Evaluator = Callable[[np.ndarray, np.ndarray], Iterable[Any]]
 """``evaluate(items, seeds)``: the outcomes (``.failure``) or failure flags of those episodes, in order."""
 Scorer = Callable[[np.ndarray], np.ndarray]
 """``score(items)``: the AVF's f at each item, probabilities in [0, 1]."""
+ComponentSampler = Callable[[int, np.random.Generator], tuple[np.ndarray, np.ndarray]]
+"""``sample_components(n, rng) -> (items, labels)``: n i.i.d. draws from P_X with the mixture component
+each was drawn from (:meth:`~advgym.wrappers.InitialConditionWrapper.sample_components`), for the
+stratified estimator."""
 
 
 def failure_flags(outcomes: Iterable[Any]) -> np.ndarray:
@@ -103,6 +107,11 @@ class LiveSeam:
     def sample(self) -> Sampler:
         """P_X: the wrapper's ``sample_initial_conditions``."""
         return self.wrapper.sample_initial_conditions  # type: ignore[no-any-return]
+
+    @property
+    def sample_components(self) -> ComponentSampler:
+        """P_X with each draw's mixture component: the wrapper's ``sample_components``."""
+        return self.wrapper.sample_components  # type: ignore[no-any-return]
 
     @property
     def initial_condition_names(self) -> tuple[str, ...]:

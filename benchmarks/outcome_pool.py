@@ -19,7 +19,8 @@ fraction exactly.
 
 A pool is the library's seam (:mod:`advgym.sampling`) with lookups for episodes: items are entry
 indices, ``OutcomePool.sample`` draws them uniformly (P_X), ``OutcomePool.evaluate`` answers each
-with its stored outcome and ``OutcomePool.scorer`` reads a precomputed AVF score per entry. A search
+with its stored outcome and ``OutcomePool.scorer`` reads a precomputed AVF score per entry
+(``OutcomePool.component_sampler``: the draws with their P_X components, for stratification). A search
 uses ``OutcomePool.search_seam()``: an entry's stored outcome never changes, so each is handed out
 at most once per search (the analogue of the fresh randomness of every live episode).
 """
@@ -183,6 +184,21 @@ class OutcomePool:
         if f.shape != (len(self),):
             raise ValueError(f"f has shape {f.shape}, expected ({len(self)},): one score per pool entry")
         return lambda items: f[np.asarray(items, dtype=np.int64)]
+
+    def component_sampler(
+        self, labels: np.ndarray
+    ) -> Callable[[int, np.random.Generator], tuple[np.ndarray, np.ndarray]]:
+        """``sample_components(n, rng)``: :meth:`sample` with each entry's P_X component (``strata.components``)."""
+        labels = np.asarray(labels).astype(str)
+        if labels.shape != (len(self),):
+            raise ValueError(f"labels has shape {labels.shape}, expected ({len(self)},): one component per pool entry")
+        names, codes = np.unique(labels, return_inverse=True)  # gathering small codes is ~10x faster than strings
+
+        def sample_components(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+            items = self.sample(n, rng)
+            return items, names[codes[items]]
+
+        return sample_components
 
     def search_seam(self) -> SearchSeam:
         """A sampler and evaluator for one search: entries not yet evaluated, each evaluated at most once."""

@@ -1,0 +1,553 @@
+"""The AVF estimator with proposals that use P_X's components and the evaluation's own first episodes.
+
+:class:`AdaptiveAVFEstimator` estimates p = E_{P_X}[C] as :class:`~advgym.estimators.AVFEstimator`
+does (importance sampling with q ∝ max(f^α, ε) P_X, drawn by rejection), with three changes, each
+an option and each unbiased for any AVF:
+
+* **Stratification** (``stratify``): P_X is a mixture of named components (the wrapper's
+  ``sample_components``: CartPole's nominal and hard boxes, highway's scene generators). p = Σ_c p_c
+  with p_c = E_{P_X}[C 1_c], and each p_c is estimated by importance sampling *inside* component c
+  (q_c ∝ h_c 1_c P_X, weights Ẑ_c / h_c with Ẑ_c the mean of h_c 1_c over fresh P_X draws), from
+  n_c episodes. The allocation is Neyman's (Cochran 1977, §5.5) as if the AVF's mean rate r_c in
+  each component were right and the episodes inside it VMC: n_c ∝ π_c √r_c, with at least
+  ``min_share`` of a stage in every component. It uses f only through its component means (the
+  best-calibrated thing an AVF has), never its within-component shape, which the importance
+  sampling inside the component uses instead.
+* **Adaptive stages** (``stages``): the episodes run in stages of sizes fixed in advance; the
+  proposal of stage k is fixed from the pilot and the outcomes of stages < k: each component's rate
+  is recalibrated, r_c = κ_c · mean_c(f) with κ_c = (failures seen in c + 1) / (Σ f over the
+  episodes run in c + 1) (one pseudo-failure each side, so κ = 1 until the episodes say more), and,
+  with ``alpha="pilot"``, the exponent too (below). Stage k's estimate p̂_k uses its own episodes,
+  its own fixed proposal and its own normaliser draws, so E[p̂_k | stages < k] = p, and the stages
+  are combined with weights λ_k = n_k / T fixed before any episode: E[Σ λ_k p̂_k] = p exactly
+  (the stages are martingale differences; Owen 2013, *Monte Carlo theory, methods and examples*,
+  §10.5, for adaptive importance sampling). Weighting the stages by their estimated variances
+  instead would be data-dependent and biased; we do not.
+* **α chosen before the episodes it weights** (``alpha="pilot"``): stage 1 uses α = ½ (Prop. 3.2
+  of the paper); from stage 2 on, each component whose earlier episodes saw at least
+  ``alpha_min_failures`` failures takes the α of :data:`ALPHA_CANDIDATES` with the smallest
+  estimated second moment Ẑ_α · E_{P_X}[C 1_c / h_α], estimated from those episodes by
+  reweighting them (their own weights Ẑ / h times 1 / h_α). It recalibrates how sharp f is, where
+  κ_c recalibrates its level.
+
+The headline interval is the Fay–Feuer gamma interval (:func:`~advgym.estimates.gamma_interval`)
+of the weighted sum, with variance Σ_k λ_k² Σ_c Var(p̂_kc) and the "one more failure" of the
+heaviest cell: in a cell with failures, the rule of the plain estimator
+(:func:`~advgym.estimates.unseen_failure_weight`); in a cell without, a failure at a typical
+proposed x (its mean weight; Tiwari et al. 2006's modification for strata without events); with
+no failure anywhere, the largest possible weight. It rests on the AVF covering the failure
+regions, as the plain estimator's does. ``certified_high`` assumes nothing: a union bound over
+the cells, each with :func:`~advgym.estimates.certified_upper_bound` (the floor bounds every
+weight in its own cell) at δ n_kc / T, summed over components, the smallest over stages.
+
+Unbiased when every component of P_X appears in the pilot (a component of mass π goes unseen with
+probability (1 - π)^pilot_samples); a component that the normaliser draws meet but the pilot did
+not is an error, not a silent bias.
+
+Example:
+    >>> import numpy as np
+    >>> from advgym.stratified import AdaptiveAVFEstimator
+    >>> def sample_components(n, rng):  # P_X: uniform on [0, 1]; two components by the draw
+    ...     x = rng.random((n, 1))
+    ...     return x, np.where(x[:, 0] < 0.9, "safe", "risky").astype(object)
+    >>> evaluate = lambda xs, seeds: (xs[:, 0] > 0.99) & (seeds % 2 == 0)  # p = 0.005
+    >>> est = AdaptiveAVFEstimator(None).run(
+    ...     None, evaluate, sample_components=sample_components, episodes=400, seed=0,
+    ...     score=lambda xs: np.clip(xs[:, 0] - 0.9, 0.001, 1.0)).estimate
+    >>> est.method, est.episodes, bool(est.ci_low < 0.005 < est.ci_high)
+    ('avf-adaptive', 400, True)
+
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from advgym.envs import EnvLike
+from advgym.estimates import (
+    AVF_INTERVAL_ASSUMPTION,
+    Estimate,
+    certified_upper_bound,
+    check_confidence,
+    gamma_interval,
+    unseen_failure_weight,
+)
+from advgym.estimators import AVFEstimator, EstimationRecord, Proposal
+from advgym.rollout import episode_seeds
+from advgym.sampling import (
+    ComponentSampler,
+    Evaluator,
+    Sampler,
+    Scorer,
+    check_initial_condition_names,
+    check_run_args,
+    checked_probabilities,
+    failure_flags,
+    live,
+)
+
+__all__ = ["ALPHA_CANDIDATES", "AdaptiveAVFEstimator", "Cell", "Stage", "StagedEstimationRecord", "allocate"]
+
+ALPHA_CANDIDATES = (0.25, 0.5, 1.0)
+"""The exponents ``alpha="pilot"`` chooses among (those of the benchmark's α table)."""
+_PILOT_STREAM, _PROPOSAL_STREAM, _NORMALIZER_STREAM = 31, 32, 33
+_FIRST_ALPHA = 0.5
+
+
+@dataclass
+class Cell:
+    """One component in one stage: its fixed proposal, its normaliser, its episodes."""
+
+    component: str
+    alpha: float
+    proposal: Proposal
+    normalizer: float
+    """Ẑ_c = mean of h_c(x) 1{x in c} over the stage's normaliser draws from P_X (π_c E_c[h_c])."""
+    normalizer_variance: float
+    normalizer_samples: int
+    floor_mass: float
+    """P_X's mass in c where h_c = h_min (from the normaliser draws)."""
+    normalizer_min_acceptance: float
+    proposal_draws: int
+    failure: np.ndarray
+    acceptance: np.ndarray
+    f: np.ndarray
+    """The AVF at the cell's episodes (for the next stage's recalibration)."""
+
+    @property
+    def episodes(self) -> int:
+        return len(self.acceptance)
+
+
+@dataclass
+class Stage:
+    """One stage: its weight λ_k = n_k / T (fixed in advance), its cells and its own estimate of p."""
+
+    weight: float
+    cells: list[Cell]
+    estimate: Estimate
+
+
+@dataclass
+class StagedEstimationRecord(EstimationRecord):
+    """An :class:`~advgym.estimators.EstimationRecord` with the stages and cells that made the estimate."""
+
+    stages: list[Stage] = field(default_factory=list)
+    components: np.ndarray | None = None
+    """The P_X component of each episode, in episode order."""
+
+    def running_p(self) -> np.ndarray:
+        raise ValueError(
+            "a stratified or staged design is fixed for its own T (its allocation and stages depend on it), "
+            "so a prefix of its episodes is no estimate; run it again with episodes=t"
+        )
+
+
+def allocate(episodes: int, weights: np.ndarray, min_share: float) -> np.ndarray:
+    """Split ``episodes`` over cells ∝ ``weights``, each getting at least max(1, ⌈min_share · episodes⌉).
+
+    Largest remainders, so the counts sum to ``episodes`` exactly.
+    """
+    w = np.asarray(weights, dtype=np.float64)
+    k = len(w)
+    least = max(1, math.ceil(min_share * episodes))
+    if least * k > episodes:
+        least = 1
+    if k > episodes:
+        raise ValueError(f"{episodes} episodes cannot cover {k} components; use episodes >= {k} per stage")
+    rest = episodes - least * k
+    share = w / w.sum() if w.sum() > 0 else np.full(k, 1.0 / k)
+    exact = rest * share
+    n = np.floor(exact).astype(np.int64)
+    n[np.argsort(-(exact - n), kind="stable")[: rest - int(n.sum())]] += 1
+    return n + least
+
+
+def _sample_cell(
+    sample_components: ComponentSampler,
+    score: Callable[[np.ndarray], np.ndarray],
+    component: str,
+    h: Proposal,
+    n: int,
+    rng: np.random.Generator,
+    batch_size: int,
+    expected_rate: float = 0.01,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Draw n items from q_c ∝ h 1_c P_X by rejection: (items, h, f, P_X draws up to the n-th acceptance).
+
+    ``expected_rate`` (the pilot's π_c E_c[h]) only sizes the first batch of draws.
+    """
+    kept, kept_h, kept_f = [], [], []
+    accepted = draws = 0
+    while accepted < n:
+        rate = (accepted + 1) / (draws + 1) if draws else max(expected_rate, 1e-6)
+        size = int(min(max(1.2 * (n - accepted) / rate, 256), batch_size))
+        items, labels = sample_components(size, rng)
+        f = score(items)
+        hv = np.where(np.asarray(labels) == component, h(f), 0.0)
+        idx = np.flatnonzero(rng.random(size) < hv)[: n - accepted]
+        draws += size if accepted + len(idx) < n else int(idx[-1]) + 1
+        kept.append(items[idx])
+        kept_h.append(hv[idx])
+        kept_f.append(f[idx])
+        accepted += len(idx)
+        if draws > 10**10:
+            raise RuntimeError(f"rejection sampling in component {component!r} made 1e10 draws; it is ~never drawn")
+    return np.concatenate(kept), np.concatenate(kept_h), np.concatenate(kept_f), draws
+
+
+class AdaptiveAVFEstimator:
+    """The AVF estimator, stratified by P_X's components, in adaptive stages, with α from a pilot stage.
+
+    See the module docstring for what it estimates and why it is unbiased for any AVF.
+
+    Args:
+        avf: Any object with ``predict(x, theta=None)``; None if ``score`` is passed to :meth:`run`.
+        alpha: The proposal's exponent, or ``"pilot"``: ½ in the first stage, then per component the
+            best of :data:`ALPHA_CANDIDATES` by the earlier stages' episodes.
+        floor: ε as a fraction of E_c[f^α], per component (as :class:`~advgym.estimators.AVFEstimator`).
+        stratify: Stratify by the components of ``sample_components`` (else one component, P_X).
+        stages: Number of stages (1: no adaptation).
+        first_stage: The first stage's share of the episodes (the rest split evenly over the others).
+        min_share: Every component gets at least this share of each stage (and at least one episode).
+        alpha_min_failures: Failures a component's earlier episodes must hold before its α is chosen.
+        pilot_samples: P_X draws (no episodes) that fix the components, their shares, ε, the caps and
+            the AVF's mean rate per component.
+        normalizer_samples: m per stage; default: 2 % relative error of every Ẑ_c by the pilot, in
+            [max(100 T, 1e5), 1e7].
+        confidence: Interval level.
+        batch_size: AVF evaluations per call.
+
+    """
+
+    name = "avf-adaptive"
+
+    def __init__(
+        self,
+        avf: Any,
+        alpha: float | str = "pilot",
+        floor: float = 0.1,
+        stratify: bool = True,
+        stages: int = 2,
+        first_stage: float = 0.25,
+        min_share: float = 0.02,
+        alpha_min_failures: int = 5,
+        pilot_samples: int = 20_000,
+        normalizer_samples: int | None = None,
+        confidence: float = 0.95,
+        batch_size: int = 65536,
+    ) -> None:
+        if alpha != "pilot" and not (isinstance(alpha, (int, float)) and alpha > 0.0):
+            raise ValueError(f"alpha must be a positive number or 'pilot', got {alpha!r}")
+        if not (isinstance(stages, int) and stages >= 1):
+            raise ValueError(f"stages must be a positive integer, got {stages!r}")
+        if not 0.0 < first_stage <= 1.0 or (stages > 1 and first_stage == 1.0):
+            raise ValueError(f"first_stage must be in (0, 1) (the first stage's share), got {first_stage!r}")
+        if not 0.0 <= min_share <= 1.0:
+            raise ValueError(f"min_share must be in [0, 1], got {min_share!r}")
+        check_confidence(confidence)
+        self.avf, self.alpha, self.floor = avf, alpha, float(floor)
+        self.stratify, self.stages, self.first_stage = bool(stratify), int(stages), float(first_stage)
+        self.min_share, self.alpha_min_failures = float(min_share), int(alpha_min_failures)
+        self.pilot_samples, self.normalizer_samples = int(pilot_samples), normalizer_samples
+        self.confidence, self.batch_size = confidence, int(batch_size)
+
+    def stage_sizes(self, episodes: int) -> np.ndarray:
+        """n_k for each stage, fixed by T alone (so λ_k = n_k / T is fixed before any episode)."""
+        if self.stages == 1:
+            return np.array([episodes])
+        first = max(1, round(self.first_stage * episodes))
+        rest = allocate(episodes - first, np.ones(self.stages - 1), 0.0)
+        return np.concatenate([[first], rest])
+
+    def _proposal(self, f: np.ndarray, alpha: float) -> Proposal:
+        """The acceptance h for exponent α from the pilot's AVF values in one component (as the plain estimator's)."""
+        return AVFEstimator(None, alpha=alpha, floor=self.floor).proposal(f)
+
+    def _choose_alpha(self, component: str, f_pilot: np.ndarray, share: float, past: list[Cell]) -> float:
+        """α for the next stage in ``component``: ½, or the candidate with the smallest estimated second moment."""
+        if self.alpha != "pilot":
+            return float(self.alpha)
+        cells = [c for c in past if c.component == component]
+        if sum(int(c.failure.sum()) for c in cells) < self.alpha_min_failures:
+            return _FIRST_ALPHA
+        best, best_m = _FIRST_ALPHA, math.inf
+        for a in ALPHA_CANDIDATES:
+            h = self._proposal(f_pilot, a)
+            z = share * float(h(f_pilot).mean())  # Ẑ_c for q_α, from the pilot
+            # E_{P_X}[C 1_c / h_α] by reweighting each earlier episode by its own weight Ẑ / h.
+            terms = [c.failure * (c.normalizer / c.acceptance) / h(c.f) for c in cells]
+            moment = z * float(np.concatenate(terms).mean())
+            if moment < best_m:
+                best, best_m = a, moment
+        return best
+
+    def run(
+        self,
+        sample: Sampler | None,
+        evaluate: Evaluator,
+        *,
+        episodes: int,
+        seed: int = 0,
+        score: Scorer | None = None,
+        theta: Any = None,
+        sample_components: ComponentSampler | None = None,
+    ) -> StagedEstimationRecord:
+        """Run the stages on the seam and estimate p.
+
+        Args:
+            sample: P_X (``sample(n, rng)``); used when ``sample_components`` is None.
+            evaluate: Runs episodes (``evaluate(items, seeds)``).
+            episodes: T, over all stages and components.
+            seed: Fixes the pilot, the proposals, the normalisers and every episode seed.
+            score: f at each item (default: this estimator's AVF at ``theta``).
+            theta: The agent's θ for the AVF (None: the final agent); ignored with ``score``.
+            sample_components: P_X with each draw's component (needed with ``stratify``).
+
+        """
+        check_run_args(episodes, seed)
+        score = AVFEstimator(self.avf).scorer(theta) if score is None else score
+        if sample_components is None or not self.stratify:
+            if sample is None and sample_components is None:
+                raise ValueError("pass sample= (P_X) or sample_components= (P_X with components)")
+            draw = sample_components
+            sample_components = _one_component(sample, draw)
+        items, labels = sample_components(self.pilot_samples, np.random.default_rng([seed, _PILOT_STREAM]))
+        labels = np.asarray(labels)
+        f_pilot = _scores(score, items, self.batch_size)
+        names = sorted({str(c) for c in labels.tolist()})
+        share = {c: float(np.mean(labels == c)) for c in names}
+        rate = {c: float(f_pilot[labels == c].mean()) for c in names}
+        seeds_all = episode_seeds(seed, int(episodes))
+        stages: list[Stage] = []
+        past: list[Cell] = []
+        ran: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        start = 0
+        for k, n_k in enumerate(self.stage_sizes(int(episodes))):
+            f_c = {c: f_pilot[labels == c] for c in names}
+            alphas = {c: self._choose_alpha(c, f_c[c], share[c], past) for c in names}
+            props = {c: self._proposal(f_c[c], alphas[c]) for c in names}
+            kappa = {c: _recalibration(c, past) for c in names}
+            weights = np.array([share[c] * math.sqrt(max(kappa[c] * rate[c], 0.0)) for c in names])
+            counts = allocate(int(n_k), weights, self.min_share)
+            m = self.normalizer_samples or self._default_m(props, f_c, share, int(episodes))
+            norm = self._normalizers(sample_components, score, props, names, m, [seed, _NORMALIZER_STREAM, k])
+            cells, stage_items = [], []
+            for j, (c, n_c) in enumerate(zip(names, counts, strict=True)):
+                rng = np.random.default_rng([seed, _PROPOSAL_STREAM, k, j])
+                expected = share[c] * float(props[c](f_c[c]).mean())
+                x, h, f, draws = _sample_cell(
+                    sample_components, score, c, props[c], int(n_c), rng, self.batch_size, expected
+                )
+                stage_items.append(x)
+                cells.append(Cell(c, alphas[c], props[c], *norm[c], draws, np.zeros(0, bool), h, f))
+            x_k = np.concatenate(stage_items)
+            seeds_k = seeds_all[start : start + int(n_k)]
+            c_k = _run_episodes(evaluate, x_k, seeds_k)
+            offset = 0
+            for cell in cells:
+                cell.failure = c_k[offset : offset + cell.episodes]
+                offset += cell.episodes
+            stages.append(Stage(float(n_k) / episodes, cells, combine([(1.0, cells)], self.confidence)))
+            ran.append((x_k, seeds_k, c_k, np.concatenate([cell.acceptance for cell in cells])))
+            past += cells
+            start += int(n_k)
+        estimate = combine([(s.weight, s.cells) for s in stages], self.confidence)
+        components = np.concatenate([np.repeat(cell.component, cell.episodes) for s in stages for cell in s.cells])
+        return StagedEstimationRecord(
+            self.name, np.concatenate([r[0] for r in ran]), np.concatenate([r[1] for r in ran]),
+            np.concatenate([r[2] for r in ran]), estimate, acceptance=np.concatenate([r[3] for r in ran]),
+            stages=stages, components=components,
+        )  # fmt: skip
+
+    def _default_m(
+        self, props: dict[str, Proposal], f_c: dict[str, np.ndarray], share: dict[str, float], t: int
+    ) -> int:
+        """m: 2 % relative error of every Ẑ_c by the pilot, in [max(100 T, 1e5), 1e7] (fixed before the draws)."""
+        needed = 0.0
+        for c, prop in props.items():
+            h = prop(f_c[c])
+            second, mean = share[c] * float((h * h).mean()), share[c] * float(h.mean())
+            if mean > 0:
+                needed = max(needed, (second - mean * mean) / (0.02 * mean) ** 2)
+        return int(min(max(needed, 100 * t, 100_000), 10_000_000))
+
+    def _normalizers(
+        self,
+        sample_components: ComponentSampler,
+        score: Scorer,
+        props: dict[str, Proposal],
+        names: list[str],
+        m: int,
+        stream: list[int],
+    ) -> dict[str, tuple[float, float, int, float, float]]:
+        """Per component: (Ẑ_c, Var(Ẑ_c), m, floor mass, smallest h in c) from m fresh draws of P_X."""
+        rng = np.random.default_rng(stream)
+        total = dict.fromkeys(names, 0.0)
+        total_sq, floor, lowest, done = dict(total), dict.fromkeys(names, 0), dict.fromkeys(names, 1.0), 0
+        while done < m:
+            items, labels = sample_components(min(self.batch_size, m - done), rng)
+            labels = np.asarray(labels)
+            members = {c: labels == c for c in names}
+            if sum(int(member.sum()) for member in members.values()) < len(labels):
+                unseen = sorted(set(labels[~np.logical_or.reduce(list(members.values()))].tolist()))
+                raise ValueError(
+                    f"P_X component(s) {unseen} never appeared in the pilot of {self.pilot_samples} draws, "
+                    "so the stratified estimate would leave them out; raise pilot_samples"
+                )
+            f = _scores(score, items, self.batch_size)
+            for c, member in members.items():
+                if not member.any():
+                    continue
+                hv = props[c](f[member])
+                total[c] += float(hv.sum())
+                total_sq[c] += float((hv * hv).sum())
+                floor[c] += int(np.sum(hv <= props[c].min_acceptance * (1 + 1e-9)))
+                lowest[c] = min(lowest[c], float(hv.min()))
+            done += len(labels)
+        out = {}
+        for c in names:
+            z = total[c] / m
+            if z <= 0.0:
+                raise RuntimeError(f"no normaliser draw fell in component {c!r}; raise normalizer_samples")
+            var = max(total_sq[c] / m - z * z, 0.0) / max(m - 1, 1)
+            out[c] = (z, var, m, floor[c] / m, lowest[c])
+        return out
+
+    def estimate(
+        self,
+        policy: Any,
+        env: EnvLike,
+        *,
+        episodes: int,
+        seed: int = 0,
+        workers: int | None = None,
+        theta: Any = None,
+        progress: bool = True,
+        engine: Any = None,
+        on_outcome: Callable[[Any], None] | None = None,
+        backend: str = "local",
+    ) -> Estimate:
+        """Estimate p for ``policy`` in ``env`` (:meth:`run` on a live engine, the wrapper's components)."""
+        check_run_args(episodes, seed)
+        with live(policy, env, workers=workers, backend=backend, engine=engine, progress=progress) as seam:
+            check_initial_condition_names(
+                getattr(self.avf, "initial_condition_names", None), seam.initial_condition_names, "the AVF"
+            )
+            evaluate = _observed(seam.evaluate, on_outcome)
+            return self.run(
+                seam.sample, evaluate, episodes=episodes, seed=seed, theta=theta,
+                sample_components=seam.sample_components,
+            ).estimate  # fmt: skip
+
+
+def _scores(score: Scorer, items: np.ndarray, batch_size: int) -> np.ndarray:
+    """The AVF's f at every item, ``batch_size`` at a time, checked."""
+    parts = [checked_probabilities(score(items[i : i + batch_size]), len(items[i : i + batch_size]))
+             for i in range(0, len(items), batch_size)]  # fmt: skip
+    return np.concatenate(parts) if parts else np.zeros(0)
+
+
+def _run_episodes(evaluate: Evaluator, items: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+    """C of every episode, in order, checking that ``evaluate`` answered all of them (as the plain estimator's)."""
+    c = failure_flags(evaluate(items, seeds))
+    if len(c) != len(items):
+        raise RuntimeError(f"evaluate returned {len(c)} outcomes for {len(items)} episodes")
+    return c
+
+
+def _observed(evaluate: Evaluator, on_outcome: Callable[[Any], None] | None) -> Evaluator:
+    """``evaluate`` that also hands each outcome to ``on_outcome`` as it arrives."""
+    if on_outcome is None:
+        return evaluate
+
+    def observed(items: np.ndarray, seeds: np.ndarray) -> Iterator[Any]:
+        for outcome in evaluate(items, seeds):
+            on_outcome(outcome)
+            yield outcome
+
+    return observed
+
+
+def _one_component(sample: Sampler | None, sample_components: ComponentSampler | None) -> ComponentSampler:
+    """P_X as one component, ``"P_X"`` (stratification off)."""
+
+    def draw(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        items = sample(n, rng) if sample is not None else sample_components(n, rng)[0]  # type: ignore[misc]
+        return items, np.full(len(items), "P_X", dtype=object)
+
+    return draw
+
+
+def _recalibration(component: str, past: list[Cell]) -> float:
+    """κ_c = (failures seen in c + 1) / (Σ f over the episodes run in c + 1): the AVF's rate level, recalibrated."""
+    cells = [c for c in past if c.component == component]
+    seen = sum(int(c.failure.sum()) for c in cells)
+    expected = sum(float(c.f.sum()) for c in cells)
+    return (seen + 1.0) / (expected + 1.0)
+
+
+def combine(stages: list[tuple[float, list[Cell]]], confidence: float = 0.95) -> Estimate:
+    """The estimate Σ_k λ_k Σ_c Ẑ_kc mean(C / h) of stages (λ_k, cells), with its intervals (module docstring)."""
+    delta = 1.0 - confidence
+    p = var = step = 0.0
+    multipliers, failing = [], []
+    certified = math.inf
+    total = sum(cell.episodes for _, cells in stages for cell in cells)
+    any_failure = any(cell.failure.any() for _, cells in stages for cell in cells)
+    for lam, cells in stages:
+        bound = 0.0
+        for cell in cells:
+            c, h, n, z, var_z = cell.failure, cell.acceptance, cell.episodes, cell.normalizer, cell.normalizer_variance
+            s = c / h
+            s_bar, var_s = float(s.mean()), (float(s.var(ddof=1)) / n if n > 1 else 0.0)
+            p += lam * z * s_bar
+            var += lam * lam * (z * z * var_s + s_bar * s_bar * var_z + var_s * var_z)
+            w_star, _ = unseen_failure_weight(
+                c, h, z, var_z, min_acceptance=cell.proposal.min_acceptance, floor_mass=cell.floor_mass,
+                normalizer_min_acceptance=cell.normalizer_min_acceptance, confidence=confidence,
+            )  # fmt: skip
+            if any_failure and not c.any():
+                w_star = z * float(np.mean(1.0 / h))  # a failure at a typical proposed x of this cell
+            step = max(step, lam * w_star / n)
+            multipliers.append(lam * z / (h * n))
+            failing.append(c)
+            cell_confidence = 1.0 - delta * n / total  # δ_kc = δ n_kc / T: the union bound spends δ in all
+            bound += certified_upper_bound(
+                c, h, z, var_z, min_acceptance=cell.proposal.min_acceptance, normalizer_samples=cell.normalizer_samples,
+                normalizer_min_acceptance=cell.normalizer_min_acceptance, confidence=cell_confidence,
+            )  # fmt: skip
+        certified = min(certified, bound)
+    low, high = gamma_interval(p, var, step, confidence)
+    w, c_all = np.concatenate(multipliers), np.concatenate(failing)
+    fw = w[c_all]
+    k = int(c_all.sum())
+    warnings = []
+    if k == 0:
+        warnings.append(f"no failures in {total} episodes: ci_high = {high:.3g} bounds p through the largest weight")
+    else:
+        ess_f = float(fw.sum() ** 2 / (fw * fw).sum())
+        if ess_f < 5.0:
+            warnings.append(
+                f"the estimate rests on {ess_f:.1f} effective failures ({k} failures, uneven weights): "
+                "the interval may be unreliable; run more episodes"
+            )
+        if k >= 2 and fw.max() > 0.5 * fw.sum():
+            warnings.append(f"one failure carries {fw.max() / fw.sum():.0%} of the estimate; the AVF misjudged its x")
+    if p > 1.0:
+        warnings.append(f"the importance-sampling mean {p:.3g} exceeds 1 (too few episodes); p reported as 1")
+        p = 1.0
+    return Estimate(
+        p, math.sqrt(var), low, high, confidence, total, k, "avf-adaptive",
+        effective_sample_size=float(w.sum() ** 2 / (w * w).sum()),
+        failure_effective_sample_size=float(fw.sum() ** 2 / (fw * fw).sum()) if k else 0.0,
+        max_weight=float(total * fw.max()) if k else None,
+        proposal_draws=sum(cell.proposal_draws for _, cells in stages for cell in cells),
+        warnings=warnings, certified_high=min(1.0, certified),
+        assumption=AVF_INTERVAL_ASSUMPTION + "; a component with no failure is bounded by a failure at a typical x",
+    )  # fmt: skip
