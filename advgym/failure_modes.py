@@ -10,10 +10,11 @@ modes comes from the data, one mode included. Each mode reports
 * its failures and, with importance weights (the estimate's w = p_X / q, 1 for VMC), its share of
   the estimated p: Σ_mode w C / Σ w C, the part of p̂ its failures carry;
 * the components of x that set it apart, with the range its failures span (5th–95th percentile) in
-  the domain's names and units: those whose distribution in the mode differs most, by the
-  Kolmogorov–Smirnov distance, from P_X's — from P_X's draws of the mode's own component (e.g. all
-  ``cut_in`` scenes) when its failures came mostly from one — or, without P_X draws, from the other
-  modes';
+  the domain's names and units: those whose distribution in the mode differs from P_X's by a
+  Kolmogorov–Smirnov distance of at least :data:`MIN_SEPARATION`, significant at 5 % after a
+  Bonferroni correction over the components. First what sets the mode apart from the other x of its
+  own P_X component (e.g. all ``cut_in`` scenes), when its failures came mostly from one, then from
+  P_X as a whole (what makes a ``cut_in`` scene); without P_X draws, from the other modes;
 * the P_X component its failures came from (``component_of``, e.g. highway's ``cut_in``);
 * a representative: the failure nearest the mode's mean, which replays as a failure.
 
@@ -65,7 +66,7 @@ failures at one x, or a discrete component such as a lane, do not make a mode of
 MAX_FEATURES = 4
 """At most this many components describe a mode."""
 MIN_SEPARATION = 0.4
-"""A component describes a mode only if its Kolmogorov–Smirnov distance (averaged as above) is at least this."""
+"""A component describes a mode only if its Kolmogorov–Smirnov distance is at least this (and significant)."""
 REFERENCE_SAMPLES = 16384
 """P_X draws the modes are compared with."""
 MIN_REFERENCE = 100
@@ -159,15 +160,50 @@ def _feature_text(name: str, unit: str, low: float, high: float) -> str:
     return f"{name} {span}{f' {unit}' if unit else ''}"
 
 
-def _ks(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Two-sample Kolmogorov–Smirnov distance per column of a (n, d) and b (m, d)."""
-    out = np.zeros(a.shape[1])
+def _ks(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two-sample Kolmogorov–Smirnov distance and its p-value (scipy's ``ks_2samp``) per column of a and b."""
+    from scipy import stats
+
+    d, p = np.zeros(a.shape[1]), np.ones(a.shape[1])
     for j in range(a.shape[1]):
-        grid = np.union1d(a[:, j], b[:, j])
-        fa = np.searchsorted(np.sort(a[:, j]), grid, side="right") / len(a)
-        fb = np.searchsorted(np.sort(b[:, j]), grid, side="right") / len(b)
-        out[j] = float(np.max(np.abs(fa - fb)))
-    return out
+        test = stats.ks_2samp(a[:, j], b[:, j], method="asymp")
+        d[j], p[j] = float(test.statistic), float(test.pvalue)
+    return d, p
+
+
+def _features(
+    x: np.ndarray,
+    inside: np.ndarray,
+    groups: list[tuple[np.ndarray, np.ndarray | None, str]],
+    names: tuple[str, ...],
+    units: tuple[str, ...],
+    constant: np.ndarray,
+) -> list[dict[str, Any]]:
+    """The components that set a mode apart, from the first comparison in ``groups`` on.
+
+    ``x`` the mode's failures (domain units), ``inside`` its distinct rows scaled to the unit box;
+    each group is (rows to compare with, scaled; the same in domain units or None; what they are).
+    A component qualifies when its Kolmogorov–Smirnov distance is at least :data:`MIN_SEPARATION`
+    and significant at 5 % family-wise (Bonferroni over the d components).
+    """
+    features: list[dict[str, Any]] = []
+    used: set[int] = set()
+    for scaled, raw, compared_with in groups:
+        separation, p_value = _ks(inside, scaled)
+        for c in np.argsort(-separation):
+            if len(features) == MAX_FEATURES or separation[c] < MIN_SEPARATION:
+                break
+            if c in used or constant[c] or p_value[c] >= 0.05 / len(names):
+                continue
+            used.add(int(c))
+            lo, hi = np.percentile(x[:, c], [5, 95])
+            ref_lo, ref_hi = (None, None) if raw is None else np.percentile(raw[:, c], [5, 95])
+            features.append({"name": names[c], "unit": units[c], "low": float(lo), "high": float(hi),
+                             "p_x_low": None if ref_lo is None else float(ref_lo),
+                             "p_x_high": None if ref_hi is None else float(ref_hi),
+                             "compared_with": compared_with, "separation": float(separation[c]),
+                             "text": _feature_text(names[c], units[c], lo, hi)})  # fmt: skip
+    return features
 
 
 def _cluster(u: np.ndarray, seed: int) -> tuple[np.ndarray, np.ndarray, dict[int, float]]:
@@ -253,31 +289,16 @@ def find_failure_modes(
         if components is not None:
             kinds, counts = np.unique(np.asarray(components, dtype=str)[rows], return_counts=True)
             component, share = str(kinds[np.argmax(counts)]), float(counts.max() / len(rows))
-        ref_rows = np.arange(0 if reference is None else len(reference))
-        compared_with = "P_X"
-        if component is not None and reference_components is not None:
-            same = np.flatnonzero(np.asarray(reference_components, dtype=str) == component)
-            if len(same) >= MIN_REFERENCE and len(same) < len(ref_rows):
-                ref_rows, compared_with = same, f"P_X's {component} draws"
-        if ref_u is not None:
-            separation = _ks(inside, ref_u[ref_rows])
+        groups: list[tuple[np.ndarray, np.ndarray | None, str]] = []
+        if ref_u is not None and reference is not None:
+            if component is not None and reference_components is not None:
+                same = np.flatnonzero(np.asarray(reference_components, dtype=str) == component)
+                if MIN_REFERENCE <= len(same) < len(reference):
+                    groups.append((ref_u[same], np.asarray(reference)[same], f"P_X's {component} draws"))
+            groups.append((ref_u, np.asarray(reference), "P_X"))
         elif k > 1:
-            separation, compared_with = _ks(inside, u[labels_u != j]), "the other modes"
-        else:
-            separation = np.zeros(len(names))
-        features = []
-        for c in np.argsort(-separation)[:MAX_FEATURES]:
-            if separation[c] < MIN_SEPARATION or high[c] <= low[c]:
-                continue
-            lo, hi = np.percentile(x[rows, c], [5, 95])
-            has_ref = reference is not None
-            ref_lo, ref_hi = np.percentile(np.asarray(reference)[ref_rows, c], [5, 95]) if has_ref else (None, None)
-            features.append({"name": names[c], "unit": units[c], "low": float(lo), "high": float(hi),
-                             "p_x_low": None if ref_lo is None else float(ref_lo),
-                             "p_x_high": None if ref_hi is None else float(ref_hi),
-                             "compared_with": compared_with,
-                             "separation": float(separation[c]),
-                             "text": _feature_text(names[c], units[c], lo, hi)})  # fmt: skip
+            groups.append((u[labels_u != j], None, "the other modes"))
+        features = _features(x[rows], inside, groups, names, units, high <= low)
         nearest = np.flatnonzero(labels_u == j)[np.argmin(np.sum((inside - means[j]) ** 2, axis=1))]
         rep = int(first[nearest])
         share_of_p = None
@@ -380,6 +401,7 @@ def mode_lines(modes: FailureModes | None, markdown: bool) -> list[str]:
         command = f"`{m.representative.replay}`" if markdown else m.representative.replay
         lines.append(f"{'  ' if markdown else '    '}replay: {command}")
     lines.append(f"{bullet}{len(modes.modes)} modes of {modes.distinct_failures} distinct failing x: {modes.rule}; "
-                 "a mode is described by the components whose distribution in it differs most from P_X's (its "
-                 "own component's, if its failures came mostly from one), with its failures' 5–95 % range")  # fmt: skip
+                 "a mode is described by the components whose distribution in it differs from that of the rest "
+                 "of its P_X component, then of P_X (Kolmogorov–Smirnov ≥ 0.4, significant at 5 % with "
+                 "Bonferroni), with its failures' 5–95 % range")  # fmt: skip
     return lines
