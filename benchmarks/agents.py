@@ -133,10 +133,16 @@ def _component_agents(run: str, prefix: str, max_benign: int) -> tuple[Agent, ..
 
 RARE: dict[str, tuple[Agent, ...]] = {
     "cartpole": _component_agents("examples/agents/cartpole", "s0", max_benign=400_000),
-    "highway": _component_agents("examples/agents/highway", "s0", max_benign=100_000),
+    "highway": (
+        *_component_agents("examples/agents/highway", "s0", max_benign=100_000),
+        # PPO 200k steps, seed 0, with and without the AVF curriculum (benchmarks/hardening_ablation.py).
+        *_component_agents("examples/agents/highway_hardened_s0", "highway_hardened_s0", max_benign=100_000),
+        *_component_agents("examples/agents/highway_plain_s0", "highway_plain_s0", max_benign=100_000),
+    ),
     "humanoid": _component_agents("examples/agents/humanoid", "s0", max_benign=100_000),
 }
-"""The rare-regime benchmark's agents (``benchmarks/rare_regime.py``): final agents, one pool per P_X component."""
+"""The rare-regime benchmark's agents (``benchmarks/rare_regime.py``): final agents, one pool per P_X component
+(``<prefix>-final@hard`` and ``@benign``)."""
 
 
 def get_domain(name: str) -> Domain:

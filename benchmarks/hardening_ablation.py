@@ -19,7 +19,11 @@ collision penalty of 50, 4 sub-envs, checkpoints every 20k steps) an episode cos
 CartPole one and nearly all failures start in the 5 % of hard scenes, so p under P_X is measured by
 component: ``--episodes`` on the benign scenes alone (``hard_fraction=0``), ``--hard-episodes`` on
 the hard ones alone (``hard_fraction=1``), p = 0.05 p_hard + 0.95 p_benign with the mixture of the
-components' 97.5 % Clopper–Pearson intervals (a 95 % interval, Bonferroni).
+components' 97.5 % Clopper–Pearson intervals (a 95 % interval, Bonferroni). The runs are the
+committed agents ``examples/agents/highway_{plain,hardened}_s<seed>`` (trained here when missing),
+and each component's episodes are an outcome pool (``benchmarks/pools/highway/<run>-final@hard``,
+``@benign``; pool seed 0, so both arms meet the same x and episode seeds), built or continued here
+and reused by ``benchmarks/rare_regime.py``.
 
 Arms: ``plain`` (β = 0), ``current`` (the curriculum with θ = (progress, sub-env noise)) and
 ``final`` (θ = the final agent, progress 1 and noise 0: the default). Prints each agent's numbers
@@ -64,6 +68,9 @@ DOMAINS: dict[str, dict[str, Any]] = {
                    "batch_size": 64, "n_epochs": 10, "gamma": 0.8, "gae_lambda": 0.95, "net_arch": "[256, 256]"},
         "hard_fraction": 0.05,
         "by_component": True,
+        # The agents are committed (examples/agents/highway_*_s<seed>) and measured on outcome pools
+        # (benchmarks/pools/highway/<run>-final@hard and @benign), which the rare-regime benchmark reuses.
+        "run_root": REPO / "examples" / "agents",
     },
 }  # fmt: skip
 """Per domain: the env, the training configuration beyond train_hardened's defaults, P_X's hard share,
@@ -78,7 +85,17 @@ def train_arm(config: Config) -> dict[str, Any]:
         return json.loads(done.read_text())
     start = time.perf_counter()
     train(config)
-    wall = time.perf_counter() - start
+    return record_run(config, time.perf_counter() - start)
+
+
+def record_run(config: Config, wall: float) -> dict[str, Any]:
+    """Write ``train.json`` (the settings, wall time, episodes and failures by source, refits) for a finished run.
+
+    A run trained outside this script with the same settings (``examples/train_hardened.py``) is
+    adopted by calling this on it, with its wall time measured some other way.
+    """
+    run_dir = Path(config.run_dir)
+    done = run_dir / "train.json"
     ds = FailureDataset.load(run_dir / "dataset")
     refits_path = run_dir / "curriculum" / "refits.json"
     refits = json.loads(refits_path.read_text()) if refits_path.is_file() else []
@@ -126,6 +143,35 @@ def measure(model_path: Path, env_id: str, env_kwargs: dict[str, Any], episodes:
 
 def _fmt(m: dict[str, Any]) -> str:
     return f"{m['p']:.2e} [{m['ci_low']:.2e}, {m['ci_high']:.2e}] ({m['failures']}/{m['episodes']})"
+
+
+def measure_pool(model_path: Path, component: str, episodes: int) -> dict[str, Any]:
+    """p of the final agent on one highway component, from its outcome pool (built, or continued, here)."""
+    from agents import Agent, pool_dir
+    from build_pool import build
+
+    run = model_path.parent
+    agent = Agent(
+        f"{run.name}-final@{component}",
+        str(model_path.resolve().relative_to(REPO)),
+        min_episodes=episodes,
+        min_failures=0,
+        max_episodes=episodes,
+        env_config={"hard_fraction": 1.0 if component == "hard" else 0.0},
+    )
+    start = time.perf_counter()
+    pool = build(pool_dir("highway", agent.name), DOMAINS["highway"]["env_id"], agent, seed=0, block_size=200)
+    summary = pool.summary()
+    return {
+        "p": summary["p"],
+        "ci_low": summary["p_ci95"][0],
+        "ci_high": summary["p_ci95"][1],
+        "failures": summary["failures"],
+        "episodes": summary["episodes"],
+        "env_kwargs": agent.env_config,
+        "pool": str(pool_dir("highway", agent.name).relative_to(REPO)),
+        "wall_s": time.perf_counter() - start,
+    }
 
 
 def mixed(hard: dict[str, Any], benign: dict[str, Any], hard_fraction: float) -> dict[str, Any]:
@@ -197,8 +243,9 @@ def write_report(rows: list[dict[str, Any]], args: argparse.Namespace, keep: str
             f"(PPO with `examples/train_highway.py`'s recipe in `train_hardened.py`: {json.dumps(preset['config'])}, "
             f"{args.timesteps:,} steps; the curriculum refits every {args.refit_every:,} steps, α = 1, "
             f"β = {args.beta}). Each seed trains every arm with the same seed and budget. p is the final "
-            "deterministic agent's failure probability by VMC per component, with Clopper–Pearson intervals "
-            "(failures/episodes): *hard scenes* (`hard_fraction=1`), *benign scenes* (`hard_fraction=0`), and "
+            "deterministic agent's failure probability per component, from its outcome pools (pool seed 0: the same "
+            "x and episode seeds for both arms), with Clopper–Pearson intervals (failures/episodes): *hard "
+            "scenes* (`hard_fraction=1`), *benign scenes* (`hard_fraction=0`), and "
             f"*P_X* = {preset['hard_fraction']:g} · hard + {1 - preset['hard_fraction']:g} · benign with the "
             "mixture of the components' 97.5 % intervals (95 %, Bonferroni)."
         )
@@ -206,7 +253,12 @@ def write_report(rows: list[dict[str, Any]], args: argparse.Namespace, keep: str
     lines = [
         f"# AVF-guided hardening on {args.domain}: with and without the curriculum",
         "",
-        f"{command} {setting} Evaluation seed {args.eval_seed}: the same x and episode seeds for every agent.",
+        f"{command} {setting}"
+        + (
+            f" Evaluation seed {args.eval_seed}: the same x and episode seeds for every agent."
+            if args.domain == "cartpole"
+            else ""
+        ),
         "",
         columns + " training failures: P_X / proposal | refits | train wall |",
         "|---|---|---|---|" + ("---|" if args.domain != "cartpole" else "") + "---|---|---|",
@@ -253,7 +305,7 @@ def main() -> None:
     args = parser.parse_args()
     preset = DOMAINS[args.domain]
     suffix = "" if args.domain == "cartpole" else f"-{args.domain}"
-    args.run_root = args.run_root or str(REPO / "runs" / f"hardening-ablation{suffix}")
+    args.run_root = args.run_root or str(preset.get("run_root", REPO / "runs" / f"hardening-ablation{suffix}"))
     args.out = args.out or str(RESULTS / f"hardening_{args.domain}.md")
     env_id = preset["env_id"]
     rows = []
@@ -262,10 +314,14 @@ def main() -> None:
             label, curriculum, theta = ARMS[arm]
             beta = args.beta if curriculum else 0.0
             name = "plain" if not curriculum else f"beta{beta:g}" + ("-final" if theta == "final" else "")
+            run_name = f"s{seed}-{name}"
+            if args.domain != "cartpole":  # committed agents: examples/agents/highway_hardened_s0, ...
+                kind = "plain" if not curriculum else "hardened" + ("" if theta == "final" else "_current")
+                run_name = f"{args.domain}_{kind}_s{seed}"
             config = replace(
                 Config(),
                 **preset["config"],
-                run_dir=str(Path(args.run_root) / f"s{seed}-{name}"),
+                run_dir=str(Path(args.run_root) / run_name),
                 total_timesteps=args.timesteps,
                 seed=seed,
                 beta=beta,
@@ -279,12 +335,13 @@ def main() -> None:
                 "arm": label,
                 "arm_key": arm,
                 "train": summary,
-                "wide": measure(model, env_id, {"hard_fraction": 1.0}, args.hard_episodes, args.eval_seed),
             }
             if preset["by_component"]:
-                row["benign"] = measure(model, env_id, {"hard_fraction": 0.0}, args.episodes, args.eval_seed)
+                row["wide"] = measure_pool(model, "hard", args.hard_episodes)
+                row["benign"] = measure_pool(model, "benign", args.episodes)
                 row["p_x"] = mixed(row["wide"], row["benign"], preset["hard_fraction"])
             else:
+                row["wide"] = measure(model, env_id, {"hard_fraction": 1.0}, args.hard_episodes, args.eval_seed)
                 row["p_x"] = measure(model, env_id, {}, args.episodes, args.eval_seed)
             print(
                 f"seed {seed} {label}: P_X {_fmt(row['p_x'])}, hard component {_fmt(row['wide'])}, "

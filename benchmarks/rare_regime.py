@@ -248,13 +248,16 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     results = []
     for domain in args.domain or sorted(RARE):
-        final = RARE[domain][0]
-        prefix = final.name.split("@")[0].removesuffix("-final")
-        row = agent_rows(domain, prefix, final.policy, args.trials, args.searches)
-        if row is None:
-            print(f"[{domain}] skipped: no pool for one of its components (build_pool.py --domain {domain} --rare)")
-            continue
-        results.append(row)
+        finals = {a.name.split("@")[0]: a.policy for a in RARE[domain]}  # prefix-final -> policy, in order
+        for name, policy in finals.items():
+            if not (REPO / policy).is_file():
+                print(f"[{domain} {name}] skipped: {policy} does not exist")
+                continue
+            row = agent_rows(domain, name.removesuffix("-final"), policy, args.trials, args.searches)
+            if row is None:
+                print(f"[{domain} {name}] skipped: a component has no pool (build_pool.py --domain {domain} --rare)")
+                continue
+            results.append(row)
     command = "python benchmarks/rare_regime.py " + " ".join(argv if argv is not None else sys.argv[1:])
     out = Path(args.out)
     out.with_suffix(".json").write_text(json.dumps(results, indent=1))
