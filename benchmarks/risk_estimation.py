@@ -92,6 +92,24 @@ def avf_curve(
     return misses / trials
 
 
+def crossing(ts: np.ndarray, miss: np.ndarray, delta: float = DELTA) -> float | None:
+    """The T at which P(outside) last falls below δ, interpolated linearly in log T between grid points.
+
+    Between the last grid point at or above δ and the next one (below δ); the first grid point if
+    none is above; None if the last one is. Read on one grid for every estimator, so the ratio of
+    two crossings does not depend on where each estimator's grid happens to put its points.
+    """
+    above = np.flatnonzero(miss >= delta)
+    if len(above) == 0:
+        return float(ts[0])
+    i = int(above[-1])
+    if i == len(ts) - 1:
+        return None
+    m0, m1 = float(miss[i]), float(miss[i + 1])
+    share = (m0 - delta) / (m0 - m1) if m0 > m1 else 1.0
+    return float(np.exp(np.log(ts[i]) + share * (np.log(ts[i + 1]) - np.log(ts[i]))))
+
+
 def episodes_needed(ts: np.ndarray, miss: np.ndarray, delta: float = DELTA) -> int | None:
     """Smallest T of the grid from which on every point has P(outside) < δ (None if the grid never gets there)."""
     above = np.flatnonzero(miss >= delta)
@@ -153,6 +171,150 @@ def agent_curves(
         "ratio": (vmc_need / need) if (vmc_need and need) else None,
         "avf_episodes_to_95_by_alpha": sensitivity,
     }
+
+
+RHOS = (1.5, 2.0, 3.0, 5.0)
+"""The ρ of the sweep (the paper's appendix reports ρ-approximations beside ρ = 3)."""
+SWEEP_POINTS_PER_DECADE = 16
+
+
+def sweep_grid(p: float, t_min: int = 10) -> np.ndarray:
+    """One log grid for both estimators, 10 ... 100/p (VMC's ρ = 1.5 crossing is ≈ 23/p), 16 points a decade."""
+    t_max = int(np.ceil(100 / p))
+    points = int(np.ceil(SWEEP_POINTS_PER_DECADE * np.log10(t_max / t_min))) + 1
+    return grid(t_max, points, t_min)
+
+
+def trial_estimates(run_trial: Any, ts: np.ndarray, trials: int, seed: int) -> np.ndarray:
+    """(trials, len(ts)) p̂ at every T of ``ts``: trial t is one run of ``ts[-1]`` episodes, seed ``seed + t``."""
+    out = np.empty((trials, len(ts)))
+    for t in range(trials):
+        out[t] = run_trial(int(ts[-1]), seed + t).running_p()[ts - 1]
+    return out
+
+
+def vmc_exact_every_t(p: float, t_max: int, rho: float = RHO, delta: float = DELTA) -> int | None:
+    """VMC's episodes to 95 % read at every T from 1 to ``t_max`` (exact binomial): one past the last T at or above δ.
+
+    VMC's curve is not monotone (the failure count is an integer, so (p/ρ, ρp) holds a changing number
+    of counts), and its last excursion above δ can fall between the points of any grid.
+    """
+    ts = np.arange(1, int(t_max) + 1)
+    above = np.flatnonzero(vmc_exact(p, ts, rho) >= delta)
+    if len(above) == 0:
+        return 1
+    return None if above[-1] == len(ts) - 1 else int(ts[above[-1]] + 1)
+
+
+def add_exact_every_t(result: dict[str, Any]) -> dict[str, Any]:
+    """Add :func:`vmc_exact_every_t` (and its ratio to the AVF estimator's crossing) to every ρ of a sweep."""
+    for row in result["agents"]:
+        for rho, x in row["rho"].items():
+            every = vmc_exact_every_t(row["p"], row["episodes"][-1], float(rho))
+            x["episodes_to_95"]["vmc_exact_every_t"] = every
+            avf = x["episodes_to_95"]["avf"]
+            x["ratio_exact_every_t"] = every / avf if every and avf else None
+    return result
+
+
+def sweep_agent(agent: AgentPool, trials: int, seed: int = 0) -> dict[str, Any]:
+    """P(p̂ ∉ (p/ρ, ρp)) on one grid for VMC (replayed and exact) and the AVF estimator, every ρ of ``RHOS``.
+
+    VMC's trials run the whole grid. The AVF estimator's run to a prefix of the same grid whose end
+    grows 4× at a time (from 1024) until its ρ = 1.5 curve has settled below δ/2 (or the grid ends);
+    past that prefix its curve is not drawn. Crossings are interpolated (:func:`crossing`).
+    """
+    p, pool = agent.p, agent.pool
+    ts = sweep_grid(p)
+    assert agent.scores is not None
+    vmc = VMCEstimator()
+    vmc_p = trial_estimates(lambda t_max, s: vmc.run(pool.sample, pool.evaluate, episodes=t_max, seed=s), ts, trials,
+                            seed)  # fmt: skip
+    estimator = AVFEstimator(None, alpha=ALPHA, floor=FLOOR, normalizer_samples=NORMALIZER_SAMPLES)
+    score = pool.scorer(agent.scores)
+
+    def avf_run(t_max: int, s: int) -> Any:
+        return estimator.run(pool.sample, pool.evaluate, episodes=t_max, seed=s, score=score)
+
+    horizon = 1024
+    while True:
+        ts_avf = ts[ts <= horizon] if horizon < ts[-1] else ts
+        avf_p = trial_estimates(avf_run, ts_avf, trials, seed)
+        hardest = outside(avf_p, p, min(RHOS)).mean(axis=0)
+        if (crossing(ts_avf, hardest) is not None and hardest[-1] < DELTA / 2) or len(ts_avf) == len(ts):
+            break
+        horizon *= 4
+    by_rho: dict[str, Any] = {}
+    for rho in RHOS:
+        curves = {"vmc": outside(vmc_p, p, rho).mean(axis=0), "vmc_exact": vmc_exact(p, ts, rho),
+                  "avf": outside(avf_p, p, rho).mean(axis=0)}  # fmt: skip
+        need = {"vmc": crossing(ts, curves["vmc"]), "vmc_exact": crossing(ts, curves["vmc_exact"]),
+                "avf": crossing(ts_avf, curves["avf"])}  # fmt: skip
+        by_rho[str(rho)] = {
+            "outside": {k: v.tolist() for k, v in curves.items()},
+            "episodes_to_95": need,
+            "ratio": need["vmc"] / need["avf"] if need["vmc"] and need["avf"] else None,
+            "ratio_exact": need["vmc_exact"] / need["avf"] if need["vmc_exact"] and need["avf"] else None,
+        }
+    return {"agent": agent.name, "progress": agent.info["progress"], "p": p, "pool_episodes": len(pool),
+            "pool_failures": pool.failures, "trials": trials, "seed": seed, "episodes": ts.tolist(),
+            "avf_episodes": ts_avf.tolist(), "rho": by_rho}  # fmt: skip
+
+
+def sweep_markdown(domain: str, rows: list[dict[str, Any]]) -> str:
+    """Episodes to a ρ-approximation at 95 % for every ρ, both estimators read on one grid."""
+    if not rows:
+        return f"## {domain}: no pools yet\n"
+
+    def cell(v: float | None, t_max: int) -> str:
+        return f"> {t_max:,}" if v is None else f"{v:,.0f}"
+
+    lines = [f"## {domain} — episodes to a ρ-approximation at 95 % (one grid, {rows[0]['trials']} trials per point)",
+             "", "| agent | p | ρ | VMC replayed | VMC exact (binomial) | VMC exact, every T | AVF estimator "
+             "| ratio (replayed) | ratio (exact) | ratio (exact, every T) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in rows:
+        for rho in RHOS:
+            x = r["rho"][str(rho)]
+            need = x["episodes_to_95"]
+            ratio = "—" if x["ratio"] is None else f"{x['ratio']:.1f}"
+            ratio_exact = "—" if x["ratio_exact"] is None else f"{x['ratio_exact']:.1f}"
+            every = x.get("ratio_exact_every_t")
+            lines.append(f"| {r['agent']} | {r['p']:.2e} | {rho:g} | {cell(need['vmc'], r['episodes'][-1])} | "
+                         f"{cell(need['vmc_exact'], r['episodes'][-1])} | "
+                         f"{cell(need.get('vmc_exact_every_t'), r['episodes'][-1])} | "
+                         f"{cell(need['avf'], r['avf_episodes'][-1])} | {ratio} | {ratio_exact} | "
+                         f"{'—' if every is None else f'{every:.1f}'} |")  # fmt: skip
+    lines += ["", f"Episodes to 95 %: the T from which on P(p̂ ∉ (p/ρ, ρp)) < 5 %, interpolated in log T on one grid "
+              f"({SWEEP_POINTS_PER_DECADE} points a decade, 10 to 100/p) for both estimators "
+              "(`risk_estimation.crossing`); 'every T': VMC's exact curve read at every T from 1 on, one past its "
+              "last point at or above 5 % (its curve is not monotone, and a grid can miss its last excursion). "
+              "AVF estimator: α = ½, floor 0.1, its own pilot, rejection sampler and Ẑ; its trials run to a prefix of "
+              f"the grid ('> T': not reached by its end). With {rows[0]['trials']} trials a point near 5 % is known "
+              f"to ±{100 * np.sqrt(DELTA * (1 - DELTA) / rows[0]['trials']):.1f} % (one s.d.)."]  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def run_sweep(domain_name: str, trials: int = 1000, seed: int = 0, avf_arch: str = "mlp", avf_seed: int = 0,
+              agents: list[AgentPool] | None = None) -> dict[str, Any]:  # fmt: skip
+    """The ρ sweep for every pool of a domain (JSON-able)."""
+    domain = get_domain(domain_name)
+    agents = load_agents(domain) if agents is None else agents
+    rows = []
+    for agent in agents:
+        if agent.avf is None:
+            try:
+                fit_avf(agent, avf_arch, avf_seed)
+            except ValueError as e:  # as run_all does: e.g. training data with failures only
+                print(f"[{domain_name}/{agent.name}] left out: {e}")
+                continue
+        rows.append(sweep_agent(agent, trials, seed))
+        need = rows[-1]["rho"]["3.0"]["episodes_to_95"]
+        print(f"[{domain_name}/{agent.name}] ρ = 3: VMC {need['vmc']} AVF {need['avf']}", flush=True)
+    settings = {"trials": trials, "seed": seed, "rhos": list(RHOS), "delta": DELTA, "alpha": ALPHA, "floor": FLOOR,
+                "normalizer_samples": NORMALIZER_SAMPLES, "points_per_decade": SWEEP_POINTS_PER_DECADE,
+                "avf_arch": avf_arch, "avf_seed": avf_seed}  # fmt: skip
+    return {"domain": domain_name, "env_id": domain.env_id, "settings": settings, "agents": rows}
 
 
 def plot(domain: str, rows: list[dict[str, Any]], path: Path) -> None:
@@ -256,7 +418,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--avf-arch", default="mlp", choices=["mlp", "dnd"])
     parser.add_argument("--out", default=str(RESULTS))
+    parser.add_argument("--sweep", action="store_true",
+                        help="only the ρ sweep on one grid (results/risk_sweep_<domain>.{md,json})")  # fmt: skip
     args = parser.parse_args(argv)
+    if args.sweep:
+        sweep = add_exact_every_t(run_sweep(args.domain, args.trials, args.seed, args.avf_arch))
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / f"risk_sweep_{args.domain}.json").write_text(json.dumps(sweep, indent=2))
+        text = sweep_markdown(args.domain, sweep["agents"])
+        (out / f"risk_sweep_{args.domain}.md").write_text(text)
+        print(text)
+        return 0
     result = run(args.domain, args.trials, args.seed, args.avf_arch)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
