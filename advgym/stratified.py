@@ -33,10 +33,13 @@ an option and each unbiased for any AVF:
 The headline interval is the Fay–Feuer gamma interval (:func:`~advgym.estimates.gamma_interval`)
 of the weighted sum, with variance Σ_k λ_k² Σ_c Var(p̂_kc) and the "one more failure" of the
 heaviest cell: in a cell with failures, the rule of the plain estimator
-(:func:`~advgym.estimates.unseen_failure_weight`); in a cell without, a failure at a typical
-proposed x (its mean weight; Tiwari et al. 2006's modification for strata without events); with
-no failure anywhere, the largest possible weight. It rests on the AVF covering the failure
-regions, as the plain estimator's does. ``certified_high`` assumes nothing: a union bound over
+(:func:`~advgym.estimates.unseen_failure_weight`); in a cell without, the same assumption — an
+unseen failure weighs at most :data:`~advgym.estimates.TAIL_FACTOR` (5) times the heaviest failure
+seen in any cell, as a share of p̂, and no more than the cell's heaviest episode; with no failure
+anywhere, the largest possible weight. It rests on the AVF covering the failure regions, as the
+plain estimator's does. (Fay and Feuer's own rule for strata, the largest weight of any stratum,
+with or without events, made it 35× p wide on CartPole's final agent, where the nominal component
+never fails.) ``certified_high`` assumes nothing: a union bound over
 the cells, each with :func:`~advgym.estimates.certified_upper_bound` (the floor bounds every
 weight in its own cell) at δ n_kc / T, summed over components, the smallest over stages.
 
@@ -71,6 +74,7 @@ import numpy as np
 from advgym.envs import EnvLike
 from advgym.estimates import (
     AVF_INTERVAL_ASSUMPTION,
+    TAIL_FACTOR,
     Estimate,
     certified_upper_bound,
     check_confidence,
@@ -499,7 +503,12 @@ def combine(stages: list[tuple[float, list[Cell]]], confidence: float = 0.95) ->
     multipliers, failing = [], []
     certified = math.inf
     total = sum(cell.episodes for _, cells in stages for cell in cells)
-    any_failure = any(cell.failure.any() for _, cells in stages for cell in cells)
+    # The heaviest failure seen, as its share of p̂: λ_k Ẑ_kc / (h n_kc).
+    heaviest = max(
+        (lam * cell.normalizer / (float(cell.acceptance[cell.failure].min()) * cell.episodes)
+         for lam, cells in stages for cell in cells if cell.failure.any()),
+        default=0.0,
+    )  # fmt: skip
     for lam, cells in stages:
         bound = 0.0
         for cell in cells:
@@ -512,9 +521,10 @@ def combine(stages: list[tuple[float, list[Cell]]], confidence: float = 0.95) ->
                 c, h, z, var_z, min_acceptance=cell.proposal.min_acceptance, floor_mass=cell.floor_mass,
                 normalizer_min_acceptance=cell.normalizer_min_acceptance, confidence=confidence,
             )  # fmt: skip
-            if any_failure and not c.any():
-                w_star = z * float(np.mean(1.0 / h))  # a failure at a typical proposed x of this cell
-            step = max(step, lam * w_star / n)
+            if heaviest > 0.0 and not c.any():  # as heavy as 5x the heaviest failure seen, up to the cell's heaviest
+                step = max(step, min(TAIL_FACTOR * heaviest, lam * z / (float(h.min()) * n)))
+            else:
+                step = max(step, lam * w_star / n)
             multipliers.append(lam * z / (h * n))
             failing.append(c)
             cell_confidence = 1.0 - delta * n / total  # δ_kc = δ n_kc / T: the union bound spends δ in all
@@ -549,5 +559,5 @@ def combine(stages: list[tuple[float, list[Cell]]], confidence: float = 0.95) ->
         max_weight=float(total * fw.max()) if k else None,
         proposal_draws=sum(cell.proposal_draws for _, cells in stages for cell in cells),
         warnings=warnings, certified_high=min(1.0, certified),
-        assumption=AVF_INTERVAL_ASSUMPTION + "; a component with no failure is bounded by a failure at a typical x",
+        assumption=AVF_INTERVAL_ASSUMPTION,
     )  # fmt: skip

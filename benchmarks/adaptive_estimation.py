@@ -1,0 +1,208 @@
+"""Risk estimation with the proposals of issue 14, part 2, on outcome pools: rows beside risk_estimation's.
+
+For each agent (default: every domain's final agent), the episodes each design of
+:class:`advgym.AdaptiveAVFEstimator` needs to a 3-approximation at 95 %, run on the pool as sampler,
+evaluator and component sampler (``pool.component_sampler(strata.components(pool))``), with the
+agent's AVF at its θ, exactly as :mod:`risk_estimation` runs the plain estimator:
+
+* ``stratified``: stratified by P_X's components, one stage, α = ½;
+* ``staged``: not stratified, two stages, α from the first (``alpha="pilot"``);
+* ``stratified+staged``: both (the estimator's defaults).
+
+A stratified or staged design is fixed for its own T, so a prefix of a run is no estimate at a
+smaller T (unlike the plain estimator's ``running_p``): every T runs its own ``trials`` estimates
+(seeds ``seed + t``). T walks a grid of ratio 1.25 from VMC's episodes / 10 — down while
+P(p̂ ∉ (p/3, 3p)) < δ (until two points in a row are not), up until it is — and the episodes to
+95 % is the smallest T from which every evaluated larger T is below δ (the curve is taken to be
+monotone beyond the grid's top). Its uncertainty: the 2.5-97.5 % range of that T over 200
+bootstrap resamples of each T's trials. VMC's episodes and the hindsight α = ½ / 1 rows are the
+committed ``risk_estimation_<domain>.json`` (1000 trials), not recomputed.
+
+    taskset -c 0 python benchmarks/adaptive_estimation.py --domain cartpole --trials 200
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from agents import get_domain
+from harness import AgentPool, fit_avf, load_agents
+from risk_estimation import DELTA, NORMALIZER_SAMPLES, RESULTS, outside
+from strata import components
+
+from advgym.stratified import AdaptiveAVFEstimator
+
+DESIGNS: dict[str, dict[str, Any]] = {
+    "stratified": {"stratify": True, "stages": 1, "alpha": 0.5},
+    "staged": {"stratify": False, "stages": 2, "alpha": "pilot"},
+    "stratified+staged": {"stratify": True, "stages": 2, "alpha": "pilot"},
+}
+STEP = 1.25
+BOOTSTRAP = 200
+
+
+def design_point(agent: AgentPool, labels: np.ndarray, design: dict[str, Any], t: int, trials: int, seed: int) -> dict:
+    """``trials`` estimates of T = t episodes: misses of (p/3, 3p), coverage of both upper ends, p̂ / p."""
+    assert agent.scores is not None
+    pool, p = agent.pool, agent.p
+    estimator = AdaptiveAVFEstimator(None, normalizer_samples=NORMALIZER_SAMPLES, **design)
+    score, sample_components = pool.scorer(agent.scores), pool.component_sampler(labels)
+    ests = [
+        estimator.run(pool.sample, pool.evaluate, episodes=t, seed=seed + i, score=score,
+                      sample_components=sample_components).estimate
+        for i in range(trials)
+    ]  # fmt: skip
+    p_hat = np.array([e.p for e in ests])
+    return {
+        "episodes": t,
+        "outside": outside(p_hat, p).tolist(),
+        "covered": [bool(e.ci_low <= p <= e.ci_high) for e in ests],
+        "certified": [bool(p <= (e.certified_high or 1.0)) for e in ests],
+        "p_hat_over_p": (p_hat / p).tolist(),
+    }
+
+
+def needed(points: list[dict], rng: np.random.Generator | None = None) -> int | None:
+    """Smallest evaluated T from which every larger evaluated T misses with probability < δ (resampled by ``rng``)."""
+    points = sorted(points, key=lambda r: r["episodes"])
+    miss = []
+    for r in points:
+        o = np.asarray(r["outside"], dtype=bool)
+        miss.append((o[rng.integers(len(o), size=len(o))] if rng is not None else o).mean())
+    above = np.flatnonzero(np.asarray(miss) >= DELTA)
+    if len(above) == 0:
+        return int(points[0]["episodes"])
+    if above[-1] == len(points) - 1:
+        return None
+    return int(points[above[-1] + 1]["episodes"])
+
+
+def design_row(agent: AgentPool, labels: np.ndarray, design: dict[str, Any], start: int, trials: int, seed: int,
+               t_cap: int) -> dict[str, Any]:  # fmt: skip
+    """Walk the grid from ``start`` (see the module docstring) and read the episodes to 95 %."""
+    points: dict[int, dict] = {}
+
+    def miss(t: int) -> float:
+        if t not in points:
+            points[t] = design_point(agent, labels, design, t, trials, seed)
+        return float(np.mean(points[t]["outside"]))
+
+    t = max(int(start), 10)
+    if miss(t) < DELTA:
+        low_run = 0
+        while low_run < 2 and t > 10:
+            t = max(10, round(t / STEP))
+            low_run = low_run + 1 if miss(t) >= DELTA else 0
+    else:
+        while miss(t) >= DELTA and t < t_cap:
+            t = min(t_cap, round(t * STEP))
+        for _ in range(2):  # two more above the first point below δ, for the bootstrap to stand on
+            t = min(t_cap, round(t * STEP))
+            miss(t)
+    rows = sorted(points.values(), key=lambda r: r["episodes"])
+    rng = np.random.default_rng(seed)
+    boot = [needed(rows, rng) for _ in range(BOOTSTRAP)]
+    # A resample whose top point is not below δ has no crossing on the grid: +inf, shown as "> top".
+    spread = np.array([np.inf if b is None else b for b in boot], dtype=np.float64)
+    need = needed(rows)
+    return {
+        "design": design,
+        "episodes_to_95": need,
+        "episodes_to_95_range": [float(np.percentile(spread, 2.5)), float(np.percentile(spread, 97.5))],
+        "points": [{"episodes": r["episodes"], "outside": float(np.mean(r["outside"])),
+                    "coverage": float(np.mean(r["covered"])), "certified_coverage": float(np.mean(r["certified"])),
+                    "mean_p_hat_over_p": float(np.mean(r["p_hat_over_p"])),
+                    "se_p_hat_over_p": float(np.std(r["p_hat_over_p"], ddof=1) / np.sqrt(len(r["p_hat_over_p"])))}
+                   for r in rows],
+    }  # fmt: skip
+
+
+def run(domain_name: str, agent_names: list[str], trials: int, seed: int = 0) -> dict[str, Any]:
+    domain = get_domain(domain_name)
+    committed = json.loads((RESULTS / f"risk_estimation_{domain_name}.json").read_text())
+    reference = {a["agent"]: a for a in committed["agents"]}
+    out = []
+    for agent in load_agents(domain):
+        if agent.name not in agent_names:
+            continue
+        fit_avf(agent, committed["settings"]["avf_arch"], committed["settings"]["avf_seed"])
+        labels = components(agent.pool)
+        ref = reference[agent.name]
+        vmc = ref["vmc_episodes_to_95"]
+        row: dict[str, Any] = {"agent": agent.name, "p": agent.p, "vmc_episodes_to_95": vmc,
+                               "avf_episodes_to_95_by_alpha": ref["avf_episodes_to_95_by_alpha"],
+                               "component_only_limit": ref.get("component_only_limit"), "designs": {}}  # fmt: skip
+        for name, design in DESIGNS.items():
+            start = time.perf_counter()
+            r = design_row(agent, labels, design, vmc / 10, trials, seed, t_cap=4 * vmc)
+            r["seconds"] = time.perf_counter() - start
+            row["designs"][name] = r
+            print(f"[{domain_name}/{agent.name}] {name}: {r['episodes_to_95']} {r['episodes_to_95_range']} "
+                  f"({r['seconds']:.0f} s)", flush=True)  # fmt: skip
+        out.append(row)
+    return {"domain": domain_name, "trials": trials, "seed": seed, "delta": DELTA, "step": STEP, "agents": out}
+
+
+def markdown(result: dict[str, Any]) -> str:
+    lines = [f"## {result['domain']} — proposals that reach the limit (3-approximation at 95 %, "
+             f"{result['trials']} trials per T)", "",
+             "| agent | p | VMC | design | episodes to 95 % (bootstrap 95 % range) | VMC / design (range) "
+             "| coverage: headline, certified | mean p̂/p | component-only limit |",
+             "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for a in result["agents"]:
+        vmc = a["vmc_episodes_to_95"]
+        limit = "—" if a["component_only_limit"] is None else f"{a['component_only_limit']:.1f}"
+        for name, r in a["designs"].items():
+            need, rng = r["episodes_to_95"], r["episodes_to_95_range"]
+            at = next((q for q in r["points"] if q["episodes"] == need), r["points"][-1])
+            cell = f"> {r['points'][-1]['episodes']}" if need is None else str(need)
+            top = r["points"][-1]["episodes"]
+            span = f" ({rng[0]:.0f}-{rng[1]:.0f})" if np.isfinite(rng[1]) else f" ({rng[0]:.0f}->{top})"
+            ratio = "—" if need is None else f"{vmc / need:.1f}"
+            ratio_span = (
+                f" ({vmc / rng[1]:.1f}-{vmc / rng[0]:.1f})"
+                if np.isfinite(rng[1])
+                else f" (<{vmc / top:.1f}-{vmc / rng[0]:.1f})"
+            )
+            lines.append(f"| {a['agent']} | {a['p']:.2e} | {vmc} | {name} | {cell}{span} | {ratio}{ratio_span} | "
+                         f"{at['coverage']:.1%}, {at['certified_coverage']:.1%} | "
+                         f"{at['mean_p_hat_over_p']:.2f} ± {at['se_p_hat_over_p']:.2f} | {limit} |")  # fmt: skip
+        for alpha in ("0.5", "1.0"):
+            n = a["avf_episodes_to_95_by_alpha"].get(alpha)
+            if n:
+                lines.append(f"| {a['agent']} | {a['p']:.2e} | {vmc} | reference: plain AVF estimator, α = {alpha} "
+                             f"(hindsight) | {n} | {vmc / n:.1f} | | | {limit} |")  # fmt: skip
+    lines += ["", "Designs: `advgym.AdaptiveAVFEstimator` (see `benchmarks/adaptive_estimation.py`). VMC and the "
+              "reference rows: `risk_estimation_<domain>.json` (1000 trials; α = 1 is the best of the α table in "
+              "hindsight, chosen on the pool). Coverage and p̂/p at the design's episodes to 95 %."]  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--domain", required=True)
+    parser.add_argument("--agent", action="append", help="agent name (repeatable); default: s0-final")
+    parser.add_argument("--trials", type=int, default=200)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default=str(RESULTS))
+    args = parser.parse_args(argv)
+    result = run(args.domain, args.agent or ["s0-final"], args.trials, args.seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"adaptive_estimation_{args.domain}.json").write_text(json.dumps(result, indent=2))
+    text = markdown(result)
+    (out / f"adaptive_estimation_{args.domain}.md").write_text(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
