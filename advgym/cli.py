@@ -155,6 +155,9 @@ def evaluate_parser() -> argparse.ArgumentParser:
         help="Ray cluster address for --backend ray (default: start or find a local one)",
     )
     p.add_argument("--no-progress", dest="progress", action="store_false", help="hide the progress bars")
+    p.add_argument("--no-video", dest="video", action="store_false",
+                   help="do not render the GIF of each failure mode's representative failure into the report "
+                   "(rendered off-screen by default; report.json's timings give its cost as video_s)")  # fmt: skip
     return p
 
 
@@ -256,7 +259,7 @@ def _evaluate(argv: list[str]) -> int:
                     device=args.device, backend=args.backend, continuation_episodes=args.continuation_episodes,
                 )  # fmt: skip
                 result = evaluate(inputs, out, settings, progress=args.progress)
-            report = write_report(result, command)
+            report = write_report(result, command, videos=args.video)
     except KeyboardInterrupt:
         done = _logged_episodes(out)
         saved = f"{done} finished episodes are saved in {out / EPISODE_LOG}" if done else "no episode had finished yet"
@@ -282,9 +285,13 @@ def _evaluate(argv: list[str]) -> int:
     if result.avf_quality.get("decision") != "ok":
         print(f"\n{result.avf_quality.get('message', '')}")
     print(
-        f"\nwrote {out}/report.json, report.md, failures.csv ({report['failures']['count']} failures), "
+        f"\nwrote {out}/report.json, report.md, report.html, failures.csv ({report['failures']['count']} failures), "
         + ", ".join(report["files"]["plots"])
     )
+    if "videos" in report:
+        rendered = [v for v in report["videos"]["videos"] if v["file"]]
+        print(f"rendered {len(rendered)} of {len(report['videos']['videos'])} failure videos in "
+              f"{report['videos']['render_s']:.1f} s into {out}/videos (--no-video skips them)")  # fmt: skip
     return 0
 
 

@@ -307,8 +307,12 @@ def markdown(result: Evaluation, command: str, n_failures: int, plots: list[str]
     return "\n".join(lines) + "\n"
 
 
-def write_report(result: Evaluation, command: str = "", plots: bool = True) -> dict[str, Any]:
-    """Write report.json, report.md, failures.csv and the plots into ``result.out_dir``; return the report."""
+def write_report(result: Evaluation, command: str = "", plots: bool = True, videos: bool = True) -> dict[str, Any]:
+    """Write report.json, report.md, report.html, failures.csv and the plots into ``result.out_dir``; return the report.
+
+    With ``videos``, report.md and report.html also show a GIF of each failure mode's representative
+    failure (:mod:`advgym.video`), and report.json says what rendering them cost.
+    """
     out = result.out_dir
     out.mkdir(parents=True, exist_ok=True)
     n_failures = write_failures_csv(out / "failures.csv", result)
@@ -328,10 +332,25 @@ def write_report(result: Evaluation, command: str = "", plots: bool = True) -> d
     report["failure_modes_method"] = None if modes is None else modes.method()
     report["p_by_component"] = components_of(result)
     report["risk_over_training"] = risk
+    report["files"]["report_html"] = "report.html"
+    if videos:
+        from advgym.video import render_failure_videos
+
+        report["videos"] = render_failure_videos(result, report)
+        report["timings"] = {**report["timings"], "video_s": report["videos"]["render_s"]}
+        report["files"]["videos"] = [v["file"] for v in report["videos"]["videos"] if v["file"]]
     tmp = out / "report.json.tmp"
     tmp.write_text(json.dumps(report, indent=2, default=_json_default) + "\n")
     tmp.replace(out / "report.json")
-    (out / "report.md").write_text(markdown(result, command, n_failures, plot_files))
+    text = markdown(result, command, n_failures, plot_files)
+    if videos:
+        from advgym.video import markdown_section
+
+        text += "\n".join(markdown_section(report["videos"])) + "\n"
+    (out / "report.md").write_text(text)
+    from advgym.report_html import write_html_report
+
+    write_html_report(out, text)
     return report
 
 

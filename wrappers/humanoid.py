@@ -11,6 +11,8 @@ from gymnasium import spaces
 
 _ROOT_QPOS = ("root_z", "root_qw", "root_qx", "root_qy", "root_qz")
 _ROOT_QVEL = ("root_vx", "root_vy", "root_vz", "root_wx", "root_wy", "root_wz")
+RENDER_SIZE = (320, 240)
+"""Width and height of a rendered frame [px]."""
 
 
 class HumanoidStandScenario(InitialConditionWrapper):
@@ -49,6 +51,10 @@ class HumanoidStandScenario(InitialConditionWrapper):
     The observation is Humanoid-v5's 45-dimensional position and velocity part (without cinert,
     cvel, qfrc_actuator and cfrc_ext, ``full_observation=False``), with which PPO learns to stand
     here; ``full_observation=True`` gives the stock 348 dimensions.
+
+    Rendered (``render_mode="rgb_array"``), it shows 320×240 frames from the model's ``track``
+    camera, which follows the body's centre of mass from the side (MuJoCo ``trackcom``), so a fall
+    stays in the frame; Gymnasium's default free camera stays where the body started.
     """
 
     def __init__(
@@ -80,6 +86,9 @@ class HumanoidStandScenario(InitialConditionWrapper):
             include_cfrc_ext_in_observation=not reduced,
             max_episode_steps=horizon,
             render_mode=render_mode,
+            camera_name="track",  # the model's camera that follows the centre of mass (mode="trackcom")
+            width=RENDER_SIZE[0],
+            height=RENDER_SIZE[1],
             disable_env_checker=True,
         )
         super().__init__(env)

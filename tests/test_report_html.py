@@ -1,0 +1,120 @@
+"""report.html: self-contained, and in a real browser (headless Chromium) its tables and images render."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from advgym.cli import main
+from advgym.report_html import html_report
+
+AGENTS = Path(__file__).resolve().parents[1] / "examples" / "agents"
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
+# .ci/run installs Chromium and sets this, so that there the browser test fails instead of skipping.
+REQUIRE_CHROMIUM = os.environ.get("ADVGYM_REQUIRE_CHROMIUM") == "1"
+
+# Added to a copy of the page: once everything has loaded, what the browser made of each image and table.
+PROBE = """<script>
+window.addEventListener('load', () => {
+  const images = [...document.images].map(i => ({alt: i.alt, complete: i.complete, width: i.naturalWidth,
+                                                  height: i.naturalHeight, shown: i.getBoundingClientRect().width}));
+  const tables = [...document.querySelectorAll('table')].map(t => ({rows: t.rows.length,
+                                                                   height: t.getBoundingClientRect().height}));
+  const probe = document.createElement('pre');
+  probe.id = 'advgym-probe';
+  probe.textContent = JSON.stringify({images, tables});
+  document.body.appendChild(probe);
+});
+</script>"""
+
+
+def test_the_page_is_self_contained(tmp_path: Path) -> None:
+    Image.fromarray(np.full((4, 6, 3), 200, dtype=np.uint8)).save(tmp_path / "plot.png")
+    frames = [Image.fromarray(np.full((4, 6, 3), v, dtype=np.uint8)) for v in (0, 255)]
+    frames[0].save(tmp_path / "v.gif", save_all=True, append_images=frames[1:], duration=100, loop=0)
+    text = "# T\n\n| a | b |\n|---|---|\n| 1 | 2 |\n- a note after the table\n\n![plot](plot.png)\n\n![v](v.gif)\n"
+    page = html_report(text, tmp_path)
+    sources = re.findall(r'<img\b[^>]*\bsrc="([^"]*)"', page)
+    assert [s.split(";")[0] for s in sources] == ["data:image/png", "data:image/gif"]
+    assert not re.search(r'(src|href)="(?!data:)', page)  # nothing to fetch: no file, no server, no network
+    assert "<script" not in page and "<link" not in page
+    assert page.count("<tr>") == 2  # the note after the table is not a row of it, as on GitHub
+    with pytest.raises(FileNotFoundError, match=r"missing\.gif"):
+        html_report("![x](missing.gif)\n", tmp_path)
+
+
+@pytest.fixture(scope="module")
+def cartpole_report(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A real evaluation of the committed CartPole agent (a copy: the AVF is cached in the run directory)."""
+    run = tmp_path_factory.mktemp("cartpole") / "run"
+    shutil.copytree(AGENTS / "cartpole", run, ignore=shutil.ignore_patterns("avf-cache"))
+    out = run.parent / "out"
+    args = ["--policy", str(run / "model.zip"), "--mode", "search", "--episodes", "40", "--workers", "1",
+            "--seed", "0", "--no-progress", "--out", str(out)]  # fmt: skip
+    assert main(args) == 0
+    return out
+
+
+def test_the_report_shows_a_gif_of_each_failure_to_watch(cartpole_report: Path) -> None:
+    report = json.loads((cartpole_report / "report.json").read_text())
+    videos = report["videos"]["videos"]
+    assert videos and all(v["file"] and v["failed_again"] for v in videos)
+    assert report["timings"]["video_s"] == report["videos"]["render_s"] > 0
+    md = (cartpole_report / "report.md").read_text()
+    assert "## Watch it fail" in md
+    for v in videos:
+        gif = cartpole_report / v["file"]
+        assert gif.read_bytes()[:6] == b"GIF89a" and gif.stat().st_size == v["bytes"]
+        assert f"]({v['file']})" in md
+        assert v["simulation_frames"] == 1 + v["length"]  # CartPole: one frame a step
+    page = (cartpole_report / "report.html").read_text()
+    assert page.count('src="data:image/gif;base64,') == len(videos)
+
+
+def test_no_video_skips_the_gifs(cartpole_report: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    shutil.copytree(cartpole_report, out)  # its episode log: the rerun resumes and runs no episode
+    shutil.rmtree(out / "videos")
+    command = json.loads((out / "report.json").read_text())["command"].split()[1:]
+    command[command.index("--out") + 1] = str(out)
+    assert main([*command, "--no-video"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert "videos" not in report and "video_s" not in report["timings"] and not (out / "videos").exists()
+    assert "Watch it fail" not in (out / "report.md").read_text()
+    assert (out / "report.html").is_file()
+
+
+def test_report_html_renders_in_headless_chromium(cartpole_report: Path, tmp_path: Path) -> None:
+    if CHROMIUM is None:
+        if REQUIRE_CHROMIUM:
+            pytest.fail("ADVGYM_REQUIRE_CHROMIUM=1 but no chromium on PATH")
+        pytest.skip("no chromium on PATH (Debian: apt-get install chromium)")
+    page = tmp_path / "page.html"  # a copy, away from every file the report was made from
+    page.write_text((cartpole_report / "report.html").read_text().replace("</body>", PROBE + "</body>"))
+    browser = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+               "--virtual-time-budget=10000", f"--user-data-dir={tmp_path / 'profile'}"]  # fmt: skip
+    dom = subprocess.run([*browser, "--dump-dom", page.as_uri()], capture_output=True, text=True, timeout=120,
+                         check=True).stdout  # fmt: skip
+    found = re.search(r'<pre id="advgym-probe">(.*?)</pre>', dom, re.S)
+    assert found, "the page did not finish loading in Chromium"
+    probe = json.loads(found.group(1).replace("&quot;", '"').replace("&amp;", "&"))
+    report = json.loads((cartpole_report / "report.json").read_text())
+    n_videos = len(report["videos"]["videos"])
+    assert len(probe["images"]) == len(report["files"]["plots"]) + n_videos
+    for image in probe["images"]:  # decoded by the browser, and shown
+        assert image["complete"] and image["width"] > 0 and image["height"] > 0 and image["shown"] > 0, image
+    assert probe["tables"] and all(t["rows"] >= 2 and t["height"] > 0 for t in probe["tables"])
+    # As a person would see it: a screenshot with the page on it, not a blank one.
+    shot = tmp_path / "shot.png"
+    subprocess.run([*browser, "--window-size=1200,1600", f"--screenshot={shot}", page.as_uri()],
+                   capture_output=True, timeout=120, check=True)  # fmt: skip
+    pixels = np.asarray(Image.open(shot).convert("L"))
+    assert pixels.shape == (1600, 1200) and (pixels < 128).mean() > 0.01
