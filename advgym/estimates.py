@@ -68,6 +68,9 @@ class Estimate:
     assumption: str | None = None
     """What the headline interval [ci_low, ci_high] rests on, in one line (None: nothing beyond
     independent episodes, as for VMC)."""
+    anytime: Any = None
+    """How an anytime-valid run (``precision=`` / ``certify_below=``) stopped: an
+    :class:`advgym.anytime.AnytimeResult` with the confidence sequence's bounds (None: a fixed-T run)."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able form."""

@@ -256,15 +256,24 @@ class VMCEstimator:
         engine: Any = None,
         on_outcome: Callable[[Any], None] | None = None,
         backend: str = "local",
+        precision: float | None = None,
+        certify_below: float | None = None,
     ) -> Estimate:
         """Estimate p for ``policy`` in ``env`` (:meth:`run` on a live engine).
 
         ``theta`` is accepted for a signature uniform with the AVF estimator's and ignored; ``engine``
         reuses a running engine (not closed here), else a new one runs on ``backend`` (``"local"`` or
-        ``"ray"``) with ``workers``.
+        ``"ray"``) with ``workers``. With ``precision`` ρ or ``certify_below`` p₀ the run is anytime-valid
+        (:func:`advgym.anytime.run_anytime`): ``episodes`` is the cap, and ``Estimate.anytime`` says
+        when and why it stopped.
         """
         with live(policy, env, workers=workers, backend=backend, engine=engine, progress=progress) as seam:
             evaluate = _observed(seam.evaluate, on_outcome)
+            if precision is not None or certify_below is not None:
+                from advgym.anytime import run_anytime
+
+                return run_anytime(self, seam.sample, evaluate, episodes=episodes, seed=seed, precision=precision,
+                                   certify_below=certify_below).estimate  # fmt: skip
             return self.run(seam.sample, evaluate, episodes=episodes, seed=seed).estimate
 
 
@@ -370,9 +379,7 @@ class AVFEstimator:
     def plan(self, sample: Sampler, score: Scorer, episodes: int, seed: int = 0) -> ProposalPlan:
         """Fix h from a pilot, draw ``episodes`` proposals from q and estimate Z (the seed fixes all three)."""
         check_run_args(episodes, seed)
-        pilot = sample(self.pilot_samples, np.random.default_rng([seed, _PILOT_STREAM]))
-        f_pilot = self._f(score, pilot)
-        h = self.proposal(f_pilot)
+        f_pilot, h = self.pilot(sample, score, seed)
         items, acceptance, draws = rejection_sample(
             sample,
             lambda y: h(self._f(score, y)),
@@ -381,6 +388,18 @@ class AVFEstimator:
             batch_size=self.batch_size,
         )
         m = self.normalizer_samples or self.default_normalizer_samples(h(f_pilot), episodes)
+        z, var_z, floor_mass, lowest = self.normalizer(sample, score, h, m, seed)
+        return ProposalPlan(items, acceptance, h, z, var_z, m, draws, floor_mass, lowest)
+
+    def pilot(self, sample: Sampler, score: Scorer, seed: int = 0) -> tuple[np.ndarray, Proposal]:
+        """(f on the pilot draws, the acceptance function h they fix): the pilot of :meth:`plan` for ``seed``."""
+        f_pilot = self._f(score, sample(self.pilot_samples, np.random.default_rng([seed, _PILOT_STREAM])))
+        return f_pilot, self.proposal(f_pilot)
+
+    def normalizer(
+        self, sample: Sampler, score: Scorer, h: Proposal, m: int, seed: int = 0
+    ) -> tuple[float, float, float, float]:
+        """(Ẑ = mean of h over m fresh P_X draws, its variance, their share at the floor, their smallest h)."""
         rng, total, total_sq, done = np.random.default_rng([seed, _NORMALIZER_STREAM]), 0.0, 0.0, 0
         floor, lowest, h_min = 0, 1.0, h.min_acceptance
         while done < m:
@@ -389,7 +408,7 @@ class AVFEstimator:
             floor, lowest = floor + int(np.sum(hv <= h_min * (1 + 1e-9))), min(lowest, float(hv.min()))
         z = total / m
         var_z = max(total_sq / m - z * z, 0.0) / max(m - 1, 1)  # sample variance of h, over m
-        return ProposalPlan(items, acceptance, h, z, var_z, m, draws, floor / m, lowest)
+        return z, var_z, floor / m, lowest
 
     def run(
         self,
@@ -458,11 +477,15 @@ class AVFEstimator:
         engine: Any = None,
         on_outcome: Callable[[Any], None] | None = None,
         backend: str = "local",
+        precision: float | None = None,
+        certify_below: float | None = None,
     ) -> Estimate:
         """Estimate p for ``policy`` in ``env``, the AVF queried at ``theta`` (None: the final agent).
 
         :meth:`run` on a live engine: ``engine`` reuses a running one (not closed here), else a new
-        one runs on ``backend`` (``"local"`` or ``"ray"``) with ``workers``.
+        one runs on ``backend`` (``"local"`` or ``"ray"``) with ``workers``. With ``precision`` ρ or
+        ``certify_below`` p₀ the run is anytime-valid (:func:`advgym.anytime.run_anytime`):
+        ``episodes`` is the cap, and ``Estimate.anytime`` says when and why it stopped.
         """
         check_run_args(episodes, seed)
         with live(policy, env, workers=workers, backend=backend, engine=engine, progress=progress) as seam:
@@ -470,4 +493,9 @@ class AVFEstimator:
                 getattr(self.avf, "initial_condition_names", None), seam.initial_condition_names, "the AVF"
             )
             evaluate = _observed(seam.evaluate, on_outcome)
+            if precision is not None or certify_below is not None:
+                from advgym.anytime import run_anytime
+
+                return run_anytime(self, seam.sample, evaluate, episodes=episodes, seed=seed, theta=theta,
+                                   precision=precision, certify_below=certify_below).estimate  # fmt: skip
             return self.run(seam.sample, evaluate, episodes=episodes, seed=seed, theta=theta).estimate
