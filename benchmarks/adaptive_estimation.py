@@ -178,8 +178,9 @@ def markdown(result: dict[str, Any]) -> str:
         for alpha in ("0.5", "1.0"):
             n = a["avf_episodes_to_95_by_alpha"].get(alpha)
             if n:
-                lines.append(f"| {a['agent']} | {a['p']:.2e} | {vmc} | reference: plain AVF estimator, α = {alpha} "
-                             f"(hindsight) | {n} | {vmc / n:.1f} | | | {limit} |")  # fmt: skip
+                what = "α = ½, as committed" if alpha == "0.5" else "α = 1, the best α in hindsight"
+                lines.append(f"| {a['agent']} | {a['p']:.2e} | {vmc} | reference: plain AVF estimator, {what} "
+                             f"| {n} | {vmc / n:.1f} | | | {limit} |")  # fmt: skip
     lines += ["", "Designs: `advgym.AdaptiveAVFEstimator` (see `benchmarks/adaptive_estimation.py`). VMC and the "
               "reference rows: `risk_estimation_<domain>.json` (1000 trials; α = 1 is the best of the α table in "
               "hindsight, chosen on the pool). Coverage and p̂/p at the design's episodes to 95 %."]  # fmt: skip

@@ -15,6 +15,8 @@ R = 200 trials of an exact 95 % interval is Binomial(200, 0.95), sd 1.54 points,
 from __future__ import annotations
 
 import functools
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,6 +24,9 @@ from advgym.wrappers.synthetic import ConstantActionPolicy
 from test_estimators import BLURRED, CONSTANT, ENV, EXACT, MISPLACED, P, simulate
 
 from advgym.stratified import AdaptiveAVFEstimator, allocate
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+from outcome_pool import OutcomePool
 
 WIDE_SHARE = 0.2
 P_MIXTURE = WIDE_SHARE * P
@@ -126,3 +131,26 @@ def test_live_run_uses_the_wrappers_components_and_equals_simulation():
                            score=EXACT.predict)  # fmt: skip
     assert est.p == record.estimate.p and est.failures == record.estimate.failures > 0
     assert {c.component for s in record.stages for c in s.cells} == {"P_X"}
+
+
+def test_on_an_outcome_pool_it_is_unbiased_for_the_pools_failure_fraction():
+    # The benchmark's seam: a finite P_X (uniform over stored entries, p their failure fraction),
+    # with each entry's component (OutcomePool.component_sampler). 4 standard errors of the mean of
+    # 150 unbiased estimates, as above.
+    rng = np.random.default_rng(5)
+    x, labels = mixture(40_000, rng)
+    c = simulate(x, np.arange(40_000))
+    n = len(c)
+    pool = OutcomePool(x=x, seed=np.arange(n), failure=c, episode_return=np.zeros(n), length=np.ones(n, int),
+                       index=np.arange(n))  # fmt: skip
+    score, sample_components = pool.scorer(EXACT.predict(x)), pool.component_sampler(labels)
+    estimator = AdaptiveAVFEstimator(None, pilot_samples=5000, normalizer_samples=20_000)
+    records = [estimator.run(pool.sample, pool.evaluate, episodes=60, seed=t, score=score,
+                             sample_components=sample_components) for t in range(150)]  # fmt: skip
+    p_hat = np.array([r.estimate.p for r in records])
+    assert abs(p_hat.mean() - pool.p) < 4 * p_hat.std(ddof=1) / np.sqrt(len(p_hat))
+    record = records[0]
+    assert np.array_equal(record.failure, c[record.initial_conditions])
+    assert np.array_equal(record.components, labels[record.initial_conditions])
+    with pytest.raises(ValueError, match="one component per pool entry"):
+        pool.component_sampler(labels[:10])
