@@ -192,8 +192,11 @@ def _sample_cell(
         rate = (accepted + 1) / (draws + 1) if draws else max(expected_rate, 1e-6)
         size = int(min(max(1.2 * (n - accepted) / rate, 256), batch_size))
         items, labels = sample_components(size, rng)
-        f = score(items)
-        hv = np.where(np.asarray(labels) == component, h(f), 0.0)
+        member = np.flatnonzero(np.asarray(labels) == component)  # the AVF is asked only about c's draws
+        f = np.zeros(size)
+        f[member] = score(items[member])
+        hv = np.zeros(size)
+        hv[member] = h(f[member])
         idx = np.flatnonzero(rng.random(size) < hv)[: n - accepted]
         draws += size if accepted + len(idx) < n else int(idx[-1]) + 1
         kept.append(items[idx])

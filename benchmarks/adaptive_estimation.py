@@ -11,7 +11,7 @@ agent's AVF at its θ, exactly as :mod:`risk_estimation` runs the plain estimato
 
 A stratified or staged design is fixed for its own T, so a prefix of a run is no estimate at a
 smaller T (unlike the plain estimator's ``running_p``): every T runs its own ``trials`` estimates
-(seeds ``seed + t``). T walks a grid of ratio 1.25 from VMC's episodes / 10 — down while
+(seeds ``seed + t``). T walks a grid of ratio 1.25 from VMC's episodes / ``--start-ratio`` (10) — down while
 P(p̂ ∉ (p/3, 3p)) < δ (until two points in a row are not), up until it is — and the episodes to
 95 % is the smallest T from which every evaluated larger T is below δ (the curve is taken to be
 monotone beyond the grid's top). Its uncertainty: the 2.5-97.5 % range of that T over 200
@@ -125,7 +125,9 @@ def design_row(agent: AgentPool, labels: np.ndarray, design: dict[str, Any], sta
     }  # fmt: skip
 
 
-def run(domain_name: str, agent_names: list[str], trials: int, seed: int = 0) -> dict[str, Any]:
+def run(
+    domain_name: str, agent_names: list[str], trials: int, seed: int = 0, start_ratio: float = 10.0
+) -> dict[str, Any]:
     domain = get_domain(domain_name)
     committed = json.loads((RESULTS / f"risk_estimation_{domain_name}.json").read_text())
     reference = {a["agent"]: a for a in committed["agents"]}
@@ -142,13 +144,14 @@ def run(domain_name: str, agent_names: list[str], trials: int, seed: int = 0) ->
                                "component_only_limit": ref.get("component_only_limit"), "designs": {}}  # fmt: skip
         for name, design in DESIGNS.items():
             start = time.perf_counter()
-            r = design_row(agent, labels, design, vmc / 10, trials, seed, t_cap=4 * vmc)
+            r = design_row(agent, labels, design, vmc / start_ratio, trials, seed, t_cap=4 * vmc)
             r["seconds"] = time.perf_counter() - start
             row["designs"][name] = r
             print(f"[{domain_name}/{agent.name}] {name}: {r['episodes_to_95']} {r['episodes_to_95_range']} "
                   f"({r['seconds']:.0f} s)", flush=True)  # fmt: skip
         out.append(row)
-    return {"domain": domain_name, "trials": trials, "seed": seed, "delta": DELTA, "step": STEP, "agents": out}
+    return {"domain": domain_name, "trials": trials, "seed": seed, "delta": DELTA, "step": STEP,
+            "start_ratio": start_ratio, "agents": out}  # fmt: skip
 
 
 def markdown(result: dict[str, Any]) -> str:
@@ -193,9 +196,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--agent", action="append", help="agent name (repeatable); default: s0-final")
     parser.add_argument("--trials", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--start-ratio", type=float, default=10.0, help="the walk starts at VMC's episodes / this")
     parser.add_argument("--out", default=str(RESULTS))
     args = parser.parse_args(argv)
-    result = run(args.domain, args.agent or ["s0-final"], args.trials, args.seed)
+    result = run(args.domain, args.agent or ["s0-final"], args.trials, args.seed, args.start_ratio)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / f"adaptive_estimation_{args.domain}.json").write_text(json.dumps(result, indent=2))
