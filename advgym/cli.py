@@ -3,9 +3,12 @@
 Thin by design: it parses, calls :mod:`advgym.evaluation`, :mod:`advgym.report` and
 :mod:`advgym.replay`, and prints. Bad input ends with one line ``<prog>: error: <problem>`` on
 stderr and exit code 2, never a traceback; Ctrl-C ends with exit code 130 and says how to resume.
-Exit codes of ``advgym-evaluate`` (:data:`EXIT_CODES`): 0 done; 2 bad input or an output directory
-another evaluation is writing to; 3 a worker process died or Ray did not start (the finished
-episodes are kept: run the same command again to resume); 130 interrupted.
+Exit codes of ``advgym-evaluate`` (:data:`EXIT_CODES`): 0 done (with ``--precision``: the precision
+reached; with ``--certify-below``: certified p < p0); 2 bad input or an output directory another
+evaluation is writing to; 3 a worker process died or Ray did not start (the finished episodes are
+kept: run the same command again to resume); 4 ``--certify-below``: certified p > p0; 5
+``--precision``/``--certify-below``: undecided at the cap (rerun with a larger ``--episodes`` to go
+on from the log); 130 interrupted.
 
     advgym-evaluate --policy runs/cartpole/model.zip
     advgym-replay --failures advgym-out/cartpole-model-both-seed0/failures.csv --row 1 --video failure.gif
@@ -26,15 +29,22 @@ import gymnasium as gym
 EVALUATE = "advgym-evaluate"
 REPLAY = "advgym-replay"
 EXIT_CODES = {
-    0: "done",
+    0: "done (with --precision: the precision reached; with --certify-below: certified p < p0)",
     2: "bad input (a missing or corrupt file, a bad value) or an --out another evaluation is writing to: nothing ran",
     3: "a worker process died or Ray did not start: the finished episodes are saved, run the same command again to "
     "resume",
+    4: "--certify-below: certified p > p0 at 95 % (the agent fails the threshold)",
+    5: "--precision or --certify-below: undecided when the cap (--episodes) was reached; rerun with a larger "
+    "--episodes to go on from the episode log",
     130: "interrupted (Ctrl-C): run the same command again to resume",
 }
 """What each exit code of ``advgym-evaluate`` means (also in its ``--help``)."""
 WORKERS_LOST = 3
 """The exit code when the episodes' worker processes died or could not start (:class:`~advgym.rollout.WorkerError`)."""
+CERTIFIED_ABOVE = 4
+"""The exit code when ``--certify-below p0`` certified p > p0."""
+UNDECIDED = 5
+"""The exit code when ``--precision`` or ``--certify-below`` reached the cap undecided."""
 
 
 class UsageError(Exception):
@@ -73,6 +83,20 @@ def _positive_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
     if not 0 < value < float("inf"):
         raise argparse.ArgumentTypeError(f"must be a finite positive number, got {value}")
+    return value
+
+
+def _precision(text: str) -> float:
+    value = _positive_float(text)
+    if not value > 1.0:
+        raise argparse.ArgumentTypeError(f"must be a factor above 1 (e.g. 3: p to within 3x), got {value:g}")
+    return value
+
+
+def _threshold(text: str) -> float:
+    value = _positive_float(text)
+    if not value < 1.0:
+        raise argparse.ArgumentTypeError(f"must be a probability in (0, 1), got {value:g}")
     return value
 
 
@@ -131,6 +155,13 @@ def evaluate_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=_positive_int, metavar="N",
                    help=f"episode budget of each adversary and each estimator (default by env: {budgets}; "
                    f"others {FALLBACK_EPISODES})")  # fmt: skip
+    target = p.add_mutually_exclusive_group()
+    target.add_argument("--precision", type=_precision, metavar="RHO",
+                        help="estimate until a 95%% confidence sequence (valid however long the run) puts p within a "
+                        "factor RHO (upper/lower <= RHO^2); --episodes is the cap (exit 5 if not reached)")  # fmt: skip
+    target.add_argument("--certify-below", type=_threshold, metavar="P0",
+                        help="estimate until a 95%% confidence sequence decides p < P0 (exit 0) or p > P0 (exit 4); "
+                        "--episodes is the cap (exit 5: undecided)")  # fmt: skip
     p.add_argument("--alpha", type=_positive_float, default=0.5, metavar="A",
                    help="exponent of the AVF estimator's proposal q ∝ f^alpha p_X (default: 0.5)")  # fmt: skip
     p.add_argument("--workers", type=_positive_int, metavar="N",
@@ -218,7 +249,7 @@ def _run_body(prog: str, body: Any, argv: list[str]) -> int:
 
 # -- advgym-evaluate -------------------------------------------------------------------------------
 def main(argv: list[str] | None = None) -> int:
-    """``advgym-evaluate``: returns the exit code (:data:`EXIT_CODES`: 0 done, 2 bad input, 3 workers lost, 130)."""
+    """``advgym-evaluate``: returns the exit code (:data:`EXIT_CODES`: 0, 2, 3, 4, 5, 130)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     return _run(EVALUATE, _evaluate, argv)
 
@@ -257,6 +288,7 @@ def _evaluate(argv: list[str]) -> int:
                     mode=args.mode, episodes=args.episodes, alpha=args.alpha, arch=args.arch, workers=args.workers,
                     seed=args.seed, deterministic=args.deterministic, compare_vmc=args.compare_vmc,
                     device=args.device, backend=args.backend, continuation_episodes=args.continuation_episodes,
+                    precision=args.precision, certify_below=args.certify_below,
                 )  # fmt: skip
                 result = evaluate(inputs, out, settings, progress=args.progress)
             report = write_report(result, command, videos=args.video)
@@ -292,7 +324,19 @@ def _evaluate(argv: list[str]) -> int:
         rendered = [v for v in report["videos"]["videos"] if v["file"]]
         print(f"rendered {len(rendered)} of {len(report['videos']['videos'])} failure videos in "
               f"{report['videos']['render_s']:.1f} s into {out}/videos (--no-video skips them)")  # fmt: skip
-    return 0
+    return _anytime_exit(result)
+
+
+def _anytime_exit(result: Any) -> int:
+    """Print how the anytime-valid estimate stopped and return its exit code (0 after a fixed-budget estimate)."""
+    reported = result.estimates.get("avf")
+    if reported is None or reported.anytime is None:
+        return 0
+    for name, est in result.estimates.items():
+        if est.anytime is not None:
+            print(f"\n{name}: {est.anytime.message}")
+    stopped = reported.anytime.stopped
+    return CERTIFIED_ABOVE if stopped == "above" else UNDECIDED if stopped == "cap" else 0
 
 
 # -- advgym-replay ---------------------------------------------------------------------------------

@@ -96,6 +96,10 @@ class EvaluationSettings:
     """``"local"`` or ``"ray"``."""
     continuation_episodes: int = DEFAULT_CONTINUATION_EPISODES
     """Without training data or an AVF: episodes of the policy under exploration noise to fit the AVF on."""
+    precision: float | None = None
+    """Estimate until a confidence sequence certifies p to within this factor ρ (``episodes`` is the cap)."""
+    certify_below: float | None = None
+    """Estimate until a confidence sequence decides p < p₀ or p > p₀ at this p₀ (``episodes`` is the cap)."""
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -113,6 +117,13 @@ class EvaluationSettings:
         n = self.continuation_episodes
         if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 2:
             raise ValueError(f"continuation_episodes must be an integer >= 2, got {n!r}")
+        if self.precision is not None or self.certify_below is not None:
+            from advgym.anytime import stopping_rule
+
+            stopping_rule(self.precision, self.certify_below)  # a one-line ValueError for a bad target
+            if self.mode not in ("estimate", "both"):
+                raise ValueError(f"precision and certify_below stop the risk estimation; use mode estimate or both, "
+                                 f"not {self.mode}")  # fmt: skip
 
     def budget(self, env_id: str) -> int:
         """The episode budget per method for ``env_id``."""
@@ -363,6 +374,8 @@ def _estimate_with(
     reported if it saw enough failures. Returns (the reported estimate, VMC's with ``compare_vmc``,
     the safeguard's VMC half).
     """
+    if settings.precision is not None or settings.certify_below is not None:
+        return _estimate_anytime(result, cached, name, theta, episodes, settings)
     wrapper = get_initial_condition_wrapper(cached.env)
     t = time.perf_counter()
     protect = bool(result.avf_quality.get("protect"))
@@ -395,6 +408,41 @@ def _estimate_with(
                                      seed=settings.seed).estimate  # fmt: skip
         result.timings[f"{name}/vmc_s"] = time.perf_counter() - t
     return record.estimate, vmc, guard
+
+
+def _estimate_anytime(
+    result: Evaluation, cached: CachedEngine, name: str, theta: Any, episodes: int, settings: EvaluationSettings
+) -> tuple[Estimate, Estimate | None, None]:
+    """The anytime-valid AVF estimate (phase ``<name>/avf``), and VMC's with ``compare_vmc``, each run to its target.
+
+    No safeguard: the confidence sequence holds for any AVF, a poor one only makes it stop later.
+    The plan is the same for every cap (:func:`advgym.anytime.anytime_plan`), so a rerun into the
+    same output directory with a tighter precision or a larger cap answers the logged episodes from
+    the log and runs only the new ones.
+    """
+    from advgym.anytime import anytime_plan, run_anytime
+
+    sample = get_initial_condition_wrapper(cached.env).sample_initial_conditions
+    precision, certify_below = settings.precision, settings.certify_below
+    t = time.perf_counter()
+    estimator = AVFEstimator(result.avf, alpha=settings.alpha)
+    plan = anytime_plan(estimator, sample, estimator.scorer(theta), episodes, settings.seed)
+    result.plans[name] = plan
+    with cached.phase(f"{name}/avf", episodes, running_avf(plan, estimator.confidence)):
+        estimate = run_anytime(estimator, sample, cached.run, episodes=episodes, seed=settings.seed, plan=plan,
+                               precision=precision, certify_below=certify_below).estimate  # fmt: skip
+    if result.avf_quality.get("protect"):
+        estimate.anytime.notes.append("the AVF failed the quality gate: no safeguard is needed for these bounds to "
+                                      "hold, but they may take longer than VMC's to reach the target")  # fmt: skip
+    result.timings[f"{name}/avf_s"] = time.perf_counter() - t
+    vmc = None
+    if settings.compare_vmc:
+        t = time.perf_counter()
+        with cached.phase(f"{name}/vmc", episodes, running_vmc):
+            vmc = run_anytime(VMCEstimator(), sample, cached.run, episodes=episodes, seed=settings.seed,
+                              precision=precision, certify_below=certify_below).estimate  # fmt: skip
+        result.timings[f"{name}/vmc_s"] = time.perf_counter() - t
+    return estimate, vmc, None
 
 
 def _estimate(result: Evaluation, cached: CachedEngine, episodes: int, settings: EvaluationSettings) -> None:

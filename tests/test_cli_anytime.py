@@ -1,0 +1,93 @@
+"""advgym-evaluate --precision / --certify-below end to end on Synthetic-v0 (p exact): exit codes, report, resume."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from advgym.wrappers.synthetic import SyntheticScenario
+from stable_baselines3 import PPO
+
+from advgym import AVFDataCallback, AVFTrainer, FailureDataset, make_training_env
+from advgym.cli import CERTIFIED_ABOVE, EXIT_CODES, UNDECIDED, main
+
+SYNTHETIC = {"radius": 0.2, "width": 0.005, "action_scales": [1.0, 1.0]}
+P = SyntheticScenario(**SYNTHETIC).true_failure_probability()  # ≈ 0.126, whatever the policy does
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A run directory on Synthetic-v0: PPO with the callback for 2048 one-step episodes, and a fitted AVF (≈ 5 s)."""
+    torch.set_num_threads(1)
+    run = tmp_path_factory.mktemp("synthetic-run")
+    env = make_training_env("advgym/Synthetic-v0", n_envs=8, seed=0, env_kwargs=SYNTHETIC)
+    model = PPO("MlpPolicy", env, n_steps=32, batch_size=256, n_epochs=1, seed=0, device="cpu",
+                policy_kwargs={"net_arch": [8]})  # fmt: skip
+    model.learn(2048, callback=AVFDataCallback(run))
+    model.save(run / "model.zip")
+    AVFTrainer("mlp", max_steps=300, seed=0).fit(FailureDataset.load(run / "dataset")).save(run / "avf")
+    return run
+
+
+def args(run: Path, out: Path, *more: str) -> list[str]:
+    return ["--policy", str(run / "model.zip"), "--avf", str(run / "avf"), "--mode", "estimate", "--workers", "1",
+            "--no-progress", "--out", str(out), *more]  # fmt: skip
+
+
+def anytime(out: Path) -> dict:
+    return json.loads((out / "report.json").read_text())["estimates"]["avf"]["anytime"]
+
+
+def test_exit_codes_are_documented_and_distinct():
+    assert {0, 2, 3, CERTIFIED_ABOVE, UNDECIDED, 130} == set(EXIT_CODES)
+    assert (CERTIFIED_ABOVE, UNDECIDED) == (4, 5)
+
+
+def test_certify_below_exits_0_4_or_5_as_decided(run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    assert main(args(run, tmp_path / "below", "--certify-below", "0.5", "--episodes", "3000")) == 0
+    result = anytime(tmp_path / "below")
+    assert result["decision"] == "p < p0" and result["high"] < 0.5 and result["low"] <= P
+    assert "certified: p < 0.5 at 95 %" in capsys.readouterr().out
+    assert main(args(run, tmp_path / "above", "--certify-below", "0.02", "--episodes", "3000")) == CERTIFIED_ABOVE
+    result = anytime(tmp_path / "above")
+    assert result["decision"] == "p > p0" and result["low"] > 0.02 and result["high"] >= P
+    assert "certified: p > 0.02 at 95 %" in capsys.readouterr().out
+    # p0 = p: no sequence can decide it; at the cap the run says so, exit 5.
+    assert main(args(run, tmp_path / "cap", "--certify-below", f"{P:.6f}", "--episodes", "300")) == UNDECIDED
+    result = anytime(tmp_path / "cap")
+    assert result["decision"] == "undecided" and result["episodes"] == 300
+    assert "undecided" in capsys.readouterr().out
+    text = (tmp_path / "cap" / "report.md").read_text()
+    assert "anytime-valid" in text and "valid for any AVF" in text
+
+
+def test_precision_resumes_from_the_log_with_a_tighter_target(run: Path, tmp_path: Path):
+    out = tmp_path / "out"
+    assert main(args(run, out, "--precision", "3", "--episodes", "4000")) == 0
+    first = json.loads((out / "report.json").read_text())
+    n1 = first["estimates"]["avf"]["anytime"]["episodes"]
+    assert first["estimates"]["avf"]["anytime"]["stopped"] == "precision" and n1 < 4000
+    assert main(args(run, out, "--precision", "1.5", "--episodes", "8000")) == 0
+    second = json.loads((out / "report.json").read_text())
+    result = second["estimates"]["avf"]["anytime"]
+    assert result["stopped"] == "precision" and result["high"] <= 1.5**2 * result["low"]
+    assert result["low"] <= P <= result["high"]
+    # Every episode of the first run came from the log; only the rest ran.
+    assert second["episodes"]["resumed_from_log"] >= n1
+    assert second["episodes"]["run"] == result["episodes"] - n1
+    # A cap too small for the target: exit 5, and the report says why it stopped.
+    assert main(args(run, tmp_path / "small", "--precision", "1.1", "--episodes", "50")) == UNDECIDED
+    assert anytime(tmp_path / "small")["stopped"] == "cap"
+
+
+def test_bad_targets_are_one_line_exit_2(run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    out = ["--out", str(tmp_path / "bad")]
+    for bad, message in [(["--precision", "1"], "must be a factor above 1"),
+                         (["--certify-below", "1.5"], "must be a probability in (0, 1)"),
+                         (["--precision", "2", "--certify-below", "0.1"], "not allowed with argument"),
+                         (["--precision", "2", "--mode", "search"], "use mode estimate or both")]:  # fmt: skip
+        code = main(["--policy", str(run / "model.zip"), "--avf", str(run / "avf"), "--no-progress", *bad, *out])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and message in err[0], (bad, err)
