@@ -176,7 +176,7 @@ def write_video(
     return path
 
 
-GIF_COLOURS = 128
+GIF_COLOURS = 64
 """Colours of a GIF's one palette."""
 
 
@@ -184,13 +184,14 @@ def _write_gif(path: Path, images: list[np.ndarray], delays: list[int]) -> None:
     """One palette for every frame, from a sample of them and the last (where a crash turns cars red), undithered.
 
     Pillow's default (an adaptive palette per frame, dithered) makes a frame's flat colours noise that
-    does not compress: a MuJoCo Humanoid GIF is about half the size this way.
+    does not compress: a MuJoCo Humanoid GIF is 40 % smaller this way (4.6 against 7.8 kB a frame).
+    Maximum coverage keeps a small object's colour (median cut turns the humanoid grey at 64 colours).
     """
     from PIL import Image
 
     sample = [*images[:: max(1, len(images) // 15)], images[-1]]
     palette = Image.fromarray(np.concatenate(sample, axis=0)).quantize(
-        GIF_COLOURS, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE
+        GIF_COLOURS, method=Image.Quantize.MAXCOVERAGE, dither=Image.Dither.NONE
     )
     frames = [Image.fromarray(image).quantize(palette=palette, dither=Image.Dither.NONE) for image in images]
     frames[0].save(path, save_all=True, append_images=frames[1:], duration=delays, loop=0, optimize=False)

@@ -218,9 +218,6 @@ def tables(result: Evaluation, markdown: bool) -> list[str]:
             if e.assumption:
                 lines.append(f"{bullet}{name}: the {conf}% CI {e.assumption}")
             lines += [f"{bullet}{name}: {w}" for w in e.warnings]
-            if e.anytime is not None:  # an anytime-valid run: why it stopped, and what its bounds rest on
-                lines.append(f"{bullet}{name} (anytime-valid): {e.anytime.message}; valid for {e.anytime.valid_for}")
-                lines += [f"{bullet}{name} (anytime-valid): {note}" for note in e.anytime.notes]
     if result.selection:
         lines += _title("Checkpoint ranking, most reliable first", markdown)
         rows = []
@@ -339,7 +336,7 @@ def write_report(result: Evaluation, command: str = "", plots: bool = True, vide
     if videos:
         from advgym.video import render_failure_videos
 
-        report["videos"] = render_failure_videos(result, report)
+        report["videos"] = render_failure_videos(result, report, failure_rows(result))
         report["timings"] = {**report["timings"], "video_s": report["videos"]["render_s"]}
         report["files"]["videos"] = [v["file"] for v in report["videos"]["videos"] if v["file"]]
     tmp = out / "report.json.tmp"

@@ -13,7 +13,7 @@ reason in the report and a warning; the evaluation's numbers are written all the
 
 Example:
     >>> from advgym.video import render_failure_videos  # doctest: +SKIP
-    >>> videos = render_failure_videos(result, report)  # doctest: +SKIP
+    >>> videos = render_failure_videos(result, report, failure_rows(result))  # doctest: +SKIP
     >>> videos["render_s"], [v["file"] for v in videos["videos"]]  # doctest: +SKIP
     (4.2, ['videos/mode-1.gif', 'videos/mode-2.gif'])
 
@@ -88,14 +88,16 @@ class FailureVideo:
         return dataclasses.asdict(self)
 
 
-def failures_to_watch(result: Evaluation, report: dict[str, Any]) -> tuple[str, list[FailureToWatch]]:
-    """Which failures get a GIF: each failure mode's representative, else the first rows of ``failures.csv``.
+def failures_to_watch(
+    result: Evaluation, report: dict[str, Any], failure_rows: list[dict[str, Any]]
+) -> tuple[str, list[FailureToWatch]]:
+    """Which failures get a GIF: each failure mode's representative, else the first of ``failure_rows``.
 
-    Returns the source (``"failure_modes"`` or ``"failures.csv"``) and the failures.
+    ``report`` is ``report.json``'s content (its ``failure_modes``), ``failure_rows`` the rows of
+    ``failures.csv`` (:func:`advgym.report.failure_rows`). Returns the source (``"failure_modes"`` or
+    ``"failures.csv"``) and the failures.
     """
-    from advgym.report import failure_rows, replay_command
-
-    inputs, deterministic = result.inputs, bool(result.settings["deterministic"])
+    inputs = result.inputs
     names = list(result.initial_condition_names)
     modes = report.get("failure_modes") or []
     if modes:
@@ -105,9 +107,7 @@ def failures_to_watch(result: Evaluation, report: dict[str, Any]) -> tuple[str, 
             by_name = representative["initial_condition"]
             x = [float(by_name[n]) for n in names] if isinstance(by_name, dict) else [float(v) for v in by_name]
             seed = int(representative["seed"])
-            command = representative.get("replay") or replay_command(
-                inputs.policy, inputs.env_id, inputs.env_config, seed, x, deterministic
-            )
+            command = str(representative["replay"])
             policy = Path(representative.get("policy") or inputs.policy)
             share = mode.get("share_of_p")
             label = f"mode {i}: {mode.get('failures', '?')} failures" + (
@@ -116,7 +116,7 @@ def failures_to_watch(result: Evaluation, report: dict[str, Any]) -> tuple[str, 
             watch.append(FailureToWatch(f"mode-{i}", label, policy, x, seed, command,
                                         str(mode.get("description") or "")))  # fmt: skip
         return "failure_modes", watch
-    rows = failure_rows(result)[:FALLBACK_FAILURES]
+    rows = failure_rows[:FALLBACK_FAILURES]
     watch = [
         FailureToWatch(
             f"failure-{row['row']}", f"failure {row['row']} ({row['phase']}, episode {row['episode']})",
@@ -128,14 +128,16 @@ def failures_to_watch(result: Evaluation, report: dict[str, Any]) -> tuple[str, 
     return "failures.csv", watch
 
 
-def render_failure_videos(result: Evaluation, report: dict[str, Any]) -> dict[str, Any]:
+def render_failure_videos(
+    result: Evaluation, report: dict[str, Any], failure_rows: list[dict[str, Any]]
+) -> dict[str, Any]:
     """Render a GIF of each failure :func:`failures_to_watch` picks into ``<out>/videos/``; what ``report.json`` keeps.
 
     Returns ``{"source", "videos": [FailureVideo.to_dict()...], "render_s"}``, ``render_s`` the total
     wall-clock time.
     """
     inputs = result.inputs
-    source, watch = failures_to_watch(result, report)
+    source, watch = failures_to_watch(result, report, failure_rows)
     started = time.perf_counter()
     videos = [_render(result, item) for item in watch]
     return {"source": source, "videos": [v.to_dict() for v in videos], "render_s": time.perf_counter() - started,

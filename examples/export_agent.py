@@ -34,8 +34,10 @@ def export(
     eval_env_config: dict | None = None,
 ) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
-    for name in ("model.zip", "model.obs_norm.npz", "config.json"):
+    # curriculum/refits.json: the AVF curriculum's refit log (AVFCurriculumCallback), without its AVF files.
+    for name in ("model.zip", "model.obs_norm.npz", "config.json", "curriculum/refits.json"):
         if (run_dir / name).is_file():
+            (out_dir / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(run_dir / name, out_dir / name)
     dataset = FailureDataset.load(run_dir / "dataset")
     trained = int(dataset.timestep.max())

@@ -99,7 +99,7 @@ def test_the_humanoid_camera_follows_the_body() -> None:
     assert abs(moved[0] - 0.5) < 0.1 and abs(moved[1] - centred[1]) < 0.1
 
 
-def test_a_humanoid_fall_stays_in_the_frame() -> None:
+def test_a_humanoid_fall_stays_in_the_frame(tmp_path: Path) -> None:
     env = gym.make("advgym/HumanoidStand-v0")
     names = list(env.get_wrapper_attr("initial_condition_names"))
     env.close()
@@ -117,6 +117,11 @@ def test_a_humanoid_fall_stays_in_the_frame() -> None:
     assert recording.frames[0].shape == (240, 320, 3)
     for frame in (recording.frames[0], recording.frames[-1]):
         assert abs(body_centre(frame)[0] - 0.5) < 0.15
+    # The GIF's one palette keeps the body's colour (a palette by pixel counts turns it grey).
+    gif = write_video(tmp_path / "fall.gif", recording.frames, recording.frames_per_sec)
+    with Image.open(gif) as im:
+        im.seek(im.n_frames - 1)
+        assert abs(body_centre(np.asarray(im.convert("RGB")))[0] - 0.5) < 0.15
 
 
 def test_an_env_that_cannot_render_is_one_clear_error() -> None:
