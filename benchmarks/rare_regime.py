@@ -21,7 +21,7 @@ Per agent and h, with the library's own methods on the mixture as sampler and ev
   ``risk_estimation.avf_episodes``), their ratio, and the component-only limit
   (``strata.component_table``'s variance ratio, over the highway's three hard kinds separately).
 
-    python benchmarks/rare_regime.py --domain highway
+    python benchmarks/rare_regime.py --domain highway   # writes results/rare_regime_highway.{json,md}
 """
 
 from __future__ import annotations
@@ -244,10 +244,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--domain", action="append", choices=sorted(RARE), help="(repeatable; default: all)")
     parser.add_argument("--trials", type=int, default=200, help="AVF estimator runs per curve")
     parser.add_argument("--searches", type=int, default=200, help="search seeds per hard fraction")
-    parser.add_argument("--out", default=str(RESULTS / "rare_regime"), help="output stem (.json and .md)")
+    parser.add_argument("--out", default=str(RESULTS), help="directory for rare_regime_DOMAIN.json and .md")
     args = parser.parse_args(argv)
-    results = []
     for domain in args.domain or sorted(RARE):
+        results = []
         finals = {a.name.split("@")[0]: a.policy for a in RARE[domain]}  # prefix-final -> policy, in order
         for name, policy in finals.items():
             if not (REPO / policy).is_file():
@@ -258,11 +258,15 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"[{domain} {name}] skipped: a component has no pool (build_pool.py --domain {domain} --rare)")
                 continue
             results.append(row)
-    command = "python benchmarks/rare_regime.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    out = Path(args.out)
-    out.with_suffix(".json").write_text(json.dumps(results, indent=1))
-    out.with_suffix(".md").write_text(markdown(results, command.strip()))
-    print(f"wrote {out.with_suffix('.md')}")
+        if not results:
+            continue
+        command = (
+            f"python benchmarks/rare_regime.py --domain {domain} --trials {args.trials} --searches {args.searches}"
+        )
+        out = Path(args.out) / f"rare_regime_{domain}"
+        out.with_suffix(".json").write_text(json.dumps(results, indent=1))
+        out.with_suffix(".md").write_text(markdown(results, command))
+        print(f"wrote {out.with_suffix('.md')}")
     return 0
 
 
