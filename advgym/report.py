@@ -218,6 +218,9 @@ def tables(result: Evaluation, markdown: bool) -> list[str]:
             if e.assumption:
                 lines.append(f"{bullet}{name}: the {conf}% CI {e.assumption}")
             lines += [f"{bullet}{name}: {w}" for w in e.warnings]
+            if e.anytime is not None:  # an anytime-valid run: why it stopped, and what its bounds rest on
+                lines.append(f"{bullet}{name} (anytime-valid): {e.anytime.message}; valid for {e.anytime.valid_for}")
+                lines += [f"{bullet}{name} (anytime-valid): {note}" for note in e.anytime.notes]
     if result.selection:
         lines += _title("Checkpoint ranking, most reliable first", markdown)
         rows = []
