@@ -255,7 +255,7 @@ class AVFTrainer:
             train = older.since_progress(candidate) if candidate > 0 else older
             n_fail = int(train.failure.sum())
             if n_fail == 0 or n_fail == len(train):
-                continue  # dropping this much leaves one class only
+                continue  # dropping this much leaves one class only (or nothing: an early checkpoint's data)
             fits[candidate] = self._fit_parts(dataset, train, valid, test, candidate, start)
         if not fits:
             return self._fit_parts(dataset, older, valid, test, 0.0, start)  # raises the usual message

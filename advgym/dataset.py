@@ -125,7 +125,8 @@ class FailureDataset:
         if self.x.ndim != 2:
             raise ValueError(f"x must have shape (N, d), got {self.x.shape}")
         n = len(self.x)
-        self.theta = np.asarray(self.theta, dtype=np.float64).reshape(n, -1)
+        theta = np.asarray(self.theta, dtype=np.float64)
+        self.theta = theta if theta.ndim == 2 and len(theta) == n else theta.reshape(n, -1)  # (0, k) stays (0, k)
         self.failure = np.asarray(self.failure).astype(np.bool_).reshape(n)
         for name in _EXTRAS:
             value = getattr(self, name)

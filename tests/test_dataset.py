@@ -310,5 +310,7 @@ def test_latest_split_holds_out_the_newest_episodes_and_since_progress_drops_the
     assert sorted(held.timestep) == sorted(ds.timestep[-100:])
     late = ds.since_progress(0.5)
     assert (late.theta[:, 0] >= 0.5).all() and len(late) == int((ds.theta[:, 0] >= 0.5).sum())
+    early = ds.subset(ds.theta[:, 0] < 0.2).since_progress(0.5)  # an early checkpoint's data: nothing left
+    assert len(early) == 0 and early.theta.shape == (0, 2) and early.x.shape == (0, 4)
     with pytest.raises(ValueError, match="min_progress must be in"):
         ds.since_progress(1.0)
