@@ -18,7 +18,7 @@ monotone beyond the grid's top). Its uncertainty: the 2.5-97.5 % range of that T
 bootstrap resamples of each T's trials. VMC's episodes and the hindsight α = ½ / 1 rows are the
 committed ``risk_estimation_<domain>.json`` (1000 trials), not recomputed.
 
-    taskset -c 0 python benchmarks/adaptive_estimation.py --domain cartpole --trials 200
+    taskset -c 0 python benchmarks/adaptive_estimation.py --domain cartpole --trials 200 --start-ratio 20
 """
 
 from __future__ import annotations
@@ -70,19 +70,27 @@ def design_point(agent: AgentPool, labels: np.ndarray, design: dict[str, Any], t
     }
 
 
-def needed(points: list[dict], rng: np.random.Generator | None = None) -> int | None:
-    """Smallest evaluated T from which every larger evaluated T misses with probability < δ (resampled by ``rng``)."""
-    points = sorted(points, key=lambda r: r["episodes"])
-    miss = []
-    for r in points:
-        o = np.asarray(r["outside"], dtype=bool)
-        miss.append((o[rng.integers(len(o), size=len(o))] if rng is not None else o).mean())
+def needed(ts: np.ndarray, miss: np.ndarray) -> int | None:
+    """Smallest evaluated T from which every larger evaluated T misses with probability < δ (None: not on the grid)."""
     above = np.flatnonzero(np.asarray(miss) >= DELTA)
     if len(above) == 0:
-        return int(points[0]["episodes"])
-    if above[-1] == len(points) - 1:
+        return int(ts[0])
+    if above[-1] == len(ts) - 1:
         return None
-    return int(points[above[-1] + 1]["episodes"])
+    return int(ts[above[-1] + 1])
+
+
+def bootstrap_range(points: list[dict], trials: int, seed: int) -> list[float]:
+    """2.5-97.5 % range of :func:`needed` over resamples of each T's trials (a resampled miss count is binomial).
+
+    A resample with no crossing on the grid counts as +inf (shown as "> the grid's top").
+    """
+    ts = np.array([q["episodes"] for q in points])
+    miss = np.array([q["outside"] for q in points])
+    rng = np.random.default_rng(seed)
+    boot = [needed(ts, rng.binomial(trials, miss) / trials) for _ in range(BOOTSTRAP)]
+    spread = np.array([np.inf if b is None else b for b in boot], dtype=np.float64)
+    return [float(np.percentile(spread, 2.5, method="lower")), float(np.percentile(spread, 97.5, method="higher"))]
 
 
 def design_row(agent: AgentPool, labels: np.ndarray, design: dict[str, Any], start: int, trials: int, seed: int,
@@ -108,21 +116,17 @@ def design_row(agent: AgentPool, labels: np.ndarray, design: dict[str, Any], sta
             t = min(t_cap, round(t * STEP))
             miss(t)
     rows = sorted(points.values(), key=lambda r: r["episodes"])
-    rng = np.random.default_rng(seed)
-    boot = [needed(rows, rng) for _ in range(BOOTSTRAP)]
-    # A resample whose top point is not below δ has no crossing on the grid: +inf, shown as "> top".
-    spread = np.array([np.inf if b is None else b for b in boot], dtype=np.float64)
-    need = needed(rows)
+    summary = [{"episodes": r["episodes"], "outside": float(np.mean(r["outside"])),
+                "coverage": float(np.mean(r["covered"])), "certified_coverage": float(np.mean(r["certified"])),
+                "mean_p_hat_over_p": float(np.mean(r["p_hat_over_p"])),
+                "se_p_hat_over_p": float(np.std(r["p_hat_over_p"], ddof=1) / np.sqrt(len(r["p_hat_over_p"])))}
+               for r in rows]  # fmt: skip
     return {
         "design": design,
-        "episodes_to_95": need,
-        "episodes_to_95_range": [float(np.percentile(spread, 2.5)), float(np.percentile(spread, 97.5))],
-        "points": [{"episodes": r["episodes"], "outside": float(np.mean(r["outside"])),
-                    "coverage": float(np.mean(r["covered"])), "certified_coverage": float(np.mean(r["certified"])),
-                    "mean_p_hat_over_p": float(np.mean(r["p_hat_over_p"])),
-                    "se_p_hat_over_p": float(np.std(r["p_hat_over_p"], ddof=1) / np.sqrt(len(r["p_hat_over_p"])))}
-                   for r in rows],
-    }  # fmt: skip
+        "episodes_to_95": needed(np.array([q["episodes"] for q in summary]), np.array([q["outside"] for q in summary])),
+        "episodes_to_95_range": bootstrap_range(summary, trials, seed),
+        "points": summary,
+    }
 
 
 def run(
@@ -198,8 +202,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--start-ratio", type=float, default=10.0, help="the walk starts at VMC's episodes / this")
     parser.add_argument("--out", default=str(RESULTS))
+    parser.add_argument("--render", metavar="JSON", help="re-read a result file (ranges recomputed) instead of running")
     args = parser.parse_args(argv)
-    result = run(args.domain, args.agent or ["s0-final"], args.trials, args.seed, args.start_ratio)
+    if args.render:
+        result = json.loads(Path(args.render).read_text())
+        for a in result["agents"]:
+            for r in a["designs"].values():
+                r["episodes_to_95_range"] = bootstrap_range(r["points"], result["trials"], result["seed"])
+    else:
+        result = run(args.domain, args.agent or ["s0-final"], args.trials, args.seed, args.start_ratio)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / f"adaptive_estimation_{args.domain}.json").write_text(json.dumps(result, indent=2))
