@@ -43,6 +43,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from advgym.replay import replay_command
+
 if TYPE_CHECKING:
     from advgym.evaluation import Evaluation
 
@@ -329,8 +331,6 @@ def evaluation_failure_modes(result: Evaluation, wrapper: Any) -> FailureModes:
     weights (``Ẑ / h`` for the AVF estimator, 1 for VMC), all others weight 0, so ``share_of_p``
     splits the reported p̂. ``--mode select`` evaluations (several policies) have no modes.
     """
-    from advgym.report import replay_command  # imported here: advgym.report imports this module
-
     headline = _headline_estimate(result)
     xs: list[np.ndarray] = []
     seeds: list[int] = []

@@ -16,7 +16,9 @@ Example:
 
 from __future__ import annotations
 
+import json
 import os
+import shlex
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -352,3 +354,25 @@ def _simplify_mujoco_drawing(env: gym.Env) -> None:
 
 MAX_TEXREPEAT = 12.0
 """The most times a MuJoCo material's texture repeats when rendered for a video (:func:`_simplify_mujoco_drawing`)."""
+
+
+def replay_command(
+    policy: str | Path,
+    env_id: str,
+    env_config: dict[str, Any],
+    seed: int,
+    initial_condition: Any,
+    deterministic: bool = True,
+) -> str:
+    """Return the ``advgym-replay`` command line that re-runs episode (x, seed), quoted for a POSIX shell.
+
+    Each component of x is written as the shortest string that reads back as the same float.
+    """
+    x = ",".join(repr(float(v)) for v in initial_condition)
+    parts = ["advgym-replay", "--policy", str(Path(policy).resolve()), "--env", env_id]
+    if env_config:
+        parts += ["--env-config", json.dumps(env_config, sort_keys=True)]
+    parts += ["--seed", str(int(seed)), f"--initial-condition={x}"]
+    if not deterministic:
+        parts.append("--stochastic")
+    return " ".join(shlex.quote(p) for p in parts)

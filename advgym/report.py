@@ -22,6 +22,7 @@ from advgym.estimators import Estimate
 from advgym.evaluation import Evaluation
 from advgym.failure_modes import failure_modes_of, mode_lines
 from advgym.plots import running_curve, write_plots
+from advgym.replay import replay_command
 from advgym.risk_curve import risk_line, write_risk_over_training
 from advgym.rollout import EpisodeOutcome
 from advgym.theta import THETA_NAMES, theta_column
@@ -32,25 +33,6 @@ REPORT_VERSION = 1
 
 def _fmt_float(v: float) -> str:
     return repr(float(v))  # the shortest string that reads back as the same float
-
-
-def replay_command(
-    policy: str | Path,
-    env_id: str,
-    env_config: dict[str, Any],
-    seed: int,
-    initial_condition: Any,
-    deterministic: bool = True,
-) -> str:
-    """Return the ``advgym-replay`` command line that re-runs episode (x, seed), quoted for a POSIX shell."""
-    x = ",".join(_fmt_float(v) for v in initial_condition)
-    parts = ["advgym-replay", "--policy", str(Path(policy).resolve()), "--env", env_id]
-    if env_config:
-        parts += ["--env-config", json.dumps(env_config, sort_keys=True)]
-    parts += ["--seed", str(int(seed)), f"--initial-condition={x}"]
-    if not deterministic:
-        parts.append("--stochastic")
-    return " ".join(shlex.quote(p) for p in parts)
 
 
 def failure_rows(result: Evaluation) -> list[dict[str, Any]]:
