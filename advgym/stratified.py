@@ -486,7 +486,7 @@ def _one_component(sample: Sampler | None, sample_components: ComponentSampler |
 
     def draw(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         items = sample(n, rng) if sample is not None else sample_components(n, rng)[0]  # type: ignore[misc]
-        return items, np.full(len(items), "P_X", dtype=object)
+        return items, np.full(len(items), "P_X")
 
     return draw
 
