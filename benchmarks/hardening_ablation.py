@@ -215,8 +215,10 @@ def _summary(rows: list[dict[str, Any]], arm: str) -> str:
     cells = []
     for key in ("p_x", "wide"):
         values = np.array([r[key]["p"] for r in mine])
-        se = values.std(ddof=1) / np.sqrt(len(values)) if len(values) > 1 else float("nan")
-        cells.append(f"{values.mean():.2e} ± {se:.1e}")
+        if len(values) > 1:
+            cells.append(f"{values.mean():.2e} ± {values.std(ddof=1) / np.sqrt(len(values)):.1e}")
+        else:  # one seed: no spread across seeds to give
+            cells.append(f"{values.mean():.2e} (one seed)")
     below = sum(r["p_x"]["ci_high"] < 1e-3 for r in mine)
     return f"| {ARMS[arm][0]} | {len(mine)} | {cells[0]} | {cells[1]} | {below} |"
 
