@@ -130,8 +130,9 @@ def design_row(agent: AgentPool, labels: np.ndarray, design: dict[str, Any], sta
 
 
 def run(
-    domain_name: str, agent_names: list[str], trials: int, seed: int = 0, start_ratio: float = 10.0
-) -> dict[str, Any]:
+    domain_name: str, agent_names: list[str], trials: int, seed: int = 0, start_ratio: float = 10.0,
+    designs: list[str] | None = None,
+) -> dict[str, Any]:  # fmt: skip
     domain = get_domain(domain_name)
     committed = json.loads((RESULTS / f"risk_estimation_{domain_name}.json").read_text())
     reference = {a["agent"]: a for a in committed["agents"]}
@@ -147,6 +148,8 @@ def run(
                                "avf_episodes_to_95_by_alpha": ref["avf_episodes_to_95_by_alpha"],
                                "component_only_limit": ref.get("component_only_limit"), "designs": {}}  # fmt: skip
         for name, design in DESIGNS.items():
+            if designs and name not in designs:
+                continue
             start = time.perf_counter()
             r = design_row(agent, labels, design, vmc / start_ratio, trials, seed, t_cap=4 * vmc)
             r["seconds"] = time.perf_counter() - start
@@ -200,6 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--agent", action="append", help="agent name (repeatable); default: s0-final")
     parser.add_argument("--trials", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--design", action="append", choices=list(DESIGNS), help="only this design (repeatable)")
     parser.add_argument("--start-ratio", type=float, default=10.0, help="the walk starts at VMC's episodes / this")
     parser.add_argument("--out", default=str(RESULTS))
     parser.add_argument("--render", metavar="JSON", help="re-read a result file (ranges recomputed) instead of running")
@@ -210,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
             for r in a["designs"].values():
                 r["episodes_to_95_range"] = bootstrap_range(r["points"], result["trials"], result["seed"])
     else:
-        result = run(args.domain, args.agent or ["s0-final"], args.trials, args.seed, args.start_ratio)
+        result = run(args.domain, args.agent or ["s0-final"], args.trials, args.seed, args.start_ratio, args.design)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / f"adaptive_estimation_{args.domain}.json").write_text(json.dumps(result, indent=2))
