@@ -356,7 +356,9 @@ def main() -> None:
     old = out.read_text() if out.is_file() else ""
     keep = old[old.index(READING) :] if READING in old else ""
     out.write_text(write_report(rows, args, keep))
-    (Path(args.run_root) / "results.json").write_text(json.dumps(rows, indent=2))
+    # The highway runs are committed agent directories: their numbers go beside the report instead.
+    numbers = Path(args.run_root) / "results.json" if args.domain == "cartpole" else out.with_suffix(".json")
+    numbers.write_text(json.dumps(rows, indent=2))
     print(f"wrote {out}")
 
 
