@@ -366,10 +366,17 @@ def replay_command(
 ) -> str:
     """Return the ``advgym-replay`` command line that re-runs episode (x, seed), quoted for a POSIX shell.
 
-    Each component of x is written as the shortest string that reads back as the same float.
+    Each component of x is written as the shortest string that reads back as the same float. The
+    policy path is relative to the working directory when the policy lies under it (so the commands
+    of a report committed with a repository work in any clone of it, run from its root), else absolute.
     """
     x = ",".join(repr(float(v)) for v in initial_condition)
-    parts = ["advgym-replay", "--policy", str(Path(policy).resolve()), "--env", env_id]
+    path = Path(policy).resolve()
+    try:
+        shown = str(path.relative_to(Path.cwd().resolve()))
+    except ValueError:
+        shown = str(path)
+    parts = ["advgym-replay", "--policy", shown, "--env", env_id]
     if env_config:
         parts += ["--env-config", json.dumps(env_config, sort_keys=True)]
     parts += ["--seed", str(int(seed)), f"--initial-condition={x}"]
