@@ -10,7 +10,7 @@ stopped later, and its bounds still hold (Howard, Ramdas, McAuliffe & Sekhon 202
   random variables by betting", JRSS-B, §4-5). VMC bets on y = C; the AVF estimator on
   y = C h_min / h, the weights the floor bounds (:func:`advgym.estimates.certified_upper_bound`
   does the same at a fixed T).
-* :func:`run_anytime` — run an estimator's episodes in order until the sequence certifies a
+* :func:`advgym.estimators.run_anytime` — run an estimator's episodes in order until the sequence certifies a
   ρ-approximation (``precision``: high / low ≤ ρ²) or decides p < p₀ or p > p₀ (``certify_below``),
   or the cap is reached; ``estimate(..., precision=ρ)`` and ``advgym-evaluate --precision`` call it.
 
@@ -18,7 +18,7 @@ What each method can certify. Both bounds hold for *any* AVF: nothing is assumed
 failures are. The price is the largest weight w_max = Ẑ / h_min (≈ 1 + 1/floor): an upper bound
 valid for every distribution on [0, w_max] cannot rule out a failure of weight w_max it has not
 seen, so with no failure seen the AVF estimator needs ≈ w_max × 4.4 / p₀ episodes to certify
-p < p₀ where VMC needs ≈ 4.4 / p₀ (Clopper–Pearson at a fixed n: 3.7 / p₀; the sequence pays for
+p < p₀ where VMC needs ≈ 4.3 / p₀ (Clopper–Pearson at a fixed n: 3.7 / p₀; the sequence pays for
 being valid at every n). The lower bound has no such limit, so a good proposal, which sees failures
 often, certifies p > p₀, and a lower end for a precision, sooner. A faster certificate of p < p₀
 than VMC's would have to assume that the AVF covers every failure region; this module makes none.
@@ -44,24 +44,20 @@ Example:
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from advgym.bounds import empirical_bernstein_upper_bound
-from advgym.estimates import Estimate, check_confidence
-from advgym.rollout import episode_seeds
-from advgym.sampling import Evaluator, Sampler, Scorer, failure_flags
+from advgym.estimates import check_confidence
 
 __all__ = [
     "AnytimeResult",
     "BettingConfidenceSequence",
-    "anytime_plan",
     "bounds_path",
     "check_schedule",
-    "run_anytime",
     "stopping_rule",
 ]
 
@@ -85,7 +81,8 @@ _VALUES = np.concatenate([[0.0], BIN_RATIO ** -np.arange(_N_EDGES, dtype=np.floa
 CHECK_GROWTH = 1.05
 BLOCK = 4096
 """Episodes are planned in blocks of this many, each from its own stream, so a larger cap extends the plan."""
-_VMC_BLOCKS, _AVF_BLOCKS = 12, 24  # np.random.default_rng([seed, stream, block])
+VMC_BLOCK_STREAM, AVF_BLOCK_STREAM = 12, 24
+"""Streams of the anytime plans' blocks: block b from ``np.random.default_rng([seed, stream, b])``."""
 ANYTIME_NORMALIZER_EPISODES = 10_000
 """Ẑ's default m is the fixed-T default for this T (≥ 10⁶ draws), whatever the cap, so a resumed run keeps its Ẑ."""
 
@@ -162,7 +159,7 @@ class BettingConfidenceSequence:
     bounds are the running intersection (the largest lower and smallest upper bound seen at any
     :meth:`bounds` call), which holds whenever every one of them does.
 
-    With no events the upper bound is ≈ ln(4 / δ) / t (4.4 / t at 95 %): the c = 1 bettor's capital
+    With no events the upper bound is just under ln(4 / δ) / t (4.3 / t at 95 %): the c = 1 bettor's capital
     is (1 - m)^-t, at half the prior weight.
 
     Args:
@@ -362,124 +359,9 @@ def describe(result: AnytimeResult, method: str, w_max: float | None) -> None:
     if method != "vmc" and w_max is not None:
         result.notes.append(
             f"valid for any AVF, at the price of the largest weight w_max = {w_max:.3g}: with no failure seen, "
-            f"certifying p < p0 takes ≈ {w_max:.3g} × 4.4 / p0 episodes (VMC's sequence: 4.4 / p0); a faster answer "
+            f"certifying p < p0 takes ≈ {w_max:.3g} × 4.4 / p0 episodes (VMC's sequence: 4.3 / p0); a faster answer "
             "would rest on the AVF covering every failure region, which these bounds do not assume"
         )
     result.notes.append(
         "the headline ci_low/ci_high is a fixed-T interval, not valid under optional stopping; use these bounds"
     )
-
-
-# -- planning and running -----------------------------------------------------------------------------
-def vmc_items(sample: Sampler, episodes: int, seed: int) -> np.ndarray:
-    """VMC's first ``episodes`` items, in blocks (block b from ``default_rng([seed, 12, b])``): a prefix for any cap."""
-    blocks = [sample(BLOCK, np.random.default_rng([seed, _VMC_BLOCKS, b])) for b in range(-(-episodes // BLOCK))]
-    return np.concatenate(blocks)[:episodes]
-
-
-def anytime_plan(estimator: Any, sample: Sampler, score: Scorer, episodes: int, seed: int = 0) -> Any:
-    """The AVF estimator's plan for an anytime run of up to ``episodes``: the same for every cap, up to its length.
-
-    The pilot (so h) is :meth:`~advgym.estimators.AVFEstimator.plan`'s; the proposals come in blocks
-    (block b by rejection from ``default_rng([seed, 24, b])``), and Ẑ's m does not depend on the cap
-    (:data:`ANYTIME_NORMALIZER_EPISODES`), so a resumed run with a larger cap reuses every episode.
-    """
-    from advgym.estimators import ProposalPlan, rejection_sample
-
-    f_pilot, h = estimator.pilot(sample, score, seed)
-    parts = [rejection_sample(sample, lambda y: h(estimator._f(score, y)), BLOCK,
-                              np.random.default_rng([seed, _AVF_BLOCKS, b]), batch_size=estimator.batch_size)
-             for b in range(-(-episodes // BLOCK))]  # fmt: skip
-    items = np.concatenate([p[0] for p in parts])[:episodes]
-    acceptance = np.concatenate([p[1] for p in parts])[:episodes]
-    m = estimator.normalizer_samples or estimator.default_normalizer_samples(h(f_pilot), ANYTIME_NORMALIZER_EPISODES)
-    z, var_z, floor_mass, lowest = estimator.normalizer(sample, score, h, m, seed)
-    return ProposalPlan(items, acceptance, h, z, var_z, m, sum(p[2] for p in parts), floor_mass, lowest)
-
-
-def run_anytime(
-    estimator: Any,
-    sample: Sampler,
-    evaluate: Evaluator,
-    *,
-    episodes: int,
-    seed: int = 0,
-    precision: float | None = None,
-    certify_below: float | None = None,
-    score: Scorer | None = None,
-    theta: Any = None,
-    plan: Any = None,
-) -> Any:
-    """Run ``estimator``'s episodes in order until its confidence sequence meets the target, or ``episodes`` (the cap).
-
-    The target is ``precision`` ρ (stop when high / low ≤ ρ²; the estimate sqrt(low · high) is then
-    within a factor ρ of p) or ``certify_below`` p₀ (stop when high < p₀ or low > p₀). The bounds
-    are checked at :func:`check_schedule`; at a stop the evaluator's iterator is closed, which
-    cancels the episodes not yet run. The episodes are a prefix of the same sequence for every cap
-    (:func:`vmc_items`, :func:`anytime_plan`), so a run resumed from an episode log with a tighter ρ
-    or a larger cap reuses every logged episode and its bounds stay valid (the sequence holds at
-    every t, including after a look that said "go on").
-
-    Returns:
-        An :class:`~advgym.estimators.EstimationRecord` of the episodes run; its estimate (the
-        ordinary fixed-T one of those episodes) carries the :class:`AnytimeResult` as ``anytime``.
-
-    """
-    from advgym.estimators import AVFEstimator, EstimationRecord, VMCEstimator, vmc_estimate
-    from advgym.sampling import check_run_args
-
-    check_run_args(episodes, seed)
-    rule = stopping_rule(precision, certify_below)
-    confidence = estimator.confidence
-    is_avf = isinstance(estimator, AVFEstimator)
-    if is_avf:
-        if estimator.safeguard:
-            raise ValueError("an anytime run does not take safeguard=True: its bounds hold for any AVF without it")
-        score = estimator.scorer(theta) if score is None else score
-        plan = anytime_plan(estimator, sample, score, episodes, seed) if plan is None else plan
-        if len(plan.acceptance) < episodes:
-            raise ValueError(f"the plan has {len(plan.acceptance)} episodes, fewer than the cap {episodes}")
-        items, acceptance = plan.initial_conditions[:episodes], plan.acceptance[:episodes]
-        scale = avf_scale(plan, confidence)
-    elif isinstance(estimator, VMCEstimator):
-        items, acceptance, scale = vmc_items(sample, episodes, seed), None, vmc_scale()
-    else:
-        raise ValueError(f"an anytime run needs a VMCEstimator or an AVFEstimator, got {estimator!r}")
-    seeds = episode_seeds(seed, episodes)
-    sequence = BettingConfidenceSequence(confidence, scale.split)
-    times = iter(check_schedule(episodes))
-    next_check, c, stopped = next(times), [], "cap"
-    low = high = 0.0
-    outcomes: Iterator[Any] = iter(evaluate(items, seeds))
-    try:
-        for outcome in outcomes:
-            c.append(outcome)
-            if len(c) < next_check:
-                continue
-            t = len(c)
-            new = failure_flags(c[sequence.episodes : t])
-            sequence.update(y_of(new, None if acceptance is None else acceptance[sequence.episodes : t], plan))
-            low_y, high_y = sequence.bounds()
-            low, high = scale.low * low_y, min(1.0, scale.high * high_y)
-            reason = rule(low, high)
-            if reason is not None or t >= episodes:
-                stopped = reason or "cap"
-                break
-            next_check = next(times)
-    finally:
-        close = getattr(outcomes, "close", None)
-        if close is not None:
-            close()
-    failure = failure_flags(c)
-    t = len(failure)
-    if stopped == "cap" and t < episodes:
-        raise RuntimeError(f"evaluate returned {t} outcomes for {episodes} episodes")
-    est: Estimate = plan.estimate(failure, confidence) if is_avf else vmc_estimate(failure, confidence)
-    result = AnytimeResult(low, high, confidence, t, int(episodes), stopped, precision, certify_below,
-                           estimate=math.sqrt(low * high))  # fmt: skip
-    result.max_weight = scale.high if is_avf else None
-    describe(result, "avf" if is_avf else "vmc", result.max_weight)
-    est.anytime = result
-    return EstimationRecord(estimator.name, items[:t], seeds[:t], failure, est,
-                            acceptance=None if acceptance is None else acceptance[:t],
-                            plan=plan if is_avf else None)  # fmt: skip

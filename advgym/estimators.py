@@ -26,12 +26,27 @@ Example:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from advgym.anytime import (
+    ANYTIME_NORMALIZER_EPISODES,
+    AVF_BLOCK_STREAM,
+    BLOCK,
+    VMC_BLOCK_STREAM,
+    AnytimeResult,
+    BettingConfidenceSequence,
+    avf_scale,
+    check_schedule,
+    describe,
+    stopping_rule,
+    vmc_scale,
+    y_of,
+)
 from advgym.envs import EnvLike
 from advgym.estimates import Estimate, check_confidence, clopper_pearson, importance_sampling_estimate, vmc_estimate
 from advgym.rollout import episode_seeds
@@ -54,10 +69,13 @@ __all__ = [
     "Proposal",
     "ProposalPlan",
     "VMCEstimator",
+    "anytime_plan",
     "clopper_pearson",
     "importance_sampling_estimate",
     "rejection_sample",
+    "run_anytime",
     "vmc_estimate",
+    "vmc_items",
 ]
 
 # Independent random streams derived from the user's seed: np.random.default_rng([seed, stream]).
@@ -264,14 +282,12 @@ class VMCEstimator:
         ``theta`` is accepted for a signature uniform with the AVF estimator's and ignored; ``engine``
         reuses a running engine (not closed here), else a new one runs on ``backend`` (``"local"`` or
         ``"ray"``) with ``workers``. With ``precision`` ρ or ``certify_below`` p₀ the run is anytime-valid
-        (:func:`advgym.anytime.run_anytime`): ``episodes`` is the cap, and ``Estimate.anytime`` says
+        (:func:`run_anytime`): ``episodes`` is the cap, and ``Estimate.anytime`` says
         when and why it stopped.
         """
         with live(policy, env, workers=workers, backend=backend, engine=engine, progress=progress) as seam:
             evaluate = _observed(seam.evaluate, on_outcome)
             if precision is not None or certify_below is not None:
-                from advgym.anytime import run_anytime
-
                 return run_anytime(self, seam.sample, evaluate, episodes=episodes, seed=seed, precision=precision,
                                    certify_below=certify_below).estimate  # fmt: skip
             return self.run(seam.sample, evaluate, episodes=episodes, seed=seed).estimate
@@ -484,7 +500,7 @@ class AVFEstimator:
 
         :meth:`run` on a live engine: ``engine`` reuses a running one (not closed here), else a new
         one runs on ``backend`` (``"local"`` or ``"ray"``) with ``workers``. With ``precision`` ρ or
-        ``certify_below`` p₀ the run is anytime-valid (:func:`advgym.anytime.run_anytime`):
+        ``certify_below`` p₀ the run is anytime-valid (:func:`run_anytime`):
         ``episodes`` is the cap, and ``Estimate.anytime`` says when and why it stopped.
         """
         check_run_args(episodes, seed)
@@ -494,8 +510,116 @@ class AVFEstimator:
             )
             evaluate = _observed(seam.evaluate, on_outcome)
             if precision is not None or certify_below is not None:
-                from advgym.anytime import run_anytime
-
                 return run_anytime(self, seam.sample, evaluate, episodes=episodes, seed=seed, theta=theta,
                                    precision=precision, certify_below=certify_below).estimate  # fmt: skip
             return self.run(seam.sample, evaluate, episodes=episodes, seed=seed, theta=theta).estimate
+
+
+# -- anytime-valid runs (advgym.anytime) -----------------------------------------------------------------------------
+def vmc_items(sample: Sampler, episodes: int, seed: int) -> np.ndarray:
+    """VMC's first ``episodes`` items, in blocks (block b from ``default_rng([seed, 12, b])``): a prefix for any cap."""
+    blocks = [sample(BLOCK, np.random.default_rng([seed, VMC_BLOCK_STREAM, b])) for b in range(-(-episodes // BLOCK))]
+    return np.concatenate(blocks)[:episodes]
+
+
+def anytime_plan(estimator: Any, sample: Sampler, score: Scorer, episodes: int, seed: int = 0) -> Any:
+    """The AVF estimator's plan for an anytime run of up to ``episodes``: the same for every cap, up to its length.
+
+    The pilot (so h) is :meth:`~advgym.estimators.AVFEstimator.plan`'s; the proposals come in blocks
+    (block b by rejection from ``default_rng([seed, 24, b])``), and Ẑ's m does not depend on the cap
+    (:data:`ANYTIME_NORMALIZER_EPISODES`), so a resumed run with a larger cap reuses every episode.
+    """
+    f_pilot, h = estimator.pilot(sample, score, seed)
+    parts = [rejection_sample(sample, lambda y: h(estimator._f(score, y)), BLOCK,
+                              np.random.default_rng([seed, AVF_BLOCK_STREAM, b]), batch_size=estimator.batch_size)
+             for b in range(-(-episodes // BLOCK))]  # fmt: skip
+    items = np.concatenate([p[0] for p in parts])[:episodes]
+    acceptance = np.concatenate([p[1] for p in parts])[:episodes]
+    m = estimator.normalizer_samples or estimator.default_normalizer_samples(h(f_pilot), ANYTIME_NORMALIZER_EPISODES)
+    z, var_z, floor_mass, lowest = estimator.normalizer(sample, score, h, m, seed)
+    return ProposalPlan(items, acceptance, h, z, var_z, m, sum(p[2] for p in parts), floor_mass, lowest)
+
+
+def run_anytime(
+    estimator: Any,
+    sample: Sampler,
+    evaluate: Evaluator,
+    *,
+    episodes: int,
+    seed: int = 0,
+    precision: float | None = None,
+    certify_below: float | None = None,
+    score: Scorer | None = None,
+    theta: Any = None,
+    plan: Any = None,
+) -> Any:
+    """Run ``estimator``'s episodes in order until its confidence sequence meets the target, or ``episodes`` (the cap).
+
+    The target is ``precision`` ρ (stop when high / low ≤ ρ²; the estimate sqrt(low · high) is then
+    within a factor ρ of p) or ``certify_below`` p₀ (stop when high < p₀ or low > p₀). The bounds
+    are checked at :func:`check_schedule`; at a stop the evaluator's iterator is closed, which
+    cancels the episodes not yet run. The episodes are a prefix of the same sequence for every cap
+    (:func:`vmc_items`, :func:`anytime_plan`), so a run resumed from an episode log with a tighter ρ
+    or a larger cap reuses every logged episode and its bounds stay valid (the sequence holds at
+    every t, including after a look that said "go on").
+
+    Returns:
+        An :class:`~advgym.estimators.EstimationRecord` of the episodes run; its estimate (the
+        ordinary fixed-T one of those episodes) carries the :class:`AnytimeResult` as ``anytime``.
+
+    """
+    check_run_args(episodes, seed)
+    rule = stopping_rule(precision, certify_below)
+    confidence = estimator.confidence
+    is_avf = isinstance(estimator, AVFEstimator)
+    if is_avf:
+        if estimator.safeguard:
+            raise ValueError("an anytime run does not take safeguard=True: its bounds hold for any AVF without it")
+        score = estimator.scorer(theta) if score is None else score
+        plan = anytime_plan(estimator, sample, score, episodes, seed) if plan is None else plan
+        if len(plan.acceptance) < episodes:
+            raise ValueError(f"the plan has {len(plan.acceptance)} episodes, fewer than the cap {episodes}")
+        items, acceptance = plan.initial_conditions[:episodes], plan.acceptance[:episodes]
+        scale = avf_scale(plan, confidence)
+    elif isinstance(estimator, VMCEstimator):
+        items, acceptance, scale = vmc_items(sample, episodes, seed), None, vmc_scale()
+    else:
+        raise ValueError(f"an anytime run needs a VMCEstimator or an AVFEstimator, got {estimator!r}")
+    seeds = episode_seeds(seed, episodes)
+    sequence = BettingConfidenceSequence(confidence, scale.split)
+    times = iter(check_schedule(episodes))
+    next_check, c, stopped = next(times), [], "cap"
+    low = high = 0.0
+    outcomes: Iterator[Any] = iter(evaluate(items, seeds))
+    try:
+        for outcome in outcomes:
+            c.append(outcome)
+            if len(c) < next_check:
+                continue
+            t = len(c)
+            new = failure_flags(c[sequence.episodes : t])
+            sequence.update(y_of(new, None if acceptance is None else acceptance[sequence.episodes : t], plan))
+            low_y, high_y = sequence.bounds()
+            low, high = scale.low * low_y, min(1.0, scale.high * high_y)
+            reason = rule(low, high)
+            if reason is not None or t >= episodes:
+                stopped = reason or "cap"
+                break
+            next_check = next(times)
+    finally:
+        close = getattr(outcomes, "close", None)
+        if close is not None:
+            close()
+    failure = failure_flags(c)
+    t = len(failure)
+    if stopped == "cap" and t < episodes:
+        raise RuntimeError(f"evaluate returned {t} outcomes for {episodes} episodes")
+    est: Estimate = plan.estimate(failure, confidence) if is_avf else vmc_estimate(failure, confidence)
+    result = AnytimeResult(low, high, confidence, t, int(episodes), stopped, precision, certify_below,
+                           estimate=math.sqrt(low * high))  # fmt: skip
+    result.max_weight = scale.high if is_avf else None
+    describe(result, "avf" if is_avf else "vmc", result.max_weight)
+    est.anytime = result
+    return EstimationRecord(estimator.name, items[:t], seeds[:t], failure, est,
+                            acceptance=None if acceptance is None else acceptance[:t],
+                            plan=plan if is_avf else None)  # fmt: skip

@@ -39,7 +39,15 @@ from advgym.continuation import CONTINUATION_DIR, DEFAULT_CONTINUATION_EPISODES,
 from advgym.dataset import FailureDataset, atomic_write_json
 from advgym.envs import EnvSpec, get_initial_condition_wrapper
 from advgym.episode_log import CachedEngine, EpisodeLog, context_key
-from advgym.estimators import AVFEstimator, Estimate, ProposalPlan, VMCEstimator, vmc_estimate
+from advgym.estimators import (
+    AVFEstimator,
+    Estimate,
+    ProposalPlan,
+    VMCEstimator,
+    anytime_plan,
+    run_anytime,
+    vmc_estimate,
+)
 from advgym.hashing import file_sha256, json_sha256
 from advgym.output_lock import output_lock
 from advgym.policies import Policy, detect_algorithm, load_policy
@@ -416,12 +424,10 @@ def _estimate_anytime(
     """The anytime-valid AVF estimate (phase ``<name>/avf``), and VMC's with ``compare_vmc``, each run to its target.
 
     No safeguard: the confidence sequence holds for any AVF, a poor one only makes it stop later.
-    The plan is the same for every cap (:func:`advgym.anytime.anytime_plan`), so a rerun into the
+    The plan is the same for every cap (:func:`advgym.estimators.anytime_plan`), so a rerun into the
     same output directory with a tighter precision or a larger cap answers the logged episodes from
     the log and runs only the new ones.
     """
-    from advgym.anytime import anytime_plan, run_anytime
-
     sample = get_initial_condition_wrapper(cached.env).sample_initial_conditions
     precision, certify_below = settings.precision, settings.certify_below
     t = time.perf_counter()

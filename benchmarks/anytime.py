@@ -2,12 +2,12 @@
 
 For each agent (P_X := uniform over its pool, p exact) and each estimator, ``--trials`` (500)
 independent runs of the library's anytime method (:mod:`advgym.anytime`) with the pool as sampler
-and evaluator: VMC on the items of :func:`advgym.anytime.vmc_items`, the AVF estimator (its
-defaults: α = ½, floor 0.1) on the plan of :func:`advgym.anytime.anytime_plan` (its own pilot,
+and evaluator: VMC on the items of :func:`advgym.estimators.vmc_items`, the AVF estimator (its
+defaults: α = ½, floor 0.1) on the plan of :func:`advgym.estimators.anytime_plan` (its own pilot,
 rejection sampler and Ẑ from the pool's draws), the AVF fitted on the agent's training data only.
 Each run goes to a cap of ``--cap-factor`` / p episodes, and its confidence sequence is read at the
 library's look times (:func:`advgym.anytime.check_schedule`) by :func:`advgym.anytime.bounds_path`,
-which is what :func:`advgym.anytime.run_anytime` computes as it goes (``tests/test_anytime.py``
+which is what :func:`advgym.estimators.run_anytime` computes as it goes (``tests/test_anytime.py``
 checks that it stops at the first look that meets its target). From one run, four stopping rules:
 
 * precision ρ = 3 and ρ = 2: the first look with high / low ≤ ρ²; covered if low ≤ p ≤ high there;
@@ -36,8 +36,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from agents import REPO, get_domain
 from harness import AgentPool, fit_avf, load_agents
 
-from advgym.anytime import anytime_plan, avf_scale, bounds_path, check_schedule, vmc_items, vmc_scale
-from advgym.estimators import AVFEstimator
+from advgym.anytime import avf_scale, bounds_path, check_schedule, vmc_scale
+from advgym.estimators import AVFEstimator, anytime_plan, vmc_items
 
 RESULTS = REPO / "benchmarks" / "results"
 SEED = 20_000

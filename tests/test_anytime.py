@@ -23,11 +23,10 @@ from advgym.anytime import (
     BettingConfidenceSequence,
     bounds_path,
     check_schedule,
-    run_anytime,
     stopping_rule,
 )
 from advgym.estimates import clopper_pearson
-from advgym.estimators import AVFEstimator, VMCEstimator
+from advgym.estimators import AVFEstimator, VMCEstimator, run_anytime
 
 ENV = SyntheticScenario(radius=0.05, width=0.008)  # p ≈ 0.01: the default's rare regime at a tenth of the cost
 P = ENV.true_failure_probability()

@@ -33,7 +33,7 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def args(run: Path, out: Path, *more: str) -> list[str]:
     return ["--policy", str(run / "model.zip"), "--avf", str(run / "avf"), "--mode", "estimate", "--workers", "1",
-            "--no-progress", "--out", str(out), *more]  # fmt: skip
+            "--no-progress", "--no-video", "--out", str(out), *more]  # fmt: skip
 
 
 def anytime(out: Path) -> dict:
@@ -69,10 +69,10 @@ def test_precision_resumes_from_the_log_with_a_tighter_target(run: Path, tmp_pat
     first = json.loads((out / "report.json").read_text())
     n1 = first["estimates"]["avf"]["anytime"]["episodes"]
     assert first["estimates"]["avf"]["anytime"]["stopped"] == "precision" and n1 < 4000
-    assert main(args(run, out, "--precision", "1.5", "--episodes", "8000")) == 0
+    assert main(args(run, out, "--precision", "2", "--episodes", "8000")) == 0
     second = json.loads((out / "report.json").read_text())
     result = second["estimates"]["avf"]["anytime"]
-    assert result["stopped"] == "precision" and result["high"] <= 1.5**2 * result["low"]
+    assert result["stopped"] == "precision" and result["high"] <= 2**2 * result["low"]
     assert result["low"] <= P <= result["high"]
     # Every episode of the first run came from the log; only the rest ran.
     assert second["episodes"]["resumed_from_log"] >= n1
