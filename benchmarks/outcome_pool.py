@@ -313,6 +313,21 @@ class MixturePool:
             raise ValueError(f"f has shape {f.shape}, expected ({len(self)},): one score per entry")
         return lambda items: f[np.asarray(items, dtype=np.int64)]
 
+    def component_sampler(
+        self, labels: np.ndarray
+    ) -> Callable[[int, np.random.Generator], tuple[np.ndarray, np.ndarray]]:
+        """``sample_components(n, rng)``: :meth:`sample` with each item's P_X component (``labels`` per item)."""
+        labels = np.asarray(labels).astype(str)
+        if labels.shape != (len(self),):
+            raise ValueError(f"labels has shape {labels.shape}, expected ({len(self)},): one component per item")
+        names, codes = np.unique(labels, return_inverse=True)
+
+        def sample_components(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+            items = self.sample(n, rng)
+            return items, names[codes[items]]
+
+        return sample_components
+
     def search_seam(self) -> MixtureSearchSeam:
         """One search's sampler and evaluator: each entry handed out at most once (per component)."""
         return MixtureSearchSeam(self)

@@ -31,12 +31,14 @@ import json
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import strata
+from adaptive_estimation import DESIGNS, design_row
 from agents import RARE, REPO, agent_info, pool_dir, training_data
 from outcome_pool import MixturePool, OutcomePool
 from risk_estimation import avf_episodes, episodes_needed, grid, vmc_exact
@@ -142,7 +144,28 @@ def component_pools(domain: str, prefix: str) -> tuple[OutcomePool, np.ndarray, 
     return _concat(hard_parts), np.concatenate(kinds), _concat(benign_parts), sources
 
 
-def agent_rows(domain: str, prefix: str, policy: str, trials: int, searches: int) -> dict[str, Any] | None:
+def adaptive_row(
+    mixture: MixturePool, scores: np.ndarray, hard_labels: np.ndarray, vmc_need: int, trials: int
+) -> dict[str, Any]:
+    """Episodes to a 3-approximation of the stratified, staged ``AdaptiveAVFEstimator`` (its defaults) on the mixture.
+
+    ``adaptive_estimation.design_row``'s walk over T (each T its own ``trials`` runs), from VMC's
+    episodes / 10 up to 4× them; the components are the highway's hard kinds (or the wide box) and the benign one.
+    """
+    labels = np.concatenate([hard_labels.astype(str), np.full(len(mixture.pools[1]), "benign")])
+    agent = SimpleNamespace(pool=mixture, p=mixture.p, scores=scores)
+    start = time.perf_counter()
+    row = design_row(agent, labels, DESIGNS["stratified+staged"], max(vmc_need // 10, 10), trials, 0,  # type: ignore[arg-type]
+                     t_cap=4 * vmc_need)  # fmt: skip
+    need = row["episodes_to_95"]
+    return {"episodes_to_95": need, "episodes_to_95_range": row["episodes_to_95_range"],
+            "ratio": vmc_need / need if need else None, "seconds": time.perf_counter() - start,
+            "points": row["points"]}  # fmt: skip
+
+
+def agent_rows(
+    domain: str, prefix: str, policy: str, trials: int, searches: int, adaptive: bool = False
+) -> dict[str, Any] | None:
     found = component_pools(domain, prefix)
     if found is None:
         return None
@@ -182,6 +205,8 @@ def agent_rows(domain: str, prefix: str, policy: str, trials: int, searches: int
             row.update({"vmc_episodes_to_95": vmc_need, "avf_episodes_to_95": avf_need, "trials": trials,
                         "estimation_ratio": vmc_need / avf_need if (vmc_need and avf_need) else None,
                         "component_only_limit": component_limit(mixture, hard_labels)})  # fmt: skip
+            if adaptive and vmc_need:
+                row["adaptive"] = adaptive_row(mixture, scores, hard_labels, vmc_need, trials)
         out["rows"].append(row)
         print(f"[{domain} {out['agent']}] h = {h:g}: {_summary(row)}", flush=True)
     return out
@@ -210,12 +235,15 @@ def markdown(results: list[dict[str, Any]], command: str) -> str:
         "mean "
         "episodes to the first failure ± s.e. over search seeds on these fixed pools; factor = (1/p)/mean, bounded "
         "by 1/p. Estimation: episodes until P(p̂ ∉ (p/3, 3p)) < 5 %, VMC exact, AVF estimator (α = ½) over the "
-        "trials given; component-only limit: what a proposal that only knows the component can reach.",
+        "trials given; adaptive: `AdaptiveAVFEstimator` (stratified by component, two stages, α from the first; "
+        "with `--adaptive`), each T its own trials, with a bootstrap range over them; component-only limit: what a "
+        "proposal that only knows the component can reach.",
         "",
         "| domain | agent | pools: hard / benign (failures/episodes) | AVF AUC hard / benign | hard fraction "
         "| p [95 % CI] | 1/p | AVF search episodes, n = 100 · 1000 | search factor, n = 100 · 1000 "
-        "| VMC / AVF episodes to 3-approx | ratio | component-only limit |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| VMC / AVF episodes to 3-approx | ratio | adaptive (stratified, staged): episodes [bootstrap], ratio "
+        "| component-only limit |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         ph, pb = r["pools"]["hard"], r["pools"]["benign"]
@@ -224,17 +252,23 @@ def markdown(results: list[dict[str, Any]], command: str) -> str:
         for row in r["rows"]:
             head = f"| {r['domain']} | {r['agent']} | {pools} | {auc} | {row['hard_fraction']:.1%} "
             if row["p"] == 0:
-                lines.append(head + "| 0 | — | — | — | — | — | — |")
+                lines.append(head + "| 0 | — | — | — | — | — | — | — |")
                 continue
             search = " · ".join(f"{s['mean']:.1f} ± {s['std_error']:.1f}" for s in row["avf_search"])
             factor = " · ".join(f"{f:,.0f}×" for f in row["search_factor"])
             ratio = "not reached" if row["estimation_ratio"] is None else f"{row['estimation_ratio']:.1f}×"
             limit = row["component_only_limit"]
+            adaptive = "—"
+            if "adaptive" in row:
+                a = row["adaptive"]
+                adaptive = (f"{a['episodes_to_95'] or 'not reached'} [{a['episodes_to_95_range'][0]:.0f}, "
+                            f"{a['episodes_to_95_range'][1]:.0f}], "
+                            + ("—" if a["ratio"] is None else f"{a['ratio']:.1f}×"))  # fmt: skip
             lines.append(
                 head + f"| {row['p']:.2e} [{row['p_ci95'][0]:.1e}, {row['p_ci95'][1]:.1e}] | {row['limit']:,.0f} "
                 f"| {search} ({row['avf_search'][0]['searches']} searches each) | {factor} "
                 f"| {row['vmc_episodes_to_95']:,} / {row['avf_episodes_to_95'] or '—'} ({row['trials']} trials) "
-                f"| {ratio} | {'—' if limit is None else f'{limit:.1f}×'} |"
+                f"| {ratio} | {adaptive} | {'—' if limit is None else f'{limit:.1f}×'} |"
             )
     return "\n".join(lines) + "\n"
 
@@ -244,6 +278,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--domain", action="append", choices=sorted(RARE), help="(repeatable; default: all)")
     parser.add_argument("--trials", type=int, default=200, help="AVF estimator runs per curve")
     parser.add_argument("--searches", type=int, default=200, help="search seeds per hard fraction")
+    parser.add_argument(
+        "--adaptive", action="store_true", help="also the stratified, staged AdaptiveAVFEstimator (slower)"
+    )
     parser.add_argument("--out", default=str(RESULTS), help="directory for rare_regime_DOMAIN.json and .md")
     args = parser.parse_args(argv)
     for domain in args.domain or sorted(RARE):
@@ -253,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
             if not (REPO / policy).is_file():
                 print(f"[{domain} {name}] skipped: {policy} does not exist")
                 continue
-            row = agent_rows(domain, name.removesuffix("-final"), policy, args.trials, args.searches)
+            row = agent_rows(domain, name.removesuffix("-final"), policy, args.trials, args.searches, args.adaptive)
             if row is None:
                 print(f"[{domain} {name}] skipped: a component has no pool (build_pool.py --domain {domain} --rare)")
                 continue
