@@ -108,6 +108,34 @@ def write_meta(directory: Path, meta: dict[str, Any]) -> None:
     atomic_write_json(Path(directory) / META_FILE, {**meta, "format": FORMAT, "format_version": FORMAT_VERSION})
 
 
+ComponentSampler = Callable[[int, np.random.Generator], tuple[np.ndarray, np.ndarray]]
+"""``sample_components(n, rng) -> (items, component names)``, as the library's component samplers."""
+
+
+def _scorer(f: np.ndarray, size: int) -> Callable[[np.ndarray], np.ndarray]:
+    """``score(items) = f[items]`` for an AVF's f precomputed at each of ``size`` items."""
+    f = np.asarray(f, dtype=np.float64)
+    if f.shape != (size,):
+        raise ValueError(f"f has shape {f.shape}, expected ({size},): one score per pool entry")
+    return lambda items: f[np.asarray(items, dtype=np.int64)]
+
+
+def _component_sampler(
+    sample: Callable[[int, np.random.Generator], np.ndarray], labels: np.ndarray, size: int
+) -> ComponentSampler:
+    """``sample`` with the component ``labels[item]`` of each item drawn."""
+    labels = np.asarray(labels).astype(str)
+    if labels.shape != (size,):
+        raise ValueError(f"labels has shape {labels.shape}, expected ({size},): one component per pool entry")
+    names, codes = np.unique(labels, return_inverse=True)  # gathering small codes is ~10x faster than strings
+
+    def sample_components(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        items = sample(n, rng)
+        return items, names[codes[items]]
+
+    return sample_components
+
+
 @dataclass
 class OutcomePool:
     """A loaded pool: one row per episode, in episode order (blocks concatenated, gaps left out)."""
@@ -180,25 +208,11 @@ class OutcomePool:
 
     def scorer(self, f: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
         """``score(items) = f[items]``: an AVF's f at every entry, computed once."""
-        f = np.asarray(f, dtype=np.float64)
-        if f.shape != (len(self),):
-            raise ValueError(f"f has shape {f.shape}, expected ({len(self)},): one score per pool entry")
-        return lambda items: f[np.asarray(items, dtype=np.int64)]
+        return _scorer(f, len(self))
 
-    def component_sampler(
-        self, labels: np.ndarray
-    ) -> Callable[[int, np.random.Generator], tuple[np.ndarray, np.ndarray]]:
+    def component_sampler(self, labels: np.ndarray) -> ComponentSampler:
         """``sample_components(n, rng)``: :meth:`sample` with each entry's P_X component (``strata.components``)."""
-        labels = np.asarray(labels).astype(str)
-        if labels.shape != (len(self),):
-            raise ValueError(f"labels has shape {labels.shape}, expected ({len(self)},): one component per pool entry")
-        names, codes = np.unique(labels, return_inverse=True)  # gathering small codes is ~10x faster than strings
-
-        def sample_components(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-            items = self.sample(n, rng)
-            return items, names[codes[items]]
-
-        return sample_components
+        return _component_sampler(self.sample, labels, len(self))
 
     def search_seam(self) -> SearchSeam:
         """A sampler and evaluator for one search: entries not yet evaluated, each evaluated at most once."""
@@ -308,25 +322,11 @@ class MixturePool:
 
     def scorer(self, f: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
         """``score(items) = f[items]``, with f given for every item of the concatenation."""
-        f = np.asarray(f, dtype=np.float64)
-        if f.shape != (len(self),):
-            raise ValueError(f"f has shape {f.shape}, expected ({len(self)},): one score per entry")
-        return lambda items: f[np.asarray(items, dtype=np.int64)]
+        return _scorer(f, len(self))
 
-    def component_sampler(
-        self, labels: np.ndarray
-    ) -> Callable[[int, np.random.Generator], tuple[np.ndarray, np.ndarray]]:
+    def component_sampler(self, labels: np.ndarray) -> ComponentSampler:
         """``sample_components(n, rng)``: :meth:`sample` with each item's P_X component (``labels`` per item)."""
-        labels = np.asarray(labels).astype(str)
-        if labels.shape != (len(self),):
-            raise ValueError(f"labels has shape {labels.shape}, expected ({len(self)},): one component per item")
-        names, codes = np.unique(labels, return_inverse=True)
-
-        def sample_components(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-            items = self.sample(n, rng)
-            return items, names[codes[items]]
-
-        return sample_components
+        return _component_sampler(self.sample, labels, len(self))
 
     def search_seam(self) -> MixtureSearchSeam:
         """One search's sampler and evaluator: each entry handed out at most once (per component)."""
