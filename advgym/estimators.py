@@ -60,6 +60,8 @@ from advgym.sampling import (
     checked_probabilities,
     failure_flags,
     live,
+    observed,
+    run_episodes,
 )
 
 __all__ = [
@@ -177,27 +179,6 @@ class EstimationRecord:
         return self.plan.normalizer * np.cumsum(self.failure / self.acceptance) / t
 
 
-def _run_episodes(evaluate: Evaluator, items: np.ndarray, seeds: np.ndarray) -> np.ndarray:
-    """C of every episode, in order, checking that ``evaluate`` answered all of them."""
-    c = failure_flags(evaluate(items, seeds))
-    if len(c) != len(items):
-        raise RuntimeError(f"evaluate returned {len(c)} outcomes for {len(items)} episodes")
-    return c
-
-
-def _observed(evaluate: Evaluator, on_outcome: Callable[[Any], None] | None) -> Evaluator:
-    """``evaluate`` that also hands each outcome to ``on_outcome`` as it arrives."""
-    if on_outcome is None:
-        return evaluate
-
-    def observed(items: np.ndarray, seeds: np.ndarray) -> Iterator[Any]:
-        for outcome in evaluate(items, seeds):
-            on_outcome(outcome)
-            yield outcome
-
-    return observed
-
-
 def rejection_sample(
     sample: Sampler,
     accept: Callable[[np.ndarray], np.ndarray],
@@ -258,7 +239,7 @@ class VMCEstimator:
         check_run_args(episodes, seed)
         items = sample(int(episodes), np.random.default_rng([seed, _VMC_STREAM]))
         seeds = episode_seeds(seed, int(episodes), start=seed_start)
-        c = _run_episodes(evaluate, items, seeds)
+        c = run_episodes(evaluate, items, seeds)
         return EstimationRecord(self.name, items, seeds, c, vmc_estimate(c, self.confidence))
 
     def estimate(
@@ -286,7 +267,7 @@ class VMCEstimator:
         when and why it stopped.
         """
         with live(policy, env, workers=workers, backend=backend, engine=engine, progress=progress) as seam:
-            evaluate = _observed(seam.evaluate, on_outcome)
+            evaluate = observed(seam.evaluate, on_outcome)
             if precision is not None or certify_below is not None:
                 return run_anytime(self, seam.sample, evaluate, episodes=episodes, seed=seed, precision=precision,
                                    certify_below=certify_below).estimate  # fmt: skip
@@ -469,7 +450,7 @@ class AVFEstimator:
         if len(plan.acceptance) != episodes:
             raise ValueError(f"the plan has {len(plan.acceptance)} episodes, expected {episodes}")
         seeds = episode_seeds(seed, episodes)
-        c = _run_episodes(evaluate, plan.initial_conditions, seeds)
+        c = run_episodes(evaluate, plan.initial_conditions, seeds)
         est = plan.estimate(c, self.confidence)
         if vmc is not None:
             est.method = "avf (safeguard)"
@@ -508,7 +489,7 @@ class AVFEstimator:
             check_initial_condition_names(
                 getattr(self.avf, "initial_condition_names", None), seam.initial_condition_names, "the AVF"
             )
-            evaluate = _observed(seam.evaluate, on_outcome)
+            evaluate = observed(seam.evaluate, on_outcome)
             if precision is not None or certify_below is not None:
                 return run_anytime(self, seam.sample, evaluate, episodes=episodes, seed=seed, theta=theta,
                                    precision=precision, certify_below=certify_below).estimate  # fmt: skip

@@ -55,6 +55,27 @@ def failure_flags(outcomes: Iterable[Any]) -> np.ndarray:
     return np.array([bool(getattr(o, "failure", o)) for o in outcomes], dtype=bool)
 
 
+def run_episodes(evaluate: Evaluator, items: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+    """C of every episode, in order, checking that ``evaluate`` answered all of them."""
+    c = failure_flags(evaluate(items, seeds))
+    if len(c) != len(items):
+        raise RuntimeError(f"evaluate returned {len(c)} outcomes for {len(items)} episodes")
+    return c
+
+
+def observed(evaluate: Evaluator, on_outcome: Callable[[Any], None] | None) -> Evaluator:
+    """``evaluate`` that also hands each outcome to ``on_outcome`` as it arrives."""
+    if on_outcome is None:
+        return evaluate
+
+    def observed_evaluate(items: np.ndarray, seeds: np.ndarray) -> Iterator[Any]:
+        for outcome in evaluate(items, seeds):
+            on_outcome(outcome)
+            yield outcome
+
+    return observed_evaluate
+
+
 def check_initial_condition_names(names: Sequence[str] | None, env_names: Sequence[str], what: str) -> None:
     """Raise a one-line ValueError unless ``what`` (an AVF, a dataset) was made on an env with ``env_names``.
 

@@ -65,7 +65,7 @@ Example:
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -91,8 +91,9 @@ from advgym.sampling import (
     check_initial_condition_names,
     check_run_args,
     checked_probabilities,
-    failure_flags,
     live,
+    observed,
+    run_episodes,
 )
 
 __all__ = ["ALPHA_CANDIDATES", "AdaptiveAVFEstimator", "Cell", "Stage", "StagedEstimationRecord", "allocate"]
@@ -355,7 +356,7 @@ class AdaptiveAVFEstimator:
                 cells.append(Cell(c, alphas[c], props[c], *norm[c], draws, np.zeros(0, bool), h, f))
             x_k = np.concatenate(stage_items)
             seeds_k = seeds_all[start : start + int(n_k)]
-            c_k = _run_episodes(evaluate, x_k, seeds_k)
+            c_k = run_episodes(evaluate, x_k, seeds_k)
             offset = 0
             for cell in cells:
                 cell.failure = c_k[offset : offset + cell.episodes]
@@ -446,7 +447,7 @@ class AdaptiveAVFEstimator:
             check_initial_condition_names(
                 getattr(self.avf, "initial_condition_names", None), seam.initial_condition_names, "the AVF"
             )
-            evaluate = _observed(seam.evaluate, on_outcome)
+            evaluate = observed(seam.evaluate, on_outcome)
             return self.run(
                 seam.sample, evaluate, episodes=episodes, seed=seed, theta=theta,
                 sample_components=seam.sample_components,
@@ -458,27 +459,6 @@ def _scores(score: Scorer, items: np.ndarray, batch_size: int) -> np.ndarray:
     parts = [checked_probabilities(score(items[i : i + batch_size]), len(items[i : i + batch_size]))
              for i in range(0, len(items), batch_size)]  # fmt: skip
     return np.concatenate(parts) if parts else np.zeros(0)
-
-
-def _run_episodes(evaluate: Evaluator, items: np.ndarray, seeds: np.ndarray) -> np.ndarray:
-    """C of every episode, in order, checking that ``evaluate`` answered all of them (as the plain estimator's)."""
-    c = failure_flags(evaluate(items, seeds))
-    if len(c) != len(items):
-        raise RuntimeError(f"evaluate returned {len(c)} outcomes for {len(items)} episodes")
-    return c
-
-
-def _observed(evaluate: Evaluator, on_outcome: Callable[[Any], None] | None) -> Evaluator:
-    """``evaluate`` that also hands each outcome to ``on_outcome`` as it arrives."""
-    if on_outcome is None:
-        return evaluate
-
-    def observed(items: np.ndarray, seeds: np.ndarray) -> Iterator[Any]:
-        for outcome in evaluate(items, seeds):
-            on_outcome(outcome)
-            yield outcome
-
-    return observed
 
 
 def _one_component(sample: Sampler | None, sample_components: ComponentSampler | None) -> ComponentSampler:
