@@ -12,7 +12,9 @@ import subprocess
 import sys
 import time
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -120,17 +122,9 @@ SYNTHETIC = {"radius": 0.2, "width": 0.005, "action_scales": [1.0, 1.0]}
 
 
 @pytest.fixture(scope="session")
-def synthetic_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def synthetic_run(synthetic_run_factory: Callable[[dict[str, Any]], Path]) -> Path:
     """A run directory on Synthetic-v0: PPO with the callback for 2048 one-step episodes, and a fitted AVF (≈ 5 s)."""
-    torch.set_num_threads(1)
-    run = tmp_path_factory.mktemp("synthetic-run")
-    env = make_training_env("advgym/Synthetic-v0", n_envs=8, seed=0, env_kwargs=SYNTHETIC)
-    model = PPO("MlpPolicy", env, n_steps=32, batch_size=256, n_epochs=1, seed=0, device="cpu",
-                policy_kwargs={"net_arch": [8]})  # fmt: skip
-    model.learn(2048, callback=AVFDataCallback(run))
-    model.save(run / "model.zip")
-    AVFTrainer("mlp", max_steps=300, seed=0).fit(FailureDataset.load(run / "dataset")).save(run / "avf")
-    return run
+    return synthetic_run_factory(SYNTHETIC)
 
 
 def test_every_adversary_finds_a_failure_where_one_is_certain(synthetic_run: Path, tmp_path: Path) -> None:

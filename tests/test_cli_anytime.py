@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
-import torch
 from advgym.wrappers.synthetic import SyntheticScenario
-from stable_baselines3 import PPO
 
-from advgym import AVFDataCallback, AVFTrainer, FailureDataset, make_training_env
 from advgym.cli import CERTIFIED_ABOVE, EXIT_CODES, UNDECIDED, main
 
 SYNTHETIC = {"radius": 0.2, "width": 0.005, "action_scales": [1.0, 1.0]}
@@ -18,17 +17,9 @@ P = SyntheticScenario(**SYNTHETIC).true_failure_probability()  # ≈ 0.126, what
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def run(synthetic_run_factory: Callable[[dict[str, Any]], Path]) -> Path:
     """A run directory on Synthetic-v0: PPO with the callback for 2048 one-step episodes, and a fitted AVF (≈ 5 s)."""
-    torch.set_num_threads(1)
-    run = tmp_path_factory.mktemp("synthetic-run")
-    env = make_training_env("advgym/Synthetic-v0", n_envs=8, seed=0, env_kwargs=SYNTHETIC)
-    model = PPO("MlpPolicy", env, n_steps=32, batch_size=256, n_epochs=1, seed=0, device="cpu",
-                policy_kwargs={"net_arch": [8]})  # fmt: skip
-    model.learn(2048, callback=AVFDataCallback(run))
-    model.save(run / "model.zip")
-    AVFTrainer("mlp", max_steps=300, seed=0).fit(FailureDataset.load(run / "dataset")).save(run / "avf")
-    return run
+    return synthetic_run_factory(SYNTHETIC)
 
 
 def args(run: Path, out: Path, *more: str) -> list[str]:

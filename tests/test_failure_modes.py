@@ -4,15 +4,14 @@ from __future__ import annotations
 
 import json
 import shlex
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
-import torch
 from advgym.wrappers.synthetic import SyntheticScenario
-from stable_baselines3 import PPO
 
-from advgym import AVFDataCallback, AVFTrainer, FailureDataset, make_training_env
 from advgym.cli import main, replay_main
 from advgym.failure_modes import find_failure_modes
 
@@ -115,17 +114,9 @@ TWO_DISCS = {"centers": [[0.25, 0.3], [0.7, 0.75]], "radius": 0.1, "width": 0.00
 
 
 @pytest.fixture(scope="module")
-def two_disc_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def two_disc_run(synthetic_run_factory: Callable[[dict[str, Any]], Path]) -> Path:
     """PPO with the callback on the two-disc Synthetic-v0 for 2048 one-step episodes, and a fitted AVF (≈ 5 s)."""
-    torch.set_num_threads(1)
-    run = tmp_path_factory.mktemp("two-discs")
-    env = make_training_env("advgym/Synthetic-v0", n_envs=8, seed=0, env_kwargs=TWO_DISCS)
-    model = PPO("MlpPolicy", env, n_steps=32, batch_size=256, n_epochs=1, seed=0, device="cpu",
-                policy_kwargs={"net_arch": [8]})  # fmt: skip
-    model.learn(2048, callback=AVFDataCallback(run))
-    model.save(run / "model.zip")
-    AVFTrainer("mlp", max_steps=300, seed=0).fit(FailureDataset.load(run / "dataset")).save(run / "avf")
-    return run
+    return synthetic_run_factory(TWO_DISCS)
 
 
 def test_evaluation_reports_the_two_planted_modes(two_disc_run: Path, tmp_path: Path) -> None:

@@ -1,0 +1,42 @@
+"""Fixtures more than one test module uses."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+from stable_baselines3 import PPO
+
+import advgym  # noqa: F401  (registers the env ids)
+from advgym import AVFDataCallback, AVFTrainer, FailureDataset, make_training_env
+
+
+@pytest.fixture(scope="session")
+def synthetic_run_factory(tmp_path_factory: pytest.TempPathFactory) -> Callable[[dict[str, Any]], Path]:
+    """``make(env_kwargs)``: a run directory on Synthetic-v0 with those kwargs (≈ 5 s), made once per session.
+
+    PPO with the callback for 2048 one-step episodes (8 sub-envs, seed 0), ``model.zip`` and an AVF
+    fitted on the recorded data in ``avf/``. Modules asking for the same kwargs share the directory,
+    so a test must not write into it.
+    """
+    runs: dict[str, Path] = {}
+
+    def make(env_kwargs: dict[str, Any]) -> Path:
+        key = json.dumps(env_kwargs, sort_keys=True)
+        if key not in runs:
+            torch.set_num_threads(1)
+            run = tmp_path_factory.mktemp("synthetic-run")
+            env = make_training_env("advgym/Synthetic-v0", n_envs=8, seed=0, env_kwargs=env_kwargs)
+            model = PPO("MlpPolicy", env, n_steps=32, batch_size=256, n_epochs=1, seed=0, device="cpu",
+                        policy_kwargs={"net_arch": [8]})  # fmt: skip
+            model.learn(2048, callback=AVFDataCallback(run))
+            model.save(run / "model.zip")
+            AVFTrainer("mlp", max_steps=300, seed=0).fit(FailureDataset.load(run / "dataset")).save(run / "avf")
+            runs[key] = run
+        return runs[key]
+
+    return make
