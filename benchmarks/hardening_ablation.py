@@ -50,12 +50,12 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 sys.path.insert(0, str(REPO / "examples"))
 
 from fast_policy import pool_policy  # noqa: E402
+from outcome_pool import mixture_interval  # noqa: E402
 from train_hardened import Config  # noqa: E402
 from train_hardened import main as train  # noqa: E402
 
 from advgym import FailureDataset, VMCEstimator  # noqa: E402
 from advgym.envs import EnvSpec  # noqa: E402
-from advgym.estimates import clopper_pearson  # noqa: E402
 
 RESULTS = REPO / "benchmarks" / "results"
 DOMAINS: dict[str, dict[str, Any]] = {
@@ -176,12 +176,12 @@ def measure_pool(model_path: Path, component: str, episodes: int) -> dict[str, A
 
 def mixed(hard: dict[str, Any], benign: dict[str, Any], hard_fraction: float) -> dict[str, Any]:
     """p under P_X from its two components, with the mixture of their 97.5 % intervals (95 %, Bonferroni)."""
-    lows, highs = zip(*(clopper_pearson(m["failures"], m["episodes"], 0.975) for m in (hard, benign)), strict=True)
     w = np.array([hard_fraction, 1 - hard_fraction])
+    low, high = mixture_interval([(m["failures"], m["episodes"]) for m in (hard, benign)], w)
     return {
         "p": float(w @ [hard["p"], benign["p"]]),
-        "ci_low": float(w @ lows),
-        "ci_high": float(w @ highs),
+        "ci_low": low,
+        "ci_high": high,
         "failures": f"{hard['failures']}+{benign['failures']}",
         "episodes": f"{hard['episodes']}+{benign['episodes']}",
     }

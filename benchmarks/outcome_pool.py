@@ -265,6 +265,17 @@ class SearchSeam:
         return out
 
 
+def mixture_interval(counts: list[tuple[int, int]], weights: np.ndarray | list[float]) -> tuple[float, float]:
+    """95 % interval for Σ_c w_c p_c from each component's (failures, episodes): every component's
+    Clopper–Pearson interval at 1 - 0.05/C, mixed with the weights (Bonferroni over the C components)."""
+    from advgym.estimates import clopper_pearson
+
+    level = 1 - 0.05 / len(counts)
+    bounds = np.array([clopper_pearson(f, n, level) for f, n in counts])
+    w = np.asarray(weights, dtype=np.float64)
+    return float(w @ bounds[:, 0]), float(w @ bounds[:, 1])
+
+
 class MixturePool:
     """P_X as a mixture of component pools: component c with probability ``weights[c]``, then an entry of it.
 
@@ -305,6 +316,10 @@ class MixturePool:
     @property
     def failures(self) -> int:
         return int(self.failure.sum())
+
+    def interval(self) -> tuple[float, float]:
+        """95 % interval for :attr:`p` from the component pools' sizes and failures (:func:`mixture_interval`)."""
+        return mixture_interval([(p.failures, len(p)) for p in self.pools], self.weights)
 
     @property
     def entry_probability(self) -> np.ndarray:

@@ -42,7 +42,6 @@ from adaptive_estimation import DESIGNS, design_row
 from agents import RARE, REPO, agent_info, pool_dir, training_data
 from outcome_pool import MixturePool, OutcomePool
 from risk_estimation import avf_episodes, episodes_needed, grid, vmc_exact
-from scipy import stats
 
 from advgym import AVFAdversary
 from advgym.avf import AVFTrainer, roc_auc
@@ -54,32 +53,15 @@ N_CANDIDATES = (100, 1000)
 fraction h a step sees about n·h hard candidates, so the rarer the hard share, the more a larger n helps."""
 
 
-def clopper_pearson(failures: int, episodes: int, level: float) -> tuple[float, float]:
-    a = 1 - level
-    low = 0.0 if failures == 0 else float(stats.beta.ppf(a / 2, failures, episodes - failures + 1))
-    high = 1.0 if failures == episodes else float(stats.beta.ppf(1 - a / 2, failures + 1, episodes - failures))
-    return low, high
-
-
-def mixture_interval(mixture: MixturePool) -> tuple[float, float]:
-    """95 % interval for p(h): each component's 97.5 % Clopper–Pearson interval, mixed (Bonferroni)."""
-    bounds = np.array([clopper_pearson(p.failures, len(p), 0.975) for p in mixture.pools])
-    return float(mixture.weights @ bounds[:, 0]), float(mixture.weights @ bounds[:, 1])
-
-
 def component_limit(mixture: MixturePool, hard_labels: np.ndarray) -> float | None:
     """The component-only limit of the mixture, with the hard pool split into its own kinds."""
     benign = mixture.pools[1]
     labels = np.concatenate([hard_labels, np.full(len(benign), "benign", dtype=object)])
     share = mixture.entry_probability
-    p = mixture.p
-    root = 0.0
-    for kind in set(labels):
-        member = labels == kind
-        pi = float(share[member].sum())
-        root += pi * np.sqrt(mixture.failure[member].mean())
-    best = root**2 - p**2
-    return p * (1 - p) / best if best > 0 else None
+    members = [labels == kind for kind in set(labels)]
+    shares = np.array([share[member].sum() for member in members])
+    rates = np.array([mixture.failure[member].mean() for member in members])
+    return strata.component_only_limit(shares, rates)
 
 
 def search_cost(mixture: MixturePool, scores: np.ndarray, seeds: range, n: int) -> dict[str, Any]:
@@ -194,7 +176,7 @@ def agent_rows(
     for h in FRACTIONS:
         mixture = MixturePool([hard, benign], [h, 1 - h])
         p = mixture.p
-        low, high = mixture_interval(mixture)
+        low, high = mixture.interval()
         row: dict[str, Any] = {"hard_fraction": h, "p": p, "p_ci95": [low, high], "limit": 1 / p if p > 0 else None}
         if p > 0:
             row["avf_search"] = [search_cost(mixture, scores, range(searches), n) for n in N_CANDIDATES]

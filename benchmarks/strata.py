@@ -57,6 +57,17 @@ def components(pool: OutcomePool) -> np.ndarray:
     return labels
 
 
+def component_only_limit(shares: np.ndarray, rates: np.ndarray) -> float | None:
+    """p(1 - p) / ((Σ_c π_c √p_c)² - p²) for components with shares π_c and failure rates p_c, p = Σ_c π_c p_c.
+
+    None when the best component-only sampler has no variance left to compare with (no failures, or
+    one component that always fails).
+    """
+    p = float(shares @ rates)
+    best = float(shares @ np.sqrt(rates)) ** 2 - p**2
+    return p * (1 - p) / best if best > 0 else None
+
+
 def component_table(pool: OutcomePool, labels: np.ndarray, proposal: np.ndarray | None = None) -> dict[str, Any]:
     """Per component: share, episodes, failures, failure rate; and the component-only limit (JSON-able).
 
@@ -76,8 +87,7 @@ def component_table(pool: OutcomePool, labels: np.ndarray, proposal: np.ndarray 
                      "optimal_proposal_share": root[kind] / root_sum if root_sum > 0 else None})  # fmt: skip
         if proposal is not None:
             rows[-1]["avf_proposal_share"] = float(proposal[member].sum() / proposal.sum())
-    best = root_sum**2 - p**2
-    limit = p * (1 - p) / best if best > 0 else None
+    limit = component_only_limit(np.array([r["share"] for r in rows]), np.array([r["p"] for r in rows]))
     return {"p": p, "components": rows, "component_only_limit": limit}
 
 
