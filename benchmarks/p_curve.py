@@ -1,0 +1,161 @@
+"""p against training cost: the failure probability of every checkpoint of one or more training runs.
+
+Issue 15 asks, where an agent target is out of reach, for "the measured curve of p against training
+cost that says so". This measures it with plain Monte Carlo (:class:`advgym.VMCEstimator`, the same
+x and episode seeds for every policy at one ``--seed``) under the domain's default P_X (or
+``--env-config``), for each checkpoint in a run's ``checkpoints/index.json`` and its ``model.zip``:
+
+    taskset -c 0 python benchmarks/p_curve.py examples/agents/humanoid_12m --episodes 3000 --name humanoid_12m
+
+Results go to ``benchmarks/results/p_curve_<name>.{json,md}``, rewritten after every policy; a run
+that stops resumes where it stopped (a policy is measured again only if its file's SHA-256, the
+episodes, the seed or the env configuration changed). ``--watch SECONDS`` keeps polling the run
+directories for new checkpoints (a training run still writing them) until ``model.zip`` of each is
+measured.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import advgym
+from advgym.checkpoints import index_path, read_index
+from advgym.dataset import atomic_write_json, read_meta
+from advgym.envs import EnvSpec
+from advgym.estimators import VMCEstimator
+from advgym.hashing import file_sha256
+
+REPO = Path(__file__).resolve().parent.parent
+RESULTS = REPO / "benchmarks" / "results"
+
+
+def policies(run_dir: Path) -> list[tuple[Path, int]]:
+    """The run's checkpoints and final model, as (policy file, training timesteps), oldest first."""
+    out: list[tuple[Path, int]] = []
+    directory = run_dir / "checkpoints"
+    if index_path(directory).is_file():
+        out = [(directory / e.name, e.timesteps) for e in read_index(directory) if (directory / e.name).is_file()]
+    final = run_dir / "model.zip"
+    if final.is_file():
+        config = json.loads((run_dir / "config.json").read_text()) if (run_dir / "config.json").is_file() else {}
+        total = config.get("total_timesteps")
+        if not isinstance(total, int):
+            raise ValueError(f"{run_dir / 'config.json'} gives no integer total_timesteps for {final}")
+        out = [item for item in out if item[1] != total] + [(final, total)]
+    return sorted(out, key=lambda item: item[1])
+
+
+def measure(policy: Path, env_id: str, env_config: dict[str, Any], episodes: int, seed: int) -> dict[str, Any]:
+    """VMC on ``policy``: p, its Clopper–Pearson interval, failures and episodes, wall time."""
+    start = time.time()
+    spec = EnvSpec(env_id=env_id, kwargs=env_config)
+    est = VMCEstimator().estimate(str(policy), spec.make, episodes=episodes, seed=seed, workers=1, progress=False)
+    return {
+        "p": est.p,
+        "ci_low": est.ci_low,
+        "ci_high": est.ci_high,
+        "failures": est.failures,
+        "episodes": est.episodes,
+        "seconds": round(time.time() - start, 1),
+    }
+
+
+def markdown(results: dict[str, Any]) -> str:
+    """The curve as a table per run, with the span of p across its policies."""
+    lines = [
+        "# p against training cost",
+        "",
+        f"`{results['command']}` (advgym {results['advgym']}). Each policy: plain Monte Carlo under "
+        f"{results['env_config'] or 'the domain default P_X'}, {results['episodes']} episodes at seed "
+        f"{results['seed']} (the same x and episode seeds for every policy), 95 % Clopper–Pearson intervals.",
+        "",
+    ]
+    for run, rows in results["runs"].items():
+        lines += [f"## `{run}`", "", "| timesteps | policy | p [95 % CI] | failures / episodes | 1/p | s |"]
+        lines += ["|---|---|---|---|---|---|"]
+        for row in rows:
+            inv = f"{1 / row['p']:,.0f}" if row["p"] > 0 else "> " + f"{1 / row['ci_high']:,.0f}"
+            lines.append(
+                f"| {row['timesteps']:,} | `{row['policy']}` | {row['p']:.3g} [{row['ci_low']:.3g}, "
+                f"{row['ci_high']:.3g}] | {row['failures']} / {row['episodes']} | {inv} | {row['seconds']:.0f} |"
+            )
+        seen = [r for r in rows if r["p"] > 0]
+        if len(seen) >= 2:
+            hi, lo = max(seen, key=lambda r: r["p"]), min(seen, key=lambda r: r["p"])
+            lines += [
+                "",
+                f"Span of p across these policies: {hi['p'] / lo['p']:.1f}× (the point estimates, "
+                f"{hi['timesteps']:,} against {lo['timesteps']:,} steps); by the intervals at least "
+                f"{max(hi['ci_low'] / lo['ci_high'], 1.0):.1f}×.",
+            ]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dirs", nargs="+", help="run directories (checkpoints/index.json, model.zip)")
+    parser.add_argument("--name", required=True, help="results name: benchmarks/results/p_curve_<name>.*")
+    parser.add_argument("--episodes", type=int, default=3000)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--env-config", default="{}", help="JSON gym.make kwargs (default: the domain's defaults)")
+    parser.add_argument("--watch", type=float, default=0.0, help="poll for new checkpoints every this many seconds")
+    parser.add_argument(
+        "--results", default=str(RESULTS), help="directory of the results (default: benchmarks/results)"
+    )
+    args = parser.parse_args(argv)
+    if args.episodes < 1:
+        parser.error(f"--episodes must be at least 1, got {args.episodes}")
+    env_config = json.loads(args.env_config)
+    out = Path(args.results) / f"p_curve_{args.name}"
+    path = out.with_suffix(".json")
+    results: dict[str, Any] = json.loads(path.read_text()) if path.is_file() else {}
+    settings = {"episodes": args.episodes, "seed": args.seed, "env_config": env_config}
+    if any(results.get(k) != v for k, v in settings.items()):
+        results = {**settings, "runs": {}}
+    results.update(command="python benchmarks/p_curve.py " + " ".join(argv or sys.argv[1:]), advgym=advgym.__version__)
+    while True:
+        pending = False
+        for run_dir in map(Path, args.run_dirs):
+            if not run_dir.is_dir():
+                raise FileNotFoundError(f"run directory {run_dir} does not exist")
+            env_id = read_meta(run_dir / "dataset")["env_id"]
+            key = str(run_dir.resolve().relative_to(REPO)) if run_dir.resolve().is_relative_to(REPO) else str(run_dir)
+            rows = {row["sha256"]: row for row in results["runs"].get(key, [])}
+            # The same file measured under another run directory's name (e.g. before it was exported).
+            known = {row["sha256"]: row for other in results["runs"].values() for row in other}
+            for policy, timesteps in policies(run_dir):
+                sha = file_sha256(policy)
+                if sha in rows:
+                    continue
+                if sha in known:
+                    rows[sha] = {**known[sha], "timesteps": timesteps, "policy": policy.name}
+                    results["runs"][key] = sorted(rows.values(), key=lambda r: r["timesteps"])
+                    continue
+                row = rows[sha] = {
+                    "timesteps": timesteps,
+                    "policy": policy.name,
+                    "sha256": sha,
+                    **measure(policy, env_id, env_config, args.episodes, args.seed),
+                }
+                results["runs"][key] = sorted(rows.values(), key=lambda r: r["timesteps"])
+                atomic_write_json(path, results)
+                out.with_suffix(".md").write_text(markdown(results))
+                print(
+                    f"{key} {timesteps:,}: p = {row['p']:.3g} [{row['ci_low']:.3g}, {row['ci_high']:.3g}] "
+                    f"({row['failures']}/{row['episodes']}), {row['seconds']:.0f} s",
+                    flush=True,
+                )
+            pending |= not (run_dir / "model.zip").is_file()
+        if not (args.watch and pending):
+            return 0
+        time.sleep(args.watch)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
