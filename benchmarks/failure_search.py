@@ -46,7 +46,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from agents import REPO, get_domain
 from fast_policy import pool_policy
-from harness import AgentPool, fit_avf, fit_report, load_agents
+from harness import AgentPool, fit_report, fitted, load_agents
 from outcome_pool import SearchSeam
 from pool_stats import BOOTSTRAP_REPLICATES, search_summary
 
@@ -305,13 +305,7 @@ def run(domain_name: str, search_seeds: int = 200, pr_seeds: int = 10, n_factors
     # shared machine whose load varied several-fold while the pools were built).
     s_ep = float(np.nanmedian([a.seconds_per_episode for a in agents])) if agents else float("nan")
     rows = []
-    for agent in agents:
-        if agent.avf is None:
-            try:
-                fit_avf(agent, avf_arch, avf_seed)
-            except ValueError as e:  # as run_all does: e.g. training data with failures only
-                print(f"[{domain_name}/{agent.name}] left out of the tables: {e}")
-                continue
+    for agent in fitted(agents, avf_arch, avf_seed):
         rows.append(agent_row(agent, domain.env_id, domain.n_candidates, search_seeds, pr_seeds, ns,
                               seconds_per_episode=s_ep))  # fmt: skip
         r = rows[-1]

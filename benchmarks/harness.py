@@ -119,6 +119,24 @@ def fit_avf(
         agent.avf.save(save_dir / agent.domain / agent.name / f"avf-{arch}")
 
 
+def fitted(agents: list[AgentPool], arch: str = "mlp", seed: int = 0, max_steps: int | None = None) -> list[AgentPool]:
+    """The agents with an AVF: each one without is fitted (:func:`fit_avf`); one that cannot be is left out.
+
+    An AVF cannot be fitted on training data of one class only (e.g. an agent that failed in every
+    training episode); such an agent is named on stdout and left out of the tables.
+    """
+    out = []
+    for agent in agents:
+        if agent.avf is None:
+            try:
+                fit_avf(agent, arch, seed, max_steps)
+            except ValueError as e:
+                print(f"[{agent.domain}/{agent.name}] left out of the tables: {e}", flush=True)
+                continue
+        out.append(agent)
+    return out
+
+
 def fit_report(agent: AgentPool) -> dict[str, Any]:
     """The AVF's held-out metrics on its own training data, plus its AUC on the pool (the agent under test)."""
     from advgym.avf import roc_auc

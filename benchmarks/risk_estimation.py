@@ -32,7 +32,7 @@ from scipy import stats
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from agents import REPO, get_domain
-from harness import AgentPool, fit_avf, load_agents
+from harness import AgentPool, fitted, load_agents
 from outcome_pool import OutcomePool
 
 from advgym.estimators import AVFEstimator, VMCEstimator
@@ -301,13 +301,7 @@ def run_sweep(domain_name: str, trials: int = 1000, seed: int = 0, avf_arch: str
     domain = get_domain(domain_name)
     agents = load_agents(domain) if agents is None else agents
     rows = []
-    for agent in agents:
-        if agent.avf is None:
-            try:
-                fit_avf(agent, avf_arch, avf_seed)
-            except ValueError as e:  # as run_all does: e.g. training data with failures only
-                print(f"[{domain_name}/{agent.name}] left out: {e}")
-                continue
+    for agent in fitted(agents, avf_arch, avf_seed):
         rows.append(sweep_agent(agent, trials, seed))
         need = rows[-1]["rho"]["3.0"]["episodes_to_95"]
         print(f"[{domain_name}/{agent.name}] ρ = 3: VMC {need['vmc']} AVF {need['avf']}", flush=True)
@@ -397,9 +391,7 @@ def run(domain_name: str, trials: int = 1000, seed: int = 0, avf_arch: str = "ml
     domain = get_domain(domain_name)
     agents = load_agents(domain) if agents is None else agents
     rows = []
-    for agent in agents:
-        if agent.avf is None:
-            fit_avf(agent, avf_arch, avf_seed)
+    for agent in fitted(agents, avf_arch, avf_seed):
         rows.append(agent_curves(agent, trials, seed))
         r = rows[-1]
         need = f"VMC {r['vmc_episodes_to_95']} AVF {r['avf_episodes_to_95']}"

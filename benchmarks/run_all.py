@@ -23,7 +23,7 @@ import failure_search
 import risk_estimation
 import strata
 from agents import DOMAINS, POOLS, REPO, get_domain
-from harness import fit_avf, load_agents
+from harness import fitted, load_agents
 
 RESULTS = REPO / "benchmarks" / "results"
 
@@ -41,15 +41,7 @@ def run_domain(name: str, out: Path, search_seeds: int, pr_seeds: int, trials: i
         print(f"[{name}] no pools under {pools_root / name}; build them with benchmarks/build_pool.py --domain {name}")
         return None
     start = time.perf_counter()
-    fitted = []
-    for agent in agents:
-        try:
-            fit_avf(agent, avf_arch, avf_seed, avf_max_steps)
-        except ValueError as e:  # e.g. training data with failures only (an agent that always fails)
-            print(f"[{name}/{agent.name}] left out of the tables: {e}")
-            continue
-        fitted.append(agent)
-    agents = fitted
+    agents = fitted(agents, avf_arch, avf_seed, avf_max_steps)
     if not agents:
         return None
     search = failure_search.run(name, search_seeds, pr_seeds, avf_arch=avf_arch, avf_seed=avf_seed, agents=agents)
