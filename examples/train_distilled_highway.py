@@ -69,14 +69,20 @@ class Config:
     hard_fraction: float = field(default=0.5, metadata={"help": "share of hard scenes in the training mixture"})
     horizon: int = field(default=4, metadata={"help": "policy steps the shield looks ahead (a0 included)"})
     search_budget: int = field(default=300, metadata={"help": "simulated steps per look-ahead search"})
+    margin_trigger: float = field(
+        default=0.0, metadata={"help": "also intervene when a0 leaves a time to collision below this [s] (0: never)"}
+    )
     shield_fraction: float = field(
         default=0.5, metadata={"help": "share of a round's episodes driven by the shielded student (DAgger β)"}
     )
-    epochs: int = field(default=15, metadata={"help": "passes over the aggregate labels per fit"})
+    epochs: int = field(default=30, metadata={"help": "passes over the aggregate labels per fit"})
     batch_size: int = field(default=256, metadata={"help": "minibatch size of the fit"})
-    learning_rate: float = field(default=1e-4, metadata={"help": "Adam learning rate of the fit"})
+    learning_rate: float = field(default=3e-4, metadata={"help": "Adam learning rate of the fit"})
     intervention_weight: float = field(
-        default=1.0, metadata={"help": "loss weight of the labels where the shield intervened (others: 1)"}
+        default=10.0, metadata={"help": "loss weight of the labels where the shield intervened (others: 1)"}
+    )
+    anchor: bool = field(
+        default=True, metadata={"help": "where the shield did not intervene, fit the student's own action distribution"}
     )
     seed: int = field(default=0, metadata={"help": "seed of the scenes, episode seeds, shield choice and fit"})
 
@@ -108,18 +114,25 @@ def survives(highway: Any, steps: int, budget: list[int]) -> bool:
     return False
 
 
-def expert_action(highway: Any, a0: int, horizon: int, remaining: int, budget: int) -> tuple[int, bool]:
+def expert_action(
+    highway: Any, a0: int, horizon: int, remaining: int, budget: int, margin_trigger: float = 0.0
+) -> tuple[int, bool]:
     """The shield's action at ``highway``'s state for the student's action ``a0``, and whether it intervened.
 
     ``remaining`` is the number of policy steps left in the episode (the look-ahead stops there).
+    The shield intervenes when no continuation of a0 survives the horizon, or, with a positive
+    ``margin_trigger`` [s], when a0 leaves a safety margin (least time to collision in the ego's
+    lanes) below it and another action that survives the horizon leaves a larger one.
     """
     steps = min(horizon, remaining)
     child = _step(highway, a0)
-    if not child._is_terminated() and survives(child, steps - 1, [budget]):
+    safe = not child._is_terminated() and survives(child, steps - 1, [budget])
+    margin = _safety_margin(child) if safe else -np.inf
+    if safe and margin >= margin_trigger:
         return a0, False
     names, index = highway.action_type.actions, highway.action_type.actions_indexes
     tried = {_target(highway, names[a0])}
-    best, best_score = a0, (False, -1, -np.inf)
+    best, best_score = a0, (True, steps - 1, margin) if safe else (False, -1, -np.inf)
     for name in ORDER:
         target = _target(highway, name)
         if target in tried:
@@ -132,7 +145,7 @@ def expert_action(highway: Any, a0: int, horizon: int, remaining: int, budget: i
         score = (result.verdict == "avoidable", result.deepest, _safety_margin(child))
         if score > best_score:
             best, best_score = index[name], score
-    return int(best), True
+    return int(best), best != a0 or not safe
 
 
 # -- rollouts ----------------------------------------------------------------------------------------
@@ -153,7 +166,7 @@ def play(
         action = a0
         if label or shielded:
             expert, intervened = expert_action(
-                env.unwrapped, a0, config.horizon, duration - length, config.search_budget
+                env.unwrapped, a0, config.horizon, duration - length, config.search_budget, config.margin_trigger
             )
             observations.append(np.asarray(obs, dtype=np.float32))
             labels.append(expert)
@@ -212,10 +225,15 @@ def roll_out(
 
 # -- the fit -------------------------------------------------------------------------------------------
 def fit(model: PPO, labels: dict[str, np.ndarray], config: Config, round_index: int) -> dict[str, Any]:
-    """Fit the policy network (not the value network) by weighted cross-entropy to the expert's labels.
+    """Fit the policy network (not the value network) to the expert by weighted cross-entropy.
 
-    A random tenth of the labels is held out; returns its accuracy, overall and where the shield
-    intervened.
+    Where the shield intervened the target is its action (weight ``intervention_weight``); elsewhere
+    the expert's action is the acting student's own, and with ``anchor`` the target is that
+    student's whole action distribution (``labels["student_probs"]``: the student distils itself
+    there, so near-ties between actions of the same effect, e.g. LANE_LEFT and IDLE in the leftmost
+    lane, stay as they were) instead of its argmax. A random tenth of the labels is held out;
+    returns how often the fitted argmax agrees with the acting student where the shield did not
+    intervene, and with the shield where it did, on the held-out and the fitted labels.
     """
     rng = np.random.default_rng([config.seed, round_index, 1])
     torch.manual_seed(int(rng.integers(2**31)))
@@ -224,7 +242,11 @@ def fit(model: PPO, labels: dict[str, np.ndarray], config: Config, round_index: 
     held[rng.choice(n, size=n // 10, replace=False)] = True
     obs = torch.as_tensor(labels["observation"])
     actions = torch.as_tensor(labels["label"])
-    weights = torch.as_tensor(np.where(labels["intervened"], config.intervention_weight, 1.0), dtype=torch.float32)
+    intervened = torch.as_tensor(labels["intervened"])
+    targets = torch.nn.functional.one_hot(actions, int(model.action_space.n)).float()
+    if config.anchor:
+        targets = torch.where(intervened[:, None], targets, torch.as_tensor(labels["student_probs"]))
+    weights = torch.where(intervened, config.intervention_weight, 1.0)
     policy = model.policy
     params = [*policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters()]
     optimizer = torch.optim.Adam(params, lr=config.learning_rate)
@@ -233,18 +255,26 @@ def fit(model: PPO, labels: dict[str, np.ndarray], config: Config, round_index: 
         rng.shuffle(train)
         for start in range(0, len(train), config.batch_size):
             batch = torch.as_tensor(train[start : start + config.batch_size])
-            _, log_prob, _ = policy.evaluate_actions(obs[batch], actions[batch])
-            loss = -(weights[batch] * log_prob).sum() / weights[batch].sum()
+            log_probs = torch.log_softmax(policy.get_distribution(obs[batch]).distribution.logits, dim=1)
+            loss = -(weights[batch] * (targets[batch] * log_probs).sum(1)).sum() / weights[batch].sum()
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
     with torch.no_grad():
-        predicted = policy.get_distribution(obs[torch.as_tensor(np.flatnonzero(held))]).distribution.probs.argmax(1)
-    correct = predicted.numpy() == labels["label"][held]
-    intervened = labels["intervened"][held]
-    return {"held_out": int(held.sum()), "accuracy": float(correct.mean()),
-            "accuracy_intervened": float(correct[intervened].mean()) if intervened.any() else None,
-            "held_out_intervened": int(intervened.sum())}  # fmt: skip
+        predicted = policy.get_distribution(obs).distribution.probs.argmax(1).numpy()
+    agrees = predicted == labels["label"]
+    shield = labels["intervened"]
+    stats: dict[str, Any] = {"held_out": int(held.sum()), "held_out_interventions": int((held & shield).sum())}
+    for part, mask in (("held_out", held), ("fitted", ~held)):
+        stats[f"{part}/agreement_student"] = float(agrees[mask & ~shield].mean())
+        stats[f"{part}/agreement_shield"] = float(agrees[mask & shield].mean()) if (mask & shield).any() else None
+    return stats
+
+
+def student_probs(model: PPO, observations: np.ndarray) -> np.ndarray:
+    """The student's action probabilities at ``observations`` (float32, shape ``(n, actions)``)."""
+    with torch.no_grad():
+        return model.policy.get_distribution(torch.as_tensor(observations)).distribution.probs.numpy()
 
 
 # -- the run ------------------------------------------------------------------------------------------
@@ -289,12 +319,17 @@ def main(config: Config) -> Path:
         start = time.perf_counter()
         student_entry = entries[round_index]
         model = PPO.load(student_entry.path, device="cpu")
-        labels_path = dagger / f"labels-{round_index:02d}.npz"
-        label_arrays, episode_arrays, summary = roll_out(
-            env, model, round_index, config.episodes, label=True, config=config
-        )
-        record_episodes(round_index, student_entry, episode_arrays)
-        _save_npz(labels_path, label_arrays)
+        labels_path, summary_path = dagger / f"labels-{round_index:02d}.npz", dagger / f"rollout-{round_index:02d}.json"
+        if labels_path.is_file() and summary_path.is_file():  # rolled out before a crash: fit only
+            summary = json.loads(summary_path.read_text())
+        else:
+            label_arrays, episode_arrays, summary = roll_out(
+                env, model, round_index, config.episodes, label=True, config=config
+            )
+            label_arrays["student_probs"] = student_probs(model, label_arrays["observation"])
+            record_episodes(round_index, student_entry, episode_arrays)
+            _save_npz(labels_path, label_arrays)
+            atomic_write_json(summary_path, summary)
         rolled = time.perf_counter() - start
         aggregate = _load_labels([dagger / f"labels-{r:02d}.npz" for r in range(round_index + 1)])
         fit_stats = fit(model, aggregate, config, round_index)
