@@ -7,9 +7,10 @@ x and episode seeds for every policy at one ``--seed``) under the domain's defau
 
     taskset -c 0 python benchmarks/p_curve.py examples/agents/humanoid_12m --episodes 3000 --name humanoid_12m
 
-Results go to ``benchmarks/results/p_curve_<name>.{json,md}``, rewritten after every policy; a run
+Results go to ``benchmarks/results/p_curve_<name>.{json,md,png}``, rewritten after every policy; a run
 that stops resumes where it stopped (a policy is measured again only if its file's SHA-256, the
-episodes, the seed or the env configuration changed). ``--watch SECONDS`` keeps polling the run
+episodes, the seed or the env configuration changed; a file already measured with the same
+settings in another ``p_curve_*.json`` there is taken from it). ``--watch SECONDS`` keeps polling the run
 directories for new checkpoints (a training run still writing them) until ``model.zip`` of each is
 measured.
 """
@@ -22,6 +23,10 @@ import sys
 import time
 from pathlib import Path
 from typing import Any
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
 import advgym
 from advgym.checkpoints import index_path, read_index
@@ -97,6 +102,41 @@ def markdown(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def write(results: dict[str, Any], out: Path) -> None:
+    """``out``.json, .md and .png, each replaced whole."""
+    atomic_write_json(out.with_suffix(".json"), results)
+    out.with_suffix(".md").write_text(markdown(results))
+    plot(results, out.with_suffix(".png"))
+
+
+def plot(results: dict[str, Any], path: Path) -> None:
+    """p (log scale) with its 95 % interval against training steps, one line per run."""
+    fig = Figure(figsize=(6.4, 4.0))
+    ax = fig.add_subplot()
+    for run, rows in results["runs"].items():
+        t = np.array([r["timesteps"] for r in rows], dtype=float)
+        p = np.array([r["p"] for r in rows])
+        err = np.array([p - [r["ci_low"] for r in rows], [r["ci_high"] for r in rows] - p])
+        ax.errorbar(t, p, yerr=err, marker="o", capsize=3, label=run)
+    ax.set_xlabel("training steps")
+    ax.set_ylabel("p under P_X (95 % CI)")
+    ax.set_yscale("log")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    FigureCanvasAgg(fig)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+
+
+def measured_elsewhere(results_dir: Path, settings: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Rows of every ``p_curve_*.json`` in ``results_dir`` measured with the same settings, by file hash."""
+    known: dict[str, dict[str, Any]] = {}
+    for other in sorted(results_dir.glob("p_curve_*.json")):
+        data = json.loads(other.read_text())
+        if all(data.get(k) == v for k, v in settings.items()):
+            known.update((row["sha256"], row) for rows in data["runs"].values() for row in rows)
+    return known
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run_dirs", nargs="+", help="run directories (checkpoints/index.json, model.zip)")
@@ -127,8 +167,9 @@ def main(argv: list[str] | None = None) -> int:
             env_id = read_meta(run_dir / "dataset")["env_id"]
             key = str(run_dir.resolve().relative_to(REPO)) if run_dir.resolve().is_relative_to(REPO) else str(run_dir)
             rows = {row["sha256"]: row for row in results["runs"].get(key, [])}
-            # The same file measured under another run directory's name (e.g. before it was exported).
-            known = {row["sha256"]: row for other in results["runs"].values() for row in other}
+            # The same file measured under another name (another run directory, or another results file).
+            known = measured_elsewhere(out.parent, settings)
+            known.update((row["sha256"], row) for other in results["runs"].values() for row in other)
             for policy, timesteps in policies(run_dir):
                 sha = file_sha256(policy)
                 if sha in rows:
@@ -136,6 +177,7 @@ def main(argv: list[str] | None = None) -> int:
                 if sha in known:
                     rows[sha] = {**known[sha], "timesteps": timesteps, "policy": policy.name}
                     results["runs"][key] = sorted(rows.values(), key=lambda r: r["timesteps"])
+                    write(results, out)
                     continue
                 row = rows[sha] = {
                     "timesteps": timesteps,
@@ -144,8 +186,7 @@ def main(argv: list[str] | None = None) -> int:
                     **measure(policy, env_id, env_config, args.episodes, args.seed),
                 }
                 results["runs"][key] = sorted(rows.values(), key=lambda r: r["timesteps"])
-                atomic_write_json(path, results)
-                out.with_suffix(".md").write_text(markdown(results))
+                write(results, out)
                 print(
                     f"{key} {timesteps:,}: p = {row['p']:.3g} [{row['ci_low']:.3g}, {row['ci_high']:.3g}] "
                     f"({row['failures']}/{row['episodes']}), {row['seconds']:.0f} s",

@@ -34,9 +34,16 @@ def test_curve_lists_every_policy_matches_vmc_and_resumes(tmp_path: Path) -> Non
     assert (rows[0]["failures"], rows[0]["episodes"]) == (first.failures, 40)
     assert np.isclose(rows[0]["ci_high"], first.ci_high)
     assert "| 20,000 |" in (tmp_path / "p_curve_t.md").read_text()
+    assert (tmp_path / "p_curve_t.png").stat().st_size > 0
 
     # A second run measures nothing again: every file's hash is on record.
     stamp = {r["sha256"]: r["seconds"] for r in rows}
     assert p_curve.main(argv) == 0
     again = json.loads((tmp_path / "p_curve_t.json").read_text())["runs"]["examples/agents/cartpole"]
     assert {r["sha256"]: r["seconds"] for r in again} == stamp
+
+    # Another results name with the same settings reuses the measurements; other settings do not.
+    assert p_curve.main([*argv[:2], "t2", *argv[3:]]) == 0
+    other = json.loads((tmp_path / "p_curve_t2.json").read_text())["runs"]["examples/agents/cartpole"]
+    assert {r["sha256"]: r["seconds"] for r in other} == stamp
+    assert p_curve.measured_elsewhere(tmp_path, {"episodes": 41, "seed": 3, "env_config": {}}) == {}
