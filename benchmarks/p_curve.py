@@ -30,7 +30,7 @@ from matplotlib.figure import Figure
 
 import advgym
 from advgym.checkpoints import index_path, read_index
-from advgym.dataset import atomic_write_json, read_meta
+from advgym.dataset import FailureDataset, atomic_write_json, read_meta
 from advgym.envs import EnvSpec
 from advgym.estimators import VMCEstimator
 from advgym.hashing import file_sha256
@@ -70,6 +70,19 @@ def measure(policy: Path, env_id: str, env_config: dict[str, Any], episodes: int
     }
 
 
+def training_failures(rows: list[dict[str, Any]], run_dir: Path) -> list[dict[str, Any]]:
+    """Each row (oldest first) with ``training_failures``: [failed, episodes] of the run's recorded
+    training episodes that ended after the previous row's timestep and by its own (the agents being
+    trained, with their exploration noise, under the training P_X)."""
+    data = FailureDataset.load(run_dir / "dataset")
+    previous = -1
+    for row in rows:
+        inside = (data.timestep > previous) & (data.timestep <= row["timesteps"])
+        row["training_failures"] = [int(data.failure[inside].sum()), int(inside.sum())]
+        previous = row["timesteps"]
+    return rows
+
+
 def markdown(results: dict[str, Any]) -> str:
     """The curve as a table per run, with the span of p across its policies."""
     lines = [
@@ -81,13 +94,23 @@ def markdown(results: dict[str, Any]) -> str:
         "",
     ]
     for run, rows in results["runs"].items():
-        lines += [f"## `{run}`", "", "| timesteps | policy | p [95 % CI] | failures / episodes | 1/p | s |"]
-        lines += ["|---|---|---|---|---|---|"]
+        lines += [f"## `{run}`", ""]
+        config = results.get("configs", {}).get(run)
+        if config:
+            lines += [f"Trained with (its `config.json`): `{json.dumps(config, sort_keys=True)}`.", ""]
+        lines += [
+            "| timesteps | policy | p [95 % CI] | failures / episodes | 1/p | training episodes failed since the "
+            "previous policy | s |",
+            "|---|---|---|---|---|---|---|",
+        ]
         for row in rows:
             inv = f"{1 / row['p']:,.0f}" if row["p"] > 0 else "> " + f"{1 / row['ci_high']:,.0f}"
+            train = row.get("training_failures")
+            rate = f"{train[0] / train[1]:.1%} ({train[0]} / {train[1]})" if train and train[1] else "—"
             lines.append(
                 f"| {row['timesteps']:,} | `{row['policy']}` | {row['p']:.3g} [{row['ci_low']:.3g}, "
-                f"{row['ci_high']:.3g}] | {row['failures']} / {row['episodes']} | {inv} | {row['seconds']:.0f} |"
+                f"{row['ci_high']:.3g}] | {row['failures']} / {row['episodes']} | {inv} | {rate} | "
+                f"{row['seconds']:.0f} |"
             )
         seen = [r for r in rows if r["p"] > 0]
         if len(seen) >= 2:
@@ -166,6 +189,8 @@ def main(argv: list[str] | None = None) -> int:
                 raise FileNotFoundError(f"run directory {run_dir} does not exist")
             env_id = read_meta(run_dir / "dataset")["env_id"]
             key = str(run_dir.resolve().relative_to(REPO)) if run_dir.resolve().is_relative_to(REPO) else str(run_dir)
+            if (run_dir / "config.json").is_file():
+                results.setdefault("configs", {})[key] = json.loads((run_dir / "config.json").read_text())
             rows = {row["sha256"]: row for row in results["runs"].get(key, [])}
             # The same file measured under another name (another run directory, or another results file).
             known = measured_elsewhere(out.parent, settings)
@@ -176,8 +201,6 @@ def main(argv: list[str] | None = None) -> int:
                     continue
                 if sha in known:
                     rows[sha] = {**known[sha], "timesteps": timesteps, "policy": policy.name}
-                    results["runs"][key] = sorted(rows.values(), key=lambda r: r["timesteps"])
-                    write(results, out)
                     continue
                 row = rows[sha] = {
                     "timesteps": timesteps,
@@ -186,12 +209,14 @@ def main(argv: list[str] | None = None) -> int:
                     **measure(policy, env_id, env_config, args.episodes, args.seed),
                 }
                 results["runs"][key] = sorted(rows.values(), key=lambda r: r["timesteps"])
-                write(results, out)
+                write(results, out)  # after every measurement: a stopped run loses at most the one in progress
                 print(
                     f"{key} {timesteps:,}: p = {row['p']:.3g} [{row['ci_low']:.3g}, {row['ci_high']:.3g}] "
                     f"({row['failures']}/{row['episodes']}), {row['seconds']:.0f} s",
                     flush=True,
                 )
+            results["runs"][key] = training_failures(sorted(rows.values(), key=lambda r: r["timesteps"]), run_dir)
+            write(results, out)
             pending |= not (run_dir / "model.zip").is_file()
         if not (args.watch and pending):
             return 0
