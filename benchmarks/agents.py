@@ -139,7 +139,11 @@ RARE: dict[str, tuple[Agent, ...]] = {
         *_component_agents("examples/agents/highway_hardened_s0", "highway_hardened_s0", max_benign=100_000),
         *_component_agents("examples/agents/highway_plain_s0", "highway_plain_s0", max_benign=100_000),
     ),
-    "humanoid": _component_agents("examples/agents/humanoid", "s0", max_benign=100_000),
+    "humanoid": (
+        *_component_agents("examples/agents/humanoid", "s0", max_benign=100_000),
+        # PPO 6M steps, seed 0, the committed recipe trained under the evaluation's own P_X (issue 15).
+        *_component_agents("examples/agents/humanoid_evalpx_s0", "evalpx_s0", max_benign=100_000),
+    ),
 }
 """The rare-regime benchmark's agents (``benchmarks/rare_regime.py``): final agents, one pool per P_X component
 (``<prefix>-final@hard`` and ``@benign``)."""
