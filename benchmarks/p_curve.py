@@ -5,7 +5,7 @@ cost that says so". This measures it with plain Monte Carlo (:class:`advgym.VMCE
 x and episode seeds for every policy at one ``--seed``) under the domain's default P_X (or
 ``--env-config``), for each checkpoint in a run's ``checkpoints/index.json`` and its ``model.zip``:
 
-    taskset -c 0 python benchmarks/p_curve.py examples/agents/humanoid_12m --episodes 3000 --name humanoid_12m
+    taskset -c 0 python benchmarks/p_curve.py examples/agents/humanoid_evalpx_s0 --episodes 3000 --name humanoid_evalpx
 
 Results go to ``benchmarks/results/p_curve_<name>.{json,md,png}``, rewritten after every policy; a run
 that stops resumes where it stopped (a policy is measured again only if its file's SHA-256, the
@@ -25,6 +25,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from agents import REPO, agent_info
+from harness import relative
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
@@ -35,7 +37,6 @@ from advgym.envs import EnvSpec
 from advgym.estimators import VMCEstimator
 from advgym.hashing import file_sha256
 
-REPO = Path(__file__).resolve().parent.parent
 RESULTS = REPO / "benchmarks" / "results"
 
 
@@ -47,10 +48,9 @@ def policies(run_dir: Path) -> list[tuple[Path, int]]:
         out = [(directory / e.name, e.timesteps) for e in read_index(directory) if (directory / e.name).is_file()]
     final = run_dir / "model.zip"
     if final.is_file():
-        config = json.loads((run_dir / "config.json").read_text()) if (run_dir / "config.json").is_file() else {}
-        total = config.get("total_timesteps")
-        if not isinstance(total, int):
-            raise ValueError(f"{run_dir / 'config.json'} gives no integer total_timesteps for {final}")
+        total = agent_info(final)["timesteps"]  # the run's config.json total_timesteps (0: none given)
+        if total <= 0:
+            raise ValueError(f"{run_dir / 'config.json'} gives no total_timesteps for {final}")
         out = [item for item in out if item[1] != total] + [(final, total)]
     return sorted(out, key=lambda item: item[1])
 
@@ -188,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
             if not run_dir.is_dir():
                 raise FileNotFoundError(f"run directory {run_dir} does not exist")
             env_id = read_meta(run_dir / "dataset")["env_id"]
-            key = str(run_dir.resolve().relative_to(REPO)) if run_dir.resolve().is_relative_to(REPO) else str(run_dir)
+            key = relative(run_dir)
             if (run_dir / "config.json").is_file():
                 results.setdefault("configs", {})[key] = json.loads((run_dir / "config.json").read_text())
             rows = {row["sha256"]: row for row in results["runs"].get(key, [])}
