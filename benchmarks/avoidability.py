@@ -111,6 +111,21 @@ def _target(highway: Any, name: str) -> tuple[int, float]:
     return int(lane[2]), speed
 
 
+def distinct_actions(highway: Any, skip: Sequence[tuple[int, float]] = ()) -> Iterator[tuple[str, tuple[int, float]]]:
+    """The meta-actions in ``ORDER`` that give the ego distinct targets, as (name, (target lane, target speed)).
+
+    A meta-action only sets those two targets, so actions with the same ones lead to the same next
+    state: only the first of them is yielded, and none whose targets are in ``skip``. Lazy, so a
+    search that stops at the first good child computes no further targets.
+    """
+    tried = set(skip)
+    for name in ORDER:
+        target = _target(highway, name)
+        if target not in tried:
+            tried.add(target)
+            yield name, target
+
+
 def _step(highway: Any, action: int) -> Any:
     """A copy of the highway-env env one policy step later (the dynamics of ``AbstractEnv.step``)."""
     child = copy.deepcopy(highway)
@@ -149,13 +164,8 @@ def search(highway: Any, steps: int, budget: int) -> SearchResult:
         return SearchResult("avoidable", (), 0, 0.0, 0)
     while stack:
         node, prefix = stack.pop()
-        tried: set[tuple[int, float]] = set()
         children = []
-        for rank, name in enumerate(ORDER):
-            target = _target(node, name)
-            if target in tried:
-                continue  # the same targets as an action already tried: the same next state
-            tried.add(target)
+        for rank, (name, target) in enumerate(distinct_actions(node)):
             if nodes >= budget:
                 return SearchResult("undecided", None, nodes, time.perf_counter() - start, deepest)
             child = _step(node, index[name])
@@ -227,17 +237,15 @@ def point_of_no_return(env: gym.Env, x: np.ndarray, seed: int, actions: Sequence
     targets = {name: _target(highway, name) for name in ORDER}  # now: the searches below reset the env
     chosen = _target(highway, names[int(actions[lo])])
     fatal = next(name for name in ORDER if targets[name] == chosen)  # by effect: LANE_LEFT in lane 0 is IDLE
-    tried, escapes = {chosen}, []
-    for name in ORDER:
-        if targets[name] in tried:
-            continue
-        tried.add(targets[name])
+    alternatives = [name for name, _ in distinct_actions(highway, skip=[chosen])]  # before the searches reset it
+    escapes = []
+    for name in alternatives:
         result = search_scene(env, x, seed, budget, [*actions[:lo], index[name]])
         nodes, seconds, exact = nodes + result.nodes, seconds + result.seconds, exact and result.verdict != "undecided"
         if result.verdict == "avoidable":
             escapes.append(name)
     assert escapes or not exact, "a state with a collision-free continuation has an action that starts one"
-    return {"no_return_step": lo, "fatal_action": fatal, "alternatives": len(tried) - 1, "escapes": escapes,
+    return {"no_return_step": lo, "fatal_action": fatal, "alternatives": len(alternatives), "escapes": escapes,
             "no_return_exact": exact, "no_return_nodes": nodes, "no_return_seconds": seconds}  # fmt: skip
 
 

@@ -48,7 +48,7 @@ from advgym.theta import THETA_NAMES, theta_vector
 from advgym.versions import versions
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
-from avoidability import ORDER, _safety_margin, _step, _target, search
+from avoidability import _safety_margin, _step, _target, distinct_actions, search
 
 ENV_ID = "advgym/Highway-v0"
 
@@ -99,12 +99,7 @@ def survives(highway: Any, steps: int, budget: list[int]) -> bool:
     if steps <= 0:
         return True
     index = highway.action_type.actions_indexes
-    tried: set[tuple[int, float]] = set()
-    for name in ORDER:
-        target = _target(highway, name)
-        if target in tried:
-            continue  # the same targets as an action already tried: the same next state
-        tried.add(target)
+    for name, _ in distinct_actions(highway):
         if budget[0] <= 0:
             return False
         budget[0] -= 1
@@ -131,13 +126,8 @@ def expert_action(
     if safe and margin >= margin_trigger:
         return a0, False
     names, index = highway.action_type.actions, highway.action_type.actions_indexes
-    tried = {_target(highway, names[a0])}
     best, best_score = a0, (True, steps - 1, margin) if safe else (False, -1, -np.inf)
-    for name in ORDER:
-        target = _target(highway, name)
-        if target in tried:
-            continue
-        tried.add(target)
+    for name, _ in distinct_actions(highway, skip=[_target(highway, names[a0])]):
         child = _step(highway, index[name])
         if child._is_terminated():
             continue
