@@ -9,6 +9,11 @@ after an interruption and it continues from the last saved state (``resume/``).
 To train a finished run longer, run it again with a larger ``--total-timesteps``: the recorded
 episodes' and checkpoints' θ progress is rescaled to the new length (``rescale_progress``).
 
+``--curriculum-beta β`` adds AVF-guided hardening (:class:`advgym.AVFCurriculumCallback`, as in
+``train_hardened.py``): every ``--curriculum-refit-every`` steps the AVF is refitted on the episodes
+recorded so far and a fraction β of the next episodes start from q ∝ f·P_X; ``dataset/`` records the
+source of each x and ``curriculum/refits.json`` each refit. β = 0 (the default) is plain P_X training.
+
 The recipe (45-dim observation, VecNormalize, PPO [256, 256] tanh, log_std_init -1) is the one that
 learned to stand on this kind of machine (see ECOSYSTEM-NOTES); ≈ 1,000–1,500 steps/s on one core.
 """
@@ -27,7 +32,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.vec_env import VecNormalize
 
-from advgym import AVFDataCallback, make_training_env
+from advgym import AVFCurriculumCallback, AVFDataCallback, make_training_env
 from advgym.callbacks import rescale_progress, save_obs_normalization
 from advgym.dataset import read_meta
 
@@ -57,6 +62,13 @@ class Config:
     vf_warmup: int = field(
         default=0,
         metadata={"help": "with --init-from: timesteps at the start in which only the value net learns"},
+    )
+    curriculum_beta: float = field(
+        default=0.0,
+        metadata={"help": "AVF-guided hardening: fraction of episodes started from q ∝ f·P_X (0: plain P_X)"},
+    )
+    curriculum_refit_every: int = field(
+        default=250_000, metadata={"help": "with --curriculum-beta: timesteps between AVF refits"}
     )
 
 
@@ -192,7 +204,17 @@ def main(config: Config) -> None:
         )
         remaining = config.total_timesteps
     saver = ResumeSaver(resume_dir, config.resume_every, data_callback)
-    callbacks: list[BaseCallback] = [data_callback, saver]
+    recorder: BaseCallback = data_callback
+    if config.curriculum_beta > 0:
+        # AVF-guided hardening (as in train_hardened.py); a resumed run refits on its recorded data.
+        recorder = AVFCurriculumCallback(
+            data_callback,
+            beta=config.curriculum_beta,
+            refit_every=config.curriculum_refit_every,
+            seed=config.seed,
+            verbose=1,
+        )
+    callbacks: list[BaseCallback] = [recorder, saver]
     if config.vf_warmup > 0:
         if not config.init_from:
             raise SystemExit("--vf-warmup needs --init-from: a new agent has no policy worth keeping fixed")
