@@ -24,6 +24,7 @@ from advgym.dataset import FailureDataset
 
 REPO = Path(__file__).resolve().parent.parent
 POOLS = REPO / "benchmarks" / "pools"
+RESULTS = REPO / "benchmarks" / "results"  # the committed tables and figures
 
 
 @dataclass(frozen=True)

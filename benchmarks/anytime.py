@@ -33,13 +33,12 @@ import numpy as np
 from scipy import stats
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from agents import REPO, get_domain
+from agents import RESULTS, get_domain
 from harness import AgentPool, fit_avf, load_agents
 
 from advgym.anytime import avf_scale, bounds_path, check_schedule, vmc_scale
 from advgym.estimators import AVFEstimator, anytime_plan, vmc_items
 
-RESULTS = REPO / "benchmarks" / "results"
 SEED = 20_000
 RULES = {"rho=3": ("precision", 3.0), "rho=2": ("precision", 2.0), "p0=3p": ("certify", 3.0),
          "p0=10p": ("certify", 10.0)}  # fmt: skip

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from agents import REPO, get_domain
+from agents import RESULTS, get_domain
 from failure_search import candidates_for
 from harness import AgentPool, load_agents
 from pool_stats import exact_search, is_variance_ratio, percentile_range
@@ -43,7 +43,6 @@ from risk_estimation import proposal_weights
 
 from advgym.avf import AVFTrainer, roc_auc
 
-RESULTS = REPO / "benchmarks" / "results"
 VARIANTS = (("mlp", "random"), ("mlp", "latest"), ("dnd", "random"), ("dnd", "latest"))
 BOOTSTRAP = 200
 

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from agents import REPO, get_domain
+from agents import REPO, RESULTS, get_domain
 from failure_search import avf_search_cost
 from fast_policy import pool_policy
 from harness import AgentPool, load_agents
@@ -46,7 +46,6 @@ from advgym.continuation import NOISE_LEVELS, continuation_dataset
 from advgym.envs import EnvSpec
 from advgym.hashing import file_sha256
 
-RESULTS = REPO / "benchmarks" / "results"
 DATA = REPO / "benchmarks" / "continuation-data"
 BUDGETS = (250, 500, 1000, 2000)
 DOMAINS = ("cartpole", "highway", "humanoid")

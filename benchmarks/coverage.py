@@ -35,7 +35,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from advgym.wrappers.synthetic import SyntheticScenario
-from agents import REPO, get_domain
+from agents import RESULTS, get_domain
 from harness import fit_avf, load_agents
 from risk_estimation import episodes_needed, grid, outside, vmc_exact
 
@@ -43,7 +43,6 @@ import advgym  # noqa: F401  (registers the env ids)
 from advgym.estimates import Estimate, gamma_interval
 from advgym.estimators import AVFEstimator, VMCEstimator
 
-RESULTS = REPO / "benchmarks" / "results"
 SEED = 10_000
 """Trial t of every cell uses seed SEED + t (the budget searches use 0..199, so the two never share draws)."""
 

@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from agents import REPO, get_domain
+from agents import REPO, RESULTS, get_domain
 from fast_policy import pool_policy
 from harness import AgentPool, fit_report, fitted, load_agents
 from outcome_pool import SearchSeam
@@ -53,8 +53,6 @@ from pool_stats import BOOTSTRAP_REPLICATES, search_summary
 from advgym.adversaries import Adversary, AVFAdversary, PrioritizedReplayAdversary, SearchResult, VMCAdversary
 from advgym.hashing import file_sha256
 from advgym.rollout import RolloutEngine, episode_seeds
-
-RESULTS = REPO / "benchmarks" / "results"
 
 
 def replay_outcomes(agent: AgentPool, seeds: list[int], env_id: str) -> tuple[PrioritizedReplayAdversary, np.ndarray]:

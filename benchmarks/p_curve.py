@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from agents import REPO, agent_info
+from agents import RESULTS, agent_info
 from harness import relative
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
@@ -36,8 +36,6 @@ from advgym.dataset import FailureDataset, atomic_write_json, read_meta
 from advgym.envs import EnvSpec
 from advgym.estimators import VMCEstimator
 from advgym.hashing import file_sha256
-
-RESULTS = REPO / "benchmarks" / "results"
 
 
 def policies(run_dir: Path) -> list[tuple[Path, int]]:

@@ -39,14 +39,13 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import strata
 from adaptive_estimation import DESIGNS, design_row
-from agents import RARE, REPO, agent_info, pool_dir, training_data
+from agents import RARE, REPO, RESULTS, agent_info, pool_dir, training_data
 from outcome_pool import MixturePool, OutcomePool
 from risk_estimation import avf_episodes, episodes_needed, grid, vmc_exact
 
 from advgym import AVFAdversary
 from advgym.avf import AVFTrainer, roc_auc
 
-RESULTS = REPO / "benchmarks" / "results"
 FRACTIONS = (0.05, 0.01, 0.002)
 N_CANDIDATES = (100, 1000)
 """n of the AVF adversary, candidates per search step: the headline n = 100 and 10× that. At a hard

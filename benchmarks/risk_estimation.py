@@ -31,13 +31,12 @@ import numpy as np
 from scipy import stats
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from agents import REPO, get_domain
+from agents import RESULTS, get_domain
 from harness import AgentPool, fitted, load_agents
 from outcome_pool import OutcomePool
 
 from advgym.estimators import AVFEstimator, VMCEstimator
 
-RESULTS = REPO / "benchmarks" / "results"
 RHO, DELTA = 3.0, 0.05
 ALPHA, FLOOR = 0.5, 0.1  # the AVF estimator's defaults (advgym.AVFEstimator), the paper's α
 NORMALIZER_SAMPLES = 100_000

@@ -22,10 +22,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import failure_search
 import risk_estimation
 import strata
-from agents import DOMAINS, POOLS, REPO, get_domain
+from agents import DOMAINS, POOLS, RESULTS, get_domain
 from harness import fitted, load_agents
-
-RESULTS = REPO / "benchmarks" / "results"
 
 
 def run_domain(name: str, out: Path, search_seeds: int, pr_seeds: int, trials: int, avf_arch: str,
