@@ -81,6 +81,10 @@ class Config:
     intervention_weight: float = field(
         default=10.0, metadata={"help": "loss weight of the labels where the shield intervened (others: 1)"}
     )
+    intervention_share: float = field(
+        default=0.0,
+        metadata={"help": "share of each minibatch drawn with replacement from the interventions (0: none)"},
+    )
     anchor: bool = field(
         default=True, metadata={"help": "where the shield did not intervene, fit the student's own action distribution"}
     )
@@ -221,7 +225,10 @@ def fit(model: PPO, labels: dict[str, np.ndarray], config: Config, round_index: 
     the expert's action is the acting student's own, and with ``anchor`` the target is that
     student's whole action distribution (``labels["student_probs"]``: the student distils itself
     there, so near-ties between actions of the same effect, e.g. LANE_LEFT and IDLE in the leftmost
-    lane, stay as they were) instead of its argmax. A random tenth of the labels is held out;
+    lane, stay as they were) instead of its argmax. With a positive ``intervention_share`` every
+    minibatch holds that share of interventions drawn with replacement (the interventions are ~1 %
+    of the labels: a minibatch of the shuffled labels holds two or three, too few to be fitted,
+    even with a large weight). A random tenth of the labels is held out;
     returns how often the fitted argmax agrees with the acting student where the shield did not
     intervene, and with the shield where it did, on the held-out and the fitted labels.
     """
@@ -241,10 +248,19 @@ def fit(model: PPO, labels: dict[str, np.ndarray], config: Config, round_index: 
     params = [*policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters()]
     optimizer = torch.optim.Adam(params, lr=config.learning_rate)
     train = np.flatnonzero(~held)
+    shield_train, other_train = train[labels["intervened"][train]], train[~labels["intervened"][train]]
+    drawn = round(config.intervention_share * config.batch_size) if len(shield_train) else 0
     for _ in range(config.epochs):
-        rng.shuffle(train)
-        for start in range(0, len(train), config.batch_size):
-            batch = torch.as_tensor(train[start : start + config.batch_size])
+        if drawn:  # each minibatch: batch_size - drawn other labels, in turn, and drawn interventions
+            rng.shuffle(other_train)
+            step = config.batch_size - drawn
+            batches = [np.concatenate([other_train[start : start + step], rng.choice(shield_train, drawn)])
+                       for start in range(0, len(other_train), step)]  # fmt: skip
+        else:
+            rng.shuffle(train)
+            batches = [train[start : start + config.batch_size] for start in range(0, len(train), config.batch_size)]
+        for indices in batches:
+            batch = torch.as_tensor(indices)
             log_probs = torch.log_softmax(policy.get_distribution(obs[batch]).distribution.logits, dim=1)
             loss = -(weights[batch] * (targets[batch] * log_probs).sum(1)).sum() / weights[batch].sum()
             optimizer.zero_grad()
