@@ -7,7 +7,10 @@ after an interruption and it continues from the last saved state (``resume/``).
     python examples/train_humanoid.py --run-dir runs/humanoid --total-timesteps 3000000
 
 To train a finished run longer, run it again with a larger ``--total-timesteps``: the recorded
-episodes' and checkpoints' θ progress is rescaled to the new length (``rescale_progress``).
+episodes' and checkpoints' θ progress is rescaled to the new length (``rescale_progress``). The
+learning-rate schedule is the command line's, not the run's: to go on from an annealed run give a
+small rate and ``--anneal-from`` at the old length (``--learning-rate 5e-5 --anneal-from 6000000``),
+or it restarts at 3e-4.
 
 ``--curriculum-beta β`` adds AVF-guided hardening (:class:`advgym.AVFCurriculumCallback`, as in
 ``train_hardened.py``): every ``--curriculum-refit-every`` steps the AVF is refitted on the episodes
