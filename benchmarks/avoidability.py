@@ -95,7 +95,7 @@ class SearchResult:
 
 
 # -- the search -----------------------------------------------------------------------------------
-def _target(highway: Any, name: str) -> tuple[int, float]:
+def action_target(highway: Any, name: str) -> tuple[int, float]:
     """The ego's (target lane, target speed) after meta-action ``name``, as ``MDPVehicle.act`` sets them."""
     ego = highway.vehicle
     lane, speed = ego.target_lane_index, float(ego.target_speed)
@@ -120,13 +120,13 @@ def distinct_actions(highway: Any, skip: Sequence[tuple[int, float]] = ()) -> It
     """
     tried = set(skip)
     for name in ORDER:
-        target = _target(highway, name)
+        target = action_target(highway, name)
         if target not in tried:
             tried.add(target)
             yield name, target
 
 
-def _step(highway: Any, action: int) -> Any:
+def step_copy(highway: Any, action: int) -> Any:
     """A copy of the highway-env env one policy step later (the dynamics of ``AbstractEnv.step``)."""
     child = copy.deepcopy(highway)
     child.time += 1 / child.config["policy_frequency"]
@@ -134,7 +134,7 @@ def _step(highway: Any, action: int) -> Any:
     return child
 
 
-def _safety_margin(highway: Any) -> float:
+def safety_margin(highway: Any) -> float:
     """Least time to collision [s] with a car in the ego's current or target lane, capped at ``MARGIN_CAP``."""
     ego = highway.vehicle
     lanes = {ego.lane_index[2], ego.target_lane_index[2]}
@@ -168,7 +168,7 @@ def search(highway: Any, steps: int, budget: int) -> SearchResult:
         for rank, (name, target) in enumerate(distinct_actions(node)):
             if nodes >= budget:
                 return SearchResult("undecided", None, nodes, time.perf_counter() - start, deepest)
-            child = _step(node, index[name])
+            child = step_copy(node, index[name])
             nodes += 1
             assert (int(child.vehicle.target_lane_index[2]), float(child.vehicle.target_speed)) == target
             if child._is_terminated():
@@ -177,7 +177,7 @@ def search(highway: Any, steps: int, budget: int) -> SearchResult:
             deepest = max(deepest, len(actions))
             if len(actions) == steps:
                 return SearchResult("avoidable", actions, nodes, time.perf_counter() - start, deepest)
-            children.append((-_safety_margin(child), rank, child, actions))
+            children.append((-safety_margin(child), rank, child, actions))
         children.sort(key=lambda c: (c[0], c[1]))
         stack.extend((child, actions) for _, _, child, actions in reversed(children))
     return SearchResult("unavoidable", None, nodes, time.perf_counter() - start, deepest)
@@ -234,8 +234,8 @@ def point_of_no_return(env: gym.Env, x: np.ndarray, seed: int, actions: Sequence
         lo, hi = (mid, hi) if result.verdict == "avoidable" else (lo, mid)
     highway, _, _ = replay(env, x, seed, actions[:lo])
     names, index = highway.action_type.actions, highway.action_type.actions_indexes
-    targets = {name: _target(highway, name) for name in ORDER}  # now: the searches below reset the env
-    chosen = _target(highway, names[int(actions[lo])])
+    targets = {name: action_target(highway, name) for name in ORDER}  # now: the searches below reset the env
+    chosen = action_target(highway, names[int(actions[lo])])
     fatal = next(name for name in ORDER if targets[name] == chosen)  # by effect: LANE_LEFT in lane 0 is IDLE
     alternatives = [name for name, _ in distinct_actions(highway, skip=[chosen])]  # before the searches reset it
     escapes = []

@@ -6,7 +6,7 @@ takes the student's greedy action a0; if some sequence of meta-actions after a0 
 collision-free for ``horizon`` steps in all, the expert's action is a0 (no intervention), else it
 is the escaping action the look-ahead rates best (collision-free for the horizon, then the longest
 survival, then the largest safety margin; ``benchmarks/avoidability.py``'s ``search`` and
-``_safety_margin``). Each round plays the current student on scenes of a training mixture
+``safety_margin``). Each round plays the current student on scenes of a training mixture
 (``hard_fraction``), a ``shield_fraction`` of the episodes driven by the shielded student (DAgger's
 mixing), records (observation, expert action) at every step, and fits the student's policy network
 (the value network is kept) by cross-entropy on the aggregate of all rounds' labels.
@@ -48,7 +48,7 @@ from advgym.theta import THETA_NAMES, theta_vector
 from advgym.versions import versions
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
-from avoidability import _safety_margin, _step, _target, distinct_actions, search
+from avoidability import action_target, distinct_actions, safety_margin, search, step_copy
 
 ENV_ID = "advgym/Highway-v0"
 
@@ -107,7 +107,7 @@ def survives(highway: Any, steps: int, budget: list[int]) -> bool:
         if budget[0] <= 0:
             return False
         budget[0] -= 1
-        child = _step(highway, index[name])
+        child = step_copy(highway, index[name])
         if not child._is_terminated() and survives(child, steps - 1, budget):
             return True
     return False
@@ -124,19 +124,19 @@ def expert_action(
     lanes) below it and another action that survives the horizon leaves a larger one.
     """
     steps = min(horizon, remaining)
-    child = _step(highway, a0)
+    child = step_copy(highway, a0)
     safe = not child._is_terminated() and survives(child, steps - 1, [budget])
-    margin = _safety_margin(child) if safe else -np.inf
+    margin = safety_margin(child) if safe else -np.inf
     if safe and margin >= margin_trigger:
         return a0, False
     names, index = highway.action_type.actions, highway.action_type.actions_indexes
     best, best_score = a0, (True, steps - 1, margin) if safe else (False, -1, -np.inf)
-    for name, _ in distinct_actions(highway, skip=[_target(highway, names[a0])]):
-        child = _step(highway, index[name])
+    for name, _ in distinct_actions(highway, skip=[action_target(highway, names[a0])]):
+        child = step_copy(highway, index[name])
         if child._is_terminated():
             continue
         result = search(child, steps - 1, budget)
-        score = (result.verdict == "avoidable", result.deepest, _safety_margin(child))
+        score = (result.verdict == "avoidable", result.deepest, safety_margin(child))
         if score > best_score:
             best, best_score = index[name], score
     return int(best), best != a0 or not safe
