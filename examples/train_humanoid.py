@@ -14,8 +14,9 @@ or it restarts at 3e-4.
 
 ``--curriculum-beta β`` adds AVF-guided hardening (:class:`advgym.AVFCurriculumCallback`, as in
 ``train_hardened.py``): every ``--curriculum-refit-every`` steps the AVF is refitted on the episodes
-recorded so far and a fraction β of the next episodes start from q ∝ f·P_X; ``dataset/`` records the
-source of each x and ``curriculum/refits.json`` each refit. β = 0 (the default) is plain P_X training.
+recorded so far and a fraction β of the next episodes start from q ∝ f^α·P_X (α:
+``--curriculum-alpha``, default 1); ``dataset/`` records the source of each x and
+``curriculum/refits.json`` each refit. β = 0 (the default) is plain P_X training.
 
 The recipe (45-dim observation, VecNormalize, PPO [256, 256] tanh, log_std_init -1) is the one that
 learned to stand on this kind of machine (see ECOSYSTEM-NOTES); ≈ 1,000–1,500 steps/s on one core.
@@ -72,6 +73,9 @@ class Config:
     )
     curriculum_refit_every: int = field(
         default=250_000, metadata={"help": "with --curriculum-beta: timesteps between AVF refits"}
+    )
+    curriculum_alpha: float = field(
+        default=1.0, metadata={"help": "with --curriculum-beta: exponent of the proposal q ∝ f^alpha·P_X"}
     )
 
 
@@ -213,6 +217,7 @@ def main(config: Config) -> None:
         recorder = AVFCurriculumCallback(
             data_callback,
             beta=config.curriculum_beta,
+            alpha=config.curriculum_alpha,
             refit_every=config.curriculum_refit_every,
             seed=config.seed,
             verbose=1,
