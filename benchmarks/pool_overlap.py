@@ -2,11 +2,11 @@
 
 Outcome pools of one domain built with the same pool seed hold the same x (and episode seeds) at
 the same index, so their outcomes can be compared x by x. Per P_X component (``strata.components``)
-this reports each agent's failures, the x that every agent fails, and the x that some agent
-survives. An x some agent survives is avoidable (a policy that survives it exists, and its episode
-is in the pool), so "survived by some" is a lower bound on the avoidable share of the component and
-"failed by all" an upper bound on the unavoidable share; more, and more different, agents tighten
-both. Where an agent's failures are survived by another agent, the failure is the agent's own.
+this reports each agent's failures, the x that some agent fails and how many of them another agent
+survives, and the x that every agent fails. An x some agent survives is avoidable (a policy that
+survives it exists, and its episode is in the pool), so the rate of x failed by all is an upper
+bound on the component's unavoidable failure rate; more, and more different, agents tighten it.
+Where an agent's failures are survived by another agent, the failure is the agent's own.
 
     python benchmarks/pool_overlap.py --domain humanoid \\
         --agent s0-ckpt1250k --agent s0-ckpt3000k --agent s0-final --agent evalpx_s0-final
@@ -17,6 +17,7 @@ Writes ``benchmarks/results/pool_overlap_<domain>.{md,json}``.
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 from pathlib import Path
 from typing import Any
@@ -35,9 +36,7 @@ from advgym.estimates import clopper_pearson
 def aligned(pools: dict[str, OutcomePool]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """The pool indices every pool holds, and each pool's row of each; refuses pools whose x differ there."""
     names = list(pools)
-    common = pools[names[0]].index
-    for pool in pools.values():
-        common = np.intersect1d(common, pool.index)
+    common = functools.reduce(np.intersect1d, [pool.index for pool in pools.values()])
     if len(common) == 0:
         raise ValueError(f"pools {names} share no entries (built with different seeds?)")
     rows = {}
@@ -101,11 +100,11 @@ def markdown(result: dict[str, Any]) -> str:
     for row in result["components"]:
         low, high = row["unavoidable_upper_bound_ci"]
         cells = [f"{row['agents'][a]['failures']} ({row['agents'][a]['survived_by_another']})" for a in agents]
-        some, every = row["failed_by_some"], row["failed_by_all"]
+        some, survived = row["failed_by_some"], row["failures_survived_by_another"]
         lines.append(
             f"| {row['component']} | {row['entries']:,} | " + " | ".join(cells) + f" | {some} | "
-            f"{some - every} ({(some - every) / max(some, 1):.0%}) | "
-            f"{every}: {row['unavoidable_upper_bound']:.2e} [{low:.2e}, {high:.2e}] |"
+            f"{survived} ({survived / max(some, 1):.0%}) | "
+            f"{row['failed_by_all']}: {row['unavoidable_upper_bound']:.2e} [{low:.2e}, {high:.2e}] |"
         )
     lines += [
         "",
