@@ -69,7 +69,7 @@ class Config:
     )
     curriculum_beta: float = field(
         default=0.0,
-        metadata={"help": "AVF-guided hardening: fraction of episodes started from q ∝ f·P_X (0: plain P_X)"},
+        metadata={"help": "AVF-guided hardening: fraction of episodes started from q ∝ f^alpha·P_X (0: plain P_X)"},
     )
     curriculum_refit_every: int = field(
         default=250_000, metadata={"help": "with --curriculum-beta: timesteps between AVF refits"}
