@@ -418,6 +418,13 @@ class RolloutEngine:
                 raise ValueError(f"initial_conditions[{i}]: {e}") from None
         return [(i, xs[i], int(seed_array[i])) for i in range(len(xs))]
 
+    def _worker_died(self, chunk: list[Task]) -> WorkerError:
+        """Close the broken backend; the one-line error for the episodes of ``chunk``."""
+        how, hint = getattr(self._backend, "death", lambda: ("", ""))()
+        self._backend.close()
+        reason = f"a rollout worker process died ({how})" if how else "a rollout worker process died"
+        return WorkerError(reason, (chunk[0][0], chunk[-1][0]), f"on {self.env_name}", hint)
+
     def run(
         self, initial_conditions: Sequence[Any] | np.ndarray, seeds: Iterable[int] | np.ndarray
     ) -> Iterator[EpisodeOutcome]:
@@ -439,17 +446,17 @@ class RolloutEngine:
         bar = tqdm(total=len(tasks), disable=not self.progress, desc=f"episodes ({self.env_name})", unit="ep")
         try:
             while chunks or in_flight:
-                while chunks and len(in_flight) < self._backend.max_in_flight:
-                    chunk = chunks.popleft()
-                    in_flight.append((chunk, self._backend.submit(chunk)))
+                try:
+                    while chunks and len(in_flight) < self._backend.max_in_flight:
+                        chunk = chunks.popleft()
+                        in_flight.append((chunk, self._backend.submit(chunk)))
+                except BrokenProcessPool as e:  # the pool broke before this submit: an earlier chunk's worker died
+                    raise self._worker_died(in_flight[0][0] if in_flight else chunk) from e
                 chunk, future = in_flight.popleft()
                 try:
                     outcomes = future.result()
                 except BrokenProcessPool as e:
-                    how, hint = getattr(self._backend, "death", lambda: ("", ""))()
-                    self._backend.close()
-                    reason = f"a rollout worker process died ({how})" if how else "a rollout worker process died"
-                    raise WorkerError(reason, (chunk[0][0], chunk[-1][0]), f"on {self.env_name}", hint) from e
+                    raise self._worker_died(chunk) from e
                 for outcome in outcomes:
                     failures += outcome.failure
                     bar.update(1)
