@@ -121,7 +121,7 @@ def _add_action_mode(parser: argparse.ArgumentParser) -> None:
 def evaluate_parser() -> argparse.ArgumentParser:
     """Build the ``advgym-evaluate`` argument parser."""
     from advgym.continuation import DEFAULT_CONTINUATION_EPISODES, NOISE_LEVELS
-    from advgym.evaluation import DEFAULT_EPISODES, FALLBACK_EPISODES, MODES
+    from advgym.evaluation import DEFAULT_EPISODES, ESTIMATORS, FALLBACK_EPISODES, MODES
 
     budgets = ", ".join(f"{k.split('/')[-1]} {v}" for k, v in DEFAULT_EPISODES.items())
     p = _Parser(
@@ -162,8 +162,16 @@ def evaluate_parser() -> argparse.ArgumentParser:
     target.add_argument("--certify-below", type=_threshold, metavar="P0",
                         help="estimate until a 95%% confidence sequence decides p < P0 (exit 0) or p > P0 (exit 4); "
                         "--episodes is the cap (exit 5: undecided)")  # fmt: skip
-    p.add_argument("--alpha", type=_positive_float, default=0.5, metavar="A",
-                   help="exponent of the AVF estimator's proposal q ∝ f^alpha p_X (default: 0.5)")  # fmt: skip
+    p.add_argument("--estimator", choices=tuple(ESTIMATORS), default="avf",
+                   help="risk estimator: avf, importance sampling from q ∝ f^alpha p_X (default); adaptive, the "
+                   "same stratified by the env's P_X components (sample_components) in two stages, the second's "
+                   "allocation and alpha from the first's outcomes (advgym.stratified.AdaptiveAVFEstimator, "
+                   "reported as avf-adaptive; needs an env with components; not with --precision, --certify-below "
+                   "or --mode search/select)")  # fmt: skip
+    p.add_argument("--alpha", type=_positive_float, metavar="A",
+                   help="exponent of the AVF estimator's proposal q ∝ f^alpha p_X (default: 0.5; with --estimator "
+                   "adaptive: 1/2 in its first stage, then chosen per component; A fixes it in every "
+                   "stage)")  # fmt: skip
     p.add_argument("--workers", type=_positive_int, metavar="N",
                    help="rollout worker processes (default: one per CPU core; "
                    "with --backend ray, one per CPU of the cluster)")  # fmt: skip
@@ -172,7 +180,10 @@ def evaluate_parser() -> argparse.ArgumentParser:
     )
     _add_action_mode(p)
     p.add_argument(
-        "--out", metavar="DIR", help="output directory (default: advgym-out/<run>-<policy>-<mode>-seed<seed>)"
+        "--out",
+        metavar="DIR",
+        help="output directory (default: advgym-out/<run>-<policy>-<mode>-seed<seed>; "
+        "with --estimator adaptive, <mode>-adaptive)",
     )
     p.add_argument("--compare-vmc", action="store_true", help="also run vanilla Monte Carlo on the same budget")
     p.add_argument(
@@ -277,16 +288,19 @@ def _evaluate(argv: list[str]) -> int:
     from advgym.rollout import WorkerError
 
     inputs = resolve_inputs(args.policy, env=args.env, env_config=args.env_config, data=args.data, avf=args.avf)
-    out = Path(args.out) if args.out else default_out_dir(inputs, args.mode, args.seed)
+    out = Path(args.out) if args.out else default_out_dir(inputs, args.mode, args.seed, args.estimator)
     command = command_line(EVALUATE, argv)
-    print(f"{EVALUATE}: {inputs.policy} on {inputs.env_id}, mode {args.mode}, seed {args.seed}; output in {out}")
+    estimator = "" if args.estimator == "avf" else f", estimator {args.estimator}"
+    print(f"{EVALUATE}: {inputs.policy} on {inputs.env_id}, mode {args.mode}{estimator}, seed {args.seed}; "
+          f"output in {out}")  # fmt: skip
     try:
         with output_lock(out):  # one writer per output directory, from the first episode to the report
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", UserWarning)  # SB3/Gymnasium chatter about spaces and seeding
                 settings = EvaluationSettings(
-                    mode=args.mode, episodes=args.episodes, alpha=args.alpha, arch=args.arch, workers=args.workers,
-                    seed=args.seed, deterministic=args.deterministic, compare_vmc=args.compare_vmc,
+                    mode=args.mode, episodes=args.episodes, alpha=args.alpha, estimator=args.estimator,
+                    arch=args.arch, workers=args.workers, seed=args.seed, deterministic=args.deterministic,
+                    compare_vmc=args.compare_vmc,
                     device=args.device, backend=args.backend, continuation_episodes=args.continuation_episodes,
                     precision=args.precision, certify_below=args.certify_below,
                 )  # fmt: skip

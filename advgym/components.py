@@ -32,6 +32,7 @@ import numpy as np
 
 from advgym.estimates import vmc_estimate
 from advgym.estimators import ProposalPlan
+from advgym.stratified import StagedPlan
 
 if TYPE_CHECKING:
     from advgym.evaluation import Evaluation
@@ -55,7 +56,7 @@ def component_table(
     labels: np.ndarray,
     failure: np.ndarray,
     shares: dict[str, float],
-    plan: ProposalPlan | None = None,
+    plan: ProposalPlan | StagedPlan | None = None,
     confidence: float = 0.95,
 ) -> list[dict[str, Any]]:
     """Per component: episodes, failures, p_c with its interval, the rate p_c / π_c and the share of p̂.
@@ -65,8 +66,8 @@ def component_table(
         failure: C of each episode.
         shares: π_c of every component (:func:`component_shares`); components seen only in
             ``labels`` get share None.
-        plan: The AVF estimator's plan the episodes ran (its first ``len(failure)`` proposals), for
-            importance sampling; None: the episodes are VMC's (x ~ P_X).
+        plan: The AVF estimator's plan the episodes ran (its first ``len(failure)`` proposals), or the
+            adaptive estimator's stages, for importance sampling; None: the episodes are VMC's (x ~ P_X).
         confidence: Interval level.
 
     """

@@ -127,6 +127,11 @@ class ProposalPlan:
     normalizer_min_acceptance: float | None = None
     """The smallest h among the normaliser draws (the certified bound's range is 1 / this)."""
 
+    @property
+    def weights(self) -> np.ndarray:
+        """Each planned episode's importance weight w_t = Ẑ / h(x_t), so that p̂ = mean(w_t C_t)."""
+        return self.normalizer / self.acceptance
+
     def estimate(self, failure: np.ndarray, confidence: float = 0.95) -> Estimate:
         """:func:`importance_sampling_estimate` from the outcomes C_t of the first ``len(failure)`` planned episodes.
 

@@ -4,8 +4,9 @@
 :class:`~advgym.AVFDataCallback`) says about a policy file: the env id and wrapper configuration,
 the training data, and, for a checkpoint listed in ``checkpoints/index.json``, its θ. :func:`evaluate`
 then runs, through one resumable engine (:mod:`advgym.episode_log`), the failure search (AVF adversary,
-prioritized replay, and VMC with ``compare_vmc``), the risk estimation (AVF estimator, and VMC
-with ``compare_vmc``) or the ranking of the run's checkpoints, and returns an :class:`Evaluation`
+prioritized replay, and VMC with ``compare_vmc``), the risk estimation (the AVF estimator or, with
+``estimator="adaptive"``, the stratified, staged one of :mod:`advgym.stratified`; and VMC with
+``compare_vmc``) or the ranking of the run's checkpoints, and returns an :class:`Evaluation`
 that :mod:`advgym.report` writes out. Without training data or a given AVF it first makes
 continuation data from the policy itself (:mod:`advgym.continuation`), whose episodes count in the
 evaluation's cost; an AVF that fails the quality gate (:mod:`advgym.avf_quality`) gets a
@@ -22,12 +23,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -55,6 +57,7 @@ from advgym.rollout import EpisodeOutcome, RolloutEngine
 from advgym.rundir import EvaluationInputs, default_out_dir, find_run_dir, resolve_inputs
 from advgym.sampling import check_initial_condition_names
 from advgym.selection import SelectionResult, checkpoints_from_index, fresh_seed, rank
+from advgym.stratified import AdaptiveAVFEstimator, StagedPlan, has_components
 from advgym.zoo import load_zoo_normalizer
 
 __all__ = [
@@ -68,6 +71,8 @@ __all__ = [
 ]
 
 MODES = ("search", "estimate", "both", "select")
+ESTIMATORS = {"avf": AVFEstimator.name, "adaptive": AdaptiveAVFEstimator.name}
+"""The risk estimators ``estimator`` names, and the name each estimate is reported under."""
 #: Default episode budget per method (each adversary's search, each estimator), by env id: what a
 #: 2-core laptop runs in a couple of minutes. Other envs get :data:`FALLBACK_EPISODES`.
 DEFAULT_EPISODES = {"advgym/CartPole-v0": 500, "advgym/Highway-v0": 200, "advgym/HumanoidStand-v0": 300}
@@ -86,8 +91,12 @@ class EvaluationSettings:
     """``"search"``, ``"estimate"``, ``"both"`` or ``"select"`` (rank the run's checkpoints)."""
     episodes: int | None = None
     """Episode budget per method (default: :data:`DEFAULT_EPISODES` for the env)."""
-    alpha: float = 0.5
-    """The AVF estimator's exponent α."""
+    alpha: float | str | None = None
+    """The AVF estimator's exponent α; ``"pilot"`` (adaptive only): ½ in the first stage, then chosen per component
+    from the stages before; None: the estimator's default (0.5 for ``"avf"``, ``"pilot"`` for ``"adaptive"``)."""
+    estimator: str = "avf"
+    """The risk estimator: ``"avf"`` (:class:`~advgym.estimators.AVFEstimator`) or ``"adaptive"``
+    (:class:`~advgym.stratified.AdaptiveAVFEstimator`: stratified by P_X's components, in two stages)."""
     arch: str = "mlp"
     """AVF architecture to fit (``"mlp"`` or ``"dnd"``) when no AVF is given."""
     workers: int | None = None
@@ -118,7 +127,14 @@ class EvaluationSettings:
             raise ValueError(f"episodes must be a positive integer, got {self.episodes!r}")
         if not isinstance(self.seed, (int, np.integer)) or isinstance(self.seed, bool) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
-        if not 0 < self.alpha < float("inf"):
+        if self.estimator not in ESTIMATORS:
+            raise ValueError(f"unknown estimator {self.estimator!r}; use one of {', '.join(ESTIMATORS)}")
+        if self.alpha is None:  # the estimator's own default
+            object.__setattr__(self, "alpha", "pilot" if self.estimator == "adaptive" else 0.5)
+        if self.alpha == "pilot":
+            if self.estimator != "adaptive":
+                raise ValueError("alpha 'pilot' (chosen from the first stage) needs estimator adaptive")
+        elif not isinstance(self.alpha, (int, float)) or isinstance(self.alpha, bool) or not 0 < self.alpha < math.inf:
             raise ValueError(
                 f"alpha must be a finite positive number (0.5 is variance-optimal for an exact AVF), got {self.alpha!r}"
             )
@@ -132,6 +148,14 @@ class EvaluationSettings:
             if self.mode not in ("estimate", "both"):
                 raise ValueError(f"precision and certify_below stop the risk estimation; use mode estimate or both, "
                                  f"not {self.mode}")  # fmt: skip
+        if self.estimator == "adaptive":
+            if self.mode not in ("estimate", "both"):
+                raise ValueError(f"estimator adaptive runs the risk estimation; use mode estimate or both, "
+                                 f"not {self.mode}")  # fmt: skip
+            if self.precision is not None or self.certify_below is not None:
+                raise ValueError("precision and certify_below run the plain AVF estimator's confidence sequence, and "
+                                 "estimator adaptive is a fixed-budget design (its stages and allocation are fixed "
+                                 "by episodes); drop them or use estimator avf")  # fmt: skip
 
     def budget(self, env_id: str) -> int:
         """The episode budget per method for ``env_id``."""
@@ -155,8 +179,9 @@ class Evaluation:
     dataset_info: dict[str, Any] = field(default_factory=dict)
     search: dict[str, SearchResult] = field(default_factory=dict)
     estimates: dict[str, Estimate] = field(default_factory=dict)
-    plans: dict[str, ProposalPlan] = field(default_factory=dict)
-    """The AVF estimator's proposal plan per estimate (acceptance of each episode), for running estimates."""
+    plans: dict[str, ProposalPlan | StagedPlan] = field(default_factory=dict)
+    """The AVF estimator's proposal plan per estimate (acceptance of each episode), for running estimates; for the
+    adaptive estimator, the stages it ran (:class:`~advgym.stratified.StagedPlan`)."""
     selection: list[SelectionResult] = field(default_factory=list)
     selection_vmc: dict[str, Estimate] = field(default_factory=dict)
     records: dict[str, list[EpisodeOutcome]] = field(default_factory=dict)
@@ -277,6 +302,11 @@ def _evaluate(inputs: EvaluationInputs, out: Path, settings: EvaluationSettings,
     policy = load_policy(inputs.policy, deterministic=settings.deterministic, device=settings.device,
                          obs_norm=normalizer)  # fmt: skip
     policy.check_spaces(env)  # before any fitting: a mismatch is the user's first thing to hear
+    if settings.estimator == "adaptive" and not has_components(wrapper):
+        raise ValueError(
+            f"--estimator adaptive stratifies by the components of P_X (the wrapper's sample_components), and "
+            f"{inputs.env_id} with {inputs.env_config} names none; use --estimator avf"
+        )
     # What the episodes depend on about the policy: its file, and rl-zoo3's observation statistics.
     identity = file_sha256(inputs.policy)
     if vecnormalize is not None:
@@ -296,6 +326,8 @@ def _evaluate(inputs: EvaluationInputs, out: Path, settings: EvaluationSettings,
         dataset = FailureDataset.load(data_dir)
         check_initial_condition_names(dataset.initial_condition_names, names, f"the dataset {data_dir}")
     recorded = {**dataclasses.asdict(settings), "episodes": episodes}
+    if settings.estimator == "avf":
+        del recorded["estimator"]  # recorded when chosen: the default's report.json reads as before the option
     result = Evaluation(
         inputs, recorded, out, algorithm, file_sha256(inputs.policy), names, wrapper.sample_initial_conditions
     )
@@ -380,14 +412,17 @@ def _estimate_with(
     When the AVF failed the quality gate the estimator runs with the paper's safeguard (Section
     4.4): half the episodes on VMC first (phase ``<name>/safeguard-vmc``), whose estimate is the one
     reported if it saw enough failures. Returns (the reported estimate, VMC's with ``compare_vmc``,
-    the safeguard's VMC half).
+    the safeguard's VMC half). With ``estimator="adaptive"`` the estimate is :func:`_estimate_adaptive`'s,
+    with a target (``precision`` or ``certify_below``) :func:`_estimate_anytime`'s.
     """
+    if settings.estimator == "adaptive":
+        return _estimate_adaptive(result, cached, name, theta, episodes, settings)
     if settings.precision is not None or settings.certify_below is not None:
         return _estimate_anytime(result, cached, name, theta, episodes, settings)
     wrapper = get_initial_condition_wrapper(cached.env)
     t = time.perf_counter()
     protect = bool(result.avf_quality.get("protect"))
-    estimator = AVFEstimator(result.avf, alpha=settings.alpha, safeguard=protect)
+    estimator = AVFEstimator(result.avf, alpha=cast(float, settings.alpha), safeguard=protect)
     n_guard = episodes // 2 if protect else 0
     plan = estimator.plan(wrapper.sample_initial_conditions, estimator.scorer(theta), episodes - n_guard,
                           settings.seed)  # fmt: skip
@@ -408,14 +443,49 @@ def _estimate_with(
     elif n_guard and record.method == VMCEstimator.name:  # the VMC half saw enough failures and is reported
         guard = record.estimate
     result.timings[f"{name}/avf_s"] = time.perf_counter() - t
-    vmc = None
-    if settings.compare_vmc:
-        t = time.perf_counter()
-        with cached.phase(f"{name}/vmc", episodes, running_vmc):
-            vmc = VMCEstimator().run(wrapper.sample_initial_conditions, cached.run, episodes=episodes,
-                                     seed=settings.seed).estimate  # fmt: skip
-        result.timings[f"{name}/vmc_s"] = time.perf_counter() - t
-    return record.estimate, vmc, guard
+    return record.estimate, _vmc_beside(result, cached, name, episodes, settings), guard
+
+
+def _vmc_beside(
+    result: Evaluation, cached: CachedEngine, name: str, episodes: int, settings: EvaluationSettings
+) -> Estimate | None:
+    """VMC's estimate on the same budget (phase ``<name>/vmc``) with ``compare_vmc``, else None."""
+    if not settings.compare_vmc:
+        return None
+    t = time.perf_counter()
+    with cached.phase(f"{name}/vmc", episodes, running_vmc):
+        vmc = VMCEstimator().run(get_initial_condition_wrapper(cached.env).sample_initial_conditions, cached.run,
+                                 episodes=episodes, seed=settings.seed).estimate  # fmt: skip
+    result.timings[f"{name}/vmc_s"] = time.perf_counter() - t
+    return vmc
+
+
+def _estimate_adaptive(
+    result: Evaluation, cached: CachedEngine, name: str, theta: Any, episodes: int, settings: EvaluationSettings
+) -> tuple[Estimate, Estimate | None, None]:
+    """The stratified, staged AVF estimate (phase ``<name>/avf-adaptive``), and VMC's with ``compare_vmc``.
+
+    :class:`~advgym.stratified.AdaptiveAVFEstimator` with its defaults (two stages; α from the first unless
+    ``settings.alpha`` fixes it), stratified by the components of the env's P_X; its stages run in turn in
+    the one phase. Stage k's proposals depend on the outcomes of the stages before it, which a rerun reads
+    from the log, so an interrupted run resumes with the same proposals and the same result. No safeguard,
+    as for the anytime estimate: the estimate is unbiased and its certified bound holds for any AVF; what
+    a poor AVF costs is variance, and the estimate's warnings say so.
+    """
+    wrapper = get_initial_condition_wrapper(cached.env)
+    t = time.perf_counter()
+    estimator = AdaptiveAVFEstimator(result.avf, alpha=cast("float | str", settings.alpha))
+    with cached.phase(f"{name}/{estimator.name}", episodes):
+        record = estimator.run(wrapper.sample_initial_conditions, cached.run, episodes=episodes, seed=settings.seed,
+                               theta=theta, sample_components=wrapper.sample_components)  # fmt: skip
+    result.plans[name] = StagedPlan(record.stages, estimator.describe())
+    if result.avf_quality.get("protect"):
+        record.estimate.warnings.append("the AVF failed the quality gate and the adaptive estimator has no safeguard: "
+                                        "its estimate stays unbiased and certified_high holds for any AVF, but a poor "
+                                        "AVF can make it noisier than VMC; --estimator avf spends half the episodes "
+                                        "on VMC instead")  # fmt: skip
+    result.timings[f"{name}/{estimator.name}_s"] = time.perf_counter() - t
+    return record.estimate, _vmc_beside(result, cached, name, episodes, settings), None
 
 
 def _estimate_anytime(
@@ -431,7 +501,7 @@ def _estimate_anytime(
     sample = get_initial_condition_wrapper(cached.env).sample_initial_conditions
     precision, certify_below = settings.precision, settings.certify_below
     t = time.perf_counter()
-    estimator = AVFEstimator(result.avf, alpha=settings.alpha)
+    estimator = AVFEstimator(result.avf, alpha=cast(float, settings.alpha))
     plan = anytime_plan(estimator, sample, estimator.scorer(theta), episodes, settings.seed)
     result.plans[name] = plan
     with cached.phase(f"{name}/avf", episodes, running_avf(plan, estimator.confidence)):
@@ -453,9 +523,10 @@ def _estimate_anytime(
 
 def _estimate(result: Evaluation, cached: CachedEngine, episodes: int, settings: EvaluationSettings) -> None:
     reported, vmc, guard = _estimate_with(result, cached, "estimate", result.inputs.theta, episodes, settings)
-    result.plans["avf"] = result.plans.pop("estimate")
+    name = ESTIMATORS[settings.estimator]
+    result.plans[name] = result.plans.pop("estimate")
     if reported is not guard:
-        result.estimates["avf"] = reported
+        result.estimates[name] = reported
     if guard is not None:
         result.estimates["safeguard-vmc"] = guard
         result.avf_quality["estimate"] = {"safeguard": True, "reported": "avf" if reported is not guard else

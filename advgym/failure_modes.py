@@ -316,8 +316,8 @@ def find_failure_modes(
 
 
 def _headline_estimate(result: Evaluation) -> str | None:
-    """The name of the reported estimate: the AVF's, else the safeguard's VMC, else VMC's."""
-    for name in ("avf", "safeguard-vmc", "vmc"):
+    """The name of the reported estimate: the AVF's (plain or adaptive), else the safeguard's VMC, else VMC's."""
+    for name in ("avf", "avf-adaptive", "safeguard-vmc", "vmc"):
         if name in result.estimates:
             return name
     return None
@@ -339,13 +339,14 @@ def evaluation_failure_modes(result: Evaluation, wrapper: Any) -> FailureModes:
     for phase, outcomes in result.records.items():
         if phase.startswith("select/"):
             continue
-        plan = result.plans.get(phase.removeprefix("estimate/")) if phase == "estimate/avf" else None
+        plan = result.plans.get(phase.removeprefix("estimate/")) if phase.startswith("estimate/") else None
+        plan_weights = None if plan is None else plan.weights
         for t, o in enumerate(outcomes):
             if not o.failure:
                 continue
             weight = 0.0
             if headline is not None and phase == f"estimate/{headline}":
-                weight = float(plan.normalizer / plan.acceptance[t]) if plan is not None else 1.0
+                weight = float(plan_weights[t]) if plan_weights is not None else 1.0
             x = np.asarray(o.initial_condition, dtype=np.float64)
             key = (x.tobytes(), int(o.seed))
             if key in seen:

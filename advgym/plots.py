@@ -19,23 +19,29 @@ from matplotlib.figure import Figure
 
 from advgym.estimators import ProposalPlan, vmc_estimate
 from advgym.evaluation import Evaluation
+from advgym.stratified import StagedPlan
 
-COLORS = {"avf": "tab:blue", "vmc": "tab:orange"}
+COLORS = {"avf": "tab:blue", "avf-adaptive": "tab:green", "vmc": "tab:orange"}
 _SCORE_STREAM = 41  # P_X draws for the score histogram: np.random.default_rng([seed, _SCORE_STREAM])
 
 
 def running_curve(
-    failure: np.ndarray, plan: ProposalPlan | None = None, points: int = 60, confidence: float = 0.95
+    failure: np.ndarray, plan: ProposalPlan | StagedPlan | None = None, points: int = 60, confidence: float = 0.95
 ) -> dict[str, list]:
     """Return the estimate and interval after the first t episodes, for ~``points`` log-spaced t up to all.
 
     With ``plan`` (an AVF estimator's :class:`~advgym.estimators.ProposalPlan`) the importance-sampling
-    estimate from the plan's acceptance values, else VMC's. The last point is the final estimate.
+    estimate from the plan's acceptance values, else VMC's. The last point is the final estimate. The
+    adaptive estimator's :class:`~advgym.stratified.StagedPlan` has an estimate only at the end of
+    each stage, so its curve has one point per stage.
     """
     c = np.asarray(failure, dtype=bool)
     if len(c) == 0:
         return {"episodes": [], "p": [], "ci_low": [], "ci_high": []}
-    ts = np.unique(np.geomspace(1, len(c), num=min(points, len(c))).round().astype(int))
+    if isinstance(plan, StagedPlan):
+        ts = np.array([t for t in plan.stage_ends if t <= len(c)], dtype=int)
+    else:
+        ts = np.unique(np.geomspace(1, len(c), num=min(points, len(c))).round().astype(int))
     curve: dict[str, list] = {"episodes": [], "p": [], "ci_low": [], "ci_high": []}
     for t in ts:
         est = plan.estimate(c[:t], confidence) if plan is not None else vmc_estimate(c[:t], confidence)
@@ -78,7 +84,9 @@ def plot_estimates(result: Evaluation, path: Path) -> str | None:
         if log_scale:
             p, low = np.where(p > 0, p, np.nan), np.maximum(low, floor)
         color = COLORS.get(name, None)
-        ax.plot(t, p, color=color, label=f"{name}: p = {est.p:.3g} [{est.ci_low:.3g}, {est.ci_high:.3g}]")
+        marker = "o" if isinstance(result.plans.get(name), StagedPlan) else None  # one point per stage
+        ax.plot(t, p, color=color, marker=marker,
+                label=f"{name}: p = {est.p:.3g} [{est.ci_low:.3g}, {est.ci_high:.3g}]")  # fmt: skip
         ax.fill_between(t, low, high, color=color, alpha=0.2, linewidth=0)
     ax.set_xscale("log")
     if log_scale:

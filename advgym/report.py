@@ -25,6 +25,7 @@ from advgym.plots import running_curve, write_plots
 from advgym.replay import replay_command
 from advgym.risk_curve import risk_line, write_risk_over_training
 from advgym.rollout import EpisodeOutcome
+from advgym.stratified import StagedPlan
 from advgym.theta import THETA_NAMES, theta_column
 from advgym.versions import versions
 
@@ -140,9 +141,12 @@ def report_dict(result: Evaluation, command: str = "", files: dict[str, str] | N
         report["search"][name] = entry
     for name, est in result.estimates.items():
         outcomes = result.records.get(f"estimate/{name}", [])
-        curve = running_curve(np.array([o.failure for o in outcomes], dtype=bool), result.plans.get(name),
+        plan = result.plans.get(name)
+        curve = running_curve(np.array([o.failure for o in outcomes], dtype=bool), plan,
                               confidence=est.confidence)  # fmt: skip
         report["estimates"][name] = {**est.to_dict(), "running": curve}
+        if isinstance(plan, StagedPlan):  # the adaptive estimator: its stages and their allocation
+            report["estimates"][name]["design"] = plan.to_dict()
     for ranked in result.selection:
         name = Path(ranked.policy).name.removesuffix(".zip")
         item = ranked.to_dict()
@@ -203,6 +207,18 @@ def tables(result: Evaluation, markdown: bool) -> list[str]:
             if e.anytime is not None:  # an anytime-valid run: why it stopped, and what its bounds rest on
                 lines.append(f"{bullet}{name} (anytime-valid): {e.anytime.message}; valid for {e.anytime.valid_for}")
                 lines += [f"{bullet}{name} (anytime-valid): {note}" for note in e.anytime.notes]
+        for name, plan in result.plans.items():
+            if isinstance(plan, StagedPlan) and name in result.estimates:
+                lines += _title(f"{name}: stages and allocation over P_X's components", markdown)
+                rows = []
+                for k, stage in enumerate(plan.stages, start=1):  # the stage's columns on its first row only
+                    first = [str(k), f"{stage.weight:.3g}", f"{stage.estimate.p:.4g} {_ci(stage.estimate)}"]
+                    for j, c in enumerate(stage.cells):
+                        rows.append([*(first if j == 0 else ["", "", ""]), c.component, f"{c.alpha:g}",
+                                     str(c.episodes), str(int(c.failure.sum()))])  # fmt: skip
+                lines += table(["stage", "weight n_k/T", f"stage's p ({conf}% CI)", "component", "alpha", "episodes",
+                                "failures"], rows)  # fmt: skip
+                lines.append(f"{bullet}{plan.description}")
     if result.selection:
         lines += _title("Checkpoint ranking, most reliable first", markdown)
         rows = []

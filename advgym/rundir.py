@@ -155,9 +155,14 @@ def resolve_inputs(
     return inputs
 
 
-def default_out_dir(inputs: EvaluationInputs, mode: str, seed: int) -> Path:
-    """``advgym-out/<run>-<policy stem>-<mode>-seed<seed>`` (without ``<run>-`` for a lone zip)."""
+def default_out_dir(inputs: EvaluationInputs, mode: str, seed: int, estimator: str = "avf") -> Path:
+    """``advgym-out/<run>-<policy stem>-<mode>-seed<seed>`` (without ``<run>-`` for a lone zip).
+
+    An estimator other than the default ``"avf"`` is named after the mode (``...-estimate-adaptive-seed0``),
+    so its report does not overwrite the default estimator's.
+    """
     stem = inputs.policy.name.removesuffix(".zip")
     run = inputs.run_dir if inputs.run_dir is not None else inputs.zoo.run_dir if inputs.zoo is not None else None
     prefix = f"{run.name}-" if run is not None else ""
-    return Path("advgym-out") / f"{prefix}{stem}-{mode}-seed{seed}"
+    which = "" if estimator == "avf" else f"-{estimator}"
+    return Path("advgym-out") / f"{prefix}{stem}-{mode}{which}-seed{seed}"

@@ -42,6 +42,13 @@ with or without events, made it 35× p wide on CartPole's final agent, where the
 never fails.) ``certified_high`` assumes nothing: a union bound over
 the cells, each with :func:`~advgym.estimates.certified_upper_bound` (the floor bounds every
 weight in its own cell) at δ n_kc / T, summed over components, the smallest over stages.
+:data:`ADAPTIVE_INTERVAL_ASSUMPTION` says this in one line (``Estimate.assumption``).
+
+A run's stages are its :class:`StagedPlan`, the counterpart of the plain estimator's
+:class:`~advgym.estimators.ProposalPlan` (which, unlike it, exists only after the run: stage k's
+proposal waits for stage k - 1's outcomes): it re-estimates p from other outcomes of the same
+episodes (the P_X component table), gives each episode's weight (the failure modes' shares) and the
+estimate after each whole stage (the running curve; a prefix inside a stage is no estimate).
 
 Unbiased when every component of P_X appears in the pilot (a component of mass π goes unseen with
 probability (1 - π)^pilot_samples); a component that the normaliser draws meet but the pilot did
@@ -64,6 +71,7 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -73,7 +81,6 @@ import numpy as np
 
 from advgym.envs import EnvLike
 from advgym.estimates import (
-    AVF_INTERVAL_ASSUMPTION,
     TAIL_FACTOR,
     Estimate,
     certified_upper_bound,
@@ -96,12 +103,29 @@ from advgym.sampling import (
     run_episodes,
 )
 
-__all__ = ["ALPHA_CANDIDATES", "AdaptiveAVFEstimator", "Cell", "Stage", "StagedEstimationRecord", "allocate"]
+__all__ = [
+    "ADAPTIVE_INTERVAL_ASSUMPTION",
+    "ALPHA_CANDIDATES",
+    "AdaptiveAVFEstimator",
+    "Cell",
+    "Stage",
+    "StagedEstimationRecord",
+    "StagedPlan",
+    "allocate",
+    "has_components",
+]
 
 ALPHA_CANDIDATES = (0.25, 0.5, 1.0)
 """The exponents ``alpha="pilot"`` chooses among (those of the benchmark's α table)."""
 _PILOT_STREAM, _PROPOSAL_STREAM, _NORMALIZER_STREAM = 31, 32, 33
 _FIRST_ALPHA = 0.5
+ADAPTIVE_INTERVAL_ASSUMPTION = (
+    "assumes the AVF covers the failure regions (an unseen failure weighs at most 5x the heaviest seen: in a stage "
+    "and component without failures, the heaviest seen in any, and no more than that cell's heaviest episode; below "
+    "the AVF's floor failures follow its calibration trend); certified_high assumes nothing (a union bound over the "
+    "stage x component cells)"
+)
+"""What the adaptive estimator's headline interval rests on (``Estimate.assumption``; the module docstring says why)."""
 
 
 @dataclass
@@ -137,6 +161,10 @@ class Stage:
     cells: list[Cell]
     estimate: Estimate
 
+    @property
+    def episodes(self) -> int:
+        return sum(cell.episodes for cell in self.cells)
+
 
 @dataclass
 class StagedEstimationRecord(EstimationRecord):
@@ -151,6 +179,76 @@ class StagedEstimationRecord(EstimationRecord):
             "a stratified or staged design is fixed for its own T (its allocation and stages depend on it), "
             "so a prefix of its episodes is no estimate; run it again with episodes=t"
         )
+
+
+@dataclass(frozen=True)
+class StagedPlan:
+    """The stages an :class:`AdaptiveAVFEstimator` ran: its counterpart of the plain estimator's ``ProposalPlan``.
+
+    The episodes' proposals, normalisers and stage weights, to estimate p from any outcomes of them
+    (see the module docstring).
+    """
+
+    stages: list[Stage]
+    description: str = ""
+    """How the estimator split and staged its episodes and chose α (:meth:`AdaptiveAVFEstimator.describe`)."""
+
+    @property
+    def stage_ends(self) -> list[int]:
+        """The episode count at the end of each stage: the prefixes :meth:`estimate` takes."""
+        return np.cumsum([stage.episodes for stage in self.stages]).tolist()
+
+    @property
+    def weights(self) -> np.ndarray:
+        """Each episode's importance weight w_t = n_k Ẑ_kc / (n_kc h_t), so that p̂ = mean(w_t C_t), in episode order."""
+        return np.concatenate([stage.episodes * cell.normalizer / (cell.episodes * cell.acceptance)
+                               for stage in self.stages for cell in stage.cells])  # fmt: skip
+
+    def estimate(self, failure: np.ndarray, confidence: float = 0.95) -> Estimate:
+        """:func:`combine` of the stages with the outcomes C_t = ``failure[t]`` of their episodes, in episode order.
+
+        A prefix that ends a stage gives the estimate of the stages so far (weights n_k / their episodes,
+        as fixed in advance as n_k / T): unbiased, the estimate the run had then. Other prefixes raise.
+        """
+        c = np.asarray(failure, dtype=bool).reshape(-1)
+        ends = self.stage_ends
+        if len(c) not in ends:
+            raise ValueError(
+                f"a staged estimate takes the outcomes of whole stages ({', '.join(map(str, ends))} episodes), "
+                f"got {len(c)}"
+            )
+        done: list[tuple[float, list[Cell]]] = []
+        offset = 0
+        for stage in self.stages[: ends.index(len(c)) + 1]:
+            cells = []
+            for cell in stage.cells:
+                cells.append(dataclasses.replace(cell, failure=c[offset : offset + cell.episodes]))
+                offset += cell.episodes
+            done.append((stage.episodes / len(c), cells))
+        return combine(done, confidence)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able: the design in words and, per stage, its weight, estimate and allocation over the components."""
+        return {
+            "estimator": AdaptiveAVFEstimator.name,
+            "description": self.description,
+            "stages": [
+                {"stage": k, "episodes": stage.episodes, "weight": stage.weight, "p": stage.estimate.p,
+                 "ci_low": stage.estimate.ci_low, "ci_high": stage.estimate.ci_high,
+                 "cells": [{"component": cell.component, "episodes": cell.episodes,
+                            "failures": int(cell.failure.sum()), "alpha": cell.alpha,
+                            "normalizer": cell.normalizer, "normalizer_samples": cell.normalizer_samples,
+                            "floor_mass": cell.floor_mass, "proposal_draws": cell.proposal_draws}
+                           for cell in stage.cells]}
+                for k, stage in enumerate(self.stages, start=1)
+            ],
+        }  # fmt: skip
+
+
+def has_components(wrapper: Any) -> bool:
+    """Whether the wrapper's P_X is a mixture it names (what ``stratify`` stratifies by), not the one ``"P_X"``."""
+    _, labels = wrapper.sample_components(16, np.random.default_rng([0, _PILOT_STREAM]))
+    return set(np.asarray(labels, dtype=str).tolist()) != {"P_X"}
 
 
 def allocate(episodes: int, weights: np.ndarray, min_share: float) -> np.ndarray:
@@ -264,6 +362,33 @@ class AdaptiveAVFEstimator:
         self.min_share, self.alpha_min_failures = float(min_share), int(alpha_min_failures)
         self.pilot_samples, self.normalizer_samples = int(pilot_samples), normalizer_samples
         self.confidence, self.batch_size = confidence, int(batch_size)
+
+    def describe(self) -> str:
+        """One line: how the episodes are split over components and stages and how α is chosen (for reports)."""
+        split = (
+            f"stratified by P_X component (Neyman: n_c ∝ π_c √r_c, r_c the AVF's mean rate in c recalibrated by the "
+            f"earlier stages' failures; at least {self.min_share:.0%} of a stage each)"
+            if self.stratify
+            else "one component (P_X, not stratified)"
+        )
+        if self.stages == 1:
+            staged = "in 1 stage"
+        else:
+            rest = (
+                f"{1 - self.first_stage:.0%}" if self.stages == 2 else f"the rest split evenly over {self.stages - 1}"
+            )
+            staged = (f"in {self.stages} stages of sizes fixed in advance ({self.first_stage:.0%} of the episodes, "
+                      f"then {rest}; each stage's proposals from the outcomes of those before it), combined with the "
+                      "weights n_k / T")  # fmt: skip
+        if self.alpha != "pilot":
+            alpha = f"α = {float(self.alpha):g}"
+        elif self.stages == 1:
+            alpha = "α = ½"
+        else:
+            candidates = ", ".join(f"{a:g}" for a in ALPHA_CANDIDATES)
+            alpha = (f"α = ½ in the first stage, then per component the one of {candidates} with the smallest "
+                     f"estimated second moment once it has seen {self.alpha_min_failures} failures")  # fmt: skip
+        return f"{split}, {staged}; {alpha}"
 
     def stage_sizes(self, episodes: int) -> np.ndarray:
         """n_k for each stage, fixed by T alone (so λ_k = n_k / T is fixed before any episode)."""
@@ -542,5 +667,5 @@ def combine(stages: list[tuple[float, list[Cell]]], confidence: float = 0.95) ->
         max_weight=float(total * fw.max()) if k else None,
         proposal_draws=sum(cell.proposal_draws for _, cells in stages for cell in cells),
         warnings=warnings, certified_high=min(1.0, certified),
-        assumption=AVF_INTERVAL_ASSUMPTION,
+        assumption=ADAPTIVE_INTERVAL_ASSUMPTION,
     )  # fmt: skip

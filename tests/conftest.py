@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -13,6 +14,7 @@ from stable_baselines3 import PPO
 
 import advgym  # noqa: F401  (registers the env ids)
 from advgym import AVFDataCallback, AVFTrainer, FailureDataset, make_training_env
+from advgym.episode_log import EpisodeLog
 
 
 @pytest.fixture(scope="session")
@@ -40,3 +42,29 @@ def synthetic_run_factory(tmp_path_factory: pytest.TempPathFactory) -> Callable[
         return runs[key]
 
     return make
+
+
+@pytest.fixture
+def ctrl_c_after() -> Callable[[int], contextlib.AbstractContextManager[None]]:
+    """``with ctrl_c_after(n): ...``: the episode log raises KeyboardInterrupt, as Ctrl-C would, right after its n-th
+    append inside the block (the episode written), and appends as usual after it."""
+
+    @contextlib.contextmanager
+    def interrupting(n: int) -> Iterator[None]:
+        original = EpisodeLog.append
+        appended = 0
+
+        def append_then_interrupt(self: EpisodeLog, *a: object, **k: object) -> None:
+            nonlocal appended
+            original(self, *a, **k)  # type: ignore[arg-type]
+            appended += 1
+            if appended == n:
+                raise KeyboardInterrupt
+
+        EpisodeLog.append = append_then_interrupt  # type: ignore[method-assign]
+        try:
+            yield
+        finally:
+            EpisodeLog.append = original  # type: ignore[method-assign]
+
+    return interrupting

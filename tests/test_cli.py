@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import os
@@ -25,7 +26,6 @@ from stable_baselines3 import PPO
 import advgym
 from advgym import AVF, AVFDataCallback, AVFTrainer, FailureDataset, make_training_env
 from advgym.cli import main, replay_main
-from advgym.episode_log import EpisodeLog
 
 ENV_ID = "advgym/CartPole-v0"
 EPISODES = 24  # per method; small, because each CartPole episode costs up to 200 policy calls
@@ -180,8 +180,8 @@ def test_replay_of_a_success_exits_1(evaluation: tuple[Path, list[str], str], ru
 
 
 def test_interrupted_evaluation_resumes_to_the_same_result(
-    evaluation: tuple[Path, list[str], str], run_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-    capsys: pytest.CaptureFixture[str],
+    evaluation: tuple[Path, list[str], str], run_dir: Path, tmp_path: Path,
+    ctrl_c_after: Callable[[int], contextlib.AbstractContextManager[None]], capsys: pytest.CaptureFixture[str],
 ) -> None:  # fmt: skip
     full_out, full_args, _ = evaluation
     out = tmp_path / "resumed"
@@ -191,23 +191,12 @@ def test_interrupted_evaluation_resumes_to_the_same_result(
     (out / "episodes.jsonl").write_text("".join(lines[:-8]) + lines[-8][: len(lines[-8]) // 2])
     args = [a if a != str(full_out) else str(out) for a in full_args]
     # This run is interrupted (Ctrl-C) after logging 3 more episodes.
-    appended = 0
-    original = EpisodeLog.append
-
-    def append_then_interrupt(self: EpisodeLog, *a: object, **k: object) -> None:
-        nonlocal appended
-        original(self, *a, **k)  # type: ignore[arg-type]
-        appended += 1
-        if appended == 3:
-            raise KeyboardInterrupt
-
-    monkeypatch.setattr(EpisodeLog, "append", append_then_interrupt)
     capsys.readouterr()
-    assert main(args) == 130
+    with ctrl_c_after(3):
+        assert main(args) == 130
     err = capsys.readouterr().err
     assert "interrupted" in err and str(out / "episodes.jsonl") in err and "--out" in err
     assert len((out / "episodes.jsonl").read_text().splitlines()) == len(lines) - 8 + 3
-    monkeypatch.setattr(EpisodeLog, "append", original)
     # The same command again finishes the rest and reports exactly what the uninterrupted run did.
     assert main(args) == 0
     resumed = json.loads((out / "report.json").read_text())

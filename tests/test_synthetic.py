@@ -11,6 +11,7 @@ from scipy import integrate
 
 import advgym  # noqa: F401  (registers the ids)
 from advgym.rollout import run_episodes
+from advgym.stratified import has_components
 
 
 def test_passes_gymnasium_env_checker():
@@ -82,6 +83,22 @@ def test_other_dimensions():
     three = SyntheticScenario(dim=3)  # the third component is irrelevant: p is the 2-D one
     assert three.true_failure_probability() == pytest.approx(SyntheticScenario().true_failure_probability())
     assert three.sample_initial_conditions(5, np.random.default_rng(0)).shape == (5, 3)
+
+
+def test_near_labels_two_components_of_the_same_p_x():
+    plain, near = SyntheticScenario(), SyntheticScenario(dim=3, near=0.1)
+    assert plain.sample_components(4, np.random.default_rng(0))[1].tolist() == ["P_X"] * 4 and not has_components(plain)
+    x, labels = near.sample_components(20_000, np.random.default_rng(0))
+    assert np.array_equal(x, near.sample_initial_conditions(20_000, np.random.default_rng(0)))  # P_X is unchanged
+    assert labels.tolist() == near.component_of(x).tolist() and has_components(near)
+    # "near" is the box of half-width 0.1 around the center in x0, x1 (x2 is irrelevant): share 0.2² = 0.04,
+    # within 4 binomial standard errors.
+    inside = np.all(np.abs(x[:, :2] - 0.5) <= 0.1, axis=1)
+    assert np.array_equal(labels == "near", inside)
+    assert abs(inside.mean() - 0.04) < 4 * np.sqrt(0.04 * 0.96 / len(x))
+    assert near.config()["near"] == 0.1 and "near" not in plain.config()
+    with pytest.raises(ValueError, match="near must be a positive number"):
+        SyntheticScenario(near=0.0)
 
 
 def test_bad_configuration_and_inputs_raise_value_errors():

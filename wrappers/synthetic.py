@@ -70,6 +70,13 @@ class SyntheticScenario(InitialConditionWrapper):
     40 widths to spare, and f* is the sum of their bumps: failure modes with a known share of p each
     (``true_failure_probability``; ``argmax_failure_probability`` is for one disc only).
 
+    ``near`` names two components of P_X for the stratified estimator
+    (:class:`~advgym.stratified.AdaptiveAVFEstimator`): ``sample_components`` labels an x ``"near"``
+    when its first ``min(dim, 2)`` components lie within ``near`` of a disc's center (a box of
+    half-width ``near``, clipped to the unit box) and ``"far"`` otherwise. P_X stays uniform (the
+    components partition the box: P_X = |N| U_N + (1 - |N|) U_F), so p and every draw are as without
+    it; None (the default): one component, ``"P_X"``.
+
     Example:
         >>> import gymnasium as gym, advgym
         >>> env = gym.make("advgym/Synthetic-v0")
@@ -88,6 +95,7 @@ class SyntheticScenario(InitialConditionWrapper):
         action_scales: Sequence[float] = (1.0, 0.5, 0.25, 0.1),
         render_mode: str | None = None,
         centers: Sequence[Sequence[float]] | None = None,
+        near: float | None = None,
     ) -> None:
         if not isinstance(dim, int) or dim < 1:
             raise ValueError(f"dim must be a positive integer, got {dim!r}")
@@ -115,6 +123,12 @@ class SyntheticScenario(InitialConditionWrapper):
                 f"the discs at {all_centers.tolist()} must be {2 * (radius + _TAIL_WIDTHS * width):.4g} apart "
                 f"(two radii and {_TAIL_WIDTHS:.0f} widths each), the closest are {min(apart):.4g}"
             )
+        if near is not None and (
+            isinstance(near, bool) or not isinstance(near, (int, float)) or not 0.0 < near < np.inf
+        ):
+            raise ValueError(
+                f"near must be a positive number (the half-width of the box around each center), got {near!r}"
+            )
         center_arr = all_centers[0]
         scales = np.asarray(action_scales, dtype=np.float64)
         if scales.ndim != 1 or len(scales) == 0 or np.any(scales < 0.0) or np.any(scales > 1.0):
@@ -125,6 +139,7 @@ class SyntheticScenario(InitialConditionWrapper):
         self.radius = float(radius)
         self.width = float(width)
         self.action_scales = tuple(float(s) for s in scales)
+        self.near = None if near is None else float(near)
         self._edge = edge
         super().__init__(_OneStepEnv(self))
         self.initial_condition_space = spaces.Box(0.0, 1.0, shape=(dim,), dtype=np.float64)
@@ -139,10 +154,23 @@ class SyntheticScenario(InitialConditionWrapper):
             "radius": self.radius,
             "width": self.width,
             "action_scales": list(self.action_scales),
+            **({} if self.near is None else {"near": self.near}),
         }
 
     def sample_initial_conditions(self, n: int, rng: np.random.Generator) -> np.ndarray:
         return rng.random((n, self.dim))
+
+    def sample_components(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        x = self.sample_initial_conditions(n, rng)
+        return x, self.component_of(x)
+
+    def component_of(self, initial_conditions: np.ndarray) -> np.ndarray:
+        x = np.atleast_2d(np.asarray(initial_conditions, dtype=np.float64))
+        if self.near is None:
+            return super().component_of(x)
+        k = self.centers.shape[1]
+        inside = np.any(np.all(np.abs(x[:, None, :k] - self.centers[None]) <= self.near, axis=2), axis=1)
+        return np.where(inside, "near", "far").astype(object)
 
     def _reset_to(self, initial_condition: np.ndarray, seed: int | None) -> tuple[Any, dict]:
         inner = self.env.unwrapped
@@ -232,6 +260,7 @@ def make_synthetic(
     action_scales: Sequence[float] = (1.0, 0.5, 0.25, 0.1),
     render_mode: str | None = None,
     centers: Sequence[Sequence[float]] | None = None,
+    near: float | None = None,
 ) -> gym.Env:
     """Entry point of ``advgym/Synthetic-v0``."""
     return SyntheticScenario(
@@ -242,4 +271,5 @@ def make_synthetic(
         action_scales=action_scales,
         render_mode=render_mode,
         centers=centers,
+        near=near,
     )
