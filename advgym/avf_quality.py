@@ -14,10 +14,12 @@ variance, and its search is a random one. :func:`avf_quality` judges the fit on 
   success among 15 failures gives 2 σ₀ = 0.61) does not fail an AVF that ranks it perfectly: an AUC
   above 0.75 counts as a ranking. A held-out part without failures cannot show one, and fails.
 
-An evaluation whose AVF fails the gate says so, protects the estimate with the paper's safeguard
+An evaluation whose AVF fails the gate says so and says what its risk estimation does about it
+(:data:`POOR_AVF_ESTIMATION`): the plain fixed-budget AVF estimate runs with the paper's safeguard
 (Section 4.4: half the episodes on VMC, whose estimate is reported if it saw enough failures) and
-reports that VMC estimate beside the AVF's. An AVF without a fit report (a given callable) is
-``"unchecked"`` and used as is.
+reports that VMC estimate beside the AVF's; the adaptive estimator and the anytime-valid targets
+(``precision``, ``certify_below``) run without one, their bounds holding for any AVF. An AVF
+without a fit report (a given callable) is ``"unchecked"`` and used as is.
 
 Example:
     >>> from advgym.avf_quality import avf_quality
@@ -36,6 +38,16 @@ from typing import Any
 
 MIN_AUC_MARGIN, MAX_AUC_MARGIN = 0.05, 0.25
 """The AUC must exceed 0.5 by 2 σ₀, but by at least the first and at most the second of these, to pass."""
+POOR_AVF_ESTIMATION = {
+    "safeguard": "its estimate is protected: half of the estimation episodes go to vanilla Monte Carlo (the paper's "
+    "safeguard, Section 4.4), reported beside it",
+    "adaptive": "the adaptive estimator has no safeguard: its estimate stays unbiased and certified_high holds for any "
+    "AVF, but a poor AVF can make it noisier than VMC; --estimator avf spends half the episodes on VMC instead",
+    "anytime": "the anytime-valid estimate runs without a safeguard, which its bounds do not need (they hold for any "
+    "AVF), but it may take longer than VMC's to reach the target",
+}
+"""What the risk estimation does with an AVF that fails the gate, by how it runs: the plain fixed-budget AVF
+estimator (``"safeguard"``), the adaptive estimator, or the anytime-valid one run to a target."""
 
 
 def chance_auc_sd(n_failures: int, n_successes: int) -> float:
@@ -45,8 +57,13 @@ def chance_auc_sd(n_failures: int, n_successes: int) -> float:
     return math.sqrt((n_failures + n_successes + 1) / (12.0 * n_failures * n_successes))
 
 
-def avf_quality(fit_report: Any) -> dict[str, Any]:
+def avf_quality(fit_report: Any, estimation: str | None = "safeguard") -> dict[str, Any]:
     """Judge an AVF by its held-out fit (a :class:`~advgym.avf.FitReport`, or None); JSON-able.
+
+    Args:
+        fit_report: The AVF's fit report; None for an AVF without one.
+        estimation: How the risk estimation runs, for the message of an AVF that fails: a key of
+            :data:`POOR_AVF_ESTIMATION`, or None when no estimate is made (a search alone).
 
     Returns:
         ``{"decision": "ok" | "poor" | "unchecked", "protect": bool, "reasons": [...],
@@ -54,6 +71,8 @@ def avf_quality(fit_report: Any) -> dict[str, Any]:
         held_out_auc, auc_threshold, held_out_failures, held_out_episodes}``.
 
     """
+    if estimation is not None and estimation not in POOR_AVF_ESTIMATION:
+        raise ValueError(f"unknown estimation {estimation!r}; use one of {', '.join(POOR_AVF_ESTIMATION)} or None")
     if fit_report is None:
         return {"decision": "unchecked", "protect": False, "reasons": [],
                 "message": "AVF quality: not checked (the AVF has no fit report); it is used as given"}  # fmt: skip
@@ -75,9 +94,9 @@ def avf_quality(fit_report: Any) -> dict[str, Any]:
         message = (f"AVF quality: ok (held-out AUC {auc:.3f} > {threshold:.3f}, "
                    f"log-loss {loss:.3g} below the constant predictor's {constant:.3g})")  # fmt: skip
         return {"decision": "ok", "protect": False, "reasons": [], "message": message, **numbers}
+    consequence = "" if estimation is None else f" and {POOR_AVF_ESTIMATION[estimation]}"
     message = (
         "AVF quality: POOR — the AVF has learnt little about where this agent fails: " + "; ".join(reasons) + ". "
-        "Its search is close to random and its estimate is protected: half of the estimation episodes go to "
-        "vanilla Monte Carlo (the paper's safeguard, Section 4.4), reported beside it"
+        f"Its search is close to random{consequence}"
     )
     return {"decision": "poor", "protect": True, "reasons": reasons, "message": message, **numbers}

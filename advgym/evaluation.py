@@ -10,7 +10,8 @@ prioritized replay, and VMC with ``compare_vmc``), the risk estimation (the AVF 
 that :mod:`advgym.report` writes out. Without training data or a given AVF it first makes
 continuation data from the policy itself (:mod:`advgym.continuation`), whose episodes count in the
 evaluation's cost; an AVF that fails the quality gate (:mod:`advgym.avf_quality`) gets a
-safeguarded estimate with VMC beside it.
+safeguarded estimate with VMC beside it from the plain fixed-budget AVF estimator (the adaptive
+estimator and the anytime-valid targets run without one), and the gate's message says which.
 
 Example:
     >>> from advgym.evaluation import resolve_inputs, evaluate  # doctest: +SKIP
@@ -35,7 +36,7 @@ import numpy as np
 
 from advgym.adversaries import AVFAdversary, PrioritizedReplayAdversary, SearchResult, VMCAdversary
 from advgym.avf_cache import avf_key, load_or_fit_avf
-from advgym.avf_quality import avf_quality
+from advgym.avf_quality import POOR_AVF_ESTIMATION, avf_quality
 from advgym.checkpoints import index_path
 from advgym.continuation import CONTINUATION_DIR, DEFAULT_CONTINUATION_EPISODES, continuation_dataset, unusable_reason
 from advgym.dataset import FailureDataset, atomic_write_json
@@ -344,7 +345,7 @@ def _evaluate(inputs: EvaluationInputs, out: Path, settings: EvaluationSettings,
     avf.check_compatible(names, inputs.env_id)
     timings["avf_s"] = time.perf_counter() - t
     result.avf, result.avf_info = avf, info
-    result.avf_quality = avf_quality(getattr(avf, "fit_report", None))
+    result.avf_quality = avf_quality(getattr(avf, "fit_report", None), _estimation(settings))
     out.mkdir(parents=True, exist_ok=True)
     if info["source"] != "resumed":
         avf.save(out / AVF_DIR)  # a rerun of this evaluation on the same data uses exactly this AVF
@@ -415,9 +416,9 @@ def _estimate_with(
     the safeguard's VMC half). With ``estimator="adaptive"`` the estimate is :func:`_estimate_adaptive`'s,
     with a target (``precision`` or ``certify_below``) :func:`_estimate_anytime`'s.
     """
-    if settings.estimator == "adaptive":
+    if _estimation(settings) == "adaptive":
         return _estimate_adaptive(result, cached, name, theta, episodes, settings)
-    if settings.precision is not None or settings.certify_below is not None:
+    if _estimation(settings) == "anytime":
         return _estimate_anytime(result, cached, name, theta, episodes, settings)
     wrapper = get_initial_condition_wrapper(cached.env)
     t = time.perf_counter()
@@ -444,6 +445,21 @@ def _estimate_with(
         guard = record.estimate
     result.timings[f"{name}/avf_s"] = time.perf_counter() - t
     return record.estimate, _vmc_beside(result, cached, name, episodes, settings), guard
+
+
+def _estimation(settings: EvaluationSettings) -> str | None:
+    """How the risk estimation runs (a key of :data:`~advgym.avf_quality.POOR_AVF_ESTIMATION`), None for a search alone.
+
+    ``"adaptive"`` (:func:`_estimate_adaptive`), ``"anytime"`` with a target (:func:`_estimate_anytime`),
+    else ``"safeguard"``: the plain fixed-budget estimate, the only one with the safeguard.
+    """
+    if settings.mode == "search":
+        return None
+    if settings.estimator == "adaptive":
+        return "adaptive"
+    if settings.precision is not None or settings.certify_below is not None:
+        return "anytime"
+    return "safeguard"
 
 
 def _vmc_beside(
@@ -480,10 +496,7 @@ def _estimate_adaptive(
                                theta=theta, sample_components=wrapper.sample_components)  # fmt: skip
     result.plans[name] = StagedPlan(record.stages, estimator.describe())
     if result.avf_quality.get("protect"):
-        record.estimate.warnings.append("the AVF failed the quality gate and the adaptive estimator has no safeguard: "
-                                        "its estimate stays unbiased and certified_high holds for any AVF, but a poor "
-                                        "AVF can make it noisier than VMC; --estimator avf spends half the episodes "
-                                        "on VMC instead")  # fmt: skip
+        record.estimate.warnings.append(f"the AVF failed the quality gate and {POOR_AVF_ESTIMATION['adaptive']}")
     result.timings[f"{name}/{estimator.name}_s"] = time.perf_counter() - t
     return record.estimate, _vmc_beside(result, cached, name, episodes, settings), None
 
@@ -508,8 +521,7 @@ def _estimate_anytime(
         estimate = run_anytime(estimator, sample, cached.run, episodes=episodes, seed=settings.seed, plan=plan,
                                precision=precision, certify_below=certify_below).estimate  # fmt: skip
     if result.avf_quality.get("protect"):
-        estimate.anytime.notes.append("the AVF failed the quality gate: no safeguard is needed for these bounds to "
-                                      "hold, but they may take longer than VMC's to reach the target")  # fmt: skip
+        estimate.anytime.notes.append(f"the AVF failed the quality gate and {POOR_AVF_ESTIMATION['anytime']}")
     result.timings[f"{name}/avf_s"] = time.perf_counter() - t
     vmc = None
     if settings.compare_vmc:

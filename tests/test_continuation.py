@@ -18,7 +18,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 import advgym
 from advgym import AVFTrainer, FailureDataset
 from advgym.avf_model import FitReport
-from advgym.avf_quality import avf_quality
+from advgym.avf_quality import POOR_AVF_ESTIMATION, avf_quality
 from advgym.cli import main
 from advgym.continuation import CONTINUATION_DIR, SEED_START, continuation_dataset
 from advgym.episode import episode_seeds
@@ -128,13 +128,19 @@ def test_quality_gate_decisions() -> None:
     poor = avf_quality(fit_report(0.6, 0.3))
     assert poor["decision"] == "poor" and poor["protect"] and poor["auc_threshold"] == pytest.approx(0.6184, abs=1e-3)
     assert "AUC 0.600" in poor["message"] and "safeguard" in poor["message"]
+    # The message says what the estimation does about it; a search alone makes no estimate to protect.
+    assert poor["message"].endswith(POOR_AVF_ESTIMATION["safeguard"])
+    assert avf_quality(fit_report(0.6, 0.3), "adaptive")["message"].endswith(POOR_AVF_ESTIMATION["adaptive"])
+    assert avf_quality(fit_report(0.6, 0.3), None)["message"].endswith("Its search is close to random")
+    with pytest.raises(ValueError, match="unknown estimation 'vmc'"):
+        avf_quality(fit_report(0.6, 0.3), "vmc")
     assert avf_quality(fit_report(None, 0.3, failures=0))["decision"] == "poor"  # nothing to check the ranking on
     assert avf_quality(None)["decision"] == "unchecked"
 
 
-def test_a_useless_avf_is_reported_and_the_estimate_protected(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:  # fmt: skip
+@pytest.fixture(scope="module")
+def useless_avf(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """An AVF that fails the quality gate, saved, and a lone PPO zip for Synthetic-v0: (avf dir, model zip)."""
     # Labels drawn independently of x: the AVF can learn nothing, and the gate must say so.
     rng = np.random.default_rng(0)
     useless = FailureDataset(
@@ -144,13 +150,24 @@ def test_a_useless_avf_is_reported_and_the_estimate_protected(
     )  # fmt: skip
     avf = AVFTrainer("mlp", max_steps=300, seed=0).fit(useless)
     assert avf_quality(avf.fit_report)["decision"] == "poor"
-    avf.save(tmp_path / "avf")
-    model = lone_model(tmp_path / "lone" / "model.zip", **SCALES)
+    root = tmp_path_factory.mktemp("useless")
+    avf.save(root / "avf")
+    return root / "avf", lone_model(root / "lone" / "model.zip", **SCALES)
+
+
+def useless_avf_args(useless_avf: tuple[Path, Path], out: Path, *more: str,
+                     env_config: dict[str, object] = SCALES) -> list[str]:  # fmt: skip
+    avf, model = useless_avf
+    return ["--policy", str(model), "--env", SYNTHETIC, "--env-config", json.dumps(env_config), "--avf", str(avf),
+            "--mode", "estimate", "--episodes", "60", "--workers", "1", "--no-progress", "--no-video",
+            "--out", str(out), *more]  # fmt: skip
+
+
+def test_a_useless_avf_is_reported_and_the_estimate_protected(
+    useless_avf: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:  # fmt: skip
     out = tmp_path / "out"
-    args = ["--policy", str(model), "--env", SYNTHETIC, "--env-config", json.dumps(SCALES), "--avf",
-            str(tmp_path / "avf"), "--mode", "estimate", "--episodes", "60", "--workers", "1", "--no-progress",
-            "--out", str(out)]  # fmt: skip
-    assert main(args) == 0
+    assert main(useless_avf_args(useless_avf, out)) == 0
     stdout = capsys.readouterr().out
     report = json.loads((out / "report.json").read_text())
     gate = report["avf"]["quality"]
@@ -158,7 +175,34 @@ def test_a_useless_avf_is_reported_and_the_estimate_protected(
     assert "safeguard-vmc" in report["estimates"]  # VMC beside the protected estimate
     assert report["estimates"]["safeguard-vmc"]["episodes"] == 30
     assert "POOR" in stdout and "safeguard" in stdout and "AVF quality: POOR" in (out / "report.md").read_text()
+    assert POOR_AVF_ESTIMATION["safeguard"] in gate["message"]
     assert report["avf"]["cost"]["continuation_episodes"] == 0 and report["avf"]["cost"]["evaluation_episodes"] >= 30
+
+
+@pytest.mark.parametrize(
+    ("estimation", "more", "env_config"),
+    [
+        ("adaptive", ["--estimator", "adaptive"], {**SCALES, "near": 0.25}),  # near/far: P_X with two components
+        ("anytime", ["--precision", "3"], SCALES),
+        ("anytime", ["--certify-below", "0.5"], SCALES),
+    ],
+)
+def test_without_a_safeguard_the_gate_says_so_and_none_runs(
+    useless_avf: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str],
+    estimation: str, more: list[str], env_config: dict[str, object],
+) -> None:  # fmt: skip
+    # The adaptive estimator and the anytime targets run no safeguard; the gate's verdict must not claim one.
+    out = tmp_path / "out"
+    assert main(useless_avf_args(useless_avf, out, *more, env_config=env_config)) in (0, 4, 5)  # anytime: any stop
+    stdout = capsys.readouterr().out
+    report = json.loads((out / "report.json").read_text())
+    gate = report["avf"]["quality"]
+    assert gate["decision"] == "poor" and "estimate" not in gate  # no safeguard outcome recorded
+    assert "safeguard-vmc" not in report["estimates"]
+    assert "estimate/safeguard-vmc" not in report["episodes"]["per_phase"]
+    for text in (gate["message"], stdout, (out / "report.md").read_text()):
+        assert POOR_AVF_ESTIMATION[estimation] in text
+        assert "half of the estimation episodes go to vanilla Monte Carlo" not in text
 
 
 # -- rl-zoo3 run folders ---------------------------------------------------------------------------------------
