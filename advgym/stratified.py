@@ -30,19 +30,10 @@ an option and each unbiased for any AVF:
   reweighting them (their own weights Ẑ / h times 1 / h_α). It recalibrates how sharp f is, where
   κ_c recalibrates its level.
 
-The headline interval is the Fay–Feuer gamma interval (:func:`~advgym.estimates.gamma_interval`)
-of the weighted sum, with variance Σ_k λ_k² Σ_c Var(p̂_kc) and the "one more failure" of the
-heaviest cell: in a cell with failures, the rule of the plain estimator
-(:func:`~advgym.estimates.unseen_failure_weight`); in a cell without, the same assumption — an
-unseen failure weighs at most :data:`~advgym.estimates.TAIL_FACTOR` (5) times the heaviest failure
-seen in any cell, as a share of p̂, and no more than the cell's heaviest episode; with no failure
-anywhere, the largest possible weight. It rests on the AVF covering the failure regions, as the
-plain estimator's does. (Fay and Feuer's own rule for strata, the largest weight of any stratum,
-with or without events, made it 35× p wide on CartPole's final agent, where the nominal component
-never fails.) ``certified_high`` assumes nothing: a union bound over
-the cells, each with :func:`~advgym.estimates.certified_upper_bound` (the floor bounds every
-weight in its own cell) at δ n_kc / T, summed over components, the smallest over stages.
-:data:`ADAPTIVE_INTERVAL_ASSUMPTION` says this in one line (``Estimate.assumption``).
+The headline interval rests, as the plain estimator's does, on the AVF covering the failure
+regions (:data:`ADAPTIVE_INTERVAL_ASSUMPTION`); ``certified_high`` assumes nothing (a union bound
+over the stage × component cells). :mod:`advgym.strata` gives both in full, with the cells
+themselves (:class:`Cell`, :class:`Stage`), :func:`allocate` and :func:`combine`.
 
 A run's stages are its :class:`StagedPlan`, the counterpart of the plain estimator's
 :class:`~advgym.estimators.ProposalPlan` (which, unlike it, exists only after the run: stage k's
@@ -71,7 +62,6 @@ Example:
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -80,14 +70,7 @@ from typing import Any
 import numpy as np
 
 from advgym.envs import EnvLike
-from advgym.estimates import (
-    TAIL_FACTOR,
-    Estimate,
-    certified_upper_bound,
-    check_confidence,
-    gamma_interval,
-    unseen_failure_weight,
-)
+from advgym.estimates import Estimate, check_confidence
 from advgym.estimators import AVFEstimator, EstimationRecord, Proposal
 from advgym.rollout import episode_seeds
 from advgym.sampling import (
@@ -97,10 +80,21 @@ from advgym.sampling import (
     Scorer,
     check_initial_condition_names,
     check_run_args,
-    checked_probabilities,
     live,
     observed,
     run_episodes,
+)
+from advgym.strata import (
+    ADAPTIVE_INTERVAL_ASSUMPTION,
+    METHOD,
+    Cell,
+    Stage,
+    StagedPlan,
+    allocate,
+    batched_scores,
+    cell_normalizers,
+    combine,
+    sample_cell,
 )
 
 __all__ = [
@@ -119,51 +113,6 @@ ALPHA_CANDIDATES = (0.25, 0.5, 1.0)
 """The exponents ``alpha="pilot"`` chooses among (those of the benchmark's α table)."""
 _PILOT_STREAM, _PROPOSAL_STREAM, _NORMALIZER_STREAM = 31, 32, 33
 _FIRST_ALPHA = 0.5
-ADAPTIVE_INTERVAL_ASSUMPTION = (
-    "assumes the AVF covers the failure regions (an unseen failure weighs at most 5x the heaviest seen: in a stage "
-    "and component without failures, the heaviest seen in any, and no more than that cell's heaviest episode; below "
-    "the AVF's floor failures follow its calibration trend); certified_high assumes nothing (a union bound over the "
-    "stage x component cells)"
-)
-"""What the adaptive estimator's headline interval rests on (``Estimate.assumption``; the module docstring says why)."""
-
-
-@dataclass
-class Cell:
-    """One component in one stage: its fixed proposal, its normaliser, its episodes."""
-
-    component: str
-    alpha: float
-    proposal: Proposal
-    normalizer: float
-    """Ẑ_c = mean of h_c(x) 1{x in c} over the stage's normaliser draws from P_X (π_c E_c[h_c])."""
-    normalizer_variance: float
-    normalizer_samples: int
-    floor_mass: float
-    """P_X's mass in c where h_c = h_min (from the normaliser draws)."""
-    normalizer_min_acceptance: float
-    proposal_draws: int
-    failure: np.ndarray
-    acceptance: np.ndarray
-    f: np.ndarray
-    """The AVF at the cell's episodes (for the next stage's recalibration)."""
-
-    @property
-    def episodes(self) -> int:
-        return len(self.acceptance)
-
-
-@dataclass
-class Stage:
-    """One stage: its weight λ_k = n_k / T (fixed in advance), its cells and its own estimate of p."""
-
-    weight: float
-    cells: list[Cell]
-    estimate: Estimate
-
-    @property
-    def episodes(self) -> int:
-        return sum(cell.episodes for cell in self.cells)
 
 
 @dataclass
@@ -181,130 +130,10 @@ class StagedEstimationRecord(EstimationRecord):
         )
 
 
-@dataclass(frozen=True)
-class StagedPlan:
-    """The stages an :class:`AdaptiveAVFEstimator` ran: its counterpart of the plain estimator's ``ProposalPlan``.
-
-    The episodes' proposals, normalisers and stage weights, to estimate p from any outcomes of them
-    (see the module docstring).
-    """
-
-    stages: list[Stage]
-    description: str = ""
-    """How the estimator split and staged its episodes and chose α (:meth:`AdaptiveAVFEstimator.describe`)."""
-
-    @property
-    def stage_ends(self) -> list[int]:
-        """The episode count at the end of each stage: the prefixes :meth:`estimate` takes."""
-        return np.cumsum([stage.episodes for stage in self.stages]).tolist()
-
-    @property
-    def weights(self) -> np.ndarray:
-        """Each episode's importance weight w_t = n_k Ẑ_kc / (n_kc h_t), so that p̂ = mean(w_t C_t), in episode order."""
-        return np.concatenate([stage.episodes * cell.normalizer / (cell.episodes * cell.acceptance)
-                               for stage in self.stages for cell in stage.cells])  # fmt: skip
-
-    def estimate(self, failure: np.ndarray, confidence: float = 0.95) -> Estimate:
-        """:func:`combine` of the stages with the outcomes C_t = ``failure[t]`` of their episodes, in episode order.
-
-        A prefix that ends a stage gives the estimate of the stages so far (weights n_k / their episodes,
-        as fixed in advance as n_k / T): unbiased, the estimate the run had then. Other prefixes raise.
-        """
-        c = np.asarray(failure, dtype=bool).reshape(-1)
-        ends = self.stage_ends
-        if len(c) not in ends:
-            raise ValueError(
-                f"a staged estimate takes the outcomes of whole stages ({', '.join(map(str, ends))} episodes), "
-                f"got {len(c)}"
-            )
-        done: list[tuple[float, list[Cell]]] = []
-        offset = 0
-        for stage in self.stages[: ends.index(len(c)) + 1]:
-            cells = []
-            for cell in stage.cells:
-                cells.append(dataclasses.replace(cell, failure=c[offset : offset + cell.episodes]))
-                offset += cell.episodes
-            done.append((stage.episodes / len(c), cells))
-        return combine(done, confidence)
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-able: the design in words and, per stage, its weight, estimate and allocation over the components."""
-        return {
-            "estimator": AdaptiveAVFEstimator.name,
-            "description": self.description,
-            "stages": [
-                {"stage": k, "episodes": stage.episodes, "weight": stage.weight, "p": stage.estimate.p,
-                 "ci_low": stage.estimate.ci_low, "ci_high": stage.estimate.ci_high,
-                 "cells": [{"component": cell.component, "episodes": cell.episodes,
-                            "failures": int(cell.failure.sum()), "alpha": cell.alpha,
-                            "normalizer": cell.normalizer, "normalizer_samples": cell.normalizer_samples,
-                            "floor_mass": cell.floor_mass, "proposal_draws": cell.proposal_draws}
-                           for cell in stage.cells]}
-                for k, stage in enumerate(self.stages, start=1)
-            ],
-        }  # fmt: skip
-
-
 def has_components(wrapper: Any) -> bool:
     """Whether the wrapper's P_X is a mixture it names (what ``stratify`` stratifies by), not the one ``"P_X"``."""
     _, labels = wrapper.sample_components(16, np.random.default_rng([0, _PILOT_STREAM]))
     return set(np.asarray(labels, dtype=str).tolist()) != {"P_X"}
-
-
-def allocate(episodes: int, weights: np.ndarray, min_share: float) -> np.ndarray:
-    """Split ``episodes`` over cells ∝ ``weights``, each getting at least max(1, ⌈min_share · episodes⌉).
-
-    Largest remainders, so the counts sum to ``episodes`` exactly.
-    """
-    w = np.asarray(weights, dtype=np.float64)
-    k = len(w)
-    least = max(1, math.ceil(min_share * episodes))
-    if least * k > episodes:
-        least = 1
-    if k > episodes:
-        raise ValueError(f"{episodes} episodes cannot cover {k} components; use episodes >= {k} per stage")
-    rest = episodes - least * k
-    share = w / w.sum() if w.sum() > 0 else np.full(k, 1.0 / k)
-    exact = rest * share
-    n = np.floor(exact).astype(np.int64)
-    n[np.argsort(-(exact - n), kind="stable")[: rest - int(n.sum())]] += 1
-    return n + least
-
-
-def _sample_cell(
-    sample_components: ComponentSampler,
-    score: Callable[[np.ndarray], np.ndarray],
-    component: str,
-    h: Proposal,
-    n: int,
-    rng: np.random.Generator,
-    batch_size: int,
-    expected_rate: float = 0.01,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-    """Draw n items from q_c ∝ h 1_c P_X by rejection: (items, h, f, P_X draws up to the n-th acceptance).
-
-    ``expected_rate`` (the pilot's π_c E_c[h]) only sizes the first batch of draws.
-    """
-    kept, kept_h, kept_f = [], [], []
-    accepted = draws = 0
-    while accepted < n:
-        rate = (accepted + 1) / (draws + 1) if draws else max(expected_rate, 1e-6)
-        size = int(min(max(1.2 * (n - accepted) / rate, 256), batch_size))
-        items, labels = sample_components(size, rng)
-        member = np.flatnonzero(np.asarray(labels) == component)  # the AVF is asked only about c's draws
-        f = np.zeros(size)
-        f[member] = score(items[member])
-        hv = np.zeros(size)
-        hv[member] = h(f[member])
-        idx = np.flatnonzero(rng.random(size) < hv)[: n - accepted]
-        draws += size if accepted + len(idx) < n else int(idx[-1]) + 1
-        kept.append(items[idx])
-        kept_h.append(hv[idx])
-        kept_f.append(f[idx])
-        accepted += len(idx)
-        if draws > 10**10:
-            raise RuntimeError(f"rejection sampling in component {component!r} made 1e10 draws; it is ~never drawn")
-    return np.concatenate(kept), np.concatenate(kept_h), np.concatenate(kept_f), draws
 
 
 class AdaptiveAVFEstimator:
@@ -331,7 +160,7 @@ class AdaptiveAVFEstimator:
 
     """
 
-    name = "avf-adaptive"
+    name = METHOD
 
     def __init__(
         self,
@@ -452,7 +281,7 @@ class AdaptiveAVFEstimator:
             sample_components = _one_component(sample, draw)
         items, labels = sample_components(self.pilot_samples, np.random.default_rng([seed, _PILOT_STREAM]))
         labels = np.asarray(labels)
-        f_pilot = _scores(score, items, self.batch_size)
+        f_pilot = batched_scores(score, items, self.batch_size)
         names = sorted({str(c) for c in labels.tolist()})
         share = {c: float(np.mean(labels == c)) for c in names}
         rate = {c: float(f_pilot[labels == c].mean()) for c in names}
@@ -469,12 +298,14 @@ class AdaptiveAVFEstimator:
             weights = np.array([share[c] * math.sqrt(max(kappa[c] * rate[c], 0.0)) for c in names])
             counts = allocate(int(n_k), weights, self.min_share)
             m = self.normalizer_samples or self._default_m(props, f_c, share, int(episodes))
-            norm = self._normalizers(sample_components, score, props, names, m, [seed, _NORMALIZER_STREAM, k])
+            norm = cell_normalizers(sample_components, score, props, names, m,
+                                    np.random.default_rng([seed, _NORMALIZER_STREAM, k]),
+                                    batch_size=self.batch_size, pilot_samples=self.pilot_samples)  # fmt: skip
             cells, stage_items = [], []
             for j, (c, n_c) in enumerate(zip(names, counts, strict=True)):
                 rng = np.random.default_rng([seed, _PROPOSAL_STREAM, k, j])
                 expected = share[c] * float(props[c](f_c[c]).mean())
-                x, h, f, draws = _sample_cell(
+                x, h, f, draws = sample_cell(
                     sample_components, score, c, props[c], int(n_c), rng, self.batch_size, expected
                 )
                 stage_items.append(x)
@@ -510,48 +341,6 @@ class AdaptiveAVFEstimator:
                 needed = max(needed, (second - mean * mean) / (0.02 * mean) ** 2)
         return int(min(max(needed, 100 * t, 100_000), 10_000_000))
 
-    def _normalizers(
-        self,
-        sample_components: ComponentSampler,
-        score: Scorer,
-        props: dict[str, Proposal],
-        names: list[str],
-        m: int,
-        stream: list[int],
-    ) -> dict[str, tuple[float, float, int, float, float]]:
-        """Per component: (Ẑ_c, Var(Ẑ_c), m, floor mass, smallest h in c) from m fresh draws of P_X."""
-        rng = np.random.default_rng(stream)
-        total = dict.fromkeys(names, 0.0)
-        total_sq, floor, lowest, done = dict(total), dict.fromkeys(names, 0), dict.fromkeys(names, 1.0), 0
-        while done < m:
-            items, labels = sample_components(min(self.batch_size, m - done), rng)
-            labels = np.asarray(labels)
-            members = {c: labels == c for c in names}
-            if sum(int(member.sum()) for member in members.values()) < len(labels):
-                unseen = sorted(set(labels[~np.logical_or.reduce(list(members.values()))].tolist()))
-                raise ValueError(
-                    f"P_X component(s) {unseen} never appeared in the pilot of {self.pilot_samples} draws, "
-                    "so the stratified estimate would leave them out; raise pilot_samples"
-                )
-            f = _scores(score, items, self.batch_size)
-            for c, member in members.items():
-                if not member.any():
-                    continue
-                hv = props[c](f[member])
-                total[c] += float(hv.sum())
-                total_sq[c] += float((hv * hv).sum())
-                floor[c] += int(np.sum(hv <= props[c].min_acceptance * (1 + 1e-9)))
-                lowest[c] = min(lowest[c], float(hv.min()))
-            done += len(labels)
-        out = {}
-        for c in names:
-            z = total[c] / m
-            if z <= 0.0:
-                raise RuntimeError(f"no normaliser draw fell in component {c!r}; raise normalizer_samples")
-            var = max(total_sq[c] / m - z * z, 0.0) / max(m - 1, 1)
-            out[c] = (z, var, m, floor[c] / m, lowest[c])
-        return out
-
     def estimate(
         self,
         policy: Any,
@@ -579,13 +368,6 @@ class AdaptiveAVFEstimator:
             ).estimate  # fmt: skip
 
 
-def _scores(score: Scorer, items: np.ndarray, batch_size: int) -> np.ndarray:
-    """The AVF's f at every item, ``batch_size`` at a time, checked."""
-    parts = [checked_probabilities(score(items[i : i + batch_size]), len(items[i : i + batch_size]))
-             for i in range(0, len(items), batch_size)]  # fmt: skip
-    return np.concatenate(parts) if parts else np.zeros(0)
-
-
 def _one_component(sample: Sampler | None, sample_components: ComponentSampler | None) -> ComponentSampler:
     """P_X as one component, ``"P_X"`` (stratification off)."""
 
@@ -602,70 +384,3 @@ def _recalibration(component: str, past: list[Cell]) -> float:
     seen = sum(int(c.failure.sum()) for c in cells)
     expected = sum(float(c.f.sum()) for c in cells)
     return (seen + 1.0) / (expected + 1.0)
-
-
-def combine(stages: list[tuple[float, list[Cell]]], confidence: float = 0.95) -> Estimate:
-    """The estimate Σ_k λ_k Σ_c Ẑ_kc mean(C / h) of stages (λ_k, cells), with its intervals (module docstring)."""
-    delta = 1.0 - confidence
-    p = var = step = 0.0
-    multipliers, failing = [], []
-    certified = math.inf
-    total = sum(cell.episodes for _, cells in stages for cell in cells)
-    # The heaviest failure seen, as its share of p̂: λ_k Ẑ_kc / (h n_kc).
-    heaviest = max(
-        (lam * cell.normalizer / (float(cell.acceptance[cell.failure].min()) * cell.episodes)
-         for lam, cells in stages for cell in cells if cell.failure.any()),
-        default=0.0,
-    )  # fmt: skip
-    for lam, cells in stages:
-        bound = 0.0
-        for cell in cells:
-            c, h, n, z, var_z = cell.failure, cell.acceptance, cell.episodes, cell.normalizer, cell.normalizer_variance
-            s = c / h
-            s_bar, var_s = float(s.mean()), (float(s.var(ddof=1)) / n if n > 1 else 0.0)
-            p += lam * z * s_bar
-            var += lam * lam * (z * z * var_s + s_bar * s_bar * var_z + var_s * var_z)
-            w_star, _ = unseen_failure_weight(
-                c, h, z, var_z, min_acceptance=cell.proposal.min_acceptance, floor_mass=cell.floor_mass,
-                normalizer_min_acceptance=cell.normalizer_min_acceptance, confidence=confidence,
-            )  # fmt: skip
-            if heaviest > 0.0 and not c.any():  # as heavy as 5x the heaviest failure seen, up to the cell's heaviest
-                step = max(step, min(TAIL_FACTOR * heaviest, lam * z / (float(h.min()) * n)))
-            else:
-                step = max(step, lam * w_star / n)
-            multipliers.append(lam * z / (h * n))
-            failing.append(c)
-            cell_confidence = 1.0 - delta * n / total  # δ_kc = δ n_kc / T: the union bound spends δ in all
-            bound += certified_upper_bound(
-                c, h, z, var_z, min_acceptance=cell.proposal.min_acceptance, normalizer_samples=cell.normalizer_samples,
-                normalizer_min_acceptance=cell.normalizer_min_acceptance, confidence=cell_confidence,
-            )  # fmt: skip
-        certified = min(certified, bound)
-    low, high = gamma_interval(p, var, step, confidence)
-    w, c_all = np.concatenate(multipliers), np.concatenate(failing)
-    fw = w[c_all]
-    k = int(c_all.sum())
-    warnings = []
-    if k == 0:
-        warnings.append(f"no failures in {total} episodes: ci_high = {high:.3g} bounds p through the largest weight")
-    else:
-        ess_f = float(fw.sum() ** 2 / (fw * fw).sum())
-        if ess_f < 5.0:
-            warnings.append(
-                f"the estimate rests on {ess_f:.1f} effective failures ({k} failures, uneven weights): "
-                "the interval may be unreliable; run more episodes"
-            )
-        if k >= 2 and fw.max() > 0.5 * fw.sum():
-            warnings.append(f"one failure carries {fw.max() / fw.sum():.0%} of the estimate; the AVF misjudged its x")
-    if p > 1.0:
-        warnings.append(f"the importance-sampling mean {p:.3g} exceeds 1 (too few episodes); p reported as 1")
-        p = 1.0
-    return Estimate(
-        p, math.sqrt(var), low, high, confidence, total, k, "avf-adaptive",
-        effective_sample_size=float(w.sum() ** 2 / (w * w).sum()),
-        failure_effective_sample_size=float(fw.sum() ** 2 / (fw * fw).sum()) if k else 0.0,
-        max_weight=float(total * fw.max()) if k else None,
-        proposal_draws=sum(cell.proposal_draws for _, cells in stages for cell in cells),
-        warnings=warnings, certified_high=min(1.0, certified),
-        assumption=ADAPTIVE_INTERVAL_ASSUMPTION,
-    )  # fmt: skip
