@@ -32,7 +32,7 @@ an option and each unbiased for any AVF:
 
 The headline interval rests, as the plain estimator's does, on the AVF covering the failure
 regions (:data:`ADAPTIVE_INTERVAL_ASSUMPTION`); ``certified_high`` assumes nothing (a union bound
-over the stage × component cells). :mod:`advgym.strata` gives both in full, with the cells
+over the stage × component cells). :mod:`advgym.cells` gives both in full, with the cells
 themselves (:class:`Cell`, :class:`Stage`), :func:`allocate` and :func:`combine`.
 
 A run's stages are its :class:`StagedPlan`, the counterpart of the plain estimator's
@@ -69,6 +69,18 @@ from typing import Any
 
 import numpy as np
 
+from advgym.cells import (
+    ADAPTIVE_INTERVAL_ASSUMPTION,
+    METHOD,
+    Cell,
+    Stage,
+    StagedPlan,
+    allocate,
+    batched_scores,
+    cell_normalizers,
+    combine,
+    sample_cell,
+)
 from advgym.envs import EnvLike
 from advgym.estimates import Estimate, check_confidence
 from advgym.estimators import AVFEstimator, EstimationRecord, Proposal
@@ -83,18 +95,6 @@ from advgym.sampling import (
     live,
     observed,
     run_episodes,
-)
-from advgym.strata import (
-    ADAPTIVE_INTERVAL_ASSUMPTION,
-    METHOD,
-    Cell,
-    Stage,
-    StagedPlan,
-    allocate,
-    batched_scores,
-    cell_normalizers,
-    combine,
-    sample_cell,
 )
 
 __all__ = [

@@ -27,7 +27,7 @@ weight in its own cell) at δ n_kc / T, summed over components, the smallest ove
 
 Example:
     >>> import numpy as np
-    >>> from advgym.strata import allocate
+    >>> from advgym.cells import allocate
     >>> allocate(10, np.array([1.0, 3.0]), min_share=0.1).tolist()  # one each, the other 8 split 1 : 3
     [3, 7]
 
