@@ -43,7 +43,14 @@ from typing import Any
 
 import numpy as np
 
-from advgym.estimates import TAIL_FACTOR, Estimate, certified_upper_bound, gamma_interval, unseen_failure_weight
+from advgym.estimates import (
+    TAIL_FACTOR,
+    Estimate,
+    certified_upper_bound,
+    failure_weight_warnings,
+    gamma_interval,
+    unseen_failure_weight,
+)
 from advgym.estimators import Proposal
 from advgym.sampling import ComponentSampler, Scorer, checked_probabilities
 
@@ -326,18 +333,7 @@ def combine(stages: list[tuple[float, list[Cell]]], confidence: float = 0.95) ->
     w, c_all = np.concatenate(multipliers), np.concatenate(failing)
     fw = w[c_all]
     k = int(c_all.sum())
-    warnings = []
-    if k == 0:
-        warnings.append(f"no failures in {total} episodes: ci_high = {high:.3g} bounds p through the largest weight")
-    else:
-        ess_f = float(fw.sum() ** 2 / (fw * fw).sum())
-        if ess_f < 5.0:
-            warnings.append(
-                f"the estimate rests on {ess_f:.1f} effective failures ({k} failures, uneven weights): "
-                "the interval may be unreliable; run more episodes"
-            )
-        if k >= 2 and fw.max() > 0.5 * fw.sum():
-            warnings.append(f"one failure carries {fw.max() / fw.sum():.0%} of the estimate; the AVF misjudged its x")
+    warnings = failure_weight_warnings(total, fw, high)
     if p > 1.0:
         warnings.append(f"the importance-sampling mean {p:.3g} exceeds 1 (too few episodes); p reported as 1")
         p = 1.0

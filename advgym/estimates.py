@@ -85,6 +85,30 @@ class Estimate:
         )
 
 
+def failure_weight_warnings(episodes: int, failure_weights: np.ndarray, ci_high: float) -> list[str]:
+    """What an importance-sampling estimate's failure weights say against its interval.
+
+    No failures (``ci_high`` then bounds p through the largest possible weight), fewer than 5
+    effective failures, or one failure carrying most of the estimate (the AVF misjudged its x).
+    """
+    fw = np.asarray(failure_weights, dtype=np.float64)
+    k = len(fw)
+    if k == 0:
+        return [
+            f"no failures in {episodes} episodes: ci_high = {ci_high:.3g} bounds p through the largest possible weight"
+        ]
+    warnings = []
+    ess_f = float(fw.sum() ** 2 / (fw * fw).sum())
+    if ess_f < 5.0:
+        warnings.append(
+            f"the estimate rests on {ess_f:.1f} effective failures ({k} failures, uneven weights): "
+            "the interval may be unreliable; run more episodes"
+        )
+    if k >= 2 and fw.max() > 0.5 * fw.sum():
+        warnings.append(f"one failure carries {fw.max() / fw.sum():.0%} of the estimate; the AVF misjudged its x")
+    return warnings
+
+
 def check_confidence(confidence: float) -> None:
     """Raise ValueError unless 0 < confidence < 1."""
     if not 0.0 < confidence < 1.0:
@@ -368,18 +392,7 @@ def importance_sampling_estimate(
     )  # fmt: skip
     ess = float(w.sum() ** 2 / (w * w).sum())
     ess_f = float(fw.sum() ** 2 / (fw * fw).sum()) if k else 0.0
-    warnings = []
-    if k == 0:
-        warnings.append(
-            f"no failures in {t} episodes: ci_high = {high:.3g} bounds p through the largest possible weight"
-        )
-    elif ess_f < 5.0:
-        warnings.append(
-            f"the estimate rests on {ess_f:.1f} effective failures ({k} failures, uneven weights): "
-            "the interval may be unreliable; run more episodes"
-        )
-    if k >= 2 and fw.max() > 0.5 * fw.sum():
-        warnings.append(f"one failure carries {fw.max() / fw.sum():.0%} of the estimate; the AVF misjudged its x")
+    warnings = failure_weight_warnings(t, fw, high)
     if normalizer_variance > (0.1 * z) ** 2:
         warnings.append("the normalising constant Z is uncertain by more than 10%; raise normalizer_samples")
     if p > 1.0:
