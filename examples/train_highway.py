@@ -1,4 +1,4 @@
-"""Train PPO on advgym/Highway-v0, recording (x, θ, C) of every training episode with AVFDataCallback.
+"""Train PPO (or DQN) on advgym/Highway-v0, recording (x, θ, C) of every training episode with AVFDataCallback.
 
 Writes a run directory: ``model.zip`` (the final agent), ``checkpoints/`` (tagged with their training
 progress), ``dataset/`` (the training-time FailureDataset) and ``tb/`` (TensorBoard).
@@ -8,6 +8,11 @@ progress), ``dataset/`` (the training-time FailureDataset) and ``tb/`` (TensorBo
 PPO trains at ≈ 220 steps/s here (TensorBoard ``time/fps``, 4 envs; highway-env itself is the
 bottleneck), so the committed 80k-step run takes 6–7 minutes on a quiet machine; the
 hyperparameters (n_steps 512 per update, lr 5e-4, γ 0.8) are the ones that learn highway-fast quickly.
+
+``--algo dqn`` trains DQN with highway-env's own recipe (its ``scripts/sb3_highway_dqn.py``: net
+[256, 256], lr 5e-4, buffer 15k, batch 32, γ 0.8, target update every 50 steps, learning from step
+200), one gradient step per vectorised step (so per ``n_envs`` env steps); its ε-greedy exploration
+comes on top of each sub-env's noise. No ``--continue-training`` for DQN (its replay buffer is not kept).
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ from pathlib import Path
 
 import torch
 from _common import parse_config, save_config
-from stable_baselines3 import PPO
+from stable_baselines3 import DQN, PPO
 from stable_baselines3.common.utils import LinearSchedule
 
 from advgym import AVFDataCallback, make_training_env
@@ -39,6 +44,7 @@ class Config:
     env_config: str = field(
         default="{}", metadata={"help": "JSON domain configuration, e.g. '{\"collision_reward\": -5}'"}
     )
+    algo: str = field(default="ppo", metadata={"help": "ppo, or dqn (highway-env's own recipe)"})
     continue_training: bool = field(
         default=False, metadata={"help": "continue from <run-dir>/model.zip, appending to its dataset"}
     )
@@ -46,6 +52,10 @@ class Config:
 
 def main(config: Config) -> Path:
     torch.set_num_threads(1)
+    if config.algo not in ("ppo", "dqn"):
+        raise SystemExit(f"--algo must be ppo or dqn, got {config.algo!r}")
+    if config.algo == "dqn" and config.continue_training:
+        raise SystemExit("--continue-training is PPO only: a DQN run does not keep its replay buffer")
     run_dir = Path(config.run_dir)
     save_config(config, run_dir)
     levels = [config.max_noise * i / max(config.n_envs - 1, 1) for i in range(config.n_envs)]
@@ -67,19 +77,38 @@ def main(config: Config) -> Path:
         model.save(run_dir / "model.zip")
         print(f"continued to {model.num_timesteps} steps: {callback.episodes} more episodes in {run_dir}")
         return run_dir
-    model = PPO(
-        "MlpPolicy",
-        env,
-        n_steps=512 // config.n_envs,
-        batch_size=64,
-        n_epochs=10,
-        learning_rate=LinearSchedule(5e-4, 0.0, 1.0) if config.anneal_lr else 5e-4,
-        gamma=config.gamma,
-        policy_kwargs=dict(net_arch=dict(pi=[256, 256], vf=[256, 256])),
-        tensorboard_log=str(run_dir / "tb"),
-        seed=config.seed,
-        device="cpu",
-    )
+    model: DQN | PPO
+    if config.algo == "dqn":
+        model = DQN(
+            "MlpPolicy",
+            env,
+            learning_rate=LinearSchedule(5e-4, 0.0, 1.0) if config.anneal_lr else 5e-4,
+            buffer_size=15_000,
+            learning_starts=200,
+            batch_size=32,
+            gamma=config.gamma,
+            train_freq=1,
+            gradient_steps=1,
+            target_update_interval=50,
+            policy_kwargs=dict(net_arch=[256, 256]),
+            tensorboard_log=str(run_dir / "tb"),
+            seed=config.seed,
+            device="cpu",
+        )
+    else:
+        model = PPO(
+            "MlpPolicy",
+            env,
+            n_steps=512 // config.n_envs,
+            batch_size=64,
+            n_epochs=10,
+            learning_rate=LinearSchedule(5e-4, 0.0, 1.0) if config.anneal_lr else 5e-4,
+            gamma=config.gamma,
+            policy_kwargs=dict(net_arch=dict(pi=[256, 256], vf=[256, 256])),
+            tensorboard_log=str(run_dir / "tb"),
+            seed=config.seed,
+            device="cpu",
+        )
     callback = AVFDataCallback(run_dir, flush_every=100, checkpoint_freq=config.checkpoint_freq)
     try:
         model.learn(config.total_timesteps, callback=callback)
