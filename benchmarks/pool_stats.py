@@ -116,8 +116,13 @@ def bootstrap_search(
 
 def percentile_range(values: np.ndarray, level: float = 0.95) -> list[float]:
     """The bootstrap percentile interval [(1 − level)/2, (1 + level)/2] (inf where replicates were)."""
-    lo, hi = np.quantile(np.asarray(values, dtype=np.float64), [(1 - level) / 2, (1 + level) / 2])
-    return [float(lo), float(hi)]
+    v = np.asarray(values, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        ends = np.quantile(v, [(1 - level) / 2, (1 + level) / 2])
+    # np.quantile interpolates towards an inf replicate (a search that met no failure) as inf - inf:
+    # nan. The end is inf there (costs are never -inf).
+    ends = np.where(np.isnan(ends) & np.isinf(v).any(), np.inf, ends)
+    return [float(ends[0]), float(ends[1])]
 
 
 def search_summary(failure: np.ndarray, scores: np.ndarray, ns: Sequence[int], replicates: int = BOOTSTRAP_REPLICATES,
@@ -133,7 +138,8 @@ def search_summary(failure: np.ndarray, scores: np.ndarray, ns: Sequence[int], r
     }
     for n in ns:
         exact = exact_search(failure, scores, n)
-        factor = boot["vmc"] / boot["avf"][int(n)]
+        with np.errstate(invalid="ignore"):  # inf / inf (a replicate without failures): nan, dropped below
+            factor = boot["vmc"] / boot["avf"][int(n)]
         exact["range95"] = percentile_range(boot["avf"][int(n)])
         exact["factor"] = exact["q_pool"] / p
         exact["factor_range95"] = percentile_range(factor[np.isfinite(factor)]) if np.isfinite(factor).any() else None

@@ -245,3 +245,15 @@ def test_mixture_search_seam_hands_out_each_entry_once() -> None:
     assert len(seen) == len(set(seen)) == 40
     with pytest.raises(RuntimeError, match="twice"):
         seam.evaluate(np.array([seen[0]]), np.array([0]))
+
+
+def test_percentile_range_is_numpys_and_inf_where_replicates_are() -> None:
+    from pool_stats import percentile_range
+
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 7, 40, 1000):
+        values = rng.exponential(size=n)
+        assert np.allclose(percentile_range(values), np.quantile(values, [0.025, 0.975]))
+    # A search that found no failure in some bootstrap replicates costs inf there; np.quantile gives nan.
+    assert percentile_range(np.array([1.0, 2.0, 3.0, np.inf])) == [pytest.approx(1.075), np.inf]
+    assert percentile_range(np.full(5, np.inf)) == [np.inf, np.inf]
