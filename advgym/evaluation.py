@@ -416,9 +416,10 @@ def _estimate_with(
     the safeguard's VMC half). With ``estimator="adaptive"`` the estimate is :func:`_estimate_adaptive`'s,
     with a target (``precision`` or ``certify_below``) :func:`_estimate_anytime`'s.
     """
-    if _estimation(settings) == "adaptive":
+    estimation = _estimation(settings)
+    if estimation == "adaptive":
         return _estimate_adaptive(result, cached, name, theta, episodes, settings)
-    if _estimation(settings) == "anytime":
+    if estimation == "anytime":
         return _estimate_anytime(result, cached, name, theta, episodes, settings)
     wrapper = get_initial_condition_wrapper(cached.env)
     t = time.perf_counter()
