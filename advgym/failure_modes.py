@@ -44,6 +44,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from advgym.replay import replay_command
+from advgym.report_html import code_block, plural
 
 if TYPE_CHECKING:
     from advgym.evaluation import Evaluation
@@ -398,11 +399,16 @@ def mode_lines(modes: FailureModes | None, markdown: bool) -> list[str]:
     for m in modes.modes:
         share = "" if m.share_of_p is None else f", {m.share_of_p:.0%} of p"
         origin = "" if m.component in (None, "P_X") else f" ({m.component_share:.0%} from {m.component})"
-        lines.append(f"{bullet}mode {m.mode}: {m.failures} failures{share}{origin} — {m.description()}")
-        command = f"`{m.representative.replay}`" if markdown else m.representative.replay
-        lines.append(f"{'  ' if markdown else '    '}replay: {command}")
-    lines.append(f"{bullet}{len(modes.modes)} modes of {modes.distinct_failures} distinct failing x: {modes.rule}; "
-                 "a mode is described by the components whose distribution in it differs from that of the rest "
-                 "of its P_X component, then of P_X (Kolmogorov–Smirnov ≥ 0.4, significant at 5 % with "
+        lines.append(f"{bullet}mode {m.mode}: {plural(m.failures, 'failure')}{share}{origin} — {m.description()}")
+        if not markdown:
+            lines.append(f"    replay: {m.representative.replay}")
+    lines.append(f"{bullet}{plural(len(modes.modes), 'mode')} of {modes.distinct_failures} distinct failing x: "
+                 f"{modes.rule}; a mode is described by the components whose distribution in it differs from that "
+                 "of the rest of its P_X component, then of P_X (Kolmogorov–Smirnov ≥ 0.4, significant at 5 % with "
                  "Bonferroni), with its failures' 5–95 % range")  # fmt: skip
+    if markdown:  # the replay commands (dozens of numbers each) folded away, one block per mode
+        lines += ["", "<details>", "<summary>The command that replays each mode's representative failure</summary>"]
+        for m in modes.modes:
+            lines += ["", f"mode {m.mode}:", "", *code_block(m.representative.replay)]
+        lines += ["", "</details>"]
     return lines

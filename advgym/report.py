@@ -23,6 +23,7 @@ from advgym.evaluation import Evaluation
 from advgym.failure_modes import failure_modes_of, mode_lines
 from advgym.plots import running_curve, write_plots
 from advgym.replay import replay_command
+from advgym.report_html import code_block, code_span, write_html_report
 from advgym.risk_curve import risk_line, write_risk_over_training
 from advgym.rollout import EpisodeOutcome
 from advgym.stratified import StagedPlan
@@ -262,12 +263,14 @@ def _avf_line(result: Evaluation) -> str:
     )
 
 
-def _header(result: Evaluation) -> list[str]:
+def _header(result: Evaluation, markdown: bool = False) -> list[str]:
     inputs = result.inputs
     mode = "deterministic" if result.settings["deterministic"] else "stochastic"
     v = versions(python=True)
+    quote = code_span if markdown else str
     return [
-        f"policy {inputs.policy} ({result.algorithm}, {mode} actions) on {inputs.env_id} {inputs.env_config}",
+        f"policy {quote(inputs.policy)} ({result.algorithm}, {mode} actions) on {quote(inputs.env_id)} "
+        f"{quote(inputs.env_config)}",
         f"seed {result.settings['seed']}; AVF queried at θ: {inputs.theta_source}",
         _avf_line(result),
         "versions: " + ", ".join(f"{k} {val}" for k, val in v.items()),
@@ -300,8 +303,8 @@ def summary(result: Evaluation) -> str:
 
 def markdown(result: Evaluation, command: str, n_failures: int, plots: list[str]) -> str:
     """``report.md``."""
-    header = _header(result) + _cost_and_quality(result)
-    lines = ["# advgym evaluation", "", f"`{command}`", ""] + [f"- {line}" for line in header]
+    header = _header(result, markdown=True) + _cost_and_quality(result)
+    lines = ["# advgym evaluation", "", *code_block(command), ""] + [f"- {line}" for line in header]
     lines += tables(result, markdown=True)
     lines += ["", f"{n_failures} failing episodes are listed, with the command that replays each, in `failures.csv`."]
     lines += [""] + [f"![{Path(p).stem}]({Path(p).name})" for p in plots]
@@ -349,9 +352,8 @@ def write_report(result: Evaluation, command: str = "", plots: bool = True, vide
 
         text += "\n".join(markdown_section(report["videos"])) + "\n"
     (out / "report.md").write_text(text)
-    from advgym.report_html import write_html_report
-
-    write_html_report(out, text)
+    images = [*report["files"]["plots"], *report["files"].get("videos", [])]
+    write_html_report(out, text, files=images)
     return report
 
 

@@ -30,6 +30,7 @@ from typing import Any
 
 from advgym.evaluation import Evaluation
 from advgym.replay import MIN_GIF_FRAME_S, gif_schedule, record_episode, write_video
+from advgym.report_html import code_block, code_span, plural
 
 VIDEO_DIR = "videos"
 """Where the GIFs go, inside the output directory."""
@@ -187,16 +188,22 @@ def markdown_section(videos: dict[str, Any]) -> list[str]:
         if v["description"]:
             lines += [v["description"], ""]
         if v["file"] is None:
-            lines += [f"Not rendered: {v['error']}", "", f"`{v['command']}`"]
+            lines += [f"Not rendered: {code_span(v['error'])}", "", *_replay_block(v["command"])]
             continue
         again = "fails again, as recorded," if v["failed_again"] else "did NOT fail on replay, stopped"
         lines += [
             f"![{v['label']}]({v['file']})",
             "",
-            f"seed {v['seed']}: {again} after {v['length']} policy steps; {v['simulation_frames']} simulation "
-            f"frames at {v['frames_per_sec']:.3g} per second ({v['seconds']:.2f} s simulated), {v['gif_frames']} "
-            f"in the GIF ({v['bytes'] / 1000:.0f} kB), rendered in {v['render_s']:.1f} s. Replay:",
-            "",
-            f"`{v['command']}`",
+            f"seed {v['seed']}: {again} after {plural(v['length'], 'policy step')}; "
+            f"{plural(v['simulation_frames'], 'simulation frame')} at {v['frames_per_sec']:.3g} per second "
+            f"({v['seconds']:.2f} s simulated), {v['gif_frames']} in the GIF ({v['bytes'] / 1000:.0f} kB), rendered "
+            f"in {v['render_s']:.1f} s.",
+            *_replay_block(v["command"]),
         ]
     return lines
+
+
+def _replay_block(command: str) -> list[str]:
+    """The replay command, folded away in a ``<details>`` block (it holds every coordinate of x)."""
+    return ["", "<details>", "<summary>The command that replays it</summary>", "", *code_block(command), "",
+            "</details>"]  # fmt: skip

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import base64
 import json
 import os
 import re
+import shlex
 import shutil
 import subprocess
 from pathlib import Path
@@ -14,7 +16,7 @@ import pytest
 from PIL import Image
 
 from advgym.cli import main
-from advgym.report_html import html_report
+from advgym.report_html import CSP_META, STYLE, code_block, code_span, html_report, plural
 
 AGENTS = Path(__file__).resolve().parents[1] / "examples" / "agents"
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
@@ -41,24 +43,55 @@ def test_the_page_is_self_contained(tmp_path: Path) -> None:
     frames = [Image.fromarray(np.full((4, 6, 3), v, dtype=np.uint8)) for v in (0, 255)]
     frames[0].save(tmp_path / "v.gif", save_all=True, append_images=frames[1:], duration=100, loop=0)
     text = "# T\n\n| a | b |\n|---|---|\n| 1 | 2 |\n- a note after the table\n\n![plot](plot.png)\n\n![v](v.gif)\n"
-    page = html_report(text, tmp_path)
+    page = html_report(text, tmp_path, files=["plot.png", "v.gif"])
     sources = re.findall(r'<img\b[^>]*\bsrc="([^"]*)"', page)
     assert [s.split(";")[0] for s in sources] == ["data:image/png", "data:image/gif"]
     assert not re.search(r'(src|href)="(?!data:)', page)  # nothing to fetch: no file, no server, no network
     assert "<script" not in page and "<link" not in page
     assert page.count("<tr>") == 2  # the note after the table is not a row of it, as on GitHub
     with pytest.raises(FileNotFoundError, match=r"missing\.gif"):
-        html_report("![x](missing.gif)\n", tmp_path)
+        html_report("![x](missing.gif)\n", tmp_path, files=["missing.gif"])
+
+
+def test_values_stay_verbatim_and_long_commands_fold_away(tmp_path: Path) -> None:
+    text = "\n".join([f"- ran {code_span('a`b --no-video')}", "", "<details>", "<summary>replay <b>it</b></summary>",
+                      "", *code_block("advgym-replay --x 1,2 `echo`"), "", "</details>", "",
+                      "<details open onclick=x>"])  # fmt: skip
+    page = html_report(text, tmp_path)
+    assert "<code>a`b --no-video</code>" in page  # a backtick in a value does not end its code span
+    assert "<details>\n<summary>replay &lt;b&gt;it&lt;/b&gt;</summary>" in page.replace("\n\n", "\n")
+    assert "<pre><code>advgym-replay --x 1,2 `echo`\n</code></pre>" in page and "</details>" in page
+    assert "&lt;details open onclick=x&gt;" in page  # only the bare lines are kept as markup
+    assert re.search(r"\bcode \{[^}]*white-space: nowrap", STYLE)  # `--no-video` never breaks at its hyphen
+    assert [plural(1, "mode"), plural(4, "mode"), plural(1, "failure"), plural(0, "failure")] == [
+        "1 mode", "4 modes", "1 failure", "0 failures"]  # fmt: skip
+
+
+# Hostile input (a report is opened and passed on): markup, a backtick that would end a code span, and an
+# image of a file outside --out, in the policy's path and in env_config; each script would set the title.
+PAYLOAD = "`<script>document.title='ran'</script>` <img src=x onerror=\"document.title='ran'\"> [a](javascript:x)"
 
 
 @pytest.fixture(scope="module")
-def cartpole_report(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A real evaluation of the committed CartPole agent (a copy: the AVF is cached in the run directory)."""
-    run = tmp_path_factory.mktemp("cartpole") / "run"
+def secret(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A PNG outside every --out: the report must not embed it whatever the input points to."""
+    path = tmp_path_factory.mktemp("secret") / "secret.png"
+    Image.fromarray(np.full((3, 5, 3), 7, dtype=np.uint8)).save(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def cartpole_report(tmp_path_factory: pytest.TempPathFactory, secret: Path) -> Path:
+    """A real evaluation of the committed CartPole agent (a copy: the AVF is cached in the run directory).
+
+    Its run directory's path and its ``env_config`` carry :data:`PAYLOAD` and an image of ``secret``.
+    """
+    run = tmp_path_factory.mktemp("cartpole") / f'run {PAYLOAD} <img src="{secret}"> ![s]({secret})' / "agent"
     shutil.copytree(AGENTS / "cartpole", run, ignore=shutil.ignore_patterns("avf-cache"))
-    out = run.parent / "out"
-    args = ["--policy", str(run / "model.zip"), "--mode", "search", "--episodes", "40", "--workers", "1",
-            "--seed", "0", "--no-progress", "--out", str(out)]  # fmt: skip
+    env_config = {"horizon": 200, "hard_fraction": 0.05, "render_mode": f'{PAYLOAD} <img src="{secret}">'}
+    out = run.parent.parent / "out"
+    args = ["--policy", str(run / "model.zip"), "--env-config", json.dumps(env_config), "--mode", "search",
+            "--episodes", "40", "--workers", "1", "--seed", "0", "--no-progress", "--out", str(out)]  # fmt: skip
     assert main(args) == 0
     return out
 
@@ -83,7 +116,7 @@ def test_no_video_skips_the_gifs(cartpole_report: Path, tmp_path: Path) -> None:
     out = tmp_path / "out"
     shutil.copytree(cartpole_report, out)  # its episode log: the rerun resumes and runs no episode
     shutil.rmtree(out / "videos")
-    command = json.loads((out / "report.json").read_text())["command"].split()[1:]
+    command = shlex.split(json.loads((out / "report.json").read_text())["command"])[1:]
     command[command.index("--out") + 1] = str(out)
     assert main([*command, "--no-video"]) == 0
     report = json.loads((out / "report.json").read_text())
@@ -98,7 +131,10 @@ def test_report_html_renders_in_headless_chromium(cartpole_report: Path, tmp_pat
             pytest.fail("ADVGYM_REQUIRE_CHROMIUM=1 but no chromium on PATH")
         pytest.skip("no chromium on PATH (Debian: apt-get install chromium)")
     page = tmp_path / "page.html"  # a copy, away from every file the report was made from
-    page.write_text((cartpole_report / "report.html").read_text().replace("</body>", PROBE + "</body>"))
+    # The probe is a script, which the page's Content-Security-Policy forbids: this copy goes without it.
+    text = (cartpole_report / "report.html").read_text()
+    assert CSP_META in text
+    page.write_text(text.replace(CSP_META, "").replace("</body>", PROBE + "</body>"))
     browser = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
                "--virtual-time-budget=10000", f"--user-data-dir={tmp_path / 'profile'}"]  # fmt: skip
     dom = subprocess.run([*browser, "--dump-dom", page.as_uri()], capture_output=True, text=True, timeout=120,
@@ -118,3 +154,41 @@ def test_report_html_renders_in_headless_chromium(cartpole_report: Path, tmp_pat
                    capture_output=True, timeout=120, check=True)  # fmt: skip
     pixels = np.asarray(Image.open(shot).convert("L"))
     assert pixels.shape == (1600, 1200) and (pixels < 128).mean() > 0.01
+
+
+def _dom(page: Path, tmp_path: Path) -> str:
+    """The page's DOM after Chromium has loaded it and run whatever it would run."""
+    browser = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--virtual-time-budget=5000",
+               f"--user-data-dir={tmp_path / 'profile'}", "--dump-dom", page.as_uri()]  # fmt: skip
+    return subprocess.run(browser, capture_output=True, text=True, timeout=120, check=True).stdout  # type: ignore[list-item]
+
+
+def test_hostile_input_runs_no_script_and_embeds_no_outside_file(
+    cartpole_report: Path, secret: Path, tmp_path: Path
+) -> None:
+    text = (cartpole_report / "report.html").read_text()
+    md = (cartpole_report / "report.md").read_text()
+    assert PAYLOAD.split()[0] in md or "document.title" in md  # the hostile values are in the report, as text
+    assert CSP_META in text and "script-src" not in text and "default-src 'none'" in text
+    assert not re.search(r"<script|<img\b[^>]*\bonerror|<a\b|\bhref=", text, re.I)  # markup shown as text only
+    report = json.loads((cartpole_report / "report.json").read_text())
+    embedded = report["files"]["plots"] + report["files"]["videos"]
+    assert len(re.findall(r"<img\b", text)) == len(embedded)  # only the images the evaluation wrote
+    assert base64.b64encode(secret.read_bytes()).decode()[:40] not in text
+    if CHROMIUM is None:
+        if REQUIRE_CHROMIUM:
+            pytest.fail("ADVGYM_REQUIRE_CHROMIUM=1 but no chromium on PATH")
+        pytest.skip("no chromium on PATH (Debian: apt-get install chromium): the page was checked, not opened")
+    page = tmp_path / "page.html"
+    page.write_text(text)
+    # Once as written, once without its Content-Security-Policy: the escaping alone keeps every script out.
+    # A control page (a script that sets the title) shows that a script that can run, runs.
+    control = tmp_path / "control.html"
+    control.write_text(text.replace(CSP_META, "").replace("</body>", "<script>document.title='ran'</script></body>"))
+    assert "<title>ran</title>" in _dom(control, tmp_path)
+    bare = tmp_path / "bare.html"
+    bare.write_text(text.replace(CSP_META, ""))
+    for candidate in (page, bare):
+        dom = _dom(candidate, tmp_path)
+        assert "<title>advgym evaluation</title>" in dom, candidate.name
+        assert "&lt;script&gt;" in dom  # the payload is there, shown as text
