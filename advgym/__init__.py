@@ -1,7 +1,9 @@
 """advgym: find and measure the rare catastrophic failures of RL agents (Uesato et al., ICLR 2019).
 
 The public names are imported lazily, so ``import advgym`` stays cheap (it registers the
-``advgym/*`` Gymnasium ids and nothing else).
+``advgym/*`` Gymnasium ids and nothing else). The modules live in subpackages by pipeline stage:
+``common`` < ``engine`` (episodes) < ``data`` (training data) < ``avf`` < ``search`` and ``estimation`` <
+``hardening`` and ``evaluation`` < ``report`` < ``cli``; each imports only the ones before it.
 """
 
 from __future__ import annotations
@@ -10,29 +12,32 @@ import importlib
 from typing import Any
 
 from advgym import wrappers as wrappers  # registers the advgym/* env ids
+from advgym._compat import install as _install_moved_paths
+
+_install_moved_paths()  # the flat module paths of advgym 0.1 (advgym.estimators, ...), deprecated
 
 __version__ = "0.1.0"
 
 _EXPORTS = {
-    "AVFDataCallback": "advgym.callbacks",
-    "AVFCurriculumCallback": "advgym.curriculum",
-    "make_training_env": "advgym.callbacks",
-    "FailureDataset": "advgym.dataset",
-    "AVF": "advgym.avf",
-    "AVFTrainer": "advgym.avf",
-    "EpisodeOutcome": "advgym.rollout",
-    "RolloutEngine": "advgym.rollout",
-    "run_episodes": "advgym.rollout",
-    "load_policy": "advgym.policies",
-    "VMCAdversary": "advgym.adversaries",
-    "PrioritizedReplayAdversary": "advgym.adversaries",
-    "AVFAdversary": "advgym.adversaries",
-    "SearchResult": "advgym.adversaries",
-    "VMCEstimator": "advgym.estimators",
-    "AVFEstimator": "advgym.estimators",
-    "AdaptiveAVFEstimator": "advgym.stratified",
-    "Estimate": "advgym.estimators",
-    "select_most_reliable": "advgym.selection",
+    "AVFDataCallback": "advgym.data.callbacks",
+    "AVFCurriculumCallback": "advgym.hardening.curriculum",
+    "make_training_env": "advgym.data.callbacks",
+    "FailureDataset": "advgym.data.dataset",
+    "AVF": "advgym.avf.trainer",
+    "AVFTrainer": "advgym.avf.trainer",
+    "EpisodeOutcome": "advgym.engine.rollout",
+    "RolloutEngine": "advgym.engine.rollout",
+    "run_episodes": "advgym.engine.rollout",
+    "load_policy": "advgym.engine.policies",
+    "VMCAdversary": "advgym.search.adversaries",
+    "PrioritizedReplayAdversary": "advgym.search.adversaries",
+    "AVFAdversary": "advgym.search.adversaries",
+    "SearchResult": "advgym.search.adversaries",
+    "VMCEstimator": "advgym.estimation.estimators",
+    "AVFEstimator": "advgym.estimation.estimators",
+    "AdaptiveAVFEstimator": "advgym.estimation.stratified",
+    "Estimate": "advgym.estimation.estimators",
+    "select_most_reliable": "advgym.estimation.selection",
 }
 
 __all__ = ["__version__", "wrappers", *sorted(_EXPORTS)]

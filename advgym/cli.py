@@ -1,7 +1,7 @@
 """Command line: ``advgym-evaluate`` (search for failures and estimate the failure probability) and ``advgym-replay``.
 
-Thin by design: it parses, calls :mod:`advgym.evaluation`, :mod:`advgym.report` and
-:mod:`advgym.replay`, and prints. Bad input ends with one line ``<prog>: error: <problem>`` on
+Thin by design: it parses, calls :mod:`advgym.evaluation.pipeline`, :mod:`advgym.report.writer` and
+:mod:`advgym.engine.replay`, and prints. Bad input ends with one line ``<prog>: error: <problem>`` on
 stderr and exit code 2, never a traceback; Ctrl-C ends with exit code 130 and says how to resume.
 Exit codes of ``advgym-evaluate`` (:data:`EXIT_CODES`): 0 done (with ``--precision``: the precision
 reached; with ``--certify-below``: certified p < p0); 2 bad input or an output directory another
@@ -40,7 +40,7 @@ EXIT_CODES = {
 }
 """What each exit code of ``advgym-evaluate`` means (also in its ``--help``)."""
 WORKERS_LOST = 3
-"""The exit code when the episodes' worker processes died or could not start (:class:`~advgym.rollout.WorkerError`)."""
+"""The exit code when the episodes' workers died or could not start (:class:`~advgym.engine.rollout.WorkerError`)."""
 CERTIFIED_ABOVE = 4
 """The exit code when ``--certify-below p0`` certified p > p0."""
 UNDECIDED = 5
@@ -120,8 +120,8 @@ def _add_action_mode(parser: argparse.ArgumentParser) -> None:
 
 def evaluate_parser() -> argparse.ArgumentParser:
     """Build the ``advgym-evaluate`` argument parser."""
-    from advgym.continuation import DEFAULT_CONTINUATION_EPISODES, NOISE_LEVELS
-    from advgym.evaluation import DEFAULT_EPISODES, ESTIMATORS, FALLBACK_EPISODES, MODES
+    from advgym.data.continuation import DEFAULT_CONTINUATION_EPISODES, NOISE_LEVELS
+    from advgym.evaluation.pipeline import DEFAULT_EPISODES, ESTIMATORS, FALLBACK_EPISODES, MODES
 
     budgets = ", ".join(f"{k.split('/')[-1]} {v}" for k, v in DEFAULT_EPISODES.items())
     p = _Parser(
@@ -165,7 +165,7 @@ def evaluate_parser() -> argparse.ArgumentParser:
     p.add_argument("--estimator", choices=tuple(ESTIMATORS), default="avf",
                    help="risk estimator: avf, importance sampling from q ∝ f^alpha p_X (default); adaptive, the "
                    "same stratified by the env's P_X components (sample_components) in two stages, the second's "
-                   "allocation and alpha from the first's outcomes (advgym.stratified.AdaptiveAVFEstimator, "
+                   "allocation and alpha from the first's outcomes (advgym.estimation.stratified.AdaptiveAVFEstimator, "
                    "reported as avf-adaptive; needs an env with components; not with --precision, --certify-below "
                    "or --mode search/select)")  # fmt: skip
     p.add_argument("--alpha", type=_positive_float, metavar="A",
@@ -267,7 +267,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _logged_episodes(out: Path) -> int:
     """The episodes in ``out``'s episode log so far (0 if there is none)."""
-    from advgym.evaluation import EPISODE_LOG
+    from advgym.evaluation.pipeline import EPISODE_LOG
 
     try:
         with open(out / EPISODE_LOG, encoding="utf-8", errors="replace") as f:
@@ -282,10 +282,10 @@ def _evaluate(argv: list[str]) -> int:
         if args.backend != "ray":
             raise UsageError("--ray-address needs --backend ray")
         os.environ["RAY_ADDRESS"] = args.ray_address  # ray.init() connects to it
-    from advgym.evaluation import EPISODE_LOG, EvaluationSettings, default_out_dir, evaluate, resolve_inputs
-    from advgym.output_lock import output_lock
-    from advgym.report import command_line, summary, write_report
-    from advgym.rollout import WorkerError
+    from advgym.common.output_lock import output_lock
+    from advgym.engine.rollout import WorkerError
+    from advgym.evaluation.pipeline import EPISODE_LOG, EvaluationSettings, default_out_dir, evaluate, resolve_inputs
+    from advgym.report.writer import command_line, summary, write_report
 
     inputs = resolve_inputs(args.policy, env=args.env, env_config=args.env_config, data=args.data, avf=args.avf)
     out = Path(args.out) if args.out else default_out_dir(inputs, args.mode, args.seed, args.estimator)
@@ -401,11 +401,11 @@ def _replay(argv: list[str]) -> int:
     if policy is None or seed is None or x_text is None:
         raise UsageError("give --policy, --seed and --initial-condition, or --failures FILE --row N")
     if env_id is None:
-        from advgym.evaluation import resolve_inputs
+        from advgym.evaluation.pipeline import resolve_inputs
 
         inputs = resolve_inputs(policy, env_config=env_config)
         env_id, env_config = inputs.env_id, inputs.env_config
-    from advgym.replay import replay_episode
+    from advgym.engine.replay import replay_episode
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)

@@ -38,7 +38,7 @@ from harness import AgentPool, fit_avf, load_agents
 from risk_estimation import DELTA, NORMALIZER_SAMPLES, RESULTS, outside
 from strata import components
 
-from advgym.stratified import AdaptiveAVFEstimator
+from advgym.estimation.stratified import AdaptiveAVFEstimator
 
 DESIGNS: dict[str, dict[str, Any]] = {
     "stratified": {"stratify": True, "stages": 1, "alpha": 0.5},

@@ -19,8 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from advgym.checkpoints import index_path, read_index
-from advgym.dataset import FailureDataset
+from advgym.data.checkpoints import index_path, read_index
+from advgym.data.dataset import FailureDataset
 
 REPO = Path(__file__).resolve().parent.parent
 POOLS = REPO / "benchmarks" / "pools"

@@ -41,7 +41,7 @@ from harness import AgentPool, load_agents
 from pool_stats import exact_search, is_variance_ratio, percentile_range
 from risk_estimation import proposal_weights
 
-from advgym.avf import AVFTrainer, roc_auc
+from advgym.avf.trainer import AVFTrainer, roc_auc
 
 VARIANTS = (("mlp", "random"), ("mlp", "latest"), ("dnd", "random"), ("dnd", "latest"))
 BOOTSTRAP = 200

@@ -59,10 +59,10 @@ from advgym.wrappers.highway import SCENE_KINDS
 from tqdm.auto import tqdm
 
 import advgym  # noqa: F401  (registers the env ids)
-from advgym.dataset import atomic_write_json
-from advgym.envs import get_initial_condition_wrapper
-from advgym.policies import Policy
-from advgym.rollout import RolloutEngine, episode_seeds
+from advgym.data.dataset import atomic_write_json
+from advgym.engine.envs import get_initial_condition_wrapper
+from advgym.engine.policies import Policy
+from advgym.engine.rollout import RolloutEngine, episode_seeds
 
 REPO = Path(__file__).resolve().parent.parent
 ENV_ID = "advgym/Highway-v0"

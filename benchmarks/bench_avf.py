@@ -23,8 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from advgym.avf import AVF, AVFTrainer, roc_auc
-from advgym.dataset import FailureDataset
+from advgym.avf.trainer import AVF, AVFTrainer, roc_auc
+from advgym.data.dataset import FailureDataset
 
 
 @dataclass

@@ -38,9 +38,9 @@ import gymnasium as gym
 import numpy as np
 
 import advgym
-from advgym.envs import get_initial_condition_wrapper
-from advgym.ray_backend import init_ray
-from advgym.rollout import EpisodeOutcome, RolloutEngine, episode_seeds
+from advgym.engine.envs import get_initial_condition_wrapper
+from advgym.engine.ray_backend import init_ray
+from advgym.engine.rollout import EpisodeOutcome, RolloutEngine, episode_seeds
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_rollout import format_row, make_model

@@ -29,8 +29,8 @@ import numpy as np
 from stable_baselines3 import PPO
 
 import advgym
-from advgym.envs import get_initial_condition_wrapper
-from advgym.rollout import RolloutEngine, episode_seeds
+from advgym.engine.envs import get_initial_condition_wrapper
+from advgym.engine.rollout import RolloutEngine, episode_seeds
 
 DEFAULT_EPISODES = {"advgym/CartPole-v0": 200, "advgym/Highway-v0": 60}
 TRAIN_STEPS = {"advgym/CartPole-v0": 4096, "advgym/Highway-v0": 0}  # untrained PPO drives (and crashes) too

@@ -6,13 +6,13 @@ One command per domain builds (or resumes) the pools of all its agents, cheapest
     nohup env PRIORITY_JOB=1 python benchmarks/build_pool.py --domain cartpole --part 1/2 &
 
 Each process runs the blocks ``b`` with ``b % K == k`` (``--part k/K``) through a
-:class:`~advgym.rollout.RolloutEngine` (``--workers`` processes each) and writes every finished
+:class:`~advgym.engine.rollout.RolloutEngine` (``--workers`` processes each) and writes every finished
 block atomically, so any number of builders can share a pool, be killed at any time and be
 restarted (in this or a later session) to continue where they stopped: the blocks are fixed by
 the pool seed (:mod:`outcome_pool`). A pool is complete when its contiguous prefix has
 ``min_episodes`` episodes and ``min_failures`` failures (or ``max_episodes``; see :mod:`agents`).
 When it is, the builder replays every failure and a sample of successes with the plain
-``advgym.policies.load_policy`` policy (``--verify``), checks they repeat exactly, and records the
+``advgym.engine.policies.load_policy`` policy (``--verify``), checks they repeat exactly, and records the
 seconds per episode of that library path in ``meta.json``.
 
 A single agent outside the domain table: ``--policy ZIP --env ID --out DIR --episodes N``. The
@@ -34,9 +34,9 @@ from typing import Any
 
 import numpy as np
 
-from advgym.envs import EnvSpec, get_initial_condition_wrapper
-from advgym.hashing import file_sha256
-from advgym.rollout import RolloutEngine
+from advgym.common.hashing import file_sha256
+from advgym.engine.envs import EnvSpec, get_initial_condition_wrapper
+from advgym.engine.rollout import RolloutEngine
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from agents import RARE, REPO, Agent, agent_info, get_agent, get_domain, pool_dir
@@ -192,7 +192,7 @@ def record_verification(directory: Path, pool: OutcomePool, env_id: str, success
         "replayed": len(rows),
         "failures_replayed": len(fails),
         "mismatches": mismatch,
-        "policy": "advgym.policies.load_policy (model.predict)",
+        "policy": "advgym.engine.policies.load_policy (model.predict)",
         "seconds_per_step": wall / max(steps, 1),
         "load_average": os.getloadavg()[0],
         "cpus": os.cpu_count(),

@@ -6,7 +6,7 @@ For each domain's final agent (``examples/agents/<domain>/model.zip``), the AVF 
   which costs no episodes at evaluation time. Its numbers are read from the committed
   ``results/failure_search_<domain>.json`` and ``results/risk_estimation_<domain>.json`` (the same
   AVF, ``harness.fit_avf`` seed 0, 200 search seeds and 1000 risk trials), not recomputed;
-* **continuation**: :func:`advgym.continuation.continuation_dataset` — the final agent itself under
+* **continuation**: :func:`advgym.data.continuation.continuation_dataset` — the final agent itself under
   ExplorationNoise at the default levels, on fresh P_X draws — for several budgets N. The budgets
   are prefixes of one run of the largest (episode j is fixed by (seed, j)), so the agent is run
   once, ``N_max`` episodes, and the data is kept in ``benchmarks/continuation-data/<domain>/``.
@@ -40,11 +40,11 @@ from fast_policy import pool_policy
 from harness import AgentPool, load_agents
 from risk_estimation import avf_episodes, episodes_needed, grid, vmc_exact
 
-from advgym.avf import AVFTrainer, FitReport, roc_auc
-from advgym.avf_quality import avf_quality
-from advgym.continuation import NOISE_LEVELS, continuation_dataset
-from advgym.envs import EnvSpec
-from advgym.hashing import file_sha256
+from advgym.avf.quality import avf_quality
+from advgym.avf.trainer import AVFTrainer, FitReport, roc_auc
+from advgym.common.hashing import file_sha256
+from advgym.data.continuation import NOISE_LEVELS, continuation_dataset
+from advgym.engine.envs import EnvSpec
 
 DATA = REPO / "benchmarks" / "continuation-data"
 BUDGETS = (250, 500, 1000, 2000)

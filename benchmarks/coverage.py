@@ -40,8 +40,8 @@ from harness import fit_avf, load_agents
 from risk_estimation import episodes_needed, grid, outside, vmc_exact
 
 import advgym  # noqa: F401  (registers the env ids)
-from advgym.estimates import Estimate, gamma_interval
-from advgym.estimators import AVFEstimator, VMCEstimator
+from advgym.estimation.estimates import Estimate, gamma_interval
+from advgym.estimation.estimators import AVFEstimator, VMCEstimator
 
 SEED = 10_000
 """Trial t of every cell uses seed SEED + t (the budget searches use 0..199, so the two never share draws)."""

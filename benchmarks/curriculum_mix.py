@@ -28,8 +28,8 @@ from agents import RESULTS
 from harness import relative
 
 import advgym  # noqa: F401  (registers the advgym/* envs)
-from advgym.dataset import FailureDataset, atomic_write_json
-from advgym.envs import get_initial_condition_wrapper, make_env
+from advgym.data.dataset import FailureDataset, atomic_write_json
+from advgym.engine.envs import get_initial_condition_wrapper, make_env
 
 
 def mix(directory: Path, bin_steps: int) -> dict[str, Any]:

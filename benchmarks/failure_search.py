@@ -50,9 +50,9 @@ from harness import AgentPool, fit_report, fitted, load_agents
 from outcome_pool import SearchSeam
 from pool_stats import BOOTSTRAP_REPLICATES, search_summary
 
-from advgym.adversaries import Adversary, AVFAdversary, PrioritizedReplayAdversary, SearchResult, VMCAdversary
-from advgym.hashing import file_sha256
-from advgym.rollout import RolloutEngine, episode_seeds
+from advgym.common.hashing import file_sha256
+from advgym.engine.rollout import RolloutEngine, episode_seeds
+from advgym.search.adversaries import Adversary, AVFAdversary, PrioritizedReplayAdversary, SearchResult, VMCAdversary
 
 
 def replay_outcomes(agent: AgentPool, seeds: list[int], env_id: str) -> tuple[PrioritizedReplayAdversary, np.ndarray]:

@@ -19,9 +19,9 @@ acts as follows:
   ``(1, *obs_shape)`` tensor ``predict`` builds, reduced the same way (``Categorical(logits).probs``
   argmax; the Gaussian mean clipped to the action bounds): the same kernels and shapes, the same actions.
 
-So a pool built with it replays under :func:`advgym.policies.load_policy`; ``build_pool.py`` replays
+So a pool built with it replays under :func:`advgym.engine.policies.load_policy`; ``build_pool.py`` replays
 every failure and a sample of successes with ``load_policy`` to check. Observation normalisation
-beside the zip (``<stem>.obs_norm.npz``) is applied as :class:`advgym.policies.Policy` applies it.
+beside the zip (``<stem>.obs_norm.npz``) is applied as :class:`advgym.engine.policies.Policy` applies it.
 Only on-policy ``ActorCriticPolicy`` models (PPO, A2C) are sped up; :func:`pool_policy` falls back
 to ``load_policy`` for anything else.
 """
@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from advgym.policies import ObservationNormalizer, Policy, find_obs_norm, load_policy
+from advgym.engine.policies import ObservationNormalizer, Policy, find_obs_norm, load_policy
 
 _U = float(np.finfo(np.float32).eps) / 2  # unit roundoff of float32, 2^-24
 

@@ -55,7 +55,7 @@ from train_hardened import Config  # noqa: E402
 from train_hardened import main as train  # noqa: E402
 
 from advgym import FailureDataset, VMCEstimator  # noqa: E402
-from advgym.envs import EnvSpec  # noqa: E402
+from advgym.engine.envs import EnvSpec  # noqa: E402
 
 RESULTS = REPO / "benchmarks" / "results"
 DOMAINS: dict[str, dict[str, Any]] = {

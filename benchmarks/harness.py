@@ -17,8 +17,8 @@ import numpy as np
 from agents import POOLS, REPO, Domain, agent_info, training_data
 from outcome_pool import OutcomePool
 
-from advgym.avf import AVFTrainer
-from advgym.dataset import FailureDataset
+from advgym.avf.trainer import AVFTrainer
+from advgym.data.dataset import FailureDataset
 
 
 @dataclass
@@ -107,7 +107,7 @@ def fit_avf(
 ) -> None:
     """Fit the agent's AVF on its training data only and score every pool entry at θ_agent.
 
-    ``max_steps`` None keeps :class:`~advgym.avf.AVFTrainer`'s default (early stopping decides).
+    ``max_steps`` None keeps :class:`~advgym.avf.trainer.AVFTrainer`'s default (early stopping decides).
     """
     start = time.perf_counter()
     agent.avf = AVFTrainer(arch, seed=seed, max_steps=max_steps).fit(agent.train)
@@ -139,7 +139,7 @@ def fitted(agents: list[AgentPool], arch: str = "mlp", seed: int = 0, max_steps:
 
 def fit_report(agent: AgentPool) -> dict[str, Any]:
     """The AVF's held-out metrics on its own training data, plus its AUC on the pool (the agent under test)."""
-    from advgym.avf import roc_auc
+    from advgym.avf.trainer import roc_auc
 
     report = getattr(agent.avf, "fit_report", None)
     out = report.to_dict() if report is not None else {}

@@ -17,9 +17,9 @@ import json
 import time
 
 import advgym
-from advgym.envs import EnvSpec, get_initial_condition_wrapper
-from advgym.estimators import VMCEstimator
-from advgym.rundir import resolve_inputs
+from advgym.data.rundir import resolve_inputs
+from advgym.engine.envs import EnvSpec, get_initial_condition_wrapper
+from advgym.estimation.estimators import VMCEstimator
 
 
 def main() -> None:

@@ -11,13 +11,13 @@ A pool is a directory::
 Block ``b`` holds episodes ``b * block_size ... (b + 1) * block_size - 1``. Its initial conditions
 are ``sample_initial_conditions(block_size, np.random.default_rng([seed, 7, b]))`` rounded to
 float32 (the stored x *is* what ran: episodes are run from the rounded values) and its episode
-seeds are ``advgym.rollout.episode_seeds(seed, block_size, start=b * block_size)``. So a pool is a
+seeds are ``advgym.engine.rollout.episode_seeds(seed, block_size, start=b * block_size)``. So a pool is a
 prefix of one fixed sequence per (env, seed): building it again, in any number of processes, in
 any order, or longer, gives the same episodes, and a build that stops loses at most the blocks in
 progress. Under the benchmark, P_X is *defined* as uniform over the pool, so p = the pool's failure
 fraction exactly.
 
-A pool is the library's seam (:mod:`advgym.sampling`) with lookups for episodes: items are entry
+A pool is the library's seam (:mod:`advgym.engine.sampling`) with lookups for episodes: items are entry
 indices, ``OutcomePool.sample`` draws them uniformly (P_X), ``OutcomePool.evaluate`` answers each
 with its stored outcome and ``OutcomePool.scorer`` reads a precomputed AVF score per entry
 (``OutcomePool.component_sampler``: the draws with their P_X components, for stratification). A search
@@ -36,8 +36,8 @@ from typing import Any
 
 import numpy as np
 
-from advgym.dataset import atomic_write_bytes, atomic_write_json
-from advgym.rollout import episode_seeds
+from advgym.data.dataset import atomic_write_bytes, atomic_write_json
+from advgym.engine.rollout import episode_seeds
 
 FORMAT = "advgym-outcome-pool"
 FORMAT_VERSION = 1
@@ -220,7 +220,7 @@ class OutcomePool:
 
     def summary(self) -> dict[str, Any]:
         """Size, failures and p with a 95% Clopper-Pearson interval."""
-        from advgym.estimates import clopper_pearson
+        from advgym.estimation.estimates import clopper_pearson
 
         low, high = clopper_pearson(self.failures, len(self))
         return {"episodes": len(self), "failures": self.failures, "p": self.p, "p_ci95": [low, high]}
@@ -268,7 +268,7 @@ class SearchSeam:
 def mixture_interval(counts: list[tuple[int, int]], weights: np.ndarray | list[float]) -> tuple[float, float]:
     """95 % interval for Σ_c w_c p_c from each component's (failures, episodes): every component's
     Clopper–Pearson interval at 1 - 0.05/C, mixed with the weights (Bonferroni over the C components)."""
-    from advgym.estimates import clopper_pearson
+    from advgym.estimation.estimates import clopper_pearson
 
     level = 1 - 0.05 / len(counts)
     bounds = np.array([clopper_pearson(f, n, level) for f, n in counts])

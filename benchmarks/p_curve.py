@@ -31,11 +31,11 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 import advgym
-from advgym.checkpoints import index_path, read_index
-from advgym.dataset import FailureDataset, atomic_write_json, read_meta
-from advgym.envs import EnvSpec
-from advgym.estimators import VMCEstimator
-from advgym.hashing import file_sha256
+from advgym.common.hashing import file_sha256
+from advgym.data.checkpoints import index_path, read_index
+from advgym.data.dataset import FailureDataset, atomic_write_json, read_meta
+from advgym.engine.envs import EnvSpec
+from advgym.estimation.estimators import VMCEstimator
 
 
 def policies(run_dir: Path) -> list[tuple[Path, int]]:

@@ -29,8 +29,8 @@ from agents import RESULTS, pool_dir
 from outcome_pool import OutcomePool
 from strata import components
 
-from advgym.dataset import atomic_write_json
-from advgym.estimates import clopper_pearson
+from advgym.data.dataset import atomic_write_json
+from advgym.estimation.estimates import clopper_pearson
 
 
 def aligned(pools: dict[str, OutcomePool]) -> tuple[np.ndarray, dict[str, np.ndarray]]:

@@ -44,7 +44,7 @@ from outcome_pool import MixturePool, OutcomePool
 from risk_estimation import avf_episodes, episodes_needed, grid, vmc_exact
 
 from advgym import AVFAdversary
-from advgym.avf import AVFTrainer, roc_auc
+from advgym.avf.trainer import AVFTrainer, roc_auc
 
 FRACTIONS = (0.05, 0.01, 0.002)
 N_CANDIDATES = (100, 1000)

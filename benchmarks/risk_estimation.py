@@ -3,7 +3,7 @@
 For each agent with a pool (P_X := uniform over it, so the true p is the pool's failure fraction):
 the probability that an estimate p̂ from T episodes falls outside (p/3, 3p), against T, for the
 library's own estimators run on the pool as sampler and evaluator (``estimator.run(pool.sample,
-pool.evaluate, ...)``, :mod:`advgym.sampling`):
+pool.evaluate, ...)``, :mod:`advgym.engine.sampling`):
 
 * VMC (:class:`advgym.VMCEstimator`): T entries drawn with replacement, p̂ = failures / T; the exact
   binomial curve is drawn beside it as a check;
@@ -35,7 +35,7 @@ from agents import RESULTS, get_domain
 from harness import AgentPool, fitted, load_agents
 from outcome_pool import OutcomePool
 
-from advgym.estimators import AVFEstimator, VMCEstimator
+from advgym.estimation.estimators import AVFEstimator, VMCEstimator
 
 RHO, DELTA = 3.0, 0.05
 ALPHA, FLOOR = 0.5, 0.1  # the AVF estimator's defaults (advgym.AVFEstimator), the paper's α

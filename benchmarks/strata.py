@@ -30,7 +30,7 @@ from agents import DOMAINS, POOLS, get_domain
 from outcome_pool import OutcomePool, block_components
 
 import advgym  # noqa: F401  (registers the env ids)
-from advgym.envs import get_initial_condition_wrapper, make_env
+from advgym.engine.envs import get_initial_condition_wrapper, make_env
 
 
 def components(pool: OutcomePool) -> np.ndarray:

@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from advgym.checkpoints import index_path, read_index, write_index
-from advgym.dataset import FailureDataset, write_meta, write_shard
-from advgym.rundir import write_evaluation_config
-from advgym.theta import theta_index
+from advgym.data.checkpoints import index_path, read_index, write_index
+from advgym.data.dataset import FailureDataset, write_meta, write_shard
+from advgym.data.rundir import write_evaluation_config
+from advgym.data.theta import theta_index
 
 
 def export(

@@ -40,12 +40,12 @@ from stable_baselines3 import PPO
 from tqdm.auto import tqdm
 
 import advgym  # noqa: F401  (registers the env ids)
-from advgym.callbacks import rescale_progress
-from advgym.checkpoints import CheckpointEntry, index_path, read_index, write_index
-from advgym.dataset import atomic_write_bytes, atomic_write_json, write_meta, write_shard
-from advgym.envs import get_initial_condition_wrapper
-from advgym.theta import THETA_NAMES, theta_vector
-from advgym.versions import versions
+from advgym.common.versions import versions
+from advgym.data.callbacks import rescale_progress
+from advgym.data.checkpoints import CheckpointEntry, index_path, read_index, write_index
+from advgym.data.dataset import atomic_write_bytes, atomic_write_json, write_meta, write_shard
+from advgym.data.theta import THETA_NAMES, theta_vector
+from advgym.engine.envs import get_initial_condition_wrapper
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
 from avoidability import action_target, distinct_actions, safety_margin, search, step_copy

@@ -37,8 +37,8 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.vec_env import VecNormalize
 
 from advgym import AVFCurriculumCallback, AVFDataCallback, make_training_env
-from advgym.callbacks import rescale_progress, save_obs_normalization
-from advgym.dataset import read_meta
+from advgym.data.callbacks import rescale_progress, save_obs_normalization
+from advgym.data.dataset import read_meta
 
 
 @dataclass

@@ -14,7 +14,7 @@ from stable_baselines3 import PPO
 
 import advgym  # noqa: F401  (registers the env ids)
 from advgym import AVFDataCallback, AVFTrainer, FailureDataset, make_training_env
-from advgym.episode_log import EpisodeLog
+from advgym.engine.episode_log import EpisodeLog
 
 
 @pytest.fixture(scope="session")

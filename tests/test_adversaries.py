@@ -16,9 +16,9 @@ import pytest
 from advgym.wrappers.synthetic import ConstantActionPolicy, SyntheticScenario
 
 import advgym  # noqa: F401
-from advgym.adversaries import AVFAdversary, PrioritizedReplayAdversary, VMCAdversary, run_search
-from advgym.dataset import FailureDataset
-from advgym.rollout import RolloutEngine, episode_seeds, run_episodes
+from advgym.data.dataset import FailureDataset
+from advgym.engine.rollout import RolloutEngine, episode_seeds, run_episodes
+from advgym.search.adversaries import AVFAdversary, PrioritizedReplayAdversary, VMCAdversary, run_search
 
 ENV = SyntheticScenario()
 P = ENV.true_failure_probability()
@@ -215,7 +215,7 @@ def test_an_avf_trained_on_weaker_agents_finds_failures_and_estimates_p():
     # wider disc (radius 0.06 at progress 0, the final agent's 0.0165 at progress 1, wider with
     # noise); an MLP AVF fitted on their episodes is queried at the final agent (θ = (1, 0)).
     from advgym import AVFTrainer
-    from advgym.estimators import AVFEstimator
+    from advgym.estimation.estimators import AVFEstimator
 
     rng = np.random.default_rng(0)
     n = 30_000

@@ -17,7 +17,7 @@ from advgym.wrappers.synthetic import ConstantActionPolicy, SyntheticScenario
 from scipy import optimize, stats
 
 import advgym  # noqa: F401
-from advgym.anytime import (
+from advgym.estimation.anytime import (
     UPPER_STAKES,
     UPPER_WEIGHTS,
     BettingConfidenceSequence,
@@ -25,8 +25,8 @@ from advgym.anytime import (
     check_schedule,
     stopping_rule,
 )
-from advgym.estimates import clopper_pearson
-from advgym.estimators import AVFEstimator, VMCEstimator, run_anytime
+from advgym.estimation.estimates import clopper_pearson
+from advgym.estimation.estimators import AVFEstimator, VMCEstimator, run_anytime
 
 ENV = SyntheticScenario(radius=0.05, width=0.008)  # p ≈ 0.01: the default's rare regime at a tenth of the cost
 P = ENV.true_failure_probability()

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from advgym.avf import AVF, AVFTrainer, CallableAVF, FitReport, brier_score, log_loss, roc_auc
-from advgym.avf_model import EPS
-from advgym.avf_networks import DNDNetwork, nearest_neighbours
-from advgym.dataset import FailureDataset
+from advgym.avf.model import EPS
+from advgym.avf.networks import DNDNetwork, nearest_neighbours
+from advgym.avf.trainer import AVF, AVFTrainer, CallableAVF, FitReport, brier_score, log_loss, roc_auc
+from advgym.data.dataset import FailureDataset
 
 NAMES = ("x0", "x1", "x2", "x3")
 FINAL = np.array([1.0, 0.0])

@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 
 import advgym  # noqa: F401  (registers the env ids)
-from advgym.adversaries import AVFAdversary, VMCAdversary
-from advgym.envs import get_initial_condition_wrapper, make_env
-from advgym.estimators import AVFEstimator, VMCEstimator
-from advgym.rollout import episode_seeds
+from advgym.engine.envs import get_initial_condition_wrapper, make_env
+from advgym.engine.rollout import episode_seeds
+from advgym.estimation.estimators import AVFEstimator, VMCEstimator
+from advgym.search.adversaries import AVFAdversary, VMCAdversary
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
 import risk_estimation
@@ -78,7 +78,7 @@ def test_failures_replay_with_the_library_policy(pools: Path) -> None:
 
 
 def test_fast_policy_acts_as_predict() -> None:
-    from advgym.policies import load_policy
+    from advgym.engine.policies import load_policy
 
     path = REPO / AGENT.policy
     fast, reference = FastActorPolicy(path), load_policy(path)
@@ -164,7 +164,7 @@ def test_avf_scores_are_at_the_agents_theta(pools: Path) -> None:
 def test_committed_pool_episodes_replay_exactly(domain: str, agent: str) -> None:
     # The committed pools are the benchmark's ground truth: the env and policy code of today must
     # still produce their episodes (outcome, length, return), failures and successes alike.
-    from advgym.rollout import RolloutEngine
+    from advgym.engine.rollout import RolloutEngine
 
     directory = REPO / "benchmarks" / "pools" / domain / agent
     pool = OutcomePool.load(directory)

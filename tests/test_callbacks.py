@@ -291,7 +291,7 @@ def test_rescale_progress_prepares_a_run_for_training_longer(runs: Callable[[str
     import json
     import shutil
 
-    from advgym.callbacks import rescale_progress
+    from advgym.data.callbacks import rescale_progress
 
     run = runs("PPO-3")
     directory = tmp_path / "run"

@@ -3,7 +3,7 @@ from dataclasses import replace
 
 import pytest
 
-from advgym.checkpoints import CheckpointEntry, index_path, read_index, write_index
+from advgym.data.checkpoints import CheckpointEntry, index_path, read_index, write_index
 
 ENTRY = {"path": "ckpt-000001000.zip", "timesteps": 1000, "progress": 0.5, "noise": 0.25}
 

@@ -343,7 +343,7 @@ def test_stochastic_failures_replay_with_their_seed(run_dir: Path, evaluation: t
 
 
 def test_evaluation_json_sets_the_p_x_to_evaluate_under(run_dir: Path, tmp_path: Path) -> None:
-    from advgym.rundir import resolve_inputs, write_evaluation_config
+    from advgym.data.rundir import resolve_inputs, write_evaluation_config
 
     run = tmp_path / "run"
     shutil.copytree(run_dir, run, ignore=shutil.ignore_patterns("avf-cache"))

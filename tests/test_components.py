@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 import advgym  # noqa: F401  (registers the env ids)
-from advgym.components import component_shares, component_table
-from advgym.envs import get_initial_condition_wrapper
-from advgym.estimators import AVFEstimator, VMCEstimator
+from advgym.engine.envs import get_initial_condition_wrapper
+from advgym.estimation.estimators import AVFEstimator, VMCEstimator
+from advgym.report.components import component_shares, component_table
 
 # CartPole's P_X: nominal box ±0.05 w.p. 0.95, wide box (pole angle ±0.06 rad) w.p. 0.05. Let an episode
 # fail exactly when |pole_angle| > 0.05: only wide-box x can, so p_nominal = 0 and

@@ -17,14 +17,14 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 import advgym
 from advgym import AVFTrainer, FailureDataset
-from advgym.avf_model import FitReport
-from advgym.avf_quality import POOR_AVF_ESTIMATION, avf_quality
+from advgym.avf.model import FitReport
+from advgym.avf.quality import POOR_AVF_ESTIMATION, avf_quality
 from advgym.cli import main
-from advgym.continuation import CONTINUATION_DIR, SEED_START, continuation_dataset
-from advgym.episode import episode_seeds
-from advgym.evaluation import EvaluationSettings, evaluate, resolve_inputs
-from advgym.policies import load_policy
-from advgym.zoo import find_zoo_run, read_zoo_yaml
+from advgym.data.continuation import CONTINUATION_DIR, SEED_START, continuation_dataset
+from advgym.data.zoo import find_zoo_run, read_zoo_yaml
+from advgym.engine.episode import episode_seeds
+from advgym.engine.policies import load_policy
+from advgym.evaluation.pipeline import EvaluationSettings, evaluate, resolve_inputs
 
 SYNTHETIC = "advgym/Synthetic-v0"
 # ConstantActionPolicy(0) fails with probability 0.1 f*(x); a random action (ExplorationNoise's ε-random, with
@@ -37,7 +37,7 @@ def synthetic(**kwargs: object) -> gym.Env:
 
 
 def test_continuation_data_is_a_dataset_of_noisier_agents(tmp_path: Path) -> None:
-    data = continuation_dataset(ConstantActionPolicy(0), advgym.envs.EnvSpec(SYNTHETIC, kwargs=SCALES), tmp_path,
+    data = continuation_dataset(ConstantActionPolicy(0), advgym.engine.envs.EnvSpec(SYNTHETIC, kwargs=SCALES), tmp_path,
                                 episodes=1000, noise_levels=(0.0, 0.5, 1.0), seed=3, workers=1, progress=False,
                                 policy_key="constant-0")  # fmt: skip
     again = FailureDataset.load(tmp_path / CONTINUATION_DIR)  # a normal FailureDataset on disk
@@ -57,7 +57,7 @@ def test_continuation_data_is_a_dataset_of_noisier_agents(tmp_path: Path) -> Non
 
 
 def test_continuation_resumes_from_its_log_and_a_larger_budget_extends_a_smaller(tmp_path: Path) -> None:
-    env = advgym.envs.EnvSpec(SYNTHETIC, kwargs=SCALES)
+    env = advgym.engine.envs.EnvSpec(SYNTHETIC, kwargs=SCALES)
     kwargs = {"seed": 0, "workers": 1, "progress": False, "policy_key": "constant-0"}
     small = continuation_dataset(ConstantActionPolicy(0), env, tmp_path, episodes=40, **kwargs)
     log = tmp_path / "episodes.jsonl"
@@ -237,7 +237,7 @@ def test_zoo_folder_gives_env_algorithm_and_normalisation_as_enjoy_applies_it(tm
     assert inputs.zoo.vecnormalize == model.parent / "CartPole-v1" / "vecnormalize.pkl"
     # The policy sees observations as enjoy's VecNormalize(training=False) gives them.
     stats = VecNormalize.load(str(inputs.zoo.vecnormalize), DummyVecEnv([lambda: gym.make("CartPole-v1")]))
-    from advgym.zoo import load_zoo_normalizer
+    from advgym.data.zoo import load_zoo_normalizer
 
     policy = load_policy(model, obs_norm=load_zoo_normalizer(inputs.zoo.vecnormalize, gym.make(inputs.env_id)))
     sb3 = PPO.load(model, device="cpu")
@@ -290,7 +290,7 @@ def test_sb3_contrib_algorithms_load_and_recurrent_ones_are_refused(
     env = gym.make("advgym/CartPole-v0")
     qrdqn = sb3_contrib.QRDQN("MlpPolicy", env, policy_kwargs={"net_arch": [8]}, learning_starts=0, seed=0)
     qrdqn.save(tmp_path / "qrdqn.zip")
-    assert advgym.policies.detect_algorithm(tmp_path / "qrdqn.zip") == "QRDQN"
+    assert advgym.engine.policies.detect_algorithm(tmp_path / "qrdqn.zip") == "QRDQN"
     obs, _ = env.reset(seed=0)
     assert int(load_policy(tmp_path / "qrdqn.zip")(obs)) == int(qrdqn.predict(obs, deterministic=True)[0])
     sb3_contrib.RecurrentPPO("MlpLstmPolicy", env, n_steps=16, seed=0).save(tmp_path / "lstm.zip")

@@ -26,7 +26,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 import advgym  # noqa: F401  (registers the advgym/* ids)
 from advgym import AVF, AVFCurriculumCallback, AVFDataCallback, FailureDataset, make_training_env
-from advgym.dataset import SOURCE_NAMES, write_shard
+from advgym.data.dataset import SOURCE_NAMES, write_shard
 
 torch.set_num_threads(1)
 

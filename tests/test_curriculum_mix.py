@@ -13,8 +13,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
 from curriculum_mix import main, mix
 
 import advgym  # noqa: F401
-from advgym.dataset import FailureDataset
-from advgym.envs import get_initial_condition_wrapper, make_env
+from advgym.data.dataset import FailureDataset
+from advgym.engine.envs import get_initial_condition_wrapper, make_env
 
 
 def _dataset(directory: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

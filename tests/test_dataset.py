@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from advgym import FailureDataset
-from advgym.dataset import FORMAT_VERSION, atomic_write_bytes, write_shard
+from advgym.data.dataset import FORMAT_VERSION, atomic_write_bytes, write_shard
 
 META = {
     "env_id": "advgym/CartPole-v0",

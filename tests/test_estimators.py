@@ -22,16 +22,16 @@ from advgym.wrappers.synthetic import ConstantActionPolicy, SyntheticScenario
 from scipy import integrate, stats
 
 import advgym  # noqa: F401
-from advgym.bounds import betting_upper_bound
-from advgym.estimates import AVF_INTERVAL_ASSUMPTION, certified_upper_bound, floor_rate_upper
-from advgym.estimators import (
+from advgym.engine.rollout import episode_seeds
+from advgym.estimation.bounds import betting_upper_bound
+from advgym.estimation.estimates import AVF_INTERVAL_ASSUMPTION, certified_upper_bound, floor_rate_upper
+from advgym.estimation.estimators import (
     AVFEstimator,
     VMCEstimator,
     clopper_pearson,
     importance_sampling_estimate,
     vmc_estimate,
 )
-from advgym.rollout import episode_seeds
 
 ENV = SyntheticScenario()
 P = ENV.true_failure_probability()

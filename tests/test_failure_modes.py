@@ -13,7 +13,7 @@ import pytest
 from advgym.wrappers.synthetic import SyntheticScenario
 
 from advgym.cli import main, replay_main
-from advgym.failure_modes import find_failure_modes
+from advgym.report.failure_modes import find_failure_modes
 
 # Two discs of the synthetic domain's f*, of radii 0.05 and 0.035, far apart in [0, 1]^3 (x2 is a
 # component no failure depends on). Their failure probabilities are exact integrals.

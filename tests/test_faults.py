@@ -185,8 +185,8 @@ def modes(root: Path) -> dict[str, int]:
 @pytest.mark.parametrize("umask", [0o022, 0o002], indirect=True)
 def test_files_and_directories_are_written_as_the_umask_says(run: Path, tmp_path: Path, umask: int) -> None:
     """tempfile makes files 0o600 and directories 0o700: data written through it was unreadable by the group."""
-    from advgym.avf_cache import load_or_fit_avf
-    from advgym.checkpoints import read_index, write_index
+    from advgym.avf.cache import load_or_fit_avf
+    from advgym.data.checkpoints import read_index, write_index
 
     data = FailureDataset.load(run / "dataset")
     data.save(tmp_path / "dataset")  # meta.json and a shard
@@ -260,7 +260,7 @@ def test_bad_numbers_and_paths_get_messages_about_themselves(
 def test_ctrl_c_before_the_first_episode_points_to_no_missing_file(
     run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from advgym.avf import AVFTrainer as Trainer
+    from advgym.avf.trainer import AVFTrainer as Trainer
 
     def interrupted_fit(*_: object, **__: object) -> None:
         raise KeyboardInterrupt  # Ctrl-C while the AVF is being fitted
@@ -314,8 +314,8 @@ def test_a_killed_worker_is_one_line_exit_3_and_the_rerun_resumes(
     run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """SIGKILL of a real rollout worker mid-phase: it was a 76-line traceback, exit 1, 'episodes 0..0'."""
-    from advgym.episode_log import EpisodeLog
-    from advgym.rollout import ProcessBackend
+    from advgym.engine.episode_log import EpisodeLog
+    from advgym.engine.rollout import ProcessBackend
 
     backends: list[ProcessBackend] = []
     submit, append = ProcessBackend.submit, EpisodeLog.append
@@ -380,7 +380,7 @@ def running(pid: int) -> bool:
 ENGINE_FOREVER = """
 import sys
 import numpy as np
-from advgym.rollout import RolloutEngine
+from advgym.engine.rollout import RolloutEngine
 from advgym.wrappers.synthetic import ConstantActionPolicy
 
 with RolloutEngine(ConstantActionPolicy(0), "advgym/Synthetic-v0", workers=2, progress=False, chunk_size=1) as engine:
@@ -445,8 +445,8 @@ class FakeRay:
 def test_a_raylet_that_misses_its_start_up_deadline_is_retried_once(monkeypatch: pytest.MonkeyPatch) -> None:
     from advgym.wrappers.synthetic import ConstantActionPolicy
 
-    from advgym import ray_backend
-    from advgym.rollout import RolloutEngine
+    from advgym.engine import ray_backend
+    from advgym.engine.rollout import RolloutEngine
 
     ray = FakeRay(failures=1, cpus=7)
     monkeypatch.setattr(ray_backend, "_import_ray", lambda: ray)
@@ -459,7 +459,7 @@ def test_a_raylet_that_misses_its_start_up_deadline_is_retried_once(monkeypatch:
 def test_a_ray_that_does_not_start_is_one_line_exit_3(
     run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from advgym import ray_backend
+    from advgym.engine import ray_backend
 
     monkeypatch.setattr(ray_backend, "_import_ray", lambda: FakeRay(failures=2))
     args = evaluate_args(run / "model.zip", tmp_path / "out", "--avf", str(run / "avf"), "--backend", "ray")

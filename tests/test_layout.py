@@ -1,37 +1,75 @@
-"""The module layout: every advgym module imports, the import graph has no cycle, no private name crosses modules.
+"""The package layout: subpackages by pipeline stage, each importing only the layers below it.
 
-The graph is read from the source with ``ast`` (every ``import advgym...`` / ``from advgym... import``,
-also those inside functions), not from what one import happens to load, so a cycle that only a lazy
-import closes is found too.
+The import graph is read from the source with ``ast`` (every ``import advgym...`` / ``from advgym... import``,
+also those inside functions), not from what one import happens to load, so a lazy import that goes
+upward, or closes a cycle, is found too. The rule (:data:`LAYERS`): a module imports modules of its own
+package and of packages on a lower layer, never of a package on its own layer or above. The checks
+are also run on small synthetic graphs, to show that they fail when the rule is broken.
 """
 
 from __future__ import annotations
 
 import ast
 import importlib
+import sys
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
 import advgym
+from advgym import _compat
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = {"advgym": ROOT / "advgym", "advgym.wrappers": ROOT / "wrappers"}
-OPTIONAL = {"advgym.ray_backend": "ray"}
+OPTIONAL = {"advgym.engine.ray_backend": "ray"}
 """Modules that need an extra to import (the module and the extra's top-level package)."""
+
+LAYERS: dict[str, int] = {
+    "advgym.wrappers": 0,
+    "advgym._compat": 0,
+    "advgym.common": 1,
+    "advgym.engine": 2,
+    "advgym.data": 3,
+    "advgym.avf": 4,
+    "advgym.search": 5,
+    "advgym.estimation": 5,
+    "advgym.hardening": 6,
+    "advgym.evaluation": 6,
+    "advgym.report": 7,
+    "advgym.cli": 8,
+}
+"""The layer of each unit (a subpackage, or a module at advgym's top); a unit imports only lower layers."""
+
+FACADE = "advgym"
+"""``advgym/__init__.py``: any module may ``import advgym`` (it registers the env ids; its names load lazily)."""
+FACADE_LAYER = 1
+"""The facade itself imports layer 0 only (the wrappers and the alias finder)."""
 
 
 def module_files() -> dict[str, Path]:
     """Every advgym module, by its import name, and its file."""
     files = {}
     for package, directory in PACKAGES.items():
-        for path in sorted(directory.glob("*.py")):
-            files[package if path.stem == "__init__" else f"{package}.{path.stem}"] = path
+        for path in sorted(directory.rglob("*.py")):
+            relative = path.relative_to(directory)
+            if package == "advgym" and relative.parts[0] == "wrappers":
+                continue  # a checkout's symlink advgym/wrappers -> ../wrappers: listed under advgym.wrappers
+            parts = [package, *relative.with_suffix("").parts]
+            if parts[-1] == "__init__":
+                parts.pop()
+            files[".".join(parts)] = path
     return files
 
 
 MODULES = module_files()
+
+
+def unit(module: str) -> str:
+    """The layout unit a module belongs to: ``advgym.engine.rollout`` -> ``advgym.engine``, ``advgym.cli`` itself."""
+    parts = module.split(".")
+    return ".".join(parts[:2])
 
 
 @dataclass(frozen=True)
@@ -43,7 +81,8 @@ class Edge:
     line: int
 
     def __str__(self) -> str:
-        return f"{MODULES[self.importer].relative_to(ROOT)}:{self.line} {self.importer} -> {self.imported}"
+        path = MODULES[self.importer].relative_to(ROOT) if self.importer in MODULES else self.importer
+        return f"{path}:{self.line} {self.importer} -> {self.imported}"
 
 
 def _target(package: str, name: str) -> str:
@@ -65,14 +104,14 @@ def imports(module: str) -> list[Edge]:
     edges = []
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
-            edges += [Edge(module, a.name, (), node.lineno) for a in node.names if a.name in MODULES]
+            edges += [Edge(module, a.name, (), node.lineno) for a in node.names if a.name.split(".")[0] == "advgym"]
         elif isinstance(node, ast.ImportFrom):
             if node.level:  # a relative import
                 base = package.split(".")[: len(package.split(".")) - node.level + 1]
                 source = ".".join(base + ([node.module] if node.module else []))
             else:
                 source = node.module or ""
-            if source not in MODULES:
+            if source.split(".")[0] != "advgym":
                 continue
             for alias in node.names:
                 edges.append(Edge(module, _target(source, alias.name), (alias.name,), node.lineno))
@@ -83,11 +122,26 @@ def graph() -> list[Edge]:
     return [edge for module in MODULES for edge in imports(module)]
 
 
+def upward(edges: list[Edge], layers: dict[str, int]) -> list[str]:
+    """The edges that break the layer rule: into a unit on the importer's layer or above (or into no unit)."""
+    wrong = []
+    for e in edges:
+        source, target = unit(e.importer), unit(e.imported)
+        if source == target or e.imported == FACADE:
+            continue
+        low = layers.get(target)
+        high = FACADE_LAYER if e.importer == FACADE else layers.get(source)
+        if low is None or high is None or low >= high:
+            wrong.append(f"{e} (layer {high} -> layer {low})")
+    return wrong
+
+
 def cycles(edges: list[Edge]) -> list[list[str]]:
     """The strongly connected components of more than one module (Tarjan's algorithm)."""
-    successors: dict[str, set[str]] = {m: set() for m in MODULES}
+    successors: dict[str, set[str]] = {}
     for e in edges:
-        successors[e.importer].add(e.imported)
+        successors.setdefault(e.importer, set()).add(e.imported)
+        successors.setdefault(e.imported, set())
     index: dict[str, int] = {}
     low: dict[str, int] = {}
     stack: list[str] = []
@@ -112,10 +166,20 @@ def cycles(edges: list[Edge]) -> list[list[str]]:
             if len(component) > 1:
                 found.append(sorted(component))
 
-    for v in sorted(MODULES):
+    for v in sorted(successors):
         if v not in index:
             visit(v)
     return found
+
+
+def private_crossings(edges: list[Edge]) -> list[str]:
+    """The ``from m import _name`` edges between modules (a dunder such as ``__version__`` is public)."""
+    return [
+        f"{e} ({name})"
+        for e in edges
+        for name in e.names
+        if name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
+    ]
 
 
 @pytest.mark.parametrize("module", sorted(MODULES))
@@ -123,6 +187,31 @@ def test_every_module_imports(module: str) -> None:
     if module in OPTIONAL:
         pytest.importorskip(OPTIONAL[module])
     importlib.import_module(module)
+
+
+def test_every_module_is_in_a_layer() -> None:
+    loose = sorted(m for m in MODULES if m != FACADE and unit(m) not in LAYERS)
+    assert not loose, f"modules outside the layer table (add their package to LAYERS): {loose}"
+
+
+def test_every_package_docstring_names_what_it_may_import() -> None:
+    """Each subpackage's docstring holds a ``May import:`` line naming exactly the public units below it."""
+    wrong = []
+    for package, layer in LAYERS.items():
+        path = MODULES.get(package)
+        if path is None or path.stem != "__init__" or package == "advgym.wrappers":
+            continue
+        doc = ast.get_docstring(ast.parse(path.read_text(encoding="utf-8"))) or ""
+        said = " ".join(doc.partition("May import:")[2].split()).split(". ")[0].rstrip(".")
+        below = {u for u, lay in LAYERS.items() if lay < layer and not u.split(".")[1].startswith("_")}
+        if {s.strip() for s in said.split(",") if s.strip()} != below:
+            wrong.append(f"{path.relative_to(ROOT)}: 'May import: {said}' but the layers below are {sorted(below)}")
+    assert not wrong, "\n".join(wrong)
+
+
+def test_every_import_goes_downward() -> None:
+    wrong = upward(graph(), LAYERS)
+    assert not wrong, "imports that go up or sideways in the layer table:\n" + "\n".join(wrong)
 
 
 def test_the_import_graph_has_no_cycle() -> None:
@@ -136,20 +225,64 @@ def test_the_import_graph_has_no_cycle() -> None:
 
 
 def test_no_private_name_is_imported_from_another_module() -> None:
-    private = [
-        f"{e} ({name})"
-        for e in graph()
-        for name in e.names
-        if name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
-    ]
+    private = private_crossings(graph())
     assert not private, "private names imported across modules:\n" + "\n".join(private)
 
 
-def test_nothing_below_the_report_imports_it() -> None:
-    above = {"advgym.report": {"advgym.cli"}, "advgym.plots": {"advgym.report", "advgym.cli"}}
-    wrong = [str(e) for e in graph() if e.imported in above and e.importer not in above[e.imported]]
-    assert not wrong, "modules below the report import it:\n" + "\n".join(wrong)
-
-
 def test_the_graph_includes_imports_inside_functions() -> None:
-    assert any(e.imported == "advgym.report" for e in imports("advgym.cli"))  # imported inside _evaluate only
+    # advgym.cli imports the report only inside _evaluate
+    assert any(unit(e.imported) == "advgym.report" for e in imports("advgym.cli"))
+
+
+def test_the_checks_fail_on_a_broken_synthetic_graph() -> None:
+    down = Edge("advgym.report.writer", "advgym.engine.rollout", ("RolloutEngine",), 1)
+    up = Edge("advgym.engine.rollout", "advgym.report.writer", ("write_report",), 2)
+    sideways = Edge("advgym.search.adversaries", "advgym.estimation.estimators", ("AVFEstimator",), 3)
+    inside = Edge("advgym.engine.rollout", "advgym.engine.episode", ("run_episode",), 4)
+    facade = Edge("advgym.engine.rollout", "advgym", (), 5)
+    unknown = Edge("advgym.engine.rollout", "advgym.nowhere.thing", ("x",), 6)
+    assert upward([down, inside, facade], LAYERS) == []
+    assert [w.split(" (")[0] for w in upward([down, up, sideways, unknown], LAYERS)] == [
+        str(up),
+        str(sideways),
+        str(unknown),
+    ]
+    back = Edge("advgym.engine.episode", "advgym.engine.rollout", ("RolloutEngine",), 7)
+    assert cycles([down, inside]) == []
+    assert cycles([down, inside, back]) == [["advgym.engine.episode", "advgym.engine.rollout"]]
+    assert private_crossings([Edge("advgym.cli", "advgym.engine.rollout", ("_pool", "__all__"), 8)]) == [
+        "advgym/cli.py:8 advgym.cli -> advgym.engine.rollout (_pool)"
+    ]
+
+
+def test_an_old_module_path_is_the_new_module_and_warns(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delitem(sys.modules, "advgym.estimators", raising=False)
+    with pytest.warns(DeprecationWarning, match=r"advgym\.estimators moved to advgym\.estimation\.estimators") as seen:
+        from advgym.estimators import AVFEstimator  # the flat path of advgym 0.1
+    assert AVFEstimator is advgym.AVFEstimator
+    assert sys.modules["advgym.estimators"] is importlib.import_module("advgym.estimation.estimators")
+    assert seen[0].filename == __file__  # the warning points at the import that used the old path
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        importlib.import_module("advgym.estimation.estimators")  # the new path does not warn
+
+
+def test_a_name_of_an_old_module_that_is_now_a_package_warns() -> None:
+    with pytest.warns(DeprecationWarning, match=r"advgym\.evaluation\.evaluate moved to advgym\.evaluation\.pipeline"):
+        from advgym.evaluation import evaluate
+    assert evaluate is importlib.import_module("advgym.evaluation.pipeline").evaluate
+    with pytest.raises(AttributeError, match="no attribute 'nothing_here'"):
+        _ = importlib.import_module("advgym.avf").nothing_here
+
+
+@pytest.mark.parametrize("old", sorted(_compat.MOVED_MODULES))
+def test_every_old_path_points_at_a_module(old: str) -> None:
+    new = _compat.MOVED_MODULES[old]
+    assert new in MODULES, f"{old} -> {new}, which is no module"
+    assert old not in MODULES, f"{old} is both an old alias and a module"
+
+
+def test_every_old_package_name_has_its_modules() -> None:
+    for package, holders in _compat.MOVED_PACKAGE_NAMES.items():
+        assert package in MODULES and MODULES[package].stem == "__init__"
+        assert all(h in MODULES for h in holders), holders

@@ -12,8 +12,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
 import p_curve
 from agents import REPO
 
-from advgym.envs import EnvSpec
-from advgym.estimators import VMCEstimator
+from advgym.engine.envs import EnvSpec
+from advgym.estimation.estimators import VMCEstimator
 
 RUN = REPO / "examples" / "agents" / "cartpole"
 

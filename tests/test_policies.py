@@ -12,7 +12,7 @@ import pytest
 from stable_baselines3 import A2C, DDPG, DQN, PPO, SAC, TD3
 
 import advgym  # noqa: F401  (registers the advgym/* ids)
-from advgym.policies import ObservationNormalizer, Policy, detect_algorithm, load_policy
+from advgym.engine.policies import ObservationNormalizer, Policy, detect_algorithm, load_policy
 
 
 def _save(model: object, directory: Path, name: str) -> Path:
@@ -131,7 +131,7 @@ def test_space_mismatch_is_a_one_line_value_error(saved: dict[str, Path]) -> Non
     with pytest.raises(ValueError, match=r"action space Box\(shape=\(1,\), float32\) but env .* has Discrete\(2\)"):
         load_policy(ContinuousController()).check_spaces(cartpole)
     load_policy(lambda obs: 0).check_spaces(cartpole)  # a callable that does not say: nothing to check
-    from advgym.rollout import RolloutEngine
+    from advgym.engine.rollout import RolloutEngine
 
     with pytest.raises(ValueError, match="observation space"):
         RolloutEngine(saved["PPO"], "advgym/HumanoidStand-v0", workers=1)
@@ -212,7 +212,7 @@ def test_load_policy_applies_deterministic_to_a_policy(saved: dict[str, Path]) -
 def test_obs_norm_matches_sb3_vec_normalize(tmp_path: Path) -> None:
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
-    from advgym.callbacks import save_obs_normalization
+    from advgym.data.callbacks import save_obs_normalization
 
     venv = VecNormalize(DummyVecEnv([lambda: gym.make("Pendulum-v1")]), clip_obs=1.5)
     venv.seed(0)

@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 
 import advgym  # noqa: F401  (registers the advgym/* ids)
-from advgym.envs import get_initial_condition_wrapper, make_env
-from advgym.estimators import AVFEstimator, VMCEstimator
-from advgym.policies import load_policy
-from advgym.rollout import RolloutEngine, episode_seeds, run_episodes
+from advgym.engine.envs import get_initial_condition_wrapper, make_env
+from advgym.engine.policies import load_policy
+from advgym.engine.rollout import RolloutEngine, episode_seeds, run_episodes
+from advgym.estimation.estimators import AVFEstimator, VMCEstimator
 
 pytestmark = pytest.mark.ray
 
@@ -78,7 +78,7 @@ class EdgeAVF:
 @pytest.fixture(scope="module")
 def ray_instance():
     ray = pytest.importorskip("ray")
-    from advgym.ray_backend import init_ray
+    from advgym.engine.ray_backend import init_ray
 
     # The actors unpickle this module's policies; ship them by value (the tests dir is not on their path).
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
@@ -172,7 +172,7 @@ def test_crashing_chunk_gives_up_and_user_errors_pass_through(ray_instance) -> N
 def test_missing_ray_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
     # RolloutEngine(..., backend="ray") without Ray: tests/test_rollout.py (the fast suite; it needs no Ray).
     monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` now raises ImportError
-    from advgym.ray_backend import init_ray
+    from advgym.engine.ray_backend import init_ray
 
     with pytest.raises(ImportError, match=r"pip install 'advgym\[ray\]'"):
         init_ray()

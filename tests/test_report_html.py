@@ -16,7 +16,7 @@ import pytest
 from PIL import Image
 
 from advgym.cli import main
-from advgym.report_html import CSP_META, STYLE, code_block, code_span, html_report, plural
+from advgym.report.html import CSP_META, STYLE, code_block, code_span, html_report, plural
 
 AGENTS = Path(__file__).resolve().parents[1] / "examples" / "agents"
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")

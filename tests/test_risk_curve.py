@@ -71,7 +71,7 @@ def test_select_writes_the_risk_curve_and_tensorboard_scalars(run_dir: Path, tmp
 
 
 def test_without_a_tensorboard_log_the_scalars_go_beside_the_report(run_dir: Path, tmp_path: Path) -> None:
-    from advgym.risk_curve import tensorboard_dir, write_tensorboard
+    from advgym.report.risk_curve import tensorboard_dir, write_tensorboard
 
     assert tensorboard_dir(None, tmp_path) == tmp_path / "tb"
     assert tensorboard_dir(tmp_path / "no-run", tmp_path) == tmp_path / "tb"

@@ -17,8 +17,8 @@ from advgym.wrappers.synthetic import ConstantActionPolicy
 from stable_baselines3 import PPO
 
 import advgym
-from advgym.envs import EnvSpec, env_spec, get_initial_condition_wrapper, make_env
-from advgym.rollout import EpisodeOutcome, RolloutEngine, episode_seeds, run_episode, run_episodes
+from advgym.engine.envs import EnvSpec, env_spec, get_initial_condition_wrapper, make_env
+from advgym.engine.rollout import EpisodeOutcome, RolloutEngine, episode_seeds, run_episode, run_episodes
 
 ENV_ID = "advgym/CartPole-v0"
 
@@ -251,8 +251,11 @@ def test_missing_ray_is_a_one_line_import_error(monkeypatch: pytest.MonkeyPatch)
 
 
 def test_backends_sit_below_the_engine() -> None:
-    # The engine (advgym.rollout) imports its backends; a backend imports only what runs an episode.
-    code = "import sys, advgym.episode, advgym.ray_backend; print(sorted(m for m in sys.modules if 'rollout' in m))"
+    # The engine (advgym.engine.rollout) imports its backends; a backend imports only what runs an episode.
+    code = (
+        "import sys, advgym.engine.episode, advgym.engine.ray_backend;"
+        " print(sorted(m for m in sys.modules if 'rollout' in m))"
+    )
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert run.returncode == 0 and run.stdout.strip() == "[]", run.stderr
 
@@ -260,7 +263,7 @@ def test_backends_sit_below_the_engine() -> None:
 # -- scripts as users write them: workers re-run the main script, so it needs the guard -------------
 SCRIPT = """\
 import json
-from advgym.rollout import RolloutEngine, episode_seeds
+from advgym.engine.rollout import RolloutEngine, episode_seeds
 from advgym.wrappers.synthetic import ConstantActionPolicy
 
 xs = [[0.5, 0.5], [0.5 + 0.0165, 0.5], [0.1, 0.1]] * 4  # f* = 1, 1/2, 0: failures that depend on the seed

@@ -9,9 +9,9 @@ import pytest
 from advgym.wrappers.synthetic import ConstantActionPolicy, SyntheticScenario
 
 import advgym  # noqa: F401
-from advgym.estimates import vmc_estimate
-from advgym.estimators import AVFEstimator
-from advgym.selection import SelectionResult, checkpoints_from_index, fresh_seed, rank, select_most_reliable
+from advgym.estimation.estimates import vmc_estimate
+from advgym.estimation.estimators import AVFEstimator
+from advgym.estimation.selection import SelectionResult, checkpoints_from_index, fresh_seed, rank, select_most_reliable
 
 ENV = SyntheticScenario()  # action_scales (1, 0.5, 0.25, 0.1)
 AGENTS = [ConstantActionPolicy(a) for a in range(4)]
@@ -121,7 +121,7 @@ def test_bad_arguments():
 
 
 def test_ranks_checkpoints_with_an_advgym_avf_queried_at_each_theta():
-    from advgym.avf import CallableAVF
+    from advgym.avf.trainer import CallableAVF
 
     # θ = (progress, noise) as AVFDataCallback records it; checkpoint a was saved at progress a/3.
     def f(x, theta):

@@ -23,7 +23,7 @@ import pytest
 from advgym.wrappers.synthetic import ConstantActionPolicy
 from test_estimators import BLURRED, CONSTANT, ENV, EXACT, MISPLACED, P, simulate
 
-from advgym.stratified import AdaptiveAVFEstimator, allocate
+from advgym.estimation.stratified import AdaptiveAVFEstimator, allocate
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
 from outcome_pool import OutcomePool

@@ -10,8 +10,8 @@ from gymnasium.utils.env_checker import check_env
 from scipy import integrate
 
 import advgym  # noqa: F401  (registers the ids)
-from advgym.rollout import run_episodes
-from advgym.stratified import has_components
+from advgym.engine.rollout import run_episodes
+from advgym.estimation.stratified import has_components
 
 
 def test_passes_gymnasium_env_checker():

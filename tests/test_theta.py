@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from advgym.theta import THETA_NAMES, final_theta, theta_column, theta_index, theta_vector
+from advgym.data.theta import THETA_NAMES, final_theta, theta_column, theta_index, theta_vector
 
 
 def test_theta_is_built_and_read_by_name_in_any_column_order():

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from stable_baselines3 import DQN
 
-from advgym.dataset import FailureDataset
+from advgym.data.dataset import FailureDataset
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "examples" / "train_highway.py"

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from advgym.dataset import FailureDataset
+from advgym.data.dataset import FailureDataset
 
 REPO = Path(__file__).resolve().parents[1]
 CKPT = REPO / "examples" / "agents" / "humanoid_evalpx_s0" / "checkpoints" / "ckpt-001000000.zip"

@@ -11,7 +11,7 @@ import pytest
 from PIL import Image
 
 import advgym  # noqa: F401  (registers the env ids)
-from advgym.replay import MIN_GIF_FRAME_S, record_episode, replay_episode, write_video
+from advgym.engine.replay import MIN_GIF_FRAME_S, record_episode, replay_episode, write_video
 
 AGENTS = Path(__file__).resolve().parents[1] / "examples" / "agents"
 os.environ.setdefault("MUJOCO_GL", "egl")  # for the envs rendered here directly; record_episode sets it itself

@@ -71,7 +71,7 @@ class SyntheticScenario(InitialConditionWrapper):
     (``true_failure_probability``; ``argmax_failure_probability`` is for one disc only).
 
     ``near`` names two components of P_X for the stratified estimator
-    (:class:`~advgym.stratified.AdaptiveAVFEstimator`): ``sample_components`` labels an x ``"near"``
+    (:class:`~advgym.estimation.stratified.AdaptiveAVFEstimator`): ``sample_components`` labels an x ``"near"``
     when its first ``min(dim, 2)`` components lie within ``near`` of a disc's center (a box of
     half-width ``near``, clipped to the unit box) and ``"far"`` otherwise. P_X stays uniform (the
     components partition the box: P_X = |N| U_N + (1 - |N|) U_F), so p and every draw are as without

@@ -1,0 +1,218 @@
+"""Continuation data when there is no training data: the policy itself under exploration noise.
+
+The AVF is learnt from agents that fail more often than the one under test, in related ways
+(Uesato et al. 2019, Section 3.3). With a training run recorded by
+:class:`~advgym.AVFDataCallback` those agents are the run's own earlier, noisier selves. A policy
+trained elsewhere (rl-zoo3, a colleague's run, a paper's checkpoint) comes without them, so
+:func:`continuation_dataset` makes the family from the policy alone: it runs it under
+:class:`~advgym.wrappers.ExplorationNoise` at several levels, on x drawn from P_X, and records
+each episode as training data would be recorded, θ = (progress 1, noise level). The AVF fitted on
+it is queried at the agent under test, θ = (1, 0), exactly as for a training run's data, so every
+AVF file, check and default stays as it is; the noise column is what varies. Level 0 is part of the
+family, so the fit sees the agent under test itself and need not extrapolate to it.
+
+Every episode is appended to an :class:`~advgym.engine.episode_log.EpisodeLog` as it finishes (one
+context per noise level), so an interrupted run resumes where it stopped; the finished data is a
+normal :class:`~advgym.FailureDataset` (``meta.json`` + one shard), reused as is on a rerun with the
+same settings. Episode j is fixed by (seed, j) alone: its level is ``noise_levels[j % L]``, its x
+the j-th draw of one P_X stream drawn in blocks, its seed ``episode_seeds(seed, ., start=2**40)[j]``
+(far from the seeds evaluations use, so the AVF's data shares no randomness with the episodes it
+then steers). A larger budget therefore extends a smaller one: the first N episodes of any budget
+are the same.
+
+Example:
+    >>> import advgym
+    >>> from advgym.data.continuation import continuation_dataset
+    >>> from advgym.wrappers.synthetic import ConstantActionPolicy
+    >>> data = continuation_dataset(ConstantActionPolicy(0), "advgym/Synthetic-v0", "/tmp/advgym-doctest-cont",
+    ...                             episodes=60, workers=1, progress=False, policy_key="constant-0")
+    >>> len(data), data.theta_names, sorted(set(data.theta[:, 1].tolist()))
+    (60, ('progress', 'noise'), [0.0, 0.1, 0.2, 0.3, 0.5])
+
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import uuid
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from advgym.common.hashing import file_sha256
+from advgym.common.versions import versions
+from advgym.data.dataset import FailureDataset, read_meta
+from advgym.data.theta import THETA_NAMES, theta_vector
+from advgym.engine.envs import EnvLike, EnvSpec, env_spec, get_initial_condition_wrapper
+from advgym.engine.episode import episode_seeds
+from advgym.engine.episode_log import CachedEngine, EpisodeLog, context_key
+from advgym.engine.rollout import RolloutEngine
+from advgym.wrappers.noise import ExplorationNoise
+
+__all__ = [
+    "CONTINUATION_DIR",
+    "DEFAULT_CONTINUATION_EPISODES",
+    "NOISE_LEVELS",
+    "continuation_dataset",
+    "continuation_plan",
+    "noisy_env",
+    "unusable_reason",
+]
+
+NOISE_LEVELS = (0.0, 0.1, 0.2, 0.3, 0.5)
+"""The default family: the agent under test (0) and four noisier versions of it (ExplorationNoise levels)."""
+DEFAULT_CONTINUATION_EPISODES = 1000
+"""Default budget (all levels together), from ``benchmarks/continuation.py`` (see README)."""
+CONTINUATION_DIR = "continuation"
+"""The dataset's directory inside an evaluation's output directory."""
+X_STREAM = 31
+"""x of block b: ``sample_initial_conditions(BLOCK, np.random.default_rng([seed, X_STREAM, b]))``."""
+BLOCK = 256
+SEED_START = 1 << 40
+"""Continuation episode j has seed ``episode_seeds(seed, ., start=SEED_START)[j]``."""
+
+
+def noisy_env(spec: EnvSpec, level: float) -> gym.Env:
+    """``ExplorationNoise(spec.make(), level)``: a module-level factory, so worker processes can build it."""
+    return ExplorationNoise(spec.make(), level)
+
+
+def continuation_plan(
+    sample: Any, episodes: int, noise_levels: Sequence[float], seed: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(x, episode seeds, level index) of continuation episodes ``0 .. episodes - 1``; a prefix of any longer plan.
+
+    ``sample`` is P_X (``sample_initial_conditions(n, rng)``).
+    """
+    blocks = -(-episodes // BLOCK)
+    xs = np.concatenate([sample(BLOCK, np.random.default_rng([seed, X_STREAM, b])) for b in range(blocks)])
+    return xs[:episodes], episode_seeds(seed, episodes, start=SEED_START), np.arange(episodes) % len(noise_levels)
+
+
+def _check(episodes: int, noise_levels: Sequence[float], seed: int) -> tuple[float, ...]:
+    if not isinstance(episodes, (int, np.integer)) or isinstance(episodes, bool) or episodes < 1:
+        raise ValueError(f"continuation episodes must be a positive integer, got {episodes!r}")
+    if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    levels = tuple(float(v) for v in noise_levels)
+    if not levels or any(not 0.0 <= v <= 1.0 for v in levels) or len(set(levels)) != len(levels):
+        raise ValueError(f"noise_levels must be distinct numbers in [0, 1], got {tuple(noise_levels)!r}")
+    if max(levels) == 0.0:
+        raise ValueError("noise_levels must include a level above 0: noise is what makes the agent fail more often")
+    return levels
+
+
+def _policy_identity(policy: Any, policy_key: str | None) -> tuple[str, bool]:
+    """(what the episodes depend on about the policy, whether a rerun can recognise it)."""
+    if policy_key is not None:
+        return str(policy_key), True
+    if isinstance(policy, (str, os.PathLike)) and Path(policy).is_file():
+        return file_sha256(policy), True
+    return f"unnamed-{uuid.uuid4().hex}", False  # an in-memory policy: nothing to recognise it by next time
+
+
+def continuation_dataset(
+    policy: Any,
+    env: EnvLike | EnvSpec,
+    out_dir: str | os.PathLike[str],
+    *,
+    episodes: int = DEFAULT_CONTINUATION_EPISODES,
+    noise_levels: Sequence[float] = NOISE_LEVELS,
+    seed: int = 0,
+    deterministic: bool = True,
+    workers: int | None = None,
+    backend: str = "local",
+    progress: bool = True,
+    policy_key: str | None = None,
+    log_path: str | os.PathLike[str] | None = None,
+) -> FailureDataset:
+    """Run ``policy`` under exploration noise on P_X draws and return (and save) the episodes as a FailureDataset.
+
+    Args:
+        policy: An SB3 model, a path to an SB3 ``.zip``, a callable ``obs -> action`` or a
+            :class:`~advgym.engine.policies.Policy`.
+        env: An env id, factory or instance with an InitialConditionWrapper, or an
+            :class:`~advgym.engine.envs.EnvSpec` (an id with ``gym.make`` keyword arguments).
+        out_dir: The dataset is written to ``out_dir/continuation/`` and each episode, as it
+            finishes, to the log ``out_dir/episodes.jsonl`` (the evaluation's own log).
+        episodes: Budget over all levels; episode j runs at ``noise_levels[j % len(noise_levels)]``.
+        noise_levels: ExplorationNoise levels in [0, 1] (ε-random on Discrete actions, Gaussian
+            σ = level × half the range on Box actions); one must be above 0.
+        seed: Fixes every x and episode seed.
+        deterministic: The policy's own actions are deterministic (else sampled, seeded per episode).
+        workers: Rollout worker processes (default: one per core).
+        backend: ``"local"`` or ``"ray"``.
+        progress: A progress bar per noise level.
+        policy_key: Names the policy in the log and the dataset, so a rerun recognises its episodes;
+            default: the SHA-256 of a policy file (an in-memory policy without a key is run afresh
+            on every call).
+        log_path: The episode log (default ``out_dir/episodes.jsonl``).
+
+    Returns:
+        The dataset: x, θ = (progress 1, noise level), C, return and length of every episode, in
+        episode order; ``meta["continuation"]`` records the settings it was made with.
+
+    """
+    levels = _check(episodes, noise_levels, seed)
+    spec = env if isinstance(env, EnvSpec) else env_spec(env)
+    identity, recognisable = _policy_identity(policy, policy_key)
+    env_config = dict(spec.kwargs)
+    settings = {"policy": identity, "env_id": spec.name, "env_config": env_config, "episodes": int(episodes),
+                "noise_levels": list(levels), "seed": int(seed), "deterministic": bool(deterministic)}  # fmt: skip
+    directory = Path(out_dir) / CONTINUATION_DIR
+    if recognisable and (directory / "meta.json").is_file():
+        try:
+            if read_meta(directory).get("continuation") == settings:
+                return FailureDataset.load(directory)
+        except (OSError, ValueError):
+            pass  # unreadable or another format: made again below (the log keeps the episodes already run)
+    probe = spec.make()
+    wrapper = get_initial_condition_wrapper(probe)
+    names = list(wrapper.initial_condition_names)
+    xs, seeds, level_index = continuation_plan(wrapper.sample_initial_conditions, int(episodes), levels, int(seed))
+    probe.close()
+    failure = np.zeros(len(xs), dtype=bool)
+    returns = np.zeros(len(xs))
+    lengths = np.zeros(len(xs), dtype=np.int64)
+    with EpisodeLog(Path(log_path) if log_path is not None else Path(out_dir) / "episodes.jsonl") as log:
+        for i, level in enumerate(levels):
+            rows = np.flatnonzero(level_index == i)
+            if len(rows) == 0:
+                continue
+            factory = functools.partial(noisy_env, spec, level)
+            context = context_key(identity, spec.name, {**env_config, "exploration_noise": level}, deterministic)
+            with RolloutEngine(policy, factory, workers=workers, deterministic=deterministic, progress=False,
+                               backend=backend) as engine:  # fmt: skip
+                cached = CachedEngine(engine, log, context, progress)
+                with cached.phase(f"continuation/noise={level:g}", len(rows)):
+                    for outcome in cached.run(xs[rows], seeds[rows]):
+                        j = rows[outcome.index]
+                        failure[j], returns[j], lengths[j] = outcome.failure, outcome.episode_return, outcome.length
+    theta = np.stack([theta_vector(1.0, levels[k], THETA_NAMES) for k in level_index])
+    meta = {"env_id": spec.name, "env_config": env_config, "initial_condition_names": names,
+            "theta_names": list(THETA_NAMES), "versions": versions(), "continuation": settings}  # fmt: skip
+    dataset = FailureDataset(x=xs, theta=theta, failure=failure, meta=meta, episode_return=returns, length=lengths,
+                             timestep=np.arange(len(xs)), env_index=level_index)  # fmt: skip
+    dataset.save(directory)
+    return dataset
+
+
+def unusable_reason(dataset: FailureDataset) -> str | None:
+    """Why an AVF cannot be fitted on continuation ``dataset`` (no failures, or nothing but failures), or None."""
+    n, failures = len(dataset), int(dataset.failure.sum())
+    levels = ", ".join(f"{v:g}" for v in dataset.meta.get("continuation", {}).get("noise_levels", []))
+    if failures == 0:
+        return (
+            f"none of the {n} continuation episodes failed, even under exploration noise (levels {levels}): "
+            "there is no failure to learn from; pass a larger --continuation-episodes, or --data/--avf"
+        )
+    if failures == n:
+        return (
+            f"all {n} continuation episodes failed, even at noise 0: the policy fails nearly always, so "
+            "plain Monte Carlo needs no AVF (or pass --data/--avf)"
+        )
+    return None

@@ -1,0 +1,168 @@
+"""What a training run directory says about a policy file in it: env, wrapper configuration, data and θ.
+
+:class:`~advgym.AVFDataCallback` writes a run directory::
+
+    <run>/model.zip                      the final agent (the training scripts save it)
+    <run>/dataset/meta.json, shard-*.npz the FailureDataset; meta.json names env_id and env_config
+    <run>/checkpoints/ckpt-*.zip         checkpoints, tagged with their θ in checkpoints/index.json
+    <run>/evaluation.json                optional: {"env_config": {...}}, the P_X to evaluate under
+                                         when it differs from the one trained on (written by hand or
+                                         by examples/export_agent.py --eval-env-config)
+
+so ``advgym-evaluate --policy <run>/model.zip`` (or a checkpoint) needs nothing else:
+:func:`resolve_inputs` fills in the env id, ``gym.make`` keyword arguments, the data and, for a
+listed checkpoint, the θ the AVF is queried at. A zip inside an rl-zoo3 run folder
+(``logs/<algo>/<Env>_<n>/``, :mod:`advgym.data.zoo`) gives its env id (mapped to the advgym domain that
+wraps it) and its observation normalisation instead; it has no training data, so the evaluation
+makes continuation data (:mod:`advgym.data.continuation`).
+
+Example:
+    >>> from advgym.data.rundir import resolve_inputs
+    >>> inputs = resolve_inputs("runs/cartpole/model.zip")  # doctest: +SKIP
+    >>> inputs.env_id, inputs.env_config  # doctest: +SKIP
+    ('advgym/CartPole-v0', {'hard_fraction': 0.05, 'horizon': 200})
+
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from advgym.data.checkpoints import index_path, read_index
+from advgym.data.dataset import atomic_write_json, read_meta
+from advgym.data.zoo import ZooRun, advgym_env_for, find_zoo_run
+
+
+@dataclass
+class EvaluationInputs:
+    """What is evaluated, and where its env and data came from."""
+
+    policy: Path
+    env_id: str
+    env_config: dict[str, Any]
+    run_dir: Path | None = None
+    """The training run directory the policy sits in (None: a lone zip)."""
+    data_dir: Path | None = None
+    avf_path: Path | None = None
+    theta: np.ndarray | None = None
+    """θ the AVF is queried at (None: the final agent)."""
+    theta_source: str = "final agent (progress 1, noise 0)"
+    zoo: ZooRun | None = None
+    """The rl-zoo3 run folder the policy sits in (its env id and ``vecnormalize.pkl``), if it does."""
+
+
+def find_run_dir(policy: Path) -> Path | None:
+    """Return the run directory of ``policy``: its directory or the parent of ``checkpoints/``, if it has data."""
+    candidates = [policy.parent]
+    if policy.parent.name == "checkpoints":
+        candidates.append(policy.parent.parent)
+    for candidate in candidates:
+        if (candidate / "dataset" / "meta.json").is_file() or index_path(candidate / "checkpoints").is_file():
+            return candidate
+    return None
+
+
+EVALUATION_FILE = "evaluation.json"
+"""A run directory's optional evaluation configuration: ``{"env_config": {...}}``."""
+
+
+def read_evaluation_config(path: Path) -> dict[str, Any]:
+    """The ``env_config`` of a run's ``evaluation.json``, checked."""
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from e
+    if not isinstance(data, dict) or not isinstance(data.get("env_config"), dict):
+        raise ValueError(f'{path}: expected {{"env_config": {{...}}}}, got {data!r}')
+    return dict(data["env_config"])
+
+
+def write_evaluation_config(run_dir: str | os.PathLike[str], env_config: dict[str, Any]) -> Path:
+    """Write ``<run_dir>/evaluation.json``: evaluate the run's policies under ``env_config``."""
+    path = Path(run_dir) / EVALUATION_FILE
+    atomic_write_json(path, {"env_config": dict(env_config)})
+    return path
+
+
+def resolve_inputs(
+    policy: str | os.PathLike[str],
+    env: str | None = None,
+    env_config: dict[str, Any] | None = None,
+    data: str | os.PathLike[str] | None = None,
+    avf: str | os.PathLike[str] | None = None,
+) -> EvaluationInputs:
+    """Fill in what is not given from the policy's run directory.
+
+    The env configuration is ``env_config`` if given, else the run's ``evaluation.json``, else the
+    one the dataset was recorded with.
+
+    Raises:
+        FileNotFoundError: the policy, data or AVF path does not exist.
+        ValueError: the env cannot be told, or the data was recorded on another env.
+
+    """
+    policy_path = Path(policy)
+    if not policy_path.is_file():
+        raise FileNotFoundError(f"policy file {policy_path} does not exist; pass the .zip written by model.save()")
+    run_dir = find_run_dir(policy_path.resolve())
+    data_dir = Path(data) if data is not None else None
+    if data_dir is None and run_dir is not None and (run_dir / "dataset" / "meta.json").is_file():
+        data_dir = run_dir / "dataset"
+    if data_dir is not None and data_dir.is_file():
+        hint = f"pass its directory, {data_dir.parent}" if data_dir.name == "meta.json" else "pass its directory"
+        raise NotADirectoryError(f"the data {data_dir} is a file; a dataset is a directory (meta.json, shards): {hint}")
+    if data_dir is not None and not data_dir.is_dir():
+        raise FileNotFoundError(f"dataset directory {data_dir} does not exist; pass the dataset/ of a training run")
+    meta = read_meta(data_dir) if data_dir is not None else None
+    data_env = meta.get("env_id") if meta is not None else None
+    zoo = find_zoo_run(policy_path) if run_dir is None else None
+    zoo_env = advgym_env_for(zoo.env_id) if zoo is not None and env is None and data_env is None else None
+    env_id = env or data_env or (zoo_env[0] if zoo_env is not None else None)
+    if env_id is None:
+        raise ValueError(
+            f"cannot tell which env {policy_path} was trained on: no run directory with dataset/meta.json beside it "
+            "and no rl-zoo3 args.yml; pass --env ID (e.g. advgym/CartPole-v0)"
+        )
+    if env_id not in gym.registry:
+        known = ", ".join(sorted(i for i in gym.registry if i.startswith("advgym/")))
+        raise ValueError(f"unknown env id {env_id!r}; registered advgym ids: {known}")
+    if data_env is not None and data_env != env_id:
+        raise ValueError(f"the dataset {data_dir} was recorded on {data_env}, not {env_id}; pass data from {env_id}")
+    if env_config is not None:
+        config = dict(env_config)
+    elif run_dir is not None and (run_dir / EVALUATION_FILE).is_file():
+        config = read_evaluation_config(run_dir / EVALUATION_FILE)
+    elif zoo_env is not None:
+        config = zoo_env[1]
+    else:
+        config = dict((meta or {}).get("env_config") or {})
+    avf_path = Path(avf) if avf is not None else None
+    if avf_path is not None and not avf_path.exists():
+        raise FileNotFoundError(f"AVF {avf_path} does not exist; pass a directory written by AVF.save")
+    inputs = EvaluationInputs(policy_path, env_id, config, run_dir, data_dir, avf_path, zoo=zoo)
+    if run_dir is not None and index_path(run_dir / "checkpoints").is_file():
+        for entry in read_index(run_dir / "checkpoints"):
+            if entry.path.resolve() == policy_path.resolve():
+                inputs.theta = entry.theta
+                inputs.theta_source = f"checkpoints/index.json (progress {entry.progress:g}, noise {entry.noise:g})"
+    return inputs
+
+
+def default_out_dir(inputs: EvaluationInputs, mode: str, seed: int, estimator: str = "avf") -> Path:
+    """``advgym-out/<run>-<policy stem>-<mode>-seed<seed>`` (without ``<run>-`` for a lone zip).
+
+    An estimator other than the default ``"avf"`` is named after the mode (``...-estimate-adaptive-seed0``),
+    so its report does not overwrite the default estimator's.
+    """
+    stem = inputs.policy.name.removesuffix(".zip")
+    run = inputs.run_dir if inputs.run_dir is not None else inputs.zoo.run_dir if inputs.zoo is not None else None
+    prefix = f"{run.name}-" if run is not None else ""
+    which = "" if estimator == "avf" else f"-{estimator}"
+    return Path("advgym-out") / f"{prefix}{stem}-{mode}{which}-seed{seed}"

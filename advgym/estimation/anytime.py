@@ -1,0 +1,367 @@
+"""Anytime-valid evaluation: confidence sequences for p, and runs that stop once p is known well enough.
+
+An interval re-checked after every batch of episodes is no longer a 95 % interval. A *confidence
+sequence* is: its bounds [low_t, high_t] hold for every episode count t at once,
+P(∃ t: p ∉ [low_t, high_t]) ≤ δ, so a run may stop whenever the bounds say so, or be resumed and
+stopped later, and its bounds still hold (Howard, Ramdas, McAuliffe & Sekhon 2021, Ann. Statist.).
+
+* :class:`BettingConfidenceSequence` — for the mean of i.i.d. y_t ∈ [0, 1], from the capital of
+  bettors against each candidate mean (Waudby-Smith & Ramdas 2023, "Estimating means of bounded
+  random variables by betting", JRSS-B, §4-5). VMC bets on y = C; the AVF estimator on
+  y = C h_min / h, the weights the floor bounds (:func:`advgym.estimation.estimates.certified_upper_bound`
+  does the same at a fixed T).
+* :func:`advgym.estimation.estimators.run_anytime` — run an estimator's episodes in order until the sequence certifies a
+  ρ-approximation (``precision``: high / low ≤ ρ²) or decides p < p₀ or p > p₀ (``certify_below``),
+  or the cap is reached; ``estimate(..., precision=ρ)`` and ``advgym-evaluate --precision`` call it.
+
+What each method can certify. Both bounds hold for *any* AVF: nothing is assumed about where the
+failures are. The price is the largest weight w_max = Ẑ / h_min (≈ 1 + 1/floor): an upper bound
+valid for every distribution on [0, w_max] cannot rule out a failure of weight w_max it has not
+seen, so with no failure seen the AVF estimator needs ≈ w_max × 4.4 / p₀ episodes to certify
+p < p₀ where VMC needs ≈ 4.3 / p₀ (Clopper–Pearson at a fixed n: 3.7 / p₀; the sequence pays for
+being valid at every n). The lower bound has no such limit, so a good proposal, which sees failures
+often, certifies p > p₀, and a lower end for a precision, sooner. A faster certificate of p < p₀
+than VMC's would have to assume that the AVF covers every failure region; this module makes none.
+
+Why not ``confseq`` or ``expectation``. confseq's ``betting_cs`` searches a linear grid of
+candidate means (1000 points on [0, 1]), and the means here are 1e-7..1e-2; it also keeps every
+observation. ``expectation`` has no distribution for this Python (as :mod:`advgym.estimation.bounds` found).
+Here the capital is a sum over a fixed mixture of constant bets, so it depends on the data only
+through the counts of y in log-spaced bins (:data:`BIN_RATIO`) — constant memory over 10⁶ episodes,
+and exact for VMC's 0/1 outcomes — and each bound is found by bisection on log m.
+
+Example:
+    >>> import numpy as np
+    >>> from advgym.estimation.anytime import BettingConfidenceSequence
+    >>> cs = BettingConfidenceSequence(confidence=0.95)
+    >>> cs.update(np.zeros(1000))
+    >>> low, high = cs.bounds()
+    >>> low, round(high * 1000, 2)  # no failure in 1000 episodes: just under ln(2 · 2 / 0.05) / 1000 = 4.38e-3
+    (0.0, 4.25)
+
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from advgym.estimation.bounds import empirical_bernstein_upper_bound
+from advgym.estimation.estimates import check_confidence
+
+__all__ = [
+    "AnytimeResult",
+    "BettingConfidenceSequence",
+    "bounds_path",
+    "check_schedule",
+    "stopping_rule",
+]
+
+#: Upper bound: the bettors' stakes c, betting λ = c / (1 - m) that y falls below m; c = 1 (the whole
+#: capital) carries half the prior weight, as it is the best bet while no failure is seen (its capital
+#: after t zeros is (1 - m)^-t, the exact binomial tail), the rest share the other half.
+UPPER_STAKES = (1.0, 0.8, 0.6, 0.4, 0.25, 0.12, 0.06)
+UPPER_WEIGHTS = (0.5,) + (0.5 / 6,) * 6
+#: Lower bound: λ = min(d / (1 - m), 1 / m) that y exceeds m. Kelly's bet for a mean r × m is
+#: d = (r - 1) / (mean failing y): d from 0.25 (r = 1.25, VMC) to 2048 (weights 1e-3 of the largest).
+LOWER_STAKES = tuple(0.25 * 2.0**k for k in range(14))
+#: y is counted in bins with edges BIN_RATIO^-k: rounded up for the upper bound and down for the lower
+#: (each only makes its bettor's capital smaller, so both stay valid); 0 and 1 are exact.
+BIN_RATIO = 1.05
+_SMALLEST = 1e-12
+_N_EDGES = math.ceil(math.log(1 / _SMALLEST) / math.log(BIN_RATIO)) + 1
+_VALUES = np.concatenate([[0.0], BIN_RATIO ** -np.arange(_N_EDGES, dtype=np.float64)])
+"""Bin values: 0, then 1, 1/r, 1/r², ..."""
+#: The bounds are checked at episodes 1..20 and then each time the count grows by 5 % (and at the cap):
+#: a stop comes at most 5 % after the episode where it could have, and checking less often is no less valid.
+CHECK_GROWTH = 1.05
+BLOCK = 4096
+"""Episodes are planned in blocks of this many, each from its own stream, so a larger cap extends the plan."""
+VMC_BLOCK_STREAM, AVF_BLOCK_STREAM = 12, 24
+"""Streams of the anytime plans' blocks: block b from ``np.random.default_rng([seed, stream, b])``."""
+ANYTIME_NORMALIZER_EPISODES = 10_000
+"""Ẑ's default m is the fixed-T default for this T (≥ 10⁶ draws), whatever the cap, so a resumed run keeps its Ẑ."""
+
+
+def _bin_up(y: np.ndarray) -> np.ndarray:
+    k = np.floor(-np.log(np.maximum(y, _SMALLEST)) / math.log(BIN_RATIO) + 1e-9).astype(np.int64)
+    return np.where(y > 0, 1 + np.minimum(k, _N_EDGES - 1), 0)
+
+
+def _bin_down(y: np.ndarray) -> np.ndarray:
+    k = np.ceil(-np.log(np.maximum(y, _SMALLEST)) / math.log(BIN_RATIO) - 1e-9).astype(np.int64)
+    return np.where((y > 0) & (k < _N_EDGES), 1 + k, 0)
+
+
+def _logsumexp(a: np.ndarray, log_w: np.ndarray) -> np.ndarray:
+    b = a + log_w
+    top = np.max(b, axis=-1)
+    safe = np.where(np.isfinite(top), top, 0.0)
+    with np.errstate(divide="ignore"):
+        return safe + np.log(np.sum(np.exp(b - safe[..., None]), axis=-1))
+
+
+def _log_capital(m: np.ndarray, counts: np.ndarray, values: np.ndarray, upper: bool) -> np.ndarray:
+    """The log of the mixture capital against mean m, for each row of ``counts`` (observations per bin ``values``)."""
+    mm = m[..., None, None]
+    if upper:
+        c = np.asarray(UPPER_STAKES)[:, None]
+        arg = (1.0 - (1.0 - c) * mm - c * values) / (1.0 - mm)
+        log_w = np.log(np.asarray(UPPER_WEIGHTS))
+    else:
+        d = np.asarray(LOWER_STAKES)[:, None]
+        bet = np.minimum(d / (1.0 - mm), 1.0 / mm)
+        arg = 1.0 + bet * (values - mm)
+        log_w = np.full(len(LOWER_STAKES), -math.log(len(LOWER_STAKES)))
+    # A factor 0 (a bettor who staked everything and lost) is ln 1e-300 ≈ -690 per such round: capital ~0.
+    terms = np.log(np.maximum(arg, 1e-300))
+    total = np.einsum("...gb,...b->...g", terms, counts.astype(np.float64))
+    return _logsumexp(total, log_w)
+
+
+def _solve(counts: np.ndarray, values: np.ndarray, target: float, upper: bool, iterations: int = 18) -> np.ndarray:
+    """The sequence's bound for each row of ``counts``: where the capital crosses ``target``, by bisection on ln m.
+
+    Upper: the capital grows with m, the bound is the smallest m it rejects (rounded up); lower: it
+    falls with m, the bound is the largest m it rejects (rounded down).
+    """
+    shape = counts.shape[:-1]
+    lo = np.full(shape, math.log(_SMALLEST))
+    hi = np.full(shape, math.log1p(-1e-12))
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        rejected = _log_capital(np.exp(mid), counts, values, upper) >= target
+        if upper:
+            hi, lo = np.where(rejected, mid, hi), np.where(rejected, lo, mid)
+        else:
+            lo, hi = np.where(rejected, mid, lo), np.where(rejected, hi, mid)
+    if upper:
+        top_rejected = _log_capital(np.exp(hi), counts, values, True) >= target
+        return np.where(top_rejected, np.exp(hi), 1.0)
+    bottom_rejected = _log_capital(np.exp(lo), counts, values, False) >= target
+    return np.where(bottom_rejected, np.exp(lo), 0.0)
+
+
+class BettingConfidenceSequence:
+    """A confidence sequence for the mean μ of i.i.d. y_1, y_2, ... ∈ [0, 1], valid at every t at once.
+
+    Each bettor against a candidate mean m stakes a fixed fraction of its capital on every round:
+    K_t(m) = Π_{i≤t} (1 + λ (m - y_i)) for the upper bound (λ = c / (1 - m), c in
+    :data:`UPPER_STAKES`) and Π (1 + λ (y_i - m)) for the lower (:data:`LOWER_STAKES`). If m = μ each
+    is a non-negative martingale from 1, and so is their weighted average, so it reaches 2/δ at any
+    time with probability at most δ/2 (Ville's inequality); every m at which it has is excluded.
+    That is Waudby-Smith & Ramdas's (2023) "diversified" betting confidence sequence, §5.6, with the
+    bets fixed in advance, so the capital depends only on how many y fell in each bin. The returned
+    bounds are the running intersection (the largest lower and smallest upper bound seen at any
+    :meth:`bounds` call), which holds whenever every one of them does.
+
+    With no events the upper bound is just under ln(4 / δ) / t (4.3 / t at 95 %): the c = 1 bettor's capital
+    is (1 - m)^-t, at half the prior weight.
+
+    Args:
+        confidence: 1 - δ, shared equally by the two sides.
+        split: The share of δ this sequence may spend (the rest goes elsewhere, e.g. to Ẑ's bound).
+
+    """
+
+    def __init__(self, confidence: float = 0.95, split: float = 1.0) -> None:
+        check_confidence(confidence)
+        if not 0.0 < split <= 1.0:
+            raise ValueError(f"split must be in (0, 1], got {split!r}")
+        self.confidence = confidence
+        self.target = math.log(2.0 / ((1.0 - confidence) * split))
+        """ln(2 / δ_sequence): the capital each side must reach to exclude a mean."""
+        self.up = np.zeros(len(_VALUES), dtype=np.int64)
+        self.down = np.zeros(len(_VALUES), dtype=np.int64)
+        self.episodes = 0
+        self.low, self.high = 0.0, 1.0
+
+    def update(self, y: Iterable[float] | np.ndarray) -> None:
+        """Add observations y ∈ [0, 1], in order."""
+        v = np.asarray(y, dtype=np.float64).ravel()
+        if v.size and (not np.all(np.isfinite(v)) or v.min() < 0.0 or v.max() > 1.0):
+            raise ValueError("a confidence sequence for a mean in [0, 1] needs observations in [0, 1]")
+        self.up += np.bincount(_bin_up(v), minlength=len(_VALUES))
+        self.down += np.bincount(_bin_down(v), minlength=len(_VALUES))
+        self.episodes += v.size
+
+    def bounds(self) -> tuple[float, float]:
+        """(low, high) for μ after the observations so far, intersected with every earlier call's."""
+        if self.episodes == 0:
+            return self.low, self.high
+        for counts, upper in ((self.up, True), (self.down, False)):
+            used = np.flatnonzero(counts)
+            bound = float(_solve(counts[used][None, :], _VALUES[used], self.target, upper)[0])
+            if upper:
+                self.high = min(self.high, bound)
+            else:
+                self.low = max(self.low, bound)
+        return self.low, self.high
+
+
+def check_schedule(cap: int) -> np.ndarray:
+    """The episode counts at which a run checks its bounds: 1..20, then +5 % each time, and ``cap``."""
+    times, t = [], 1
+    while t < cap:
+        times.append(t)
+        t = max(t + 1, math.ceil(t * CHECK_GROWTH))
+    times.append(int(cap))
+    return np.asarray(times, dtype=np.int64)
+
+
+def bounds_path(y: np.ndarray, times: np.ndarray, confidence: float = 0.95, split: float = 1.0) -> np.ndarray:
+    """The sequence's (low, high) for the mean at each of ``times`` (running intersection), for rows of y.
+
+    ``y`` is (T,) or (R, T): R independent runs at once (the benchmarks' trials); the result is
+    (len(times), 2) or (R, len(times), 2). Exactly what :class:`BettingConfidenceSequence` gives when
+    updated up to each time and asked for its bounds.
+    """
+    v = np.atleast_2d(np.asarray(y, dtype=np.float64))
+    target = BettingConfidenceSequence(confidence, split).target
+    runs = len(v)
+    out = np.zeros((runs, len(times), 2))
+    up = np.zeros((runs, len(_VALUES)), dtype=np.int64)
+    down = np.zeros_like(up)
+    low, high, start = np.zeros(runs), np.ones(runs), 0
+    rows = np.arange(runs)[:, None]
+    for j, t in enumerate(times):
+        chunk = v[:, start:t]
+        offset = rows * len(_VALUES)
+        up += np.bincount((offset + _bin_up(chunk)).ravel(), minlength=up.size).reshape(up.shape)
+        down += np.bincount((offset + _bin_down(chunk)).ravel(), minlength=up.size).reshape(up.shape)
+        start = int(t)
+        for counts, upper in ((up, True), (down, False)):
+            used = np.flatnonzero(counts.any(axis=0))
+            bound = _solve(counts[:, used], _VALUES[used], target, upper)
+            if upper:
+                high = np.minimum(high, bound)
+            else:
+                low = np.maximum(low, bound)
+        out[:, j, 0], out[:, j, 1] = low, high
+    return out[0] if np.ndim(y) == 1 else out
+
+
+# -- from the mean of y to p -------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Scale:
+    """p = scale × E[y]: VMC's y is C itself (scale 1); the AVF estimator's y = C h_min / h, p = Z E[y] / h_min."""
+
+    low: float
+    high: float
+    split: float
+    """The share of δ left for the sequence on y."""
+
+
+def vmc_scale() -> Scale:
+    return Scale(1.0, 1.0, 1.0)
+
+
+def avf_scale(plan: Any, confidence: float) -> Scale:
+    """Z's two-sided empirical Bernstein interval over the m normaliser draws (δ/10), divided by h_min.
+
+    Ẑ's draws are made before any episode and never change, so its fixed-m interval holds at every t.
+    """
+    delta = (1.0 - confidence) / 20  # each side
+    m, z = int(plan.normalizer_samples), float(plan.normalizer)
+    variance = float(plan.normalizer_variance) * m  # the sample variance of h
+    high = empirical_bernstein_upper_bound(z, variance, m, delta)
+    low = 1.0 - empirical_bernstein_upper_bound(1.0 - z, variance, m, delta)
+    h_min = float(plan.proposal.min_acceptance)
+    return Scale(max(low, 0.0) / h_min, high / h_min, 0.9)
+
+
+def y_of(failure: np.ndarray, acceptance: np.ndarray | None, plan: Any) -> np.ndarray:
+    """The bet-on variable: C for VMC, C h_min / h for the AVF estimator."""
+    c = np.asarray(failure, dtype=np.float64)
+    if acceptance is None:
+        return c
+    return c * (float(plan.proposal.min_acceptance) / np.asarray(acceptance, dtype=np.float64))
+
+
+# -- stopping -----------------------------------------------------------------------------------------
+def stopping_rule(precision: float | None, certify_below: float | None) -> Callable[[float, float], str | None]:
+    """``rule(low, high)``: why to stop now ("precision", "below", "above"), or None to go on."""
+    if (precision is None) == (certify_below is None):
+        raise ValueError("give exactly one of precision (a factor rho > 1) and certify_below (a threshold p0)")
+    if precision is not None:
+        if not 1.0 < precision < float("inf"):
+            raise ValueError(f"precision must be a factor rho > 1 (e.g. 3: p known to within 3x), got {precision!r}")
+        square = float(precision) ** 2
+        return lambda low, high: "precision" if low > 0.0 and high <= square * low else None
+    assert certify_below is not None
+    if not 0.0 < certify_below < 1.0:
+        raise ValueError(f"certify_below must be a threshold p0 in (0, 1), got {certify_below!r}")
+    p0 = float(certify_below)
+    return lambda low, high: "below" if high < p0 else "above" if low > p0 else None
+
+
+@dataclass
+class AnytimeResult:
+    """How an anytime-valid run ended: the sequence's bounds when it stopped, and why it stopped."""
+
+    low: float
+    high: float
+    """The confidence sequence for p at the stop: [low, high] holds at ``confidence``, stopping time and all."""
+    confidence: float
+    episodes: int
+    cap: int
+    stopped: str
+    """``"precision"`` (high / low ≤ ρ²), ``"below"`` (high < p₀), ``"above"`` (low > p₀) or ``"cap"``."""
+    precision: float | None = None
+    certify_below: float | None = None
+    estimate: float | None = None
+    """sqrt(low · high): within a factor sqrt(high / low) of every p in the sequence (ρ with ``precision``)."""
+    decision: str | None = None
+    """With ``certify_below``: ``"p < p0"``, ``"p > p0"`` or ``"undecided"``."""
+    message: str = ""
+    """One line: what was certified, when and why the run stopped."""
+    valid_for: str = ""
+    """What the bounds rest on."""
+    max_weight: float | None = None
+    """The AVF estimator's largest possible weight, Ẑ⁺ / h_min, which the upper bound pays (None for VMC)."""
+    notes: list[str] = field(default_factory=list)
+
+
+VALID_FOR = {
+    "vmc": "independent episodes from P_X; nothing else",
+    "avf": "independent episodes and Ẑ's draws; any AVF (nothing assumed about where the failures are: the floor "
+    "bounds every weight)",
+}
+
+
+def describe(result: AnytimeResult, method: str, w_max: float | None) -> None:
+    """Fill ``result``'s decision, message and notes (what was certified, and what the method could not)."""
+    pct = f"{100 * result.confidence:g} %"
+    where = f"at episode {result.episodes} of {result.cap}"
+    seq = f"[{result.low:.3g}, {result.high:.3g}]"
+    if result.certify_below is not None:
+        p0 = f"{result.certify_below:.3g}"
+        result.decision = {"below": "p < p0", "above": "p > p0"}.get(result.stopped, "undecided")
+        if result.stopped == "below":
+            result.message = f"certified: p < {p0} at {pct} (stopped {where}; confidence sequence {seq})"
+        elif result.stopped == "above":
+            result.message = f"certified: p > {p0} at {pct} (stopped {where}; confidence sequence {seq})"
+        else:
+            result.message = (f"undecided: p0 = {p0} is inside the {pct} confidence sequence {seq} after all "
+                              f"{result.cap} episodes (the cap); raise --episodes to go on")  # fmt: skip
+    elif result.stopped == "precision":
+        result.message = (f"p = {result.estimate:.3g} within a factor {result.precision:g} at {pct} (stopped {where}: "
+                          f"the confidence sequence {seq} has high/low ≤ {result.precision:g}²)")  # fmt: skip
+    else:
+        ratio = "∞" if result.low == 0 else f"{math.sqrt(result.high / result.low):.3g}"
+        result.message = (f"precision {result.precision:g} not reached in {result.cap} episodes (the cap): the {pct} "
+                          f"confidence sequence {seq} is a factor {ratio} wide; raise --episodes to go on")  # fmt: skip
+    result.valid_for = VALID_FOR.get(method, VALID_FOR["avf"])
+    if method != "vmc" and w_max is not None:
+        result.notes.append(
+            f"valid for any AVF, at the price of the largest weight w_max = {w_max:.3g}: with no failure seen, "
+            f"certifying p < p0 takes ≈ {w_max:.3g} × 4.4 / p0 episodes (VMC's sequence: 4.3 / p0); a faster answer "
+            "would rest on the AVF covering every failure region, which these bounds do not assume"
+        )
+    result.notes.append(
+        "the headline ci_low/ci_high is a fixed-T interval, not valid under optional stopping; use these bounds"
+    )

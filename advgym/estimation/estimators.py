@@ -1,0 +1,617 @@
+"""Risk estimation: an agent's failure probability p = P(C = 1), x ~ P_X, with an honest error bar.
+
+Two estimators (Uesato et al., 2019, Section 3.2 and Algorithm 1):
+
+* :class:`VMCEstimator` — vanilla Monte Carlo: the failure fraction of episodes from x ~ P_X.
+* :class:`AVFEstimator` — importance sampling with the proposal q ∝ f(x)^α p_X(x) built from an
+  AVF f, sampled by rejection from P_X; unbiased for *any* f.
+
+Each runs on the seam of :mod:`advgym.engine.sampling`: ``run(sample, evaluate, ...)`` draws its initial
+conditions with ``sample(n, rng)``, runs them with ``evaluate(items, seeds)`` and returns an
+:class:`EstimationRecord` (what ran, its outcomes, the proposal probabilities and the
+:class:`Estimate`). ``estimate(policy, env, ...)`` is ``run`` on a live engine; benchmarks pass a
+stored outcome pool as both sampler and evaluator. The arithmetic on outcomes is in
+:mod:`advgym.estimation.estimates` (:func:`vmc_estimate`, :func:`importance_sampling_estimate`).
+
+Example:
+    >>> import advgym
+    >>> from advgym.estimation.estimators import VMCEstimator
+    >>> from advgym.wrappers.synthetic import ConstantActionPolicy
+    >>> est = VMCEstimator().estimate(ConstantActionPolicy(0), "advgym/Synthetic-v0", episodes=500,
+    ...                               workers=1, progress=False)
+    >>> est.episodes, est.method
+    (500, 'vmc')
+
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from advgym.engine.envs import EnvLike
+from advgym.engine.rollout import episode_seeds
+from advgym.engine.sampling import (
+    Evaluator,
+    Sampler,
+    Scorer,
+    avf_scorer,
+    check_initial_condition_names,
+    check_run_args,
+    checked_probabilities,
+    failure_flags,
+    live,
+    observed,
+    run_episodes,
+)
+from advgym.estimation.anytime import (
+    ANYTIME_NORMALIZER_EPISODES,
+    AVF_BLOCK_STREAM,
+    BLOCK,
+    VMC_BLOCK_STREAM,
+    AnytimeResult,
+    BettingConfidenceSequence,
+    avf_scale,
+    check_schedule,
+    describe,
+    stopping_rule,
+    vmc_scale,
+    y_of,
+)
+from advgym.estimation.estimates import (
+    Estimate,
+    check_confidence,
+    clopper_pearson,
+    importance_sampling_estimate,
+    vmc_estimate,
+)
+
+__all__ = [
+    "AVFEstimator",
+    "Estimate",
+    "EstimationRecord",
+    "Proposal",
+    "ProposalPlan",
+    "VMCEstimator",
+    "anytime_plan",
+    "clopper_pearson",
+    "importance_sampling_estimate",
+    "rejection_sample",
+    "run_anytime",
+    "vmc_estimate",
+    "vmc_items",
+]
+
+# Independent random streams derived from the user's seed: np.random.default_rng([seed, stream]).
+_VMC_STREAM, _PILOT_STREAM, _PROPOSAL_STREAM, _NORMALIZER_STREAM = 11, 21, 22, 23
+
+
+# -- the proposal q ∝ h p_X ------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Proposal:
+    """h(x) = min(max(f(x)^α, ε), cap) / cap: the rejection sampler's acceptance probability.
+
+    Any h that is fixed before the episodes and positive gives an unbiased estimator, so ε and cap
+    may be chosen from a pilot sample of P_X: ε = floor · E_pilot[f^α] keeps q ≥ (ε / Z) p_X
+    everywhere (weights at most Z / h_min ≈ 1 + 1/floor), cap = max_pilot max(f^α, ε) raises the
+    acceptance rate when f is small everywhere (values above cap are clipped, which only flattens q).
+    """
+
+    alpha: float
+    epsilon: float
+    cap: float
+
+    def __call__(self, f: np.ndarray) -> np.ndarray:
+        g = np.maximum(np.power(f, self.alpha), self.epsilon)
+        return np.minimum(g, self.cap) / self.cap
+
+    @property
+    def min_acceptance(self) -> float:
+        return min(self.epsilon, self.cap) / self.cap
+
+
+@dataclass(frozen=True)
+class ProposalPlan:
+    """Everything the AVF estimator fixes before any episode runs."""
+
+    initial_conditions: np.ndarray
+    """The T proposals x_t ~ q (or pool indices)."""
+    acceptance: np.ndarray
+    """h(x_t)."""
+    proposal: Proposal
+    normalizer: float
+    """Ẑ, the mean of h over ``normalizer_samples`` fresh draws from P_X."""
+    normalizer_variance: float
+    normalizer_samples: int
+    proposal_draws: int
+    floor_mass: float | None = None
+    """Share of the normaliser draws at the floor, h = h_min: P_X's mass where the AVF is below its floor."""
+    normalizer_min_acceptance: float | None = None
+    """The smallest h among the normaliser draws (the certified bound's range is 1 / this)."""
+
+    @property
+    def weights(self) -> np.ndarray:
+        """Each planned episode's importance weight w_t = Ẑ / h(x_t), so that p̂ = mean(w_t C_t)."""
+        return self.normalizer / self.acceptance
+
+    def estimate(self, failure: np.ndarray, confidence: float = 0.95) -> Estimate:
+        """:func:`importance_sampling_estimate` from the outcomes C_t of the first ``len(failure)`` planned episodes.
+
+        A prefix is the estimate the first t episodes give (for running estimates and curves).
+        """
+        c = np.asarray(failure, dtype=bool).reshape(-1)
+        if len(c) > len(self.acceptance):
+            raise ValueError(f"got {len(c)} outcomes for a plan of {len(self.acceptance)} episodes")
+        complete = len(c) == len(self.acceptance)
+        return importance_sampling_estimate(
+            c,
+            self.acceptance[: len(c)],
+            self.normalizer,
+            self.normalizer_variance,
+            min_acceptance=self.proposal.min_acceptance,
+            confidence=confidence,
+            normalizer_samples=self.normalizer_samples,
+            proposal_draws=self.proposal_draws if complete else None,
+            floor_mass=self.floor_mass,
+            normalizer_min_acceptance=self.normalizer_min_acceptance,
+        )
+
+
+@dataclass
+class EstimationRecord:
+    """What one run of an estimator did: every episode in order, its outcome, and the estimate."""
+
+    method: str
+    initial_conditions: np.ndarray
+    """The items that ran (rows of x, or what the sampler hands out), in episode order."""
+    seeds: np.ndarray
+    failure: np.ndarray
+    """C of each episode."""
+    estimate: Estimate
+    acceptance: np.ndarray | None = None
+    """h(x_t): each proposal's probability under q, up to the normaliser Z (importance sampling only)."""
+    plan: ProposalPlan | None = None
+    safeguard: EstimationRecord | None = None
+    """The VMC half of a safeguarded AVF estimate."""
+
+    def running_p(self) -> np.ndarray:
+        """p̂ after each episode: entry t - 1 is the estimate the first t episodes give (the point estimate only).
+
+        VMC: the failure fraction so far; importance sampling: Ẑ · mean_{s ≤ t}(C_s / h_s), with the
+        plan's Ẑ. What ``plan.estimate(failure[:t]).p`` gives, for every t at once.
+        """
+        t = np.arange(1, len(self.failure) + 1)
+        if self.acceptance is None or self.plan is None:
+            return np.cumsum(self.failure) / t
+        return self.plan.normalizer * np.cumsum(self.failure / self.acceptance) / t
+
+
+def rejection_sample(
+    sample: Sampler,
+    accept: Callable[[np.ndarray], np.ndarray],
+    n: int,
+    rng: np.random.Generator,
+    batch_size: int = 65536,
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Draw ``n`` items from q ∝ accept · P_X by rejection (Bucklew 2004, §1.2.2; the paper's Prop. 3.3).
+
+    Each item y ~ P_X is kept with probability ``accept(y)`` ≤ 1, in draw order until ``n`` are kept.
+
+    Returns:
+        (items, their acceptance probabilities, number of P_X draws up to the n-th acceptance).
+
+    """
+    kept: list[np.ndarray] = []
+    kept_h: list[np.ndarray] = []
+    accepted = draws = 0
+    while accepted < n:
+        rate = (accepted + 1) / (draws + 1) if draws else 0.01
+        size = int(min(max(1.2 * (n - accepted) / rate, 256), batch_size))
+        items = sample(size, rng)
+        h = accept(items)
+        keep = rng.random(size) < h
+        idx = np.flatnonzero(keep)[: n - accepted]
+        draws += size if accepted + keep.sum() < n else int(idx[-1]) + 1
+        kept.append(items[idx])
+        kept_h.append(h[idx])
+        accepted += len(idx)
+        if draws > 10**10:
+            raise RuntimeError("rejection sampling made 1e10 draws; the acceptance probability is ~0")
+    return np.concatenate(kept), np.concatenate(kept_h), draws
+
+
+# -- the estimators --------------------------------------------------------------------------------
+class VMCEstimator:
+    """Vanilla Monte Carlo: run ``episodes`` episodes from x ~ P_X and report the failure fraction.
+
+    Estimates p = P(C = 1) without assumptions beyond independent episodes; the interval is the exact
+    Clopper–Pearson one (:func:`vmc_estimate`). With p ≈ 1e-3 it needs ≈ 3/p episodes to see any
+    failure at 95% confidence (Section 4.2 of the paper).
+    """
+
+    name = "vmc"
+
+    def __init__(self, confidence: float = 0.95) -> None:
+        check_confidence(confidence)
+        self.confidence = confidence
+
+    def run(
+        self, sample: Sampler, evaluate: Evaluator, *, episodes: int, seed: int = 0, seed_start: int = 0
+    ) -> EstimationRecord:
+        """Draw ``episodes`` items with ``sample``, run them with ``evaluate`` and estimate p (the seam).
+
+        The items come from ``np.random.default_rng([seed, 11])``; episode i runs with
+        ``episode_seeds(seed, episodes, start=seed_start)[i]``.
+        """
+        check_run_args(episodes, seed)
+        items = sample(int(episodes), np.random.default_rng([seed, _VMC_STREAM]))
+        seeds = episode_seeds(seed, int(episodes), start=seed_start)
+        c = run_episodes(evaluate, items, seeds)
+        return EstimationRecord(self.name, items, seeds, c, vmc_estimate(c, self.confidence))
+
+    def estimate(
+        self,
+        policy: Any,
+        env: EnvLike,
+        *,
+        episodes: int,
+        seed: int = 0,
+        workers: int | None = None,
+        theta: Any = None,
+        progress: bool = True,
+        engine: Any = None,
+        on_outcome: Callable[[Any], None] | None = None,
+        backend: str = "local",
+        precision: float | None = None,
+        certify_below: float | None = None,
+    ) -> Estimate:
+        """Estimate p for ``policy`` in ``env`` (:meth:`run` on a live engine).
+
+        ``theta`` is accepted for a signature uniform with the AVF estimator's and ignored; ``engine``
+        reuses a running engine (not closed here), else a new one runs on ``backend`` (``"local"`` or
+        ``"ray"``) with ``workers``. With ``precision`` ρ or ``certify_below`` p₀ the run is anytime-valid
+        (:func:`run_anytime`): ``episodes`` is the cap, and ``Estimate.anytime`` says
+        when and why it stopped.
+        """
+        with live(policy, env, workers=workers, backend=backend, engine=engine, progress=progress) as seam:
+            evaluate = observed(seam.evaluate, on_outcome)
+            if precision is not None or certify_below is not None:
+                return run_anytime(self, seam.sample, evaluate, episodes=episodes, seed=seed, precision=precision,
+                                   certify_below=certify_below).estimate  # fmt: skip
+            return self.run(seam.sample, evaluate, episodes=episodes, seed=seed).estimate
+
+
+class AVFEstimator:
+    """The AVF estimator (Algorithm 1): importance sampling with q ∝ max(f^α, ε) p_X from an AVF f.
+
+    Estimates p = E_{P_X}[C] for the agent at ``theta``. Proposals are drawn by rejection from P_X
+    with acceptance h(x) (:class:`Proposal`); weights are w = Ẑ / h(x), with Ẑ the mean of h over
+    ``normalizer_samples`` fresh P_X draws (Algorithm 1's Z, m ≫ T), so p̂ = Ẑ · mean(C / h).
+
+    Unbiased for any f: h is a positive function fixed (from an independent pilot sample) before
+    any episode runs, so E_q[C p_X/q] = p exactly for the true Z, and Ẑ is unbiased and independent
+    of the episodes, so E[Ẑ S̄] = Z · p / Z = p. The floor is the defence against a wrong f: q never
+    puts less than ε/Z times P_X's mass anywhere, which bounds every weight by ≈ 1 + 1/floor (so the
+    variance is at most ≈ (1 + 1/floor) × VMC's) and keeps a zero-failure bound finite. We floor
+    rather than mix in P_X (Hesterberg 1995) because a mixture's weight depends on Z non-linearly,
+    and the plug-in Ẑ would then bias p̂. α = 1/2 is variance-optimal when f = f* (Prop. 3.2).
+
+    Two upper ends (:func:`importance_sampling_estimate`). The headline interval [ci_low, ci_high]
+    allows for failures the AVF under-rates (rare under q, heavy, mostly unseen) through its "one
+    more failure" — up to 5× the heaviest failure seen, and below the AVF's floor what its
+    calibration trend allows — and so rests on the AVF covering the failure regions
+    (``Estimate.assumption``). Measured over 500 trials per cell (``benchmarks/results/coverage.md``),
+    it covers p in 96.8-99.8 % on every committed agent's pool at its 3-approximation budget and 4×
+    that, and in 95.8-100 % on Synthetic-v0 with an exact, a blurred, a misplaced and a constant AVF;
+    where the AVF misses a failure mode (9 % of p) it falls to 80 % at T = 3000.
+    ``certified_high`` (:func:`~advgym.estimation.estimates.certified_upper_bound`, a betting bound on the
+    weights the floor bounds) holds for any AVF at any T, and is wide when failures are rare. The
+    ``warnings`` flag few effective failures and dominant weights.
+
+    Args:
+        avf: Any object with ``predict(x, theta=None)`` returning probabilities in [0, 1].
+        alpha: The exponent α of the proposal.
+        floor: ε as a fraction of E_{P_X}[f^α] (0 gives the paper's estimator, unbiased only where f > 0).
+        normalizer_samples: m; default from the pilot: 2% relative error of Ẑ, at least max(100 T, 1e5).
+        pilot_samples: P_X draws that fix ε and the cap.
+        confidence: Interval level.
+        safeguard: Section 4.4's safeguard: spend half the episodes on VMC and report VMC's estimate
+            if it saw at least ``safeguard_failures`` failures (at most 2× worse than either alone;
+            the data-dependent choice makes the result only approximately unbiased).
+        batch_size: AVF evaluations per call.
+
+    """
+
+    name = "avf"
+
+    def __init__(
+        self,
+        avf: Any,
+        alpha: float = 0.5,
+        floor: float = 0.1,
+        normalizer_samples: int | None = None,
+        pilot_samples: int = 10_000,
+        confidence: float = 0.95,
+        safeguard: bool = False,
+        safeguard_failures: int = 10,
+        batch_size: int = 65536,
+    ) -> None:
+        if avf is not None and not callable(getattr(avf, "predict", None)):
+            raise ValueError(f"avf must have a predict(x, theta=None) method (an advgym.AVF), got {avf!r}")
+        if not alpha > 0.0:
+            raise ValueError(f"alpha must be positive (0.5 is variance-optimal for an exact AVF), got {alpha!r}")
+        if not floor >= 0.0:
+            raise ValueError(f"floor must be >= 0 (a fraction of E[f^alpha], e.g. 0.1), got {floor!r}")
+        check_confidence(confidence)
+        self.avf, self.alpha, self.floor = avf, float(alpha), float(floor)
+        self.normalizer_samples, self.pilot_samples = normalizer_samples, int(pilot_samples)
+        self.confidence, self.batch_size = confidence, int(batch_size)
+        self.safeguard, self.safeguard_failures = safeguard, int(safeguard_failures)
+
+    def _f(self, score: Scorer, items: np.ndarray) -> np.ndarray:
+        parts = [
+            checked_probabilities(score(items[i : i + self.batch_size]), len(items[i : i + self.batch_size]))
+            for i in range(0, len(items), self.batch_size)
+        ]
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+    def proposal(self, f_pilot: np.ndarray) -> Proposal:
+        """Fix the acceptance function h from AVF values on a pilot sample of P_X."""
+        g = np.power(f_pilot, self.alpha)
+        epsilon = self.floor * float(g.mean())
+        cap = float(np.maximum(g, epsilon).max())
+        if cap <= 0.0:
+            raise ValueError("the AVF predicts 0 on every pilot draw; use floor > 0 with an AVF that is positive")
+        return Proposal(self.alpha, epsilon, cap)
+
+    @staticmethod
+    def default_normalizer_samples(h_pilot: np.ndarray, episodes: int) -> int:
+        """Return m: enough P_X draws for a 2% relative error of Ẑ by the pilot's variance, in [max(100 T, 1e5), 1e7].
+
+        Chosen from the pilot, before the normaliser's own draws, so Ẑ stays unbiased.
+        """
+        mean = float(h_pilot.mean())
+        needed = float(h_pilot.var()) / (0.02 * mean) ** 2 if mean > 0 else 0.0
+        return int(min(max(needed, 100 * episodes, 100_000), 10_000_000))
+
+    def scorer(self, theta: Any = None) -> Scorer:
+        """``score(x)``: this estimator's AVF at θ (None: the final agent)."""
+        if self.avf is None:
+            raise ValueError("this AVFEstimator has no AVF; pass score= (the AVF's f at each item)")
+        return avf_scorer(self.avf, theta)
+
+    def plan(self, sample: Sampler, score: Scorer, episodes: int, seed: int = 0) -> ProposalPlan:
+        """Fix h from a pilot, draw ``episodes`` proposals from q and estimate Z (the seed fixes all three)."""
+        check_run_args(episodes, seed)
+        f_pilot, h = self.pilot(sample, score, seed)
+        items, acceptance, draws = rejection_sample(
+            sample,
+            lambda y: h(self._f(score, y)),
+            int(episodes),
+            np.random.default_rng([seed, _PROPOSAL_STREAM]),
+            batch_size=self.batch_size,
+        )
+        m = self.normalizer_samples or self.default_normalizer_samples(h(f_pilot), episodes)
+        z, var_z, floor_mass, lowest = self.normalizer(sample, score, h, m, seed)
+        return ProposalPlan(items, acceptance, h, z, var_z, m, draws, floor_mass, lowest)
+
+    def pilot(self, sample: Sampler, score: Scorer, seed: int = 0) -> tuple[np.ndarray, Proposal]:
+        """(f on the pilot draws, the acceptance function h they fix): the pilot of :meth:`plan` for ``seed``."""
+        f_pilot = self._f(score, sample(self.pilot_samples, np.random.default_rng([seed, _PILOT_STREAM])))
+        return f_pilot, self.proposal(f_pilot)
+
+    def normalizer(
+        self, sample: Sampler, score: Scorer, h: Proposal, m: int, seed: int = 0
+    ) -> tuple[float, float, float, float]:
+        """(Ẑ = mean of h over m fresh P_X draws, its variance, their share at the floor, their smallest h)."""
+        rng, total, total_sq, done = np.random.default_rng([seed, _NORMALIZER_STREAM]), 0.0, 0.0, 0
+        floor, lowest, h_min = 0, 1.0, h.min_acceptance
+        while done < m:
+            hv = h(self._f(score, sample(min(self.batch_size, m - done), rng)))
+            total, total_sq, done = total + float(hv.sum()), total_sq + float((hv * hv).sum()), done + len(hv)
+            floor, lowest = floor + int(np.sum(hv <= h_min * (1 + 1e-9))), min(lowest, float(hv.min()))
+        z = total / m
+        var_z = max(total_sq / m - z * z, 0.0) / max(m - 1, 1)  # sample variance of h, over m
+        return z, var_z, floor / m, lowest
+
+    def run(
+        self,
+        sample: Sampler,
+        evaluate: Evaluator,
+        *,
+        episodes: int,
+        seed: int = 0,
+        score: Scorer | None = None,
+        theta: Any = None,
+        plan: ProposalPlan | None = None,
+    ) -> EstimationRecord:
+        """Plan ``episodes`` proposals from q ∝ h · P_X, run them with ``evaluate`` and estimate p (the seam).
+
+        Args:
+            sample: P_X (``sample(n, rng)``).
+            evaluate: Runs episodes (``evaluate(items, seeds)``).
+            episodes: T (with ``safeguard``, half go to VMC).
+            seed: Fixes the pilot, the proposals, Ẑ and every episode seed.
+            score: f at each item (default: this estimator's AVF at ``theta``).
+            theta: The agent's θ for the AVF (None: the final agent); ignored with ``score``.
+            plan: A plan made before by :meth:`plan` with the same arguments (e.g. to show running
+                estimates while the episodes run); made here otherwise.
+
+        """
+        check_run_args(episodes, seed)
+        score = self.scorer(theta) if score is None else score
+        vmc = None
+        if self.safeguard:
+            n_vmc, episodes = episodes // 2, episodes - episodes // 2
+            if n_vmc > 0:
+                vmc = VMCEstimator(self.confidence).run(
+                    sample, evaluate, episodes=n_vmc, seed=seed, seed_start=episodes
+                )
+                if vmc.estimate.failures >= self.safeguard_failures:
+                    vmc.estimate.method = "vmc (safeguard)"
+                    vmc.estimate.warnings.append(
+                        f"safeguard: VMC saw {vmc.estimate.failures} failures, so its estimate is reported"
+                    )
+                    return vmc
+        plan = self.plan(sample, score, episodes, seed) if plan is None else plan
+        if len(plan.acceptance) != episodes:
+            raise ValueError(f"the plan has {len(plan.acceptance)} episodes, expected {episodes}")
+        seeds = episode_seeds(seed, episodes)
+        c = run_episodes(evaluate, plan.initial_conditions, seeds)
+        est = plan.estimate(c, self.confidence)
+        if vmc is not None:
+            est.method = "avf (safeguard)"
+            est.warnings.append(
+                f"safeguard: VMC saw {vmc.estimate.failures} failures in {vmc.estimate.episodes} episodes"
+            )
+        return EstimationRecord(
+            self.name, plan.initial_conditions, seeds, c, est, acceptance=plan.acceptance, plan=plan, safeguard=vmc
+        )
+
+    def estimate(
+        self,
+        policy: Any,
+        env: EnvLike,
+        *,
+        episodes: int,
+        seed: int = 0,
+        workers: int | None = None,
+        theta: Any = None,
+        progress: bool = True,
+        engine: Any = None,
+        on_outcome: Callable[[Any], None] | None = None,
+        backend: str = "local",
+        precision: float | None = None,
+        certify_below: float | None = None,
+    ) -> Estimate:
+        """Estimate p for ``policy`` in ``env``, the AVF queried at ``theta`` (None: the final agent).
+
+        :meth:`run` on a live engine: ``engine`` reuses a running one (not closed here), else a new
+        one runs on ``backend`` (``"local"`` or ``"ray"``) with ``workers``. With ``precision`` ρ or
+        ``certify_below`` p₀ the run is anytime-valid (:func:`run_anytime`):
+        ``episodes`` is the cap, and ``Estimate.anytime`` says when and why it stopped.
+        """
+        check_run_args(episodes, seed)
+        with live(policy, env, workers=workers, backend=backend, engine=engine, progress=progress) as seam:
+            check_initial_condition_names(
+                getattr(self.avf, "initial_condition_names", None), seam.initial_condition_names, "the AVF"
+            )
+            evaluate = observed(seam.evaluate, on_outcome)
+            if precision is not None or certify_below is not None:
+                return run_anytime(self, seam.sample, evaluate, episodes=episodes, seed=seed, theta=theta,
+                                   precision=precision, certify_below=certify_below).estimate  # fmt: skip
+            return self.run(seam.sample, evaluate, episodes=episodes, seed=seed, theta=theta).estimate
+
+
+# -- anytime-valid runs (advgym.estimation.anytime) --------------------------------------------------------------------
+def vmc_items(sample: Sampler, episodes: int, seed: int) -> np.ndarray:
+    """VMC's first ``episodes`` items, in blocks (block b from ``default_rng([seed, 12, b])``): a prefix for any cap."""
+    blocks = [sample(BLOCK, np.random.default_rng([seed, VMC_BLOCK_STREAM, b])) for b in range(-(-episodes // BLOCK))]
+    return np.concatenate(blocks)[:episodes]
+
+
+def anytime_plan(estimator: Any, sample: Sampler, score: Scorer, episodes: int, seed: int = 0) -> Any:
+    """The AVF estimator's plan for an anytime run of up to ``episodes``: the same for every cap, up to its length.
+
+    The pilot (so h) is :meth:`~advgym.estimation.estimators.AVFEstimator.plan`'s; the proposals come in blocks
+    (block b by rejection from ``default_rng([seed, 24, b])``), and Ẑ's m does not depend on the cap
+    (:data:`ANYTIME_NORMALIZER_EPISODES`), so a resumed run with a larger cap reuses every episode.
+    """
+    f_pilot, h = estimator.pilot(sample, score, seed)
+    parts = [rejection_sample(sample, lambda y: h(estimator._f(score, y)), BLOCK,
+                              np.random.default_rng([seed, AVF_BLOCK_STREAM, b]), batch_size=estimator.batch_size)
+             for b in range(-(-episodes // BLOCK))]  # fmt: skip
+    items = np.concatenate([p[0] for p in parts])[:episodes]
+    acceptance = np.concatenate([p[1] for p in parts])[:episodes]
+    m = estimator.normalizer_samples or estimator.default_normalizer_samples(h(f_pilot), ANYTIME_NORMALIZER_EPISODES)
+    z, var_z, floor_mass, lowest = estimator.normalizer(sample, score, h, m, seed)
+    return ProposalPlan(items, acceptance, h, z, var_z, m, sum(p[2] for p in parts), floor_mass, lowest)
+
+
+def run_anytime(
+    estimator: Any,
+    sample: Sampler,
+    evaluate: Evaluator,
+    *,
+    episodes: int,
+    seed: int = 0,
+    precision: float | None = None,
+    certify_below: float | None = None,
+    score: Scorer | None = None,
+    theta: Any = None,
+    plan: Any = None,
+) -> Any:
+    """Run ``estimator``'s episodes in order until its confidence sequence meets the target, or ``episodes`` (the cap).
+
+    The target is ``precision`` ρ (stop when high / low ≤ ρ²; the estimate sqrt(low · high) is then
+    within a factor ρ of p) or ``certify_below`` p₀ (stop when high < p₀ or low > p₀). The bounds
+    are checked at :func:`check_schedule`; at a stop the evaluator's iterator is closed, which
+    cancels the episodes not yet run. The episodes are a prefix of the same sequence for every cap
+    (:func:`vmc_items`, :func:`anytime_plan`), so a run resumed from an episode log with a tighter ρ
+    or a larger cap reuses every logged episode and its bounds stay valid (the sequence holds at
+    every t, including after a look that said "go on").
+
+    Returns:
+        An :class:`~advgym.estimation.estimators.EstimationRecord` of the episodes run; its estimate (the
+        ordinary fixed-T one of those episodes) carries the :class:`AnytimeResult` as ``anytime``.
+
+    """
+    check_run_args(episodes, seed)
+    rule = stopping_rule(precision, certify_below)
+    confidence = estimator.confidence
+    is_avf = isinstance(estimator, AVFEstimator)
+    if is_avf:
+        if estimator.safeguard:
+            raise ValueError("an anytime run does not take safeguard=True: its bounds hold for any AVF without it")
+        score = estimator.scorer(theta) if score is None else score
+        plan = anytime_plan(estimator, sample, score, episodes, seed) if plan is None else plan
+        if len(plan.acceptance) < episodes:
+            raise ValueError(f"the plan has {len(plan.acceptance)} episodes, fewer than the cap {episodes}")
+        items, acceptance = plan.initial_conditions[:episodes], plan.acceptance[:episodes]
+        scale = avf_scale(plan, confidence)
+    elif isinstance(estimator, VMCEstimator):
+        items, acceptance, scale = vmc_items(sample, episodes, seed), None, vmc_scale()
+    else:
+        raise ValueError(f"an anytime run needs a VMCEstimator or an AVFEstimator, got {estimator!r}")
+    seeds = episode_seeds(seed, episodes)
+    sequence = BettingConfidenceSequence(confidence, scale.split)
+    times = iter(check_schedule(episodes))
+    next_check, c, stopped = next(times), [], "cap"
+    low = high = 0.0
+    outcomes: Iterator[Any] = iter(evaluate(items, seeds))
+    try:
+        for outcome in outcomes:
+            c.append(outcome)
+            if len(c) < next_check:
+                continue
+            t = len(c)
+            new = failure_flags(c[sequence.episodes : t])
+            sequence.update(y_of(new, None if acceptance is None else acceptance[sequence.episodes : t], plan))
+            low_y, high_y = sequence.bounds()
+            low, high = scale.low * low_y, min(1.0, scale.high * high_y)
+            reason = rule(low, high)
+            if reason is not None or t >= episodes:
+                stopped = reason or "cap"
+                break
+            next_check = next(times)
+    finally:
+        close = getattr(outcomes, "close", None)
+        if close is not None:
+            close()
+    failure = failure_flags(c)
+    t = len(failure)
+    if stopped == "cap" and t < episodes:
+        raise RuntimeError(f"evaluate returned {t} outcomes for {episodes} episodes")
+    est: Estimate = plan.estimate(failure, confidence) if is_avf else vmc_estimate(failure, confidence)
+    result = AnytimeResult(low, high, confidence, t, int(episodes), stopped, precision, certify_below,
+                           estimate=math.sqrt(low * high))  # fmt: skip
+    result.max_weight = scale.high if is_avf else None
+    describe(result, "avf" if is_avf else "vmc", result.max_weight)
+    est.anytime = result
+    return EstimationRecord(estimator.name, items[:t], seeds[:t], failure, est,
+                            acceptance=None if acceptance is None else acceptance[:t],
+                            plan=plan if is_avf else None)  # fmt: skip
