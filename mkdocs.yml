@@ -1,0 +1,104 @@
+site_name: advgym
+site_description: Find and measure the rare catastrophic failures of reinforcement-learning agents (Gymnasium + Stable-Baselines3)
+docs_dir: docs
+strict: true
+
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - navigation.indexes
+    - navigation.top
+    - content.code.copy
+    - search.highlight
+
+# The plots of the benchmark results live beside their tables in benchmarks/results/; docs/results/plots
+# is a link to that folder, and only its images are part of the site (the tables are included as snippets).
+exclude_docs: |
+  /hooks.py
+  /griffe_docstrings.py
+  /results/plots/*
+  !/results/plots/*.png
+
+hooks:
+  - docs/hooks.py
+
+markdown_extensions:
+  - admonition
+  - attr_list
+  - md_in_html
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.details
+  - pymdownx.superfences
+  - pymdownx.arithmatex:
+      generic: true
+  - pymdownx.snippets:
+      base_path: ["."]
+      check_paths: true
+
+plugins:
+  - search
+  - mkdocstrings:
+      default_handler: python
+      handlers:
+        python:
+          paths: ["."]
+          options:
+            extensions:
+              - docs/griffe_docstrings.py:DocstringStyle
+            docstring_style: google
+            show_source: false
+            show_root_heading: true
+            show_root_full_path: true
+            members_order: source
+            show_signature_annotations: true
+            separate_signature: true
+            filters: ["!^_"]
+            heading_level: 2
+
+validation:
+  omitted_files: warn
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn
+
+nav:
+  - Home: index.md
+  - Getting started: getting-started.md
+  - Guides:
+      - guide/index.md
+      - Evaluate your own agent: guide/own-agent.md
+      - A policy trained elsewhere: guide/elsewhere.md
+      - Read the report: guide/report.md
+      - Choose an estimator: guide/estimators.md
+      - Harden an agent: guide/hardening.md
+      - Write a domain: guide/domain.md
+      - Run on Ray: guide/ray.md
+  - Command line: cli.md
+  - Domains and agents: domains.md
+  - The statistics: statistics.md
+  - Results:
+      - results/index.md
+      - Failure search: results/search.md
+      - Risk estimation: results/estimation.md
+      - "The AVF: MLP or DND": results/avf.md
+      - Coverage of the intervals: results/coverage.md
+      - Anytime-valid runs: results/anytime.md
+      - Rare failures: results/rare-failures.md
+  - Faults it survives: faults.md
+  - Security: security.md
+  - API reference:
+      - api/index.md
+      - advgym.wrappers: api/wrappers.md
+      - advgym.common: api/common.md
+      - advgym.engine: api/engine.md
+      - advgym.data: api/data.md
+      - advgym.avf: api/avf.md
+      - advgym.search: api/search.md
+      - advgym.estimation: api/estimation.md
+      - advgym.hardening: api/hardening.md
+      - advgym.evaluation: api/evaluation.md
+      - advgym.report: api/report.md
+      - advgym.cli: api/cli.md
