@@ -19,6 +19,11 @@ exclude_docs: |
   /griffe_docstrings.py
   /results/plots/*
   !/results/plots/*.png
+  /guide/example-report/*
+  !/guide/example-report/report.md
+  !/guide/example-report/report.html
+  !/guide/example-report/*.png
+  !/guide/example-report/videos/
 
 hooks:
   - docs/hooks.py
@@ -72,6 +77,7 @@ nav:
       - Evaluate your own agent: guide/own-agent.md
       - A policy trained elsewhere: guide/elsewhere.md
       - Read the report: guide/report.md
+      - An example report: guide/example-report/report.md
       - Choose an estimator: guide/estimators.md
       - Harden an agent: guide/hardening.md
       - Write a domain: guide/domain.md

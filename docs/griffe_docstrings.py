@@ -1,5 +1,9 @@
 """Griffe extension for the API reference: read advgym's docstrings as the docs site shows them.
 
+``advgym.wrappers`` installs from the top-level ``wrappers/`` folder (``package_dir`` in
+setup.cfg), where griffe, which reads the source without importing it, would not look: the
+extension loads that folder and puts it under ``advgym``.
+
 The docstrings are Google style with two habits from Sphinx that griffe would print literally:
 an ``Example:`` section (griffe's Google parser names it ``Examples:``, whose ``>>>`` lines it
 renders as code) and roles such as ``:class:`~advgym.estimators.Estimate``` (shown here as code:
@@ -9,6 +13,7 @@ the last name with ``~``, the full path without).
 from __future__ import annotations
 
 import re
+from pathlib import Path
 from typing import Any
 
 import griffe
@@ -30,3 +35,19 @@ class DocstringStyle(griffe.Extension):
         if obj.docstring is not None:
             text = _EXAMPLE.sub(r"\1Examples:", obj.docstring.value)
             obj.docstring.value = _ROLE.sub(_role, text)
+
+    def on_package(self, *, pkg: griffe.Module, loader: griffe.GriffeLoader, **kwargs: Any) -> None:
+        """Attach ``wrappers/`` as ``advgym.wrappers`` when it is not already a folder inside advgym."""
+        if pkg.name != "advgym" or isinstance(pkg.members.get("wrappers"), griffe.Module):
+            return
+        root = Path(str(pkg.filepath)).parent.parent
+        wrappers = griffe.load(
+            "wrappers",
+            search_paths=[root],
+            extensions=loader.extensions,
+            docstring_parser=loader.docstring_parser,
+            docstring_options=loader.docstring_options,
+        )
+        assert isinstance(wrappers, griffe.Module)
+        wrappers.parent = pkg
+        pkg.set_member("wrappers", wrappers)
