@@ -1,10 +1,12 @@
-"""Small helpers shared by the example scripts: a dataclass config parsed from the command line."""
+"""Small helpers shared by the example scripts: a dataclass config parsed from the command line, run."""
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
 import json
+import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -28,6 +30,45 @@ def parse_config(cls: type[T], argv: list[str] | None = None) -> T:
                 flag, type=type(default) if default is not None else str, default=default, help=help_text
             )
     return cls(**vars(parser.parse_args(argv)))
+
+
+def run(main: Callable[[T], Any], cls: type[T], argv: list[str] | None = None) -> None:
+    """Parse ``cls`` from the command line and call ``main`` on it, as a script's ``__main__`` does.
+
+    A bad option or input (``ValueError``, ``FileNotFoundError``, a Gymnasium error) ends in one line
+    and exit code 2; Ctrl-C in one line and exit code 130, after ``main``'s own clean-up has kept
+    what was recorded.
+    """
+    import gymnasium as gym
+
+    config = parse_config(cls, argv)
+    try:
+        main(config)
+    except KeyboardInterrupt:
+        run_dir = getattr(config, "run_dir", None)
+        where = f" in {run_dir}" if run_dir else ""
+        print(f"interrupted: the episodes recorded so far are kept{where}", file=sys.stderr)
+        raise SystemExit(130) from None
+    except (ValueError, FileNotFoundError, gym.error.Error) as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+def json_option(text: str, flag: str) -> Any:
+    """Return the JSON value of option ``flag``, or raise a ``ValueError`` that names it."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{flag} is not valid JSON ({e.msg} at character {e.pos}): {text!r}") from None
+
+
+def new_run_dir(run_dir: Path) -> None:
+    """Refuse a run directory that already holds a run: a second run would mix its episodes with the first's."""
+    held = [name for name in ("dataset", "checkpoints", "model.zip", "curriculum") if (run_dir / name).exists()]
+    if held:
+        raise ValueError(
+            f"{run_dir} already holds a run ({', '.join(held)}): give a new --run-dir, or delete this one to start over"
+        )
 
 
 def save_config(config: Any, run_dir: Path) -> None:

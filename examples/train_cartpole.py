@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from _common import parse_config, save_config
+from _common import new_run_dir, run, save_config
 from stable_baselines3 import PPO
 
 from advgym import AVFDataCallback, make_training_env
@@ -36,6 +36,7 @@ class Config:
 def main(config: Config) -> Path:
     torch.set_num_threads(1)
     run_dir = Path(config.run_dir)
+    new_run_dir(run_dir)
     save_config(config, run_dir)
     levels = [config.max_noise * i / max(config.n_envs - 1, 1) for i in range(config.n_envs)]
     env = make_training_env("advgym/CartPole-v0", n_envs=config.n_envs, noise_levels=levels, seed=config.seed)
@@ -65,4 +66,4 @@ def main(config: Config) -> Path:
 
 
 if __name__ == "__main__":
-    main(parse_config(Config))
+    run(main, Config)

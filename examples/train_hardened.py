@@ -19,12 +19,11 @@ on one core for CartPole.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from _common import parse_config, save_config
+from _common import json_option, new_run_dir, run, save_config
 from stable_baselines3 import PPO
 
 from advgym import AVFCurriculumCallback, AVFDataCallback, make_training_env
@@ -59,6 +58,7 @@ class Config:
 def main(config: Config) -> Path:
     torch.set_num_threads(1)
     run_dir = Path(config.run_dir)
+    new_run_dir(run_dir)
     save_config(config, run_dir)
     levels = [config.max_noise * i / max(config.n_envs - 1, 1) for i in range(config.n_envs)]
     env = make_training_env(
@@ -66,11 +66,11 @@ def main(config: Config) -> Path:
         n_envs=config.n_envs,
         noise_levels=levels,
         seed=config.seed,
-        env_kwargs=json.loads(config.env_config),
+        env_kwargs=json_option(config.env_config, "--env-config"),
     )
-    hidden = json.loads(config.net_arch)
+    hidden = json_option(config.net_arch, "--net-arch")
     if not (isinstance(hidden, list) and all(isinstance(h, int) and h > 0 for h in hidden)):
-        raise SystemExit(f"--net-arch must be a JSON list of positive layer sizes, got {config.net_arch!r}")
+        raise ValueError(f"--net-arch must be a JSON list of positive layer sizes, got {config.net_arch!r}")
     model = PPO(
         "MlpPolicy",
         env,
@@ -111,4 +111,4 @@ def main(config: Config) -> Path:
 
 
 if __name__ == "__main__":
-    main(parse_config(Config))
+    run(main, Config)

@@ -17,12 +17,11 @@ comes on top of each sub-env's noise. No ``--continue-training`` for DQN (its re
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from _common import parse_config, save_config
+from _common import json_option, new_run_dir, run, save_config
 from stable_baselines3 import DQN, PPO
 from stable_baselines3.common.utils import LinearSchedule
 
@@ -53,10 +52,12 @@ class Config:
 def main(config: Config) -> Path:
     torch.set_num_threads(1)
     if config.algo not in ("ppo", "dqn"):
-        raise SystemExit(f"--algo must be ppo or dqn, got {config.algo!r}")
+        raise ValueError(f"--algo must be ppo or dqn, got {config.algo!r}")
     if config.algo == "dqn" and config.continue_training:
-        raise SystemExit("--continue-training is PPO only: a DQN run does not keep its replay buffer")
+        raise ValueError("--continue-training is PPO only: a DQN run does not keep its replay buffer")
     run_dir = Path(config.run_dir)
+    if not config.continue_training:
+        new_run_dir(run_dir)
     save_config(config, run_dir)
     levels = [config.max_noise * i / max(config.n_envs - 1, 1) for i in range(config.n_envs)]
     env = make_training_env(
@@ -64,11 +65,11 @@ def main(config: Config) -> Path:
         n_envs=config.n_envs,
         noise_levels=levels,
         seed=config.seed,
-        env_kwargs=json.loads(config.env_config),
+        env_kwargs=json_option(config.env_config, "--env-config"),
     )
     if config.continue_training:
         model = PPO.load(run_dir / "model.zip", env=env, device="cpu")
-        callback = AVFDataCallback(run_dir, flush_every=100, checkpoint_freq=config.checkpoint_freq)
+        callback = AVFDataCallback(run_dir, flush_every=100, checkpoint_freq=config.checkpoint_freq, append=True)
         callback._last_checkpoint = model.num_timesteps
         try:
             model.learn(config.total_timesteps, callback=callback, reset_num_timesteps=False)
@@ -120,4 +121,4 @@ def main(config: Config) -> Path:
 
 
 if __name__ == "__main__":
-    main(parse_config(Config))
+    run(main, Config)

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _common import load_vec_normalize, parse_config, save_config, save_vec_normalize
+from _common import json_option, load_vec_normalize, new_run_dir, run, save_config, save_vec_normalize
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.vec_env import VecNormalize
@@ -158,9 +158,11 @@ def main(config: Config) -> None:
     save_config(config, run_dir)
     resume_dir = run_dir / "resume"
     resuming = (resume_dir / "state.json").is_file()
+    if not resuming:  # a new run; an interrupted one resumes from resume/ (its episodes after that are dropped)
+        new_run_dir(run_dir)
     recorded = read_meta(run_dir / "dataset") if resuming else None
     # A resumed run continues under the P_X it was started with.
-    env_config = recorded["env_config"] if recorded is not None else json.loads(config.env_config)
+    env_config = recorded["env_config"] if recorded is not None else json_option(config.env_config, "--env-config")
     env = VecNormalize(
         make_training_env(
             "advgym/HumanoidStand-v0",
@@ -171,7 +173,7 @@ def main(config: Config) -> None:
         )
     )
     learning_rate = LearningRate(config.learning_rate, config.anneal_from, config.total_timesteps)
-    data_callback = AVFDataCallback(run_dir, flush_every=500, checkpoint_freq=config.checkpoint_freq)
+    data_callback = AVFDataCallback(run_dir, flush_every=500, checkpoint_freq=config.checkpoint_freq, append=resuming)
     data_callback.total_timesteps_override = config.total_timesteps
     if resuming:
         state = json.loads((resume_dir / "state.json").read_text())
@@ -225,7 +227,7 @@ def main(config: Config) -> None:
     callbacks: list[BaseCallback] = [recorder, saver]
     if config.vf_warmup > 0:
         if not config.init_from:
-            raise SystemExit("--vf-warmup needs --init-from: a new agent has no policy worth keeping fixed")
+            raise ValueError("--vf-warmup needs --init-from: a new agent has no policy worth keeping fixed")
         callbacks.append(ValueWarmup(config.vf_warmup))
     try:
         if remaining > 0:
@@ -262,4 +264,4 @@ def _drop_shards_after(dataset_dir: Path, num_timesteps: int) -> None:
 
 
 if __name__ == "__main__":
-    main(parse_config(Config))
+    run(main, Config)

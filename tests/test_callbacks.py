@@ -8,6 +8,7 @@ against what SB3's own ``Monitor`` counted.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -371,3 +372,30 @@ def test_sigkill_mid_training_leaves_every_flushed_episode(tmp_path: Path) -> No
     assert len(ds) == flush_every * len(shards)
     assert np.all(np.diff(ds.timestep) >= 0)
     assert ds.theta[:, 0].max() < 1e-3  # killed long before the 10^8-step run ended
+
+
+def _tiny_learn(run: Path, env_kwargs: dict[str, Any], **callback_kwargs: Any) -> AVFDataCallback:
+    env = make_training_env(CARTPOLE, n_envs=2, seed=0, env_kwargs=env_kwargs)
+    model = PPO("MlpPolicy", env, n_steps=32, batch_size=64, n_epochs=1, policy_kwargs=dict(TINY), seed=0)
+    callback = AVFDataCallback(run, flush_every=5, checkpoint_freq=64, **callback_kwargs)
+    model.learn(128, callback=callback)
+    return callback
+
+
+def test_a_directory_holding_another_run_is_refused_or_appended_to_on_request(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = tmp_path / "run"
+    first = _tiny_learn(run, CARTPOLE_KWARGS)
+    recorded = len(FailureDataset.load(run / "dataset"))
+    assert recorded == first.episodes > 0
+    with pytest.raises(ValueError, match=r"run already holds a run \(\d+ shard\(s\).*append=True"):
+        _tiny_learn(run, CARTPOLE_KWARGS)
+    assert len(FailureDataset.load(run / "dataset")) == recorded  # nothing was added by the refused run
+    with pytest.raises(ValueError, match=r"meta\.json records env_config .*the same domain"):
+        _tiny_learn(run, {"horizon": 40}, append=True)
+    second = _tiny_learn(run, CARTPOLE_KWARGS, append=True, verbose=1)
+    assert "appending to the" in capsys.readouterr().out
+    assert len(FailureDataset.load(run / "dataset")) == recorded + second.episodes
+    names = [e["path"] for e in json.loads((run / "checkpoints" / "index.json").read_text())]
+    assert len(names) == len(set(names)) == 2  # the second run saved the same checkpoints again: listed once

@@ -13,6 +13,7 @@ callback to ``model.learn(...)`` and the data is written as training goes, with 
 from __future__ import annotations
 
 import atexit
+import json
 import math
 from collections import deque
 from collections.abc import Callable, Sequence
@@ -127,6 +128,10 @@ class AVFDataCallback(BaseCallback):
     ``checkpoints/index.json`` tagging each with its θ. A crash loses at most the episodes since the
     last flush; the process's normal exit (including an uncaught Ctrl-C) flushes the rest.
 
+    A run directory holds one run: a ``save_dir`` that already holds recorded episodes or
+    checkpoints (another run's, or an interrupted one's) is refused when training starts, unless
+    ``append=True`` says to add to them (a resumed run: then the domain must be the same).
+
     Logs ``advgym/failure_rate`` (over the last ``window`` episodes), ``advgym/episodes`` and
     ``advgym/failures`` to SB3's logger, so TensorBoard shows them.
 
@@ -136,6 +141,7 @@ class AVFDataCallback(BaseCallback):
         checkpoint_freq: save a tagged policy checkpoint every this many timesteps (None: never).
         window: episodes in the rolling failure rate.
         total_timesteps: override for the progress denominator (default: the ``learn`` call's).
+        append: add to the episodes and checkpoints ``save_dir`` already holds instead of refusing it.
         verbose: SB3 verbosity.
     """
 
@@ -146,6 +152,7 @@ class AVFDataCallback(BaseCallback):
         checkpoint_freq: int | None = None,
         window: int = 100,
         total_timesteps: int | None = None,
+        append: bool = False,
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
@@ -159,6 +166,9 @@ class AVFDataCallback(BaseCallback):
         self.flush_every = flush_every
         self.checkpoint_freq = checkpoint_freq
         self.total_timesteps_override = total_timesteps
+        self.append = append
+        self._checked_dir = False
+        self._appending_to: dict[str, Any] | None = None
         self._recent: deque[bool] = deque(maxlen=window)
         self._pending: list[dict[str, Any]] = []
         self._returns: np.ndarray | None = None
@@ -174,6 +184,9 @@ class AVFDataCallback(BaseCallback):
 
     # -- SB3 hooks --------------------------------------------------------------------------------
     def _init_callback(self) -> None:
+        if not self._checked_dir:  # once: a second learn() with this callback continues its own run
+            self._check_save_dir()
+            self._checked_dir = True
         self.dataset_dir.mkdir(parents=True, exist_ok=True)
         if self.checkpoint_freq is not None:
             self.checkpoint_dir.mkdir(parents=True, exist_ok=True)
@@ -201,7 +214,31 @@ class AVFDataCallback(BaseCallback):
             "algorithm": type(self.model).__name__,
             "n_envs": n,
         }
+        if self._appending_to is not None:
+            for key in ("env_id", "env_config", "initial_condition_names"):
+                if self._appending_to.get(key) != json.loads(json.dumps(self.meta[key], default=str)):
+                    raise ValueError(
+                        f"{self.dataset_dir / 'meta.json'} records {key} {self._appending_to.get(key)!r}, this run "
+                        f"trains with {self.meta[key]!r}: append only the same domain's episodes (use a new save_dir)"
+                    )
         write_meta(self.dataset_dir, self.meta)
+
+    def _check_save_dir(self) -> None:
+        """Refuse a ``save_dir`` holding another run's episodes or checkpoints, unless :attr:`append`."""
+        shards = sorted(self.dataset_dir.glob("shard-*.npz")) if self.dataset_dir.is_dir() else []
+        checkpoints = read_index(self.checkpoint_dir) if index_path(self.checkpoint_dir).is_file() else []
+        if not shards and not checkpoints:
+            return
+        held = f"{len(shards)} shard(s) of recorded episodes and {len(checkpoints)} checkpoint(s)"
+        if not self.append:
+            raise ValueError(
+                f"{self.save_dir} already holds a run ({held}): give a new or empty directory, or "
+                "AVFDataCallback(..., append=True) to add this run's episodes to it"
+            )
+        if (self.dataset_dir / "meta.json").is_file():
+            self._appending_to = read_meta(self.dataset_dir)
+        if self.verbose >= 1:
+            print(f"AVFDataCallback: appending to the {held} in {self.save_dir}")
 
     def _on_step(self) -> bool:
         assert self._returns is not None and self._lengths is not None
@@ -278,6 +315,7 @@ class AVFDataCallback(BaseCallback):
         save_obs_normalization(self.model.get_vec_normalize_env(), path)
         entries = read_index(self.checkpoint_dir) if index_path(self.checkpoint_dir).is_file() else []
         progress = min(self.num_timesteps / self._total_timesteps(), 1.0)
+        entries = [e for e in entries if e.name != path.name]  # a resumed run saves its checkpoint again
         write_index(self.checkpoint_dir, [*entries, CheckpointEntry(path.name, self.num_timesteps, progress)])
         return path
 

@@ -1,0 +1,89 @@
+"""The example training scripts on bad input, a rerun into the same run directory and Ctrl-C: one line each."""
+
+from __future__ import annotations
+
+import importlib
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from advgym import FailureDataset
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+TINY = ["--total-timesteps", "512", "--n-envs", "2", "--checkpoint-freq", "256"]
+
+
+def _script(name: str, *args: str, capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
+    """Run example ``name`` as its ``__main__`` does, in this process; its exit code and stderr."""
+    sys.path.insert(0, str(EXAMPLES))
+    try:
+        module = importlib.import_module(name.removesuffix(".py"))
+        common = importlib.import_module("_common")
+    finally:
+        sys.path.remove(str(EXAMPLES))
+    capsys.readouterr()
+    try:
+        common.run(module.main, module.Config, list(args))
+        code = 0
+    except SystemExit as e:
+        code = int(e.code or 0)
+    return code, capsys.readouterr().err
+
+
+def test_a_rerun_into_a_run_directory_is_refused_and_adds_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = tmp_path / "run"
+    assert _script("train_cartpole.py", "--run-dir", str(run), *TINY, capsys=capsys)[0] == 0
+    recorded = len(FailureDataset.load(run / "dataset"))
+    index = (run / "checkpoints" / "index.json").read_text()
+    for script in ("train_cartpole.py", "train_hardened.py", "train_highway.py"):
+        code, stderr = _script(script, "--run-dir", str(run), *TINY, capsys=capsys)
+        assert code == 2, stderr
+        assert stderr.strip() == (f"error: {run} already holds a run (dataset, checkpoints, model.zip): give a "
+                                        "new --run-dir, or delete this one to start over")  # fmt: skip
+    assert len(FailureDataset.load(run / "dataset")) == recorded
+    assert (run / "checkpoints" / "index.json").read_text() == index
+
+
+@pytest.mark.parametrize(
+    ("option", "message"),
+    [
+        (["--env-config", "{horizon: 3}"], "error: --env-config is not valid JSON"),
+        (["--env-config", '{"horizon": "abc"}'], "error: horizon must be a positive integer, got 'abc'"),
+        (["--net-arch", "[64, -1]"], "error: --net-arch must be a JSON list of positive layer sizes"),
+        (["--beta", "2"], "error: beta (the fraction of episodes from the AVF proposal) must be in [0, 1], got 2.0"),
+        (["--env-id", "nowhere/Nothing-v0"], "error: Namespace nowhere not found"),
+    ],
+)
+def test_bad_options_to_train_hardened_end_in_one_line(
+    tmp_path: Path, option: list[str], message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code, stderr = _script("train_hardened.py", "--run-dir", str(tmp_path / "run"), *TINY, *option, capsys=capsys)
+    assert code == 2
+    assert stderr.strip().splitlines()[-1].startswith(message), stderr
+
+
+def test_ctrl_c_keeps_what_was_recorded_in_one_line(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    process = subprocess.Popen([sys.executable, str(EXAMPLES / "train_cartpole.py"), "--run-dir", str(run),
+                                "--total-timesteps", "10000000", "--n-envs", "2"], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        deadline = time.monotonic() + 120
+        while not (run / "dataset" / "meta.json").is_file():  # training has started
+            assert process.poll() is None and time.monotonic() < deadline, "training did not start"
+            time.sleep(0.2)
+        time.sleep(3)  # a few hundred episodes, some of them not yet flushed
+        process.send_signal(signal.SIGINT)
+        _, stderr = process.communicate(timeout=60)
+    finally:
+        process.kill()
+    assert process.returncode == 130
+    assert stderr.strip().splitlines()[-1] == f"interrupted: the episodes recorded so far are kept in {run}"
+    assert "Traceback" not in stderr
+    assert len(FailureDataset.load(run / "dataset")) > 0  # flushed on the way out
