@@ -32,5 +32,5 @@ def test_an_unknown_algorithm_or_a_dqn_continuation_is_a_one_line_error(tmp_path
         command = [sys.executable, str(SCRIPT), "--run-dir", str(tmp_path / "run"), *extra]
         result = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=120)
         lines = result.stderr.strip().splitlines()
-        assert result.returncode == 1 and len(lines) == 1 and lines[0].startswith(message), result.stderr
+        assert result.returncode == 2 and len(lines) == 1 and lines[0].startswith(f"error: {message}"), result.stderr
         assert not (tmp_path / "run").exists()  # refused before anything is written
