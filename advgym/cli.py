@@ -390,8 +390,10 @@ def _replay(argv: list[str]) -> int:
         os.environ.setdefault("MUJOCO_GL", "egl")  # off-screen MuJoCo; must be set before mujoco is imported
     policy, env_id, env_config = args.policy, args.env, args.env_config
     seed, x_text, deterministic = args.seed, args.initial_condition, args.deterministic
+    recorded_build: Any = None
     if args.failures is not None:
         entry = _read_failure_row(args.failures, args.row)
+        recorded_build = _recorded_build(entry)
         policy = policy or entry["policy"]
         env_id = env_id or entry["env"]
         env_config = env_config if env_config is not None else json.loads(entry.get("env_config") or "{}")
@@ -414,11 +416,29 @@ def _replay(argv: list[str]) -> int:
     what = f"episode (seed {seed}) on {env_id}: {outcome.length} steps, return {outcome.episode_return:.4g}"
     if args.video:
         what += f"; video written to {args.video}"
+    from advgym.common.versions import build, build_differences
+
+    differences = [] if args.failures is None else build_differences(recorded_build, build())
     if outcome.failure:
         print(f"{REPLAY}: failed again, as recorded: {what}")
         return 0
     print(f"{REPLAY}: did NOT fail: {what}")
+    if differences:
+        print(
+            f"{REPLAY}: the failure was recorded on another build ({'; '.join(differences)}). One episode of a "
+            "chaotic simulator can diverge from the last bit of a floating-point difference, so it need not "
+            "replay across builds; the failure rate does. Exact replay holds on the build that recorded it."
+        )
     return 1
+
+
+def _recorded_build(entry: dict[str, str]) -> Any:
+    """The build a failures.csv row was recorded on (its ``build`` column), None for files without one."""
+    text = entry.get("build") or ""
+    try:
+        return json.loads(text) if text else None
+    except json.JSONDecodeError:
+        return None
 
 
 if __name__ == "__main__":

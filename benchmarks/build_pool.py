@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import sys
 import time
 from dataclasses import replace
@@ -35,6 +34,8 @@ from typing import Any
 import numpy as np
 
 from advgym.common.hashing import file_sha256
+from advgym.common.versions import build as build_info
+from advgym.common.versions import versions
 from advgym.engine.envs import EnvSpec, get_initial_condition_wrapper
 from advgym.engine.rollout import RolloutEngine
 
@@ -50,15 +51,6 @@ from outcome_pool import (
     write_block,
     write_meta,
 )
-
-
-def _versions() -> dict[str, str]:
-    import gymnasium
-    import stable_baselines3
-    import torch
-
-    return {"python": platform.python_version(), "numpy": np.__version__, "gymnasium": gymnasium.__version__,
-            "stable_baselines3": stable_baselines3.__version__, "torch": torch.__version__}  # fmt: skip
 
 
 def prepare(directory: Path, env_id: str, agent: Agent, seed: int, block_size: int) -> dict[str, Any]:
@@ -97,7 +89,8 @@ def prepare(directory: Path, env_id: str, agent: Agent, seed: int, block_size: i
         "min_episodes": agent.min_episodes,
         "min_failures": agent.min_failures,
         "max_episodes": agent.max_episodes,
-        "versions": _versions(),
+        "versions": versions(python=True),
+        "build": build_info(),
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
     env.close()
@@ -126,7 +119,7 @@ def next_block(directory: Path, part: int, parts: int, running: set[int]) -> int
 
 def build(
     directory: Path, env_id: str, agent: Agent, seed: int = 0, block_size: int = 1000, part: int = 0, parts: int = 1,
-    workers: int = 1, fast: bool = True, verify: int = 50, fixed_blocks: int | None = None,
+    workers: int = 1, fast: bool = True, verify: int = 50, fixed_blocks: int | None = None, reverify: bool = False,
 ) -> OutcomePool:  # fmt: skip
     """Build (or continue) one pool; return it (its contiguous prefix) when complete."""
     meta = prepare(directory, env_id, agent, seed, block_size)
@@ -165,7 +158,7 @@ def build(
     pool = OutcomePool.load(directory)
     print(f"[{agent.name}] {pool.summary()}", flush=True)
     verified = read_meta(directory).get("verification", {}).get("pool_episodes", 0)
-    if verify and part == 0 and verified < len(pool):
+    if verify and part == 0 and (verified < len(pool) or reverify):
         record_verification(directory, pool, env_id, verify, seed)
     return pool
 
@@ -187,7 +180,7 @@ def record_verification(directory: Path, pool: OutcomePool, env_id: str, success
     mismatch = [int(pool.index[r]) for r, o in zip(rows, outcomes, strict=True)
                 if o.failure != pool.failure[r] or o.length != pool.length[r]]  # fmt: skip
     steps = int(sum(o.length for o in outcomes))
-    meta["verification"] = {
+    check = {
         "pool_episodes": len(pool),
         "replayed": len(rows),
         "failures_replayed": len(fails),
@@ -196,11 +189,18 @@ def record_verification(directory: Path, pool: OutcomePool, env_id: str, success
         "seconds_per_step": wall / max(steps, 1),
         "load_average": os.getloadavg()[0],
         "cpus": os.cpu_count(),
+        "build": build_info(),  # exact replay is a property of this build: tests/test_benchmarks.py gates on it
     }
+    # The first check stays as "verification"; "verifications" holds one entry per build the pool was replayed
+    # on, and exact replay is promised on a build whose entry has no mismatch.
+    if "verification" not in meta or meta["verification"].get("pool_episodes", 0) < len(pool):
+        meta["verification"] = check
+    others = [v for v in meta.get("verifications", []) if v.get("build") != check["build"]]
+    meta["verifications"] = [*others, {k: check[k] for k in ("build", "replayed", "mismatches")}]
     meta["seconds_per_episode"] = float(wall / max(steps, 1) * pool.length.mean())
     meta["builder_seconds_per_episode"] = pool.wall_time_s / len(pool)
     write_meta(directory, meta)
-    print(f"verification: {len(rows)} replayed, {len(mismatch)} mismatches; "
+    print(f"verification on this build: {len(rows)} replayed, {len(mismatch)} mismatches; "
           f"{meta['seconds_per_episode']:.3f} s/episode with load_policy", flush=True)  # fmt: skip
 
 
@@ -220,6 +220,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=1, help="rollout worker processes per builder")
     parser.add_argument("--no-fast", action="store_true", help="run model.predict instead of FastActorPolicy")
     parser.add_argument("--verify", type=int, default=50, help="successes replayed to check the pool (0: skip)")
+    parser.add_argument(
+        "--reverify",
+        action="store_true",
+        help="replay the check on this build again and record it (a pool of another machine)",
+    )
     args = parser.parse_args(argv)
     try:
         part, parts = (int(v) for v in args.part.split("/"))
@@ -252,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
             agent = replace(agent, min_failures=args.min_failures)
         fixed = None if args.episodes is None else -(-args.episodes // block_size)
         build(directory, env_id, agent, seed, block_size, part, parts, args.workers, not args.no_fast,
-              args.verify, fixed)  # fmt: skip
+              args.verify, fixed, args.reverify)  # fmt: skip
     return 0
 
 

@@ -160,24 +160,6 @@ def test_avf_scores_are_at_the_agents_theta(pools: Path) -> None:
     assert len(agent.train) == int((np.asarray(agent.train.timestep) <= 20_000).sum())
 
 
-@pytest.mark.parametrize(("domain", "agent"), [("highway", "s0-final"), ("humanoid", "s0-final")])
-def test_committed_pool_episodes_replay_exactly(domain: str, agent: str) -> None:
-    # The committed pools are the benchmark's ground truth: the env and policy code of today must
-    # still produce their episodes (outcome, length, return), failures and successes alike.
-    from advgym.engine.rollout import RolloutEngine
-
-    directory = REPO / "benchmarks" / "pools" / domain / agent
-    pool = OutcomePool.load(directory)
-    meta = json.loads((directory / "meta.json").read_text())
-    rows = np.concatenate([np.flatnonzero(pool.failure)[:3], np.flatnonzero(~pool.failure)[:3]])
-    with RolloutEngine(REPO / meta["policy"], meta["env_id"], workers=1, progress=False) as engine:
-        outcomes = list(engine.run(pool.x[rows], pool.seed[rows]))
-    assert [o.failure for o in outcomes] == list(pool.failure[rows])
-    assert [o.length for o in outcomes] == list(pool.length[rows])
-    returns = np.array([o.episode_return for o in outcomes], dtype=np.float32)  # as pools store them
-    assert np.array_equal(returns, pool.episode_return[rows])
-
-
 def test_components_are_recovered_from_the_pool_seed(pools: Path) -> None:
     pool = OutcomePool.load(pools / "cartpole" / AGENT.name)
     labels = strata.components(pool)

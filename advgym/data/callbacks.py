@@ -28,7 +28,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.noise import ActionNoise, VectorizedActionNoise
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecNormalize
 
-from advgym.common.versions import versions
+from advgym.common.versions import build, versions
 from advgym.data.checkpoints import CheckpointEntry, index_path, read_index, write_index
 from advgym.data.dataset import (
     atomic_write_bytes,
@@ -210,6 +210,7 @@ class AVFDataCallback(BaseCallback):
             "initial_condition_names": list(names),
             "theta_names": list(THETA_NAMES),
             "versions": versions(),
+            "build": build(),
             "total_timesteps": self._total_timesteps(),
             "algorithm": type(self.model).__name__,
             "n_envs": n,

@@ -44,7 +44,7 @@ import gymnasium as gym
 import numpy as np
 
 from advgym.common.hashing import file_sha256
-from advgym.common.versions import versions
+from advgym.common.versions import build, versions
 from advgym.data.dataset import FailureDataset, read_meta
 from advgym.data.theta import THETA_NAMES, theta_vector
 from advgym.engine.envs import EnvLike, EnvSpec, env_spec, get_initial_condition_wrapper
@@ -194,7 +194,8 @@ def continuation_dataset(
                         failure[j], returns[j], lengths[j] = outcome.failure, outcome.episode_return, outcome.length
     theta = np.stack([theta_vector(1.0, levels[k], THETA_NAMES) for k in level_index])
     meta = {"env_id": spec.name, "env_config": env_config, "initial_condition_names": names,
-            "theta_names": list(THETA_NAMES), "versions": versions(), "continuation": settings}  # fmt: skip
+            "theta_names": list(THETA_NAMES), "versions": versions(), "build": build(),
+            "continuation": settings}  # fmt: skip
     dataset = FailureDataset(x=xs, theta=theta, failure=failure, meta=meta, episode_return=returns, length=lengths,
                              timestep=np.arange(len(xs)), env_index=level_index)  # fmt: skip
     dataset.save(directory)

@@ -273,6 +273,7 @@ _META_FIELDS: dict[str, tuple[type, str, int | None]] = {
     "env_id": (str, "an env id (a string)", None),
     "env_config": (dict, "an object of gym.make keyword arguments", None),
     "versions": (dict, "an object of library versions", None),
+    "build": (dict, "an object of library versions and CPU (advgym.versions.build)", None),
     "total_timesteps": (int, "a non-negative integer", 0),
     "n_envs": (int, "a positive integer", 1),
     "algorithm": (str, "an algorithm name (a string)", None),

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from advgym.common.versions import versions
+from advgym.common.versions import build, versions
 from advgym.data.theta import THETA_NAMES, theta_column
 from advgym.engine.replay import replay_command
 from advgym.engine.rollout import EpisodeOutcome
@@ -32,6 +32,15 @@ from advgym.report.risk_curve import risk_line, write_risk_over_training
 
 REPORT_VERSION = 1
 
+REPLAY_SCOPE = (
+    "What holds where: on this build (the CPU and library versions above, also in report.json's `build`) each "
+    "listed failure replays bit for bit as a failure. On another CPU or another numpy, torch or MuJoCo build, "
+    "a single episode of a chaotic simulator (the humanoid) can diverge and need not fail again; "
+    "`advgym-replay` says so when the build differs. The failure probability, its interval and the failure "
+    "modes' shares are rates: they hold on any build."
+)
+"""The report's note on which facts are exact on the recording build and which are statistical everywhere."""
+
 
 def _fmt_float(v: float) -> str:
     return repr(float(v))  # the shortest string that reads back as the same float
@@ -41,6 +50,7 @@ def failure_rows(result: Evaluation) -> list[dict[str, Any]]:
     """One row per distinct failing episode (x, seed) met in any phase, in the order met."""
     inputs, deterministic = result.inputs, result.settings["deterministic"]
     rows: list[dict[str, Any]] = []
+    recorded_on = json.dumps(build(), sort_keys=True, separators=(",", ":"))  # advgym-replay compares it
     seen: set[tuple[str, tuple[float, ...], int]] = set()
     for phase, outcomes in result.records.items():
         policy = _phase_policy(result, phase)
@@ -63,6 +73,7 @@ def failure_rows(result: Evaluation) -> list[dict[str, Any]]:
                 "deterministic": deterministic,
                 "command": replay_command(policy, inputs.env_id, inputs.env_config, o.seed, o.initial_condition,
                                           deterministic),
+                "build": recorded_on,
             })  # fmt: skip
             rows.append(row)
     return rows
@@ -82,7 +93,8 @@ def write_failures_csv(path: Path, result: Evaluation) -> int:
     """Write ``failures.csv``; returns the number of rows."""
     rows = failure_rows(result)
     columns = ["row", "phase", "episode", "seed", "initial_condition", *result.initial_condition_names,
-               "episode_return", "length", "policy", "env", "env_config", "deterministic", "command"]  # fmt: skip
+               "episode_return", "length", "policy", "env", "env_config", "deterministic", "command",
+               "build"]  # fmt: skip
     with open(path, "w", newline="", encoding="utf-8") as f:
         writer = csv.DictWriter(f, fieldnames=columns)
         writer.writeheader()
@@ -105,6 +117,7 @@ def report_dict(result: Evaluation, command: str = "", files: dict[str, str] | N
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "seed": result.settings["seed"],
         "versions": versions(python=True),
+        "build": build(),
         "inputs": {
             "policy": str(inputs.policy.resolve()),
             "policy_sha256": result.policy_sha256,
@@ -268,12 +281,15 @@ def _header(result: Evaluation, markdown: bool = False) -> list[str]:
     mode = "deterministic" if result.settings["deterministic"] else "stochastic"
     v = versions(python=True)
     quote = code_span if markdown else str
+    cpu = build()["cpu"]
     return [
         f"policy {quote(inputs.policy)} ({result.algorithm}, {mode} actions) on {quote(inputs.env_id)} "
         f"{quote(inputs.env_config)}",
         f"seed {result.settings['seed']}; AVF queried at θ: {inputs.theta_source}",
         _avf_line(result),
         "versions: " + ", ".join(f"{k} {val}" for k, val in v.items()),
+        f"CPU: {cpu['model']} (torch kernels {cpu['torch_capability']}, numpy SIMD "
+        f"{'+'.join(cpu['numpy_simd']) or 'baseline'})",
         f"episodes: {result.new_episodes} run, {result.resumed_episodes} from the log; "
         f"total time {result.timings.get('total_s', 0.0):.1f} s",
     ]
@@ -307,6 +323,7 @@ def markdown(result: Evaluation, command: str, n_failures: int, plots: list[str]
     lines = ["# advgym evaluation", "", *code_block(command), ""] + [f"- {line}" for line in header]
     lines += tables(result, markdown=True)
     lines += ["", f"{n_failures} failing episodes are listed, with the command that replays each, in `failures.csv`."]
+    lines += ["", REPLAY_SCOPE]
     lines += [""] + [f"![{Path(p).stem}]({Path(p).name})" for p in plots]
     return "\n".join(lines) + "\n"
 

@@ -1,0 +1,121 @@
+"""What holds on any machine, and what only on the build that recorded it.
+
+Exact replay — same x, same seed, same episode bit for bit — is a property of one build: the
+humanoid amplifies the last bit of any floating-point difference, and the CPU decides which numpy,
+OpenBLAS and torch kernels run. So exact replay is tested on episodes these tests record
+themselves, and on a committed pool only where the pool was verified on this very build. What a
+committed pool promises everywhere is statistical: its failure indicators, re-run here on its own
+x, agree with the recorded ones up to flips that go both ways (a paired test).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats
+
+import advgym  # noqa: F401  (registers the env ids)
+from advgym.common.versions import LIBRARIES, build, build_differences
+from advgym.engine.envs import EnvSpec
+from advgym.engine.replay import replay_episode
+from advgym.engine.rollout import RolloutEngine
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+from outcome_pool import OutcomePool
+
+REPO = Path(__file__).resolve().parent.parent
+POOLS = REPO / "benchmarks" / "pools"
+
+
+def _pool(domain: str, agent: str) -> tuple[OutcomePool, dict]:
+    directory = POOLS / domain / agent
+    return OutcomePool.load(directory), json.loads((directory / "meta.json").read_text())
+
+
+def test_build_names_the_libraries_and_the_cpu_kernels() -> None:
+    here = build()
+    assert set(LIBRARIES) | {"python"} <= set(here["versions"])
+    assert {"model", "torch_capability", "numpy_simd"} <= set(here["cpu"])
+    assert json.loads(json.dumps(here)) == here  # plain JSON, as pools and reports store it
+    assert build_differences(here, here) == []
+    other = {**here, "versions": {**here["versions"], "mujoco": "0.0"}, "cpu": {**here["cpu"], "numpy_simd": []}}
+    differences = build_differences(other, here)
+    assert any(d.startswith("mujoco 0.0 ->") for d in differences)
+    assert any(d.startswith("numpy SIMD baseline ->") for d in differences)
+    assert build_differences(None, here) == ["the recording does not say which build made it"]
+
+
+@pytest.mark.parametrize("domain", ["humanoid", "highway"])
+def test_an_episode_recorded_here_replays_exactly_here(domain: str) -> None:
+    # Record with the rollout engine, replay with advgym-replay's function: the same build, so bit for bit.
+    pool, meta = _pool(domain, "s0-final")
+    rows = np.concatenate([np.flatnonzero(pool.failure)[:2], np.flatnonzero(~pool.failure)[:1]])
+    policy = REPO / meta["policy"]
+    with RolloutEngine(policy, meta["env_id"], workers=1, progress=False) as engine:
+        recorded = list(engine.run(pool.x[rows], pool.seed[rows]))
+    for outcome in recorded:
+        replayed = replay_episode(policy, meta["env_id"], outcome.initial_condition, outcome.seed)
+        assert (replayed.failure, replayed.length) == (outcome.failure, outcome.length)
+        assert replayed.episode_return == outcome.episode_return
+
+
+@pytest.mark.parametrize(
+    ("domain", "agent"), [("humanoid", "s0-final@hard"), ("highway", "highway_plain_s0-final@hard")]
+)
+def test_a_pools_failures_hold_on_this_build_as_a_rate(domain: str, agent: str) -> None:
+    # 100 rows of the pool, drawn at random (fixed seed), re-run here. On the recording build every
+    # row agrees; on another build a few chaotic episodes flip. If the pool's failure rate holds
+    # here, flips failure->success (b) and success->failure (c) are equally likely: McNemar's exact
+    # test, b ~ Binomial(b + c, 1/2). A broken env or policy (nothing fails, or everything does)
+    # flips one way and is rejected; the level 1e-3 keeps a false alarm to one build in a thousand.
+    pool, meta = _pool(domain, agent)
+    rows = np.sort(np.random.default_rng(0).choice(len(pool), size=100, replace=False))
+    env = EnvSpec(env_id=meta["env_id"], kwargs=meta.get("env_kwargs") or {}).make
+    with RolloutEngine(REPO / meta["policy"], env, workers=1, progress=False) as engine:
+        fresh = np.array([o.failure for o in engine.run(pool.x[rows], pool.seed[rows])])
+    recorded = pool.failure[rows]
+    b, c = int(np.sum(recorded & ~fresh)), int(np.sum(~recorded & fresh))
+    assert recorded.sum() >= 20  # the hard pools fail often enough for the test to see a shift
+    if b + c:
+        p_value = stats.binomtest(b, b + c, 0.5).pvalue
+        assert p_value > 1e-3, f"{b} failures no longer fail and {c} successes now fail on this build"
+    # Flips are rare next to agreement: most single episodes hold even across builds.
+    assert b + c <= 20, f"{b + c} of 100 episodes changed outcome on this build"
+
+
+def _verified_here(meta: dict) -> list[str] | None:
+    """None if the pool was replayed without mismatch on this build, else why exact replay is not promised here."""
+    here = build()
+    reasons = []
+    for check in meta.get("verifications", []):
+        differences = build_differences(check.get("build"), here)
+        if not differences:
+            if check.get("mismatches"):
+                return [f"its check on this build found {len(check['mismatches'])} episodes that do not replay"]
+            return None
+        reasons.append("; ".join(differences))
+    return reasons or ["it records no check on any build"]
+
+
+@pytest.mark.parametrize(
+    ("domain", "agent"), [("highway", "s0-final"), ("humanoid", "s0-final"), ("cartpole", "s0-final")]
+)
+def test_committed_pool_episodes_replay_exactly_on_a_verified_build(domain: str, agent: str) -> None:
+    # Where the pool was checked on this very build (benchmarks/build_pool.py --reverify), its episodes
+    # must still come out of today's env and policy code bit for bit, failures and successes alike.
+    pool, meta = _pool(domain, agent)
+    why_not = _verified_here(meta)
+    if why_not is not None:
+        pytest.skip(f"{domain}/{agent}: exact replay is promised only on a build the pool was verified on, and "
+                    f"{' / '.join(why_not)}; the rate test above covers this build")  # fmt: skip
+    rows = np.concatenate([np.flatnonzero(pool.failure)[:3], np.flatnonzero(~pool.failure)[:3]])
+    with RolloutEngine(REPO / meta["policy"], meta["env_id"], workers=1, progress=False) as engine:
+        outcomes = list(engine.run(pool.x[rows], pool.seed[rows]))
+    assert [o.failure for o in outcomes] == list(pool.failure[rows])
+    assert [o.length for o in outcomes] == list(pool.length[rows])
+    returns = np.array([o.episode_return for o in outcomes], dtype=np.float32)  # as pools store them
+    assert np.array_equal(returns, pool.episode_return[rows])
