@@ -72,6 +72,8 @@ def test_a_pools_failures_hold_on_this_build_as_a_rate(domain: str, agent: str) 
     # here, flips failure->success (b) and success->failure (c) are equally likely: McNemar's exact
     # test, b ~ Binomial(b + c, 1/2). A broken env or policy (nothing fails, or everything does)
     # flips one way and is rejected; the level 1e-3 keeps a false alarm to one build in a thousand.
+    # (Measured: MKL's reproducible mode, another path of the policy's matrix products, changed the
+    # outcome of 2 of 20 humanoid pool episodes; benchmarks/replay_sensitivity.py.)
     pool, meta = _pool(domain, agent)
     rows = np.sort(np.random.default_rng(0).choice(len(pool), size=100, replace=False))
     env = EnvSpec(env_id=meta["env_id"], kwargs=meta.get("env_kwargs") or {}).make
@@ -83,8 +85,11 @@ def test_a_pools_failures_hold_on_this_build_as_a_rate(domain: str, agent: str) 
     if b + c:
         p_value = stats.binomtest(b, b + c, 0.5).pvalue
         assert p_value > 1e-3, f"{b} failures no longer fail and {c} successes now fail on this build"
-    # Flips are rare next to agreement: most single episodes hold even across builds.
-    assert b + c <= 20, f"{b + c} of 100 episodes changed outcome on this build"
+    # And the outcomes follow x: they agree more often than two independent draws at these rates would
+    # (an env that ignored x, at the right rate, passes McNemar's test but not this one-sided binomial test).
+    chance = recorded.mean() * fresh.mean() + (1 - recorded.mean()) * (1 - fresh.mean())
+    agreements = len(rows) - b - c
+    assert stats.binomtest(agreements, len(rows), chance, alternative="greater").pvalue < 1e-3
 
 
 def _verified_here(meta: dict) -> list[str] | None:

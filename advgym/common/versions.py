@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.metadata
+import os
 import platform
 import sys
 from collections.abc import Sequence
@@ -83,12 +84,18 @@ def _torch_capability() -> str:
     return str(torch.backends.cpu.get_cpu_capability())
 
 
+NUMERIC_ENVIRONMENT = ("MKL_CBWR", "MKL_ENABLE_INSTRUCTIONS", "ATEN_CPU_CAPABILITY", "NPY_DISABLE_CPU_FEATURES",
+                       "OPENBLAS_CORETYPE")  # fmt: skip
+"""Environment variables that choose other kernels (MKL's reproducible mode changes the policy's actions)."""
+
+
 def build() -> dict[str, Any]:
     """The build a result was produced on: library versions, and the CPU with the kernels numpy and torch chose.
 
     Returns:
-        ``{"versions": {...}, "cpu": {"model", "machine", "torch_capability", "numpy_simd"}, "platform"}``:
-        plain JSON values, recorded in pools, datasets, ``report.json`` and ``failures.csv``.
+        ``{"versions": {...}, "cpu": {"model", "machine", "torch_capability", "numpy_simd"}, "platform",
+        "environment"}`` (the :data:`NUMERIC_ENVIRONMENT` variables that are set): plain JSON values, recorded
+        in pools, datasets, ``report.json`` and ``failures.csv``.
     """
     return {
         "versions": versions(python=True),
@@ -99,6 +106,7 @@ def build() -> dict[str, Any]:
             "numpy_simd": _numpy_simd(),
         },
         "platform": sys.platform,
+        "environment": {name: os.environ[name] for name in NUMERIC_ENVIRONMENT if name in os.environ},
     }
 
 
@@ -123,6 +131,10 @@ def build_differences(recorded: dict[str, Any] | None, current: dict[str, Any]) 
         differences.append(f"numpy SIMD {old_simd or 'baseline'} -> {new_simd or 'baseline'}")
     if old_cpu.get("model") != new_cpu.get("model"):
         differences.append(f"CPU {old_cpu.get('model')!r} -> {new_cpu.get('model')!r}")
+    old_environment, new_environment = recorded.get("environment") or {}, current.get("environment") or {}
+    for name in NUMERIC_ENVIRONMENT:
+        if old_environment.get(name) != new_environment.get(name):
+            differences.append(f"{name} {old_environment.get(name, 'unset')} -> {new_environment.get(name, 'unset')}")
     old_versions, new_versions = recorded.get("versions") or {}, current.get("versions") or {}
     for name in NUMERIC_LIBRARIES:
         if old_versions.get(name) != new_versions.get(name):
