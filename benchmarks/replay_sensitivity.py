@@ -49,9 +49,9 @@ PATHS: dict[str, dict[str, str]] = {
 def record(pool_dir: Path, rows: list[int], out: Path) -> None:
     """In this process: run ``rows`` of the pool, saving every step's observation, normalised observation, action."""
     import gymnasium as gym
-    from advgym.engine.policies import load_policy
 
     import advgym  # noqa: F401  (registers the advgym/* ids)
+    from advgym.engine.policies import load_policy
 
     sys.path.insert(0, str(REPO / "benchmarks"))
     from outcome_pool import OutcomePool

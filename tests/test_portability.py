@@ -124,3 +124,34 @@ def test_committed_pool_episodes_replay_exactly_on_a_verified_build(domain: str,
     assert [o.length for o in outcomes] == list(pool.length[rows])
     returns = np.array([o.episode_return for o in outcomes], dtype=np.float32)  # as pools store them
     assert np.array_equal(returns, pool.episode_return[rows])
+
+
+def _failure_row(tmp_path: Path, recorded_build: dict | None) -> Path:
+    # One failures.csv row, as advgym-evaluate writes it, for an episode that does not fail here (the
+    # committed CartPole agent from the upright start: p ≈ 1.6e-4 under P_X, and this x is the easiest).
+    import csv
+
+    row = {"row": 1, "phase": "search/avf", "episode": 1, "seed": 0, "initial_condition": "0.0,0.0,0.0,0.0",
+           "episode_return": 200.0, "length": 3, "policy": str(REPO / "examples/agents/cartpole/model.zip"),
+           "env": "advgym/CartPole-v0", "env_config": "{}", "deterministic": "True", "command": "",
+           "build": "" if recorded_build is None else json.dumps(recorded_build)}  # fmt: skip
+    path = tmp_path / "failures.csv"
+    with open(path, "w", newline="", encoding="utf-8") as f:
+        writer = csv.DictWriter(f, fieldnames=list(row))
+        writer.writeheader()
+        writer.writerow(row)
+    return path
+
+
+def test_replay_on_another_build_says_why_a_failure_may_not_replay(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    from advgym.cli import replay_main
+
+    here = build()
+    elsewhere = {**here, "cpu": {**here["cpu"], "model": "Some Other CPU", "torch_capability": "AVX512"}}
+    assert replay_main(["--failures", str(_failure_row(tmp_path, elsewhere)), "--row", "1"]) == 1
+    out = capsys.readouterr().out
+    assert "did NOT fail" in out and "recorded on another build" in out and "torch kernels AVX512 ->" in out
+    assert replay_main(["--failures", str(_failure_row(tmp_path, here)), "--row", "1"]) == 1
+    assert "another build" not in capsys.readouterr().out  # the same build: a real non-replay, said plainly
