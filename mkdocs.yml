@@ -94,6 +94,7 @@ nav:
       - Anytime-valid runs: results/anytime.md
       - Rare failures: results/rare-failures.md
   - Faults it survives: faults.md
+  - Results on another machine: reproducibility.md
   - Security: security.md
   - API reference:
       - api/index.md
