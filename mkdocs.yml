@@ -87,6 +87,7 @@ nav:
   - The statistics: statistics.md
   - Results:
       - results/index.md
+      - How they are made: results/method.md
       - Failure search: results/search.md
       - Risk estimation: results/estimation.md
       - "The AVF: MLP or DND": results/avf.md
@@ -96,6 +97,7 @@ nav:
   - Faults it survives: faults.md
   - Results on another machine: reproducibility.md
   - Security: security.md
+  - Contributing: contributing.md
   - API reference:
       - api/index.md
       - advgym.wrappers: api/wrappers.md

@@ -15,7 +15,7 @@ TOUR = "## Quick tour in Python"  # the README section whose ```python blocks ar
 FENCE = re.compile(r"^```.*?^```[ \t]*$", re.MULTILINE | re.DOTALL)
 CODE_SPAN = re.compile(r"`[^`\n]*`")
 LINK = re.compile(r"!?\[[^\]\n]*\]\(([^)\s]+)(?:\s+\"[^\"]*\")?\)")
-SNIPPET = re.compile(r'^--8<-- "([^":]+)(?::\d*)*"$', re.MULTILINE)  # a file, optionally from a line on
+SNIPPET = re.compile(r'^--8<-- "([^":]+)(?::[\w-]*)*"$', re.MULTILINE)  # a file, optionally a line range or a section
 
 
 def section(text: str, heading: str) -> str:
