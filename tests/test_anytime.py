@@ -190,16 +190,17 @@ def test_a_run_stops_at_the_first_look_that_meets_the_target():
 
 
 def test_zero_failures_vmc_certifies_at_its_rule_and_the_avf_pays_its_largest_weight():
-    """No failure at all: VMC certifies p < p0 after ≈ 4.3 / p0 episodes, the AVF (valid for any AVF) w_max × later."""
+    """No failure at all: VMC certifies p < p0 after ≈ 4.3 / p0 episodes, the AVF alone (any AVF) w_max × later."""
     p0 = 0.01
     vmc = run_anytime(VMCEstimator(), Seam(never_fails).sample, Seam(never_fails).evaluate, episodes=1000,
                       certify_below=p0).estimate.anytime  # fmt: skip
     n = next(t for t in range(300, 5000) if sure_bound(0.05, t) < p0)  # the first n whose bound is below p0
     assert vmc.decision == "p < p0" and n <= vmc.episodes <= math.ceil(n * 1.05) + 1
     avf = run_anytime(AVFEstimator(None, normalizer_samples=20_000, pilot_samples=2000), Seam(never_fails).sample,
-                      Seam(never_fails).evaluate, episodes=10_000, certify_below=p0,
-                      score=ENV.failure_probability).estimate.anytime  # fmt: skip
-    # The AVF's y = C h_min / h; with none seen its bound on p is w_max × the zero-event bound at δ' = 0.9 δ.
+                      Seam(never_fails).evaluate, episodes=10_000, certify_below=p0, score=ENV.failure_probability,
+                      hedge=False).estimate.anytime  # fmt: skip
+    # The AVF alone (not hedged with VMC, see tests/test_hedged.py): y = C h_min / h; with none seen its bound on p
+    # is w_max × the zero-event bound at δ' = 0.9 δ.
     w_max = avf.max_weight
     n_avf = next(t for t in range(n, 20 * n) if w_max * sure_bound(0.9 * 0.05, t) < p0)
     assert avf.decision == "p < p0" and w_max > 1 + 1 / 0.1 * 0.5  # floor 0.1: Z / h_min ≈ 1 + 1/floor

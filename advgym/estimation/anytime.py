@@ -105,22 +105,31 @@ def _logsumexp(a: np.ndarray, log_w: np.ndarray) -> np.ndarray:
         return safe + np.log(np.sum(np.exp(b - safe[..., None]), axis=-1))
 
 
-def _log_capital(m: np.ndarray, counts: np.ndarray, values: np.ndarray, upper: bool) -> np.ndarray:
-    """The log of the mixture capital against mean m, for each row of ``counts`` (observations per bin ``values``)."""
+def bettor_log_capital(m: np.ndarray, counts: np.ndarray, values: np.ndarray, upper: bool) -> np.ndarray:
+    """Each bettor's log capital against mean m (last axis: the bettors), for each row of ``counts``."""
     mm = m[..., None, None]
     if upper:
         c = np.asarray(UPPER_STAKES)[:, None]
         arg = (1.0 - (1.0 - c) * mm - c * values) / (1.0 - mm)
-        log_w = np.log(np.asarray(UPPER_WEIGHTS))
     else:
         d = np.asarray(LOWER_STAKES)[:, None]
         bet = np.minimum(d / (1.0 - mm), 1.0 / mm)
         arg = 1.0 + bet * (values - mm)
-        log_w = np.full(len(LOWER_STAKES), -math.log(len(LOWER_STAKES)))
     # A factor 0 (a bettor who staked everything and lost) is ln 1e-300 ≈ -690 per such round: capital ~0.
     terms = np.log(np.maximum(arg, 1e-300))
-    total = np.einsum("...gb,...b->...g", terms, counts.astype(np.float64))
-    return _logsumexp(total, log_w)
+    return np.einsum("...gb,...b->...g", terms, counts.astype(np.float64))
+
+
+def bettor_log_weights(upper: bool) -> np.ndarray:
+    """The log prior weights of the upper or lower side's bettors."""
+    if upper:
+        return np.log(np.asarray(UPPER_WEIGHTS))
+    return np.full(len(LOWER_STAKES), -math.log(len(LOWER_STAKES)))
+
+
+def _log_capital(m: np.ndarray, counts: np.ndarray, values: np.ndarray, upper: bool) -> np.ndarray:
+    """The log of the mixture capital against mean m, for each row of ``counts`` (observations per bin ``values``)."""
+    return _logsumexp(bettor_log_capital(m, counts, values, upper), bettor_log_weights(upper))
 
 
 def _solve(counts: np.ndarray, values: np.ndarray, target: float, upper: bool, iterations: int = 18) -> np.ndarray:

@@ -544,6 +544,7 @@ def run_anytime(
     score: Scorer | None = None,
     theta: Any = None,
     plan: Any = None,
+    hedge: bool = True,
 ) -> Any:
     """Run ``estimator``'s episodes in order until its confidence sequence meets the target, or ``episodes`` (the cap).
 
@@ -554,6 +555,12 @@ def run_anytime(
     (:func:`vmc_items`, :func:`anytime_plan`), so a run resumed from an episode log with a tighter ρ
     or a larger cap reuses every logged episode and its bounds stay valid (the sequence holds at
     every t, including after a look that said "go on").
+
+    With an :class:`AVFEstimator` and ``certify_below``, the run is hedged (``hedge=True``,
+    :func:`advgym.hedged.run_hedged`): VMC episodes while the data point to p < p₀, the AVF's while
+    they point above, in one confidence sequence, so it is VMC's own run until its first failure
+    (an AVF alone needs ≈ w_max times VMC's episodes to certify p < p₀). ``hedge=False`` runs the
+    AVF's episodes only.
 
     Returns:
         An :class:`~advgym.estimation.estimators.EstimationRecord` of the episodes run; its estimate (the
@@ -571,6 +578,11 @@ def run_anytime(
         plan = anytime_plan(estimator, sample, score, episodes, seed) if plan is None else plan
         if len(plan.acceptance) < episodes:
             raise ValueError(f"the plan has {len(plan.acceptance)} episodes, fewer than the cap {episodes}")
+        if hedge and certify_below is not None:
+            from advgym.hedged import run_hedged
+
+            return run_hedged(estimator, sample, evaluate, episodes=episodes, seed=seed, certify_below=certify_below,
+                              plan=plan)  # fmt: skip
         items, acceptance = plan.initial_conditions[:episodes], plan.acceptance[:episodes]
         scale = avf_scale(plan, confidence)
     elif isinstance(estimator, VMCEstimator):

@@ -523,9 +523,14 @@ def _estimate_anytime(
     estimator = AVFEstimator(result.avf, alpha=cast(float, settings.alpha))
     plan = anytime_plan(estimator, sample, estimator.scorer(theta), episodes, settings.seed)
     result.plans[name] = plan
-    with cached.phase(f"{name}/avf", episodes, running_avf(plan, estimator.confidence)):
-        estimate = run_anytime(estimator, sample, cached.run, episodes=episodes, seed=settings.seed, plan=plan,
-                               precision=precision, certify_below=certify_below).estimate  # fmt: skip
+    # A hedged certification mixes VMC episodes in: its running estimate is shown from its own record afterwards.
+    running = running_avf(plan, estimator.confidence) if certify_below is None else None
+    with cached.phase(f"{name}/avf", episodes, running):
+        record = run_anytime(estimator, sample, cached.run, episodes=episodes, seed=settings.seed, plan=plan,
+                             precision=precision, certify_below=certify_below)  # fmt: skip
+    estimate = record.estimate
+    if record.plan is not None:
+        result.plans[name] = record.plan  # the episodes as they ran (a hedged run's VMC episodes have weight 1)
     if result.avf_quality.get("protect"):
         estimate.anytime.notes.append(f"the AVF failed the quality gate and {POOR_AVF_ESTIMATION['anytime']}")
     result.timings[f"{name}/avf_s"] = time.perf_counter() - t
