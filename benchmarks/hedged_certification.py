@@ -5,9 +5,9 @@ runs of each method, with the same trial seeds (20_000 + t) as ``benchmarks/anyt
 
 * ``vmc``: VMC's anytime run (:mod:`advgym.anytime`), its episodes :func:`advgym.estimators.vmc_items`;
 * ``avf``: the AVF estimator's anytime run alone (the AVF fitted on the agent's training data);
-* ``hedged``: :func:`advgym.hedged.run_hedged`'s rule on the *same* VMC and AVF episode streams as
+* ``hedged``: :func:`advgym.estimation.hedged.run_hedged`'s rule on the *same* VMC and AVF episode streams as
   the two above (so a trial's hedged run and VMC run share their VMC episodes): VMC while p̂ ≤ p₀,
-  the AVF while p̂ > p₀, one confidence sequence (:class:`advgym.hedged.HedgedSequence`).
+  the AVF while p̂ > p₀, one confidence sequence (:class:`advgym.estimation.hedged.HedgedSequence`).
 
 Thresholds p₀ = 3p and 10p (the right answer is "p < p₀"), p/3 and p/10 ("p > p₀"), and the
 absolute ``--p0`` values (CartPole final's 1e-3 by default). Each cell: the median episodes to the
@@ -34,9 +34,9 @@ from agents import RESULTS, get_domain
 from anytime import SEED, trial_sequences
 from harness import AgentPool, fit_avf, load_agents
 
-from advgym.anytime import bounds_path, check_schedule
-from advgym.estimators import AVFEstimator, anytime_plan
-from advgym.hedged import decide_runs, hedged_scale
+from advgym.estimation.anytime import bounds_path, check_schedule
+from advgym.estimation.estimators import AVFEstimator, anytime_plan
+from advgym.estimation.hedged import decide_runs, hedged_scale
 
 RELATIVE = {"p0=3p": 3.0, "p0=10p": 10.0, "p0=p/3": 1 / 3, "p0=p/10": 1 / 10}
 CHUNK = 25
@@ -132,7 +132,7 @@ def agent_rows(agent: AgentPool, trials: int, cap_factor: float, absolute: list[
 
 def trial_sequences_scale(plan: Any, confidence: float) -> tuple[None, float, float, float]:
     """The AVF-alone sequence's scale (as ``benchmarks/anytime.py`` uses it)."""
-    from advgym.anytime import avf_scale
+    from advgym.estimation.anytime import avf_scale
 
     s = avf_scale(plan, confidence)
     return None, s.low, s.high, s.split

@@ -17,9 +17,9 @@ import pytest
 from advgym.wrappers.synthetic import SyntheticScenario
 
 import advgym  # noqa: F401
-from advgym.anytime import check_schedule
-from advgym.estimators import AVFEstimator, Proposal, VMCEstimator, run_anytime
-from advgym.hedged import decide_runs, hedged_scale
+from advgym.estimation.anytime import check_schedule
+from advgym.estimation.estimators import AVFEstimator, Proposal, VMCEstimator, run_anytime
+from advgym.estimation.hedged import decide_runs, hedged_scale
 
 RUNS = 300
 TOLERANCE = 0.05 + 3 * math.sqrt(0.05 * 0.95 / RUNS)
@@ -98,7 +98,7 @@ def test_with_a_good_avf_it_decides_above_sooner_than_vmc_and_below_as_soon():
 
 def _vmc_alone(vmc: np.ndarray, times: np.ndarray, p0: float) -> np.ndarray:
     """VMC's own anytime run (the library's sequence on C) on each row: the episodes to a decision."""
-    from advgym.anytime import bounds_path
+    from advgym.estimation.anytime import bounds_path
 
     path = bounds_path(vmc, times)
     hit = (path[:, :, 1] < p0) | (path[:, :, 0] > p0)

@@ -127,6 +127,11 @@ def bettor_log_weights(upper: bool) -> np.ndarray:
     return np.full(len(LOWER_STAKES), -math.log(len(LOWER_STAKES)))
 
 
+#: Public names of the binning, for sequences built from the same bettors (:mod:`advgym.estimation.hedged`).
+BIN_VALUES, SMALLEST_MEAN = _VALUES, _SMALLEST
+bin_up, bin_down, weighted_logsumexp = _bin_up, _bin_down, _logsumexp
+
+
 def _log_capital(m: np.ndarray, counts: np.ndarray, values: np.ndarray, upper: bool) -> np.ndarray:
     """The log of the mixture capital against mean m, for each row of ``counts`` (observations per bin ``values``)."""
     return _logsumexp(bettor_log_capital(m, counts, values, upper), bettor_log_weights(upper))

@@ -557,7 +557,7 @@ def run_anytime(
     every t, including after a look that said "go on").
 
     With an :class:`AVFEstimator` and ``certify_below``, the run is hedged (``hedge=True``,
-    :func:`advgym.hedged.run_hedged`): VMC episodes while the data point to p < p₀, the AVF's while
+    :func:`advgym.estimation.hedged.run_hedged`): VMC episodes while the data point to p < p₀, the AVF's while
     they point above, in one confidence sequence, so it is VMC's own run until its first failure
     (an AVF alone needs ≈ w_max times VMC's episodes to certify p < p₀). ``hedge=False`` runs the
     AVF's episodes only.
@@ -579,10 +579,12 @@ def run_anytime(
         if len(plan.acceptance) < episodes:
             raise ValueError(f"the plan has {len(plan.acceptance)} episodes, fewer than the cap {episodes}")
         if hedge and certify_below is not None:
-            from advgym.hedged import run_hedged
+            from advgym.estimation.hedged import run_hedged
 
-            return run_hedged(estimator, sample, evaluate, episodes=episodes, seed=seed, certify_below=certify_below,
-                              plan=plan)  # fmt: skip
+            run = run_hedged(vmc_items(sample, episodes, seed), plan, evaluate, episodes=episodes, seed=seed,
+                             certify_below=certify_below, confidence=confidence)  # fmt: skip
+            return EstimationRecord(estimator.name, run.initial_conditions, run.seeds, run.failure, run.estimate,
+                                    acceptance=run.acceptance, plan=run.plan)  # fmt: skip
         items, acceptance = plan.initial_conditions[:episodes], plan.acceptance[:episodes]
         scale = avf_scale(plan, confidence)
     elif isinstance(estimator, VMCEstimator):

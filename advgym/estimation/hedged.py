@@ -42,7 +42,7 @@ Validity (the sequence holds at every t, so at the stop, whatever the allocation
 
 Example:
     >>> import numpy as np
-    >>> from advgym.hedged import HedgedSequence
+    >>> from advgym.estimation.hedged import HedgedSequence
     >>> seq = HedgedSequence(0.95, avf_low=np.array([5.0]), avf_high=np.array([5.5]))
     >>> seq.add("vmc", np.zeros((1, 4326)))
     >>> low, high = seq.bounds()
@@ -59,24 +59,34 @@ from typing import Any
 
 import numpy as np
 
-from advgym.anytime import (
-    _SMALLEST,
-    _VALUES,
+from advgym.engine.episode import episode_seeds
+from advgym.engine.sampling import failure_flags
+from advgym.estimation.anytime import (
+    BIN_VALUES,
+    SMALLEST_MEAN,
     AnytimeResult,
     Scale,
-    _bin_down,
-    _bin_up,
-    _logsumexp,
     bettor_log_capital,
     bettor_log_weights,
+    bin_down,
+    bin_up,
     check_schedule,
     describe,
+    weighted_logsumexp,
     y_of,
 )
-from advgym.bounds import empirical_bernstein_upper_bound
-from advgym.estimates import check_confidence
+from advgym.estimation.bounds import empirical_bernstein_upper_bound
+from advgym.estimation.estimates import check_confidence
 
-__all__ = ["NORMALIZER_SHARE", "HedgedSequence", "decide_runs", "hedged_scale", "next_source", "run_hedged"]
+__all__ = [
+    "NORMALIZER_SHARE",
+    "HedgedRun",
+    "HedgedSequence",
+    "decide_runs",
+    "hedged_scale",
+    "next_source",
+    "run_hedged",
+]
 
 NORMALIZER_SHARE = 1e-6
 """The share of δ given to Ẑ's interval: its m ≥ 10⁴ draws cost no episodes, so a tiny share widens it little,
@@ -117,7 +127,7 @@ class HedgedSequence:
         self.avf_high = np.asarray(avf_high, dtype=np.float64).reshape(-1)
         self.avf_low = np.asarray(avf_low, dtype=np.float64).reshape(-1)
         self.normalizer_over_floor = 0.5 * (self.avf_low + self.avf_high)
-        runs, bins = len(self.avf_high), len(_VALUES)
+        runs, bins = len(self.avf_high), len(BIN_VALUES)
         self.counts = {(s, side): np.zeros((runs, bins), dtype=np.int64) for s in SOURCES for side in (True, False)}
         self.episodes = {s: np.zeros(runs, dtype=np.int64) for s in SOURCES}
         self.sums = {s: np.zeros(runs) for s in SOURCES}
@@ -130,9 +140,9 @@ class HedgedSequence:
         rows = np.arange(len(v)) if rows is None else np.asarray(rows)
         if v.size and (not np.all(np.isfinite(v)) or v.min() < 0.0 or v.max() > 1.0):
             raise ValueError("a confidence sequence for a mean in [0, 1] needs observations in [0, 1]")
-        bins = len(_VALUES)
+        bins = len(BIN_VALUES)
         offset = np.arange(len(rows))[:, None] * bins
-        for upper, binned in ((True, _bin_up), (False, _bin_down)):
+        for upper, binned in ((True, bin_up), (False, bin_down)):
             new = np.bincount((offset + binned(v)).ravel(), minlength=len(rows) * bins).reshape(len(rows), bins)
             self.counts[source, upper][rows] += new
         self.episodes[source][rows] += v.shape[1]
@@ -154,21 +164,21 @@ class HedgedSequence:
                 parts[source] = np.zeros((len(rows), len(bettor_log_weights(upper))))
                 continue
             if source == "vmc":
-                parts[source] = bettor_log_capital(m, counts[:, used], _VALUES[used], upper)
+                parts[source] = bettor_log_capital(m, counts[:, used], BIN_VALUES[used], upper)
                 continue
             scale = (self.avf_high if upper else self.avf_low)[rows]
             with np.errstate(divide="ignore"):
                 m_y = m / scale
             bets = np.isfinite(m_y) & (m_y < 1.0)  # the lower side makes no AVF bet where its null allows any y
             m_y = np.where(bets, m_y, 0.5)
-            parts[source] = bets[:, None] * bettor_log_capital(m_y, counts[:, used], _VALUES[used], upper)
+            parts[source] = bets[:, None] * bettor_log_capital(m_y, counts[:, used], BIN_VALUES[used], upper)
         joint = parts["vmc"] + parts["avf"]
         if upper:
-            return _logsumexp(joint, bettor_log_weights(True))
+            return weighted_logsumexp(joint, bettor_log_weights(True))
         # Lower side: half the weight on bettors that stake alike on both sources, half on bettors that sit out
         # the VMC episodes (a stake sized for the AVF's small weights would lose on every VMC zero).
         half = bettor_log_weights(False) - math.log(2.0)
-        return _logsumexp(np.concatenate([joint, parts["avf"]], axis=-1), np.concatenate([half, half]))
+        return weighted_logsumexp(np.concatenate([joint, parts["avf"]], axis=-1), np.concatenate([half, half]))
 
     def growth(self, source: str, p0: float, rows: np.ndarray) -> np.ndarray:
         """Per run, the best lower-side bettor's log capital against p₀ per episode of ``source`` (−inf before any)."""
@@ -179,14 +189,14 @@ class HedgedSequence:
             return np.full(len(rows), -math.inf)
         m = np.full(len(rows), p0) if source == "vmc" else p0 / self.avf_low[rows]
         ok = np.isfinite(m) & (m < 1.0)
-        log_k = bettor_log_capital(np.where(ok, m, 0.5), counts[:, used], _VALUES[used], False).max(axis=-1)
+        log_k = bettor_log_capital(np.where(ok, m, 0.5), counts[:, used], BIN_VALUES[used], False).max(axis=-1)
         return np.where(ok & (n > 0), log_k / np.maximum(n, 1), -math.inf)
 
     def bounds(self, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(low, high) for p per run in ``rows`` (default all), intersected with every earlier call's."""
         rows = np.arange(len(self.low)) if rows is None else np.asarray(rows)
         for upper in (True, False):
-            lo = np.full(len(rows), math.log(_SMALLEST))
+            lo = np.full(len(rows), math.log(SMALLEST_MEAN))
             hi = np.full(len(rows), math.log1p(-1e-12))
             for _ in range(18):
                 mid = 0.5 * (lo + hi)
@@ -267,26 +277,37 @@ def decide_runs(
             "vmc_episodes": seq.episodes["vmc"].copy(), "avf_episodes": seq.episodes["avf"].copy()}  # fmt: skip
 
 
+@dataclasses.dataclass
+class HedgedRun:
+    """The episodes a hedged run ran, in order, and what it concluded."""
+
+    initial_conditions: np.ndarray
+    seeds: np.ndarray
+    failure: np.ndarray
+    acceptance: np.ndarray
+    """h(x) of each episode as the executed plan has it: Ẑ for a VMC episode (weight 1), the AVF's h for the others."""
+    plan: Any
+    """``plan`` restricted to the episodes that ran, in order, with those acceptances."""
+    estimate: Any
+    """The executed plan's fixed-T estimate (the pooled unbiased p̂), carrying the :class:`AnytimeResult`."""
+
+
 def run_hedged(
-    estimator: Any, sample: Any, evaluate: Any, *, episodes: int, seed: int, certify_below: float, plan: Any
-) -> Any:
+    vmc_items: np.ndarray, plan: Any, evaluate: Any, *, episodes: int, seed: int, certify_below: float,
+    confidence: float = 0.95,
+) -> HedgedRun:  # fmt: skip
     """Decide p < p₀ or p > p₀ on VMC and AVF episodes together (:class:`HedgedSequence`), up to ``episodes``.
 
-    VMC's episodes are VMC's own anytime run's (:func:`advgym.estimators.vmc_items`, episode i with
-    seed i), the AVF's are ``plan``'s in order (episode j with seed j), so a resumed run answers both
-    from the episode log. Returns an :class:`~advgym.estimators.EstimationRecord` of the episodes in
-    the order they ran; its plan is ``plan`` restricted to them, with each VMC episode's h set to Ẑ
-    (weight 1), so its fixed-T estimate and running curves are the pooled unbiased estimate.
+    ``vmc_items`` are VMC's own anytime run's (:func:`advgym.estimation.estimators.vmc_items`;
+    episode i with seed i), the AVF's are ``plan``'s in order (episode j with seed j), so a resumed
+    run answers both from the episode log. The returned plan is ``plan`` restricted to the episodes
+    in the order they ran, with each VMC episode's h set to Ẑ (weight 1), so its fixed-T estimate and
+    running curves are the pooled unbiased estimate.
     """
-    from advgym.episode import episode_seeds
-    from advgym.estimators import EstimationRecord, vmc_items
-    from advgym.sampling import failure_flags
-
-    confidence = estimator.confidence
     p0 = float(certify_below)
     scale = hedged_scale(plan, confidence)
     seq = HedgedSequence(confidence, np.array([scale.low]), np.array([scale.high]), scale.split)
-    streams = {"vmc": vmc_items(sample, episodes, seed), "avf": plan.initial_conditions[:episodes]}
+    streams = {"vmc": np.asarray(vmc_items)[:episodes], "avf": plan.initial_conditions[:episodes]}
     seeds = episode_seeds(seed, episodes)
     order: list[tuple[str, int, int]] = []  # (source, first, last) in run order
     failures: list[np.ndarray] = []
@@ -335,4 +356,4 @@ def run_hedged(
         "above), so until its first failure the run is VMC's own and stops where VMC's does"
     )
     est.anytime = result
-    return EstimationRecord(estimator.name, items, run_seeds, failure, est, acceptance=acceptance, plan=executed)
+    return HedgedRun(items, run_seeds, failure, acceptance, executed, est)
