@@ -1,7 +1,10 @@
 """Gymnasium wrappers that give environments controllable initial conditions and failure flags.
 
 Importing this package registers the advgym domains with Gymnasium (idempotently):
-``advgym/CartPole-v0``, ``advgym/Highway-v0``, ``advgym/HumanoidStand-v0``.
+``advgym/CartPole-v0``, ``advgym/Highway-v0``, ``advgym/HumanoidStand-v0``, and the domains that are
+stock envs themselves, ``advgym/StockHighway-v0`` (highway-env's ids) and
+``advgym/StockLocomotion-v0`` (Gymnasium MuJoCo's). :data:`WRAPPED_ENVS` maps the id a policy was
+trained on to its domain; :func:`register_domain` adds your own env, :func:`make_domain` builds any.
 """
 
 from __future__ import annotations
@@ -9,6 +12,7 @@ from __future__ import annotations
 import gymnasium as gym
 from advgym.wrappers.base import InitialConditionWrapper
 from advgym.wrappers.noise import ExplorationNoise
+from advgym.wrappers.registry import WRAPPED_ENVS, domain_for, make_domain, register_domain
 
 __all__ = [
     "WRAPPED_ENVS",
@@ -17,6 +21,11 @@ __all__ = [
     "HighwayScenario",
     "HumanoidStandScenario",
     "InitialConditionWrapper",
+    "StockHighwayScenario",
+    "StockLocomotionScenario",
+    "domain_for",
+    "make_domain",
+    "register_domain",
     "register_envs",
 ]
 
@@ -25,23 +34,10 @@ ENTRY_POINTS = {
     "advgym/Highway-v0": "advgym.wrappers.highway:make_highway",
     "advgym/HumanoidStand-v0": "advgym.wrappers.humanoid:make_humanoid_stand",
     "advgym/Synthetic-v0": "advgym.wrappers.synthetic:make_synthetic",
+    "advgym/StockHighway-v0": "advgym.wrappers.stock_highway:make_stock_highway",
+    "advgym/StockLocomotion-v0": "advgym.wrappers.locomotion:make_stock_locomotion",
+    "advgym/Custom-v0": "advgym.wrappers.registry:make_custom_domain",
 }
-
-WRAPPED_ENVS: dict[str, tuple[str, dict[str, object]]] = {
-    "CartPole-v0": ("advgym/CartPole-v0", {}),
-    "CartPole-v1": ("advgym/CartPole-v0", {}),
-    "Humanoid-v5": ("advgym/HumanoidStand-v0", {"full_observation": True}),
-}
-"""The stock Gymnasium id each advgym domain wraps -> (its advgym id, ``gym.make`` keyword arguments).
-
-The one place a policy trained on a stock env (e.g. by rl-zoo3) is matched to the domain that
-gives it initial conditions and failure flags with the same observations and actions. The
-domain's own P_X and failure definition apply (CartPole-v1's 500-step limit becomes the domain's
-horizon; HumanoidStand keeps Humanoid-v5's 348-dim observation but turns the forward reward off).
-highway-env's ``highway-fast-v0`` is not listed: ``advgym/Highway-v0`` observes every vehicle, behind
-the ego too (``see_behind=True``, one row per vehicle), so a stock highway policy would see other
-observations than it was trained on.
-"""
 
 
 def register_envs() -> None:
@@ -65,6 +61,14 @@ def __getattr__(name: str) -> object:
         from advgym.wrappers.humanoid import HumanoidStandScenario
 
         return HumanoidStandScenario
+    if name == "StockHighwayScenario":
+        from advgym.wrappers.stock_highway import StockHighwayScenario
+
+        return StockHighwayScenario
+    if name == "StockLocomotionScenario":
+        from advgym.wrappers.locomotion import StockLocomotionScenario
+
+        return StockLocomotionScenario
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 

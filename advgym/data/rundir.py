@@ -38,6 +38,7 @@ import numpy as np
 from advgym.data.checkpoints import index_path, read_index
 from advgym.data.dataset import atomic_write_json, read_meta
 from advgym.data.zoo import ZooRun, advgym_env_for, find_zoo_run
+from advgym.wrappers import WRAPPED_ENVS, domain_for
 
 
 @dataclass
@@ -124,15 +125,21 @@ def resolve_inputs(
     data_env = meta.get("env_id") if meta is not None else None
     zoo = find_zoo_run(policy_path) if run_dir is None else None
     zoo_env = advgym_env_for(zoo.env_id) if zoo is not None and env is None and data_env is None else None
+    if env is not None:  # a stock id (highway-fast-v0, Hopper-v5, one of register_domain's) -> its domain
+        env, env_config = domain_for(env, env_config)
     env_id = env or data_env or (zoo_env[0] if zoo_env is not None else None)
     if env_id is None:
         raise ValueError(
             f"cannot tell which env {policy_path} was trained on: no run directory with dataset/meta.json beside it "
-            "and no rl-zoo3 args.yml; pass --env ID (e.g. advgym/CartPole-v0)"
+            "and no rl-zoo3 args.yml; pass --env ID (the id it was trained on, e.g. highway-fast-v0, with "
+            "--env-config for the keyword arguments given to gym.make)"
         )
-    if env_id not in gym.registry:
+    if env_id.rpartition(":")[2] not in gym.registry:
         known = ", ".join(sorted(i for i in gym.registry if i.startswith("advgym/")))
-        raise ValueError(f"unknown env id {env_id!r}; registered advgym ids: {known}")
+        raise ValueError(
+            f"unknown env id {env_id!r}; pass an id a domain wraps ({', '.join(WRAPPED_ENVS)}), an advgym id "
+            f"({known}), or 'module:id' for an id your module registers with advgym.wrappers.register_domain"
+        )
     if data_env is not None and data_env != env_id:
         raise ValueError(f"the dataset {data_dir} was recorded on {data_env}, not {env_id}; pass data from {env_id}")
     if env_config is not None:

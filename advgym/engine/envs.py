@@ -28,6 +28,7 @@ from typing import Any, Union
 import gymnasium as gym
 
 import advgym.wrappers  # noqa: F401  (registers the advgym/* ids)
+from advgym.wrappers import WRAPPED_ENVS, domain_for
 from advgym.wrappers.base import InitialConditionWrapper
 
 EnvLike = Union[str, Callable[[], gym.Env], gym.Env]  # noqa: UP007  (a runtime alias; py3.10 needs Union here)
@@ -54,15 +55,17 @@ def get_initial_condition_wrapper(env: gym.Env) -> InitialConditionWrapper:
         current = current.env
     raise ValueError(
         f"env {env} has no InitialConditionWrapper; use an advgym domain (registered ids: "
-        f"{', '.join(_registered_advgym_ids())}) or wrap your env in a subclass of "
-        "advgym.wrappers.InitialConditionWrapper"
+        f"{', '.join(_registered_advgym_ids())}), a stock id one wraps ({', '.join(WRAPPED_ENVS)}), or wrap your "
+        "env in a subclass of advgym.wrappers.InitialConditionWrapper and map its id with "
+        "advgym.wrappers.register_domain (the guide 'Your own env')"
     )
 
 
 def _make_from_id(env_id: str, kwargs: dict[str, Any]) -> gym.Env:
-    if env_id not in gym.registry:
+    domain, config = domain_for(env_id, kwargs)  # a stock id (highway-fast-v0, Hopper-v5, ...) makes its domain
+    if domain.rpartition(":")[2] not in gym.registry:
         raise ValueError(f"unknown env id {env_id!r}; registered advgym ids: {', '.join(_registered_advgym_ids())}")
-    return gym.make(env_id, **kwargs)
+    return gym.make(domain, **(config or {}))
 
 
 def make_env(env: EnvLike) -> gym.Env:
@@ -70,7 +73,8 @@ def make_env(env: EnvLike) -> gym.Env:
 
     Args:
         env: An env id registered with Gymnasium (the ``advgym/*`` ids exist once ``advgym`` is
-            imported), a zero-argument callable returning an env, or an env instance (returned as is).
+            imported; a stock id :data:`~advgym.wrappers.WRAPPED_ENVS` maps, such as ``"highway-fast-v0"``,
+            makes its domain), a zero-argument callable returning an env, or an env instance (returned as is).
 
     Returns:
         The env; :func:`get_initial_condition_wrapper` reaches its initial-condition API.

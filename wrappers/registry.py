@@ -1,0 +1,153 @@
+"""The one registry that maps an env id a policy was trained on to the advgym domain that evaluates it.
+
+A policy trained on ``gym.make("highway-fast-v0", config={...})`` or ``gym.make("Hopper-v5")`` is
+evaluated on a domain that *is* that env plus controllable initial conditions and a failure flag:
+:data:`WRAPPED_ENVS` says which domain and with which keyword arguments, and the keyword arguments
+the user gave ``gym.make`` are passed on. :func:`register_domain` adds a user's own env;
+:func:`make_domain` builds the domain for any id.
+
+Example:
+    >>> from advgym.wrappers import domain_for, make_domain
+    >>> domain_for("Hopper-v5", {"reset_noise_scale": 0.01})
+    ('advgym/StockLocomotion-v0', {'env_id': 'Hopper-v5', 'reset_noise_scale': 0.01})
+    >>> env = make_domain("highway-fast-v0", config={"vehicles_count": 10})
+    >>> env.spec.id
+    'advgym/StockHighway-v0'
+
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+
+STOCK_HIGHWAY_IDS = (
+    "highway-v0",
+    "highway-fast-v0",
+    "merge-v0",
+    "merge-v1",
+    "merge-generic-v0",
+    "roundabout-v0",
+    "roundabout-v1",
+    "roundabout-generic-v0",
+    "intersection-v0",
+    "intersection-v2",
+)
+"""highway-env ids the ``advgym/StockHighway-v0`` domain takes (single agent, IDM/MOBIL traffic)."""
+
+LOCOMOTION_IDS = ("Hopper-v5", "Walker2d-v5", "Ant-v5", "Humanoid-v5")
+"""Gymnasium MuJoCo ids the ``advgym/StockLocomotion-v0`` domain takes (those with an unhealthy termination)."""
+
+NO_FAILURE = {
+    env_id: f"{env_id} never terminates (it has no unhealthy state), so it has no failure for advgym to count"
+    for env_id in ("HalfCheetah-v5", "Swimmer-v5", "HumanoidStandup-v5", "Reacher-v5", "Pusher-v5")
+}
+"""MuJoCo ids refused, and why. A failure predicate of your own (e.g. a flipped HalfCheetah) makes one a
+domain: subclass :class:`~advgym.wrappers.InitialConditionWrapper` and :func:`register_domain` it."""
+
+CUSTOM_DOMAIN_ID = "advgym/Custom-v0"
+"""The id under which :func:`register_domain`'s domains are made (``entry_point`` among its kwargs)."""
+
+WRAPPED_ENVS: dict[str, tuple[str, dict[str, Any]]] = {
+    "CartPole-v0": ("advgym/CartPole-v0", {}),
+    "CartPole-v1": ("advgym/CartPole-v0", {}),
+    **{env_id: ("advgym/StockHighway-v0", {"env_id": env_id}) for env_id in STOCK_HIGHWAY_IDS},
+    **{env_id: ("advgym/StockLocomotion-v0", {"env_id": env_id}) for env_id in LOCOMOTION_IDS},
+}
+"""Env id a policy was trained on -> (the advgym domain's id, the ``gym.make`` keyword arguments it needs).
+
+The keyword arguments the user gave ``gym.make`` for the trained-on id are added to these
+(:func:`domain_for`). The highway-env and MuJoCo domains are those envs themselves, with their own
+reset distribution as P_X; the CartPole ids map to ``advgym/CartPole-v0`` with its own P_X and horizon.
+"""
+
+
+def register_domain(env_id: str, entry_point: str | Callable[..., gym.Env], **kwargs: Any) -> None:
+    """Make ``env_id`` (the id your policy was trained on) evaluate through your domain.
+
+    Args:
+        env_id: The id to map (what ``advgym-evaluate --env`` is given).
+        entry_point: ``"module:callable"`` (or the callable) building your domain, an env with an
+            :class:`~advgym.wrappers.InitialConditionWrapper` (often the subclass itself). Worker
+            processes import the module by that name, so it must be importable there.
+        **kwargs: Keyword arguments the entry point always gets (the user's ``--env-config`` is added).
+
+    Calling it again for the same id replaces the entry.
+    """
+    if not isinstance(env_id, str) or not env_id:
+        raise TypeError(f"env_id must be a non-empty string, got {env_id!r}")
+    if isinstance(entry_point, str):
+        if ":" not in entry_point:
+            raise ValueError(f"entry_point must be 'module:callable', got {entry_point!r}")
+        target: str = entry_point
+    elif callable(entry_point):
+        target = f"{entry_point.__module__}:{entry_point.__qualname__}"
+        if "<" in target:
+            raise ValueError(f"entry_point {entry_point!r} is not importable by name; define it at module level")
+    else:
+        raise TypeError(f"entry_point must be 'module:callable' or a callable, got {type(entry_point).__name__}")
+    WRAPPED_ENVS[env_id] = (CUSTOM_DOMAIN_ID, {"entry_point": target, **kwargs})
+
+
+def import_env_module(env_id: str) -> str:
+    """Import the module of a ``"module:id"`` env id (Gymnasium's convention) and return the bare id.
+
+    Raises:
+        ValueError: the module cannot be imported (with what to do).
+
+    """
+    module, sep, name = env_id.rpartition(":")
+    if not sep:
+        return env_id
+    try:
+        importlib.import_module(module)
+    except ImportError as e:
+        raise ValueError(
+            f"cannot import module {module!r} named in env id {env_id!r} ({e}); install it or put its folder on "
+            "PYTHONPATH (e.g. PYTHONPATH=. advgym-evaluate ...)"
+        ) from e
+    return name
+
+
+def domain_for(env_id: str, env_config: dict[str, Any] | None = None) -> tuple[str, dict[str, Any] | None]:
+    """The domain id and ``gym.make`` keyword arguments that evaluate a policy trained on ``env_id``.
+
+    ``env_id`` may be ``"module:id"``: the module is imported first (it may call
+    :func:`register_domain`). An id :data:`WRAPPED_ENVS` maps gives its domain, with ``env_config`` (the
+    keyword arguments the user gave ``gym.make``) added to the entry's; any other id is returned as is
+    (``module:`` prefix kept, so ``gym.make`` imports it in worker processes) with ``env_config`` unchanged.
+    """
+    name = import_env_module(env_id)
+    if name in NO_FAILURE and name not in WRAPPED_ENVS:
+        raise ValueError(f"{NO_FAILURE[name]}; to define one, see the guide 'Your own env' (register_domain)")
+    if name not in WRAPPED_ENVS:
+        return env_id, env_config  # "module:id" kept: gym.make imports the module in worker processes too
+    domain, base = WRAPPED_ENVS[name]
+    return domain, {**base, **(env_config or {})}
+
+
+def make_domain(env_id: str, **config: Any) -> gym.Env:
+    """Build the domain that evaluates a policy trained on ``env_id``, with ``config`` as given to ``gym.make``.
+
+    ``env_id`` is a stock id :data:`WRAPPED_ENVS` maps (``"highway-fast-v0"``, ``"Hopper-v5"``), one
+    :func:`register_domain` added, or an advgym domain id.
+    """
+    domain, kwargs = domain_for(env_id, config)
+    return gym.make(domain, **(kwargs or {}))
+
+
+def make_custom_domain(entry_point: str, **kwargs: Any) -> gym.Env:
+    """Entry point of ``advgym/Custom-v0``: import ``entry_point`` (``"module:callable"``) and call it with kwargs."""
+    from gymnasium.envs.registration import load_env_creator
+
+    try:
+        factory = load_env_creator(entry_point)
+    except (ImportError, AttributeError, ValueError) as e:
+        raise ValueError(f"cannot load the domain entry point {entry_point!r} ({e})") from e
+    env = factory(**kwargs)
+    if not isinstance(env, gym.Env):
+        raise ValueError(f"domain entry point {entry_point!r} returned {type(env).__name__}, expected a gymnasium.Env")
+    return env

@@ -1,0 +1,203 @@
+"""highway-env's own registered envs (``highway-fast-v0``, ``merge-v0``, …) as domains; id ``advgym/StockHighway-v0``.
+
+A policy trained on ``gymnasium.make("highway-fast-v0", config={...})`` is evaluated on exactly that env:
+the same class, config, observation, action space, reward and termination. What the domain adds is
+control of the episode's start: x is the scene the env's own reset builds (its ``_create_vehicles``
+or ``_make_vehicles``), every vehicle's lane, position, heading, speed, target, route and IDM/MOBIL
+parameters (:mod:`advgym.wrappers.highway_scene` gives the layout).
+
+Example:
+    >>> import gymnasium as gym, advgym
+    >>> env = gym.make("advgym/StockHighway-v0", env_id="highway-fast-v0", config={"vehicles_count": 10})
+    >>> obs, info = env.reset(seed=0)
+    >>> obs.shape == gym.make("highway-fast-v0").observation_space.shape
+    True
+
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import gymnasium as gym
+import highway_env  # noqa: F401  (registers highway-env's ids)
+import numpy as np
+from advgym.wrappers.base import InitialConditionWrapper
+from advgym.wrappers.highway_scene import SceneCodec
+from advgym.wrappers.registry import STOCK_HIGHWAY_IDS
+from gymnasium.envs.registration import load_env_creator
+from highway_env import utils
+from highway_env.envs.highway_env import HighwayEnv
+from highway_env.envs.intersection_env import IntersectionEnv, MultiAgentIntersectionEnv
+from highway_env.envs.merge_env import MergeEnv, MergeGenericEnv
+from highway_env.envs.roundabout_env import RoundaboutEnv, RoundaboutGenericEnv
+from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.controller import MDPVehicle
+from highway_env.vehicle.kinematics import Vehicle
+
+
+def _slots(env: Any) -> int:
+    """The most other vehicles the env's reset can put on the road (the slots of x)."""
+    config = env.config
+    if isinstance(env, HighwayEnv):
+        return int(config["vehicles_count"])
+    if isinstance(env, MergeGenericEnv):
+        return int(config["vehicles_count"]) + 1
+    if isinstance(env, MergeEnv):
+        return 4
+    if isinstance(env, RoundaboutGenericEnv):
+        return int(config["vehicles_count"])
+    if isinstance(env, RoundaboutEnv):
+        return 4
+    if isinstance(env, IntersectionEnv):
+        return int(config["initial_vehicle_count"])
+    raise AssertionError(type(env))
+
+
+def _road_builder(env: Any) -> Any:
+    return env._create_road if hasattr(env, "_create_road") else env._make_road
+
+
+class _SceneMixin:
+    """Makes a highway-env env build the scene x it is given in ``_reset``, else its own random scene."""
+
+    scene: np.ndarray | None = None
+    codec: SceneCodec | None = None
+
+    def _reset(self) -> None:
+        if self.scene is None or self.codec is None:
+            super()._reset()  # type: ignore[misc]
+            return
+        _road_builder(self)()
+        other_class = utils.class_from_path(self.config["other_vehicles_type"])  # type: ignore[attr-defined]
+        if isinstance(self, IntersectionEnv):
+            # IntersectionEnv._make_vehicles sets these on the class; vehicles spawned while stepping use them.
+            other_class.DISTANCE_WANTED, other_class.COMFORT_ACC_MAX, other_class.COMFORT_ACC_MIN = 7, 6, -3
+        self.codec.build(self, self.scene, other_class)
+
+
+@functools.cache
+def _scene_class(base: type) -> type:
+    return type(f"Scene{base.__name__}", (_SceneMixin, base), {"__module__": __name__})
+
+
+class StockHighwayScenario(InitialConditionWrapper):
+    """A registered highway-env env with its own config, whose episodes start from an explicit scene x.
+
+    Args:
+        env_id: The highway-env id the policy was trained on (:data:`STOCK_HIGHWAY_IDS`).
+        config: highway-env's config dict, as given to ``gym.make(env_id, config=...)``; its entries
+            may also be passed as keyword arguments (``lanes_count=4``).
+        render_mode: As for ``gym.make``.
+
+    x is the scene (:class:`~advgym.wrappers.highway_scene.SceneCodec`): ``road:steps``, the ego's
+    state, then one slot per other vehicle (``car<k>:present`` 0 for the slots a scene leaves empty).
+    Its size depends on the env and config (``1 + 9 + r + slots × (28 + r)`` with r the longest
+    route; 463 components for stock ``highway-fast-v0``).
+
+    P_X is the env's own reset distribution: a draw runs the env's reset (a second instance of the
+    same class and config, seeded from the generator P_X is given) and reads its scene. So an
+    evaluation under P_X measures the env the policy was trained on.
+
+    Failure C: the ego collides (``info["crashed"]``), or leaves the road where the config's
+    ``offroad_terminal`` makes that end the episode. The env's other terminations (merge: the ramp is
+    passed; intersection: the ego arrived) and its time limit are successes.
+
+    Same x and same seed give the same episode. ``reset(seed=s)`` seeds the env's generator with s
+    and builds scene x without drawing from it; the stock env draws from that generator while
+    stepping only where its own code does (intersection spawns a vehicle at each step with
+    ``spawn_probability``, at a random position and route), so those draws are the seed's.
+    """
+
+    def __init__(
+        self,
+        env_id: str = "highway-fast-v0",
+        config: dict[str, Any] | None = None,
+        render_mode: str | None = None,
+        **config_entries: Any,
+    ) -> None:
+        if env_id not in STOCK_HIGHWAY_IDS:
+            raise ValueError(
+                f"env_id {env_id!r} is not a highway-env id this domain takes; use one of {STOCK_HIGHWAY_IDS}"
+            )
+        if config is not None and not isinstance(config, dict):
+            raise TypeError(f"config must be a dict (highway-env's config), got {type(config).__name__}")
+        spec = gym.spec(env_id)
+        base: Any = spec.entry_point if callable(spec.entry_point) else load_env_creator(str(spec.entry_point))
+        known = base.default_config()
+        unknown = sorted(set(config_entries) - set(known))
+        if unknown:
+            raise ValueError(
+                f"{env_id} has no config key(s) {unknown}; its config keys are {sorted(known)} "
+                "(pass highway-env's config as config={...} or as these keywords)"
+            )
+        merged = {**(config or {}), **config_entries}
+        self.env_id, self.highway_config = env_id, merged
+        scene_spec = dataclasses.replace(spec, entry_point=_scene_class(base), disable_env_checker=True)  # type: ignore[arg-type]
+        super().__init__(gym.make(scene_spec, config=dict(merged), render_mode=render_mode))
+        self._sampler = gym.make(scene_spec, config=dict(merged))
+        self._sampler.reset(seed=0)
+        sampler = self._sampler.unwrapped
+        _check_supported(env_id, sampler)
+        self.codec = SceneCodec(sampler, _slots(sampler))
+        self.env.unwrapped.codec = self.codec  # type: ignore[attr-defined]
+        self.initial_condition_names = self.codec.names
+        self.initial_condition_units = self.codec.units
+        self.initial_condition_space = self.codec.space
+
+    def config(self) -> dict[str, Any]:
+        return {"env_id": self.env_id, "config": dict(self.highway_config)}
+
+    def sample_initial_conditions(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """Draw n scenes as the env's own reset does: reset a second instance with seeds drawn from ``rng``."""
+        if not isinstance(n, (int, np.integer)) or n < 0:
+            raise ValueError(f"n must be a non-negative integer, got {n!r}")
+        xs = np.zeros((n, len(self.initial_condition_names)))
+        for i, seed in enumerate(rng.integers(0, 2**63 - 1, size=n)):
+            self._sampler.reset(seed=int(seed))
+            xs[i] = self.codec.encode(self._sampler.unwrapped)
+        return xs
+
+    def scene_of(self, env: gym.Env) -> np.ndarray:
+        """The x of the scene a stock env of the same id and config is in now (e.g. right after its reset)."""
+        return self.codec.encode(env.unwrapped)
+
+    def _reset_to(self, initial_condition: np.ndarray, seed: int | None) -> tuple[Any, dict]:
+        inner = self.env.unwrapped
+        inner.scene = initial_condition  # type: ignore[attr-defined]
+        try:
+            return self.env.reset(seed=seed)
+        finally:
+            inner.scene = None  # type: ignore[attr-defined]
+
+    def _is_failure(self, obs: Any, terminated: bool, truncated: bool, info: dict) -> bool:
+        inner: Any = self.env.unwrapped
+        offroad = bool(inner.config.get("offroad_terminal", False)) and not inner.vehicle.on_road
+        return bool(info.get("crashed", False)) or (terminated and offroad)
+
+    def close(self) -> None:
+        self._sampler.close()
+        super().close()
+
+
+def _check_supported(env_id: str, env: Any) -> None:
+    """Refuse, in one line, configs whose scene x cannot hold exactly."""
+    if isinstance(env, MultiAgentIntersectionEnv) or len(env.controlled_vehicles) != 1:
+        raise ValueError(f"{env_id}: one controlled vehicle is supported (config controlled_vehicles=1)")
+    other = utils.class_from_path(env.config["other_vehicles_type"])
+    if other is not IDMVehicle:
+        raise ValueError(
+            f"{env_id}: other_vehicles_type {env.config['other_vehicles_type']!r} is not supported; "
+            "the default highway_env.vehicle.behavior.IDMVehicle is"
+        )
+    ego = env.controlled_vehicles[0]
+    if type(ego) not in (MDPVehicle, Vehicle):
+        raise ValueError(f"{env_id}: an ego {type(ego).__name__} is not supported (meta-actions or non-dynamical "
+                         "ContinuousAction are)")  # fmt: skip
+
+
+def make_stock_highway(**kwargs: Any) -> gym.Env:
+    """Entry point of ``advgym/StockHighway-v0``; keyword arguments are :class:`StockHighwayScenario`'s."""
+    return StockHighwayScenario(**kwargs)
