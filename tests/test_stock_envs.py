@@ -13,8 +13,8 @@ from advgym.wrappers import domain_for, make_domain
 from scipy import stats
 
 import advgym  # noqa: F401  (registers the domains)
-from advgym.engine.envs import get_initial_condition_wrapper, make_env
 from advgym.data.rundir import resolve_inputs
+from advgym.engine.envs import get_initial_condition_wrapper, make_env
 
 HIGHWAY_CASES = [
     ("highway-fast-v0", {}),
