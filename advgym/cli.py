@@ -276,8 +276,41 @@ def _logged_episodes(out: Path) -> int:
         return 0
 
 
+def _check_device(device: str) -> None:
+    """Refuse a ``--device`` that torch cannot use here, in one line (before any work)."""
+    import torch
+
+    try:
+        kind = torch.device(device).type
+    except (RuntimeError, TypeError):
+        raise UsageError(f"--device {device!r} is not a torch device: use cpu, cuda, cuda:N or mps") from None
+    if kind not in ("cpu", "cuda", "mps"):
+        raise UsageError(f"--device {device!r}: advgym runs policies on cpu, cuda or mps, not {kind}")
+    if kind == "cuda" and not torch.cuda.is_available():
+        raise UsageError(
+            f"--device {device}: this torch has no CUDA device (a CPU-only build, or no GPU); use --device cpu"
+        )
+    if (
+        kind == "cuda"
+        and torch.device(device).index is not None
+        and torch.device(device).index >= torch.cuda.device_count()
+    ):
+        raise UsageError(f"--device {device}: there are {torch.cuda.device_count()} CUDA devices here")
+    if kind == "mps" and not torch.backends.mps.is_available():
+        raise UsageError(f"--device {device}: MPS is not available here; use --device cpu")
+
+
+def _check_environment(device: str) -> None:
+    """The checks every command makes before its first episode: MUJOCO_GL and ``--device``."""
+    from advgym.engine.rendering import check_mujoco_gl
+
+    check_mujoco_gl()
+    _check_device(device)
+
+
 def _evaluate(argv: list[str]) -> int:
     args = evaluate_parser().parse_args(argv)
+    _check_environment(args.device)
     if args.ray_address is not None:
         if args.backend != "ray":
             raise UsageError("--ray-address needs --backend ray")
@@ -377,6 +410,25 @@ def _read_failure_row(path: str, row: int | None) -> dict[str, str]:
     raise ValueError(f"{path} has no row {row}; it has rows 1..{len(rows)}")
 
 
+def _row_env_config(path: str, row: int, entry: dict[str, str]) -> dict[str, Any]:
+    """The ``env_config`` of a failures.csv row: a JSON object, or a one-line error naming the file and row."""
+    text = entry.get("env_config") or "{}"
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path} row {row}: env_config is not valid JSON ({e.msg}): {text!r}") from None
+    if not isinstance(value, dict):
+        raise ValueError(f"{path} row {row}: env_config must be a JSON object of the env's options, got {text!r}")
+    return value
+
+
+def _row_seed(path: str, row: int, entry: dict[str, str]) -> int:
+    try:
+        return int(entry["seed"])
+    except (TypeError, ValueError):
+        raise ValueError(f"{path} row {row}: seed must be an integer, got {entry['seed']!r}") from None
+
+
 def _parse_x(text: str) -> list[float]:
     try:
         return [float(v) for v in text.replace(" ", "").strip("[]()").split(",") if v != ""]
@@ -388,6 +440,7 @@ def _replay(argv: list[str]) -> int:
     args = replay_parser().parse_args(argv)
     if args.video:
         os.environ.setdefault("MUJOCO_GL", "egl")  # off-screen MuJoCo; must be set before mujoco is imported
+    _check_environment(args.device)
     policy, env_id, env_config = args.policy, args.env, args.env_config
     seed, x_text, deterministic = args.seed, args.initial_condition, args.deterministic
     recorded_build: Any = None
@@ -396,8 +449,8 @@ def _replay(argv: list[str]) -> int:
         recorded_build = _recorded_build(entry)
         policy = policy or entry["policy"]
         env_id = env_id or entry["env"]
-        env_config = env_config if env_config is not None else json.loads(entry.get("env_config") or "{}")
-        seed = int(entry["seed"]) if seed is None else seed
+        env_config = env_config if env_config is not None else _row_env_config(args.failures, args.row, entry)
+        seed = _row_seed(args.failures, args.row, entry) if seed is None else seed
         x_text = x_text or entry["initial_condition"]
         deterministic = deterministic and entry.get("deterministic", "True") == "True"
     if policy is None or seed is None or x_text is None:

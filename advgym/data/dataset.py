@@ -34,6 +34,7 @@ SHARD_GLOB = "shard-*.npz"
 SOURCE_NAMES = ("P_X", "avf_proposal")
 """Values of the ``source`` array: which distribution an episode's x was drawn from (see :mod:`advgym.hardening`)."""
 _EXTRAS = ("episode_return", "length", "timestep", "env_index", "source")
+_COUNTS = ("length", "timestep", "env_index", "source")
 _OPTIONAL = ("source",)
 """Arrays a shard may lack (written before they existed); they load as zeros, which is what they were."""
 _DTYPES = {
@@ -317,9 +318,14 @@ def read_shard(path: Path, meta: dict[str, Any]) -> dict[str, np.ndarray]:
     """Load one shard with ``allow_pickle=False`` and check its arrays against ``meta``."""
     try:
         with np.load(path, allow_pickle=False) as data:
+            if not hasattr(data, "files"):  # a bare .npy array, not a shard's archive of named arrays
+                raise ValueError("a single array, not an archive of named arrays")
             arrays = {k: data[k] for k in _DTYPES if k in data.files}
     except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
-        raise ValueError(f"{path}: corrupt or truncated shard ({e})") from e
+        # numpy's own message about pickled data advises unpickling it: a shard is never unpickled
+        reason = "not an .npz archive of plain arrays" if "pickle" in str(e) else " ".join(str(e).split())
+        raise ValueError(f"{path}: corrupt or truncated shard ({reason}); restore it from a copy, or remove it "
+                         "(advgym never unpickles a shard)") from None  # fmt: skip
     missing = [k for k in _DTYPES if k not in arrays and k not in _OPTIONAL]
     if missing:
         raise ValueError(f"{path}: shard lacks arrays {missing}")
@@ -333,4 +339,35 @@ def read_shard(path: Path, meta: dict[str, Any]) -> dict[str, np.ndarray]:
     for name in ("failure", *_EXTRAS):
         if arrays[name].shape != (n,):
             raise ValueError(f"{path}: {name} has shape {arrays[name].shape}, expected ({n},)")
-    return arrays
+    _check_shard_values(path, arrays)
+    return {k: v.astype(_DTYPES[k], copy=False) for k, v in arrays.items()}
+
+
+def _check_shard_values(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """Refuse values a shard's arrays cannot hold, naming the array and the row: checked, never coerced.
+
+    ``failure`` is a flag (booleans, or the numbers 0 and 1), ``x`` and ``theta`` finite numbers,
+    the counts (``length``, ``timestep``, ``env_index``, ``source``) integers.
+    """
+
+    def refuse(name: str, row: int, value: Any, expected: str) -> None:
+        raise ValueError(f"{path}: {name} of row {row} is {value!r}, {expected}; the shard was changed since it was "
+                         "written: restore it from a copy, or remove it")  # fmt: skip
+
+    for name, values in arrays.items():
+        kind = values.dtype.kind
+        if kind not in "biuf":
+            raise ValueError(f"{path}: {name} holds {values.dtype} values, not numbers; restore the shard or remove it")
+        flat = values.reshape(len(values), -1)
+        if name == "failure":
+            bad = np.flatnonzero((values != 0) & (values != 1)) if kind != "b" else np.array([], dtype=int)
+            if bad.size:
+                refuse(name, int(bad[0]), values[bad[0]].item(), "not a failure flag (0/1, false/true)")
+        elif name in ("x", "theta"):
+            bad = np.flatnonzero(~np.isfinite(flat.astype(np.float64)).all(axis=1))
+            if bad.size:
+                refuse(name, int(bad[0]), flat[bad[0]].tolist(), "not finite numbers")
+        elif name in _COUNTS and kind == "f":
+            bad = np.flatnonzero(~np.isfinite(values) | (values != np.round(values)))
+            if bad.size:
+                refuse(name, int(bad[0]), values[bad[0]].item(), "not an integer")

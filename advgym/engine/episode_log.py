@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import time
 from collections.abc import Callable, Iterator
@@ -49,6 +50,38 @@ def context_key(policy_sha256: str, env_id: str, env_config: dict[str, Any], det
 
 
 # -- the episode log -------------------------------------------------------------------------------
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _entry_problem(entry: Any) -> str | None:
+    """What is wrong with one parsed line of the log (a field missing or of the wrong type), or None.
+
+    Values are checked, not coerced: ``"failure": "false"`` would count as a failure under ``bool()``.
+    """
+    if not isinstance(entry, dict):
+        return f"a record is a JSON object, got {type(entry).__name__}"
+    checks: dict[str, tuple[Any, str]] = {
+        "context": (lambda v: isinstance(v, str), "a string"),
+        "initial_condition": (lambda v: isinstance(v, list) and v != [] and all(_is_number(c) and math.isfinite(c)
+                                                                               for c in v), "a list of finite numbers"),
+        "seed": (lambda v: _is_int(v) and v >= 0, "a non-negative integer"),
+        "failure": (lambda v: isinstance(v, bool), "true or false"),
+        "episode_return": (_is_number, "a number"),
+        "length": (lambda v: _is_int(v) and v >= 0, "a non-negative integer"),
+    }  # fmt: skip
+    for name, (ok, expected) in checks.items():
+        if name not in entry:
+            return f'the record has no "{name}"'
+        if not ok(entry[name]):
+            return f'"{name}" must be {expected}, got {json.dumps(entry[name])}'
+    return None
+
+
 class EpisodeLog:
     """An append-only JSON-lines file of finished episodes, keyed by (context, x, seed).
 
@@ -84,11 +117,17 @@ class EpisodeLog:
                 continue
             try:
                 entry = json.loads(line)
-                self._entries[self._key(entry["context"], entry["initial_condition"], entry["seed"])] = entry
-            except (json.JSONDecodeError, KeyError, TypeError) as e:
+            except json.JSONDecodeError as e:
                 raise ValueError(
                     f"{self.path} line {number} is not an episode record ({e}); delete the file to start over"
-                ) from e
+                ) from None
+            problem = _entry_problem(entry)
+            if problem is not None:
+                raise ValueError(
+                    f"{self.path} line {number}: {problem}; the log was changed since advgym wrote it: restore it, "
+                    "or delete the file to run its episodes again"
+                )
+            self._entries[self._key(entry["context"], entry["initial_condition"], entry["seed"])] = entry
 
     @staticmethod
     def _key(context: str, initial_condition: Any, seed: Any) -> Key:

@@ -29,6 +29,7 @@ import numpy as np
 
 from advgym.engine.envs import EnvSpec, get_initial_condition_wrapper
 from advgym.engine.policies import load_policy
+from advgym.engine.rendering import check_mujoco_rendering
 from advgym.engine.rollout import EpisodeOutcome, run_episode
 
 VIDEO_SUFFIXES = (".gif", ".mp4", ".webm", ".avi", ".mkv", ".mov")
@@ -313,6 +314,8 @@ def _run(
         if render and "rgb_array" not in (env.metadata.get("render_modes") or ()):
             raise ValueError(f"env {env_id} cannot render rgb_array frames (its render modes: "
                              f"{list(env.metadata.get('render_modes') or [])})")  # fmt: skip
+        if render and hasattr(env.unwrapped, "mujoco_renderer"):
+            check_mujoco_rendering()  # one line if the GL backend cannot start, not MuJoCo's three tracebacks
         x = get_initial_condition_wrapper(env).validate_initial_condition(initial_condition)
         loaded = load_policy(policy, deterministic=deterministic, device=device)
         loaded.check_spaces(env)
