@@ -3,6 +3,9 @@
 - A line ``<!-- help: advgym-evaluate -->`` (or ``advgym-replay``) in a page is replaced by that
   tool's ``--help`` text, as the installed advgym prints it, so the options page cannot drift from
   the code.
+- A line ``<!-- modules: advgym.estimation -->`` in a page becomes one ``::: advgym.estimation.<module>``
+  (mkdocstrings) per module file of that package, in the order its docstring names them, then the
+  rest alphabetically: a module added to a package is in the API reference without editing the page.
 - A page added as ``docs/guide/<topic>.md`` or ``docs/results/<topic>.md`` and not listed in
   ``mkdocs.yml``'s nav is appended to the Guides or Results section, titled by its first heading;
   one added directly under ``docs/`` goes before the API reference. List it in the nav to place it.
@@ -16,6 +19,8 @@ from pathlib import Path
 from typing import Any
 
 _MARKER = re.compile(r"^<!-- help: (advgym-evaluate|advgym-replay) -->$", re.MULTILINE)
+_MODULES = re.compile(r"^<!-- modules: (advgym\.[a-z_]+) -->$", re.MULTILINE)
+_ROOT = Path(__file__).resolve().parents[1]
 
 
 def _help(tool: str) -> str:
@@ -26,9 +31,21 @@ def _help(tool: str) -> str:
     return parser.format_help()
 
 
+def _modules(package: str) -> str:
+    name = package.split(".", 1)[1]
+    folder = _ROOT / ("wrappers" if name == "wrappers" else f"advgym/{name}")  # package_dir in setup.cfg
+    modules = sorted(p.stem for p in folder.glob("*.py") if not p.stem.startswith("_"))
+    init = (folder / "__init__.py").read_text()
+    doc = init.split('"""')[1] if init.lstrip().startswith('"""') else ""
+    doc = doc.split("Modules:", 1)[-1]  # the list of modules, when the docstring has one
+    named = [w for w in dict.fromkeys(["base", *re.findall(r"[a-z_]+", doc)]) if w in modules]  # the base class first
+    return "\n\n".join(f"::: {package}.{m}" for m in [*named, *(m for m in modules if m not in named)])
+
+
 def on_page_markdown(markdown: str, **_: Any) -> str:
-    """Replace each help marker with the tool's help text in a code block."""
-    return _MARKER.sub(lambda m: "```text\n" + _help(m.group(1)).rstrip() + "\n```", markdown)
+    """Replace each help marker with the tool's help text, each modules marker with the package's modules."""
+    markdown = _MARKER.sub(lambda m: "```text\n" + _help(m.group(1)).rstrip() + "\n```", markdown)
+    return _MODULES.sub(lambda m: _modules(m.group(1)), markdown)
 
 
 _SECTIONS = {"guide": "Guides", "results": "Results"}
