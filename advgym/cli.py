@@ -167,7 +167,13 @@ def evaluate_parser() -> argparse.ArgumentParser:
                    "same stratified by the env's P_X components (sample_components) in two stages, the second's "
                    "allocation and alpha from the first's outcomes (advgym.estimation.stratified.AdaptiveAVFEstimator, "
                    "reported as avf-adaptive; needs an env with components; not with --precision, --certify-below "
-                   "or --mode search/select)")  # fmt: skip
+                   "or --mode search/select); the peer methods, which steer by each episode's robustness and need "
+                   "no AVF: cem, cross-entropy importance sampling (O'Kelly et al. 2018); cem-avf, the same started "
+                   "from the AVF's proposal; ams, adaptive multilevel splitting on initial conditions (Norden et "
+                   "al. 2019; --episodes caps it); these need a domain with a latent map of P_X (CartPole, "
+                   "humanoid, Synthetic)")  # fmt: skip
+    p.add_argument("--method", dest="estimator", choices=tuple(ESTIMATORS), metavar="NAME",
+                   help="the same as --estimator (e.g. --method cem, --method ams)")  # fmt: skip
     p.add_argument("--alpha", type=_positive_float, metavar="A",
                    help="exponent of the AVF estimator's proposal q ∝ f^alpha p_X (default: 0.5; with --estimator "
                    "adaptive: 1/2 in its first stage, then chosen per component; A fixes it in every "

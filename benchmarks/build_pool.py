@@ -151,6 +151,8 @@ def build(
                 "episode_return": np.array([o.episode_return for o in outcomes]),
                 "length": np.array([o.length for o in outcomes]),
             }
+            if all(o.robustness is not None for o in outcomes):
+                arrays["robustness"] = np.array([o.robustness for o in outcomes], dtype=np.float64)
             assert np.array_equal(np.array([o.initial_condition for o in outcomes]), x.astype(np.float64))
             write_block(directory, block, arrays, wall)
             print(f"[{agent.name}] block {block}: {int(arrays['failure'].sum())} failures, "

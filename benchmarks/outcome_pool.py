@@ -5,8 +5,8 @@ A pool is a directory::
     meta.json              env id, agent (policy file, its sha256, run directory, θ progress,
                            training timesteps), pool seed, block size, x dtype, versions
     block-000000.npz ...   one block of ``block_size`` consecutive episodes: index, x, seed,
-                           failure, episode_return, length, wall_time_s
-                           (np.load(..., allow_pickle=False))
+                           failure, episode_return, length, wall_time_s, and (optional)
+                           robustness (np.load(..., allow_pickle=False))
 
 Block ``b`` holds episodes ``b * block_size ... (b + 1) * block_size - 1``. Its initial conditions
 are ``sample_initial_conditions(block_size, np.random.default_rng([seed, 7, b]))`` rounded to
@@ -52,6 +52,8 @@ _ARRAYS = {
     "episode_return": np.float32,
     "length": np.int32,
 }
+_OPTIONAL = {"robustness": np.float64}
+"""Columns a block may lack (pools built before the domain reported them); a pool has one only if all its blocks do."""
 
 
 def block_path(directory: Path, block: int) -> Path:
@@ -85,6 +87,7 @@ def block_components(wrapper: Any, seed: int, block: int, block_size: int) -> tu
 def write_block(directory: Path, block: int, arrays: dict[str, np.ndarray], wall_time_s: float) -> None:
     """Write one finished block atomically (compressed npz)."""
     data: dict[str, Any] = {k: np.asarray(arrays[k], dtype=t) for k, t in _ARRAYS.items()}
+    data.update({k: np.asarray(arrays[k], dtype=t) for k, t in _OPTIONAL.items() if arrays.get(k) is not None})
     data["wall_time_s"] = np.asarray(wall_time_s, dtype=np.float64)
     atomic_write_bytes(block_path(directory, block), lambda f: np.savez_compressed(f, allow_pickle=False, **data))
 
@@ -151,6 +154,8 @@ class OutcomePool:
     wall_time_s: float = 0.0
     """Sum over blocks of the wall time the builder spent on them."""
     directory: Path | None = None
+    robustness: np.ndarray | None = None
+    """(N,) each episode's robustness (≤ 0 at a failure), if every block records it; else None."""
 
     def __len__(self) -> int:
         return len(self.x)
@@ -180,11 +185,16 @@ class OutcomePool:
         wall = 0.0
         for b in blocks:
             with np.load(block_path(directory, b), allow_pickle=False) as data:
-                parts.append({k: data[k] for k in _ARRAYS})
+                parts.append({k: data[k] for k in [*_ARRAYS, *(k for k in _OPTIONAL if k in data.files)]})
                 wall += float(data["wall_time_s"])
         if not parts:
             raise ValueError(f"pool {directory} has no finished blocks yet")
         arrays = {k: np.concatenate([p[k] for p in parts]) for k in _ARRAYS}
+        robustness = (
+            np.concatenate([p["robustness"] for p in parts]).astype(np.float64)
+            if all("robustness" in p for p in parts)
+            else None
+        )
         return cls(
             x=arrays["x"].astype(np.float64),
             seed=arrays["seed"],
@@ -195,6 +205,7 @@ class OutcomePool:
             meta=meta,
             wall_time_s=wall,
             directory=directory,
+            robustness=robustness,
         )
 
     # -- the seam: P_X = uniform over the entries, episodes answered by lookup ----------------------
@@ -209,6 +220,19 @@ class OutcomePool:
     def scorer(self, f: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
         """``score(items) = f[items]``: an AVF's f at every entry, computed once."""
         return _scorer(f, len(self))
+
+    def evaluate_robustness(self, items: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+        """The stored (C, robustness) of entries ``items``, as a record array with those two fields.
+
+        The evaluator of the methods that steer by robustness (:mod:`advgym.peers`); a pool built
+        before its domain reported robustness has none (rebuild it with ``pool_robustness.py``).
+        """
+        if self.robustness is None:
+            raise ValueError(f"pool {self.directory} records no robustness; add it with benchmarks/pool_robustness.py")
+        rows = np.asarray(items, dtype=np.int64)
+        out = np.empty(len(rows), dtype=[("failure", bool), ("robustness", np.float64)])
+        out["failure"], out["robustness"] = self.failure[rows], self.robustness[rows]
+        return out
 
     def component_sampler(self, labels: np.ndarray) -> ComponentSampler:
         """``sample_components(n, rng)``: :meth:`sample` with each entry's P_X component (``strata.components``)."""

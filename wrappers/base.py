@@ -34,6 +34,12 @@ class InitialConditionWrapper(gym.Wrapper):
     * ``info["initial_condition"]`` (the episode's x) is present at reset and on every step;
       ``info["failure"]`` (bool) on every step. A failure terminates the episode; a time-limit
       truncation is never a failure.
+    * ``info["robustness"]`` (float), where the domain defines one (:meth:`_robustness`): how far
+      the current state is from a failure, ≤ 0 at a failure, larger = farther from failing. An
+      episode's robustness is the least over its steps (:func:`advgym.rollout.run_episode`).
+    * :attr:`latent_dim` and :meth:`initial_conditions_from_uniform`, where the domain defines them:
+      a map from the unit cube to x that carries the uniform law to ``P_X``, for the methods that
+      move x continuously (cross-entropy importance sampling, multilevel splitting).
     """
 
     initial_condition_space: spaces.Box
@@ -80,6 +86,25 @@ class InitialConditionWrapper(gym.Wrapper):
     def config(self) -> dict[str, Any]:
         """The wrapper's configuration as JSON-able values (recorded in datasets and reports)."""
         return {}
+
+    def _robustness(self, obs: Any, info: dict) -> float | None:
+        """How far the state just reached is from a failure (≤ 0 at one); None: the domain defines none."""
+        return None
+
+    latent_dim: int | None = None
+    """Dimension k of the unit cube :meth:`initial_conditions_from_uniform` maps from; None: no such map."""
+
+    def initial_conditions_from_uniform(self, u: np.ndarray) -> np.ndarray:
+        """Map ``u`` of shape ``(n, latent_dim)``, uniform on [0, 1)^k, to x of shape ``(n, d)`` distributed as ``P_X``.
+
+        Not the stream :meth:`sample_initial_conditions` draws (that one is fixed for pools); the
+        same law. Domains whose ``P_X`` has no such closed form (highway's scenes, drawn by
+        rejection) do not define it.
+        """
+        raise NotImplementedError(
+            f"{type(self).__name__} has no map from the unit cube to P_X; "
+            "methods that move x continuously run on it only through a finite P_X (an outcome pool)"
+        )
 
     # -- the contract ---------------------------------------------------------------------------
     @property
@@ -141,6 +166,9 @@ class InitialConditionWrapper(gym.Wrapper):
         info = dict(info)
         info["initial_condition"] = x.copy()
         info["failure"] = False
+        robustness = self._robustness(obs, info)
+        if robustness is not None:
+            info["robustness"] = float(robustness)
         return obs, info
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
@@ -152,6 +180,10 @@ class InitialConditionWrapper(gym.Wrapper):
         info = dict(info)
         info["failure"] = failure
         info["initial_condition"] = self._initial_condition.copy()
+        robustness = self._robustness(obs, info)
+        if robustness is not None:
+            # A domain whose margin is a proxy (highway's gap) may not reach 0 at the failure itself.
+            info["robustness"] = min(float(robustness), 0.0) if failure else float(robustness)
         return obs, reward, bool(terminated) or failure, bool(truncated) and not failure, info
 
 
@@ -210,3 +242,26 @@ def box_mixture_component_of(
         hard_fraction > 0.0 and np.log(hard_fraction) + log_ratio > np.log1p(-hard_fraction)
     )
     return np.where(inside & (not hard_inside), "nominal", "hard").astype(object)
+
+
+def box_mixture_from_uniform(
+    u: np.ndarray,
+    nominal_low: np.ndarray,
+    nominal_high: np.ndarray,
+    wide_low: np.ndarray,
+    wide_high: np.ndarray,
+    hard_fraction: float,
+) -> np.ndarray:
+    """The law of :func:`box_mixture_components` as a map of ``u``, uniform on [0, 1)^(d + 1).
+
+    ``u[:, 0] < hard_fraction`` picks the wide box, and ``u[:, 1:]`` is the point of the chosen box
+    (scaled to it), so a uniform ``u`` gives x distributed as the mixture.
+    """
+    u = np.atleast_2d(np.asarray(u, dtype=np.float64))
+    d = len(nominal_low)
+    if u.shape[1] != d + 1:
+        raise ValueError(f"u has shape {u.shape}, expected (n, {d + 1}) (one coordinate for the box, {d} for x)")
+    hard = u[:, 0] < hard_fraction
+    low = np.where(hard[:, None], wide_low, nominal_low)
+    high = np.where(hard[:, None], wide_high, nominal_high)
+    return np.clip(low + u[:, 1:] * (high - low), low, high)

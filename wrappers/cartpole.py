@@ -10,6 +10,7 @@ from advgym.wrappers.base import (
     InitialConditionWrapper,
     box_mixture_component_of,
     box_mixture_components,
+    box_mixture_from_uniform,
     check_fraction,
     check_int,
 )
@@ -33,6 +34,11 @@ class CartPoleScenario(InitialConditionWrapper):
 
     Failure C: the pole falls past 12° or the cart leaves ±2.4 m before the time limit (``horizon``
     steps, default 200); reaching the limit is a success.
+
+    Robustness (``info["robustness"]``): the normalised margin of the state to both limits,
+    ``min(1 - |cart_position| / 2.4, 1 - |pole_angle| / 12°)``: 1 at the centre upright, ≤ 0 exactly
+    when the state is past a limit (a failure). ``latent_dim`` is 5: the first coordinate picks the
+    component of P_X, the other four the point in its box.
 
     Example:
         >>> import gymnasium as gym, advgym
@@ -74,6 +80,16 @@ class CartPoleScenario(InitialConditionWrapper):
             initial_conditions, -self._nominal, self._nominal, -self._wide, self._wide, self.hard_fraction
         )
 
+    latent_dim = 5
+
+    def initial_conditions_from_uniform(self, u: np.ndarray) -> np.ndarray:
+        return box_mixture_from_uniform(u, -self._nominal, self._nominal, -self._wide, self._wide, self.hard_fraction)
+
+    def _robustness(self, obs: Any, info: dict) -> float | None:
+        cartpole = self.env.unwrapped
+        assert isinstance(cartpole, CartPoleEnv)
+        return cartpole_margin(np.asarray(cartpole.state, dtype=np.float64), cartpole)
+
     def _reset_to(self, initial_condition: np.ndarray, seed: int | None) -> tuple[Any, dict]:
         _, info = self.env.reset(seed=seed)
         cartpole = self.env.unwrapped
@@ -84,6 +100,16 @@ class CartPoleScenario(InitialConditionWrapper):
 
     def _is_failure(self, obs: Any, terminated: bool, truncated: bool, info: dict) -> bool:
         return terminated
+
+
+def cartpole_margin(state: np.ndarray, cartpole: CartPoleEnv) -> float:
+    """``min(1 - |x| / x_threshold, 1 - |θ| / θ_threshold)`` of a CartPole state (≤ 0 past a limit)."""
+    return float(
+        min(
+            1.0 - abs(float(state[0])) / cartpole.x_threshold,
+            1.0 - abs(float(state[2])) / cartpole.theta_threshold_radians,
+        )
+    )
 
 
 def make_cartpole(horizon: int = 200, hard_fraction: float = 0.05, render_mode: str | None = None) -> gym.Env:

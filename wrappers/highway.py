@@ -101,6 +101,12 @@ class HighwayScenario(InitialConditionWrapper):
     is set in highway-env's config (it is not by default, and the meta-actions keep the ego on the
     road). Reaching ``duration`` policy steps (default 20 s = 20 steps) is a success.
 
+    Robustness (``info["robustness"]``): the least gap [m] between the ego's and another vehicle's
+    bounding boxes along the road's axes, ``min_k max(|Δx_k| - (L_e + L_k) / 2, |Δy_k| - (W_e + W_k) / 2)``
+    (≤ 0 when the boxes overlap), read at each policy step; at a crash it is at most 0. The scene
+    distribution has no closed-form map from the unit cube (its cars are placed by rejection), so
+    methods that move x continuously run on highway through outcome pools only.
+
     Stepping highway-fast uses no randomness once the scene is built (lane-change timers are set
     from the vehicles' positions), and ``reset(seed=s)`` seeds highway-env's generator anyway, so the
     same x and the same seed give the same episode.
@@ -311,6 +317,19 @@ class HighwayScenario(InitialConditionWrapper):
 
     def _is_failure(self, obs: Any, terminated: bool, truncated: bool, info: dict) -> bool:
         return bool(info.get("crashed", False)) or terminated
+
+    def _robustness(self, obs: Any, info: dict) -> float | None:
+        highway = self.env.unwrapped
+        ego = getattr(highway, "vehicle", None)
+        others = [v for v in getattr(getattr(highway, "road", None), "vehicles", []) if v is not ego]
+        if ego is None or not others:
+            return None
+        position = np.array([v.position for v in others], dtype=np.float64)
+        length = np.array([v.LENGTH for v in others], dtype=np.float64)
+        width = np.array([v.WIDTH for v in others], dtype=np.float64)
+        dx = np.abs(position[:, 0] - ego.position[0]) - (length + ego.LENGTH) / 2.0
+        dy = np.abs(position[:, 1] - ego.position[1]) - (width + ego.WIDTH) / 2.0
+        return float(np.min(np.maximum(dx, dy)))
 
 
 def _car(

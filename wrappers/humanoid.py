@@ -6,7 +6,13 @@ from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
-from advgym.wrappers.base import InitialConditionWrapper, box_mixture_component_of, check_fraction, check_int
+from advgym.wrappers.base import (
+    InitialConditionWrapper,
+    box_mixture_component_of,
+    box_mixture_from_uniform,
+    check_fraction,
+    check_int,
+)
 from gymnasium import spaces
 
 _ROOT_QPOS = ("root_z", "root_qw", "root_qx", "root_qy", "root_qz")
@@ -36,6 +42,10 @@ class HumanoidStandScenario(InitialConditionWrapper):
     steps (default 200 = 3 s of simulation). 200 steps is long enough that balance must be held
     (a passive body falls within ≈ 40 steps; a shove of scale 0.1 topples the committed agent at a
     median of ≈ 60 steps) and short enough for ≈ 0.1 s episodes here.
+
+    Robustness (``info["robustness"]``): the torso height's margin to the healthy range [m],
+    ``min(z - 1.0, 2.0 - z)``; ≤ 0 exactly when the humanoid has fallen (or left the range upwards).
+    ``latent_dim`` is 46: the first coordinate picks the scale, the other 45 the point in its box.
 
     The committed agent (``examples/agents/humanoid``, PPO, 6M steps) was trained with
     ``horizon=300, hard_fraction=0.1`` (recorded in its dataset's meta; its ``evaluation.json``
@@ -135,6 +145,21 @@ class HumanoidStandScenario(InitialConditionWrapper):
         d = len(self.initial_condition_names)
         small, large = np.full(d, self.small_scale), np.full(d, self.large_scale)
         return box_mixture_component_of(initial_conditions, -small, small, -large, large, self.hard_fraction)
+
+    @property
+    def latent_dim(self) -> int:  # type: ignore[override]
+        return len(self.initial_condition_names) + 1
+
+    def initial_conditions_from_uniform(self, u: np.ndarray) -> np.ndarray:
+        d = len(self.initial_condition_names)
+        small, large = np.full(d, self.small_scale), np.full(d, self.large_scale)
+        return box_mixture_from_uniform(u, -small, small, -large, large, self.hard_fraction)
+
+    def _robustness(self, obs: Any, info: dict) -> float | None:
+        mujoco_env = self.env.unwrapped
+        low, high = mujoco_env._healthy_z_range  # type: ignore[attr-defined]
+        z = float(mujoco_env.data.qpos[2])  # type: ignore[attr-defined]
+        return min(z - float(low), float(high) - z)
 
     def _reset_to(self, initial_condition: np.ndarray, seed: int | None) -> tuple[Any, dict]:
         _, info = self.env.reset(seed=seed)

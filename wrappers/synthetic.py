@@ -51,9 +51,11 @@ class _OneStepEnv(gym.Env):
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         if not self.action_space.contains(action):
             raise ValueError(f"action {action!r} is not in {self.action_space}")
-        failed = bool(self.np_random.random() < self._scenario.failure_probability(self.x, int(action)))
+        u = float(self.np_random.random())
+        failed = bool(u < self._scenario.failure_probability(self.x, int(action)))
+        info = {"synthetic_failure": failed, "synthetic_margin": self._scenario.margin(self.x, u, int(action))}
         # The episode is over either way (terminated, not truncated: there is nothing left to bootstrap).
-        return self.x.copy(), -1.0 if failed else 0.0, True, False, {"synthetic_failure": failed}
+        return self.x.copy(), -1.0 if failed else 0.0, True, False, info
 
 
 class SyntheticScenario(InitialConditionWrapper):
@@ -69,6 +71,14 @@ class SyntheticScenario(InitialConditionWrapper):
     ``centers`` (a list of points, instead of ``center``) plants several such discs, disjoint with
     40 widths to spare, and f* is the sum of their bumps: failure modes with a known share of p each
     (``true_failure_probability``; ``argmax_failure_probability`` is for one disc only).
+
+    Robustness (``info["robustness"]``, :meth:`margin`): exact. The step fails when its coin
+    ``u < s · σ(z)`` (``s = action_scales[a]``, ``z = (radius - r) / width``), that is when
+    ``logit(u / s) + (r - radius) / width < 0``; that sum is the robustness, in logistic widths
+    (``u / s`` capped below 1, where failure is impossible). So C = 1 exactly when it is < 0, and
+    its deterministic part is the distance to the disc's edge. With several discs r is the
+    distance to the nearest centre (exact while they are 40 widths apart). ``latent_dim`` is
+    ``dim``: P_X is the uniform law itself.
 
     ``near`` names two components of P_X for the stratified estimator
     (:class:`~advgym.estimation.stratified.AdaptiveAVFEstimator`): ``sample_components`` labels an x ``"near"``
@@ -171,6 +181,28 @@ class SyntheticScenario(InitialConditionWrapper):
         k = self.centers.shape[1]
         inside = np.any(np.all(np.abs(x[:, None, :k] - self.centers[None]) <= self.near, axis=2), axis=1)
         return np.where(inside, "near", "far").astype(object)
+
+    @property
+    def latent_dim(self) -> int:  # type: ignore[override]
+        return self.dim
+
+    def initial_conditions_from_uniform(self, u: np.ndarray) -> np.ndarray:
+        u = np.atleast_2d(np.asarray(u, dtype=np.float64))
+        if u.shape[1] != self.dim:
+            raise ValueError(f"u has shape {u.shape}, expected (n, {self.dim})")
+        return np.clip(u, 0.0, 1.0)
+
+    def margin(self, x: np.ndarray, u: float, action: int = 0) -> float:
+        """The robustness of the step from ``x`` whose coin is ``u``: ``logit(u / s) + (r - radius) / width``."""
+        x = np.asarray(x, dtype=np.float64)
+        k = self.centers.shape[1]
+        r = float(np.min(np.linalg.norm(x[:k][None, :] - self.centers, axis=1)))
+        scale = self._scale(action)
+        ratio = min(u / scale, 1.0 - 2.0**-53) if scale > 0.0 else 1.0 - 2.0**-53
+        return float(special.logit(ratio) + (r - self.radius) / self.width)
+
+    def _robustness(self, obs: Any, info: dict) -> float | None:
+        return info.get("synthetic_margin")
 
     def _reset_to(self, initial_condition: np.ndarray, seed: int | None) -> tuple[Any, dict]:
         inner = self.env.unwrapped

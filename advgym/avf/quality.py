@@ -43,6 +43,8 @@ POOR_AVF_ESTIMATION = {
     "safeguard, Section 4.4), reported beside it",
     "adaptive": "the adaptive estimator has no safeguard: its estimate stays unbiased and certified_high holds for any "
     "AVF, but a poor AVF can make it noisier than VMC; --estimator avf spends half the episodes on VMC instead",
+    "peer": "the peer methods (cem, ams) do not weight by the AVF (cem-avf only starts from it), so their estimate "
+    "stays unbiased; a poor AVF only makes cem-avf's first stage less useful",
     "anytime": "the anytime-valid estimate runs without a safeguard, which its bounds do not need (they hold for any "
     "AVF), but it may take longer than VMC's to reach the target",
 }

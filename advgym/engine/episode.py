@@ -54,7 +54,11 @@ class WorkerError(RuntimeError):
 
 @dataclass(frozen=True)
 class EpisodeOutcome:
-    """What one episode gave: its index in the request, its x and seed, C, return and length."""
+    """What one episode gave: its index in the request, its x and seed, C, return, length and robustness.
+
+    ``robustness`` is the least ``info["robustness"]`` over the episode's reset and steps: how close
+    it came to failing (≤ 0 at a failure, larger = farther); None where the domain reports none.
+    """
 
     index: int
     initial_condition: np.ndarray = field(hash=False)
@@ -62,21 +66,23 @@ class EpisodeOutcome:
     failure: bool
     episode_return: float
     length: int
+    robustness: float | None = None
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, EpisodeOutcome):
             return NotImplemented
-        return (self.index, self.seed, self.failure, self.episode_return, self.length) == (
+        return (self.index, self.seed, self.failure, self.episode_return, self.length, self.robustness) == (
             other.index,
             other.seed,
             other.failure,
             other.episode_return,
             other.length,
+            other.robustness,
         ) and np.array_equal(self.initial_condition, other.initial_condition)
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-able form (x as a list of floats)."""
-        return {
+        """JSON-able form (x as a list of floats); ``robustness`` only when the episode has one."""
+        out = {
             "index": int(self.index),
             "initial_condition": [float(v) for v in self.initial_condition],
             "seed": int(self.seed),
@@ -84,6 +90,9 @@ class EpisodeOutcome:
             "episode_return": float(self.episode_return),
             "length": int(self.length),
         }
+        if self.robustness is not None:
+            out["robustness"] = float(self.robustness)
+        return out
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> EpisodeOutcome:
@@ -95,6 +104,7 @@ class EpisodeOutcome:
             failure=bool(d["failure"]),
             episode_return=float(d["episode_return"]),
             length=int(d["length"]),
+            robustness=None if d.get("robustness") is None else float(d["robustness"]),
         )
 
 
@@ -133,12 +143,14 @@ def run_episode(
 ) -> EpisodeOutcome:
     """Run one episode of ``policy`` in ``env`` from exactly ``initial_condition`` with ``seed``.
 
-    C is True if any step reported ``info["failure"]``.
+    C is True if any step reported ``info["failure"]``; the robustness is the least
+    ``info["robustness"]`` reported at the reset and the steps (None if none was).
     """
     obs, info = env.reset(seed=int(seed), options={"initial_condition": initial_condition})
     if isinstance(policy, Policy):
         policy.reset(int(seed))
     failure = bool(info.get("failure", False))
+    robustness = info.get("robustness")
     episode_return = 0.0
     length = 0
     done = False
@@ -147,6 +159,9 @@ def run_episode(
         episode_return += float(reward)
         length += 1
         failure = failure or bool(info.get("failure", False))
+        if info.get("robustness") is not None:
+            step_margin = float(info["robustness"])
+            robustness = step_margin if robustness is None else min(float(robustness), step_margin)
         done = bool(terminated or truncated)
     return EpisodeOutcome(
         index=int(index),
@@ -155,6 +170,7 @@ def run_episode(
         failure=failure,
         episode_return=episode_return,
         length=length,
+        robustness=None if robustness is None else float(robustness),
     )
 
 

@@ -29,6 +29,7 @@ import math
 import os
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -86,7 +87,8 @@ class EpisodeLog:
     """An append-only JSON-lines file of finished episodes, keyed by (context, x, seed).
 
     Each line: ``{"context", "phase", "episode", "initial_condition", "seed", "failure",
-    "episode_return", "length"}``. ``context`` (see :func:`context_key`) makes one log safe to
+    "episode_return", "length"}``, and ``"robustness"`` where the domain reports one (a log without
+    it reads as before). ``context`` (see :func:`context_key`) makes one log safe to
     share between policies and envs: an episode is only ever answered for the same policy file,
     env configuration and action mode.
 
@@ -148,6 +150,7 @@ class EpisodeLog:
             failure=bool(entry["failure"]),
             episode_return=float(entry["episode_return"]),
             length=int(entry["length"]),
+            robustness=None if entry.get("robustness") is None else float(entry["robustness"]),
         )
 
     def append(self, context: str, phase: str, episode: int, outcome: EpisodeOutcome, initial_condition: Any) -> None:
@@ -162,6 +165,8 @@ class EpisodeLog:
             "episode_return": float(outcome.episode_return),
             "length": int(outcome.length),
         }
+        if outcome.robustness is not None:
+            entry["robustness"] = float(outcome.robustness)
         self._file.write(json.dumps(entry) + "\n")
         self._file.flush()
         self._entries[self._key(context, entry["initial_condition"], entry["seed"])] = entry
@@ -263,9 +268,7 @@ class CachedEngine:
             cached = self.log.lookup(self.context, xs[i], int(seed_array[i]))
             if cached is not None:
                 self.resumed_episodes += 1
-                yield self._emit(
-                    EpisodeOutcome(i, xs[i], cached.seed, cached.failure, cached.episode_return, cached.length), True
-                )
+                yield self._emit(replace(cached, index=i, initial_condition=xs[i]), True)
                 i += 1
                 continue
             j = i + 1  # a block of episodes the log lacks
@@ -282,7 +285,7 @@ class CachedEngine:
                     self.log.append(self.context, phase, episode, outcome, xs[k])
                     self.new_episodes += 1
                     yield self._emit(
-                        EpisodeOutcome(k, xs[k], outcome.seed, outcome.failure, outcome.episode_return, outcome.length),
+                        replace(outcome, index=k, initial_condition=xs[k]),
                         False,
                     )
             except WorkerError as e:

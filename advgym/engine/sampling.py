@@ -160,3 +160,34 @@ def live(
         return
     with RolloutEngine(policy, env, workers=workers, progress=progress, backend=backend) as eng:
         yield LiveSeam(get_initial_condition_wrapper(eng.env), eng.run, eng.workers)
+
+
+def failures_and_robustness(outcomes: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(C, robustness) of each outcome, as arrays; for the methods that steer by robustness.
+
+    ``outcomes`` is a record array with ``failure`` and ``robustness`` fields (an outcome pool's
+    ``evaluate_robustness``) or an iterable of objects with those attributes
+    (:class:`~advgym.rollout.EpisodeOutcome`). A missing robustness is a ValueError: the domain does
+    not report one.
+    """
+    if isinstance(outcomes, np.ndarray) and outcomes.dtype.names and "robustness" in outcomes.dtype.names:
+        return np.asarray(outcomes["failure"], dtype=bool), np.asarray(outcomes["robustness"], dtype=np.float64)
+    rows = list(outcomes)
+    r = [getattr(o, "robustness", None) for o in rows]
+    if any(v is None for v in r):
+        raise ValueError(
+            "the episodes carry no robustness value (info['robustness']); the cross-entropy and splitting "
+            "methods need a domain that reports one"
+        )
+    return np.array([bool(getattr(o, "failure", o)) for o in rows], dtype=bool), np.array(r, dtype=np.float64)
+
+
+def level_values(failure: np.ndarray, robustness: np.ndarray) -> np.ndarray:
+    """Robustness made exact for the failure set: ≤ 0 exactly where C = 1 (min(r, 0) there, > 0 elsewhere).
+
+    A domain's robustness is ≤ 0 at every failure; where its margin is a proxy (highway's gap) an
+    episode may reach 0 without failing, so successes are lifted to the smallest positive float.
+    """
+    c = np.asarray(failure, dtype=bool)
+    r = np.asarray(robustness, dtype=np.float64)
+    return np.where(c, np.minimum(r, 0.0), np.maximum(r, np.finfo(np.float64).tiny))

@@ -77,7 +77,10 @@ __all__ = [
 ]
 
 MODES = ("search", "estimate", "both", "select")
-ESTIMATORS = {"avf": AVFEstimator.name, "adaptive": AdaptiveAVFEstimator.name}
+ESTIMATORS = {"avf": AVFEstimator.name, "adaptive": AdaptiveAVFEstimator.name, "cem": "cem", "cem-avf": "cem+avf",
+              "ams": "ams"}  # fmt: skip
+PEER_ESTIMATORS = ("cem", "cem-avf", "ams")
+"""The peer methods that steer by robustness (:mod:`advgym.cross_entropy`, :mod:`advgym.splitting`)."""
 """The risk estimators ``estimator`` names, and the name each estimate is reported under."""
 #: Default episode budget per method (each adversary's search, each estimator), by env id: what a
 #: 2-core laptop runs in a couple of minutes. Other envs get :data:`FALLBACK_EPISODES`.
@@ -154,6 +157,11 @@ class EvaluationSettings:
             if self.mode not in ("estimate", "both"):
                 raise ValueError(f"precision and certify_below stop the risk estimation; use mode estimate or both, "
                                  f"not {self.mode}")  # fmt: skip
+        if self.estimator in PEER_ESTIMATORS and (
+            self.mode not in ("estimate", "both") or self.precision is not None or self.certify_below is not None
+        ):
+            raise ValueError(f"estimator {self.estimator} is a fixed-budget risk estimate; use mode estimate or both, "
+                             "without precision or certify_below")  # fmt: skip
         if self.estimator == "adaptive":
             if self.mode not in ("estimate", "both"):
                 raise ValueError(f"estimator adaptive runs the risk estimation; use mode estimate or both, "
@@ -422,6 +430,8 @@ def _estimate_with(
     with a target (``precision`` or ``certify_below``) :func:`_estimate_anytime`'s.
     """
     estimation = _estimation(settings)
+    if estimation == "peer":
+        return _estimate_peer(result, cached, name, theta, episodes, settings)
     if estimation == "adaptive":
         return _estimate_adaptive(result, cached, name, theta, episodes, settings)
     if estimation == "anytime":
@@ -463,6 +473,8 @@ def _estimation(settings: EvaluationSettings) -> str | None:
         return None
     if settings.estimator == "adaptive":
         return "adaptive"
+    if settings.estimator in PEER_ESTIMATORS:
+        return "peer"
     if settings.precision is not None or settings.certify_below is not None:
         return "anytime"
     return "safeguard"
@@ -507,6 +519,35 @@ def _estimate_adaptive(
     return record.estimate, _vmc_beside(result, cached, name, episodes, settings), None
 
 
+def _estimate_peer(
+    result: Evaluation, cached: CachedEngine, name: str, theta: Any, episodes: int, settings: EvaluationSettings
+) -> tuple[Estimate, Estimate | None, None]:
+    """A peer method's estimate (phase ``peer/<method>``): cross-entropy IS (from P_X, or from the AVF) or splitting.
+
+    Both move x in the env's latent space (:class:`~advgym.peer_space.LatentSpace`) and steer by the
+    episodes' robustness; their later proposals depend on earlier outcomes, which a rerun reads from
+    the log, so an interrupted run resumes with the same proposals. ``episodes`` is the budget (CE)
+    or the cap (splitting).
+    """
+    from advgym.cross_entropy import CrossEntropyEstimator
+    from advgym.peer_space import LatentSpace
+    from advgym.sampling import avf_scorer
+    from advgym.splitting import SplittingEstimator
+
+    space = LatentSpace(get_initial_condition_wrapper(cached.env))
+    method = ESTIMATORS[settings.estimator]
+    t = time.perf_counter()
+    with cached.phase(f"peer/{method}", episodes):
+        if settings.estimator == "ams":
+            record = SplittingEstimator().run(space, cached.run, seed=settings.seed, max_episodes=episodes)
+        else:
+            score = avf_scorer(result.avf, theta) if settings.estimator == "cem-avf" else None
+            record = CrossEntropyEstimator().run(space, cached.run, episodes=episodes, seed=settings.seed, score=score)
+    record.estimate.method = method
+    result.timings[f"peer/{method}_s"] = time.perf_counter() - t
+    return record.estimate, _vmc_beside(result, cached, name, episodes, settings), None
+
+
 def _estimate_anytime(
     result: Evaluation, cached: CachedEngine, name: str, theta: Any, episodes: int, settings: EvaluationSettings
 ) -> tuple[Estimate, Estimate | None, None]:
@@ -547,7 +588,8 @@ def _estimate_anytime(
 def _estimate(result: Evaluation, cached: CachedEngine, episodes: int, settings: EvaluationSettings) -> None:
     reported, vmc, guard = _estimate_with(result, cached, "estimate", result.inputs.theta, episodes, settings)
     name = ESTIMATORS[settings.estimator]
-    result.plans[name] = result.plans.pop("estimate")
+    if "estimate" in result.plans:
+        result.plans[name] = result.plans.pop("estimate")
     if reported is not guard:
         result.estimates[name] = reported
     if guard is not None:

@@ -1,0 +1,278 @@
+"""advgym beside the peer methods, on outcome pools: episodes to a first failure and to a 3-approximation at 95 %.
+
+Per final agent with a pool that records robustness (``pool_robustness.py``), on the same pool as
+sampler and evaluator for every method (P_X := uniform over the pool, p exact), with the same
+trial seeds (trial t uses seed t for every method):
+
+* VMC — exact (geometric 1/p to a first failure; binomial misses of (p/3, 3p));
+* AVF — the AVF adversary (n candidates, exact on the pool with its bootstrap range,
+  ``pool_stats.search_summary``) and :class:`advgym.AVFEstimator` (α = ½);
+* adaptive AVF — :class:`advgym.AdaptiveAVFEstimator` (its defaults; estimation only);
+* CEM — :class:`advgym.cross_entropy.CrossEntropyEstimator` from P_X;
+* hybrid — the same started from the AVF's proposal (``score=``);
+* AMS — :class:`advgym.splitting.SplittingEstimator`, splitting on initial conditions.
+
+The peer methods move in the pool's :class:`advgym.peer_space.FiniteSpace` (x Gaussianised by
+rank; the kernel a k-nearest-neighbour Metropolis move). Episodes to a first failure of a peer: the
+mean over ``--trials`` runs (each run's budget ``--search-budget``; a run without a failure counts
+as that budget, so the mean is then a lower bound, marked ≥), with a bootstrap 95 % range over the
+runs. Episodes to a 3-approximation at 95 %: T walks a grid of ratio 1.5 upwards from 100 until
+P(p̂ ∉ (p/3, 3p)) < 5 % over ``--trials`` runs, two more points above; the answer is the smallest
+T from which every larger evaluated T is below 5 %, with the 2.5-97.5 % range over 200 bootstrap
+resamples of each T's trials (``adaptive_estimation.bootstrap_range``). AMS has no budget knob: its
+grid is the particle count (×1.5 from 20) and its T is the mean episodes it used there.
+
+Synthetic-v0 (p ≈ 1.0e-3) enters through a pool of its own episodes built here (the oracle f* as the
+"AVF"), CartPole through its committed pools.
+
+    nice -n 10 python benchmarks/peers.py --domain synthetic --domain cartpole --trials 100
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from adaptive_estimation import bootstrap_range, needed
+from agents import RESULTS, get_domain
+from failure_search import candidates_for
+from harness import fitted, load_agents
+from pool_stats import percentile_range, search_summary
+from risk_estimation import DELTA, NORMALIZER_SAMPLES, outside, vmc_exact
+
+from advgym.cross_entropy import CrossEntropyEstimator
+from advgym.envs import EnvSpec, get_initial_condition_wrapper
+from advgym.estimators import AVFEstimator
+from advgym.peer_space import FiniteSpace
+from advgym.rollout import episode_seeds, run_episodes
+from advgym.splitting import SplittingEstimator
+from advgym.stratified import AdaptiveAVFEstimator
+
+STEP = 1.5
+METHODS = ("vmc", "avf", "avf-adaptive", "cem", "cem+avf", "ams")
+
+
+class Target:
+    """One agent under test: its pool arrays, p, the AVF's scores per entry, and the seam pieces."""
+
+    def __init__(self, domain: str, name: str, x: np.ndarray, failure: np.ndarray, robustness: np.ndarray,
+                 scores: np.ndarray, labels: np.ndarray) -> None:  # fmt: skip
+        self.domain, self.name = domain, name
+        self.x, self.failure, self.robustness, self.scores = x, failure, robustness, scores
+        self.labels = np.asarray(labels).astype(str)
+        self.p = float(failure.mean())
+        self.space = FiniteSpace(x)
+        self.n = len(failure)
+
+    def sample(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        return rng.integers(self.n, size=n)
+
+    def evaluate(self, items: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+        return self.failure[np.asarray(items, dtype=np.int64)]
+
+    def evaluate_robustness(self, items: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+        rows = np.asarray(items, dtype=np.int64)
+        out = np.empty(len(rows), dtype=[("failure", bool), ("robustness", np.float64)])
+        out["failure"], out["robustness"] = self.failure[rows], self.robustness[rows]
+        return out
+
+    def score(self, items: np.ndarray) -> np.ndarray:
+        return self.scores[np.asarray(items, dtype=np.int64)]
+
+    def sample_components(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        items = self.sample(n, rng)
+        return items, self.labels[items]
+
+
+def synthetic_target(episodes: int, seed: int = 0) -> Target:
+    """A pool of ``episodes`` Synthetic-v0 episodes (default scenario, the agent of action 0), run here."""
+    from advgym.wrappers.synthetic import ConstantActionPolicy
+
+    env = EnvSpec("advgym/Synthetic-v0").make()
+    wrapper = get_initial_condition_wrapper(env)
+    x = wrapper.sample_initial_conditions(episodes, np.random.default_rng([seed, 7]))
+    outcomes = run_episodes(ConstantActionPolicy(0), env, x, episode_seeds(seed, episodes), workers=1, progress=False)
+    c = np.array([o.failure for o in outcomes])
+    r = np.array([o.robustness for o in outcomes], dtype=np.float64)
+    return Target("synthetic", "action0", x, c, r, wrapper.failure_probability(x), np.full(episodes, "P_X"))
+
+
+def pool_targets(domain_name: str) -> list[Target]:
+    """The domain's final agents whose pools record robustness, with their AVFs fitted (``harness``)."""
+    from strata import components
+
+    agents = [a for a in load_agents(get_domain(domain_name)) if a.name.endswith("final")]
+    agents = [a for a in agents if a.pool.robustness is not None]
+    out = []
+    for agent in fitted(agents):
+        assert agent.scores is not None and agent.pool.robustness is not None
+        labels = components(agent.pool)
+        out.append(Target(domain_name, agent.name, agent.pool.x, agent.pool.failure, agent.pool.robustness,
+                          agent.scores, labels))  # fmt: skip
+    return out
+
+
+# -- one estimate ----------------------------------------------------------------------------------
+def run_estimate(method: str, target: Target, t: int, seed: int) -> tuple[float, int]:
+    """(p̂, episodes used) of one run of ``method`` at budget ``t`` (AMS: ``t`` particles)."""
+    if method == "avf":
+        est = AVFEstimator(None, normalizer_samples=NORMALIZER_SAMPLES)
+        e = est.run(target.sample, target.evaluate, episodes=t, seed=seed, score=target.score).estimate
+    elif method == "avf-adaptive":
+        est = AdaptiveAVFEstimator(None, normalizer_samples=NORMALIZER_SAMPLES)
+        e = est.run(target.sample, target.evaluate, episodes=t, seed=seed, score=target.score,
+                    sample_components=target.sample_components).estimate  # fmt: skip
+    elif method in ("cem", "cem+avf"):
+        score = target.score if method == "cem+avf" else None
+        e = CrossEntropyEstimator().run(target.space, target.evaluate_robustness, episodes=t, seed=seed,
+                                        score=score).estimate  # fmt: skip
+    elif method == "ams":
+        e = SplittingEstimator(particles=t).run(target.space, target.evaluate_robustness, seed=seed).estimate
+    else:
+        raise ValueError(method)
+    return e.p, e.episodes
+
+
+def estimation_row(method: str, target: Target, trials: int, t_cap: int) -> dict[str, Any]:
+    """Walk the grid (see the module docstring) and read the episodes to a 3-approximation at 95 %."""
+    if method == "vmc":
+        ts = np.unique(np.geomspace(10, 10**7, 400).round().astype(np.int64))
+        miss = vmc_exact(target.p, ts)
+        return {"episodes_to_95": needed(ts, miss), "episodes_to_95_range": None, "exact": True}
+    points = []
+    t = 20 if method == "ams" else 100
+    below = 0
+    while below < 3 and t <= t_cap:
+        start = time.perf_counter()
+        runs = [run_estimate(method, target, t, s) for s in range(trials)]
+        p_hat = np.array([r[0] for r in runs])
+        used = float(np.mean([r[1] for r in runs]))
+        miss = outside(p_hat, target.p)
+        points.append({"knob": t, "episodes": used, "outside": float(miss.mean()),
+                       "mean_p_hat_over_p": float(p_hat.mean() / target.p),
+                       "seconds": time.perf_counter() - start})  # fmt: skip
+        print(
+            f"  [{target.domain}/{target.name}] {method} T={t}: {used:.0f} episodes, miss {miss.mean():.3f}", flush=True
+        )
+        below = below + 1 if miss.mean() < DELTA else 0
+        if used > t_cap:
+            break
+        t = round(t * STEP)
+    ts = np.array([q["episodes"] for q in points])
+    misses = np.array([q["outside"] for q in points])
+    result = needed(ts, misses)
+    # the bootstrap on the grid of episodes (AMS: the mean episodes at each particle count)
+    summary = [{"episodes": round(q["episodes"]), "outside": q["outside"]} for q in points]
+    return {
+        "episodes_to_95": None if result is None else round(result),
+        "episodes_to_95_range": bootstrap_range(summary, trials, 0),
+        "points": points,
+    }
+
+
+def search_row(method: str, target: Target, trials: int, budget: int) -> dict[str, Any]:
+    """Episodes to a first failure: exact for VMC and the AVF adversary, measured over ``trials`` runs for the peers."""
+    if method == "vmc":
+        return {"mean": 1.0 / target.p, "range95": None, "exact": True}
+    if method == "avf":
+        n = candidates_for(target.n, 1000)
+        s = search_summary(target.failure, target.scores, [n], seed=0)["avf"][str(n)]
+        return {"mean": s["expected_episodes"], "range95": s["range95"], "n_candidates": n, "exact": True}
+    if method == "avf-adaptive":
+        return {"mean": None, "range95": None, "note": "an estimator only"}
+    firsts = []
+    for s in range(trials):
+        if method == "ams":
+            record = SplittingEstimator(particles=100).run(target.space, target.evaluate_robustness, seed=s,
+                                                           max_episodes=budget)  # fmt: skip
+        else:
+            record = CrossEntropyEstimator().run(target.space, target.evaluate_robustness, episodes=budget, seed=s,
+                                                 score=target.score if method == "cem+avf" else None)  # fmt: skip
+        firsts.append(record.first_failure or min(budget, len(record.failure)))
+    values = np.array(firsts, dtype=np.float64)
+    rng = np.random.default_rng(0)
+    boot = [rng.choice(values, size=len(values)).mean() for _ in range(1000)]
+    return {"mean": float(values.mean()), "median": float(np.median(values)),
+            "range95": percentile_range(np.array(boot)),
+            "censored": int(sum(1 for f in firsts if f >= budget)), "runs": trials}  # fmt: skip
+
+
+def _fmt(v: float | None) -> str:
+    if v is None:
+        return "—"
+    if not np.isfinite(v):
+        return "∞"
+    return f"{v:,.0f}"
+
+
+def _rng(r: list[float] | None) -> str:
+    return "" if not r else f" ({_fmt(r[0])}–{_fmt(r[1])})"
+
+
+def markdown(rows: list[dict[str, Any]], trials: int) -> str:
+    lines = [f"# advgym beside the peer methods ({trials} trials per point)", ""]
+    for row in rows:
+        lines += [f"## {row['domain']} / {row['agent']} — p = {row['p']:.3g} ({row['pool_size']:,} pool entries)", "",
+                  "| method | episodes to a first failure (95 % range) "
+                  "| episodes to a 3-approximation at 95 % (range) |",
+                  "|---|---|---|"]  # fmt: skip
+        for m in METHODS:
+            s, e = row["search"][m], row["estimation"][m]
+            s_text = _fmt(s.get("mean")) + _rng(s.get("range95")) + (" exact" if s.get("exact") else "")
+            if s.get("censored"):
+                s_text = "≥ " + s_text + f" ({s['censored']} runs without a failure)"
+            e_val = e.get("episodes_to_95")
+            e_text = ("> grid" if e_val is None else _fmt(e_val)) + _rng(e.get("episodes_to_95_range"))
+            e_text += " exact" if e.get("exact") else ""
+            lines.append(f"| {m} | {s_text} | {e_text} |")
+        lines += ["", f"Fewest episodes to a first failure: **{row['winner_search']}**; to a 3-approximation at "
+                  f"95 %: **{row['winner_estimation']}**.", ""]  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def _winner(values: dict[str, float | None]) -> str:
+    finite = {k: v for k, v in values.items() if v is not None and np.isfinite(v)}
+    return min(finite, key=lambda k: finite[k]) if finite else "none"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--domain", action="append", choices=("synthetic", "cartpole", "highway"), required=True)
+    parser.add_argument("--trials", type=int, default=100)
+    parser.add_argument("--search-budget", type=int, default=20_000)
+    parser.add_argument("--t-cap", type=int, default=60_000, help="largest budget the estimation walk tries")
+    parser.add_argument("--synthetic-episodes", type=int, default=100_000)
+    parser.add_argument("--out", default=str(RESULTS / "peers"))
+    args = parser.parse_args(argv)
+    rows = []
+    for domain in args.domain:
+        targets = [synthetic_target(args.synthetic_episodes)] if domain == "synthetic" else pool_targets(domain)
+        if not targets:
+            print(f"[{domain}] no final agent's pool records robustness; skipped", flush=True)
+        for target in targets:
+            start = time.perf_counter()
+            row: dict[str, Any] = {"domain": domain, "agent": target.name, "p": target.p, "pool_size": target.n,
+                                   "failures": int(target.failure.sum()), "search": {}, "estimation": {}}  # fmt: skip
+            for m in METHODS:
+                row["search"][m] = search_row(m, target, args.trials, args.search_budget)
+                row["estimation"][m] = estimation_row(m, target, args.trials, args.t_cap)
+            row["winner_search"] = _winner({m: row["search"][m].get("mean") for m in METHODS})
+            row["winner_estimation"] = _winner({m: row["estimation"][m].get("episodes_to_95") for m in METHODS})
+            row["seconds"] = time.perf_counter() - start
+            rows.append(row)
+            out = Path(args.out)
+            out.with_suffix(".json").write_text(json.dumps({"trials": args.trials, "rows": rows}, indent=1) + "\n")
+            out.with_suffix(".md").write_text(markdown(rows, args.trials))
+            print(markdown([row], args.trials), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

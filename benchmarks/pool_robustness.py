@@ -1,0 +1,185 @@
+"""Add the robustness column to CartPole outcome pools, leaving x, seeds and outcomes bit-identical.
+
+Pools built before the domains reported robustness lack it; the peer methods (cross-entropy
+importance sampling, multilevel splitting) steer by it. For each block of a CartPole pool without
+the column, this replays the block's 1000 episodes side by side: CartPole's own equations
+(``gymnasium.envs.classic_control.cartpole.CartPoleEnv.step``, the same float64 operations in the
+same order) on all episodes at once, and the agent's actions from one batched float32 forward pass
+whose argmax is accepted only where :mod:`fast_policy`'s error bound certifies it (any other step
+is decided by :class:`fast_policy.FastActorPolicy` alone, as the pool's builder decided it). The
+robustness is the least of :func:`advgym.wrappers.cartpole.cartpole_margin` over the start and every
+step, as the wrapper reports it.
+
+Each block is checked before it is written: every episode's C, length and return must equal the
+stored ones (any episode that differs is run again through :class:`advgym.rollout.RolloutEngine`
+and must match there); the stored x, seeds and outcomes are written back unchanged with the new
+column, atomically, so a kill loses at most the block in progress and a rerun continues. Then a
+sample of episodes of the pool (all its failures, up to 100, and 100 successes) is replayed through
+the engine and their robustness must equal the column's exactly.
+
+    nice -n 10 python benchmarks/pool_robustness.py --domain cartpole
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from agents import REPO, get_domain, pool_dir
+from fast_policy import FastActorPolicy
+from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+from outcome_pool import OutcomePool, block_path, done_blocks, read_meta, write_block
+
+from advgym.envs import EnvSpec
+from advgym.rollout import RolloutEngine
+
+
+def batched_actions(policy: FastActorPolicy, obs: np.ndarray) -> np.ndarray:
+    """The deterministic action of each row of ``obs`` (float32), exactly as ``policy(obs_row)`` gives it."""
+    _ = policy.model
+    layers = policy._layers
+    if layers is None or policy._obs_norm is not None:
+        return np.array([int(policy(o)) for o in obs])
+    h = obs.astype(np.float32)
+    scalar = np.zeros(len(h))
+    previous = None
+    for weight, bias, activation, _, row_sum, bias_max, gamma in layers:
+        size = np.ones(len(h)) if previous is np.tanh else np.abs(h).max(axis=1).astype(np.float64)
+        scalar = row_sum * scalar + 2 * gamma * (row_sum * size + bias_max)
+        h = h @ weight.T + bias
+        if activation is not None:
+            h = activation(h)
+        previous = activation
+    order = np.argsort(h, axis=1)
+    top, second = order[:, -1], order[:, -2]
+    rows = np.arange(len(h))
+    gap = (h[rows, top] - h[rows, second]).astype(np.float64)
+    actions = top.copy()
+    for i in np.flatnonzero(~(gap > 8 * scalar + 1e-30)):  # not certified by the scalar bound: the one-row path
+        actions[i] = int(policy(obs[i]))
+    return actions
+
+
+def replay_block(policy: FastActorPolicy, x: np.ndarray, horizon: int) -> dict[str, np.ndarray]:
+    """C, length, return and robustness of CartPole episodes from each row of ``x``, side by side."""
+    env = CartPoleEnv()
+    tau, force_mag, gravity = env.tau, env.force_mag, env.gravity
+    polemass_length, total_mass, length, masspole = env.polemass_length, env.total_mass, env.length, env.masspole
+    n = len(x)
+    state = [x[:, i].astype(np.float64).copy() for i in range(4)]
+    margin = np.minimum(1.0 - np.abs(state[0]) / env.x_threshold, 1.0 - np.abs(state[2]) / env.theta_threshold_radians)
+    alive = np.ones(n, dtype=bool)
+    failure = np.zeros(n, dtype=bool)
+    steps = np.zeros(n, dtype=np.int64)
+    for _ in range(horizon):
+        idx = np.flatnonzero(alive)
+        if idx.size == 0:
+            break
+        s = [v[idx] for v in state]
+        obs = np.stack(s, axis=1).astype(np.float32)
+        action = batched_actions(policy, obs)
+        xx, x_dot, theta, theta_dot = s
+        force = np.where(action == 1, force_mag, -force_mag)
+        costheta = np.cos(theta)
+        sintheta = np.sin(theta)
+        temp = (force + polemass_length * np.square(theta_dot) * sintheta) / total_mass
+        thetaacc = (gravity * sintheta - costheta * temp) / (
+            length * (4.0 / 3.0 - masspole * np.square(costheta) / total_mass)
+        )
+        xacc = temp - polemass_length * thetaacc * costheta / total_mass
+        xx = xx + tau * x_dot
+        x_dot = x_dot + tau * xacc
+        theta = theta + tau * theta_dot
+        theta_dot = theta_dot + tau * thetaacc
+        for v, new in zip(state, (xx, x_dot, theta, theta_dot), strict=True):
+            v[idx] = new
+        steps[idx] += 1
+        m = np.minimum(1.0 - np.abs(xx) / env.x_threshold, 1.0 - np.abs(theta) / env.theta_threshold_radians)
+        margin[idx] = np.minimum(margin[idx], m)
+        terminated = (xx < -env.x_threshold) | (xx > env.x_threshold)
+        terminated |= (theta < -env.theta_threshold_radians) | (theta > env.theta_threshold_radians)
+        failure[idx[terminated]] = True
+        alive[idx[terminated]] = False
+    return {"failure": failure, "length": steps, "episode_return": steps.astype(np.float64), "robustness": margin}
+
+
+def extend_pool(directory: Path, check: int = 100) -> dict[str, Any]:
+    """Add robustness to every block of the pool at ``directory`` that lacks it; check and return a summary."""
+    meta = read_meta(directory)
+    if meta["env_id"] != "advgym/CartPole-v0":
+        raise ValueError(f"{directory}: only CartPole pools are replayed side by side here, not {meta['env_id']}")
+    horizon = int(meta.get("env_config", {}).get("horizon", 200))
+    policy = FastActorPolicy(REPO / meta["policy"])
+    spec = EnvSpec(env_id=meta["env_id"], kwargs=meta.get("env_kwargs") or {})
+    rerun = 0
+    start = time.perf_counter()
+    with RolloutEngine(REPO / meta["policy"], spec.make, workers=1, progress=False) as engine:
+        for block in sorted(done_blocks(directory)):
+            path = block_path(directory, block)
+            with np.load(path, allow_pickle=False) as data:
+                if "robustness" in data.files:
+                    continue
+                stored = {k: data[k] for k in data.files}
+            got = replay_block(policy, stored["x"].astype(np.float64), horizon)
+            robustness = got["robustness"]
+            differ = np.flatnonzero(
+                (got["failure"] != stored["failure"])
+                | (got["length"] != stored["length"])
+                | (got["episode_return"].astype(np.float32) != stored["episode_return"])
+            )
+            if differ.size:
+                outcomes = list(engine.run(stored["x"][differ].astype(np.float64), stored["seed"][differ]))
+                for i, o in zip(differ, outcomes, strict=True):
+                    if o.failure != stored["failure"][i] or o.length != stored["length"][i]:
+                        raise RuntimeError(f"{path}: episode {stored['index'][i]} does not replay as stored")
+                    robustness[i] = o.robustness
+                rerun += int(differ.size)
+            arrays = {k: stored[k] for k in ("index", "x", "seed", "failure", "episode_return", "length")}
+            write_block(directory, block, {**arrays, "robustness": robustness}, float(stored["wall_time_s"]))
+            with np.load(path, allow_pickle=False) as data:  # what is on disk now: the old columns, bit for bit
+                for k, v in arrays.items():
+                    if not np.array_equal(data[k], v) or data[k].dtype != v.dtype:
+                        raise RuntimeError(f"{path}: column {k} changed on rewrite")
+        pool = OutcomePool.load(directory)
+        assert pool.robustness is not None
+        rng = np.random.default_rng(0)
+        fails = np.flatnonzero(pool.failure)
+        rows = np.concatenate([
+            rng.choice(fails, size=min(check, len(fails)), replace=False),
+            rng.choice(np.flatnonzero(~pool.failure), size=check, replace=False),
+        ])  # fmt: skip
+        live = np.array([o.robustness for o in engine.run(pool.x[rows], pool.seed[rows])])
+    worst = float(np.max(np.abs(live - pool.robustness[rows])))
+    if worst != 0.0:
+        raise RuntimeError(f"{directory}: robustness differs from the live wrapper's by up to {worst:.3g}")
+    bad_sign = int(np.sum(pool.robustness[pool.failure] > 0.0))
+    if bad_sign:
+        raise RuntimeError(f"{directory}: {bad_sign} failures with a positive robustness")
+    return {"pool": str(directory), "episodes": len(pool), "rerun_through_engine": rerun,
+            "checked_against_engine": len(rows), "seconds": time.perf_counter() - start}  # fmt: skip
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--domain", default="cartpole", help="only cartpole is replayed side by side")
+    parser.add_argument("--agent", action="append", help="only these agents (repeatable)")
+    args = parser.parse_args(argv)
+    domain = get_domain(args.domain)
+    for agent in domain.agents:
+        if args.agent and agent.name not in args.agent:
+            continue
+        directory = pool_dir(domain.name, agent.name)
+        if not (directory / "meta.json").is_file():
+            continue
+        print(extend_pool(directory), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
