@@ -8,11 +8,11 @@ trial seeds (trial t uses seed t for every method):
 * AVF — the AVF adversary (n candidates, exact on the pool with its bootstrap range,
   ``pool_stats.search_summary``) and :class:`advgym.AVFEstimator` (α = ½);
 * adaptive AVF — :class:`advgym.AdaptiveAVFEstimator` (its defaults; estimation only);
-* CEM — :class:`advgym.cross_entropy.CrossEntropyEstimator` from P_X;
+* CEM — :class:`advgym.estimation.cross_entropy.CrossEntropyEstimator` from P_X;
 * hybrid — the same started from the AVF's proposal (``score=``);
-* AMS — :class:`advgym.splitting.SplittingEstimator`, splitting on initial conditions.
+* AMS — :class:`advgym.estimation.splitting.SplittingEstimator`, splitting on initial conditions.
 
-The peer methods move in the pool's :class:`advgym.peer_space.FiniteSpace` (x Gaussianised by
+The peer methods move in the pool's :class:`advgym.estimation.peer_space.FiniteSpace` (x Gaussianised by
 rank; the kernel a k-nearest-neighbour Metropolis move). Episodes to a first failure of a peer: the
 mean over ``--trials`` runs (each run's budget ``--search-budget``; a run without a failure counts
 as that budget, so the mean is then a lower bound, marked ≥), with a bootstrap 95 % range over the
@@ -47,13 +47,13 @@ from harness import fitted, load_agents
 from pool_stats import percentile_range, search_summary
 from risk_estimation import DELTA, NORMALIZER_SAMPLES, outside, vmc_exact
 
-from advgym.cross_entropy import CrossEntropyEstimator
-from advgym.envs import EnvSpec, get_initial_condition_wrapper
-from advgym.estimators import AVFEstimator
-from advgym.peer_space import FiniteSpace
-from advgym.rollout import episode_seeds, run_episodes
-from advgym.splitting import SplittingEstimator
-from advgym.stratified import AdaptiveAVFEstimator
+from advgym.engine.envs import EnvSpec, get_initial_condition_wrapper
+from advgym.engine.rollout import episode_seeds, run_episodes
+from advgym.estimation.cross_entropy import CrossEntropyEstimator
+from advgym.estimation.estimators import AVFEstimator
+from advgym.estimation.peer_space import FiniteSpace
+from advgym.estimation.splitting import SplittingEstimator
+from advgym.estimation.stratified import AdaptiveAVFEstimator
 
 STEP = 1.5
 METHODS = ("vmc", "avf", "avf-adaptive", "cem", "cem+avf", "ams")

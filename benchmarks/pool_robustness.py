@@ -36,8 +36,8 @@ from fast_policy import FastActorPolicy
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 from outcome_pool import OutcomePool, block_path, done_blocks, read_meta, write_block
 
-from advgym.envs import EnvSpec
-from advgym.rollout import RolloutEngine
+from advgym.engine.envs import EnvSpec
+from advgym.engine.rollout import RolloutEngine
 
 
 def batched_actions(policy: FastActorPolicy, obs: np.ndarray) -> np.ndarray:

@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 from advgym.wrappers.synthetic import ConstantActionPolicy
 
-from advgym.cross_entropy import CrossEntropyEstimator
-from advgym.envs import EnvSpec, get_initial_condition_wrapper, make_env
-from advgym.episode_log import EpisodeLog
-from advgym.evaluation import EvaluationSettings
-from advgym.peer_space import FiniteSpace, GaussianMixture, LatentSpace
-from advgym.rollout import EpisodeOutcome, episode_seeds, run_episode, run_episodes
-from advgym.splitting import SplittingEstimator
+from advgym.engine.envs import EnvSpec, get_initial_condition_wrapper, make_env
+from advgym.engine.episode_log import EpisodeLog
+from advgym.engine.rollout import EpisodeOutcome, episode_seeds, run_episode, run_episodes
+from advgym.estimation.cross_entropy import CrossEntropyEstimator
+from advgym.estimation.peer_space import FiniteSpace, GaussianMixture, LatentSpace
+from advgym.estimation.splitting import SplittingEstimator
+from advgym.evaluation.pipeline import EvaluationSettings
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -2,8 +2,9 @@
 
 Modules: bounds (finite-sample upper confidence bounds), estimates (the Estimate record), anytime (confidence
 sequences valid at every episode), hedged (certifying p < p0 on VMC and AVF episodes together), estimators
-(VMCEstimator, AVFEstimator), cells and stratified
-(AdaptiveAVFEstimator), selection (the most reliable of several checkpoints).
+(VMCEstimator, AVFEstimator), cells and stratified (AdaptiveAVFEstimator), selection (the most reliable of
+several checkpoints); the peer methods, which steer by robustness: peer_space (P_X as a latent or finite
+space), cross_entropy (CrossEntropyEstimator) and splitting (SplittingEstimator).
 
 May import: advgym.wrappers, advgym.common, advgym.engine, advgym.data, advgym.avf.
 """

@@ -79,9 +79,9 @@ __all__ = [
 MODES = ("search", "estimate", "both", "select")
 ESTIMATORS = {"avf": AVFEstimator.name, "adaptive": AdaptiveAVFEstimator.name, "cem": "cem", "cem-avf": "cem+avf",
               "ams": "ams"}  # fmt: skip
-PEER_ESTIMATORS = ("cem", "cem-avf", "ams")
-"""The peer methods that steer by robustness (:mod:`advgym.cross_entropy`, :mod:`advgym.splitting`)."""
 """The risk estimators ``estimator`` names, and the name each estimate is reported under."""
+PEER_ESTIMATORS = ("cem", "cem-avf", "ams")
+"""The peer methods, which steer by robustness (:mod:`~advgym.estimation.cross_entropy`, ``splitting``)."""
 #: Default episode budget per method (each adversary's search, each estimator), by env id: what a
 #: 2-core laptop runs in a couple of minutes. Other envs get :data:`FALLBACK_EPISODES`.
 DEFAULT_EPISODES = {"advgym/CartPole-v0": 500, "advgym/Highway-v0": 200, "advgym/HumanoidStand-v0": 300}
@@ -524,15 +524,15 @@ def _estimate_peer(
 ) -> tuple[Estimate, Estimate | None, None]:
     """A peer method's estimate (phase ``peer/<method>``): cross-entropy IS (from P_X, or from the AVF) or splitting.
 
-    Both move x in the env's latent space (:class:`~advgym.peer_space.LatentSpace`) and steer by the
+    Both move x in the env's latent space (:class:`~advgym.estimation.peer_space.LatentSpace`) and steer by the
     episodes' robustness; their later proposals depend on earlier outcomes, which a rerun reads from
     the log, so an interrupted run resumes with the same proposals. ``episodes`` is the budget (CE)
     or the cap (splitting).
     """
-    from advgym.cross_entropy import CrossEntropyEstimator
-    from advgym.peer_space import LatentSpace
-    from advgym.sampling import avf_scorer
-    from advgym.splitting import SplittingEstimator
+    from advgym.engine.sampling import avf_scorer
+    from advgym.estimation.cross_entropy import CrossEntropyEstimator
+    from advgym.estimation.peer_space import LatentSpace
+    from advgym.estimation.splitting import SplittingEstimator
 
     space = LatentSpace(get_initial_condition_wrapper(cached.env))
     method = ESTIMATORS[settings.estimator]

@@ -8,7 +8,7 @@ robustness r (≤ 0 at a failure):
 1. *Adaptive stages.* Draw ``stage_size`` episodes from the current proposal q_k (a defensive
    mixture β P_X + (1 - β) g_k, g_0 = P_X), set the level γ_k = max(ρ-quantile of r, 0), and fit
    g_{k+1} by weighted maximum likelihood to the episodes with r ≤ γ_k, weighted by p_X / q_k (a
-   Gaussian mixture over the latent space of :mod:`advgym.peer_space`). The elite are taken from
+   Gaussian mixture over the latent space of :mod:`advgym.estimation.peer_space`). The elite are taken from
    every stage so far (each episode with its own stage's weight): with a few dozen per stage the
    fit would otherwise narrow onto part of the failure region. Each fitted covariance is widened
    by ``inflation`` (a hedge against that narrowing, which makes the weights' tail heavy). Stop once γ_k = 0 (the
@@ -25,7 +25,7 @@ weighted by f^α (the CE projection of the AVF's proposal q ∝ f^α p_X), at no
 
 Example:
     >>> import numpy as np, advgym
-    >>> from advgym.cross_entropy import CrossEntropyEstimator
+    >>> from advgym.estimation.cross_entropy import CrossEntropyEstimator
     >>> from advgym.wrappers.synthetic import ConstantActionPolicy
     >>> est = CrossEntropyEstimator().estimate(ConstantActionPolicy(0), "advgym/Synthetic-v0", episodes=600,
     ...                                        workers=1, progress=False)
@@ -42,12 +42,20 @@ from typing import Any
 
 import numpy as np
 
-from advgym.bounds import betting_upper_bound
-from advgym.envs import EnvLike
-from advgym.estimates import Estimate, check_confidence, failure_weight_warnings, gamma_interval
-from advgym.peer_space import FiniteSpace, GaussianMixture, LatentSpace, latent_space
-from advgym.rollout import episode_seeds
-from advgym.sampling import Evaluator, Scorer, avf_scorer, check_run_args, failures_and_robustness, level_values, live
+from advgym.engine.envs import EnvLike
+from advgym.engine.rollout import episode_seeds
+from advgym.engine.sampling import (
+    Evaluator,
+    Scorer,
+    avf_scorer,
+    check_run_args,
+    failures_and_robustness,
+    level_values,
+    live,
+)
+from advgym.estimation.bounds import betting_upper_bound
+from advgym.estimation.estimates import Estimate, check_confidence, failure_weight_warnings, gamma_interval
+from advgym.estimation.peer_space import FiniteSpace, GaussianMixture, LatentSpace, latent_space
 
 __all__ = ["CrossEntropyEstimator", "PeerRecord", "first_failure"]
 
@@ -168,7 +176,7 @@ class CrossEntropyEstimator:
         seed: int = 0,
         score: Scorer | None = None,
     ) -> PeerRecord:
-        """Estimate p in ``space`` (a :class:`~advgym.peer_space.LatentSpace` or a ``FiniteSpace``).
+        """Estimate p in ``space`` (a :class:`~advgym.estimation.peer_space.LatentSpace` or a ``FiniteSpace``).
 
         ``evaluate(items, seeds)`` answers with outcomes that carry ``failure`` and ``robustness``;
         ``score`` (the AVF's f at items) makes the run the hybrid. Episode t runs with

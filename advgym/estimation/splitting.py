@@ -10,7 +10,7 @@ nested levels of the episode's robustness r, each estimated from a population of
    every particle with r ≥ L is killed (K' ≥ K with ties) and replaced by a copy of a uniformly
    chosen survivor (r < L), which is then moved by ``moves`` steps of a Metropolis kernel that
    leaves P_X restricted to {r < L} invariant: a P_X-reversible proposal
-   (:meth:`~advgym.peer_space.LatentSpace.propose`; a fresh episode seed each time, itself a draw
+   (:meth:`~advgym.estimation.peer_space.LatentSpace.propose`; a fresh episode seed each time, itself a draw
    from the law of the seed), accepted if its episode has r < L. The level's factor is (N - K') / N.
 3. p̂ = Π_j (N - K'_j) / N × (failures among the final N) / N.
 
@@ -29,7 +29,7 @@ counts only the particles that already fail and is biased low.
 
 Example:
     >>> import advgym
-    >>> from advgym.splitting import SplittingEstimator
+    >>> from advgym.estimation.splitting import SplittingEstimator
     >>> from advgym.wrappers.synthetic import ConstantActionPolicy
     >>> est = SplittingEstimator(particles=100).estimate(ConstantActionPolicy(0), "advgym/Synthetic-v0",
     ...                                                  workers=1, progress=False)
@@ -46,12 +46,12 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from advgym.cross_entropy import PeerRecord
-from advgym.envs import EnvLike
-from advgym.estimates import Estimate, check_confidence
-from advgym.peer_space import LatentSpace, latent_space
-from advgym.rollout import episode_seeds
-from advgym.sampling import Evaluator, check_run_args, failures_and_robustness, level_values, live
+from advgym.engine.envs import EnvLike
+from advgym.engine.rollout import episode_seeds
+from advgym.engine.sampling import Evaluator, check_run_args, failures_and_robustness, level_values, live
+from advgym.estimation.cross_entropy import PeerRecord
+from advgym.estimation.estimates import Estimate, check_confidence
+from advgym.estimation.peer_space import LatentSpace, latent_space
 
 __all__ = ["SplittingEstimator"]
 

@@ -1,7 +1,7 @@
 """P_X as a space the peer methods move in: draws, Gaussian proposals with exact weights, a P_X-reversible kernel.
 
-Cross-entropy importance sampling and multilevel splitting (:mod:`advgym.cross_entropy`,
-:mod:`advgym.splitting`) need more of P_X than the seam's ``sample(n, rng)``: the density ratio
+Cross-entropy importance sampling and multilevel splitting (:mod:`advgym.estimation.cross_entropy`,
+:mod:`advgym.estimation.splitting`) need more of P_X than the seam's ``sample(n, rng)``: the density ratio
 q/p_X of a fitted proposal q, and a Markov kernel that leaves P_X invariant. Both work in a
 *latent* space where P_X is simple:
 
@@ -21,7 +21,7 @@ q/p_X of a fitted proposal q, and a Markov kernel that leaves P_X invariant. Bot
 
 Example:
     >>> import numpy as np
-    >>> from advgym.peer_space import FiniteSpace, GaussianMixture
+    >>> from advgym.estimation.peer_space import FiniteSpace, GaussianMixture
     >>> space = FiniteSpace(np.random.default_rng(0).random((500, 2)))
     >>> g = GaussianMixture.standard(2)
     >>> bool(np.allclose(space.log_ratio(g, np.arange(3)), 0.0))
