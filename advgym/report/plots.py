@@ -63,6 +63,8 @@ def plot_estimates(result: Evaluation, path: Path) -> str | None:
     curves = {}
     for name, est in result.estimates.items():
         outcomes = result.records.get(f"estimate/{name}", [])
+        if not outcomes:  # a peer method (cross-entropy, splitting): its estimate is no running mean
+            continue
         c = np.array([o.failure for o in outcomes], dtype=bool)
         curves[name] = (running_curve(c, result.plans.get(name), points=200, confidence=est.confidence), est)
     if not curves:
