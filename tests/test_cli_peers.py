@@ -1,4 +1,4 @@
-"""advgym-evaluate --method cem / cem-avf / ams end to end on Synthetic-v0 (p exact): report, truth, resume, bad input."""
+"""advgym-evaluate --method cem, cem-avf, ams end to end on Synthetic-v0 (p exact): truth, resume, bad input."""
 
 from __future__ import annotations
 
