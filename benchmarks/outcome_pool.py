@@ -170,17 +170,23 @@ class OutcomePool:
         return float(self.failure.mean()) if len(self) else float("nan")
 
     @classmethod
-    def load(cls, directory: str | os.PathLike[str], contiguous: bool = True) -> OutcomePool:
+    def load(
+        cls, directory: str | os.PathLike[str], contiguous: bool = True, robust_prefix: bool = False
+    ) -> OutcomePool:
         """Read a pool directory; with ``contiguous`` only the blocks 0..k-1 before the first gap.
 
         A pool built by several processes can have gaps while they run; the contiguous prefix is
-        still a pool (a prefix of the fixed sequence).
+        still a pool (a prefix of the fixed sequence). With ``robust_prefix``, only the blocks
+        0..k-1 that record robustness (a pool whose column is still being added): a prefix too.
         """
         directory = Path(directory)
         meta = read_meta(directory)
         blocks = sorted(done_blocks(directory))
         if contiguous:
             blocks = [b for i, b in enumerate(blocks) if b == i]
+        if robust_prefix:
+            ok = [b for b in blocks if "robustness" in np.load(block_path(directory, b), allow_pickle=False).files]
+            blocks = [b for i, b in enumerate(ok) if b == i and b in blocks]
         parts: list[dict[str, np.ndarray]] = []
         wall = 0.0
         for b in blocks:

@@ -10,6 +10,10 @@ is decided by :class:`fast_policy.FastActorPolicy` alone, as the pool's builder 
 robustness is the least of :func:`advgym.wrappers.cartpole.cartpole_margin` over the start and every
 step, as the wrapper reports it.
 
+Other domains (``--domain highway``) run each block again through the engine with the pool's own
+policy path (:func:`extend_by_engine`), resumable block by block; ``--blocks N`` stops after the
+first N blocks, a prefix that is a pool of its own (``OutcomePool.load(..., robust_prefix=True)``).
+
 Each block is checked before it is written: every episode's C, length and return must equal the
 stored ones (any episode that differs is run again through :class:`advgym.rollout.RolloutEngine`
 and must match there); the stored x, seeds and outcomes are written back unchanged with the new
@@ -109,6 +113,38 @@ def replay_block(policy: FastActorPolicy, x: np.ndarray, horizon: int) -> dict[s
     return {"failure": failure, "length": steps, "episode_return": steps.astype(np.float64), "robustness": margin}
 
 
+def extend_by_engine(directory: Path, blocks: int | None = None) -> dict[str, Any]:
+    """Add robustness to the first ``blocks`` blocks (all: None) of any pool by running them again through the engine.
+
+    The pool's own policy path (:func:`fast_policy.pool_policy`, as the builder ran it); every
+    episode's C, length and return must equal the stored ones, or nothing is written for its block.
+    """
+    from fast_policy import pool_policy
+
+    meta = read_meta(directory)
+    spec = EnvSpec(env_id=meta["env_id"], kwargs=meta.get("env_kwargs") or {})
+    start, written = time.perf_counter(), 0
+    with RolloutEngine(pool_policy(REPO / meta["policy"]), spec.make, workers=1, progress=False) as engine:
+        for block in sorted(done_blocks(directory))[:blocks]:
+            path = block_path(directory, block)
+            with np.load(path, allow_pickle=False) as data:
+                if "robustness" in data.files:
+                    continue
+                stored = {k: data[k] for k in data.files}
+            outcomes = list(engine.run(stored["x"].astype(np.float64), stored["seed"]))
+            same = all(o.failure == c and o.length == n and np.float32(o.episode_return) == r
+                       for o, c, n, r in zip(outcomes, stored["failure"], stored["length"], stored["episode_return"],
+                                             strict=True))  # fmt: skip
+            if not same:
+                raise RuntimeError(f"{path}: the episodes do not replay as stored on this machine; nothing written")
+            arrays = {k: stored[k] for k in ("index", "x", "seed", "failure", "episode_return", "length")}
+            robustness = np.array([o.robustness for o in outcomes], dtype=np.float64)
+            write_block(directory, block, {**arrays, "robustness": robustness}, float(stored["wall_time_s"]))
+            written += 1
+            print(f"{directory.name} block {block}: robustness written", flush=True)
+    return {"pool": str(directory), "blocks_written": written, "seconds": time.perf_counter() - start}
+
+
 def extend_pool(directory: Path, check: int = 100) -> dict[str, Any]:
     """Add robustness to every block of the pool at ``directory`` that lacks it; check and return a summary."""
     meta = read_meta(directory)
@@ -167,8 +203,9 @@ def extend_pool(directory: Path, check: int = 100) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--domain", default="cartpole", help="only cartpole is replayed side by side")
+    parser.add_argument("--domain", default="cartpole", help="cartpole: side by side; others: through the engine")
     parser.add_argument("--agent", action="append", help="only these agents (repeatable)")
+    parser.add_argument("--blocks", type=int, help="other domains: only the first N blocks (a prefix is a pool)")
     args = parser.parse_args(argv)
     domain = get_domain(args.domain)
     for agent in domain.agents:
@@ -177,7 +214,10 @@ def main(argv: list[str] | None = None) -> int:
         directory = pool_dir(domain.name, agent.name)
         if not (directory / "meta.json").is_file():
             continue
-        print(extend_pool(directory), flush=True)
+        if domain.name == "cartpole":
+            print(extend_pool(directory), flush=True)
+        else:
+            print(extend_by_engine(directory, args.blocks), flush=True)
     return 0
 
 

@@ -15,9 +15,9 @@ q/p_X of a fitted proposal q, and a Markov kernel that leaves P_X invariant. Bot
 * :class:`FiniteSpace` — a finite P_X, uniform over N items with feature rows (an outcome pool:
   the entries' x). Each column is Gaussianised by rank, z_i = Φ⁻¹((rank_i + ½) / N); a proposal
   puts q_i ∝ g(z_i) / φ(z_i) on item i, normalised exactly over the N items (the discrete analogue
-  of the latent Gaussian); the kernel proposes one of the item's ``neighbours`` nearest items (in z)
-  and accepts only if the item is also among that one's nearest (Metropolis–Hastings for the
-  uniform law on a k-nearest-neighbour graph).
+  of the latent Gaussian); the kernel proposes one of the item's k nearest items (in z) and accepts
+  only if the item is also among that one's k nearest (Metropolis–Hastings for the uniform law on a
+  k-nearest-neighbour graph), with k = ``step`` × ``neighbours`` (at least 2) as the move's size.
 
 Example:
     >>> import numpy as np
@@ -181,13 +181,14 @@ class FiniteSpace:
 
     Args:
         features: (N, d) one row per item (e.g. ``pool.x``).
-        neighbours: k of the kernel's nearest-neighbour graph.
+        neighbours: The largest k of the kernel's nearest-neighbour graph (a move with ``step`` s uses
+            the s · ``neighbours`` nearest).
 
     """
 
     finite = True
 
-    def __init__(self, features: np.ndarray, neighbours: int = 8) -> None:
+    def __init__(self, features: np.ndarray, neighbours: int = 64) -> None:
         x = np.atleast_2d(np.asarray(features, dtype=np.float64))
         n = len(x)
         if n < neighbours + 2:
@@ -207,7 +208,7 @@ class FiniteSpace:
             from scipy.spatial import cKDTree
 
             _, idx = cKDTree(self.z).query(self.z, k=self.neighbours + 1)
-            self._graph = np.asarray(idx[:, 1:], dtype=np.int64)
+            self._graph = np.asarray(idx[:, 1:], dtype=np.int32)
         return self._graph
 
     def sample_p(self, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -236,10 +237,11 @@ class FiniteSpace:
         return log_q[np.asarray(states, dtype=np.int64)] + np.log(self.size)
 
     def propose(self, states: np.ndarray, rng: np.random.Generator, step: float) -> tuple[np.ndarray, np.ndarray]:
-        """One of each item's k nearest at random; log correction 0 if the move is mutual, else -inf (no ``step``)."""
+        """One of each item's k nearest at random (k = ``step`` · neighbours, ≥ 2); log correction 0 if mutual, else -inf."""
+        k = int(np.clip(round(float(step) * self.neighbours), 2, self.neighbours))
         i = np.asarray(states, dtype=np.int64)
-        j = self.graph[i, rng.integers(self.neighbours, size=len(i))]
-        mutual = np.any(self.graph[j] == i[:, None], axis=1)
+        j = self.graph[i, rng.integers(k, size=len(i))].astype(np.int64)
+        mutual = np.any(self.graph[j, :k] == i[:, None], axis=1)
         return j, np.where(mutual, 0.0, -np.inf)
 
 
