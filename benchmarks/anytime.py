@@ -51,15 +51,15 @@ def trial_sequences(agent: AgentPool, method: str, cap: int, seed: int) -> tuple
     """(y of the run's ``cap`` episodes, the scale's low and high, the share of δ for y) for one anytime trial."""
     pool = agent.pool
     if method == "vmc":
-        items = vmc_items(pool.sample, cap, seed)
+        items = vmc_items(pool.sample, cap, seed)[:]
         scale = vmc_scale()
         return pool.evaluate(items, items).astype(np.float64), scale.low, scale.high, scale.split
     assert agent.scores is not None
     estimator = AVFEstimator(None)
     plan = anytime_plan(estimator, pool.sample, pool.scorer(agent.scores), cap, seed)
     scale = avf_scale(plan, estimator.confidence)
-    c = pool.evaluate(plan.initial_conditions, plan.initial_conditions)
-    y = c * (plan.proposal.min_acceptance / plan.acceptance)
+    c = pool.evaluate(plan.initial_conditions[:], plan.initial_conditions[:])
+    y = c * (plan.proposal.min_acceptance / plan.acceptance[:])
     return y, scale.low, scale.high, scale.split
 
 

@@ -80,8 +80,8 @@ def agent_rows(agent: AgentPool, trials: int, cap_factor: float, absolute: list[
             estimator = AVFEstimator(None)
             assert agent.scores is not None
             plan = anytime_plan(estimator, agent.pool.sample, agent.pool.scorer(agent.scores), cap, s)
-            c = agent.pool.evaluate(plan.initial_conditions, plan.initial_conditions)
-            y_avf.append(c * (plan.proposal.min_acceptance / plan.acceptance))
+            c = agent.pool.evaluate(plan.initial_conditions[:], plan.initial_conditions[:])
+            y_avf.append(c * (plan.proposal.min_acceptance / plan.acceptance[:]))
             scales.append(hedged_scale(plan, estimator.confidence))
             _, lo, hi, split_avf = trial_sequences_scale(plan, estimator.confidence)
             avf_lo.append(lo)

@@ -7,6 +7,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from advgym.wrappers.synthetic import SyntheticScenario
 
@@ -82,3 +83,32 @@ def test_bad_targets_are_one_line_exit_2(run: Path, tmp_path: Path, capsys: pyte
         code = main(["--policy", str(run / "model.zip"), "--avf", str(run / "avf"), "--no-progress", *bad, *out])
         err = capsys.readouterr().err.strip().splitlines()
         assert code == 2 and len(err) == 1 and message in err[0], (bad, err)
+
+
+def test_a_huge_cap_draws_the_plan_as_the_episodes_need_it(run: Path, tmp_path: Path):
+    # The cap bounds the episodes, it does not size an up-front plan: 10^12 starts at once and stops at its target.
+    for target in (["--precision", "2"], ["--certify-below", "0.5"]):
+        out = tmp_path / target[0].strip("-")
+        assert main(args(run, out, *target, "--episodes", "1000000000000", "--compare-vmc")) == 0
+        result = anytime(out)
+        assert result["stopped"] in ("precision", "below") and result["episodes"] < 20_000
+        assert result["cap"] == 10**12 and result["low"] <= P <= result["high"]
+
+
+def test_block_sequences_draw_only_the_blocks_read():
+    from advgym.engine.episode import episode_seeds
+    from advgym.estimation.blocks import BlockRows, EpisodeSeeds
+    from advgym.estimation.estimators import vmc_items
+
+    draws: list[int] = []
+    items = vmc_items(lambda n, rng: (draws.append(n), rng.random((n, 2)))[1], 10**12, seed=3)
+    first = items[:5]
+    assert len(items) == 10**12 and draws == [4096] and first.shape == (5, 2)
+    # The same rows as one eager draw of the first block (a prefix for every cap).
+    np.testing.assert_array_equal(items[4090:4100][:6], vmc_items(lambda n, rng: rng.random((n, 2)), 4096, 3)[4090:])
+    assert draws == [4096, 4096]
+    np.testing.assert_array_equal(EpisodeSeeds(7, 10**12)[10:20], episode_seeds(7, 30)[10:20])
+    rows = BlockRows(10, 4, lambda b: (np.arange(4) + 4 * b,))
+    assert rows.column(0)[2:10].tolist() == list(range(2, 10)) and rows.blocks_drawn == 3
+    with pytest.raises(TypeError, match="read by slices"):
+        np.asarray(items)

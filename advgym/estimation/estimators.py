@@ -26,6 +26,7 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -62,6 +63,7 @@ from advgym.estimation.anytime import (
     vmc_scale,
     y_of,
 )
+from advgym.estimation.blocks import BlockColumn, BlockRows, EpisodeSeeds, proposal_draws
 from advgym.estimation.estimates import (
     Estimate,
     check_confidence,
@@ -508,10 +510,14 @@ class AVFEstimator:
 
 
 # -- anytime-valid runs (advgym.estimation.anytime) --------------------------------------------------------------------
-def vmc_items(sample: Sampler, episodes: int, seed: int) -> np.ndarray:
-    """VMC's first ``episodes`` items, in blocks (block b from ``default_rng([seed, 12, b])``): a prefix for any cap."""
-    blocks = [sample(BLOCK, np.random.default_rng([seed, VMC_BLOCK_STREAM, b])) for b in range(-(-episodes // BLOCK))]
-    return np.concatenate(blocks)[:episodes]
+def vmc_items(sample: Sampler, episodes: int, seed: int) -> BlockColumn:
+    """VMC's first ``episodes`` items, in blocks (block b from ``default_rng([seed, 12, b])``): a prefix for any cap.
+
+    Drawn as they are read (:class:`~advgym.estimation.blocks.BlockColumn`): ``vmc_items(...)[a:b]``
+    draws only the blocks rows a..b-1 need.
+    """
+    return BlockRows(episodes, BLOCK, lambda b: (sample(BLOCK, np.random.default_rng([seed, VMC_BLOCK_STREAM, b])),)
+                     ).column(0)  # fmt: skip
 
 
 def anytime_plan(estimator: Any, sample: Sampler, score: Scorer, episodes: int, seed: int = 0) -> Any:
@@ -522,14 +528,24 @@ def anytime_plan(estimator: Any, sample: Sampler, score: Scorer, episodes: int, 
     (:data:`ANYTIME_NORMALIZER_EPISODES`), so a resumed run with a larger cap reuses every episode.
     """
     f_pilot, h = estimator.pilot(sample, score, seed)
-    parts = [rejection_sample(sample, lambda y: h(estimator._f(score, y)), BLOCK,
-                              np.random.default_rng([seed, AVF_BLOCK_STREAM, b]), batch_size=estimator.batch_size)
-             for b in range(-(-episodes // BLOCK))]  # fmt: skip
-    items = np.concatenate([p[0] for p in parts])[:episodes]
-    acceptance = np.concatenate([p[1] for p in parts])[:episodes]
+
+    def draw(b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        items, acceptance, draws = rejection_sample(sample, lambda y: h(estimator._f(score, y)), BLOCK,
+                                                    np.random.default_rng([seed, AVF_BLOCK_STREAM, b]),
+                                                    batch_size=estimator.batch_size)  # fmt: skip
+        return items, acceptance, np.array([draws])
+
+    blocks = BlockRows(episodes, BLOCK, draw)  # the proposals are drawn as the episodes read them
     m = estimator.normalizer_samples or estimator.default_normalizer_samples(h(f_pilot), ANYTIME_NORMALIZER_EPISODES)
     z, var_z, floor_mass, lowest = estimator.normalizer(sample, score, h, m, seed)
-    return ProposalPlan(items, acceptance, h, z, var_z, m, sum(p[2] for p in parts), floor_mass, lowest)
+    return ProposalPlan(blocks.column(0), blocks.column(1), h, z, var_z, m, 0, floor_mass, lowest)  # type: ignore[arg-type]
+
+
+def _executed_plan(plan: Any, episodes: int) -> Any:
+    """``plan``'s first ``episodes`` episodes as arrays (a lazily drawn plan's P_X draws counted over its blocks)."""
+    return dataclasses.replace(plan, initial_conditions=plan.initial_conditions[:episodes],
+                               acceptance=plan.acceptance[:episodes],
+                               proposal_draws=proposal_draws(plan.acceptance, plan.proposal_draws))  # fmt: skip
 
 
 def run_anytime(
@@ -585,47 +601,59 @@ def run_anytime(
                              certify_below=certify_below, confidence=confidence)  # fmt: skip
             return EstimationRecord(estimator.name, run.initial_conditions, run.seeds, run.failure, run.estimate,
                                     acceptance=run.acceptance, plan=run.plan)  # fmt: skip
-        items, acceptance = plan.initial_conditions[:episodes], plan.acceptance[:episodes]
+        items, acceptance = plan.initial_conditions, plan.acceptance
         scale = avf_scale(plan, confidence)
     elif isinstance(estimator, VMCEstimator):
         items, acceptance, scale = vmc_items(sample, episodes, seed), None, vmc_scale()
     else:
         raise ValueError(f"an anytime run needs a VMCEstimator or an AVFEstimator, got {estimator!r}")
-    seeds = episode_seeds(seed, episodes)
+    seeds = EpisodeSeeds(seed, episodes)
     sequence = BettingConfidenceSequence(confidence, scale.split)
     times = iter(check_schedule(episodes))
     next_check, c, stopped = next(times), [], "cap"
     low = high = 0.0
-    outcomes: Iterator[Any] = iter(evaluate(items, seeds))
-    try:
-        for outcome in outcomes:
-            c.append(outcome)
-            if len(c) < next_check:
-                continue
-            t = len(c)
-            new = failure_flags(c[sequence.episodes : t])
-            sequence.update(y_of(new, None if acceptance is None else acceptance[sequence.episodes : t], plan))
-            low_y, high_y = sequence.bounds()
-            low, high = scale.low * low_y, min(1.0, scale.high * high_y)
-            reason = rule(low, high)
-            if reason is not None or t >= episodes:
-                stopped = reason or "cap"
-                break
-            next_check = next(times)
-    finally:
-        close = getattr(outcomes, "close", None)
-        if close is not None:
-            close()
+    start = 0
+    while start < episodes and stopped == "cap":
+        # The episodes go to the engine in segments that double (the x's and seeds are drawn as they are
+        # read), so a run with a cap of 10^12 starts at once; a stop closes the segment, cancelling the rest.
+        stop = min(episodes, start + max(BLOCK, start))
+        outcomes: Iterator[Any] = iter(evaluate(items[start:stop], seeds[start:stop]))
+        try:
+            for outcome in outcomes:
+                c.append(outcome)
+                if len(c) < next_check:
+                    continue
+                t = len(c)
+                new = failure_flags(c[sequence.episodes : t])
+                sequence.update(y_of(new, None if acceptance is None else acceptance[sequence.episodes : t], plan))
+                low_y, high_y = sequence.bounds()
+                low, high = scale.low * low_y, min(1.0, scale.high * high_y)
+                reason = rule(low, high)
+                if reason is not None or t >= episodes:
+                    stopped = reason or "done"
+                    break
+                next_check = next(times)
+        finally:
+            close = getattr(outcomes, "close", None)
+            if close is not None:
+                close()
+        if len(c) < stop and stopped == "cap":
+            raise RuntimeError(f"evaluate returned {len(c) - start} outcomes for {stop - start} episodes")
+        start = stop
+    stopped = "cap" if stopped == "done" else stopped
     failure = failure_flags(c)
     t = len(failure)
     if stopped == "cap" and t < episodes:
         raise RuntimeError(f"evaluate returned {t} outcomes for {episodes} episodes")
-    est: Estimate = plan.estimate(failure, confidence) if is_avf else vmc_estimate(failure, confidence)
+    executed = _executed_plan(plan, t) if is_avf else None
+    if executed is not None:  # the lazily drawn plan's estimate, or the executed one's once all of it ran
+        est: Estimate = (executed if t == episodes else plan).estimate(failure, confidence)
+    else:
+        est = vmc_estimate(failure, confidence)
     result = AnytimeResult(low, high, confidence, t, int(episodes), stopped, precision, certify_below,
                            estimate=math.sqrt(low * high))  # fmt: skip
     result.max_weight = scale.high if is_avf else None
     describe(result, "avf" if is_avf else "vmc", result.max_weight)
     est.anytime = result
     return EstimationRecord(estimator.name, items[:t], seeds[:t], failure, est,
-                            acceptance=None if acceptance is None else acceptance[:t],
-                            plan=plan if is_avf else None)  # fmt: skip
+                            acceptance=None if acceptance is None else acceptance[:t], plan=executed)  # fmt: skip

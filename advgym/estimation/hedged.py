@@ -59,7 +59,6 @@ from typing import Any
 
 import numpy as np
 
-from advgym.engine.episode import episode_seeds
 from advgym.engine.sampling import failure_flags
 from advgym.estimation.anytime import (
     BIN_VALUES,
@@ -75,6 +74,7 @@ from advgym.estimation.anytime import (
     weighted_logsumexp,
     y_of,
 )
+from advgym.estimation.blocks import EpisodeSeeds, proposal_draws
 from advgym.estimation.bounds import empirical_bernstein_upper_bound
 from advgym.estimation.estimates import check_confidence
 
@@ -293,7 +293,7 @@ class HedgedRun:
 
 
 def run_hedged(
-    vmc_items: np.ndarray, plan: Any, evaluate: Any, *, episodes: int, seed: int, certify_below: float,
+    vmc_items: Any, plan: Any, evaluate: Any, *, episodes: int, seed: int, certify_below: float,
     confidence: float = 0.95,
 ) -> HedgedRun:  # fmt: skip
     """Decide p < p₀ or p > p₀ on VMC and AVF episodes together (:class:`HedgedSequence`), up to ``episodes``.
@@ -307,8 +307,8 @@ def run_hedged(
     p0 = float(certify_below)
     scale = hedged_scale(plan, confidence)
     seq = HedgedSequence(confidence, np.array([scale.low]), np.array([scale.high]), scale.split)
-    streams = {"vmc": np.asarray(vmc_items)[:episodes], "avf": plan.initial_conditions[:episodes]}
-    seeds = episode_seeds(seed, episodes)
+    streams = {"vmc": vmc_items, "avf": plan.initial_conditions}  # both read by slices (drawn as they are read)
+    seeds = EpisodeSeeds(seed, episodes)
     order: list[tuple[str, int, int]] = []  # (source, first, last) in run order
     failures: list[np.ndarray] = []
     done, stopped = 0, "cap"
@@ -341,7 +341,8 @@ def run_hedged(
         [np.full(b - a, plan.normalizer) if s == "vmc" else plan.acceptance[a:b] for s, a, b in order]
     )
     run_seeds = np.concatenate([seeds[a:b] for _, a, b in order])
-    executed = dataclasses.replace(plan, initial_conditions=items, acceptance=acceptance)
+    draws = proposal_draws(plan.acceptance, plan.proposal_draws)
+    executed = dataclasses.replace(plan, initial_conditions=items, acceptance=acceptance, proposal_draws=draws)
     est = executed.estimate(failure, confidence)
     result = AnytimeResult(low, high, confidence, done, int(episodes), stopped, None, p0,
                            estimate=math.sqrt(low * high))  # fmt: skip
