@@ -13,6 +13,15 @@ is shared, so the 1-minute load average is printed before and after: compare num
 
     python benchmarks/bench_rollout.py                       # CartPole (PPO 64x64), Highway if present
     python benchmarks/bench_rollout.py --envs advgym/Highway-v0 --episodes 40
+
+``--alternate R`` measures steps/s instead, in alternation inside this process so that a loaded
+machine slows every configuration alike: R rounds, each running the same episodes as ``fixed``
+(the raw simulator with a fixed action, no policy), ``raw`` (the raw loop with the policy), and the
+engine with 1 and with 2 workers (pools started once, before the first round); per configuration
+the median steps/s over the rounds and its range, and per round the ratio engine / raw (median and
+range). Written to ``--out`` (default ``benchmarks/results/rollout_throughput.{json,md}``).
+
+    python benchmarks/bench_rollout.py --alternate 5          # CartPole, Highway, HumanoidStand
 """
 
 from __future__ import annotations
@@ -33,7 +42,12 @@ from advgym.engine.envs import get_initial_condition_wrapper
 from advgym.engine.rollout import RolloutEngine, episode_seeds
 
 DEFAULT_EPISODES = {"advgym/CartPole-v0": 200, "advgym/Highway-v0": 60}
-TRAIN_STEPS = {"advgym/CartPole-v0": 4096, "advgym/Highway-v0": 0}  # untrained PPO drives (and crashes) too
+TRAIN_STEPS = {
+    "advgym/CartPole-v0": 4096,
+    "advgym/Highway-v0": 0,
+    "advgym/HumanoidStand-v0": 0,
+}  # untrained PPO drives (and crashes) too
+ALTERNATE_EPISODES = {"advgym/CartPole-v0": 40, "advgym/Highway-v0": 12, "advgym/HumanoidStand-v0": 40}
 
 
 def make_model(env_id: str, directory: Path, train_steps: dict[str, int] = TRAIN_STEPS) -> Path:
@@ -116,13 +130,114 @@ def bench_env(env_id: str, episodes: int, worker_counts: list[int], directory: P
     return row
 
 
+def fixed_action_loop(env: gym.Env, xs: np.ndarray, seeds: np.ndarray, steps: list[int]) -> int:
+    """The raw simulator alone: episode i replays ``steps[i]`` steps (the policy's length) of one fixed action."""
+    action = env.action_space.sample() * 0  # a fixed action: zeros (Box) or action 0 (Discrete)
+    total = 0
+    for x, seed, n in zip(xs, seeds, steps, strict=True):
+        env.reset(seed=int(seed), options={"initial_condition": x})
+        for _ in range(n):
+            _, _, terminated, truncated, _ = env.step(action)
+            total += 1
+            if terminated or truncated:
+                env.reset(seed=int(seed), options={"initial_condition": x})
+    return total
+
+
+def alternate_env(env_id: str, episodes: int, rounds: int, directory: Path) -> dict:
+    """Steps/s of the fixed-action simulator, the raw policy loop and the engine (1 and 2 workers), interleaved."""
+    import torch
+
+    torch.set_num_threads(1)
+    path = make_model(env_id, directory)
+    model = PPO.load(path, device="cpu")
+    env = gym.make(env_id)
+    xs = get_initial_condition_wrapper(env).sample_initial_conditions(episodes, np.random.default_rng(0))
+    seeds = episode_seeds(0, episodes)
+    reference = raw_loop(model, env, xs, seeds)
+    lengths = [length for _, _, length in reference]
+    steps = sum(lengths)
+    rates: dict[str, list[float]] = {"fixed": [], "raw": [], "engine_w1": [], "engine_w2": []}
+    match = {"engine_w1": True, "engine_w2": True}
+    with RolloutEngine(path, env_id, workers=1, progress=False) as e1, RolloutEngine(path, env_id, workers=2,
+                                                                                    progress=False) as e2:  # fmt: skip
+        for engine in (e1, e2):
+            list(engine.run(xs[:2], seeds[:2]))  # start the pools, warm up
+        for _ in range(rounds):
+            start = time.perf_counter()
+            fixed_steps = fixed_action_loop(env, xs, seeds, lengths)
+            rates["fixed"].append(fixed_steps / (time.perf_counter() - start))
+            start = time.perf_counter()
+            raw_loop(model, env, xs, seeds)
+            rates["raw"].append(steps / (time.perf_counter() - start))
+            for name, engine in (("engine_w1", e1), ("engine_w2", e2)):
+                start = time.perf_counter()
+                got = [(o.failure, o.episode_return, o.length) for o in engine.run(xs, seeds)]
+                rates[name].append(steps / (time.perf_counter() - start))
+                match[name] = match[name] and got == reference
+    row: dict = {"env": env_id, "episodes": episodes, "steps": steps, "mean_length": steps / episodes,
+                 "rounds": rounds, "outcomes_match_raw": match}  # fmt: skip
+    for name, values in rates.items():
+        row[f"{name}_steps_per_s"] = [float(v) for v in values]
+    raw = np.array(rates["raw"])
+    for name in ("fixed", "engine_w1", "engine_w2"):
+        ratio = np.array(rates[name]) / raw
+        row[f"{name}_over_raw"] = {"median": float(np.median(ratio)), "min": float(ratio.min()),
+                                   "max": float(ratio.max())}  # fmt: skip
+    return row
+
+
+def alternate_markdown(rows: list[dict], load: tuple[tuple[float, ...], tuple[float, ...]]) -> str:
+    def rng(values: list[float]) -> str:
+        return f"{np.median(values):.0f} [{min(values):.0f}, {max(values):.0f}]"
+
+    def ratio(r: dict) -> str:
+        return f"{r['median']:.2f} [{r['min']:.2f}, {r['max']:.2f}]"
+
+    lines = [
+        f"## Rollout throughput, steps/s (under load: 2 cores shared with other jobs; {rows[0]['rounds']} rounds)", "",
+        "Median steps/s over the rounds [range]; the configurations run in alternation, each round the same episodes "
+        "(the policy's), so load slows them alike; ratios are per round, to the raw policy loop in that round "
+        "(median [range]). `fixed`: the simulator stepping one fixed action for as many steps (no policy); `raw`: "
+        "a plain reset / predict / step loop; engine: `RolloutEngine` with 1 worker (in-process) and 2 worker "
+        f"processes. Load average (1, 5, 15 min) before {load[0]}, after {load[1]}.", "",
+        "| env | episodes | steps | fixed | raw (sim + policy) | engine, 1 worker | engine, 2 workers "
+        "| fixed / raw | engine w1 / raw | engine w2 / raw | outcomes = raw |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]  # fmt: skip
+    for r in rows:
+        same = ", ".join(f"{k[-2:]} {'yes' if v else 'no'}" for k, v in r["outcomes_match_raw"].items())
+        lines.append(
+            f"| {r['env']} | {r['episodes']} | {r['steps']} | {rng(r['fixed_steps_per_s'])} | "
+            f"{rng(r['raw_steps_per_s'])} | {rng(r['engine_w1_steps_per_s'])} | {rng(r['engine_w2_steps_per_s'])} | "
+            f"{ratio(r['fixed_over_raw'])} | {ratio(r['engine_w1_over_raw'])} | {ratio(r['engine_w2_over_raw'])} | "
+            f"{same} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--envs", nargs="+", default=None, help="env ids (default: CartPole, and Highway if present)")
     parser.add_argument("--episodes", type=int, default=None, help="episodes per env (default: per-env)")
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--out", type=Path, default=None, help="write the rows as JSON here")
+    parser.add_argument("--alternate", type=int, default=0, metavar="R", help="steps/s in R interleaved rounds")
     args = parser.parse_args()
+    if args.alternate:
+        load_before = os.getloadavg()
+        with tempfile.TemporaryDirectory() as tmp:
+            rows = []
+            for env_id in args.envs or list(ALTERNATE_EPISODES):
+                rows.append(alternate_env(env_id, args.episodes or ALTERNATE_EPISODES.get(env_id, 20), args.alternate,
+                                          Path(tmp)))  # fmt: skip
+                print(format_row({k: v for k, v in rows[-1].items() if not isinstance(v, (list, dict))}), flush=True)
+        out = args.out or Path(__file__).resolve().parent / "results" / "rollout_throughput.json"
+        out.write_text(json.dumps({"load_before": load_before, "load_after": os.getloadavg(), "rows": rows}, indent=2))
+        text = alternate_markdown(rows, (load_before, os.getloadavg()))
+        out.with_suffix(".md").write_text(text)
+        print(text)
+        return
     env_ids = args.envs or [e for e in DEFAULT_EPISODES if e in gym.registry]
     print(f"advgym {advgym.__version__}; cpu_count {os.cpu_count()}; load average before {os.getloadavg()}")
     rows = []

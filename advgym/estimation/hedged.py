@@ -15,7 +15,7 @@ each batch of episodes (between two looks of :func:`advgym.anytime.check_schedul
 the source from what it has seen so far (:func:`next_source`): VMC while the data point to
 "p < p₀" (which VMC certifies fastest), and while they point to "p > p₀" whichever source's
 bettors on "p > p₀" have been growing faster per episode (a good AVF's; a misleading AVF is dropped
-after one batch). Until the first failure p̂ = 0, so the run *is* VMC's own anytime run — same
+after a fair trial). Until the first failure p̂ = 0, so the run *is* VMC's own anytime run — same
 episodes, same bets, but for a share 10⁻⁶ of δ given to Ẑ — and stops where VMC's does whenever
 VMC certifies p < p₀ before it sees a failure. After a failure it may spend AVF episodes that VMC
 would not have, so a run that ends "p < p₀" can take longer than VMC's on the same seed; how often
@@ -94,6 +94,8 @@ and the sequence's own level moves by a factor 1 - 10⁻⁶ (ln-capital 10⁻⁶
 SOURCES = ("vmc", "avf")
 TRUSTED_FAILURES = 10
 """From this many AVF failures on, the allocation follows the AVF's own estimate."""
+AVF_TRIAL = 20
+"""While the data point to p > p₀, the AVF runs this many episodes (or a tenth of VMC's) before it is judged."""
 
 
 def hedged_scale(plan: Any, confidence: float, share: float = NORMALIZER_SHARE) -> Scale:
@@ -221,8 +223,9 @@ def next_source(seq: HedgedSequence, certify_below: float, rows: np.ndarray | No
     precise one when the AVF is good), else the pooled p̂ (0 before any failure, so the run starts
     as VMC's). Below, VMC: no proposal's episode tells more about p < p₀ than a VMC episode.
     Above, the source whose bettors on "p > p₀" have grown their capital faster per episode so far
-    (:meth:`HedgedSequence.growth`), the AVF getting a first batch to show it; so a misleading AVF,
-    whose episodes rarely fail, is dropped after one batch. The choice only affects how soon the run
+    (:meth:`HedgedSequence.growth`), the AVF getting a fair trial first (:data:`AVF_TRIAL` episodes,
+    or a tenth of VMC's); so a misleading AVF, whose episodes rarely fail, costs at most about a
+    tenth of the episodes. The choice only affects how soon the run
     stops, never its validity.
     """
     rows = np.arange(len(seq.low)) if rows is None else np.asarray(rows)
@@ -234,7 +237,9 @@ def next_source(seq: HedgedSequence, certify_below: float, rows: np.ndarray | No
     if above.any():
         pick = rows[above]
         faster = seq.growth("avf", certify_below, pick) >= seq.growth("vmc", certify_below, pick)
-        source[above] = np.where((seq.episodes["avf"][pick] == 0) | faster, "avf", "vmc")
+        n_avf, n_vmc = seq.episodes["avf"][pick], seq.episodes["vmc"][pick]
+        trial = n_avf < np.maximum(AVF_TRIAL, n_vmc // 10)  # judged only after a fair trial
+        source[above] = np.where(trial | faster, "avf", "vmc")
     return source
 
 

@@ -1,0 +1,144 @@
+"""How wide the AVF estimator's headline interval is against the normal one, and what a narrower one would cover.
+
+On the final agents' pools (P_X := uniform over the pool, p exact), at the budgets of the coverage
+table (``results/coverage.json``: each estimator's episodes to a 3-approximation, and 4× that),
+``--trials`` (200) AVF estimates with the trial seeds of ``benchmarks/coverage.py`` (10_000 + t, so
+the headline column repeats that table's first trials). For each, three 95 % intervals of the same p̂:
+
+* ``headline``: the library's (Fay–Feuer gamma with "one more failure" of weight w*, w* up to
+  :data:`advgym.estimation.estimates.TAIL_FACTOR` × the heaviest failure seen, and the floor allowance);
+* ``fay-feuer``: the same gamma interval with Fay & Feuer's own step, the heaviest failure seen;
+* ``normal``: p̂ ± 1.96 se.
+
+Reported: each one's coverage (binomial s.d. ≤ 1.6 points at 200 trials), and over the trials with
+≥ 10 effective failures (ess_f = (Σ w_f)² / Σ w_f²) the headline's median width over the normal
+width and each interval's coverage there. A narrower headline is worth shipping only where it keeps
+≥ 95 % coverage on every agent.
+
+    python benchmarks/interval_width.py                    # the three final agents (≈ 20 min under load)
+    python benchmarks/interval_width.py --domain cartpole --trials 100
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from agents import RESULTS, get_domain
+from harness import AgentPool, fit_avf, load_agents
+
+from advgym.estimation.estimates import gamma_interval
+from advgym.estimation.estimators import AVFEstimator
+
+SEED = 10_000
+"""The trial seeds of benchmarks/coverage.py."""
+EFFECTIVE_FAILURES = 10
+
+
+def trial(agent: AgentPool, episodes: int, seed: int) -> dict[str, float]:
+    """One AVF estimate on the pool: its three intervals and its effective failures."""
+    assert agent.scores is not None
+    record = AVFEstimator(None).run(agent.pool.sample, agent.pool.evaluate, episodes=episodes, seed=seed,
+                                    score=agent.pool.scorer(agent.scores))  # fmt: skip
+    est, plan = record.estimate, record.plan
+    assert plan is not None and record.acceptance is not None
+    weights = plan.normalizer / record.acceptance
+    failing = weights[record.failure]
+    step = float(failing.max()) / episodes if failing.size else float(est.max_weight or 0.0) / episodes
+    ff_low, ff_high = gamma_interval(est.p, est.std_error**2, step, est.confidence)
+    return {"p_hat": est.p, "low": est.ci_low, "high": est.ci_high, "ff_low": ff_low, "ff_high": ff_high,
+            "n_low": est.p - 1.96 * est.std_error, "n_high": est.p + 1.96 * est.std_error,
+            "ess_f": est.failure_effective_sample_size}  # fmt: skip
+
+
+def cell(agent: AgentPool, budget: str, episodes: int, trials: int) -> dict[str, Any]:
+    r = {k: np.array(v) for k, v in _columns([trial(agent, episodes, SEED + t) for t in range(trials)]).items()}
+    p = agent.p
+    covered = {name: (r[f"{pre}low"] <= p) & (p <= r[f"{pre}high"])
+               for name, pre in (("headline", ""), ("fay_feuer", "ff_"), ("normal", "n_"))}  # fmt: skip
+    many = r["ess_f"] >= EFFECTIVE_FAILURES
+    width, normal = r["high"] - r["low"], r["n_high"] - r["n_low"]
+    row = {"domain": agent.domain, "agent": agent.name, "p": p, "budget": budget, "episodes": episodes,
+           "trials": trials, "many_failures": float(many.mean()),
+           "median_ci_high_over_p": float(np.median(r["high"] / p)),
+           "median_ff_high_over_p": float(np.median(r["ff_high"] / p)),
+           "median_p_hat_over_p": float(np.median(r["p_hat"] / p))}  # fmt: skip
+    for name, hit in covered.items():
+        row[f"{name}_coverage"] = float(hit.mean())
+        row[f"{name}_coverage_many"] = float(hit[many].mean()) if many.any() else None
+    row["median_width_over_normal_many"] = float(np.median(width[many] / normal[many])) if many.any() else None
+    return row
+
+
+def _columns(rows: list[dict[str, float]]) -> dict[str, list[float]]:
+    return {k: [row[k] for row in rows] for k in rows[0]}
+
+
+def markdown(rows: list[dict[str, Any]]) -> str:
+    def pct(v: float | None) -> str:
+        return "—" if v is None else f"{100 * v:.1f} %"
+
+    lines = [
+        f"## The AVF estimator's headline interval against narrower ones ({rows[0]['trials']} trials per row)", "",
+        "Coverage of p by three 95 % intervals of the same estimate (binomial s.d. ≤ 1.6 points): the headline, "
+        "Fay–Feuer's gamma interval with its own step (the heaviest failure seen), and the normal p̂ ± 1.96 se; "
+        "then, over the trials with ≥ 10 effective failures, the share of such trials, the headline's median width "
+        "over the normal width, and each interval's coverage there.", "",
+        "| domain | agent | p | T | median p̂/p | headline | Fay–Feuer | normal | ci_high/p (headline / F–F) "
+        "| ≥ 10 eff. failures | width / normal | headline | Fay–Feuer | normal |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]  # fmt: skip
+    for r in rows:
+        ratio = r["median_width_over_normal_many"]
+        lines.append(
+            f"| {r['domain']} | {r['agent']} | {r['p']:.2e} | {r['episodes']} ({r['budget']}) | "
+            f"{r['median_p_hat_over_p']:.2f} | {pct(r['headline_coverage'])} | {pct(r['fay_feuer_coverage'])} | "
+            f"{pct(r['normal_coverage'])} | {r['median_ci_high_over_p']:.2f} / {r['median_ff_high_over_p']:.2f} | "
+            f"{pct(r['many_failures'])} | {'—' if ratio is None else f'{ratio:.2f}'} | "
+            f"{pct(r['headline_coverage_many'])} | {pct(r['fay_feuer_coverage_many'])} | "
+            f"{pct(r['normal_coverage_many'])} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--domain", action="append", help="cartpole, highway or humanoid (default: all)")
+    parser.add_argument("--agent", action="append", help="agents (default: s0-final)")
+    parser.add_argument("--trials", type=int, default=200)
+    parser.add_argument("--out", default=str(RESULTS))
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    budgets = json.loads((Path(RESULTS) / "coverage.json").read_text())["rows"]
+    path = out / "interval_width.json"
+    rows: list[dict[str, Any]] = json.loads(path.read_text())["rows"] if path.is_file() else []
+    done = {(r["domain"], r["agent"], r["budget"]) for r in rows}
+    for name in args.domain or ["cartpole", "highway", "humanoid"]:
+        for agent in load_agents(get_domain(name)):
+            if agent.name not in (args.agent or ["s0-final"]):
+                continue
+            fit_avf(agent)
+            for b in budgets:
+                key = (agent.domain, agent.name, b["budget"])
+                if (b["domain"], b["agent"], b["estimator"]) != (agent.domain, agent.name, "avf") or key in done:
+                    continue
+                start = time.perf_counter()
+                rows.append(cell(agent, b["budget"], int(b["episodes"]), args.trials))
+                path.write_text(json.dumps({"seed": SEED, "rows": rows}, indent=2))  # resumable, cell by cell
+                print(f"[{name}/{agent.name}] T = {b['episodes']}: {time.perf_counter() - start:.0f} s", flush=True)
+    text = markdown(rows)
+    (out / "interval_width.md").write_text(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
