@@ -39,6 +39,12 @@ EXIT_CODES = {
     130: "interrupted (Ctrl-C): run the same command again to resume",
 }
 """What each exit code of ``advgym-evaluate`` means (also in its ``--help``)."""
+TRUST = (
+    "Trust: the SB3 .zip (--policy, and the run's checkpoints) and an rl-zoo3 run's vecnormalize.pkl are pickles, "
+    "and loading one runs code from the file: evaluate only files you trust. advgym's own files (datasets, AVFs, "
+    "episode logs, reports) are never unpickled."
+)
+"""The security note of both commands' ``--help``: every pickle advgym loads, by name."""
 WORKERS_LOST = 3
 """The exit code when the episodes' workers died or could not start (:class:`~advgym.engine.rollout.WorkerError`)."""
 CERTIFIED_ABOVE = 4
@@ -129,8 +135,8 @@ def evaluate_parser() -> argparse.ArgumentParser:
         description="Search for catastrophic failures of an SB3 policy and estimate its failure probability "
         "(Uesato et al., ICLR 2019). With a policy inside a training run directory written by "
         "advgym.AVFDataCallback, nothing else is needed.",
-        epilog="Every finished episode is appended to DIR/episodes.jsonl: after Ctrl-C or a crash, run the same "
-        "command again and it continues where it stopped, with the same final result. Exit codes: "
+        epilog=TRUST + " Every finished episode is appended to DIR/episodes.jsonl: after Ctrl-C or a crash, run the "
+        "same command again and it continues where it stopped, with the same final result. Exit codes: "
         + "; ".join(f"{code} {meaning}" for code, meaning in EXIT_CODES.items())
         + ".",
     )
@@ -214,6 +220,7 @@ def replay_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog=REPLAY,
         description="Re-run one episode from its initial condition and seed; exit 0 if it fails, 1 if it does not.",
+        epilog=TRUST,
     )
     p.add_argument("--policy", metavar="ZIP", help="SB3 .zip (default with --failures: the row's policy)")
     p.add_argument("--env", metavar="ID", help="env id (default: the row's, or the policy's run directory)")
@@ -282,6 +289,17 @@ def _logged_episodes(out: Path) -> int:
         return 0
 
 
+def _pickles(inputs: Any, mode: str) -> list[Path]:
+    """The pickles an evaluation loads: the policy's zip, the run's checkpoints (mode select), ``vecnormalize.pkl``."""
+    zoo = getattr(inputs, "zoo", None)
+    found = [Path(inputs.policy)]
+    if mode == "select" and inputs.run_dir is not None:
+        found.append(Path(inputs.run_dir) / "checkpoints" / "*.zip")
+    if zoo is not None and zoo.vecnormalize is not None:
+        found.append(Path(zoo.vecnormalize))
+    return found
+
+
 def _check_device(device: str) -> None:
     """Refuse a ``--device`` that torch cannot use here, in one line (before any work)."""
     import torch
@@ -332,6 +350,8 @@ def _evaluate(argv: list[str]) -> int:
     estimator = "" if args.estimator == "avf" else f", estimator {args.estimator}"
     print(f"{EVALUATE}: {inputs.policy} on {inputs.env_id}, mode {args.mode}{estimator}, seed {args.seed}; "
           f"output in {out}")  # fmt: skip
+    pickles = ", ".join(map(str, _pickles(inputs, args.mode)))
+    print(f"{EVALUATE}: loads the pickles {pickles} (they must be files you trust)")
     try:
         with output_lock(out):  # one writer per output directory, from the first episode to the report
             with warnings.catch_warnings():

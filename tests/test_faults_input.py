@@ -16,6 +16,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -23,7 +24,7 @@ import torch
 from stable_baselines3 import PPO
 
 from advgym import AVFDataCallback, AVFTrainer, FailureDataset, make_training_env
-from advgym.cli import main, replay_main
+from advgym.cli import _pickles, main, replay_main
 
 ENV_ID = "advgym/Synthetic-v0"
 SYNTHETIC = {"radius": 0.2, "width": 0.005, "action_scales": [1.0, 1.0]}  # one-step episodes, p ≈ 0.126
@@ -188,3 +189,19 @@ def test_a_shard_of_random_bytes_is_one_line_that_never_advises_unpickling(
     line = one_error_line(capsys, main(args))
     assert str(shard) in line and "corrupt or truncated shard" in line and "never unpickles" in line
     assert "allow_pickle" not in line and "unsafely" not in line
+
+
+# -- the pickles advgym loads, named -----------------------------------------------------------------
+def test_every_pickle_loaded_is_named_in_help_and_in_the_output(
+    run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    for program in (main, replay_main):
+        assert program(["--help"]) == 0
+        text = " ".join(capsys.readouterr().out.split())
+        assert "SB3 .zip" in text and "vecnormalize.pkl are pickles" in text and "only files you trust" in text
+    out = tmp_path / "out"
+    shutil.copytree(run / "out", out)  # its episode log answers every episode: only the messages are new
+    assert main(evaluate_args(run, out)) == 0
+    assert f"loads the pickles {run / 'model.zip'} (they must be files you trust)" in capsys.readouterr().out
+    zoo = SimpleNamespace(policy=run / "model.zip", run_dir=run, zoo=SimpleNamespace(vecnormalize=run / "v.pkl"))
+    assert _pickles(zoo, "select") == [run / "model.zip", run / "checkpoints" / "*.zip", run / "v.pkl"]
