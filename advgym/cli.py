@@ -143,9 +143,16 @@ def evaluate_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--policy", required=True, metavar="ZIP", help="SB3 .zip to evaluate (the algorithm is read from the file)"
     )
-    p.add_argument("--env", metavar="ID", help="env id (default: the run's dataset/meta.json)")
+    p.add_argument(
+        "--env",
+        metavar="ID",
+        help="the id the policy was trained on (highway-fast-v0, Hopper-v5, ...: evaluated on that env "
+        "itself) or an advgym domain id; 'module:id' imports the module first (default: the run's "
+        "dataset/meta.json)",
+    )
     p.add_argument("--env-config", type=_json_object, metavar="JSON",
-                   help="keyword arguments for gym.make (default: the run's recorded wrapper config)")  # fmt: skip
+                   help="keyword arguments the env was given in gym.make (highway-env: its config dict) (default: the "
+                   "run's recorded wrapper config)")  # fmt: skip
     p.add_argument("--data", metavar="DIR", help="training FailureDataset directory (default: <run>/dataset)")
     p.add_argument(
         "--avf", metavar="DIR", help="fitted AVF directory (default: fit one on the data, cached in <run>/avf-cache)"

@@ -23,7 +23,7 @@ from pathlib import Path
 import gymnasium as gym
 import highway_env  # noqa: F401  (registers highway-env's ids)
 import torch
-from _common import parse_config
+from _common import json_option, run
 from stable_baselines3 import DQN
 from stable_baselines3.common.callbacks import CheckpointCallback
 
@@ -41,9 +41,11 @@ class Config:
 
 def main(config: Config) -> Path:
     torch.set_num_threads(1)
+    env_config = json_option(config.env_config, "--env-config")
+    if not isinstance(env_config, dict):
+        raise ValueError(f"--env-config must be a JSON object (highway-env's config), got {config.env_config!r}")
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    env_config = json.loads(config.env_config)
     env = gym.make("highway-fast-v0", config=env_config) if env_config else gym.make("highway-fast-v0")
     env.reset(seed=config.seed)
     model = DQN(
@@ -63,7 +65,11 @@ def main(config: Config) -> Path:
         verbose=0,
     )
     checkpoints = CheckpointCallback(config.save_every, str(out / "checkpoints"), name_prefix="dqn")
-    model.learn(config.total_timesteps, callback=checkpoints)
+    try:
+        model.learn(config.total_timesteps, callback=checkpoints)
+    except KeyboardInterrupt:
+        print(f"interrupted at {model.num_timesteps} steps: the last checkpoint is in {out / 'checkpoints'}")
+        raise
     model.save(out / "model.zip")
     record = {**asdict(config), "env_id": "highway-fast-v0", "env_config": env_config, "steps": model.num_timesteps}
     (out / "train.json").write_text(json.dumps(record, indent=2) + "\n")
@@ -72,4 +78,4 @@ def main(config: Config) -> Path:
 
 
 if __name__ == "__main__":
-    main(parse_config(Config))
+    run(main, Config)

@@ -178,3 +178,13 @@ def test_evaluate_resolves_a_stock_id_and_records_its_config(tmp_path) -> None:
     assert domain_for("advgym/CartPole-v0") == ("advgym/CartPole-v0", None)
     env = make_env("Walker2d-v5")  # the Python API takes the stock id too
     assert env.spec is not None and env.spec.id == "advgym/StockLocomotion-v0"
+
+
+def test_highway_p_x_draw_is_the_stock_reset_of_its_seed() -> None:
+    """A P_X draw is the scene the stock env's reset(seed=s) builds, s drawn from the generator."""
+    wrapper = get_initial_condition_wrapper(make_domain("highway-fast-v0", vehicles_count=6))
+    stock = _stock("highway-fast-v0", {"vehicles_count": 6})
+    xs = wrapper.sample_initial_conditions(3, np.random.default_rng(9))
+    for x, seed in zip(xs, np.random.default_rng(9).integers(0, 2**63 - 1, size=3), strict=True):
+        stock.reset(seed=int(seed))
+        np.testing.assert_array_equal(x, wrapper.scene_of(stock))

@@ -85,8 +85,11 @@ def register_domain(env_id: str, entry_point: str | Callable[..., gym.Env], **kw
         target: str = entry_point
     elif callable(entry_point):
         target = f"{entry_point.__module__}:{entry_point.__qualname__}"
-        if "<" in target:
-            raise ValueError(f"entry_point {entry_point!r} is not importable by name; define it at module level")
+        if "<" in target or entry_point.__module__ == "__main__":
+            raise ValueError(
+                f"entry_point {entry_point!r} is not importable by name (worker processes import it); define it at "
+                "module level in a module the script imports, not in the script run as __main__"
+            )
     else:
         raise TypeError(f"entry_point must be 'module:callable' or a callable, got {type(entry_point).__name__}")
     WRAPPED_ENVS[env_id] = (CUSTOM_DOMAIN_ID, {"entry_point": target, **kwargs})

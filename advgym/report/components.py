@@ -33,6 +33,7 @@ import numpy as np
 from advgym.estimation.estimates import vmc_estimate
 from advgym.estimation.estimators import ProposalPlan
 from advgym.estimation.stratified import StagedPlan
+from advgym.wrappers.base import InitialConditionWrapper
 
 if TYPE_CHECKING:
     from advgym.evaluation.pipeline import Evaluation
@@ -45,7 +46,13 @@ _SHARE_STREAM = 71  # np.random.default_rng([seed, _SHARE_STREAM])
 
 
 def component_shares(wrapper: Any, seed: int = 0, n: int = SHARE_SAMPLES) -> dict[str, float]:
-    """Each component's share of P_X, from ``n`` draws of ``wrapper.sample_components``, largest first."""
+    """Each component's share of P_X, from ``n`` draws of ``wrapper.sample_components``, largest first.
+
+    A P_X that is not a mixture (the wrapper keeps the base ``sample_components``) is one component,
+    ``"P_X"``, of share 1, with no draws (a draw can cost an env reset, as on the stock highway envs).
+    """
+    if type(wrapper).sample_components is InitialConditionWrapper.sample_components:
+        return {"P_X": 1.0}
     _, kinds = wrapper.sample_components(n, np.random.default_rng([seed, _SHARE_STREAM]))
     names, counts = np.unique(np.asarray(kinds, dtype=str), return_counts=True)
     order = np.argsort(-counts, kind="stable")

@@ -1,0 +1,200 @@
+"""Policies trained on stock envs, evaluated as a user would, beside plain Monte Carlo on the stock env itself.
+
+For each case: ``advgym-evaluate`` as a user types it (timed, wall-clock under whatever load the
+machine has), and an independent plain Monte Carlo that runs the policy on ``gym.make(env_id,
+**env_config)`` itself — the stock env and its own reset, not advgym's domain — counting crashes
+(``info["crashed"]``) or, where the env has no such flag, terminations. Both are resumable: the
+evaluation through its own episode log, the Monte Carlo through a JSON-lines file of episodes.
+
+    python benchmarks/stock_envs.py mc --case highway-fast-dqn        # plain MC on highway-fast-v0
+    python benchmarks/stock_envs.py evaluate --case highway-fast-dqn  # advgym-evaluate, timed
+    python benchmarks/stock_envs.py record --case highway-fast-dqn    # the record again, from its report.json
+    python benchmarks/stock_envs.py table                             # benchmarks/results/stock_envs.md
+
+Monte Carlo stops at ``--episodes`` (default 1,000) or, with ``--min-failures k``, at the first
+50-episode boundary with at least k failures; the record says which. Its interval is
+Clopper–Pearson's at 95 % (computed as for a fixed number of episodes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from scipy import stats
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+CHUNK = 50
+
+
+@dataclass(frozen=True)
+class Case:
+    """One policy on its stock env, and the advgym-evaluate command a user types for it."""
+
+    policy: str
+    env: str
+    env_config: dict[str, Any] = field(default_factory=dict)
+    evaluate_args: tuple[str, ...] = ()
+    pythonpath: str = ""
+    """A folder to put on PYTHONPATH (the user's own env module), relative to the repository."""
+    mc_seed: int = 1000
+    """First episode seed of the Monte Carlo (the evaluation uses seed 0 and its own streams)."""
+
+
+CASES = {
+    "highway-fast-dqn": Case(
+        policy="examples/agents/highway_fast_dqn_s0/model.zip",
+        env="highway-fast-v0",
+        evaluate_args=("--mode", "estimate", "--continuation-episodes", "300", "--episodes", "300"),
+    ),
+    "drift-ppo": Case(
+        policy="examples/agents/drift_ppo_s0/model.zip",
+        env="drift_env:Drift-v0",
+        evaluate_args=("--mode", "estimate"),
+        pythonpath="examples/custom_env",
+    ),
+}
+
+
+def _env_for_mc(case: Case) -> gym.Env:
+    if case.pythonpath:
+        sys.path.insert(0, str(ROOT / case.pythonpath))
+    return gym.make(case.env, disable_env_checker=True, **case.env_config)
+
+
+def run_mc(name: str, episodes: int, min_failures: int | None) -> dict[str, Any]:
+    """Plain Monte Carlo of the case's policy on the stock env; resumable through ``stock_envs_<name>_mc.jsonl``."""
+    import highway_env  # noqa: F401  (registers highway-env's ids)
+
+    from advgym.engine.policies import load_policy
+
+    case = CASES[name]
+    log = RESULTS / f"stock_envs_{name}_mc.jsonl"
+    done = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
+    env, policy = _env_for_mc(case), load_policy(ROOT / case.policy)
+    start, stop = time.time(), "episodes"
+    with log.open("a") as out:
+        while len(done) < episodes:
+            if min_failures is not None and len(done) % CHUNK == 0 and sum(e["failure"] for e in done) >= min_failures:
+                stop = "failures"
+                break
+            seed = case.mc_seed + len(done)
+            obs, info = env.reset(seed=seed)
+            terminated = truncated = False
+            length = 0
+            while not (terminated or truncated):
+                obs, _, terminated, truncated, info = env.step(policy(obs))
+                length += 1
+            failure = bool(info["crashed"]) if "crashed" in info else bool(terminated)
+            done.append({"seed": seed, "failure": failure, "length": length})
+            out.write(json.dumps(done[-1]) + "\n")
+            out.flush()
+    n, k = len(done), sum(e["failure"] for e in done)
+    ci = stats.binomtest(k, n).proportion_ci(0.95, method="exact")
+    record = {
+        "case": name, "policy": case.policy, "env": case.env, "env_config": case.env_config,
+        "episodes": n, "failures": k, "p": k / n, "ci_low": ci.low, "ci_high": ci.high,
+        "stopped_by": stop if n < episodes else "episodes", "seeds": [case.mc_seed, case.mc_seed + n - 1],
+        "wall_time_s_this_run": time.time() - start,
+    }  # fmt: skip
+    (RESULTS / f"stock_envs_{name}_mc.json").write_text(json.dumps(record, indent=2) + "\n")
+    print(f"{name}: plain MC p = {k}/{n} = {k / n:.4g}, 95% CI [{ci.low:.3g}, {ci.high:.3g}] ({stop})")
+    return record
+
+
+def run_evaluate(name: str) -> dict[str, Any]:
+    """``advgym-evaluate`` on the case as a user types it, timed; reads its report.json."""
+    case = CASES[name]
+    out = ROOT / "runs" / f"stock_envs_{name}"
+    command = ["advgym-evaluate", "--policy", case.policy, "--env", case.env]
+    if case.env_config:
+        command += ["--env-config", json.dumps(case.env_config)]
+    command += [*case.evaluate_args, "--no-progress", "--out", str(out.relative_to(ROOT))]
+    env = dict(os.environ)
+    if case.pythonpath:
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (case.pythonpath, env.get("PYTHONPATH", "")) if p)
+    start = time.time()
+    subprocess.run(command, cwd=ROOT, env=env, check=True)
+    prefix = f"PYTHONPATH={case.pythonpath} " if case.pythonpath else ""
+    return record_evaluation(name, prefix + shlex.join(command[:-2]), time.time() - start)
+
+
+def record_evaluation(name: str, command: str, wall_time_s: float) -> dict[str, Any]:
+    """The evaluation's record from its report.json: the command, its wall-clock, the estimate and interval."""
+    report = json.loads((ROOT / "runs" / f"stock_envs_{name}" / "report.json").read_text())
+    estimate = next(iter(report["estimates"].values()))
+    record = {
+        "case": name, "command": command, "wall_time_s": wall_time_s,
+        "env": report["inputs"]["env_id"], "env_config": report["inputs"]["env_config"],
+        "p": estimate["p"], "ci_low": estimate["ci_low"], "ci_high": estimate["ci_high"],
+        "episodes": estimate["episodes"], "failures": estimate["failures"],
+        "continuation_episodes": (report.get("dataset") or {}).get("episodes"),
+        "timings_s": report["timings"],
+    }  # fmt: skip
+    (RESULTS / f"stock_envs_{name}_evaluate.json").write_text(json.dumps(record, indent=2) + "\n")
+    print(json.dumps(record, indent=2))
+    return record
+
+
+def table() -> str:
+    """The Markdown table of every case with both records."""
+    rows = [
+        "| case | command | wall-clock (under load) | advgym estimate [95 % CI] "
+        "| plain MC on the stock env [95 % CI] | covered |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name in CASES:
+        paths = [RESULTS / f"stock_envs_{name}_{kind}.json" for kind in ("evaluate", "mc")]
+        if not all(p.exists() for p in paths):
+            continue
+        ev, mc = (json.loads(p.read_text()) for p in paths)
+        covered = ev["ci_low"] <= mc["p"] <= ev["ci_high"]
+        stop = "≥ 30 failures" if mc["stopped_by"] == "failures" else f"{mc['episodes']:,} episodes"
+        rows.append(
+            f"| {name} | `{ev['command']}` | {ev['wall_time_s'] / 60:.1f} min | {ev['p']:.3g} "
+            f"[{ev['ci_low']:.3g}, {ev['ci_high']:.3g}] ({ev['episodes']} + {ev['continuation_episodes']} continuation "
+            "episodes) | "
+            f"{mc['failures']}/{mc['episodes']} = {mc['p']:.3g} [{mc['ci_low']:.3g}, {mc['ci_high']:.3g}] ({stop}) "
+            f"| {'yes' if covered else 'no'} |"
+        )
+    text = "\n".join(rows) + "\n"
+    (RESULTS / "stock_envs.md").write_text(text)
+    print(text)
+    return text
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("what", choices=("mc", "evaluate", "record", "table"))
+    parser.add_argument("--case", choices=tuple(CASES))
+    parser.add_argument("--episodes", type=int, default=1000, help="Monte Carlo episodes at most")
+    parser.add_argument("--min-failures", type=int, help="stop the Monte Carlo at a 50-episode boundary with this many")
+    args = parser.parse_args()
+    if args.what == "table":
+        table()
+        return
+    if args.case is None:
+        parser.error("--case is required for mc and evaluate")
+    if args.what == "record":  # rebuild the record from report.json, keeping the timed command
+        old = json.loads((RESULTS / f"stock_envs_{args.case}_evaluate.json").read_text())
+        record_evaluation(args.case, old["command"], old["wall_time_s"])
+    elif args.what == "mc":
+        np.seterr(all="ignore")
+        run_mc(args.case, args.episodes, args.min_failures)
+    else:
+        run_evaluate(args.case)
+
+
+if __name__ == "__main__":
+    main()
