@@ -1,4 +1,4 @@
-"""Risk estimation with the proposals of issue 14, part 2, on outcome pools: rows beside risk_estimation's.
+"""Risk estimation with AdaptiveAVFEstimator's designs on outcome pools: rows beside risk_estimation's.
 
 For each agent (default: every domain's final agent), the episodes each design of
 :class:`advgym.AdaptiveAVFEstimator` needs to a 3-approximation at 95 %, run on the pool as sampler,

@@ -142,10 +142,10 @@ RARE: dict[str, tuple[Agent, ...]] = {
     ),
     "humanoid": (
         *_component_agents("examples/agents/humanoid", "s0", max_benign=100_000),
-        # PPO 6M steps, seed 0, the committed recipe trained under the evaluation's own P_X (issue 15).
+        # PPO 6M steps, seed 0, the committed recipe trained under the evaluation's own P_X.
         *_component_agents("examples/agents/humanoid_evalpx_s0", "evalpx_s0", max_benign=100_000),
         # The same recipe, budget and seed with the AVF curriculum (α = 1 and 2) or 10 % hard shoves in
-        # training (issue 15); their hard pools show which shoves some agent survives (pool_overlap.py).
+        # training; their hard pools show which shoves some agent survives (pool_overlap.py).
         *_component_agents("examples/agents/humanoid_curriculum_s0", "curriculum_s0", max_benign=100_000),
         *_component_agents("examples/agents/humanoid_curriculum_a2_s0", "curriculum_a2_s0", max_benign=100_000),
         *_component_agents("examples/agents/humanoid_hard10_s0", "hard10_s0", max_benign=100_000),

@@ -1,7 +1,7 @@
 """p against training cost: the failure probability of every checkpoint of one or more training runs.
 
-Issue 15 asks, where an agent target is out of reach, for "the measured curve of p against training
-cost that says so". This measures it with plain Monte Carlo (:class:`advgym.VMCEstimator`, the same
+Where an agent's target is out of reach, the measured curve of p against training cost says so.
+This measures it with plain Monte Carlo (:class:`advgym.VMCEstimator`, the same
 x and episode seeds for every policy at one ``--seed``) under the domain's default P_X (or
 ``--env-config``), for each checkpoint in a run's ``checkpoints/index.json`` and its ``model.zip``:
 

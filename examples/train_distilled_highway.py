@@ -1,4 +1,4 @@
-"""Distil a privileged look-ahead shield into the highway agent with DAgger ("learning by cheating", issue 15).
+"""Distil a privileged look-ahead shield into the highway agent with DAgger ("learning by cheating").
 
 The expert sees what the agent cannot: it copies the highway-env simulator (which knows every
 driver's hidden IDM/MOBIL parameters) and looks ``horizon`` policy steps ahead. At each state it
