@@ -16,8 +16,9 @@ The peer methods move in the pool's :class:`advgym.estimation.peer_space.FiniteS
 rank; the kernel a k-nearest-neighbour Metropolis move). Episodes to a first failure of a peer: the
 mean over ``--trials`` runs (each run's budget ``--search-budget``; a run without a failure counts
 as that budget, so the mean is then a lower bound, marked ≥), with a bootstrap 95 % range over the
-runs. Episodes to a 3-approximation at 95 %: T walks a grid of ratio 1.5 upwards from 100 until
-P(p̂ ∉ (p/3, 3p)) < 5 % over ``--trials`` runs, two more points above; the answer is the smallest
+runs; CE searches with stages of 100 episodes, splitting with 100 particles. Episodes to a
+3-approximation at 95 %: T walks a grid of ratio 1.5 upwards from 100 until
+P(p̂ ∉ (p/3, 3p)) < 5 % over ``--trials`` runs at three points in a row (or the cap); the answer is the smallest
 T from which every larger evaluated T is below 5 %, with the 2.5-97.5 % range over 200 bootstrap
 resamples of each T's trials (``adaptive_estimation.bootstrap_range``). AMS has no budget knob: its
 grid is the particle count (×1.5 from 20) and its T is the mean episodes it used there.
@@ -193,8 +194,10 @@ def search_row(method: str, target: Target, trials: int, budget: int) -> dict[st
             record = SplittingEstimator(particles=100).run(target.space, target.evaluate_robustness, seed=s,
                                                            max_episodes=budget)  # fmt: skip
         else:
-            record = CrossEntropyEstimator().run(target.space, target.evaluate_robustness, episodes=budget, seed=s,
-                                                 score=target.score if method == "cem+avf" else None)  # fmt: skip
+            # Searching, the stages are small (100 episodes; the estimation default grows with the budget).
+            record = CrossEntropyEstimator(stage_size=100).run(
+                target.space, target.evaluate_robustness, episodes=budget, seed=s,
+                score=target.score if method == "cem+avf" else None)  # fmt: skip
         firsts.append(record.first_failure or min(budget, len(record.failure)))
     values = np.array(firsts, dtype=np.float64)
     rng = np.random.default_rng(0)

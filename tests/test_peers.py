@@ -174,3 +174,21 @@ def test_pools_with_and_without_robustness_load() -> None:
     new = OutcomePool.load(REPO / "benchmarks/pools/cartpole/s0-ckpt020k")
     assert new.robustness is not None and np.all(new.robustness[new.failure] <= 0.0)
     assert np.all(new.robustness[~new.failure] > 0.0)
+
+
+def test_splitting_record_keeps_what_ran() -> None:
+    """Each logged episode's (item, C, robustness) is what the evaluator answered for it, in order."""
+    x, c, r = synthetic_pool(2000)
+    asked: list[np.ndarray] = []
+    evaluate = lookup(c, r)
+
+    def recording(items: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+        asked.append(np.array(items, copy=True))
+        return evaluate(items, seeds)
+
+    record = SplittingEstimator(particles=40, moves=2).run(FiniteSpace(x), recording, seed=0)
+    items = np.concatenate(asked)
+    assert np.array_equal(record.items, items)
+    assert np.array_equal(record.failure, c[items]) and np.array_equal(record.robustness, r[items])
+    first = record.first_failure
+    assert first is None or (c[items[first - 1]] and not c[items[: first - 1]].any())

@@ -150,6 +150,7 @@ class SplittingEstimator:
             seeds = episode_seeds(seed, len(items), start=used)
             c, r = failures_and_robustness(evaluate(items, seeds))
             used += len(items)
+            # Copies: the population's arrays are updated in place below; the log keeps what ran.
             for key, value in (
                 ("items", items),
                 ("c", c),
@@ -157,7 +158,7 @@ class SplittingEstimator:
                 ("stage", np.full(len(c), level)),
                 ("seeds", seeds),
             ):
-                log[key].append(value)
+                log[key].append(np.array(value, copy=True))
             return c, level_values(c, r)
 
         states = space.sample_p(n, rng)
