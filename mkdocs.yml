@@ -79,6 +79,7 @@ nav:
       - Read the report: guide/report.md
       - An example report: guide/example-report/report.md
       - Choose an estimator: guide/estimators.md
+      - "Peer methods: cross-entropy and splitting": guide/peers.md
       - Harden an agent: guide/hardening.md
       - Write a domain: guide/domain.md
       - Run on Ray: guide/ray.md

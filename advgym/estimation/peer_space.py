@@ -237,7 +237,7 @@ class FiniteSpace:
         return log_q[np.asarray(states, dtype=np.int64)] + np.log(self.size)
 
     def propose(self, states: np.ndarray, rng: np.random.Generator, step: float) -> tuple[np.ndarray, np.ndarray]:
-        """One of each item's k nearest at random (k = ``step`` · neighbours, ≥ 2); log correction 0 if mutual, else -inf."""
+        """One of each item's k nearest at random (k = ``step`` · neighbours, ≥ 2); log correction 0 if mutual."""
         k = int(np.clip(round(float(step) * self.neighbours), 2, self.neighbours))
         i = np.asarray(states, dtype=np.int64)
         j = self.graph[i, rng.integers(k, size=len(i))].astype(np.int64)
