@@ -156,17 +156,25 @@ def table() -> str:
     ]
     for name in CASES:
         paths = [RESULTS / f"stock_envs_{name}_{kind}.json" for kind in ("evaluate", "mc")]
-        if not all(p.exists() for p in paths):
+        if not paths[1].exists():
             continue
-        ev, mc = (json.loads(p.read_text()) for p in paths)
-        covered = ev["ci_low"] <= mc["p"] <= ev["ci_high"]
+        mc = json.loads(paths[1].read_text())
         stop = "≥ 30 failures" if mc["stopped_by"] == "failures" else f"{mc['episodes']:,} episodes"
+        mc_text = (
+            f"{mc['failures']}/{mc['episodes']} = {mc['p']:.3g} [{mc['ci_low']:.3g}, {mc['ci_high']:.3g}] ({stop})"
+        )
+        if not paths[0].exists():
+            case = CASES[name]
+            rows.append(f"| {name} | `advgym-evaluate --policy {case.policy} --env {case.env} "
+                        f"{shlex.join(case.evaluate_args)}` | not completed | — | {mc_text} | — |")  # fmt: skip
+            continue
+        ev = json.loads(paths[0].read_text())
+        covered = ev["ci_low"] <= mc["p"] <= ev["ci_high"]
         rows.append(
             f"| {name} | `{ev['command']}` | {ev['wall_time_s'] / 60:.1f} min | {ev['p']:.3g} "
             f"[{ev['ci_low']:.3g}, {ev['ci_high']:.3g}] ({ev['episodes']} + {ev['continuation_episodes']} continuation "
             "episodes) | "
-            f"{mc['failures']}/{mc['episodes']} = {mc['p']:.3g} [{mc['ci_low']:.3g}, {mc['ci_high']:.3g}] ({stop}) "
-            f"| {'yes' if covered else 'no'} |"
+            f"{mc_text} | {'yes' if covered else 'no'} |"
         )
     text = "\n".join(rows) + "\n"
     (RESULTS / "stock_envs.md").write_text(text)

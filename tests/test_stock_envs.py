@@ -188,3 +188,20 @@ def test_highway_p_x_draw_is_the_stock_reset_of_its_seed() -> None:
     for x, seed in zip(xs, np.random.default_rng(9).integers(0, 2**63 - 1, size=3), strict=True):
         stock.reset(seed=int(seed))
         np.testing.assert_array_equal(x, wrapper.scene_of(stock))
+
+
+def test_highway_tailgater_component_is_off_by_default_and_tails_the_ego() -> None:
+    default = get_initial_condition_wrapper(make_domain("highway-fast-v0", vehicles_count=6))
+    assert set(default.sample_components(5, np.random.default_rng(0))[1]) == {"stock"}
+    env = make_domain("highway-fast-v0", vehicles_count=6, tailgater_fraction=1.0)
+    wrapper = get_initial_condition_wrapper(env)
+    xs, kinds = wrapper.sample_components(4, np.random.default_rng(1))
+    assert set(kinds) == {"tailgater"} and set(wrapper.component_of(xs)) == {"tailgater"}
+    assert set(wrapper.component_of(default.sample_initial_conditions(20, np.random.default_rng(2)))) == {"stock"}
+    assert wrapper.component_shares() == {"stock": 0.0, "tailgater": 1.0}
+    env.reset(seed=0, options={"initial_condition": xs[0]})
+    road = env.unwrapped.road
+    ego, car1 = env.unwrapped.vehicle, road.vehicles[1]
+    gap = ego.lane.local_coordinates(ego.position)[0] - ego.lane.local_coordinates(car1.position)[0]
+    assert car1.lane_index == ego.lane_index and 9.0 <= gap <= 18.0 and car1.speed > ego.speed
+    assert car1.TIME_WANTED < 0.5 + 1e-12 and car1.POLITENESS == 0.0

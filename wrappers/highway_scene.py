@@ -70,6 +70,7 @@ class SceneCodec:
 
     def __init__(self, env: Any, slots: int) -> None:
         network = env.road.network
+        self._network = network
         self.lanes: list[tuple[str, str, int]] = list(network.lanes_dict())
         """Every lane of the road network, in the network's order: ``*:lane`` indexes this list."""
         edges = list(dict.fromkeys((f, t, None) for f, t, _ in self.lanes))
@@ -157,6 +158,40 @@ class SceneCodec:
             raise RuntimeError(f"a route of {len(route)} roads is longer than x's {self.route_length}")
         codes = [float(self.route_items.index(tuple(item))) for item in route]
         return codes + [-1.0] * (self.route_length - len(codes))
+
+    # -- a hard component ------------------------------------------------------------------------
+    def _car1(self, name: str) -> int:
+        return self.names.index(f"car1:{name}")
+
+    def with_tailgater(self, x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Scene x with car1 replaced by a tailgater behind the ego, in its lane (see StockHighwayScenario)."""
+        if self.slots < 1:
+            raise ValueError("a tailgater needs room for one other vehicle in x")
+        x = x.copy()
+        ego = {f: x[self.names.index(f"ego:{f}")] for f in ("lane", "x", "y", "speed")}
+        lane_index = self.lanes[_index(ego["lane"])]
+        lane = self._network.get_lane(lane_index)
+        s = lane.local_coordinates(np.array([ego["x"], ego["y"]]))[0] - rng.uniform(9.0, 18.0)
+        speed = float(np.clip(ego["speed"] + rng.uniform(3.0, 8.0), Vehicle.MIN_SPEED, Vehicle.MAX_SPEED))
+        xy = lane.position(s, 0.0)
+        values = {"present": 1.0, "lane": ego["lane"], "target_lane": ego["lane"], "x": xy[0], "y": xy[1],
+                  "heading": lane.heading_at(s), "speed": speed, "target_speed": speed, "crashed": 0.0,
+                  "enable_lane_change": 1.0, "timer": 0.0, "is_yielding": 0.0, "yield_timer": 0.0,
+                  "politeness": 0.0, "time_wanted": rng.uniform(0.2, 0.5),
+                  "lane_change_max_braking_imposed": rng.uniform(5.0, 9.0)}  # fmt: skip
+        if x[self._car1("present")] < 0.5:  # an empty scene: the other fields as IDM's defaults
+            for b in BEHAVIOUR:
+                x[self._car1(b.lower())] = float(getattr(IDMVehicle, b))
+            x[self._car1("check_collisions")] = 1.0
+        for name, value in values.items():
+            x[self._car1(name)] = float(value)
+        for i in range(self.route_length):
+            x[self._car1(f"route{i}")] = -1.0
+        return x
+
+    def tailgating(self, x: np.ndarray) -> np.ndarray:
+        """Whether car1 of each scene is a tailgater: present with an IDM time gap below 1 s."""
+        return (x[:, self._car1("present")] > 0.5) & (x[:, self._car1("time_wanted")] < 1.0)
 
     # -- building a scene -----------------------------------------------------------------------
     def build(self, env: Any, x: np.ndarray, other_class: type[IDMVehicle]) -> None:

@@ -108,6 +108,10 @@ class StockLocomotionScenario(InitialConditionWrapper):
             qvel = scale * rng.uniform(-1.0, 1.0, size=(n, self._nv))
         return np.concatenate([qpos, qvel], axis=1), np.where(push, "push", "reset_noise").astype(object)
 
+    def component_shares(self) -> dict[str, float]:
+        """Each component's share of P_X, exactly (reports use it instead of counting draws)."""
+        return {"reset_noise": 1.0 - self.push_fraction, "push": self.push_fraction}
+
     def component_of(self, initial_conditions: np.ndarray) -> np.ndarray:
         """The component of higher posterior probability at each x (Bayes' rule with the two densities)."""
         x = np.atleast_2d(np.asarray(initial_conditions, dtype=np.float64))

@@ -24,7 +24,7 @@ from typing import Any
 import gymnasium as gym
 import highway_env  # noqa: F401  (registers highway-env's ids)
 import numpy as np
-from advgym.wrappers.base import InitialConditionWrapper
+from advgym.wrappers.base import InitialConditionWrapper, check_fraction
 from advgym.wrappers.highway_scene import SceneCodec
 from advgym.wrappers.registry import STOCK_HIGHWAY_IDS
 from gymnasium.envs.registration import load_env_creator
@@ -100,7 +100,10 @@ class StockHighwayScenario(InitialConditionWrapper):
 
     P_X is the env's own reset distribution: a draw runs the env's reset (a second instance of the
     same class and config, seeded from the generator P_X is given) and reads its scene. So an
-    evaluation under P_X measures the env the policy was trained on.
+    evaluation under P_X measures the env the policy was trained on. ``tailgater_fraction`` (default
+    0, off) mixes in a hard component: a stock scene whose car1 becomes a tailgater, 9–18 m behind
+    the ego in its lane, 3–8 m/s faster, keeping a 0.2–0.5 s time gap, impolite (politeness 0) and
+    willing to impose 5–9 m/s² of braking when it changes lanes.
 
     Failure C: the ego collides (``info["crashed"]``), or leaves the road where the config's
     ``offroad_terminal`` makes that end the episode. The env's other terminations (merge: the ramp is
@@ -117,8 +120,10 @@ class StockHighwayScenario(InitialConditionWrapper):
         env_id: str = "highway-fast-v0",
         config: dict[str, Any] | None = None,
         render_mode: str | None = None,
+        tailgater_fraction: float = 0.0,
         **config_entries: Any,
     ) -> None:
+        check_fraction("tailgater_fraction", tailgater_fraction)
         if env_id not in STOCK_HIGHWAY_IDS:
             raise ValueError(
                 f"env_id {env_id!r} is not a highway-env id this domain takes; use one of {STOCK_HIGHWAY_IDS}"
@@ -136,6 +141,7 @@ class StockHighwayScenario(InitialConditionWrapper):
             )
         merged = {**(config or {}), **config_entries}
         self.env_id, self.highway_config = env_id, merged
+        self.tailgater_fraction = float(tailgater_fraction)
         scene_spec = dataclasses.replace(spec, entry_point=_scene_class(base), disable_env_checker=True)  # type: ignore[arg-type]
         super().__init__(gym.make(scene_spec, config=dict(merged), render_mode=render_mode))
         self._sampler = gym.make(scene_spec, config=dict(merged))
@@ -149,9 +155,35 @@ class StockHighwayScenario(InitialConditionWrapper):
         self.initial_condition_space = self.codec.space
 
     def config(self) -> dict[str, Any]:
-        return {"env_id": self.env_id, "config": dict(self.highway_config)}
+        config: dict[str, Any] = {"env_id": self.env_id, "config": dict(self.highway_config)}
+        if self.tailgater_fraction > 0:
+            config["tailgater_fraction"] = self.tailgater_fraction
+        return config
 
     def sample_initial_conditions(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        return self.sample_components(n, rng)[0]
+
+    def sample_components(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Draw x and its component: ``"stock"`` (the env's own reset) or ``"tailgater"`` (``tailgater_fraction``)."""
+        xs = self.stock_scenes(n, rng)
+        kinds = np.full(n, "stock", dtype=object)
+        if self.tailgater_fraction > 0:  # no draw otherwise: P_X is then exactly the stock stream
+            for i in np.flatnonzero(rng.random(n) < self.tailgater_fraction):
+                xs[i] = self.codec.with_tailgater(xs[i], rng)
+                kinds[i] = "tailgater"
+        return xs, kinds
+
+    def component_shares(self) -> dict[str, float]:
+        """Each component's share of P_X, exactly (reports use it instead of counting draws)."""
+        return {"stock": 1.0 - self.tailgater_fraction, "tailgater": self.tailgater_fraction}
+
+    def component_of(self, initial_conditions: np.ndarray) -> np.ndarray:
+        """``"tailgater"`` where car1 is the tailgater (its IDM time gap is below 1 s, which no stock car has)."""
+        x = np.atleast_2d(np.asarray(initial_conditions, dtype=np.float64))
+        tailgating = self.codec.tailgating(x) if self.tailgater_fraction > 0 else np.zeros(len(x), dtype=bool)
+        return np.where(tailgating, "tailgater", "stock").astype(object)
+
+    def stock_scenes(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """Draw n scenes as the env's own reset does: a second instance's ``reset(seed=s)``, s drawn from ``rng``.
 
         The draw runs what that reset runs up to the scene (seed the generator, ``_reset``), not the

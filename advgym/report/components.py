@@ -49,10 +49,15 @@ def component_shares(wrapper: Any, seed: int = 0, n: int = SHARE_SAMPLES) -> dic
     """Each component's share of P_X, from ``n`` draws of ``wrapper.sample_components``, largest first.
 
     A P_X that is not a mixture (the wrapper keeps the base ``sample_components``) is one component,
-    ``"P_X"``, of share 1, with no draws (a draw can cost an env reset, as on the stock highway envs).
+    ``"P_X"``, of share 1, and a wrapper with a ``component_shares()`` method gives its mixture
+    weights exactly: no draws then (a draw can cost an env reset, as on the stock highway envs).
     """
     if type(wrapper).sample_components is InitialConditionWrapper.sample_components:
         return {"P_X": 1.0}
+    exact = getattr(wrapper, "component_shares", None)
+    if callable(exact):  # a wrapper that knows its mixture weights (the stock-env domains)
+        shares = {str(k): float(v) for k, v in exact().items() if v > 0}
+        return dict(sorted(shares.items(), key=lambda kv: -kv[1]))
     _, kinds = wrapper.sample_components(n, np.random.default_rng([seed, _SHARE_STREAM]))
     names, counts = np.unique(np.asarray(kinds, dtype=str), return_counts=True)
     order = np.argsort(-counts, kind="stable")
