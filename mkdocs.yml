@@ -76,12 +76,14 @@ nav:
       - guide/index.md
       - Evaluate your own agent: guide/own-agent.md
       - A policy trained elsewhere: guide/elsewhere.md
+      - Stock envs and your own: guide/stock-envs.md
+      - Your own env: guide/your-own-env.md
       - Read the report: guide/report.md
       - An example report: guide/example-report/report.md
       - Choose an estimator: guide/estimators.md
       - "Peer methods: cross-entropy and splitting": guide/peers.md
       - Harden an agent: guide/hardening.md
-      - Write a domain: guide/domain.md
+      - "The domain contract": guide/domain.md
       - Run on Ray: guide/ray.md
   - Command line: cli.md
   - Domains and agents: domains.md
