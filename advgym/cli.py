@@ -17,8 +17,10 @@ on from the log); 130 interrupted.
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import os
+import re
 import sys
 import warnings
 from pathlib import Path
@@ -307,6 +309,24 @@ def _pickles(inputs: Any, mode: str) -> list[Path]:
     return found
 
 
+_FLAG_NAMES = re.compile(
+    r"\b(precision|certify_below|continuation_episodes|compare_vmc)\b|\b(mode|estimator) (?=[a-z])"
+)
+
+
+def _settings(cls: Any, **kwargs: Any) -> Any:
+    """``EvaluationSettings(**kwargs)``, its errors in flags: ``certify_below`` is ``--certify-below`` here."""
+    try:
+        return cls(**kwargs)
+    except ValueError as e:
+
+        def flag(m: re.Match[str]) -> str:
+            return "--" + (m.group(1) or m.group(2)).replace("_", "-") + ("" if m.group(1) else " ")
+
+        text = _FLAG_NAMES.sub(flag, str(e))
+        raise UsageError(text) from None
+
+
 def _check_device(device: str) -> None:
     """Refuse a ``--device`` that torch cannot use here, in one line (before any work)."""
     import torch
@@ -363,7 +383,7 @@ def _evaluate(argv: list[str]) -> int:
         with output_lock(out):  # one writer per output directory, from the first episode to the report
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", UserWarning)  # SB3/Gymnasium chatter about spaces and seeding
-                settings = EvaluationSettings(
+                settings = _settings(EvaluationSettings,
                     mode=args.mode, episodes=args.episodes, alpha=args.alpha, estimator=args.estimator,
                     arch=args.arch, workers=args.workers, seed=args.seed, deterministic=args.deterministic,
                     compare_vmc=args.compare_vmc,
@@ -380,6 +400,13 @@ def _evaluate(argv: list[str]) -> int:
             file=sys.stderr,
         )
         return 130
+    except OSError as e:
+        if e.errno != errno.ENOSPC:
+            raise
+        done = _logged_episodes(out)
+        where = e.filename or f"into {out}"
+        raise OSError(f"no space left on device writing {where}; free some space and run the same command again: "
+                      f"it resumes from the {done} episodes in {out / EPISODE_LOG}") from None  # fmt: skip
     except WorkerError as e:  # not the input's fault, and nothing finished is lost: one line and how to go on
         done = _logged_episodes(out)
         saved = f"the {done} finished episodes are saved in {out / EPISODE_LOG}" if done else "no episode had finished"

@@ -117,10 +117,10 @@ def test_what_the_adaptive_estimator_cannot_do_is_one_line_exit_2(
 ) -> None:
     out = tmp_path / "bad"
     for more, env_config, message in [
-        (["--precision", "3"], NEAR, "estimator adaptive is a fixed-budget design"),
-        (["--certify-below", "0.1"], NEAR, "estimator adaptive is a fixed-budget design"),
-        (["--mode", "search"], NEAR, "estimator adaptive runs the risk estimation; use mode estimate or both"),
-        (["--mode", "select"], NEAR, "use mode estimate or both, not select"),
+        (["--precision", "3"], NEAR, "--estimator adaptive is a fixed-budget design"),
+        (["--certify-below", "0.1"], NEAR, "--estimator adaptive is a fixed-budget design"),
+        (["--mode", "search"], NEAR, "--estimator adaptive runs the risk estimation; use --mode estimate or both"),
+        (["--mode", "select"], NEAR, "use --mode estimate or both, not select"),
         ([], SYNTHETIC, "stratifies by the components of P_X"),  # Synthetic-v0 without near: one component
         (["--estimator", "nope"], NEAR, "invalid choice: 'nope'"),
     ]:  # fmt: skip

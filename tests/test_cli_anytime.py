@@ -79,7 +79,7 @@ def test_bad_targets_are_one_line_exit_2(run: Path, tmp_path: Path, capsys: pyte
     for bad, message in [(["--precision", "1"], "must be a factor above 1"),
                          (["--certify-below", "1.5"], "must be a probability in (0, 1)"),
                          (["--precision", "2", "--certify-below", "0.1"], "not allowed with argument"),
-                         (["--precision", "2", "--mode", "search"], "use mode estimate or both")]:  # fmt: skip
+                         (["--precision", "2", "--mode", "search"], "use --mode estimate or both")]:  # fmt: skip
         code = main(["--policy", str(run / "model.zip"), "--avf", str(run / "avf"), "--no-progress", *bad, *out])
         err = capsys.readouterr().err.strip().splitlines()
         assert code == 2 and len(err) == 1 and message in err[0], (bad, err)

@@ -205,3 +205,53 @@ def test_every_pickle_loaded_is_named_in_help_and_in_the_output(
     assert f"loads the pickles {run / 'model.zip'} (they must be files you trust)" in capsys.readouterr().out
     zoo = SimpleNamespace(policy=run / "model.zip", run_dir=run, zoo=SimpleNamespace(vecnormalize=run / "v.pkl"))
     assert _pickles(zoo, "select") == [run / "model.zip", run / "checkpoints" / "*.zip", run / "v.pkl"]
+
+
+# -- a full disk -----------------------------------------------------------------------------------
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="no /dev/full here to write a full disk to")
+def test_a_full_disk_while_the_report_is_written_is_one_line_and_leaves_no_partial_file(
+    run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "out"
+    shutil.copytree(run / "out", out)  # its episode log: the rerun runs no episode, only writes the report
+    for name in ("report.json", "report.html"):
+        (out / name).unlink()
+    (out / "report.html.tmp").symlink_to("/dev/full")  # writes there fail as on a full disk: ENOSPC
+    line = one_error_line(capsys, main(evaluate_args(run, out)))
+    assert f"no space left on device writing into {out}" in line and "run the same command again" in line
+    assert f"episodes in {out / 'episodes.jsonl'}" in line
+    assert not os.path.lexists(out / "report.html.tmp") and not (out / "report.html").exists()
+    assert not (out / "report.json").exists()  # it would list a report.html that is not there
+    assert main(evaluate_args(run, out)) == 0 and (out / "report.html").is_file()
+
+
+# -- messages that speak in flags, and say what to do ------------------------------------------------
+def test_settings_errors_name_the_flags_and_adaptive_names_its_minimum_before_any_work(
+    run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "out"
+    line = one_error_line(capsys, main(evaluate_args(run, out, "--precision", "2")))
+    assert "--precision and --certify-below stop the risk estimation; use --mode estimate" in line
+    line = one_error_line(capsys, main([*evaluate_args(run, out), "--continuation-episodes", "1"]))
+    assert "--continuation-episodes must be an integer >= 2, got 1" in line
+    cartpole = Path(__file__).resolve().parents[1] / "examples" / "agents" / "cartpole" / "model.zip"
+    for episodes in ("1", "5"):
+        args = ["--policy", str(cartpole), "--estimator", "adaptive", "--mode", "estimate", "--episodes", episodes,
+                "--out", str(out)]  # fmt: skip
+        line = one_error_line(capsys, main(args))
+        assert "--estimator adaptive needs --episodes >= 6 on advgym/CartPole-v0" in line
+        assert "P_X's 2 components (hard, nominal)" in line and f"got {episodes}" in line
+    assert not out.exists()  # refused before the AVF was loaded or fitted: nothing left behind
+
+
+def test_a_corrupt_avf_cache_entry_says_to_delete_it(run: Path, tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy, ignore=shutil.ignore_patterns("out", "avf"))
+    args = ["--policy", str(copy / "model.zip"), "--mode", "search", "--episodes", "5", "--workers", "1",
+            "--no-video", "--no-progress"]  # fmt: skip
+    assert main([*args, "--out", str(tmp_path / "first")]) == 0  # fits the AVF into the run's cache
+    entry = next((copy / "avf-cache").iterdir())
+    (entry / "avf.json").write_text("{not json")
+    line = one_error_line(capsys, main([*args, "--out", str(tmp_path / "second")]))
+    assert f"the cached AVF {entry} cannot be read" in line and "delete that directory and run again" in line

@@ -97,7 +97,7 @@ def test_allocate_sums_and_keeps_every_minimum():
     n = allocate(100, np.array([0.0, 1.0, 3.0]), 0.05)
     assert n.sum() == 100 and n.min() >= 5 and n.tolist() == [5, 26, 69]  # 5 each, then 85 split 1 : 3
     assert allocate(3, np.array([1.0, 0.0, 0.0]), 0.5).tolist() == [1, 1, 1]
-    with pytest.raises(ValueError, match="cannot cover 3 components"):
+    with pytest.raises(ValueError, match="cannot give each of 3 components one"):
         allocate(2, np.ones(3), 0.0)
 
 

@@ -89,7 +89,11 @@ def load_or_fit_avf(
     root = Path(cache_root) if cache_root is not None else default_cache_root(data_dir)
     path = root / key
     if (path / "avf.json").is_file():
-        return NeuralAVF.load(path, device=device), _info("cache", path, key, 0.0)
+        try:
+            return NeuralAVF.load(path, device=device), _info("cache", path, key, 0.0)
+        except (ValueError, OSError) as e:
+            raise ValueError(f"the cached AVF {path} cannot be read ({e}); delete that directory and run again "
+                             "(the AVF is fitted anew)") from None  # fmt: skip
     start = time.perf_counter()
     avf = trainer.fit(dataset)
     fit_time = time.perf_counter() - start

@@ -192,7 +192,7 @@ def allocate(episodes: int, weights: np.ndarray, min_share: float) -> np.ndarray
     if least * k > episodes:
         least = 1
     if k > episodes:
-        raise ValueError(f"{episodes} episodes cannot cover {k} components; use episodes >= {k} per stage")
+        raise ValueError(f"{episodes} episodes cannot give each of {k} components one; use at least {k} per stage")
     rest = episodes - least * k
     share = w / w.sum() if w.sum() > 0 else np.full(k, 1.0 / k)
     exact = rest * share

@@ -219,6 +219,18 @@ class AdaptiveAVFEstimator:
                      f"estimated second moment once it has seen {self.alpha_min_failures} failures")  # fmt: skip
         return f"{split}, {staged}; {alpha}"
 
+    def component_names(self, sample_components: ComponentSampler, seed: int = 0) -> list[str]:
+        """The components of P_X that :meth:`run`'s pilot draws meet (with the same ``seed``): the strata."""
+        _, labels = sample_components(self.pilot_samples, np.random.default_rng([seed, _PILOT_STREAM]))
+        return sorted({str(c) for c in np.asarray(labels).tolist()})
+
+    def minimum_episodes(self, components: int) -> int:
+        """The smallest budget T whose every stage has at least one episode per component."""
+        episodes = max(1, components)
+        while int(self.stage_sizes(episodes).min()) < components:
+            episodes += 1
+        return episodes
+
     def stage_sizes(self, episodes: int) -> np.ndarray:
         """n_k for each stage, fixed by T alone (so λ_k = n_k / T is fixed before any episode)."""
         if self.stages == 1:

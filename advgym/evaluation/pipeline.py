@@ -321,6 +321,16 @@ def _evaluate(inputs: EvaluationInputs, out: Path, settings: EvaluationSettings,
             f"--estimator adaptive stratifies by the components of P_X (the wrapper's sample_components), and "
             f"{inputs.env_id} with {inputs.env_config} names none; use --estimator avf"
         )
+    if settings.estimator == "adaptive":  # refused before any fitting: every stage needs an episode per component
+        design = AdaptiveAVFEstimator(None)
+        strata = design.component_names(wrapper.sample_components, settings.seed)
+        least = design.minimum_episodes(len(strata))
+        if episodes < least:
+            raise ValueError(
+                f"--estimator adaptive needs --episodes >= {least} on {inputs.env_id}: each of its {design.stages} "
+                f"stages runs at least one episode in each of P_X's {len(strata)} components ({', '.join(strata)}); "
+                f"got {episodes}"
+            )
     # What the episodes depend on about the policy: its file, and rl-zoo3's observation statistics.
     identity = file_sha256(inputs.policy)
     if vecnormalize is not None:

@@ -360,18 +360,27 @@ def write_report(result: Evaluation, command: str = "", plots: bool = True, vide
         report["videos"] = render_failure_videos(result, report, failure_rows(result))
         report["timings"] = {**report["timings"], "video_s": report["videos"]["render_s"]}
         report["files"]["videos"] = [v["file"] for v in report["videos"]["videos"] if v["file"]]
-    tmp = out / "report.json.tmp"
-    tmp.write_text(json.dumps(report, indent=2, default=_json_default) + "\n")
-    tmp.replace(out / "report.json")
     text = markdown(result, command, n_failures, plot_files)
     if videos:
         from advgym.report.video import markdown_section
 
         text += "\n".join(markdown_section(report["videos"])) + "\n"
-    (out / "report.md").write_text(text)
+    _write_atomically(out / "report.md", text)
     images = [*report["files"]["plots"], *report["files"].get("videos", [])]
     write_html_report(out, text, files=images)
+    # Last: report.json lists report.md and report.html, which exist by now (a full disk stops before it).
+    _write_atomically(out / "report.json", json.dumps(report, indent=2, default=_json_default) + "\n")
     return report
+
+
+def _write_atomically(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file, removed if the write fails (a full disk, say)."""
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _json_default(obj: Any) -> Any:
