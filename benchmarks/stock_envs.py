@@ -9,6 +9,7 @@ evaluation through its own episode log, the Monte Carlo through a JSON-lines fil
     python benchmarks/stock_envs.py mc --case highway-fast-dqn        # plain MC on highway-fast-v0
     python benchmarks/stock_envs.py evaluate --case highway-fast-dqn  # advgym-evaluate, timed
     python benchmarks/stock_envs.py record --case highway-fast-dqn    # the record again, from its report.json
+    python benchmarks/stock_envs.py draws --case highway-fast-dqn     # ms per P_X draw (an env reset each)
     python benchmarks/stock_envs.py table                             # benchmarks/results/stock_envs.md
 
 Monte Carlo stops at ``--episodes`` (default 1,000) or, with ``--min-failures k``, at the first
@@ -56,7 +57,7 @@ CASES = {
     "highway-fast-dqn": Case(
         policy="examples/agents/highway_fast_dqn_s0/model.zip",
         env="highway-fast-v0",
-        evaluate_args=("--mode", "estimate", "--continuation-episodes", "300", "--episodes", "300"),
+        evaluate_args=("--mode", "estimate", "--continuation-episodes", "50", "--episodes", "50"),
     ),
     "drift-ppo": Case(
         policy="examples/agents/drift_ppo_s0/model.zip",
@@ -147,6 +148,25 @@ def record_evaluation(name: str, command: str, wall_time_s: float) -> dict[str, 
     return record
 
 
+def time_draws(name: str, n: int = 200) -> dict[str, Any]:
+    """Wall-clock of P_X draws on the case's domain (one env reset each on the stock highway envs)."""
+    from advgym.wrappers import domain_for
+
+    from advgym.engine.envs import get_initial_condition_wrapper
+
+    case = CASES[name]
+    if case.pythonpath:
+        sys.path.insert(0, str(ROOT / case.pythonpath))
+    domain, kwargs = domain_for(case.env, case.env_config)
+    wrapper = get_initial_condition_wrapper(gym.make(domain, **(kwargs or {})))
+    start = time.time()
+    wrapper.sample_initial_conditions(n, np.random.default_rng(0))
+    record = {"case": name, "draws": n, "ms_per_draw": 1000 * (time.time() - start) / n}
+    (RESULTS / f"stock_envs_{name}_draws.json").write_text(json.dumps(record, indent=2) + "\n")
+    print(record)
+    return record
+
+
 def table() -> str:
     """The Markdown table of every case with both records."""
     rows = [
@@ -184,7 +204,7 @@ def table() -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("what", choices=("mc", "evaluate", "record", "table"))
+    parser.add_argument("what", choices=("mc", "evaluate", "record", "draws", "table"))
     parser.add_argument("--case", choices=tuple(CASES))
     parser.add_argument("--episodes", type=int, default=1000, help="Monte Carlo episodes at most")
     parser.add_argument("--min-failures", type=int, help="stop the Monte Carlo at a 50-episode boundary with this many")
@@ -194,7 +214,9 @@ def main() -> None:
         return
     if args.case is None:
         parser.error("--case is required for mc and evaluate")
-    if args.what == "record":  # rebuild the record from report.json, keeping the timed command
+    if args.what == "draws":
+        time_draws(args.case)
+    elif args.what == "record":  # rebuild the record from report.json, keeping the timed command
         old = json.loads((RESULTS / f"stock_envs_{args.case}_evaluate.json").read_text())
         record_evaluation(args.case, old["command"], old["wall_time_s"])
     elif args.what == "mc":
