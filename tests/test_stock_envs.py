@@ -205,3 +205,14 @@ def test_highway_tailgater_component_is_off_by_default_and_tails_the_ego() -> No
     gap = ego.lane.local_coordinates(ego.position)[0] - ego.lane.local_coordinates(car1.position)[0]
     assert car1.lane_index == ego.lane_index and 9.0 <= gap <= 18.0 and car1.speed > ego.speed
     assert car1.TIME_WANTED < 0.5 + 1e-12 and car1.POLITENESS == 0.0
+
+
+@pytest.mark.parametrize(("env_id", "config"), [("highway-fast-v0", {"vehicles_count": 5}), ("Hopper-v5", {})])
+def test_stock_domains_pass_gymnasiums_env_checker(env_id: str, config: dict) -> None:
+    from gymnasium.utils.env_checker import check_env
+
+    env = make_domain(env_id, **config)
+    check_env(get_initial_condition_wrapper(env), skip_render_check=True)
+    x = get_initial_condition_wrapper(env).sample_initial_conditions(1, np.random.default_rng(0))[0]
+    first = env.reset(seed=3, options={"initial_condition": x})[0]
+    np.testing.assert_array_equal(env.reset(seed=3, options={"initial_condition": x})[0], first)
