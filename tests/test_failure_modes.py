@@ -108,6 +108,20 @@ def test_a_mode_is_compared_with_its_own_components_draws() -> None:
     assert mode.description().startswith("hard: x0 0.9")
 
 
+def test_a_modes_representative_is_a_failure_of_the_component_it_is_labelled_with() -> None:
+    # One blob of failures around x = (0.5, 0.5): 6 from "hard" on its rim, 1 "nominal" at its centre.
+    # The mode is labelled hard (6 of 7); its representative, the GIF the report shows, must be a hard
+    # failure, although the nominal one is the nearest to the mean.
+    angles = np.linspace(0, 2 * np.pi, 6, endpoint=False)
+    rim = 0.5 + 0.02 * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    x = np.vstack([rim, [[0.5, 0.5]]])
+    kinds = np.array(["hard"] * 6 + ["nominal"], dtype=object)
+    space = SyntheticScenario(dim=2).initial_condition_space
+    (mode,) = find_failure_modes(x, space, names=("x0", "x1"), components=kinds, seeds=np.arange(7)).modes
+    assert mode.component == "hard" and mode.component_share == pytest.approx(6 / 7)
+    assert kinds[mode.representative.index] == "hard" and mode.representative.seed != 6
+
+
 # Two discs of radius 0.1 planted in Synthetic-v0 (both actions scaled 1, so any agent fails with f*):
 # p = 2 × 0.0315 ≈ 0.063, each disc half of it.
 TWO_DISCS = {"centers": [[0.25, 0.3], [0.7, 0.75]], "radius": 0.1, "width": 0.003, "action_scales": [1.0, 1.0]}

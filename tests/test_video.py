@@ -11,7 +11,7 @@ import pytest
 from PIL import Image
 
 import advgym  # noqa: F401  (registers the env ids)
-from advgym.engine.replay import MIN_GIF_FRAME_S, record_episode, replay_episode, write_video
+from advgym.engine.replay import MIN_CLIP_S, MIN_GIF_FRAME_S, record_episode, replay_episode, slow_motion, write_video
 
 AGENTS = Path(__file__).resolve().parents[1] / "examples" / "agents"
 os.environ.setdefault("MUJOCO_GL", "egl")  # for the envs rendered here directly; record_episode sets it itself
@@ -33,7 +33,7 @@ def not_blank(frame: np.ndarray) -> bool:
 
 @pytest.mark.parametrize("fps", [200 / 3, 50.0, 5.0])  # MuJoCo Humanoid, CartPole, highway-fast
 def test_a_gif_plays_in_real_time_with_delays_browsers_honour(tmp_path: Path, fps: float) -> None:
-    n = 61
+    n = int(np.ceil(MIN_CLIP_S * fps)) + 1  # long enough to play in real time
     # Distinct frames (a moving bar), so that Pillow merges none of them.
     frames = [np.zeros((8, 64, 3), dtype=np.uint8) for _ in range(n)]
     for i, f in enumerate(frames):
@@ -47,6 +47,15 @@ def test_a_gif_plays_in_real_time_with_delays_browsers_honour(tmp_path: Path, fp
     simulated_ms = 1000 * (len(delays) - 1) * step / fps
     assert abs(sum(delays[:-1]) - simulated_ms) <= 5 * (len(delays) - 1)
     assert len(delays) == len(range(n - 1, -1, -step))
+
+
+def test_a_failure_over_in_one_policy_step_plays_slowed_to_be_seen(tmp_path: Path) -> None:
+    # highway-fast's tailgater: a crash one policy step (5 simulation frames at 5 Hz) after the reset.
+    frames = [np.full((8, 64, 3), 40 * i, dtype=np.uint8) for i in range(6)]
+    delays = gif_delays(write_video(tmp_path / "v.gif", frames, 5.0))
+    assert len(delays) == 6  # every simulation frame
+    assert sum(delays[:-1]) >= 1000 * MIN_CLIP_S - 50 and delays[-1] >= 1000  # 1 s simulated, shown in 3 s
+    assert slow_motion(6, 5.0) == pytest.approx(MIN_CLIP_S / 1.0) and slow_motion(16, 5.0) == 1.0
 
 
 def test_highway_renders_every_simulation_frame_and_the_same_episode() -> None:

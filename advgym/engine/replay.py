@@ -37,6 +37,8 @@ VIDEO_SUFFIXES = (".gif", ".mp4", ".webm", ".avi", ".mkv", ".mov")
 
 MIN_GIF_FRAME_S = 0.02
 """The shortest GIF frame delay browsers honour: Chromium and Firefox show delays under 20 ms as 100 ms."""
+MIN_CLIP_S = 3.0
+"""A GIF of a failure over in less simulated time than this [s] plays slowed down to last this long."""
 FINAL_FRAME_S = 1.0
 """How long a GIF holds its last frame (the failure) before it loops."""
 
@@ -127,23 +129,39 @@ def frame_stride(fps: float, max_fps: float = 1 / MIN_GIF_FRAME_S) -> int:
     return max(1, int(np.ceil(fps / max_fps - 1e-9)))
 
 
+def slow_motion(n_frames: int, fps: float) -> float:
+    """How much slower than real time a GIF of ``n_frames`` at ``fps`` plays: 1, or more for a failure over fast.
+
+    A failure over in less than :data:`MIN_CLIP_S` simulated seconds (a highway crash one policy step
+    after the start: 6 frames at 5 Hz) would flash past; it is played slowed to last :data:`MIN_CLIP_S`,
+    and its caption says by how much.
+    """
+    seconds = (n_frames - 1) / fps
+    return 1.0 if n_frames < 2 or seconds >= MIN_CLIP_S else MIN_CLIP_S / seconds
+
+
 def gif_schedule(n_frames: int, fps: float) -> tuple[list[int], list[int]]:
-    """Which of ``n_frames`` frames at ``fps`` a real-time GIF shows, and each one's delay in milliseconds.
+    """Which of ``n_frames`` frames at ``fps`` a GIF shows, and each one's delay in milliseconds.
 
     GIF delays are whole centiseconds and browsers slow any under :data:`MIN_GIF_FRAME_S`, so frames
     faster than that are thinned to every k-th (the last one, the failure, always kept) with a delay of
-    k frames, rounded to 10 ms; the last frame is held :data:`FINAL_FRAME_S`.
+    k frames, rounded to 10 ms; the last frame is held :data:`FINAL_FRAME_S`. The GIF plays in real
+    time, or :func:`slow_motion` times slower for a failure over in less than :data:`MIN_CLIP_S`.
 
     Example:
-        >>> gif_schedule(5, fps=200 / 3)  # MuJoCo Humanoid: 15 ms a frame, so every 2nd, 30 ms each
-        ([0, 2, 4], [30, 30, 1000])
+        >>> keep, delays = gif_schedule(301, fps=200 / 3)  # MuJoCo Humanoid, 4.5 s: every 2nd frame, 30 ms each
+        >>> keep[:3], delays[:2], delays[-1]
+        ([0, 2, 4], [30, 30], 1000)
+        >>> gif_schedule(6, fps=5.0)  # highway-fast, a crash one policy step in: 1 s shown in 3 s
+        ([0, 1, 2, 3, 4, 5], [600, 600, 600, 600, 600, 1000])
 
     """
     if n_frames < 1:
         return [], []
     stride = frame_stride(fps)
     keep = list(range(n_frames - 1, -1, -stride))[::-1]
-    delay = max(10, round(100 * stride / fps) * 10)
+    slower = slow_motion(n_frames, fps)
+    delay = max(10, round(100 * stride * slower / fps) * 10)
     delays = [delay] * len(keep)
     delays[-1] = max(delay, int(FINAL_FRAME_S * 1000))
     return keep, delays

@@ -16,7 +16,8 @@ modes comes from the data, one mode included. Each mode reports
   own P_X component (e.g. all ``cut_in`` scenes), when its failures came mostly from one, then from
   P_X as a whole (what makes a ``cut_in`` scene); without P_X draws, from the other modes;
 * the P_X component its failures came from (``component_of``, e.g. highway's ``cut_in``);
-* a representative: the failure nearest the mode's mean, which replays as a failure.
+* a representative: the failure nearest the mode's mean among those of its component (the one the
+  mode is labelled with), which replays as a failure.
 
 :func:`evaluation_failure_modes` collects the failures of an :class:`~advgym.evaluation.pipeline.Evaluation`
 (search and estimation phases, with the reported estimate's weights) and adds each representative's
@@ -302,7 +303,13 @@ def find_failure_modes(
         elif k > 1:
             groups.append((u[labels_u != j], None, "the other modes"))
         features = _features(x[rows], inside, groups, names, units, high <= low)
-        nearest = np.flatnonzero(labels_u == j)[np.argmin(np.sum((inside - means[j]) ** 2, axis=1))]
+        # The representative (the GIF the report shows) is a failure of the component the mode is labelled
+        # with: the one of that component nearest the mode's mean, not a minority draw that happens to be nearer.
+        candidates = np.flatnonzero(labels_u == j)
+        if component is not None:
+            labelled = candidates[np.asarray(components, dtype=str)[first[candidates]] == component]
+            candidates = labelled if len(labelled) else candidates
+        nearest = candidates[np.argmin(np.sum((u[candidates] - means[j]) ** 2, axis=1))]
         rep = int(first[nearest])
         share_of_p = None
         if w is not None and total_w:

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from advgym.engine.replay import MIN_GIF_FRAME_S, gif_schedule, record_episode, write_video
+from advgym.engine.replay import MIN_CLIP_S, MIN_GIF_FRAME_S, gif_schedule, record_episode, slow_motion, write_video
 from advgym.evaluation.pipeline import Evaluation
 from advgym.report.html import code_block, code_span, plural
 
@@ -81,6 +81,8 @@ class FailureVideo:
     seconds: float | None = None
     """Simulated time the GIF shows [s]."""
     bytes: int | None = None
+    slow_motion: float = 1.0
+    """How much slower than real time the GIF plays (> 1 for a failure over in under 3 s, to see it coming)."""
     render_s: float = 0.0
     """Wall-clock time to replay, render and encode it [s]."""
     error: str | None = None
@@ -111,9 +113,16 @@ def failures_to_watch(
             command = str(representative["replay"])
             policy = Path(representative.get("policy") or inputs.policy)
             share = mode.get("share_of_p")
-            label = f"mode {i}: {mode.get('failures', '?')} failures" + (
-                "" if share is None else f", {100 * float(share):.0f}% of p"
+            failures = mode.get("failures")
+            label = (
+                f"mode {i}: "
+                + (plural(int(failures), "failure") if failures is not None else "? failures")
+                + ("" if share is None else f", {100 * float(share):.0f}% of p")
             )
+            component, component_share = mode.get("component"), mode.get("component_share")
+            if component not in (None, "P_X") and component_share is not None:
+                mixed = "" if float(component_share) >= 1.0 else f" (it mixes: {100 * float(component_share):.0f}%)"
+                label += f"; shown: a failure from {component}{mixed}"
             watch.append(FailureToWatch(f"mode-{i}", label, policy, x, seed, command,
                                         str(mode.get("description") or "")))  # fmt: skip
         return "failure_modes", watch
@@ -169,6 +178,7 @@ def _render(result: Evaluation, item: FailureToWatch) -> FailureVideo:
     video.gif_frames = len(keep)
     video.seconds = (recording.simulation_frames - 1) / recording.simulation_rate
     video.bytes = path.stat().st_size
+    video.slow_motion = slow_motion(len(recording.frames), recording.frames_per_sec)
     video.render_s = time.perf_counter() - started
     return video
 
@@ -181,7 +191,8 @@ def markdown_section(videos: dict[str, Any]) -> list[str]:
     lines = ["", "## Watch it fail", ""]
     if not items:
         return [*lines, "No failure was found, so there is nothing to watch."]
-    lines += [f"An animated GIF of {where}, replayed off-screen and shown in real time at the simulation's rate; "
+    lines += [f"An animated GIF of {where}, replayed off-screen and shown at the simulation's rate, in real time "
+              f"(a failure over in under {MIN_CLIP_S:g} s slowed down to last {MIN_CLIP_S:g} s); "
               f"rendered in {videos['render_s']:.1f} s (`--no-video` skips this)."]  # fmt: skip
     for v in items:
         lines += ["", f"### {v['label'].capitalize()}", ""]
@@ -197,7 +208,12 @@ def markdown_section(videos: dict[str, Any]) -> list[str]:
             f"seed {v['seed']}: {again} after {plural(v['length'], 'policy step')}; "
             f"{plural(v['simulation_frames'], 'simulation frame')} at {v['frames_per_sec']:.3g} per second "
             f"({v['seconds']:.2f} s simulated), {v['gif_frames']} in the GIF ({v['bytes'] / 1000:.0f} kB), rendered "
-            f"in {v['render_s']:.1f} s.",
+            f"in {v['render_s']:.1f} s."
+            + (
+                f" Shown {v['slow_motion']:.2g}× slower than real time: it is over in {v['seconds']:.2f} s."
+                if v.get("slow_motion", 1.0) > 1.0
+                else ""
+            ),
             *_replay_block(v["command"]),
         ]
     return lines
