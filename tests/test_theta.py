@@ -21,5 +21,12 @@ def test_unknown_components_and_wrong_widths_are_refused():
         theta_column(np.zeros((4, 3)), THETA_NAMES, "noise")
     with pytest.raises(ValueError, match="not progress or noise"):
         theta_vector(0.5, names=("progress", "temperature"))
-    with pytest.raises(ValueError, match="pass theta_default"):
+    with pytest.raises(ValueError, match="give the AVF.s theta_default"):
         final_theta(("temperature",))
+
+
+def test_a_theta_without_a_final_value_says_what_advgym_knows_and_what_to_do() -> None:
+    from advgym.data.theta import final_theta
+
+    with pytest.raises(ValueError, match=r"\['skill'\] have no final-agent value \(advgym knows progress, noise\)"):
+        final_theta(["progress", "skill"])

@@ -56,5 +56,8 @@ def final_theta(names: Sequence[str] = THETA_NAMES) -> np.ndarray:
     """θ of the final agent (:data:`FINAL_THETA`) for these θ names; ValueError for other names."""
     unknown = [name for name in names if name not in FINAL_THETA]
     if unknown:
-        raise ValueError(f"no default final value for theta components {unknown}; pass theta_default explicitly")
+        raise ValueError(
+            f"θ components {unknown} have no final-agent value (advgym knows {', '.join(FINAL_THETA)}): record θ as "
+            "AVFDataCallback does, or, in Python, give the AVF's theta_default (NeuralAVF(..., theta_default=...))"
+        )
     return np.array([FINAL_THETA[name] for name in names], dtype=np.float64)
