@@ -26,7 +26,7 @@ from advgym.estimation.stratified import StagedPlan
 from advgym.evaluation.pipeline import Evaluation
 from advgym.report.components import component_lines, components_of
 from advgym.report.failure_modes import failure_modes_of, mode_lines
-from advgym.report.html import code_block, code_span, write_html_report
+from advgym.report.html import code_block, code_span, plural, write_html_report
 from advgym.report.plots import running_curve, write_plots
 from advgym.report.risk_curve import risk_line, write_risk_over_training
 
@@ -322,7 +322,8 @@ def markdown(result: Evaluation, command: str, n_failures: int, plots: list[str]
     header = _header(result, markdown=True) + _cost_and_quality(result)
     lines = ["# advgym evaluation", "", *code_block(command), ""] + [f"- {line}" for line in header]
     lines += tables(result, markdown=True)
-    lines += ["", f"{n_failures} failing episodes are listed, with the command that replays each, in `failures.csv`."]
+    listed = f"{plural(n_failures, 'failing episode')} {'is' if n_failures == 1 else 'are'} listed"
+    lines += ["", f"{listed}, with the command that replays {'it' if n_failures == 1 else 'each'}, in `failures.csv`."]
     lines += ["", REPLAY_SCOPE]
     lines += [""] + [f"![{Path(p).stem}]({Path(p).name})" for p in plots]
     return "\n".join(lines) + "\n"
