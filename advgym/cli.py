@@ -369,6 +369,7 @@ def _evaluate(argv: list[str]) -> int:
     from advgym.common.output_lock import output_lock
     from advgym.engine.rollout import WorkerError
     from advgym.evaluation.pipeline import EPISODE_LOG, EvaluationSettings, default_out_dir, evaluate, resolve_inputs
+    from advgym.report.html import plural
     from advgym.report.writer import command_line, summary, write_report
 
     inputs = resolve_inputs(args.policy, env=args.env, env_config=args.env_config, data=args.data, avf=args.avf)
@@ -424,8 +425,8 @@ def _evaluate(argv: list[str]) -> int:
     if result.avf_quality.get("decision") != "ok":
         print(f"\n{result.avf_quality.get('message', '')}")
     print(
-        f"\nwrote {out}/report.json, report.md, report.html, failures.csv ({report['failures']['count']} failures), "
-        + ", ".join(report["files"]["plots"])
+        f"\nwrote {out}/report.json, report.md, report.html, failures.csv "
+        f"({plural(report['failures']['count'], 'failure')}), " + ", ".join(report["files"]["plots"])
     )
     if "videos" in report:
         rendered = [v for v in report["videos"]["videos"] if v["file"]]
