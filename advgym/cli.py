@@ -437,7 +437,7 @@ def _evaluate(argv: list[str]) -> int:
 
 def _anytime_exit(result: Any) -> int:
     """Print how the anytime-valid estimate stopped and return its exit code (0 after a fixed-budget estimate)."""
-    reported = result.estimates.get("avf")
+    reported = result.estimates.get("avf") if result.avf is not None else result.estimates.get("vmc")
     if reported is None or reported.anytime is None:
         return 0
     for name, est in result.estimates.items():
@@ -521,11 +521,14 @@ def _replay(argv: list[str]) -> int:
 
         inputs = resolve_inputs(policy, env_config=env_config)
         env_id, env_config = inputs.env_id, inputs.env_config
+    from advgym.data.zoo import build_policy_for
     from advgym.engine.replay import replay_episode
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
-        outcome = replay_episode(policy, env_id, _parse_x(x_text), seed, env_config or {}, deterministic, args.video,
+        # Built as the evaluation built it: the policy's folder (rl-zoo3's vecnormalize.pkl, ...) applied.
+        built = build_policy_for(policy, env_id, env_config or {}, deterministic=deterministic, device=args.device)
+        outcome = replay_episode(built, env_id, _parse_x(x_text), seed, env_config or {}, deterministic, args.video,
                                  args.device)  # fmt: skip
     what = f"episode (seed {seed}) on {env_id}: {outcome.length} steps, return {outcome.episode_return:.4g}"
     if args.video:

@@ -256,14 +256,19 @@ def test_zoo_folder_evaluates_end_to_end(tmp_path: Path) -> None:
     assert result.cost["continuation_episodes"] == 60
     assert result.dataset_info["source"] == "continuation"
     assert find_zoo_run(model) is not None and result.inputs.zoo is not None
-    # At the default 200 steps it fails every episode: nothing to learn from, said in one line.
-    with pytest.raises(ValueError, match="all 60 continuation episodes failed"):
-        evaluate(resolve_inputs(model), tmp_path / "out200", settings, progress=False)
+    # At the default 200 steps it fails every episode: answered by plain Monte Carlo, saying why no AVF was fitted.
+    hopeless = evaluate(resolve_inputs(model), tmp_path / "out200", settings, progress=False)
+    assert hopeless.avf is None and "all 60 continuation episodes failed" in hopeless.avf_info["reason"]
+    assert list(hopeless.search) == ["vmc"] and hopeless.search["vmc"].episodes == 1
 
 
 @pytest.mark.parametrize(
     ("change", "message"),
-    [({"algo": "ppo_lstm"}, "recurrent"), ({"frame_stack": 4}, "frame_stack"), ({"env": "MountainCar-v0"}, "--env")],
+    [
+        ({"env_wrapper": "rl_zoo3.wrappers.TimeFeatureWrapper"}, "TimeFeatureWrapper"),
+        ({"frame_stack": 4}, "frame_stack"),
+        ({"env": "MountainCar-v0"}, "--env"),
+    ],
 )
 def test_zoo_folders_advgym_cannot_run_are_refused_in_one_line(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], change: dict[str, object], message: str
@@ -283,7 +288,7 @@ def test_zoo_folders_advgym_cannot_run_are_refused_in_one_line(
     assert code == 2 and len(err) == 1 and message in err[0], err
 
 
-def test_sb3_contrib_algorithms_load_and_recurrent_ones_are_refused(
+def test_sb3_contrib_algorithms_load_and_maskable_ones_are_refused(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:  # fmt: skip
     sb3_contrib = pytest.importorskip("sb3_contrib")
@@ -293,11 +298,11 @@ def test_sb3_contrib_algorithms_load_and_recurrent_ones_are_refused(
     assert advgym.engine.policies.detect_algorithm(tmp_path / "qrdqn.zip") == "QRDQN"
     obs, _ = env.reset(seed=0)
     assert int(load_policy(tmp_path / "qrdqn.zip")(obs)) == int(qrdqn.predict(obs, deterministic=True)[0])
-    sb3_contrib.RecurrentPPO("MlpLstmPolicy", env, n_steps=16, seed=0).save(tmp_path / "lstm.zip")
-    code = main(["--policy", str(tmp_path / "lstm.zip"), "--env", "advgym/CartPole-v0", "--no-progress",
+    sb3_contrib.MaskablePPO("MlpPolicy", env, n_steps=16, seed=0).save(tmp_path / "maskable.zip")
+    code = main(["--policy", str(tmp_path / "maskable.zip"), "--env", "advgym/CartPole-v0", "--no-progress",
                  "--out", str(tmp_path / "out")])  # fmt: skip
     err = capsys.readouterr().err.strip().splitlines()
-    assert code == 2 and len(err) == 1 and "RecurrentPPO" in err[0]
+    assert code == 2 and len(err) == 1 and "MaskablePPO" in err[0] and "action_masks" in err[0]
 
 
 @pytest.mark.slow

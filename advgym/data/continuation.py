@@ -57,6 +57,7 @@ __all__ = [
     "CONTINUATION_DIR",
     "DEFAULT_CONTINUATION_EPISODES",
     "NOISE_LEVELS",
+    "EarlyStop",
     "continuation_dataset",
     "continuation_plan",
     "noisy_env",
@@ -129,6 +130,7 @@ def continuation_dataset(
     progress: bool = True,
     policy_key: str | None = None,
     log_path: str | os.PathLike[str] | None = None,
+    stop_early: bool = False,
 ) -> FailureDataset:
     """Run ``policy`` under exploration noise on P_X draws and return (and save) the episodes as a FailureDataset.
 
@@ -151,6 +153,8 @@ def continuation_dataset(
             default: the SHA-256 of a policy file (an in-memory policy without a key is run afresh
             on every call).
         log_path: The episode log (default ``out_dir/episodes.jsonl``).
+        stop_early: Stop as soon as :class:`EarlyStop` finds the policy failing nearly always or never (then
+            ``meta["early_stop"]`` says which and why, and the dataset holds the episodes run).
 
     Returns:
         The dataset: x, θ = (progress 1, noise level), C, return and length of every episode, in
@@ -178,11 +182,12 @@ def continuation_dataset(
     failure = np.zeros(len(xs), dtype=bool)
     returns = np.zeros(len(xs))
     lengths = np.zeros(len(xs), dtype=np.int64)
+    ran = np.zeros(len(xs), dtype=bool)
+    rule = EarlyStop(levels) if stop_early else None
+    verdict: dict[str, Any] | None = None
     with EpisodeLog(Path(log_path) if log_path is not None else Path(out_dir) / "episodes.jsonl") as log:
-        for i, level in enumerate(levels):
-            rows = np.flatnonzero(level_index == i)
-            if len(rows) == 0:
-                continue
+        for i, rows in _stages(level_index, levels, stop_early):
+            level = levels[i]
             factory = functools.partial(noisy_env, spec, level)
             context = context_key(identity, spec.name, {**env_config, "exploration_noise": level}, deterministic)
             with RolloutEngine(policy, factory, workers=workers, deterministic=deterministic, progress=False,
@@ -192,28 +197,111 @@ def continuation_dataset(
                     for outcome in cached.run(xs[rows], seeds[rows]):
                         j = rows[outcome.index]
                         failure[j], returns[j], lengths[j] = outcome.failure, outcome.episode_return, outcome.length
+                        ran[j] = True
+                        if rule is not None and (verdict := rule.check(level_index, failure, ran)) is not None:
+                            break  # the episodes not yet started are cancelled
+            if verdict is not None:
+                break
     theta = np.stack([theta_vector(1.0, levels[k], THETA_NAMES) for k in level_index])
     meta = {"env_id": spec.name, "env_config": env_config, "initial_condition_names": names,
             "theta_names": list(THETA_NAMES), "versions": versions(), "build": build(),
             "continuation": settings}  # fmt: skip
-    dataset = FailureDataset(x=xs, theta=theta, failure=failure, meta=meta, episode_return=returns, length=lengths,
-                             timestep=np.arange(len(xs)), env_index=level_index)  # fmt: skip
+    if verdict is not None:
+        meta["early_stop"] = verdict
+    keep = ran if verdict is not None else np.ones(len(xs), dtype=bool)
+    dataset = FailureDataset(x=xs[keep], theta=theta[keep], failure=failure[keep], meta=meta,
+                             episode_return=returns[keep], length=lengths[keep],
+                             timestep=np.flatnonzero(keep), env_index=level_index[keep])  # fmt: skip
     dataset.save(directory)
     return dataset
 
 
+def _stages(level_index: np.ndarray, levels: tuple[float, ...], stop_early: bool) -> list[tuple[int, np.ndarray]]:
+    """(level, rows) in the order they run; with ``stop_early``, the two probes :class:`EarlyStop` decides on first.
+
+    Without: each level's rows in turn. With: the first :data:`HOPELESS_MIN_EPISODES` rows without noise,
+    then the first :data:`PERFECT_MIN_EPISODES` rows at the largest level, then every level's rows (those
+    already run are answered from the log), level 0 and the largest first.
+    """
+    by_level = [(i, np.flatnonzero(level_index == i)) for i in range(len(levels))]
+    by_level = [(i, rows) for i, rows in by_level if len(rows)]
+    if not stop_early:
+        return by_level
+    noisiest = int(np.argmax(levels))
+    order = sorted(by_level, key=lambda item: (levels[item[0]] != 0.0, item[0] != noisiest, item[0]))
+    probes = [(i, rows[:HOPELESS_MIN_EPISODES]) for i, rows in by_level if levels[i] == 0.0]
+    probes += [(i, rows[:PERFECT_MIN_EPISODES]) for i, rows in by_level if i == noisiest]
+    return probes + order
+
+
+HOPELESS_P = 0.5
+"""Stop when the policy fails nearly always: the one-sided 95 % Clopper-Pearson lower bound on its failure rate
+(the continuation episodes without noise: plain Monte Carlo draws of the policy under test) is above this."""
+HOPELESS_MIN_EPISODES = 20
+"""... checked from this many episodes without noise on (after each one)."""
+PERFECT_P = 0.05
+"""Stop when the policy never fails: no continuation episode has failed, and the one-sided 95 % upper bound on
+the failure rate at the largest noise level is below this, ``1 - 0.05 ** (1 / n) < PERFECT_P``, i.e. ``n >= 59``
+failure-free episodes there."""
+PERFECT_MIN_EPISODES = 59
+
+
+class EarlyStop:
+    """The sequential rule that ends continuation data early for a policy that fails nearly always or never.
+
+    Both answers need no AVF: when failures are not rare (p > :data:`HOPELESS_P` at 95 %), plain Monte Carlo
+    estimates p to a relative error ≈ sqrt((1 - p) / (p T)) ≤ 1 / sqrt(T), better than any AVF could improve on;
+    when not even the noisiest member of the family fails (its failure rate < :data:`PERFECT_P` at 95 %),
+    there is no failure to learn an AVF from, and plain Monte Carlo's bound on p (3.7 / T for no failure in T
+    episodes) is the answer. The check after every episode is a sequential test at each of the two
+    thresholds; the evaluation then estimates p on its own, fresh episodes, so the stopping decision does
+    not bias the reported interval.
+    """
+
+    def __init__(self, levels: tuple[float, ...]) -> None:
+        self.levels = levels
+        self.zero = levels.index(0.0) if 0.0 in levels else None
+        self.noisiest = int(np.argmax(levels))
+
+    def check(self, level_index: np.ndarray, failure: np.ndarray, ran: np.ndarray) -> dict[str, Any] | None:
+        """The verdict (``{"answer": "fails nearly always" | "never fails", "reason": ...}``) once the rule fires."""
+        from scipy.stats import beta
+
+        if self.zero is not None:
+            at_zero = ran & (level_index == self.zero)
+            n0, f0 = int(at_zero.sum()), int(failure[at_zero].sum())
+            if n0 >= HOPELESS_MIN_EPISODES and f0 > 0 and float(beta.ppf(0.05, f0, n0 - f0 + 1)) > HOPELESS_P:
+                low = float(beta.ppf(0.05, f0, n0 - f0 + 1))
+                return {"answer": "fails nearly always", "episodes": int(ran.sum()), "failures_at_noise_0": [f0, n0],
+                        "reason": f"the policy failed {f0} of {n0} continuation episodes without noise (95 % lower "
+                                  f"bound on its failure rate {low:.2f} > {HOPELESS_P:g}): failures are not rare, so "
+                                  "plain Monte Carlo estimates p well and an AVF has nothing to add"}  # fmt: skip
+        at_max = ran & (level_index == self.noisiest)
+        n_max = int(at_max.sum())
+        if not failure[ran].any() and n_max >= PERFECT_MIN_EPISODES:
+            high = 1.0 - 0.05 ** (1.0 / n_max)
+            level = self.levels[self.noisiest]
+            return {"answer": "never fails", "episodes": int(ran.sum()), "failures_at_largest_noise": [0, n_max],
+                    "reason": f"none of {int(ran.sum())} continuation episodes failed, {n_max} of them at the largest "
+                              f"noise level {level:g} (95 % upper bound on the failure rate there {high:.3f} < "
+                              f"{PERFECT_P:g}): there is no failure to learn an AVF from"}  # fmt: skip
+        return None
+
+
 def unusable_reason(dataset: FailureDataset) -> str | None:
-    """Why an AVF cannot be fitted on continuation ``dataset`` (no failures, or nothing but failures), or None."""
+    """Why no AVF is fitted on continuation ``dataset`` (stopped early, no failures, nothing but failures), or None."""
+    if isinstance(stop := dataset.meta.get("early_stop"), dict):
+        return f"{stop['reason']}; the continuation data stopped after {stop['episodes']} episodes"
     n, failures = len(dataset), int(dataset.failure.sum())
     levels = ", ".join(f"{v:g}" for v in dataset.meta.get("continuation", {}).get("noise_levels", []))
     if failures == 0:
         return (
             f"none of the {n} continuation episodes failed, even under exploration noise (levels {levels}): "
-            "there is no failure to learn from; pass a larger --continuation-episodes, or --data/--avf"
+            "there is no failure to learn an AVF from (a larger --continuation-episodes, or --data/--avf, gives one)"
         )
     if failures == n:
         return (
             f"all {n} continuation episodes failed, even at noise 0: the policy fails nearly always, so "
-            "plain Monte Carlo needs no AVF (or pass --data/--avf)"
+            "plain Monte Carlo estimates p well and an AVF has nothing to add"
         )
     return None

@@ -38,6 +38,7 @@ import numpy as np
 from advgym.data.checkpoints import index_path, read_index
 from advgym.data.dataset import atomic_write_json, read_meta
 from advgym.data.zoo import ZooRun, advgym_env_for, find_zoo_run
+from advgym.engine.envs import EnvSpec
 from advgym.wrappers import WRAPPED_ENVS, domain_for
 
 
@@ -125,7 +126,10 @@ def resolve_inputs(
     data_env = meta.get("env_id") if meta is not None else None
     zoo = find_zoo_run(policy_path) if run_dir is None else None
     zoo_env = advgym_env_for(zoo.env_id) if zoo is not None and env is None and data_env is None else None
+    zoo_kwargs = False  # whether the zoo run's env_kwargs make the config (then checked below, naming their file)
     if env is not None:  # a stock id (highway-fast-v0, Hopper-v5, one of register_domain's) -> its domain
+        if env_config is None and zoo is not None and zoo.env_kwargs and env.rpartition(":")[2] == zoo.env_id:
+            env_config, zoo_kwargs = dict(zoo.env_kwargs), True  # --env names the id the run trained on
         env, env_config = domain_for(env, env_config)
     env_id = env or data_env or (zoo_env[0] if zoo_env is not None else None)
     if env_id is None:
@@ -146,10 +150,13 @@ def resolve_inputs(
         config = dict(env_config)
     elif run_dir is not None and (run_dir / EVALUATION_FILE).is_file():
         config = read_evaluation_config(run_dir / EVALUATION_FILE)
-    elif zoo_env is not None:
-        config = zoo_env[1]
+    elif zoo is not None:  # the domain's mapping of the stock env, with the env_kwargs the policy was trained with
+        config = {**(zoo_env[1] if zoo_env is not None else {}), **zoo.env_kwargs}
+        zoo_kwargs = bool(zoo.env_kwargs)
     else:
         config = dict((meta or {}).get("env_config") or {})
+    if zoo is not None and zoo_kwargs:
+        _check_zoo_env_kwargs(zoo, env_id, config)
     avf_path = Path(avf) if avf is not None else None
     if avf_path is not None and not avf_path.exists():
         raise FileNotFoundError(f"AVF {avf_path} does not exist; pass a directory written by AVF.save")
@@ -160,6 +167,18 @@ def resolve_inputs(
                 inputs.theta = entry.theta
                 inputs.theta_source = f"checkpoints/index.json (progress {entry.progress:g}, noise {entry.noise:g})"
     return inputs
+
+
+def _check_zoo_env_kwargs(zoo: ZooRun, env_id: str, config: dict[str, Any]) -> None:
+    """Make ``env_id`` with the rl-zoo3 run's env_kwargs once: a bad one is refused now, naming its file."""
+    try:
+        EnvSpec(env_id=env_id, kwargs=config).make().close()
+    except (TypeError, ValueError) as e:
+        reason = " ".join(str(e).split()).split(" was raised from the environment creator")[0]
+        raise ValueError(
+            f"{zoo.env_kwargs_file}: env_kwargs {zoo.env_kwargs} do not make {env_id} ({reason}); fix them there, "
+            "or pass the env's configuration with --env-config"
+        ) from e
 
 
 def default_out_dir(inputs: EvaluationInputs, mode: str, seed: int, estimator: str = "avf") -> Path:

@@ -42,13 +42,23 @@ from typing import Any
 import numpy as np
 import yaml
 
-from advgym.engine.policies import ObservationNormalizer
+from advgym.common.hashing import file_sha256, json_sha256
+from advgym.engine.envs import EnvSpec
+from advgym.engine.policies import ObservationNormalizer, Policy, load_policy
 from advgym.wrappers import WRAPPED_ENVS
 
-__all__ = ["ZooRun", "advgym_env_for", "find_zoo_run", "load_zoo_normalizer", "read_zoo_yaml"]
+__all__ = [
+    "ZooRun",
+    "advgym_env_for",
+    "build_policy",
+    "build_policy_for",
+    "find_zoo_run",
+    "load_zoo_normalizer",
+    "policy_identity",
+    "read_zoo_yaml",
+]
 
 ARGS_FILE, CONFIG_FILE, VECNORMALIZE_FILE = "args.yml", "config.yml", "vecnormalize.pkl"
-RECURRENT_ALGOS = ("ppo_lstm", "recurrentppo")
 UNSUPPORTED_HYPERPARAMETERS = ("frame_stack", "env_wrapper", "vec_env_wrapper")
 """config.yml keys that change the observations in ways advgym does not reproduce (it refuses them)."""
 
@@ -108,12 +118,15 @@ class ZooRun:
     hyperparams: dict[str, Any] = field(default_factory=dict)
     vecnormalize: Path | None = None
     """``vecnormalize.pkl`` when the run normalised observations."""
+    env_kwargs_file: Path | None = None
+    """The file ``env_kwargs`` came from (args.yml, or config.yml when the command gave none)."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able summary (for report.json)."""
-        return {"run_dir": str(self.run_dir), "algo": self.algo, "env_id": self.env_id,
-                "env_kwargs": self.env_kwargs, "normalize": self.hyperparams.get("normalize", False),
-                "vecnormalize": None if self.vecnormalize is None else str(self.vecnormalize)}  # fmt: skip
+        return {"run_dir": str(self.run_dir.resolve()), "stats_dir": str(self.stats_dir.resolve()),
+                "algo": self.algo, "env_id": self.env_id, "env_kwargs": self.env_kwargs,
+                "normalize": self.hyperparams.get("normalize", False),
+                "vecnormalize": None if self.vecnormalize is None else str(self.vecnormalize.resolve())}  # fmt: skip
 
 
 def _normalize_obs(value: Any, path: Path) -> bool:
@@ -156,11 +169,6 @@ def find_zoo_run(policy: str | os.PathLike[str]) -> ZooRun | None:
     env_id, algo = args.get("env"), str(args.get("algo", run_dir.parent.name))
     if not isinstance(env_id, str):
         raise ValueError(f"{stats / ARGS_FILE} names no env (its 'env' entry is {env_id!r})")
-    if algo.lower() in RECURRENT_ALGOS:
-        raise ValueError(
-            f"{policy} is an rl-zoo3 {algo} (recurrent) policy; advgym runs policies without a recurrent state, "
-            "so it cannot evaluate it"
-        )
     hyperparams = read_zoo_yaml(stats / CONFIG_FILE) if (stats / CONFIG_FILE).is_file() else {}
     for key in UNSUPPORTED_HYPERPARAMETERS:
         if hyperparams.get(key):
@@ -175,10 +183,13 @@ def find_zoo_run(policy: str | os.PathLike[str]) -> ZooRun | None:
             raise FileNotFoundError(
                 f"{stats / CONFIG_FILE} says the run normalised observations but {vecnormalize} does not exist"
             )
-    env_kwargs = args.get("env_kwargs") or {}
-    if not isinstance(env_kwargs, dict):
-        raise ValueError(f"{stats / ARGS_FILE}: env_kwargs must be a mapping, got {env_kwargs!r}")
-    return ZooRun(run_dir, stats, algo, env_id, dict(env_kwargs), hyperparams, vecnormalize)
+    # As enjoy: config.yml's env_kwargs, replaced by args.yml's when the command gave some.
+    env_kwargs, source = hyperparams.get("env_kwargs") or {}, stats / CONFIG_FILE
+    if args.get("env_kwargs") is not None:
+        env_kwargs, source = args["env_kwargs"], stats / ARGS_FILE
+    if not isinstance(env_kwargs, dict) or not all(isinstance(k, str) for k in env_kwargs):
+        raise ValueError(f"{source}: env_kwargs must be a mapping of names to values, got {env_kwargs!r}")
+    return ZooRun(run_dir, stats, algo, env_id, dict(env_kwargs), hyperparams, vecnormalize, source)
 
 
 def advgym_env_for(env_id: str) -> tuple[str, dict[str, Any]]:
@@ -229,3 +240,67 @@ def load_zoo_normalizer(path: str | os.PathLike[str], env: Any) -> ObservationNo
         mean=np.asarray(rms.mean, dtype=np.float64), var=np.asarray(rms.var, dtype=np.float64),
         clip_obs=float(normalize.clip_obs), epsilon=float(normalize.epsilon),
     )  # fmt: skip
+
+
+def build_policy(
+    policy: Any,
+    env: Any,
+    *,
+    deterministic: bool = True,
+    device: str = "cpu",
+    zoo: ZooRun | None = None,
+) -> Policy:
+    """The policy as every advgym path runs it: with everything its folder says, checked against ``env``.
+
+    The one function behind the evaluation, the GIFs, the ``failures.csv`` commands and ``advgym-replay``,
+    so a failure replays as it was met. For a path inside an rl-zoo3 run folder (``zoo``, else
+    :func:`find_zoo_run`): ``vecnormalize.pkl``'s observation statistics, frozen, as rl-zoo3's ``enjoy``
+    applies them (``VecNormalize`` with ``training=False``; reward normalisation does not touch what the
+    policy sees); ``frame_stack`` and other wrappers of config.yml are refused by name (:func:`find_zoo_run`).
+    For a path elsewhere, ``<name>.obs_norm.npz`` beside it (:func:`~advgym.policies.load_policy`).
+    A model, a callable or a :class:`~advgym.policies.Policy` is taken as it is.
+
+    Args:
+        policy: A path to an SB3 ``.zip``, an SB3 model, a callable or a Policy.
+        env: The env the policy will act in (a ``gym.Env``): its spaces are checked, and the statistics'
+            shape against its observations.
+        deterministic: Deterministic actions (else sampled, seeded per episode).
+        device: Torch device for the model.
+        zoo: The rl-zoo3 run the path is in, if already read.
+
+    Raises:
+        ValueError: the folder's files are unreadable or ask for what advgym does not apply, or the policy
+            does not fit ``env``.
+
+    """
+    normalizer = None
+    if isinstance(policy, (str, os.PathLike)):
+        run = zoo if zoo is not None else find_zoo_run(policy)
+        if run is not None and run.vecnormalize is not None:
+            normalizer = load_zoo_normalizer(run.vecnormalize, env)
+    built = load_policy(policy, deterministic=deterministic, device=device, obs_norm=normalizer)
+    built.check_spaces(env)
+    return built
+
+
+def build_policy_for(
+    policy: Any, env_id: str, env_config: dict[str, Any] | None = None, *, deterministic: bool = True,
+    device: str = "cpu",
+) -> Policy:  # fmt: skip
+    """:func:`build_policy` for ``gym.make(env_id, **env_config)`` (made to check the policy against, then closed)."""
+    try:
+        env = EnvSpec(env_id=env_id, kwargs=dict(env_config or {})).make()
+    except TypeError as e:
+        raise ValueError(f"env {env_id} does not accept the configuration {env_config}: {e}") from e
+    try:
+        return build_policy(policy, env, deterministic=deterministic, device=device)
+    finally:
+        env.close()
+
+
+def policy_identity(policy: str | os.PathLike[str], zoo: ZooRun | None) -> str:
+    """What the episodes depend on about a policy file: its SHA-256, and that of rl-zoo3's statistics."""
+    identity = file_sha256(policy)
+    if zoo is not None and zoo.vecnormalize is not None:
+        identity = json_sha256([identity, file_sha256(zoo.vecnormalize)])
+    return identity

@@ -39,10 +39,13 @@ _ALGORITHM_BY_POLICY_MODULE = {
     "sb3_contrib.qrdqn.policies": ("sb3_contrib", "QRDQN"),
     "sb3_contrib.crossq.policies": ("sb3_contrib", "CrossQ"),
     "sb3_contrib.ars.policies": ("sb3_contrib", "ARS"),
+    "sb3_contrib.common.recurrent.policies": ("sb3_contrib", "RecurrentPPO"),
 }
 _UNSUPPORTED_POLICY_MODULES = {
-    "sb3_contrib.common.recurrent.policies": "RecurrentPPO (recurrent state is not supported yet)",
-    "sb3_contrib.common.maskable.policies": "MaskablePPO (action masks are not supported yet)",
+    "sb3_contrib.common.maskable.policies": (
+        "MaskablePPO, which acts on the action masks its env gives at every step (env.action_masks()); advgym's "
+        "domains give none, so it would act on other rules than it was trained with"
+    ),
 }
 
 
@@ -228,6 +231,9 @@ class Policy:
         self.device = device
         self.obs_norm = obs_norm
         self._sampling_state: tuple[Any, Any] | None = None
+        self._recurrent_state: Any = None
+        """A recurrent policy's hidden state (RecurrentPPO's LSTM states), carried through the episode."""
+        self._episode_start = True
 
     # -- what the policy is ---------------------------------------------------------------------
     @property
@@ -282,8 +288,14 @@ class Policy:
                 )
 
     # -- acting ---------------------------------------------------------------------------------
+    @property
+    def recurrent(self) -> bool:
+        """Whether the policy carries a hidden state through an episode (sb3-contrib's RecurrentPPO)."""
+        return self._fn is None and hasattr(getattr(self.model, "policy", None), "lstm_actor")
+
     def reset(self, seed: int) -> None:
-        """Start an episode: seed stochastic action sampling from the episode's ``seed``."""
+        """Start an episode: seed stochastic action sampling from the episode's ``seed``; clear a recurrent state."""
+        self._recurrent_state, self._episode_start = None, True
         if self._fn is not None:
             hook = getattr(self._fn, "on_episode_start", None)
             if callable(hook):
@@ -308,7 +320,7 @@ class Policy:
             return self._fn(obs)
         model = self.model
         if self.deterministic:
-            return model.predict(obs, deterministic=True)[0]
+            return self._predict(model, obs, deterministic=True)
         import torch
 
         if self._sampling_state is None:
@@ -319,10 +331,21 @@ class Policy:
             torch.set_rng_state(torch_state)
             np.random.set_state(np_state)  # noqa: NPY002
             try:
-                action = model.predict(obs, deterministic=False)[0]
+                action = self._predict(model, obs, deterministic=False)
             finally:
                 self._sampling_state = (torch.get_rng_state(), np.random.get_state())  # noqa: NPY002
                 np.random.set_state(caller_np_state)  # noqa: NPY002
+        return action
+
+    def _predict(self, model: Any, obs: Any, deterministic: bool) -> Any:
+        if not self.recurrent:
+            return model.predict(obs, deterministic=deterministic)[0]
+        # RecurrentPPO: the LSTM state of the step before, and episode_start at an episode's first step (as
+        # sb3-contrib's own evaluate_policy carries them).
+        action, self._recurrent_state = model.predict(obs, state=self._recurrent_state,
+                                                      episode_start=np.array([self._episode_start]),
+                                                      deterministic=deterministic)  # fmt: skip
+        self._episode_start = False
         return action
 
     # -- pickling for worker processes ----------------------------------------------------------
@@ -333,11 +356,12 @@ class Policy:
         other = copy.copy(self)
         other.deterministic = deterministic
         other._sampling_state = None
+        other._recurrent_state, other._episode_start = None, True
         return other
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
-        state["_sampling_state"] = None
+        state["_sampling_state"], state["_recurrent_state"], state["_episode_start"] = None, None, True
         if self._path is not None or self._fn is not None:
             state["_model"] = None  # reloaded from the path in the worker, once
         elif self._model_bytes is None and hasattr(self._model, "save"):
@@ -366,8 +390,9 @@ def load_policy(
 ) -> Policy:
     """Wrap an SB3 model, a path to an SB3 ``.zip`` or a callable ``obs -> action`` in a :class:`Policy`.
 
-    For a path, the algorithm (PPO, A2C, DQN, SAC, TD3, DDPG; TQC, QRDQN, CrossQ, ARS, TRPO when
-    sb3-contrib is installed) is read from the zip's JSON ``data``; the model is loaded with
+    For a path, the algorithm (PPO, A2C, DQN, SAC, TD3, DDPG; TQC, QRDQN, CrossQ, ARS, TRPO, RecurrentPPO
+    when sb3-contrib is installed; a recurrent policy's LSTM state is carried through each episode) is read
+    from the zip's JSON ``data``; the model is loaded with
     ``Algo.load(path, device=device)`` on first use. SB3 zips contain cloudpickled objects: load only
     files you trust.
 

@@ -256,7 +256,9 @@ def replay_episode(
     """Run one episode of ``policy`` in ``gym.make(env_id, **env_config)`` from x with ``seed``.
 
     Args:
-        policy: An SB3 ``.zip`` path, model or callable.
+        policy: A :class:`~advgym.policies.Policy` as :func:`advgym.zoo.build_policy` builds it (what the
+            evaluation ran), or an SB3 ``.zip`` path, model or callable, loaded as
+            :func:`~advgym.policies.load_policy` loads it (without what an rl-zoo3 folder adds).
         env_id: The env id.
         initial_condition: x.
         seed: The episode seed.

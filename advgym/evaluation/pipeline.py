@@ -36,7 +36,7 @@ import numpy as np
 
 from advgym.avf.cache import avf_key, load_or_fit_avf
 from advgym.avf.quality import POOR_AVF_ESTIMATION, avf_quality
-from advgym.common.hashing import file_sha256, json_sha256
+from advgym.common.hashing import file_sha256
 from advgym.common.output_lock import output_lock
 from advgym.data.checkpoints import index_path
 from advgym.data.continuation import (
@@ -47,10 +47,10 @@ from advgym.data.continuation import (
 )
 from advgym.data.dataset import FailureDataset, atomic_write_json
 from advgym.data.rundir import EvaluationInputs, default_out_dir, find_run_dir, resolve_inputs
-from advgym.data.zoo import load_zoo_normalizer
+from advgym.data.zoo import build_policy, policy_identity
 from advgym.engine.envs import EnvSpec, get_initial_condition_wrapper
 from advgym.engine.episode_log import CachedEngine, EpisodeLog, context_key
-from advgym.engine.policies import Policy, detect_algorithm, load_policy
+from advgym.engine.policies import Policy, detect_algorithm
 from advgym.engine.rollout import EpisodeOutcome, RolloutEngine
 from advgym.engine.sampling import check_initial_condition_names
 from advgym.estimation.estimators import (
@@ -311,11 +311,9 @@ def _evaluate(inputs: EvaluationInputs, out: Path, settings: EvaluationSettings,
     wrapper = get_initial_condition_wrapper(env)
     names = tuple(wrapper.initial_condition_names)
     algorithm = detect_algorithm(inputs.policy)
-    vecnormalize = inputs.zoo.vecnormalize if inputs.zoo is not None else None
-    normalizer = load_zoo_normalizer(vecnormalize, env) if vecnormalize is not None else None
-    policy = load_policy(inputs.policy, deterministic=settings.deterministic, device=settings.device,
-                         obs_norm=normalizer)  # fmt: skip
-    policy.check_spaces(env)  # before any fitting: a mismatch is the user's first thing to hear
+    # Before any fitting: a mismatch is the user's first thing to hear.
+    policy = build_policy(inputs.policy, env, deterministic=settings.deterministic, device=settings.device,
+                          zoo=inputs.zoo)  # fmt: skip
     if settings.estimator == "adaptive" and not has_components(wrapper):
         raise ValueError(
             f"--estimator adaptive stratifies by the components of P_X (the wrapper's sample_components), and "
@@ -332,19 +330,17 @@ def _evaluate(inputs: EvaluationInputs, out: Path, settings: EvaluationSettings,
                 f"got {episodes}"
             )
     # What the episodes depend on about the policy: its file, and rl-zoo3's observation statistics.
-    identity = file_sha256(inputs.policy)
-    if vecnormalize is not None:
-        identity = json_sha256([identity, file_sha256(vecnormalize)])
-    dataset, data_dir, continuation = None, inputs.data_dir, 0
+    identity = policy_identity(inputs.policy, inputs.zoo)
+    dataset, data_dir, continuation, no_avf = None, inputs.data_dir, 0, None
     if data_dir is None and inputs.avf_path is None:  # nothing to learn the AVF from: make continuation data
         t = time.perf_counter()
         dataset = continuation_dataset(policy, EnvSpec(env_id=inputs.env_id, kwargs=inputs.env_config), out,
                                        episodes=int(settings.continuation_episodes), seed=settings.seed,
                                        deterministic=settings.deterministic, workers=settings.workers,
-                                       backend=settings.backend, progress=progress, policy_key=identity)  # fmt: skip
+                                       backend=settings.backend, progress=progress, policy_key=identity,
+                                       stop_early=True)  # fmt: skip
         data_dir, continuation = out / CONTINUATION_DIR, len(dataset)
-        if (problem := unusable_reason(dataset)) is not None:
-            raise ValueError(f"cannot fit an AVF for {inputs.policy}: {problem}")
+        no_avf = unusable_reason(dataset)
         timings["continuation_s"] = time.perf_counter() - t
     elif data_dir is not None:
         dataset = FailureDataset.load(data_dir)
@@ -361,18 +357,25 @@ def _evaluate(inputs: EvaluationInputs, out: Path, settings: EvaluationSettings,
                                "failures": int(dataset.failure.sum()), "meta": dataset.meta,
                                "source": "continuation" if continuation else "training"}  # fmt: skip
     timings["setup_s"] = time.perf_counter() - start
-    # Every mode uses the AVF: search and estimation with it, selection ranks by its estimates.
-    t = time.perf_counter()
-    avf_inputs = dataclasses.replace(inputs, data_dir=data_dir)
-    avf, info = _obtain_avf(avf_inputs, dataset, out, settings.arch, settings.device, progress)
-    avf.check_compatible(names, inputs.env_id)
-    timings["avf_s"] = time.perf_counter() - t
-    result.avf, result.avf_info = avf, info
-    result.avf_quality = avf_quality(getattr(avf, "fit_report", None), _estimation(settings))
     out.mkdir(parents=True, exist_ok=True)
-    if info["source"] != "resumed":
-        avf.save(out / AVF_DIR)  # a rerun of this evaluation on the same data uses exactly this AVF
-        atomic_write_json(out / AVF_DATA_FILE, {"avf_key": info.get("key")})
+    if no_avf is not None:  # the policy fails nearly always or never: plain Monte Carlo answers, no AVF
+        if settings.mode == "select":
+            raise ValueError(f"--mode select ranks checkpoints by AVF estimates, and no AVF can be fitted: {no_avf}")
+        result.avf_info = {"source": "none", "reason": no_avf}
+        result.avf_quality = {"decision": "none", "reason": no_avf,
+                              "message": f"No AVF was fitted: {no_avf}. Failure search and p are plain Monte Carlo "
+                                         "(VMC) on the evaluation's own episodes."}  # fmt: skip
+    else:  # every mode uses the AVF: search and estimation with it, selection ranks by its estimates
+        t = time.perf_counter()
+        avf_inputs = dataclasses.replace(inputs, data_dir=data_dir)
+        avf, info = _obtain_avf(avf_inputs, dataset, out, settings.arch, settings.device, progress)
+        avf.check_compatible(names, inputs.env_id)
+        timings["avf_s"] = time.perf_counter() - t
+        result.avf, result.avf_info = avf, info
+        result.avf_quality = avf_quality(getattr(avf, "fit_report", None), _estimation(settings))
+        if info["source"] != "resumed":
+            avf.save(out / AVF_DIR)  # a rerun of this evaluation on the same data uses exactly this AVF
+            atomic_write_json(out / AVF_DATA_FILE, {"avf_key": info.get("key")})
     with EpisodeLog(out / EPISODE_LOG) as log:
         if settings.mode == "select":
             _select(result, policy, env, log, settings, episodes, progress)
@@ -414,10 +417,10 @@ def _search(
     episodes: int,
     settings: EvaluationSettings,
 ) -> None:
-    adversaries: list[Any] = [AVFAdversary(result.avf)]
-    if dataset is not None:
+    adversaries: list[Any] = [VMCAdversary()] if result.avf is None else [AVFAdversary(result.avf)]
+    if dataset is not None and result.avf is not None:
         adversaries.append(PrioritizedReplayAdversary(dataset))
-    if settings.compare_vmc:
+    if settings.compare_vmc and result.avf is not None:
         adversaries.append(VMCAdversary())
     for adversary in adversaries:
         t = time.perf_counter()
@@ -439,6 +442,8 @@ def _estimate_with(
     the safeguard's VMC half). With ``estimator="adaptive"`` the estimate is :func:`_estimate_adaptive`'s,
     with a target (``precision`` or ``certify_below``) :func:`_estimate_anytime`'s.
     """
+    if result.avf is None:
+        return _estimate_vmc(result, cached, name, episodes, settings), None, None
     estimation = _estimation(settings)
     if estimation == "peer":
         return _estimate_peer(result, cached, name, theta, episodes, settings)
@@ -502,6 +507,29 @@ def _vmc_beside(
                                  episodes=episodes, seed=settings.seed).estimate  # fmt: skip
     result.timings[f"{name}/vmc_s"] = time.perf_counter() - t
     return vmc
+
+
+def _estimate_vmc(
+    result: Evaluation, cached: CachedEngine, name: str, episodes: int, settings: EvaluationSettings
+) -> Estimate:
+    """Plain Monte Carlo's estimate (phase ``<name>/vmc``), to ``precision`` / ``certify_below`` when given: no AVF."""
+    sample = get_initial_condition_wrapper(cached.env).sample_initial_conditions
+    t = time.perf_counter()
+    with cached.phase(f"{name}/vmc", episodes, running_vmc):
+        if settings.precision is not None or settings.certify_below is not None:
+            estimate = run_anytime(
+                VMCEstimator(),
+                sample,
+                cached.run,
+                episodes=episodes,
+                seed=settings.seed,
+                precision=settings.precision,
+                certify_below=settings.certify_below,
+            ).estimate
+        else:
+            estimate = VMCEstimator().run(sample, cached.run, episodes=episodes, seed=settings.seed).estimate
+    result.timings[f"{name}/vmc_s"] = time.perf_counter() - t
+    return estimate
 
 
 def _estimate_adaptive(
@@ -597,6 +625,9 @@ def _estimate_anytime(
 
 def _estimate(result: Evaluation, cached: CachedEngine, episodes: int, settings: EvaluationSettings) -> None:
     reported, vmc, guard = _estimate_with(result, cached, "estimate", result.inputs.theta, episodes, settings)
+    if result.avf is None:
+        result.estimates[VMCEstimator.name] = reported
+        return
     name = ESTIMATORS[settings.estimator]
     if "estimate" in result.plans:
         result.plans[name] = result.plans.pop("estimate")
@@ -634,8 +665,8 @@ def _select(
 
     def estimate_member(path: Path, theta: Any, phase: str, member_settings: EvaluationSettings) -> Estimate:
         same = path.resolve() == inputs.policy.resolve()
-        member = policy if same else load_policy(path, deterministic=settings.deterministic, device=settings.device)
-        member.check_spaces(env)
+        member = policy if same else build_policy(path, env, deterministic=settings.deterministic,
+                                                  device=settings.device)  # fmt: skip
         context = context_key(file_sha256(path), inputs.env_id, inputs.env_config, settings.deterministic)
         t = time.perf_counter()
         with _engine(member, env, settings) as engine:

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from advgym.data.zoo import build_policy_for
 from advgym.engine.replay import MIN_CLIP_S, MIN_GIF_FRAME_S, gif_schedule, record_episode, slow_motion, write_video
 from advgym.evaluation.pipeline import Evaluation
 from advgym.report.html import code_block, code_span, plural
@@ -161,7 +162,10 @@ def _render(result: Evaluation, item: FailureToWatch) -> FailureVideo:
     relative = f"{VIDEO_DIR}/{item.name}.gif"
     try:
         deterministic, device = bool(result.settings["deterministic"]), str(result.settings.get("device", "cpu"))
-        recording = record_episode(item.policy, inputs.env_id, item.initial_condition, item.seed, inputs.env_config,
+        # Built as the evaluation built it (rl-zoo3's vecnormalize.pkl and all), so the failure shows as met.
+        policy = build_policy_for(item.policy, inputs.env_id, inputs.env_config, deterministic=deterministic,
+                                  device=device)  # fmt: skip
+        recording = record_episode(policy, inputs.env_id, item.initial_condition, item.seed, inputs.env_config,
                                    deterministic, device, max_fps=1 / MIN_GIF_FRAME_S)  # fmt: skip
         path = write_video(result.out_dir / relative, recording.frames, recording.frames_per_sec, MAX_WIDTH)
     except Exception as e:  # no OpenGL, no renderer, ...: the report says why, and keeps its numbers

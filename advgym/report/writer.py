@@ -129,6 +129,7 @@ def report_dict(result: Evaluation, command: str = "", files: dict[str, str] | N
             "data_dir": None if inputs.data_dir is None else str(inputs.data_dir.resolve()),
             "theta": None if inputs.theta is None else [float(v) for v in inputs.theta],
             "theta_source": inputs.theta_source,
+            "zoo": None if inputs.zoo is None else inputs.zoo.to_dict(),
         },
         "settings": result.settings,
         "dataset": result.dataset_info,
@@ -264,6 +265,8 @@ def tables(result: Evaluation, markdown: bool) -> list[str]:
 
 
 def _avf_line(result: Evaluation) -> str:
+    if result.avf is None:
+        return "AVF: none fitted (why: below); failure search and p by plain Monte Carlo"
     fit = getattr(result.avf, "fit_report", None)
     arch = getattr(result.avf, "arch", "?")
     source = result.avf_info.get("source", "?")
@@ -345,7 +348,8 @@ def write_report(result: Evaluation, command: str = "", plots: bool = True, vide
     if risk is not None and risk["plot"]:
         plot_files.append(str(out / risk["plot"]))
     files = {"report_json": "report.json", "report_md": "report.md", "failures_csv": "failures.csv",
-             "episode_log": "episodes.jsonl", "avf": "avf", "plots": [Path(p).name for p in plot_files]}  # fmt: skip
+             "episode_log": "episodes.jsonl", "avf": "avf" if result.avf is not None else None,
+             "plots": [Path(p).name for p in plot_files]}  # fmt: skip
     report = report_dict(result, command, files)  # type: ignore[arg-type]
     report["failures"] = {"count": n_failures, "csv": "failures.csv"}
     modes = failure_modes_of(result)
