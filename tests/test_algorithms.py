@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 from zoo_runs import ALGOS, algorithm_class, train_zoo_run
 
-from advgym.envs import get_initial_condition_wrapper
-from advgym.policies import detect_algorithm
-from advgym.replay import replay_episode
-from advgym.zoo import build_policy_for
+from advgym.data.zoo import build_policy_for
+from advgym.engine.envs import get_initial_condition_wrapper
+from advgym.engine.policies import detect_algorithm
+from advgym.engine.replay import replay_episode
 
 pytest.importorskip("sb3_contrib")
 
@@ -61,4 +61,3 @@ def test_every_algorithm_is_detected_and_runs_as_sb3_runs_it(algo: str, tmp_path
         assert (outcome.length, outcome.episode_return) == pytest.approx(
             sb3_episode(model, env, x, 100 + i, algo == "ppo_lstm"), abs=1e-9
         )
-

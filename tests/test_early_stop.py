@@ -12,8 +12,8 @@ import torch
 from stable_baselines3 import PPO
 
 from advgym.cli import main
-from advgym.continuation import HOPELESS_MIN_EPISODES, PERFECT_MIN_EPISODES, EarlyStop
-from advgym.envs import get_initial_condition_wrapper
+from advgym.data.continuation import HOPELESS_MIN_EPISODES, PERFECT_MIN_EPISODES, EarlyStop
+from advgym.engine.envs import get_initial_condition_wrapper
 
 SYNTHETIC = "advgym/Synthetic-v0"
 # One dimension, both actions alike: x is uniform on [0, 1] and fails with probability f*(x), ≈ 1 on [0.05, 0.95].
@@ -34,7 +34,8 @@ def _evaluate(tmp_path: Path, env_config: dict[str, object], episodes: int) -> d
     model = untrained_ppo(tmp_path / "model.zip", env_config)
     out = tmp_path / "out"
     args = ["--policy", str(model), "--env", SYNTHETIC, "--env-config", json.dumps(env_config), "--mode", "both",
-            "--episodes", str(episodes), "--workers", "1", "--no-progress", "--no-video", "--out", str(out)]  # fmt: skip
+            "--episodes", str(episodes), "--workers", "1", "--no-progress", "--no-video",
+            "--out", str(out)]  # fmt: skip
     assert main(args) == 0
     return json.loads((out / "report.json").read_text())
 

@@ -13,9 +13,9 @@ import yaml
 from zoo_runs import train_zoo_run
 
 from advgym.cli import main, replay_main
-from advgym.replay import replay_episode
-from advgym.rundir import resolve_inputs
-from advgym.zoo import build_policy_for, find_zoo_run
+from advgym.data.rundir import resolve_inputs
+from advgym.data.zoo import build_policy_for, find_zoo_run
+from advgym.engine.replay import replay_episode
 
 CARTPOLE = "advgym/CartPole-v0"
 
