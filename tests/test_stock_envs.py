@@ -216,3 +216,19 @@ def test_stock_domains_pass_gymnasiums_env_checker(env_id: str, config: dict) ->
     x = get_initial_condition_wrapper(env).sample_initial_conditions(1, np.random.default_rng(0))[0]
     first = env.reset(seed=3, options={"initial_condition": x})[0]
     np.testing.assert_array_equal(env.reset(seed=3, options={"initial_condition": x})[0], first)
+
+
+@pytest.mark.parametrize("env_id", ["highway-fast-v0", "Hopper-v5"])
+def test_a_made_stock_domain_can_be_sent_to_worker_processes(env_id: str) -> None:
+    """The evaluation hands worker processes the env it made: it must rebuild there as the same domain."""
+    from advgym.engine.envs import env_spec
+
+    env = make_domain(env_id)
+    rebuilt = env_spec(env).make()
+    wrapper, again = get_initial_condition_wrapper(env), get_initial_condition_wrapper(rebuilt)
+    assert again.config() == wrapper.config()
+    x = wrapper.sample_initial_conditions(1, np.random.default_rng(0))[0]
+    np.testing.assert_array_equal(
+        rebuilt.reset(seed=1, options={"initial_condition": x})[0],
+        env.reset(seed=1, options={"initial_condition": x})[0],
+    )

@@ -140,7 +140,7 @@ class StockHighwayScenario(InitialConditionWrapper):
                 "(pass highway-env's config as config={...} or as these keywords)"
             )
         merged = {**(config or {}), **config_entries}
-        self.env_id, self.highway_config = env_id, merged
+        self.env_id, self.highway_config, self._render_mode = env_id, merged, render_mode
         self.tailgater_fraction = float(tailgater_fraction)
         scene_spec = dataclasses.replace(spec, entry_point=_scene_class(base), disable_env_checker=True)  # type: ignore[arg-type]
         super().__init__(gym.make(scene_spec, config=dict(merged), render_mode=render_mode))
@@ -153,6 +153,10 @@ class StockHighwayScenario(InitialConditionWrapper):
         self.initial_condition_names = self.codec.names
         self.initial_condition_units = self.codec.units
         self.initial_condition_space = self.codec.space
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        """Pickle as the constructor's arguments: a worker process rebuilds the same domain."""
+        return _rebuild, (self.env_id, dict(self.highway_config), self._render_mode, self.tailgater_fraction)
 
     def config(self) -> dict[str, Any]:
         config: dict[str, Any] = {"env_id": self.env_id, "config": dict(self.highway_config)}
@@ -237,6 +241,10 @@ def _check_supported(env_id: str, env: Any) -> None:
     if type(ego) not in (MDPVehicle, Vehicle):
         raise ValueError(f"{env_id}: an ego {type(ego).__name__} is not supported (meta-actions or non-dynamical "
                          "ContinuousAction are)")  # fmt: skip
+
+
+def _rebuild(env_id: str, config: dict[str, Any], render_mode: str | None, tailgater_fraction: float) -> Any:
+    return StockHighwayScenario(env_id, config, render_mode, tailgater_fraction=tailgater_fraction)
 
 
 def make_stock_highway(**kwargs: Any) -> gym.Env:
