@@ -295,7 +295,7 @@ def test_object_array_shard_is_refused_without_unpickling(saved: Path, tmp_path:
         data["failure"]
     assert marker.is_dir()
     marker.rmdir()
-    with pytest.raises(ValueError, match=r"corrupt or truncated shard.*allow_pickle=False") as err:
+    with pytest.raises(ValueError, match=r"corrupt or truncated shard.*never unpickles") as err:
         FailureDataset.load(saved)
     assert str(shard) in str(err.value)
     assert not marker.exists()

@@ -21,7 +21,7 @@ def test_unknown_components_and_wrong_widths_are_refused():
         theta_column(np.zeros((4, 3)), THETA_NAMES, "noise")
     with pytest.raises(ValueError, match="not progress or noise"):
         theta_vector(0.5, names=("progress", "temperature"))
-    with pytest.raises(ValueError, match="give the AVF.s theta_default"):
+    with pytest.raises(ValueError, match=r"give the AVF.s theta_default"):
         final_theta(("temperature",))
 
 
