@@ -96,6 +96,7 @@ nav:
       - "The AVF: MLP or DND": results/avf.md
       - Coverage of the intervals: results/coverage.md
       - Anytime-valid runs: results/anytime.md
+      - "Certifying p < p0: the hedged run": results/certification.md
       - Rare failures: results/rare-failures.md
   - Faults it survives: faults.md
   - Results on another machine: reproducibility.md
