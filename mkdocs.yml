@@ -97,6 +97,7 @@ nav:
       - Coverage of the intervals: results/coverage.md
       - Anytime-valid runs: results/anytime.md
       - "Certifying p < p0: the hedged run": results/certification.md
+      - Rollout throughput: results/throughput.md
       - Rare failures: results/rare-failures.md
   - Faults it survives: faults.md
   - Results on another machine: reproducibility.md
