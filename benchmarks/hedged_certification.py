@@ -3,11 +3,15 @@
 On each committed agent's pool (P_X := uniform over the pool, p exact), ``--trials`` independent
 runs of each method, with the same trial seeds (20_000 + t) as ``benchmarks/anytime.py``:
 
-* ``vmc``: VMC's anytime run (:mod:`advgym.anytime`), its episodes :func:`advgym.estimators.vmc_items`;
+* ``vmc``: VMC's anytime run (:mod:`advgym.estimation.anytime`), its episodes
+  :func:`advgym.estimation.estimators.vmc_items`;
 * ``avf``: the AVF estimator's anytime run alone (the AVF fitted on the agent's training data);
-* ``hedged``: :func:`advgym.estimation.hedged.run_hedged`'s rule on the *same* VMC and AVF episode streams as
-  the two above (so a trial's hedged run and VMC run share their VMC episodes): VMC while p̂ ≤ p₀,
-  the AVF while p̂ > p₀, one confidence sequence (:class:`advgym.estimation.hedged.HedgedSequence`).
+* ``hedged``: :func:`advgym.estimation.hedged.decide_runs`, :func:`~advgym.estimation.hedged.run_hedged`'s
+  rule, on the *same* VMC and AVF episode streams as the two above (so a trial's hedged run and VMC
+  run share their VMC episodes): one confidence sequence
+  (:class:`advgym.estimation.hedged.HedgedSequence`), its source chosen before each batch by
+  :func:`advgym.estimation.hedged.next_source` (VMC while the data point to p < p₀, the faster
+  source while they point above).
 
 Thresholds p₀ = 3p and 10p (the right answer is "p < p₀"), p/3 and p/10 ("p > p₀"), and the
 absolute ``--p0`` values (CartPole final's 1e-3 by default). Each cell: the median episodes to the
@@ -15,7 +19,8 @@ decision with a bootstrap 95 % range of the median (2000 resamples), the share o
 (≤ 5 % for a valid 95 % sequence; its binomial s.d. at 200 trials is ≤ 1.5 points), and, for the
 hedged run, the share of trials in which it needed more episodes than VMC on the same seed.
 
-    python benchmarks/hedged_certification.py --domain cartpole --agent s0-final --trials 200
+    python benchmarks/hedged_certification.py --domain cartpole --agent s0-final --trials 200 --cap-factor 20
+    python benchmarks/hedged_certification.py --domain highway --agent s0-final --trials 200
 """
 
 from __future__ import annotations
