@@ -67,7 +67,13 @@ MOVED_MODULES: dict[str, str] = {
 
 MOVED_PACKAGE_NAMES: dict[str, Sequence[str]] = {
     "advgym.avf": ("advgym.avf.trainer",),
-    "advgym.evaluation": ("advgym.evaluation.pipeline",),
+    "advgym.evaluation": (
+        "advgym.evaluation.pipeline",
+        "advgym.evaluation.settings",
+        "advgym.evaluation.result",
+        "advgym.evaluation.estimate",
+        "advgym.evaluation.ranking",
+    ),
     "advgym.report": ("advgym.report.writer",),
 }
 """Old module whose path is now a package -> the modules that hold its names."""

@@ -129,7 +129,7 @@ def _add_action_mode(parser: argparse.ArgumentParser) -> None:
 def evaluate_parser() -> argparse.ArgumentParser:
     """Build the ``advgym-evaluate`` argument parser."""
     from advgym.data.continuation import DEFAULT_CONTINUATION_EPISODES, NOISE_LEVELS
-    from advgym.evaluation.pipeline import DEFAULT_EPISODES, ESTIMATORS, FALLBACK_EPISODES, MODES
+    from advgym.evaluation.settings import DEFAULT_EPISODES, ESTIMATORS, FALLBACK_EPISODES, MODES
 
     budgets = ", ".join(f"{k.split('/')[-1]} {v}" for k, v in DEFAULT_EPISODES.items())
     p = _Parser(
@@ -368,7 +368,8 @@ def _evaluate(argv: list[str]) -> int:
         os.environ["RAY_ADDRESS"] = args.ray_address  # ray.init() connects to it
     from advgym.common.output_lock import output_lock
     from advgym.engine.rollout import WorkerError
-    from advgym.evaluation.pipeline import EPISODE_LOG, EvaluationSettings, default_out_dir, evaluate, resolve_inputs
+    from advgym.evaluation.pipeline import EPISODE_LOG, default_out_dir, evaluate, resolve_inputs
+    from advgym.evaluation.settings import EvaluationSettings
     from advgym.report.html import plural
     from advgym.report.writer import command_line, summary, write_report
 

@@ -40,8 +40,9 @@ from anytime import SEED, trial_sequences
 from harness import AgentPool, fit_avf, load_agents
 
 from advgym.estimation.anytime import bounds_path, check_schedule
-from advgym.estimation.estimators import AVFEstimator, anytime_plan
+from advgym.estimation.estimators import AVFEstimator
 from advgym.estimation.hedged import decide_runs, hedged_scale
+from advgym.estimation.stopping import anytime_plan
 
 RELATIVE = {"p0=3p": 3.0, "p0=10p": 10.0, "p0=p/3": 1 / 3, "p0=p/10": 1 / 10}
 CHUNK = 25

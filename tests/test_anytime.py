@@ -26,7 +26,8 @@ from advgym.estimation.anytime import (
     stopping_rule,
 )
 from advgym.estimation.estimates import clopper_pearson
-from advgym.estimation.estimators import AVFEstimator, VMCEstimator, run_anytime
+from advgym.estimation.estimators import AVFEstimator, VMCEstimator
+from advgym.estimation.stopping import run_anytime
 
 ENV = SyntheticScenario(radius=0.05, width=0.008)  # p ≈ 0.01: the default's rare regime at a tenth of the cost
 P = ENV.true_failure_probability()

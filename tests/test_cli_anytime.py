@@ -98,7 +98,7 @@ def test_a_huge_cap_draws_the_plan_as_the_episodes_need_it(run: Path, tmp_path: 
 def test_block_sequences_draw_only_the_blocks_read():
     from advgym.engine.episode import episode_seeds
     from advgym.estimation.blocks import BlockRows, EpisodeSeeds
-    from advgym.estimation.estimators import vmc_items
+    from advgym.estimation.stopping import vmc_items
 
     draws: list[int] = []
     items = vmc_items(lambda n, rng: (draws.append(n), rng.random((n, 2)))[1], 10**12, seed=3)

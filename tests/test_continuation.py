@@ -24,7 +24,8 @@ from advgym.data.continuation import CONTINUATION_DIR, SEED_START, continuation_
 from advgym.data.zoo import find_zoo_run, read_zoo_yaml
 from advgym.engine.episode import episode_seeds
 from advgym.engine.policies import load_policy
-from advgym.evaluation.pipeline import EvaluationSettings, evaluate, resolve_inputs
+from advgym.evaluation.pipeline import evaluate, resolve_inputs
+from advgym.evaluation.settings import EvaluationSettings
 
 SYNTHETIC = "advgym/Synthetic-v0"
 # ConstantActionPolicy(0) fails with probability 0.1 f*(x); a random action (ExplorationNoise's ε-random, with

@@ -24,14 +24,15 @@ from scipy import integrate, stats
 import advgym  # noqa: F401
 from advgym.engine.rollout import episode_seeds
 from advgym.estimation.bounds import betting_upper_bound
-from advgym.estimation.estimates import AVF_INTERVAL_ASSUMPTION, certified_upper_bound, floor_rate_upper
-from advgym.estimation.estimators import (
-    AVFEstimator,
-    VMCEstimator,
+from advgym.estimation.estimates import (
+    AVF_INTERVAL_ASSUMPTION,
+    certified_upper_bound,
     clopper_pearson,
+    floor_rate_upper,
     importance_sampling_estimate,
     vmc_estimate,
 )
+from advgym.estimation.estimators import AVFEstimator, VMCEstimator
 
 ENV = SyntheticScenario()
 P = ENV.true_failure_probability()

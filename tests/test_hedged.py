@@ -18,8 +18,10 @@ from advgym.wrappers.synthetic import SyntheticScenario
 
 import advgym  # noqa: F401
 from advgym.estimation.anytime import check_schedule
-from advgym.estimation.estimators import AVFEstimator, Proposal, VMCEstimator, run_anytime
+from advgym.estimation.estimators import AVFEstimator, VMCEstimator
 from advgym.estimation.hedged import decide_runs, hedged_scale
+from advgym.estimation.proposal import Proposal
+from advgym.estimation.stopping import run_anytime
 
 RUNS = 300
 TOLERANCE = 0.05 + 3 * math.sqrt(0.05 * 0.95 / RUNS)

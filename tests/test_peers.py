@@ -16,7 +16,7 @@ from advgym.engine.rollout import EpisodeOutcome, episode_seeds, run_episode, ru
 from advgym.estimation.cross_entropy import CrossEntropyEstimator
 from advgym.estimation.peer_space import FiniteSpace, GaussianMixture, LatentSpace
 from advgym.estimation.splitting import SplittingEstimator
-from advgym.evaluation.pipeline import EvaluationSettings
+from advgym.evaluation.settings import EvaluationSettings
 
 REPO = Path(__file__).resolve().parents[1]
 

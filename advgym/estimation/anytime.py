@@ -10,7 +10,7 @@ stopped later, and its bounds still hold (Howard, Ramdas, McAuliffe & Sekhon 202
   random variables by betting", JRSS-B, §4-5). VMC bets on y = C; the AVF estimator on
   y = C h_min / h, the weights the floor bounds (:func:`advgym.estimation.estimates.certified_upper_bound`
   does the same at a fixed T).
-* :func:`advgym.estimation.estimators.run_anytime` — run an estimator's episodes in order until the sequence certifies a
+* :func:`advgym.estimation.stopping.run_anytime` — run an estimator's episodes in order until the sequence certifies a
   ρ-approximation (``precision``: high / low ≤ ρ²) or decides p < p₀ or p > p₀ (``certify_below``),
   or the cap is reached; ``estimate(..., precision=ρ)`` and ``advgym-evaluate --precision`` call it.
 

@@ -52,7 +52,7 @@ from advgym.estimation.estimates import (
     gamma_interval,
     unseen_failure_weight,
 )
-from advgym.estimation.estimators import Proposal
+from advgym.estimation.proposal import Proposal
 
 __all__ = [
     "ADAPTIVE_INTERVAL_ASSUMPTION",

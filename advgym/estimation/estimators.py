@@ -26,10 +26,7 @@ Example:
 
 from __future__ import annotations
 
-import dataclasses
-import math
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -44,26 +41,14 @@ from advgym.engine.sampling import (
     check_initial_condition_names,
     check_run_args,
     checked_probabilities,
-    failure_flags,
     live,
     observed,
     run_episodes,
 )
 from advgym.estimation.anytime import (
-    ANYTIME_NORMALIZER_EPISODES,
-    AVF_BLOCK_STREAM,
-    BLOCK,
-    VMC_BLOCK_STREAM,
-    AnytimeResult,
-    BettingConfidenceSequence,
     avf_scale,
-    check_schedule,
-    describe,
-    stopping_rule,
     vmc_scale,
-    y_of,
 )
-from advgym.estimation.blocks import BlockColumn, BlockRows, EpisodeSeeds, proposal_draws
 from advgym.estimation.estimates import (
     Estimate,
     check_confidence,
@@ -71,6 +56,8 @@ from advgym.estimation.estimates import (
     importance_sampling_estimate,
     vmc_estimate,
 )
+from advgym.estimation.proposal import EstimationRecord, Proposal, ProposalPlan, rejection_sample
+from advgym.estimation.stopping import anytime_plan, run_anytime, vmc_items
 
 __all__ = [
     "AVFEstimator",
@@ -90,140 +77,6 @@ __all__ = [
 
 # Independent random streams derived from the user's seed: np.random.default_rng([seed, stream]).
 _VMC_STREAM, _PILOT_STREAM, _PROPOSAL_STREAM, _NORMALIZER_STREAM = 11, 21, 22, 23
-
-
-# -- the proposal q ∝ h p_X ------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Proposal:
-    """h(x) = min(max(f(x)^α, ε), cap) / cap: the rejection sampler's acceptance probability.
-
-    Any h that is fixed before the episodes and positive gives an unbiased estimator, so ε and cap
-    may be chosen from a pilot sample of P_X: ε = floor · E_pilot[f^α] keeps q ≥ (ε / Z) p_X
-    everywhere (weights at most Z / h_min ≈ 1 + 1/floor), cap = max_pilot max(f^α, ε) raises the
-    acceptance rate when f is small everywhere (values above cap are clipped, which only flattens q).
-    """
-
-    alpha: float
-    epsilon: float
-    cap: float
-
-    def __call__(self, f: np.ndarray) -> np.ndarray:
-        g = np.maximum(np.power(f, self.alpha), self.epsilon)
-        return np.minimum(g, self.cap) / self.cap
-
-    @property
-    def min_acceptance(self) -> float:
-        return min(self.epsilon, self.cap) / self.cap
-
-
-@dataclass(frozen=True)
-class ProposalPlan:
-    """Everything the AVF estimator fixes before any episode runs."""
-
-    initial_conditions: np.ndarray
-    """The T proposals x_t ~ q (or pool indices)."""
-    acceptance: np.ndarray
-    """h(x_t)."""
-    proposal: Proposal
-    normalizer: float
-    """Ẑ, the mean of h over ``normalizer_samples`` fresh draws from P_X."""
-    normalizer_variance: float
-    normalizer_samples: int
-    proposal_draws: int
-    floor_mass: float | None = None
-    """Share of the normaliser draws at the floor, h = h_min: P_X's mass where the AVF is below its floor."""
-    normalizer_min_acceptance: float | None = None
-    """The smallest h among the normaliser draws (the certified bound's range is 1 / this)."""
-
-    @property
-    def weights(self) -> np.ndarray:
-        """Each planned episode's importance weight w_t = Ẑ / h(x_t), so that p̂ = mean(w_t C_t)."""
-        return self.normalizer / self.acceptance
-
-    def estimate(self, failure: np.ndarray, confidence: float = 0.95) -> Estimate:
-        """:func:`importance_sampling_estimate` from the outcomes C_t of the first ``len(failure)`` planned episodes.
-
-        A prefix is the estimate the first t episodes give (for running estimates and curves).
-        """
-        c = np.asarray(failure, dtype=bool).reshape(-1)
-        if len(c) > len(self.acceptance):
-            raise ValueError(f"got {len(c)} outcomes for a plan of {len(self.acceptance)} episodes")
-        complete = len(c) == len(self.acceptance)
-        return importance_sampling_estimate(
-            c,
-            self.acceptance[: len(c)],
-            self.normalizer,
-            self.normalizer_variance,
-            min_acceptance=self.proposal.min_acceptance,
-            confidence=confidence,
-            normalizer_samples=self.normalizer_samples,
-            proposal_draws=self.proposal_draws if complete else None,
-            floor_mass=self.floor_mass,
-            normalizer_min_acceptance=self.normalizer_min_acceptance,
-        )
-
-
-@dataclass
-class EstimationRecord:
-    """What one run of an estimator did: every episode in order, its outcome, and the estimate."""
-
-    method: str
-    initial_conditions: np.ndarray
-    """The items that ran (rows of x, or what the sampler hands out), in episode order."""
-    seeds: np.ndarray
-    failure: np.ndarray
-    """C of each episode."""
-    estimate: Estimate
-    acceptance: np.ndarray | None = None
-    """h(x_t): each proposal's probability under q, up to the normaliser Z (importance sampling only)."""
-    plan: ProposalPlan | None = None
-    safeguard: EstimationRecord | None = None
-    """The VMC half of a safeguarded AVF estimate."""
-
-    def running_p(self) -> np.ndarray:
-        """p̂ after each episode: entry t - 1 is the estimate the first t episodes give (the point estimate only).
-
-        VMC: the failure fraction so far; importance sampling: Ẑ · mean_{s ≤ t}(C_s / h_s), with the
-        plan's Ẑ. What ``plan.estimate(failure[:t]).p`` gives, for every t at once.
-        """
-        t = np.arange(1, len(self.failure) + 1)
-        if self.acceptance is None or self.plan is None:
-            return np.cumsum(self.failure) / t
-        return self.plan.normalizer * np.cumsum(self.failure / self.acceptance) / t
-
-
-def rejection_sample(
-    sample: Sampler,
-    accept: Callable[[np.ndarray], np.ndarray],
-    n: int,
-    rng: np.random.Generator,
-    batch_size: int = 65536,
-) -> tuple[np.ndarray, np.ndarray, int]:
-    """Draw ``n`` items from q ∝ accept · P_X by rejection (Bucklew 2004, §1.2.2; the paper's Prop. 3.3).
-
-    Each item y ~ P_X is kept with probability ``accept(y)`` ≤ 1, in draw order until ``n`` are kept.
-
-    Returns:
-        (items, their acceptance probabilities, number of P_X draws up to the n-th acceptance).
-
-    """
-    kept: list[np.ndarray] = []
-    kept_h: list[np.ndarray] = []
-    accepted = draws = 0
-    while accepted < n:
-        rate = (accepted + 1) / (draws + 1) if draws else 0.01
-        size = int(min(max(1.2 * (n - accepted) / rate, 256), batch_size))
-        items = sample(size, rng)
-        h = accept(items)
-        keep = rng.random(size) < h
-        idx = np.flatnonzero(keep)[: n - accepted]
-        draws += size if accepted + keep.sum() < n else int(idx[-1]) + 1
-        kept.append(items[idx])
-        kept_h.append(h[idx])
-        accepted += len(idx)
-        if draws > 10**10:
-            raise RuntimeError("rejection sampling made 1e10 draws; the acceptance probability is ~0")
-    return np.concatenate(kept), np.concatenate(kept_h), draws
 
 
 # -- the estimators --------------------------------------------------------------------------------
@@ -254,6 +107,22 @@ class VMCEstimator:
         seeds = episode_seeds(seed, int(episodes), start=seed_start)
         c = run_episodes(evaluate, items, seeds)
         return EstimationRecord(self.name, items, seeds, c, vmc_estimate(c, self.confidence))
+
+    def anytime_items(
+        self,
+        sample: Sampler,
+        episodes: int,
+        seed: int,
+        *,
+        score: Scorer | None = None,
+        theta: Any = None,
+        plan: ProposalPlan | None = None,
+    ) -> tuple[Any, None, Any, None]:
+        """What :func:`~advgym.estimation.stopping.run_anytime` runs: (items, no acceptance, the scale, no plan).
+
+        ``score``, ``theta`` and ``plan`` are the AVF estimator's, accepted for a uniform signature and ignored.
+        """
+        return vmc_items(sample, episodes, seed), None, vmc_scale(), None
 
     def estimate(
         self,
@@ -354,7 +223,8 @@ class AVFEstimator:
         self.confidence, self.batch_size = confidence, int(batch_size)
         self.safeguard, self.safeguard_failures = safeguard, int(safeguard_failures)
 
-    def _f(self, score: Scorer, items: np.ndarray) -> np.ndarray:
+    def scores(self, score: Scorer, items: np.ndarray) -> np.ndarray:
+        """The AVF's f at each of ``items`` (``score`` in batches of ``batch_size``), checked to be probabilities."""
         parts = [
             checked_probabilities(score(items[i : i + self.batch_size]), len(items[i : i + self.batch_size]))
             for i in range(0, len(items), self.batch_size)
@@ -392,7 +262,7 @@ class AVFEstimator:
         f_pilot, h = self.pilot(sample, score, seed)
         items, acceptance, draws = rejection_sample(
             sample,
-            lambda y: h(self._f(score, y)),
+            lambda y: h(self.scores(score, y)),
             int(episodes),
             np.random.default_rng([seed, _PROPOSAL_STREAM]),
             batch_size=self.batch_size,
@@ -403,7 +273,7 @@ class AVFEstimator:
 
     def pilot(self, sample: Sampler, score: Scorer, seed: int = 0) -> tuple[np.ndarray, Proposal]:
         """(f on the pilot draws, the acceptance function h they fix): the pilot of :meth:`plan` for ``seed``."""
-        f_pilot = self._f(score, sample(self.pilot_samples, np.random.default_rng([seed, _PILOT_STREAM])))
+        f_pilot = self.scores(score, sample(self.pilot_samples, np.random.default_rng([seed, _PILOT_STREAM])))
         return f_pilot, self.proposal(f_pilot)
 
     def normalizer(
@@ -413,7 +283,7 @@ class AVFEstimator:
         rng, total, total_sq, done = np.random.default_rng([seed, _NORMALIZER_STREAM]), 0.0, 0.0, 0
         floor, lowest, h_min = 0, 1.0, h.min_acceptance
         while done < m:
-            hv = h(self._f(score, sample(min(self.batch_size, m - done), rng)))
+            hv = h(self.scores(score, sample(min(self.batch_size, m - done), rng)))
             total, total_sq, done = total + float(hv.sum()), total_sq + float((hv * hv).sum()), done + len(hv)
             floor, lowest = floor + int(np.sum(hv <= h_min * (1 + 1e-9))), min(lowest, float(hv.min()))
         z = total / m
@@ -474,6 +344,28 @@ class AVFEstimator:
             self.name, plan.initial_conditions, seeds, c, est, acceptance=plan.acceptance, plan=plan, safeguard=vmc
         )
 
+    def anytime_items(
+        self,
+        sample: Sampler,
+        episodes: int,
+        seed: int,
+        *,
+        score: Scorer | None = None,
+        theta: Any = None,
+        plan: ProposalPlan | None = None,
+    ) -> tuple[Any, Any, Any, ProposalPlan]:
+        """What :func:`~advgym.estimation.stopping.run_anytime` runs: (items, their h, the scale, the plan).
+
+        The plan is :func:`~advgym.estimation.stopping.anytime_plan`'s unless given (at least ``episodes`` long).
+        """
+        if self.safeguard:
+            raise ValueError("an anytime run does not take safeguard=True: its bounds hold for any AVF without it")
+        score = self.scorer(theta) if score is None else score
+        plan = anytime_plan(self, sample, score, episodes, seed) if plan is None else plan
+        if len(plan.acceptance) < episodes:
+            raise ValueError(f"the plan has {len(plan.acceptance)} episodes, fewer than the cap {episodes}")
+        return plan.initial_conditions, plan.acceptance, avf_scale(plan, self.confidence), plan
+
     def estimate(
         self,
         policy: Any,
@@ -507,153 +399,3 @@ class AVFEstimator:
                 return run_anytime(self, seam.sample, evaluate, episodes=episodes, seed=seed, theta=theta,
                                    precision=precision, certify_below=certify_below).estimate  # fmt: skip
             return self.run(seam.sample, evaluate, episodes=episodes, seed=seed, theta=theta).estimate
-
-
-# -- anytime-valid runs (advgym.estimation.anytime) --------------------------------------------------------------------
-def vmc_items(sample: Sampler, episodes: int, seed: int) -> BlockColumn:
-    """VMC's first ``episodes`` items, in blocks (block b from ``default_rng([seed, 12, b])``): a prefix for any cap.
-
-    Drawn as they are read (:class:`~advgym.estimation.blocks.BlockColumn`): ``vmc_items(...)[a:b]``
-    draws only the blocks rows a..b-1 need.
-    """
-    return BlockRows(episodes, BLOCK, lambda b: (sample(BLOCK, np.random.default_rng([seed, VMC_BLOCK_STREAM, b])),)
-                     ).column(0)  # fmt: skip
-
-
-def anytime_plan(estimator: Any, sample: Sampler, score: Scorer, episodes: int, seed: int = 0) -> Any:
-    """The AVF estimator's plan for an anytime run of up to ``episodes``: the same for every cap, up to its length.
-
-    The pilot (so h) is :meth:`~advgym.estimation.estimators.AVFEstimator.plan`'s; the proposals come in blocks
-    (block b by rejection from ``default_rng([seed, 24, b])``), and Ẑ's m does not depend on the cap
-    (:data:`ANYTIME_NORMALIZER_EPISODES`), so a resumed run with a larger cap reuses every episode.
-    """
-    f_pilot, h = estimator.pilot(sample, score, seed)
-
-    def draw(b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        items, acceptance, draws = rejection_sample(sample, lambda y: h(estimator._f(score, y)), BLOCK,
-                                                    np.random.default_rng([seed, AVF_BLOCK_STREAM, b]),
-                                                    batch_size=estimator.batch_size)  # fmt: skip
-        return items, acceptance, np.array([draws])
-
-    blocks = BlockRows(episodes, BLOCK, draw)  # the proposals are drawn as the episodes read them
-    m = estimator.normalizer_samples or estimator.default_normalizer_samples(h(f_pilot), ANYTIME_NORMALIZER_EPISODES)
-    z, var_z, floor_mass, lowest = estimator.normalizer(sample, score, h, m, seed)
-    return ProposalPlan(blocks.column(0), blocks.column(1), h, z, var_z, m, 0, floor_mass, lowest)  # type: ignore[arg-type]
-
-
-def _executed_plan(plan: Any, episodes: int) -> Any:
-    """``plan``'s first ``episodes`` episodes as arrays (a lazily drawn plan's P_X draws counted over its blocks)."""
-    return dataclasses.replace(plan, initial_conditions=plan.initial_conditions[:episodes],
-                               acceptance=plan.acceptance[:episodes],
-                               proposal_draws=proposal_draws(plan.acceptance, plan.proposal_draws))  # fmt: skip
-
-
-def run_anytime(
-    estimator: Any,
-    sample: Sampler,
-    evaluate: Evaluator,
-    *,
-    episodes: int,
-    seed: int = 0,
-    precision: float | None = None,
-    certify_below: float | None = None,
-    score: Scorer | None = None,
-    theta: Any = None,
-    plan: Any = None,
-    hedge: bool = True,
-) -> Any:
-    """Run ``estimator``'s episodes in order until its confidence sequence meets the target, or ``episodes`` (the cap).
-
-    The target is ``precision`` ρ (stop when high / low ≤ ρ²; the estimate sqrt(low · high) is then
-    within a factor ρ of p) or ``certify_below`` p₀ (stop when high < p₀ or low > p₀). The bounds
-    are checked at :func:`check_schedule`; at a stop the evaluator's iterator is closed, which
-    cancels the episodes not yet run. The episodes are a prefix of the same sequence for every cap
-    (:func:`vmc_items`, :func:`anytime_plan`), so a run resumed from an episode log with a tighter ρ
-    or a larger cap reuses every logged episode and its bounds stay valid (the sequence holds at
-    every t, including after a look that said "go on").
-
-    With an :class:`AVFEstimator` and ``certify_below``, the run is hedged (``hedge=True``,
-    :func:`advgym.estimation.hedged.run_hedged`): VMC episodes while the data point to p < p₀, the AVF's while
-    they point above, in one confidence sequence, so it is VMC's own run until its first failure
-    (an AVF alone needs ≈ w_max times VMC's episodes to certify p < p₀). ``hedge=False`` runs the
-    AVF's episodes only.
-
-    Returns:
-        An :class:`~advgym.estimation.estimators.EstimationRecord` of the episodes run; its estimate (the
-        ordinary fixed-T one of those episodes) carries the :class:`AnytimeResult` as ``anytime``.
-
-    """
-    check_run_args(episodes, seed)
-    rule = stopping_rule(precision, certify_below)
-    confidence = estimator.confidence
-    is_avf = isinstance(estimator, AVFEstimator)
-    if is_avf:
-        if estimator.safeguard:
-            raise ValueError("an anytime run does not take safeguard=True: its bounds hold for any AVF without it")
-        score = estimator.scorer(theta) if score is None else score
-        plan = anytime_plan(estimator, sample, score, episodes, seed) if plan is None else plan
-        if len(plan.acceptance) < episodes:
-            raise ValueError(f"the plan has {len(plan.acceptance)} episodes, fewer than the cap {episodes}")
-        if hedge and certify_below is not None:
-            from advgym.estimation.hedged import run_hedged
-
-            run = run_hedged(vmc_items(sample, episodes, seed), plan, evaluate, episodes=episodes, seed=seed,
-                             certify_below=certify_below, confidence=confidence)  # fmt: skip
-            return EstimationRecord(estimator.name, run.initial_conditions, run.seeds, run.failure, run.estimate,
-                                    acceptance=run.acceptance, plan=run.plan)  # fmt: skip
-        items, acceptance = plan.initial_conditions, plan.acceptance
-        scale = avf_scale(plan, confidence)
-    elif isinstance(estimator, VMCEstimator):
-        items, acceptance, scale = vmc_items(sample, episodes, seed), None, vmc_scale()
-    else:
-        raise ValueError(f"an anytime run needs a VMCEstimator or an AVFEstimator, got {estimator!r}")
-    seeds = EpisodeSeeds(seed, episodes)
-    sequence = BettingConfidenceSequence(confidence, scale.split)
-    times = iter(check_schedule(episodes))
-    next_check, c, stopped = next(times), [], "cap"
-    low = high = 0.0
-    start = 0
-    while start < episodes and stopped == "cap":
-        # The episodes go to the engine in segments that double (the x's and seeds are drawn as they are
-        # read), so a run with a cap of 10^12 starts at once; a stop closes the segment, cancelling the rest.
-        stop = min(episodes, start + max(BLOCK, start))
-        outcomes: Iterator[Any] = iter(evaluate(items[start:stop], seeds[start:stop]))
-        try:
-            for outcome in outcomes:
-                c.append(outcome)
-                if len(c) < next_check:
-                    continue
-                t = len(c)
-                new = failure_flags(c[sequence.episodes : t])
-                sequence.update(y_of(new, None if acceptance is None else acceptance[sequence.episodes : t], plan))
-                low_y, high_y = sequence.bounds()
-                low, high = scale.low * low_y, min(1.0, scale.high * high_y)
-                reason = rule(low, high)
-                if reason is not None or t >= episodes:
-                    stopped = reason or "done"
-                    break
-                next_check = next(times)
-        finally:
-            close = getattr(outcomes, "close", None)
-            if close is not None:
-                close()
-        if len(c) < stop and stopped == "cap":
-            raise RuntimeError(f"evaluate returned {len(c) - start} outcomes for {stop - start} episodes")
-        start = stop
-    stopped = "cap" if stopped == "done" else stopped
-    failure = failure_flags(c)
-    t = len(failure)
-    if stopped == "cap" and t < episodes:
-        raise RuntimeError(f"evaluate returned {t} outcomes for {episodes} episodes")
-    executed = _executed_plan(plan, t) if is_avf else None
-    if executed is not None:  # the lazily drawn plan's estimate, or the executed one's once all of it ran
-        est: Estimate = (executed if t == episodes else plan).estimate(failure, confidence)
-    else:
-        est = vmc_estimate(failure, confidence)
-    result = AnytimeResult(low, high, confidence, t, int(episodes), stopped, precision, certify_below,
-                           estimate=math.sqrt(low * high))  # fmt: skip
-    result.max_weight = scale.high if is_avf else None
-    describe(result, "avf" if is_avf else "vmc", result.max_weight)
-    est.anytime = result
-    return EstimationRecord(estimator.name, items[:t], seeds[:t], failure, est,
-                            acceptance=None if acceptance is None else acceptance[:t], plan=executed)  # fmt: skip

@@ -303,7 +303,7 @@ def run_hedged(
 ) -> HedgedRun:  # fmt: skip
     """Decide p < p₀ or p > p₀ on VMC and AVF episodes together (:class:`HedgedSequence`), up to ``episodes``.
 
-    ``vmc_items`` are VMC's own anytime run's (:func:`advgym.estimation.estimators.vmc_items`;
+    ``vmc_items`` are VMC's own anytime run's (:func:`advgym.estimation.stopping.vmc_items`;
     episode i with seed i), the AVF's are ``plan``'s in order (episode j with seed j), so a resumed
     run answers both from the episode log. The returned plan is ``plan`` restricted to the episodes
     in the order they ran, with each VMC episode's h set to Ẑ (weight 1), so its fixed-T estimate and

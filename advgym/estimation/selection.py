@@ -40,7 +40,8 @@ import numpy as np
 
 from advgym.data.checkpoints import read_index
 from advgym.engine.envs import EnvLike
-from advgym.estimation.estimators import AVFEstimator, Estimate, VMCEstimator
+from advgym.estimation.estimates import Estimate
+from advgym.estimation.estimators import AVFEstimator, VMCEstimator
 
 
 @dataclass

@@ -36,7 +36,7 @@ over the stage × component cells). :mod:`advgym.estimation.cells` gives both in
 themselves (:class:`Cell`, :class:`Stage`), :func:`allocate` and :func:`combine`.
 
 A run's stages are its :class:`StagedPlan`, the counterpart of the plain estimator's
-:class:`~advgym.estimation.estimators.ProposalPlan` (which, unlike it, exists only after the run: stage k's
+:class:`~advgym.estimation.proposal.ProposalPlan` (which, unlike it, exists only after the run: stage k's
 proposal waits for stage k - 1's outcomes): it re-estimates p from other outcomes of the same
 episodes (the P_X component table), gives each episode's weight (the failure modes' shares) and the
 estimate after each whole stage (the running curve; a prefix inside a stage is no estimate).
@@ -95,7 +95,8 @@ from advgym.estimation.cells import (
     sample_cell,
 )
 from advgym.estimation.estimates import Estimate, check_confidence
-from advgym.estimation.estimators import AVFEstimator, EstimationRecord, Proposal
+from advgym.estimation.estimators import AVFEstimator
+from advgym.estimation.proposal import EstimationRecord, Proposal
 
 __all__ = [
     "ADAPTIVE_INTERVAL_ASSUMPTION",
@@ -117,7 +118,7 @@ _FIRST_ALPHA = 0.5
 
 @dataclass
 class StagedEstimationRecord(EstimationRecord):
-    """An :class:`~advgym.estimation.estimators.EstimationRecord` with the stages and cells that made the estimate."""
+    """An :class:`~advgym.estimation.proposal.EstimationRecord` with the stages and cells that made the estimate."""
 
     stages: list[Stage] = field(default_factory=list)
     components: np.ndarray | None = None

@@ -40,7 +40,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 from advgym.avf.trainer import AVFTrainer, NeuralAVF
 from advgym.data.callbacks import AVFDataCallback
 from advgym.data.dataset import SOURCE_NAMES, FailureDataset, atomic_write_json, write_meta
-from advgym.estimation.estimators import AVFEstimator, Proposal, rejection_sample
+from advgym.estimation.estimators import AVFEstimator
+from advgym.estimation.proposal import Proposal, rejection_sample
 
 __all__ = ["AVFCurriculumCallback", "RefitRecord"]
 

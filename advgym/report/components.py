@@ -10,7 +10,7 @@ and the p_c add up to p̂ exactly. Divided by the component's share π_c of P_X 
 :data:`SHARE_SAMPLES` draws of ``sample_components``), it is the failure rate within c, p_c / π_c.
 
 :func:`component_table` does this on arrays; :func:`evaluation_components` for each estimate of an
-:class:`~advgym.evaluation.pipeline.Evaluation`; :mod:`advgym.report.writer` writes the result to
+:class:`~advgym.evaluation.result.Evaluation`; :mod:`advgym.report.writer` writes the result to
 ``report.json["p_by_component"]``, ``report.md`` and the printed summary.
 
 Example:
@@ -31,12 +31,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from advgym.estimation.estimates import vmc_estimate
-from advgym.estimation.estimators import ProposalPlan
+from advgym.estimation.proposal import ProposalPlan
 from advgym.estimation.stratified import StagedPlan
 from advgym.wrappers.base import InitialConditionWrapper
 
 if TYPE_CHECKING:
-    from advgym.evaluation.pipeline import Evaluation
+    from advgym.evaluation.result import Evaluation
 
 __all__ = ["component_lines", "component_shares", "component_table", "components_of", "evaluation_components"]
 

@@ -19,7 +19,7 @@ modes comes from the data, one mode included. Each mode reports
 * a representative: the failure nearest the mode's mean among those of its component (the one the
   mode is labelled with), which replays as a failure.
 
-:func:`evaluation_failure_modes` collects the failures of an :class:`~advgym.evaluation.pipeline.Evaluation`
+:func:`evaluation_failure_modes` collects the failures of an :class:`~advgym.evaluation.result.Evaluation`
 (search and estimation phases, with the reported estimate's weights) and adds each representative's
 ``advgym-replay`` command; :mod:`advgym.report.writer` writes the result to ``report.json["failure_modes"]``.
 
@@ -48,7 +48,7 @@ from advgym.engine.replay import replay_command
 from advgym.report.html import code_block, plural
 
 if TYPE_CHECKING:
-    from advgym.evaluation.pipeline import Evaluation
+    from advgym.evaluation.result import Evaluation
 
 __all__ = [
     "FailureMode",

@@ -17,9 +17,10 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from advgym.estimation.estimators import ProposalPlan, vmc_estimate
+from advgym.estimation.estimates import vmc_estimate
+from advgym.estimation.proposal import ProposalPlan
 from advgym.estimation.stratified import StagedPlan
-from advgym.evaluation.pipeline import Evaluation
+from advgym.evaluation.result import Evaluation
 
 COLORS = {"avf": "tab:blue", "avf-adaptive": "tab:green", "vmc": "tab:orange"}
 _SCORE_STREAM = 41  # P_X draws for the score histogram: np.random.default_rng([seed, _SCORE_STREAM])
@@ -30,7 +31,7 @@ def running_curve(
 ) -> dict[str, list]:
     """Return the estimate and interval after the first t episodes, for ~``points`` log-spaced t up to all.
 
-    With ``plan`` (an AVF estimator's :class:`~advgym.estimation.estimators.ProposalPlan`) the importance-sampling
+    With ``plan`` (an AVF estimator's :class:`~advgym.estimation.proposal.ProposalPlan`) the importance-sampling
     estimate from the plan's acceptance values, else VMC's. The last point is the final estimate. The
     adaptive estimator's :class:`~advgym.estimation.stratified.StagedPlan` has an estimate only at the end of
     each stage, so its curve has one point per stage.

@@ -33,7 +33,7 @@ from matplotlib.figure import Figure
 from advgym.data.checkpoints import index_path, read_index
 
 if TYPE_CHECKING:
-    from advgym.evaluation.pipeline import Evaluation
+    from advgym.evaluation.result import Evaluation
 
 __all__ = [
     "plot_risk_curve",

@@ -30,7 +30,7 @@ from typing import Any
 
 from advgym.data.zoo import build_policy_for
 from advgym.engine.replay import MIN_CLIP_S, MIN_GIF_FRAME_S, gif_schedule, record_episode, slow_motion, write_video
-from advgym.evaluation.pipeline import Evaluation
+from advgym.evaluation.result import Evaluation
 from advgym.report.html import code_block, code_span, plural
 
 VIDEO_DIR = "videos"

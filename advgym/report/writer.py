@@ -1,4 +1,4 @@
-"""Write an :class:`~advgym.evaluation.pipeline.Evaluation` out: ``report.json``, ``report.md`` and ``failures.csv``.
+"""Write an :class:`~advgym.evaluation.result.Evaluation` out: ``report.json``, ``report.md`` and ``failures.csv``.
 
 ``report.json`` holds every number (inputs, seeds, versions, each adversary's search, each estimate
 with its interval and its running value against episodes, the AVF's fit report, timings);
@@ -21,9 +21,9 @@ from advgym.common.versions import build, versions
 from advgym.data.theta import THETA_NAMES, theta_column
 from advgym.engine.replay import replay_command
 from advgym.engine.rollout import EpisodeOutcome
-from advgym.estimation.estimators import Estimate
+from advgym.estimation.estimates import Estimate
 from advgym.estimation.stratified import StagedPlan
-from advgym.evaluation.pipeline import Evaluation
+from advgym.evaluation.result import Evaluation
 from advgym.report.components import component_lines, components_of
 from advgym.report.failure_modes import failure_modes_of, mode_lines
 from advgym.report.html import code_block, code_span, plural, write_html_report

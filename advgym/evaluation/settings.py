@@ -1,0 +1,130 @@
+"""What ``advgym-evaluate`` runs: :class:`EvaluationSettings` (its options) and the defaults they fall back on."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from advgym.data.continuation import (
+    DEFAULT_CONTINUATION_EPISODES,
+)
+from advgym.engine.policies import Policy
+from advgym.engine.rollout import RolloutEngine
+from advgym.estimation.estimators import (
+    AVFEstimator,
+)
+from advgym.estimation.stratified import AdaptiveAVFEstimator
+
+__all__ = [
+    "DEFAULT_EPISODES",
+    "ESTIMATORS",
+    "FALLBACK_EPISODES",
+    "MODES",
+    "PEER_ESTIMATORS",
+    "EvaluationSettings",
+    "rollout_engine",
+]
+
+MODES = ("search", "estimate", "both", "select")
+ESTIMATORS = {"avf": AVFEstimator.name, "adaptive": AdaptiveAVFEstimator.name, "cem": "cem", "cem-avf": "cem+avf",
+              "ams": "ams"}  # fmt: skip
+"""The risk estimators ``estimator`` names, and the name each estimate is reported under."""
+PEER_ESTIMATORS = ("cem", "cem-avf", "ams")
+"""The peer methods, which steer by robustness (:mod:`~advgym.estimation.cross_entropy`, ``splitting``)."""
+#: Default episode budget per method (each adversary's search, each estimator), by env id: what a
+#: 2-core laptop runs in a couple of minutes. Other envs get :data:`FALLBACK_EPISODES`.
+DEFAULT_EPISODES = {"advgym/CartPole-v0": 500, "advgym/Highway-v0": 200, "advgym/HumanoidStand-v0": 300}
+FALLBACK_EPISODES = 300
+
+
+@dataclass(frozen=True)
+class EvaluationSettings:
+    """How ``advgym-evaluate`` evaluates a policy (its options, with the same names)."""
+
+    mode: str = "both"
+    """``"search"``, ``"estimate"``, ``"both"`` or ``"select"`` (rank the run's checkpoints)."""
+    episodes: int | None = None
+    """Episode budget per method (default: :data:`DEFAULT_EPISODES` for the env)."""
+    alpha: float | str | None = None
+    """The AVF estimator's exponent α; ``"pilot"`` (adaptive only): ½ in the first stage, then chosen per component
+    from the stages before; None: the estimator's default (0.5 for ``"avf"``, ``"pilot"`` for ``"adaptive"``)."""
+    estimator: str = "avf"
+    """The risk estimator: ``"avf"`` (:class:`~advgym.estimation.estimators.AVFEstimator`) or ``"adaptive"``
+    (:class:`~advgym.estimation.stratified.AdaptiveAVFEstimator`: stratified by P_X's components, in two stages)."""
+    arch: str = "mlp"
+    """AVF architecture to fit (``"mlp"`` or ``"dnd"``) when no AVF is given."""
+    workers: int | None = None
+    """Rollout worker processes (default: one per core)."""
+    seed: int = 0
+    """Fixes every proposal and episode seed."""
+    deterministic: bool = True
+    """Deterministic actions (else sampled, seeded per episode)."""
+    compare_vmc: bool = False
+    """Also run VMC on the same budget."""
+    device: str = "cpu"
+    """Torch device for the policy and the AVF."""
+    backend: str = "local"
+    """``"local"`` or ``"ray"``."""
+    continuation_episodes: int = DEFAULT_CONTINUATION_EPISODES
+    """Without training data or an AVF: episodes of the policy under exploration noise to fit the AVF on."""
+    precision: float | None = None
+    """Estimate until a confidence sequence certifies p to within this factor ρ (``episodes`` is the cap)."""
+    certify_below: float | None = None
+    """Estimate until a confidence sequence decides p < p₀ or p > p₀ at this p₀ (``episodes`` is the cap)."""
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"unknown mode {self.mode!r}; use one of {', '.join(MODES)}")
+        if self.episodes is not None and (
+            not isinstance(self.episodes, (int, np.integer)) or isinstance(self.episodes, bool) or self.episodes < 1
+        ):
+            raise ValueError(f"episodes must be a positive integer, got {self.episodes!r}")
+        if not isinstance(self.seed, (int, np.integer)) or isinstance(self.seed, bool) or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+        if self.estimator not in ESTIMATORS:
+            raise ValueError(f"unknown estimator {self.estimator!r}; use one of {', '.join(ESTIMATORS)}")
+        if self.alpha is None:  # the estimator's own default
+            object.__setattr__(self, "alpha", "pilot" if self.estimator == "adaptive" else 0.5)
+        if self.alpha == "pilot":
+            if self.estimator != "adaptive":
+                raise ValueError("alpha 'pilot' (chosen from the first stage) needs estimator adaptive")
+        elif not isinstance(self.alpha, (int, float)) or isinstance(self.alpha, bool) or not 0 < self.alpha < math.inf:
+            raise ValueError(
+                f"alpha must be a finite positive number (0.5 is variance-optimal for an exact AVF), got {self.alpha!r}"
+            )
+        n = self.continuation_episodes
+        if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 2:
+            raise ValueError(f"continuation_episodes must be an integer >= 2, got {n!r}")
+        if self.precision is not None or self.certify_below is not None:
+            from advgym.estimation.anytime import stopping_rule
+
+            stopping_rule(self.precision, self.certify_below)  # a one-line ValueError for a bad target
+            if self.mode not in ("estimate", "both"):
+                raise ValueError(f"precision and certify_below stop the risk estimation; use mode estimate or both, "
+                                 f"not {self.mode}")  # fmt: skip
+        if self.estimator in PEER_ESTIMATORS and (
+            self.mode not in ("estimate", "both") or self.precision is not None or self.certify_below is not None
+        ):
+            raise ValueError(f"estimator {self.estimator} is a fixed-budget risk estimate; use mode estimate or both, "
+                             "without precision or certify_below")  # fmt: skip
+        if self.estimator == "adaptive":
+            if self.mode not in ("estimate", "both"):
+                raise ValueError(f"estimator adaptive runs the risk estimation; use mode estimate or both, "
+                                 f"not {self.mode}")  # fmt: skip
+            if self.precision is not None or self.certify_below is not None:
+                raise ValueError("precision and certify_below run the plain AVF estimator's confidence sequence, and "
+                                 "estimator adaptive is a fixed-budget design (its stages and allocation are fixed "
+                                 "by episodes); drop them or use estimator avf")  # fmt: skip
+
+    def budget(self, env_id: str) -> int:
+        """The episode budget per method for ``env_id``."""
+        return int(self.episodes) if self.episodes is not None else DEFAULT_EPISODES.get(env_id, FALLBACK_EPISODES)
+
+
+def rollout_engine(policy: Policy, env: Any, settings: EvaluationSettings) -> RolloutEngine:
+    """A rollout engine for ``policy`` in ``env`` with the settings' workers, actions and backend."""
+    return RolloutEngine(policy, env, workers=settings.workers, deterministic=settings.deterministic, progress=False,
+                         backend=settings.backend)  # fmt: skip
