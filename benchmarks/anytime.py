@@ -34,34 +34,14 @@ import numpy as np
 from scipy import stats
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from agents import RESULTS, get_domain
-from harness import AgentPool, fit_avf, load_agents
+from harness.agent_pools import AgentPool, fit_avf, load_agents
+from harness.agents import RESULTS, get_domain
+from harness.sequences import CHUNK, SEED, trial_sequences
 
-from advgym.estimation.anytime import avf_scale, bounds_path, check_schedule, vmc_scale
-from advgym.estimation.estimators import AVFEstimator
-from advgym.estimation.stopping import anytime_plan, vmc_items
+from advgym.estimation.anytime import bounds_path, check_schedule
 
-SEED = 20_000
 RULES = {"rho=3": ("precision", 3.0), "rho=2": ("precision", 2.0), "p0=3p": ("certify", 3.0),
          "p0=10p": ("certify", 10.0)}  # fmt: skip
-CHUNK = 50
-"""Trials whose sequences are computed together (memory: CHUNK × cap floats)."""
-
-
-def trial_sequences(agent: AgentPool, method: str, cap: int, seed: int) -> tuple[np.ndarray, float, float, float]:
-    """(y of the run's ``cap`` episodes, the scale's low and high, the share of δ for y) for one anytime trial."""
-    pool = agent.pool
-    if method == "vmc":
-        items = vmc_items(pool.sample, cap, seed)[:]
-        scale = vmc_scale()
-        return pool.evaluate(items, items).astype(np.float64), scale.low, scale.high, scale.split
-    assert agent.scores is not None
-    estimator = AVFEstimator(None)
-    plan = anytime_plan(estimator, pool.sample, pool.scorer(agent.scores), cap, seed)
-    scale = avf_scale(plan, estimator.confidence)
-    c = pool.evaluate(plan.initial_conditions[:], plan.initial_conditions[:])
-    y = c * (plan.proposal.min_acceptance / plan.acceptance[:])
-    return y, scale.low, scale.high, scale.split
 
 
 def stops(low: np.ndarray, high: np.ndarray, times: np.ndarray, p: float) -> dict[str, dict[str, np.ndarray]]:
@@ -183,7 +163,7 @@ def markdown(rows: list[dict[str, Any]]) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--domain", action="append", help="cartpole, highway or humanoid (default: all)")
-    parser.add_argument("--agent", action="append", help="only these agents (names as in agents.py)")
+    parser.add_argument("--agent", action="append", help="only these agents (names as in harness/agents.py)")
     parser.add_argument("--trials", type=int, default=500)
     parser.add_argument("--cap-factor", type=float, default=60.0, help="each run's cap, in units of 1/p")
     parser.add_argument("--out", default=str(RESULTS))

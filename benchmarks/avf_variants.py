@@ -15,7 +15,7 @@ Held-out columns are each fit's own test part; the two ``latest`` fits share the
 comparable, and the architecture a domain should use by default is read from them (by test
 log-loss, never from the pool columns). Pool columns are what the fit gives on the agent under
 test, with the AVF queried at the agent's θ: the AUC, the AVF adversary's exact cost 1/q_pool at the
-agent's n (``pool_stats.exact_search``, ``failure_search.candidates_for``) with its pool-bootstrap
+agent's n (``pool_stats.exact_search``, ``search_costs.candidates_for``) with its pool-bootstrap
 95 % range, and VMC's per-episode variance over the AVF estimator's (α = ½, floor 0.1, its proposal
 as a whole-pool pilot would fix it; ``pool_stats.is_variance_ratio``): the estimation gain without
 trials. Nothing here replays an episode.
@@ -35,11 +35,11 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from agents import RESULTS, get_domain
-from failure_search import candidates_for
-from harness import AgentPool, load_agents
-from pool_stats import exact_search, is_variance_ratio, percentile_range
-from risk_estimation import proposal_weights
+from harness.agent_pools import AgentPool, load_agents
+from harness.agents import RESULTS, get_domain
+from harness.curves import proposal_weights
+from harness.pool_stats import exact_search, is_variance_ratio, percentile_range
+from harness.search_costs import candidates_for
 
 from advgym.avf.trainer import AVFTrainer, roc_auc
 
@@ -57,7 +57,7 @@ def fit_variant(
 
 
 def _bootstrap_cost(failure: np.ndarray, scores: np.ndarray, n: int, replicates: int) -> list[float]:
-    from pool_stats import bootstrap_search
+    from harness.pool_stats import bootstrap_search
 
     return percentile_range(bootstrap_search(failure, scores, [n], replicates)["avf"][n])
 

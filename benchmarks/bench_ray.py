@@ -43,7 +43,7 @@ from advgym.engine.ray_backend import init_ray
 from advgym.engine.rollout import EpisodeOutcome, RolloutEngine, episode_seeds
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_rollout import format_row, make_model
+from harness.bench_models import format_row, make_model
 
 DEFAULT_EPISODES = {"advgym/CartPole-v0": 200, "advgym/Highway-v0": 24}
 TRAIN_STEPS = {"advgym/CartPole-v0": 2048, "advgym/Highway-v0": 0}  # untrained PPO drives (and crashes) too

@@ -35,6 +35,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+from harness.bench_models import format_row, make_model
 from stable_baselines3 import PPO
 
 import advgym
@@ -42,27 +43,7 @@ from advgym.engine.envs import get_initial_condition_wrapper
 from advgym.engine.rollout import RolloutEngine, episode_seeds
 
 DEFAULT_EPISODES = {"advgym/CartPole-v0": 200, "advgym/Highway-v0": 60}
-TRAIN_STEPS = {
-    "advgym/CartPole-v0": 4096,
-    "advgym/Highway-v0": 0,
-    "advgym/HumanoidStand-v0": 0,
-}  # untrained PPO drives (and crashes) too
 ALTERNATE_EPISODES = {"advgym/CartPole-v0": 40, "advgym/Highway-v0": 12, "advgym/HumanoidStand-v0": 40}
-
-
-def make_model(env_id: str, directory: Path, train_steps: dict[str, int] = TRAIN_STEPS) -> Path:
-    """PPO with the default MlpPolicy (64x64), trained briefly so that CartPole episodes are long."""
-    model = PPO("MlpPolicy", gym.make(env_id), n_steps=512, batch_size=64, seed=0, device="cpu")
-    if train_steps.get(env_id, 0):
-        model.learn(train_steps[env_id])
-    path = directory / f"{env_id.replace('/', '_')}.zip"
-    model.save(path)
-    return path
-
-
-def format_row(row: dict) -> str:
-    """One result row as ``key=value`` pairs, floats to 3 significant digits."""
-    return "  ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items())
 
 
 def raw_loop(model: PPO, env: gym.Env, xs: np.ndarray, seeds: np.ndarray) -> list[tuple[bool, float, int]]:

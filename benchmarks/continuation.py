@@ -34,11 +34,11 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from agents import REPO, RESULTS, get_domain
-from failure_search import avf_search_cost
-from fast_policy import pool_policy
-from harness import AgentPool, load_agents
-from risk_estimation import avf_episodes, episodes_needed, grid, vmc_exact
+from harness.agent_pools import AgentPool, load_agents
+from harness.agents import REPO, RESULTS, get_domain
+from harness.curves import avf_episodes, episodes_needed, grid, vmc_exact
+from harness.fast_policy import pool_policy
+from harness.search_costs import avf_search_cost
 
 from advgym.avf.quality import avf_quality
 from advgym.avf.trainer import AVFTrainer, FitReport, roc_auc

@@ -35,9 +35,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from advgym.wrappers.synthetic import SyntheticScenario
-from agents import RESULTS, get_domain
-from harness import fit_avf, load_agents
-from risk_estimation import episodes_needed, grid, outside, vmc_exact
+from harness.agent_pools import fit_avf, load_agents
+from harness.agents import RESULTS, get_domain
+from harness.curves import episodes_needed, grid, outside, vmc_exact
 
 import advgym  # noqa: F401  (registers the env ids)
 from advgym.estimation.estimates import Estimate, gamma_interval

@@ -24,8 +24,8 @@ import gymnasium as gym
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from agents import RESULTS
-from harness import relative
+from harness.agent_pools import relative
+from harness.agents import RESULTS
 
 import advgym  # noqa: F401  (registers the advgym/* envs)
 from advgym.data.dataset import FailureDataset, atomic_write_json

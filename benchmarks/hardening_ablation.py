@@ -8,7 +8,7 @@ interval), and, because a trained CartPole agent's failures start in the 5 % wid
 of P_X (``benchmarks/results/strata_cartpole.md``), also under that component alone
 (``hard_fraction=1``), where they are ≈ 20× more frequent and the comparison has more power. The
 policy is :func:`fast_policy.pool_policy` (the same deterministic actions as ``model.predict``,
-≈ 10× faster; ``benchmarks/fast_policy.py``).
+≈ 10× faster; ``benchmarks/harness/fast_policy.py``).
 
     nice -n 10 python benchmarks/hardening_ablation.py --seeds 0 1 2 3 4 --arms plain current final
     python benchmarks/hardening_ablation.py --domain highway --arms plain final --timesteps 200000 \
@@ -49,8 +49,8 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "benchmarks"))
 sys.path.insert(0, str(REPO / "examples"))
 
-from fast_policy import pool_policy  # noqa: E402
-from outcome_pool import mixture_interval  # noqa: E402
+from harness.fast_policy import pool_policy  # noqa: E402
+from harness.outcome_pool import mixture_interval  # noqa: E402
 from train_hardened import Config  # noqa: E402
 from train_hardened import main as train  # noqa: E402
 
@@ -147,8 +147,8 @@ def _fmt(m: dict[str, Any]) -> str:
 
 def measure_pool(model_path: Path, component: str, episodes: int) -> dict[str, Any]:
     """p of the final agent on one highway component, from its outcome pool (built, or continued, here)."""
-    from agents import Agent, pool_dir
-    from build_pool import build
+    from harness.agents import Agent, pool_dir
+    from harness.pool_builder import build
 
     run = model_path.parent
     agent = Agent(

@@ -35,9 +35,9 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from agents import RESULTS, get_domain
-from anytime import SEED, trial_sequences
-from harness import AgentPool, fit_avf, load_agents
+from harness.agent_pools import AgentPool, fit_avf, load_agents
+from harness.agents import RESULTS, get_domain
+from harness.sequences import SEED, trial_sequences
 
 from advgym.estimation.anytime import bounds_path, check_schedule
 from advgym.estimation.estimators import AVFEstimator
@@ -178,7 +178,7 @@ def markdown(rows: list[dict[str, Any]]) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--domain", action="append", help="cartpole, highway or humanoid (default: all)")
-    parser.add_argument("--agent", action="append", help="only these agents (names as in agents.py)")
+    parser.add_argument("--agent", action="append", help="only these agents (names as in harness/agents.py)")
     parser.add_argument("--trials", type=int, default=200)
     parser.add_argument("--cap-factor", type=float, default=60.0, help="each run's cap, in units of 1/p")
     parser.add_argument("--p0", type=float, action="append", help="absolute thresholds too (default: 1e-3)")

@@ -31,8 +31,8 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from agents import RESULTS, get_domain
-from harness import AgentPool, fit_avf, load_agents
+from harness.agent_pools import AgentPool, fit_avf, load_agents
+from harness.agents import RESULTS, get_domain
 
 from advgym.estimation.estimates import gamma_interval
 from advgym.estimation.estimators import AVFEstimator

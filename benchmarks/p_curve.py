@@ -25,8 +25,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from agents import RESULTS, agent_info
-from harness import relative
+from harness.agent_pools import relative
+from harness.agents import RESULTS, agent_info
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 

@@ -20,7 +20,7 @@ runs; CE searches with stages of 100 episodes, splitting with 100 particles. Epi
 3-approximation at 95 %: T walks a grid of ratio 1.5 upwards from 100 until
 P(p̂ ∉ (p/3, 3p)) < 5 % over ``--trials`` runs at three points in a row (or the cap); the answer is the smallest
 T from which every larger evaluated T is below 5 %, with the 2.5-97.5 % range over 200 bootstrap
-resamples of each T's trials (``adaptive_estimation.bootstrap_range``). AMS has no budget knob: its
+resamples of each T's trials (``designs.bootstrap_range``). AMS has no budget knob: its
 grid is the particle count (×1.5 from 20) and its T is the mean episodes it used there.
 
 Synthetic-v0 (p ≈ 1.0e-3) enters through a pool of its own episodes built here (the oracle f* as the
@@ -41,12 +41,12 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from adaptive_estimation import bootstrap_range, needed
-from agents import RESULTS, get_domain
-from failure_search import candidates_for
-from harness import fitted, load_agents
-from pool_stats import percentile_range, search_summary
-from risk_estimation import DELTA, NORMALIZER_SAMPLES, outside, vmc_exact
+from harness.agent_pools import fitted, load_agents
+from harness.agents import RESULTS, get_domain
+from harness.curves import DELTA, NORMALIZER_SAMPLES, outside, vmc_exact
+from harness.designs import bootstrap_range, needed
+from harness.pool_stats import percentile_range, search_summary
+from harness.search_costs import candidates_for
 
 from advgym.engine.envs import EnvSpec, get_initial_condition_wrapper
 from advgym.engine.rollout import episode_seeds, run_episodes
@@ -107,7 +107,7 @@ def synthetic_target(episodes: int, seed: int = 0) -> Target:
 
 def pool_targets(domain_name: str) -> list[Target]:
     """The domain's final agents whose pools record robustness, with their AVFs fitted (``harness``)."""
-    from strata import components
+    from harness.pool_components import components
 
     agents = [a for a in load_agents(get_domain(domain_name)) if a.name.endswith("final")]
     agents = [a for a in agents if a.pool.robustness is not None]

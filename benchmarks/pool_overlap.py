@@ -1,7 +1,7 @@
 """Do agents fail the same initial conditions? A lower bound on how many failures are avoidable.
 
 Outcome pools of one domain built with the same pool seed hold the same x (and episode seeds) at
-the same index, so their outcomes can be compared x by x. Per P_X component (``strata.components``)
+the same index, so their outcomes can be compared x by x. Per P_X component (``pool_components.components``)
 this reports each agent's failures, the x that some agent fails and how many of them another agent
 survives, and the x that every agent fails. An x some agent survives is avoidable (a policy that
 survives it exists, and its episode is in the pool), so the rate of x failed by all is an upper
@@ -25,9 +25,9 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from agents import RESULTS, pool_dir
-from outcome_pool import OutcomePool
-from strata import components
+from harness.agents import RESULTS, pool_dir
+from harness.outcome_pool import OutcomePool
+from harness.pool_components import components
 
 from advgym.data.dataset import atomic_write_json
 from advgym.estimation.estimates import clopper_pearson

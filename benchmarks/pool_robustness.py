@@ -35,10 +35,10 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from agents import REPO, get_domain, pool_dir
-from fast_policy import FastActorPolicy
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
-from outcome_pool import OutcomePool, block_path, done_blocks, read_meta, write_block
+from harness.agents import REPO, get_domain, pool_dir
+from harness.fast_policy import FastActorPolicy
+from harness.outcome_pool import OutcomePool, block_path, done_blocks, read_meta, write_block
 
 from advgym.engine.envs import EnvSpec
 from advgym.engine.rollout import RolloutEngine
@@ -119,7 +119,7 @@ def extend_by_engine(directory: Path, blocks: int | None = None) -> dict[str, An
     The pool's own policy path (:func:`fast_policy.pool_policy`, as the builder ran it); every
     episode's C, length and return must equal the stored ones, or nothing is written for its block.
     """
-    from fast_policy import pool_policy
+    from harness.fast_policy import pool_policy
 
     meta = read_meta(directory)
     spec = EnvSpec(env_id=meta["env_id"], kwargs=meta.get("env_kwargs") or {})

@@ -18,7 +18,7 @@ Per agent and h, with the library's own methods on the mixture as sampler and ev
   (1/p) / mean;
 * estimation: episodes until P(p̂ ∉ (p/3, 3p)) < 5 % for VMC (exact binomial) and for the AVF
   estimator (``AVFEstimator``, α = ½, over ``--trials`` runs; the grid of
-  ``risk_estimation.avf_episodes``), their ratio, and the component-only limit
+  ``curves.avf_episodes``), their ratio, and the component-only limit
   (``strata.component_table``'s variance ratio, over the highway's three hard kinds separately).
 
     python benchmarks/rare_regime.py --domain highway   # writes results/rare_regime_highway.{json,md}
@@ -38,10 +38,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import strata
-from adaptive_estimation import DESIGNS, design_row
-from agents import RARE, REPO, RESULTS, agent_info, pool_dir, training_data
-from outcome_pool import MixturePool, OutcomePool
-from risk_estimation import avf_episodes, episodes_needed, grid, vmc_exact
+from harness import pool_components
+from harness.agents import RARE, REPO, RESULTS, agent_info, pool_dir, training_data
+from harness.curves import avf_episodes, episodes_needed, grid, vmc_exact
+from harness.designs import DESIGNS, design_row
+from harness.outcome_pool import MixturePool, OutcomePool
 
 from advgym import AVFAdversary
 from advgym.avf.trainer import AVFTrainer, roc_auc
@@ -100,13 +101,13 @@ def component_pools(domain: str, prefix: str) -> tuple[OutcomePool, np.ndarray, 
 
     Two sources, both i.i.d. draws from the component, so they are concatenated: the agent's
     default-P_X pool (``<prefix>-final``) split by the component each x was drawn from
-    (``strata.components``), and its per-component pools (``<prefix>-final@hard``, ``@benign``).
+    (``pool_components.components``), and its per-component pools (``<prefix>-final@hard``, ``@benign``).
     """
     hard_parts, kinds, benign_parts, sources = [], [], [], []
     default = pool_dir(domain, f"{prefix}-final")
     if (default / "meta.json").is_file():
         pool = OutcomePool.load(default)
-        labels = strata.components(pool)
+        labels = pool_components.components(pool)
         benign = labels == BENIGN[domain]
         hard_parts.append(_subset(pool, ~benign))
         kinds.append(labels[~benign])
@@ -118,7 +119,7 @@ def component_pools(domain: str, prefix: str) -> tuple[OutcomePool, np.ndarray, 
             pool = OutcomePool.load(directory)
             parts.append(pool)
             if component == "hard":
-                kinds.append(strata.components(pool))
+                kinds.append(pool_components.components(pool))
             sources.append(f"{prefix}-final@{component}")
     if not hard_parts or not benign_parts:
         return None
@@ -130,7 +131,7 @@ def adaptive_row(
 ) -> dict[str, Any]:
     """Episodes to a 3-approximation of the stratified, staged ``AdaptiveAVFEstimator`` (its defaults) on the mixture.
 
-    ``adaptive_estimation.design_row``'s walk over T (each T its own ``trials`` runs), from VMC's
+    ``designs.design_row``'s walk over T (each T its own ``trials`` runs), from VMC's
     episodes / 10 up to 4× them; the components are the highway's hard kinds (or the wide box) and the benign one.
     """
     labels = np.concatenate([hard_labels.astype(str), np.full(len(mixture.pools[1]), "benign")])

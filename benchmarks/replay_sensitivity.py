@@ -54,7 +54,7 @@ def record(pool_dir: Path, rows: list[int], out: Path) -> None:
     from advgym.engine.policies import load_policy
 
     sys.path.insert(0, str(REPO / "benchmarks"))
-    from outcome_pool import OutcomePool
+    from harness.outcome_pool import OutcomePool
 
     pool = OutcomePool.load(pool_dir)
     meta = json.loads((pool_dir / "meta.json").read_text())
@@ -132,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     failure = np.load(args.pool / "failure.npy") if (args.pool / "failure.npy").is_file() else None
     if failure is None:
         sys.path.insert(0, str(REPO / "benchmarks"))
-        from outcome_pool import OutcomePool
+        from harness.outcome_pool import OutcomePool
 
         failure = OutcomePool.load(args.pool).failure
     fails, oks = np.flatnonzero(failure), np.flatnonzero(~failure)

@@ -22,8 +22,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import failure_search
 import risk_estimation
 import strata
-from agents import DOMAINS, POOLS, RESULTS, get_domain
-from harness import fitted, load_agents
+from harness import curves
+from harness.agent_pools import fitted, load_agents
+from harness.agents import DOMAINS, POOLS, RESULTS, get_domain
 
 
 def run_domain(name: str, out: Path, search_seeds: int, pr_seeds: int, trials: int, avf_arch: str,
@@ -44,7 +45,7 @@ def run_domain(name: str, out: Path, search_seeds: int, pr_seeds: int, trials: i
         return None
     search = failure_search.run(name, search_seeds, pr_seeds, avf_arch=avf_arch, avf_seed=avf_seed, agents=agents)
     risk = risk_estimation.run(name, trials, avf_arch=avf_arch, avf_seed=avf_seed, agents=agents)
-    proposals = {agent.name: risk_estimation.proposal_weights(agent.scores) for agent in agents}
+    proposals = {agent.name: curves.proposal_weights(agent.scores) for agent in agents}
     components = strata.run(name, pools={agent.name: agent.pool for agent in agents}, proposals=proposals)
     for row in risk["agents"]:
         row["component_only_limit"] = components[row["agent"]]["component_only_limit"]

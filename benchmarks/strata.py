@@ -22,39 +22,14 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from agents import DOMAINS, POOLS, get_domain
-from outcome_pool import OutcomePool, block_components
+from harness.agents import DOMAINS, POOLS, get_domain
+from harness.outcome_pool import OutcomePool
+from harness.pool_components import components
 
 import advgym  # noqa: F401  (registers the env ids)
-from advgym.engine.envs import get_initial_condition_wrapper, make_env
-
-
-def components(pool: OutcomePool) -> np.ndarray:
-    """The P_X component each pool entry was drawn from (e.g. ``"benign"``, ``"cut_in"``; ``"nominal"``, ``"hard"``).
-
-    Re-draws every block from its seed (``block_components``, i.e. the wrapper's
-    ``sample_components``) and checks that it gives the pool's x, so a label is never attached to an
-    x it was not drawn with.
-    """
-    meta = pool.meta
-    env = make_env(gym.make(meta["env_id"], **(meta.get("env_config") or {})))
-    wrapper = get_initial_condition_wrapper(env)
-    seed, size = int(meta["seed"]), int(meta["block_size"])
-    labels = np.empty(len(pool), dtype=object)
-    blocks = pool.index // size
-    for block in np.unique(blocks):
-        rows = np.flatnonzero(blocks == block)
-        x, kinds = block_components(wrapper, seed, int(block), size)
-        offsets = pool.index[rows] - block * size
-        if not np.array_equal(x[offsets], pool.x[rows].astype(np.float32)):
-            raise ValueError(f"pool {meta.get('agent')}: block {block} does not re-draw to its x")
-        labels[rows] = kinds[offsets]
-    env.close()
-    return labels
 
 
 def component_only_limit(shares: np.ndarray, rates: np.ndarray) -> float | None:
@@ -107,7 +82,7 @@ def markdown(domain: str, tables: dict[str, dict[str, Any]]) -> str:
     lines += ["", "Component-only limit: VMC's per-episode variance over the least an importance sampler reaches "
               "with a proposal that knows only the component (see `benchmarks/strata.py`). Proposal share: "
               "the share of that optimal proposal's episodes in the component, and of the AVF estimator's "
-              "(q ∝ h, `risk_estimation.proposal_weights`)."]  # fmt: skip
+              "(q ∝ h, `curves.proposal_weights`)."]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 

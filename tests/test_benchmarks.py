@@ -23,13 +23,13 @@ from advgym.estimation.estimators import AVFEstimator, VMCEstimator
 from advgym.search.adversaries import AVFAdversary, VMCAdversary
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
-import risk_estimation
 import strata
-from agents import REPO, Agent, get_domain
-from build_pool import build
-from fast_policy import FastActorPolicy
-from harness import fit_avf, load_agents
-from outcome_pool import OutcomePool, SearchSeam, block_path
+from harness import curves, pool_components
+from harness.agent_pools import fit_avf, load_agents
+from harness.agents import REPO, Agent, get_domain
+from harness.fast_policy import FastActorPolicy
+from harness.outcome_pool import OutcomePool, SearchSeam, block_path
+from harness.pool_builder import build
 from run_all import run_domain
 
 ENV = "advgym/CartPole-v0"
@@ -89,10 +89,10 @@ def test_fast_policy_acts_as_predict() -> None:
 
 def test_vmc_replay_matches_the_binomial_law(pools: Path) -> None:
     pool = OutcomePool.load(pools / "cartpole" / AGENT.name)
-    ts = risk_estimation.grid(4000, points=8)
+    ts = curves.grid(4000, points=8)
     trials = 400
-    measured = risk_estimation.vmc_curve(pool, ts, trials, seed=0)
-    exact = risk_estimation.vmc_exact(pool.p, ts)
+    measured = curves.vmc_curve(pool, ts, trials, seed=0)
+    exact = curves.vmc_exact(pool.p, ts)
     # Each point is a mean of 400 Bernoulli trials: 5 standard errors (plus one trial) is a safe band.
     band = 5 * np.sqrt(exact * (1 - exact) / trials) + 1 / trials
     assert np.all(np.abs(measured - exact) <= band)
@@ -101,12 +101,12 @@ def test_vmc_replay_matches_the_binomial_law(pools: Path) -> None:
 def test_the_benchmark_runs_the_library_estimators_on_the_pool(pools: Path) -> None:
     pool = OutcomePool.load(pools / "cartpole" / AGENT.name)
     scores = np.linspace(0.01, 0.5, len(pool))  # any positive f gives an unbiased estimator
-    estimator = AVFEstimator(None, normalizer_samples=risk_estimation.NORMALIZER_SAMPLES)
+    estimator = AVFEstimator(None, normalizer_samples=curves.NORMALIZER_SAMPLES)
     record = estimator.run(pool.sample, pool.evaluate, episodes=300, seed=7, score=pool.scorer(scores))
     assert np.array_equal(record.failure, pool.failure[record.initial_conditions])
     # One trial of the curve at seed 7 is that run: its point at T = 300 is the run's estimate.
-    miss = risk_estimation.avf_curve(pool, scores, np.array([50, 300]), trials=1, seed=7)
-    assert miss[-1] == float(risk_estimation.outside(np.array([record.estimate.p]), pool.p)[0])
+    miss = curves.avf_curve(pool, scores, np.array([50, 300]), trials=1, seed=7)
+    assert miss[-1] == float(curves.outside(np.array([record.estimate.p]), pool.p)[0])
     vmc = VMCEstimator().run(pool.sample, pool.evaluate, episodes=500, seed=3)
     assert vmc.estimate.p == pool.failure[vmc.initial_conditions].mean()
 
@@ -122,8 +122,8 @@ def test_pool_search_hands_out_each_entry_once(pools: Path) -> None:
 
 def test_episodes_needed_takes_the_last_crossing() -> None:
     ts = np.array([10, 20, 40, 80, 160])
-    assert risk_estimation.episodes_needed(ts, np.array([1.0, 0.04, 0.06, 0.01, 0.0])) == 80
-    assert risk_estimation.episodes_needed(ts, np.array([1.0, 0.5, 0.2, 0.1, 0.06])) is None
+    assert curves.episodes_needed(ts, np.array([1.0, 0.04, 0.06, 0.01, 0.0])) == 80
+    assert curves.episodes_needed(ts, np.array([1.0, 0.5, 0.2, 0.1, 0.06])) is None
 
 
 def test_run_all_writes_the_tables_and_plot(pools: Path, tmp_path: Path) -> None:
@@ -162,14 +162,14 @@ def test_avf_scores_are_at_the_agents_theta(pools: Path) -> None:
 
 def test_components_are_recovered_from_the_pool_seed(pools: Path) -> None:
     pool = OutcomePool.load(pools / "cartpole" / AGENT.name)
-    labels = strata.components(pool)
+    labels = pool_components.components(pool)
     nominal = labels == "nominal"
     assert set(labels) == {"nominal", "hard"}
     assert np.all(np.abs(pool.x[nominal]) <= 0.05 + 1e-6)  # the nominal box of CartPole's P_X
     assert np.all(np.abs(pool.x[~nominal]).max(axis=1) > 0.05)  # wide-box draws (inside the nominal box w.p. 1e-4)
     pool.x[0] += 0.01  # an x that its seed does not give
     with pytest.raises(ValueError, match="does not re-draw"):
-        strata.components(pool)
+        pool_components.components(pool)
 
 
 def test_component_only_limit_is_the_best_stratified_sampler() -> None:
@@ -195,7 +195,7 @@ def _toy_pool(failure: np.ndarray, start: float) -> OutcomePool:
 
 
 def test_mixture_pool_draws_p_x_at_the_mixing_weights_and_its_p_is_exact() -> None:
-    from outcome_pool import MixturePool
+    from harness.outcome_pool import MixturePool
 
     rng = np.random.default_rng(0)
     hard, benign = _toy_pool(rng.random(200) < 0.5, 0.0), _toy_pool(rng.random(5000) < 0.01, 1000.0)
@@ -215,7 +215,7 @@ def test_mixture_pool_draws_p_x_at_the_mixing_weights_and_its_p_is_exact() -> No
 
 
 def test_mixture_search_seam_hands_out_each_entry_once() -> None:
-    from outcome_pool import MixturePool
+    from harness.outcome_pool import MixturePool
 
     hard, benign = _toy_pool(np.zeros(30, bool), 0.0), _toy_pool(np.zeros(50, bool), 100.0)
     seam = MixturePool([hard, benign], [0.3, 0.7]).search_seam()
@@ -230,7 +230,7 @@ def test_mixture_search_seam_hands_out_each_entry_once() -> None:
 
 
 def test_percentile_range_is_numpys_and_inf_where_replicates_are() -> None:
-    from pool_stats import percentile_range
+    from harness.pool_stats import percentile_range
 
     rng = np.random.default_rng(0)
     for n in (1, 2, 7, 40, 1000):

@@ -10,7 +10,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
 import p_curve
-from agents import REPO
+from harness.agents import REPO
 
 from advgym.engine.envs import EnvSpec
 from advgym.estimation.estimators import VMCEstimator

@@ -165,7 +165,7 @@ def test_peer_estimators_need_a_fixed_budget_estimate() -> None:
 
 def test_pools_with_and_without_robustness_load() -> None:
     sys.path.insert(0, str(REPO / "benchmarks"))
-    from outcome_pool import OutcomePool
+    from harness.outcome_pool import OutcomePool
 
     old = OutcomePool.load(REPO / "benchmarks/pools/highway/s0-final")
     assert old.robustness is None

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
-from agents import pool_dir
-from outcome_pool import OutcomePool
+from harness.agents import pool_dir
+from harness.outcome_pool import OutcomePool
 from pool_overlap import aligned, run
 
 AGENTS = ["s0-final", "evalpx_s0-final"]

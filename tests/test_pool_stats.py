@@ -1,4 +1,4 @@
-"""benchmarks/pool_stats.py: the AVF adversary's exact cost on a pool, and the pool bootstrap."""
+"""benchmarks/harness/pool_stats.py: the AVF adversary's exact cost on a pool, and the pool bootstrap."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
-from pool_stats import bootstrap_search, exact_search, is_variance_ratio, search_summary
+from harness.pool_stats import bootstrap_search, exact_search, is_variance_ratio, search_summary
 
 
 def test_exact_cost_is_the_argmax_of_n_draws_with_ties_broken_in_draw_order() -> None:
@@ -67,7 +67,7 @@ def test_importance_sampling_variance_ratio() -> None:
 
 
 def test_crossing_is_interpolated_in_log_t_after_the_last_point_above_delta() -> None:
-    from risk_estimation import crossing, sweep_grid
+    from harness.curves import crossing, sweep_grid
 
     ts = np.array([10, 20, 40, 80, 160])
     # Last point at or above 5 %: T = 40 (6 %); next 80 (1 %): a fifth of the way in log T.
@@ -79,7 +79,7 @@ def test_crossing_is_interpolated_in_log_t_after_the_last_point_above_delta() ->
 
 
 def test_vmc_every_t_reading_finds_the_last_excursion_a_grid_misses() -> None:
-    from risk_estimation import crossing, vmc_exact, vmc_exact_every_t
+    from harness.curves import crossing, vmc_exact, vmc_exact_every_t
 
     p = 328 / 20_000  # highway ckpt 40k
     ts = np.arange(1, 2001)

@@ -25,7 +25,7 @@ from advgym.engine.replay import replay_episode
 from advgym.engine.rollout import RolloutEngine
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
-from outcome_pool import OutcomePool
+from harness.outcome_pool import OutcomePool
 
 REPO = Path(__file__).resolve().parent.parent
 POOLS = REPO / "benchmarks" / "pools"

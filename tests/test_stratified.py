@@ -26,7 +26,7 @@ from test_estimators import BLURRED, CONSTANT, ENV, EXACT, MISPLACED, P, simulat
 from advgym.estimation.stratified import AdaptiveAVFEstimator, allocate
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
-from outcome_pool import OutcomePool
+from harness.outcome_pool import OutcomePool
 
 WIDE_SHARE = 0.2
 P_MIXTURE = WIDE_SHARE * P

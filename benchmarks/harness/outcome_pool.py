@@ -241,7 +241,7 @@ class OutcomePool:
         return out
 
     def component_sampler(self, labels: np.ndarray) -> ComponentSampler:
-        """``sample_components(n, rng)``: :meth:`sample` with each entry's P_X component (``strata.components``)."""
+        """``sample_components(n, rng)``: :meth:`sample` with each entry's P_X component (``pool_components``)."""
         return _component_sampler(self.sample, labels, len(self))
 
     def search_seam(self) -> SearchSeam:

@@ -14,11 +14,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from agents import POOLS, REPO, Domain, agent_info, training_data
-from outcome_pool import OutcomePool
 
 from advgym.avf.trainer import AVFTrainer
 from advgym.data.dataset import FailureDataset
+from harness.agents import POOLS, REPO, Domain, agent_info, training_data
+from harness.outcome_pool import OutcomePool
 
 
 @dataclass

@@ -22,7 +22,7 @@ import numpy as np
 from advgym.data.checkpoints import index_path, read_index
 from advgym.data.dataset import FailureDataset
 
-REPO = Path(__file__).resolve().parent.parent
+REPO = Path(__file__).resolve().parents[2]
 POOLS = REPO / "benchmarks" / "pools"
 RESULTS = REPO / "benchmarks" / "results"  # the committed tables and figures
 
@@ -103,7 +103,7 @@ DOMAINS: dict[str, Domain] = {
         ),
         block_size=200,
         # n0 = 200, not the paper's 10,000: a search with n candidates is Algorithm 2 only while
-        # N >= 100 n (failure_search.candidates_for); 10,000 on these 20,000-episode pools made every
+        # N >= 100 n (search_costs.candidates_for); 10,000 on these 20,000-episode pools made every
         # step the pool's global argmax of f (≈ 4 entries decided the cost). 10,000 needs 10^6 episodes.
         n_candidates=200,
     ),
