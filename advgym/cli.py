@@ -28,6 +28,16 @@ from typing import Any
 
 import gymnasium as gym
 
+from advgym.common.defaults import (
+    COMPARISONS,
+    DEFAULT_CONTINUATION_EPISODES,
+    DEFAULT_EPISODES,
+    ESTIMATORS,
+    FALLBACK_EPISODES,
+    MODES,
+    NOISE_LEVELS,
+)
+
 EVALUATE = "advgym-evaluate"
 REPLAY = "advgym-replay"
 EXIT_CODES = {
@@ -118,6 +128,15 @@ def _json_object(text: str) -> dict[str, Any]:
     return value
 
 
+def _comparisons(text: str) -> tuple[str, ...]:
+    names = tuple(name.strip() for name in text.split(",") if name.strip())
+    unknown = [name for name in names if name not in COMPARISONS]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(f"unknown baseline {', '.join(unknown) or repr(text)}; use "
+                                         f"{' and/or '.join(COMPARISONS)}, comma-separated")  # fmt: skip
+    return names
+
+
 def _add_action_mode(parser: argparse.ArgumentParser) -> None:
     group = parser.add_mutually_exclusive_group()
     group.add_argument("--deterministic", dest="deterministic", action="store_true", default=True,
@@ -128,9 +147,6 @@ def _add_action_mode(parser: argparse.ArgumentParser) -> None:
 
 def evaluate_parser() -> argparse.ArgumentParser:
     """Build the ``advgym-evaluate`` argument parser."""
-    from advgym.data.continuation import DEFAULT_CONTINUATION_EPISODES, NOISE_LEVELS
-    from advgym.evaluation.settings import DEFAULT_EPISODES, ESTIMATORS, FALLBACK_EPISODES, MODES
-
     budgets = ", ".join(f"{k.split('/')[-1]} {v}" for k, v in DEFAULT_EPISODES.items())
     p = _Parser(
         prog=EVALUATE,
@@ -206,7 +222,12 @@ def evaluate_parser() -> argparse.ArgumentParser:
         help="output directory (default: advgym-out/<run>-<policy>-<mode>-seed<seed>; "
         "with --estimator adaptive, <mode>-adaptive)",
     )
-    p.add_argument("--compare-vmc", action="store_true", help="also run vanilla Monte Carlo on the same budget")
+    p.add_argument("--compare", nargs="?", const=COMPARISONS, type=_comparisons, metavar="LIST",
+                   help="also run baselines on the same budget, to compare the AVF methods with: prioritized-replay "
+                   "(a search that replays the training data's failures) and vmc (vanilla Monte Carlo: a search "
+                   "and an estimate), comma-separated; --compare alone runs both (default: none, the episodes go "
+                   "to the AVF search and estimate)")  # fmt: skip
+    p.add_argument("--compare-vmc", action="store_true", help="the same as --compare vmc")
     p.add_argument(
         "--device", default="cpu", metavar="DEV", help="torch device for the policy and the AVF (default: cpu)"
     )
@@ -388,7 +409,8 @@ def _evaluate(argv: list[str]) -> int:
                 settings = _settings(EvaluationSettings,
                     mode=args.mode, episodes=args.episodes, alpha=args.alpha, estimator=args.estimator,
                     arch=args.arch, workers=args.workers, seed=args.seed, deterministic=args.deterministic,
-                    compare_vmc=args.compare_vmc,
+                    compare_vmc=args.compare_vmc or "vmc" in (args.compare or ()),
+                    compare_replay="prioritized-replay" in (args.compare or ()),
                     device=args.device, backend=args.backend, continuation_episodes=args.continuation_episodes,
                     precision=args.precision, certify_below=args.certify_below,
                 )  # fmt: skip

@@ -48,7 +48,7 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def base_args(run_dir: Path, out: Path) -> list[str]:
     return ["--policy", str(run_dir / "model.zip"), "--episodes", str(EPISODES), "--workers", "1",
-            "--compare-vmc", "--seed", "3", "--no-progress", "--out", str(out)]  # fmt: skip
+            "--compare", "--seed", "3", "--no-progress", "--out", str(out)]  # fmt: skip
 
 
 @pytest.fixture(scope="session")
@@ -131,7 +131,7 @@ def test_every_adversary_finds_a_failure_where_one_is_certain(synthetic_run: Pat
     budget = 200
     out = tmp_path / "out"
     args = ["--policy", str(synthetic_run / "model.zip"), "--avf", str(synthetic_run / "avf"), "--mode", "search",
-            "--episodes", str(budget), "--compare-vmc", "--workers", "1", "--seed", "0", "--no-progress",
+            "--episodes", str(budget), "--compare", "--workers", "1", "--seed", "0", "--no-progress",
             "--out", str(out)]  # fmt: skip
     assert main(args) == 0
     report = json.loads((out / "report.json").read_text())
@@ -152,6 +152,62 @@ def test_every_adversary_finds_a_failure_where_one_is_certain(synthetic_run: Pat
         replay = ["--policy", str(synthetic_run / "model.zip"), "--seed", str(seed),
                   "--initial-condition=" + ",".join(map(repr, x))]  # fmt: skip
         assert replay_main(replay) == 0, name  # the reported failure fails again
+
+
+@pytest.mark.parametrize(
+    ("compare", "searches"),
+    [
+        ([], {"avf"}),
+        (["--compare", "prioritized-replay"], {"avf", "prioritized_replay"}),
+        (["--compare-vmc"], {"avf", "vmc"}),
+    ],
+)
+def test_baselines_run_only_when_asked(
+    synthetic_run: Path, tmp_path: Path, compare: list[str], searches: set[str]
+) -> None:  # fmt: skip
+    out = tmp_path / "out"
+    args = ["--policy", str(synthetic_run / "model.zip"), "--avf", str(synthetic_run / "avf"), "--mode", "search",
+            "--episodes", "20", "--workers", "1", "--seed", "0", "--no-progress", "--no-video", "--out", str(out),
+            *compare]  # fmt: skip
+    assert main(args) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert set(report["search"]) == searches
+    assert report["settings"]["compare_replay"] == ("prioritized_replay" in searches)
+    assert report["settings"]["compare_vmc"] == ("vmc" in searches)
+    hint = "baselines not run: --compare runs prioritized replay"
+    assert (hint in (out / "report.md").read_text()) == (searches == {"avf"})
+
+
+def test_an_unknown_baseline_is_one_line_and_exit_2(run_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["--policy", str(run_dir / "model.zip"), "--compare", "vmc,replay"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "unknown baseline replay" in err and "prioritized-replay" in err
+
+
+def test_building_the_parser_loads_no_heavy_module() -> None:
+    # --help must answer at once: the parser's defaults are literals (advgym.common.defaults), so building it
+    # imports neither torch, scipy nor the evaluation code. (Its wall time: benchmarks/bench_cli.py.)
+    heavy = ("torch", "scipy", "stable_baselines3", "sklearn", "matplotlib", "advgym.evaluation", "advgym.estimation")
+    code = ("import sys; from advgym.cli import evaluate_parser; evaluate_parser().format_help(); "
+            f"print(' '.join(m for m in {heavy!r} if m in sys.modules))")  # fmt: skip
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert run.stdout.split() == []
+
+
+def test_the_parser_defaults_are_the_evaluation_defaults() -> None:
+    from advgym.common import defaults
+    from advgym.data import continuation
+    from advgym.estimation.cross_entropy import CrossEntropyEstimator
+    from advgym.estimation.estimators import AVFEstimator
+    from advgym.estimation.splitting import SplittingEstimator
+    from advgym.estimation.stratified import AdaptiveAVFEstimator
+    from advgym.evaluation.settings import ESTIMATORS, EvaluationSettings
+
+    assert ESTIMATORS is defaults.ESTIMATORS
+    assert (ESTIMATORS["avf"], ESTIMATORS["adaptive"]) == (AVFEstimator.name, AdaptiveAVFEstimator.name)
+    assert (ESTIMATORS["cem"], ESTIMATORS["ams"]) == (CrossEntropyEstimator.name, SplittingEstimator.name)
+    assert continuation.DEFAULT_CONTINUATION_EPISODES == EvaluationSettings().continuation_episodes
+    assert (EvaluationSettings().compare_vmc, EvaluationSettings().compare_replay) == (False, False)
 
 
 def test_found_failure_replays_as_a_failure(evaluation: tuple[Path, list[str], str], tmp_path: Path) -> None:
@@ -269,8 +325,8 @@ def test_help_documents_every_option_with_its_default(capsys: pytest.CaptureFixt
     assert main(["--help"]) == 0
     text = " ".join(capsys.readouterr().out.split())
     for option in ("--policy", "--env", "--data", "--avf", "--arch", "--mode", "--episodes", "--alpha", "--workers",
-                   "--seed", "--deterministic", "--stochastic", "--out", "--compare-vmc", "--device", "--backend",
-                   "--ray-address", "--no-progress"):  # fmt: skip
+                   "--seed", "--deterministic", "--stochastic", "--out", "--compare", "--compare-vmc", "--device",
+                   "--backend", "--ray-address", "--no-progress"):  # fmt: skip
         assert option in text, option
     assert text.count("default") >= 12
 

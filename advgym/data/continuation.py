@@ -43,6 +43,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from advgym.common.defaults import DEFAULT_CONTINUATION_EPISODES, NOISE_LEVELS
 from advgym.common.hashing import file_sha256
 from advgym.common.versions import build, versions
 from advgym.data.dataset import FailureDataset, read_meta
@@ -64,10 +65,6 @@ __all__ = [
     "unusable_reason",
 ]
 
-NOISE_LEVELS = (0.0, 0.1, 0.2, 0.3, 0.5)
-"""The default family: the agent under test (0) and four noisier versions of it (ExplorationNoise levels)."""
-DEFAULT_CONTINUATION_EPISODES = 1000
-"""Default budget (all levels together), from ``benchmarks/continuation.py`` (see README)."""
 CONTINUATION_DIR = "continuation"
 """The dataset's directory inside an evaluation's output directory."""
 X_STREAM = 31

@@ -3,10 +3,11 @@
 :func:`resolve_inputs` reads what a training run directory (written by
 :class:`~advgym.AVFDataCallback`) says about a policy file: the env id and wrapper configuration,
 the training data, and, for a checkpoint listed in ``checkpoints/index.json``, its θ. :func:`evaluate`
-then runs, through one resumable engine (:mod:`advgym.engine.episode_log`), the failure search (AVF adversary,
-prioritized replay, and VMC with ``compare_vmc``), the risk estimation (the AVF estimator or, with
-``estimator="adaptive"``, the stratified, staged one of :mod:`advgym.estimation.stratified`; and VMC with
-``compare_vmc``) or the ranking of the run's checkpoints, and returns an :class:`Evaluation`
+then runs, through one resumable engine (:mod:`advgym.engine.episode_log`), the failure search (the
+AVF adversary; prioritized replay with ``compare_replay``, VMC with ``compare_vmc``), the risk
+estimation (the AVF estimator or, with ``estimator="adaptive"``, the stratified, staged one of
+:mod:`advgym.estimation.stratified`; VMC beside it with ``compare_vmc``) or the ranking of the run's
+checkpoints, and returns an :class:`Evaluation`
 that :mod:`advgym.report.writer` writes out. Without training data or a given AVF it first makes
 continuation data from the policy itself (:mod:`advgym.data.continuation`), whose episodes count in the
 evaluation's cost; an AVF that fails the quality gate (:mod:`advgym.avf.quality`) gets a
@@ -182,6 +183,11 @@ def _evaluate(inputs: EvaluationInputs, out: Path, settings: EvaluationSettings,
     elif data_dir is not None:
         dataset = FailureDataset.load(data_dir)
         check_initial_condition_names(dataset.initial_condition_names, names, f"the dataset {data_dir}")
+    if settings.compare_replay and dataset is None and settings.mode in ("search", "both"):
+        raise ValueError(
+            f"prioritized replay replays the failures of {inputs.policy}'s training data, and an AVF was given "
+            "without data; pass --data DIR or drop prioritized-replay from --compare"
+        )
     recorded = {**dataclasses.asdict(settings), "episodes": episodes}
     if settings.estimator == "avf":
         del recorded["estimator"]  # recorded when chosen: the default's report.json reads as before the option
@@ -243,7 +249,7 @@ def _search(
     settings: EvaluationSettings,
 ) -> None:
     adversaries: list[Any] = [VMCAdversary()] if result.avf is None else [AVFAdversary(result.avf)]
-    if dataset is not None and result.avf is not None:
+    if settings.compare_replay and dataset is not None and result.avf is not None:
         adversaries.append(PrioritizedReplayAdversary(dataset))
     if settings.compare_vmc and result.avf is not None:
         adversaries.append(VMCAdversary())

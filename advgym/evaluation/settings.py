@@ -8,15 +8,12 @@ from typing import Any
 
 import numpy as np
 
+from advgym.common.defaults import DEFAULT_EPISODES, ESTIMATORS, FALLBACK_EPISODES, MODES, PEER_ESTIMATORS
 from advgym.data.continuation import (
     DEFAULT_CONTINUATION_EPISODES,
 )
 from advgym.engine.policies import Policy
 from advgym.engine.rollout import RolloutEngine
-from advgym.estimation.estimators import (
-    AVFEstimator,
-)
-from advgym.estimation.stratified import AdaptiveAVFEstimator
 
 __all__ = [
     "DEFAULT_EPISODES",
@@ -27,17 +24,6 @@ __all__ = [
     "EvaluationSettings",
     "rollout_engine",
 ]
-
-MODES = ("search", "estimate", "both", "select")
-ESTIMATORS = {"avf": AVFEstimator.name, "adaptive": AdaptiveAVFEstimator.name, "cem": "cem", "cem-avf": "cem+avf",
-              "ams": "ams"}  # fmt: skip
-"""The risk estimators ``estimator`` names, and the name each estimate is reported under."""
-PEER_ESTIMATORS = ("cem", "cem-avf", "ams")
-"""The peer methods, which steer by robustness (:mod:`~advgym.estimation.cross_entropy`, ``splitting``)."""
-#: Default episode budget per method (each adversary's search, each estimator), by env id: what a
-#: 2-core laptop runs in a couple of minutes. Other envs get :data:`FALLBACK_EPISODES`.
-DEFAULT_EPISODES = {"advgym/CartPole-v0": 500, "advgym/Highway-v0": 200, "advgym/HumanoidStand-v0": 300}
-FALLBACK_EPISODES = 300
 
 
 @dataclass(frozen=True)
@@ -63,7 +49,9 @@ class EvaluationSettings:
     deterministic: bool = True
     """Deterministic actions (else sampled, seeded per episode)."""
     compare_vmc: bool = False
-    """Also run VMC on the same budget."""
+    """Also run VMC on the same budget (a search beside the AVF adversary's, an estimate beside the AVF estimator's)."""
+    compare_replay: bool = False
+    """Also search by prioritized replay of the training data's failures, on the same budget."""
     device: str = "cpu"
     """Torch device for the policy and the AVF."""
     backend: str = "local"

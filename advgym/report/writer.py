@@ -201,6 +201,9 @@ def tables(result: Evaluation, markdown: bool) -> list[str]:
             for name, s in result.search.items()
         ]  # fmt: skip
         lines += table(["adversary", "found", "episodes", "seed", "wall s"], rows)
+        if not {"prioritized_replay", "vmc"} & set(result.search):
+            lines.append(f"{'- ' if markdown else '  '}baselines not run: --compare runs prioritized replay and "
+                         "vanilla Monte Carlo on the same budget")  # fmt: skip
     if result.estimates:
         conf = round(100 * next(iter(result.estimates.values())).confidence)
         lines += _title("Risk estimation: failure probability p", markdown)

@@ -1,0 +1,25 @@
+"""The defaults of an evaluation, as plain literals: what ``advgym-evaluate --help`` shows without loading anything.
+
+The modules that use them (:mod:`advgym.evaluation.settings`, :mod:`advgym.data.continuation`)
+import them from here, so the command line's parser, built from this module alone, starts in a
+fraction of a second: it needs no torch, scipy or Stable-Baselines3.
+"""
+
+from __future__ import annotations
+
+MODES = ("search", "estimate", "both", "select")
+"""What an evaluation runs: a failure search, a risk estimate, both, or the ranking of a run's checkpoints."""
+ESTIMATORS = {"avf": "avf", "adaptive": "avf-adaptive", "cem": "cem", "cem-avf": "cem+avf", "ams": "ams"}
+"""The risk estimators ``estimator`` names, and the name each estimate is reported under."""
+PEER_ESTIMATORS = ("cem", "cem-avf", "ams")
+"""The peer methods, which steer by robustness (:mod:`~advgym.estimation.cross_entropy`, ``splitting``)."""
+COMPARISONS = ("prioritized-replay", "vmc")
+"""The baselines ``--compare`` runs beside the AVF methods, on the same budget."""
+#: Default episode budget per method (each adversary's search, each estimator), by env id: what a
+#: 2-core laptop runs in a couple of minutes. Other envs get :data:`FALLBACK_EPISODES`.
+DEFAULT_EPISODES = {"advgym/CartPole-v0": 500, "advgym/Highway-v0": 200, "advgym/HumanoidStand-v0": 300}
+FALLBACK_EPISODES = 300
+NOISE_LEVELS = (0.0, 0.1, 0.2, 0.3, 0.5)
+"""Continuation data's default family: the agent under test (0) and four noisier versions of it (noise levels)."""
+DEFAULT_CONTINUATION_EPISODES = 1000
+"""Continuation data's default budget (all levels together), from ``benchmarks/continuation.py``."""
