@@ -43,6 +43,7 @@ CLI = "from advgym.cli import main; raise SystemExit(main())"
 
 
 def _env(repo: Path) -> dict[str, str]:
+    """The environment of a measured process: ``repo`` first on its path (it also runs in ``repo``)."""
     return {**os.environ, "PYTHONPATH": str(repo)}
 
 
@@ -50,7 +51,9 @@ def _run_help(repo: Path) -> tuple[float, float]:
     """(wall seconds, CPU seconds: user + system) of one fresh ``advgym-evaluate --help`` process."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
-    done = subprocess.run([sys.executable, "-c", CLI, "--help"], env=_env(repo), capture_output=True, text=True)
+    done = subprocess.run(
+        [sys.executable, "-c", CLI, "--help"], env=_env(repo), cwd=repo, capture_output=True, text=True
+    )
     wall = time.perf_counter() - t
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if done.returncode != 0:
@@ -62,7 +65,9 @@ def _summary(runs: list[tuple[float, float]], repo: Path) -> dict[str, Any]:
     wall, cpu = [w for w, _ in runs], [c for _, c in runs]
     probe = ("import sys; from advgym.cli import evaluate_parser; evaluate_parser(); "
              f"print(' '.join(m for m in {HEAVY!r} if m in sys.modules))")  # fmt: skip
-    loaded = subprocess.run([sys.executable, "-c", probe], env=_env(repo), capture_output=True, text=True, check=True)
+    loaded = subprocess.run(
+        [sys.executable, "-c", probe], env=_env(repo), cwd=repo, capture_output=True, text=True, check=True
+    )
     return {
         "repo": str(repo),
         "runs": len(runs),
@@ -102,7 +107,9 @@ def main_job(repo: Path, extra: list[str]) -> dict[str, Any]:
         out = Path(tmp) / "out"
         command = ["--policy", str(run / "model.zip"), "--out", str(out), "--no-progress", *extra]
         t = time.perf_counter()
-        done = subprocess.run([sys.executable, "-c", CLI, *command], env=_env(repo), capture_output=True, text=True)
+        done = subprocess.run(
+            [sys.executable, "-c", CLI, *command], env=_env(repo), cwd=repo, capture_output=True, text=True
+        )
         wall = time.perf_counter() - t
         if done.returncode != 0:
             raise RuntimeError(f"the main job exited {done.returncode}: {done.stderr.strip()[-500:]}")
