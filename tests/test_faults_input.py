@@ -251,7 +251,7 @@ def test_a_corrupt_avf_cache_entry_says_to_delete_it(run: Path, tmp_path: Path,
     args = ["--policy", str(copy / "model.zip"), "--mode", "search", "--episodes", "5", "--workers", "1",
             "--no-video", "--no-progress"]  # fmt: skip
     assert main([*args, "--out", str(tmp_path / "first")]) == 0  # fits the AVF into the run's cache
-    entry = next((copy / "avf-cache").iterdir())
+    entry = next(p for p in (copy / "avf-cache").iterdir() if p.is_dir())  # the cache also holds a .gitignore
     (entry / "avf.json").write_text("{not json")
     line = one_error_line(capsys, main([*args, "--out", str(tmp_path / "second")]))
     assert f"the cached AVF {entry} cannot be read" in line and "delete that directory and run again" in line

@@ -42,10 +42,10 @@ def test_build_names_the_libraries_and_the_cpu_kernels() -> None:
     assert {"model", "torch_capability", "numpy_simd"} <= set(here["cpu"])
     assert json.loads(json.dumps(here)) == here  # plain JSON, as pools and reports store it
     assert build_differences(here, here) == []
-    other = {**here, "versions": {**here["versions"], "mujoco": "0.0"}, "cpu": {**here["cpu"], "numpy_simd": []}}
+    other = {**here, "versions": {**here["versions"], "mujoco": "0.0"}, "cpu": {**here["cpu"], "numpy_simd": ["V9"]}}
     differences = build_differences(other, here)
     assert any(d.startswith("mujoco 0.0 ->") for d in differences)
-    assert any(d.startswith("numpy SIMD baseline ->") for d in differences)
+    assert any(d.startswith("numpy SIMD V9 ->") for d in differences)
     assert build_differences(None, here) == ["the recording does not say which build made it"]
 
 

@@ -222,8 +222,8 @@ def test_env_as_id_factory_and_instance_give_the_same_episodes(episodes: tuple) 
 def test_bad_input_is_a_one_line_value_error() -> None:
     with pytest.raises(ValueError, match=r"unknown env id 'advgym/Nope-v0'; registered advgym ids: .*CartPole"):
         RolloutEngine(pd_policy, "advgym/Nope-v0", workers=1)
-    with pytest.raises(ValueError, match="no InitialConditionWrapper"):
-        RolloutEngine(pd_policy, "CartPole-v1", workers=1)
+    with pytest.raises(ValueError, match="no InitialConditionWrapper"):  # a stock env no domain wraps
+        RolloutEngine(pd_policy, "Pendulum-v1", workers=1)
     with RolloutEngine(pd_policy, ENV_ID, workers=1, progress=False) as engine:
         with pytest.raises(ValueError, match=r"shape \(3, 5\), expected \(n, 4\)"):
             list(engine.run(np.zeros((3, 5)), [0, 1, 2]))
