@@ -99,6 +99,7 @@ nav:
       - "Certifying p < p0: the hedged run": results/certification.md
       - Rollout throughput: results/throughput.md
       - Rare failures: results/rare-failures.md
+      - "Peer methods: cross-entropy and splitting": results/peers.md
   - Faults it survives: faults.md
   - Results on another machine: reproducibility.md
   - Security: security.md

@@ -57,7 +57,7 @@ from advgym.estimation.splitting import SplittingEstimator
 from advgym.estimation.stratified import AdaptiveAVFEstimator
 
 STEP = 1.5
-METHODS = ("vmc", "avf", "avf-adaptive", "cem", "cem+avf", "ams")
+METHODS = ("vmc", "cem", "cem+avf", "ams", "avf", "avf-adaptive")
 
 
 class Target:
@@ -227,6 +227,9 @@ def markdown(rows: list[dict[str, Any]], trials: int) -> str:
                   "| episodes to a 3-approximation at 95 % (range) |",
                   "|---|---|---|"]  # fmt: skip
         for m in METHODS:
+            if m not in row["estimation"]:
+                lines.append(f"| {m} | not run (the bounded run stopped first) | |")
+                continue
             s, e = row["search"][m], row["estimation"][m]
             s_text = _fmt(s.get("mean")) + _rng(s.get("range95")) + (" exact" if s.get("exact") else "")
             if s.get("censored"):
@@ -263,16 +266,17 @@ def main(argv: list[str] | None = None) -> int:
             start = time.perf_counter()
             row: dict[str, Any] = {"domain": domain, "agent": target.name, "p": target.p, "pool_size": target.n,
                                    "failures": int(target.failure.sum()), "search": {}, "estimation": {}}  # fmt: skip
-            for m in METHODS:
-                row["search"][m] = search_row(m, target, args.trials, args.search_budget)
-                row["estimation"][m] = estimation_row(m, target, args.trials, args.t_cap)
-            row["winner_search"] = _winner({m: row["search"][m].get("mean") for m in METHODS})
-            row["winner_estimation"] = _winner({m: row["estimation"][m].get("episodes_to_95") for m in METHODS})
-            row["seconds"] = time.perf_counter() - start
             rows.append(row)
             out = Path(args.out)
-            out.with_suffix(".json").write_text(json.dumps({"trials": args.trials, "rows": rows}, indent=1) + "\n")
-            out.with_suffix(".md").write_text(markdown(rows, args.trials))
+            for m in METHODS:  # written after each method, so a bounded run keeps what it finished
+                row["search"][m] = search_row(m, target, args.trials, args.search_budget)
+                row["estimation"][m] = estimation_row(m, target, args.trials, args.t_cap)
+                done = [k for k in METHODS if k in row["estimation"]]
+                row["winner_search"] = _winner({k: row["search"][k].get("mean") for k in done})
+                row["winner_estimation"] = _winner({k: row["estimation"][k].get("episodes_to_95") for k in done})
+                row["seconds"] = time.perf_counter() - start
+                out.with_suffix(".json").write_text(json.dumps({"trials": args.trials, "rows": rows}, indent=1) + "\n")
+                out.with_suffix(".md").write_text(markdown(rows, args.trials))
             print(markdown([row], args.trials), flush=True)
     return 0
 
