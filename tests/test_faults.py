@@ -34,11 +34,9 @@ ENV_ID = "advgym/Synthetic-v0"
 SYNTHETIC = {"radius": 0.2, "width": 0.005, "action_scales": [1.0, 1.0]}
 
 
-@pytest.fixture(scope="module")
-def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A Synthetic-v0 run directory (dataset, two checkpoints, model.zip) and a fitted AVF in ``avf/`` (≈ 5 s)."""
+def train_synthetic_run(run: Path) -> Path:
+    """Fill ``run`` as a Synthetic-v0 run directory (dataset, two checkpoints, model.zip) and a fitted AVF ``avf/``."""
     torch.set_num_threads(1)
-    run = tmp_path_factory.mktemp("synthetic-run")
     env = make_training_env(ENV_ID, n_envs=8, seed=0, env_kwargs=SYNTHETIC)
     model = PPO("MlpPolicy", env, n_steps=32, batch_size=256, n_epochs=1, seed=0, device="cpu",
                 policy_kwargs={"net_arch": [8]})  # fmt: skip
@@ -46,6 +44,12 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     model.save(run / "model.zip")
     AVFTrainer("mlp", max_steps=300, seed=0).fit(FailureDataset.load(run / "dataset")).save(run / "avf")
     return run
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A Synthetic-v0 run directory (dataset, two checkpoints, model.zip) and a fitted AVF in ``avf/`` (≈ 5 s)."""
+    return train_synthetic_run(tmp_path_factory.mktemp("synthetic-run"))
 
 
 def copy_run(run: Path, to: Path) -> Path:

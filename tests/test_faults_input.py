@@ -21,27 +21,20 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
-from stable_baselines3 import PPO
 
-from advgym import AVFDataCallback, AVFTrainer, FailureDataset, make_training_env
 from advgym.cli import _pickles, main, replay_main
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from test_faults import train_synthetic_run  # the same run directory as the fault tests
+
 ENV_ID = "advgym/Synthetic-v0"
-SYNTHETIC = {"radius": 0.2, "width": 0.005, "action_scales": [1.0, 1.0]}  # one-step episodes, p ≈ 0.126
 HUMANOID = Path(__file__).resolve().parents[1] / "examples" / "agents" / "humanoid" / "model.zip"
 
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A Synthetic-v0 run directory with a fitted AVF, and an evaluation of it in ``run/out`` (≈ 10 s)."""
-    torch.set_num_threads(1)
-    run = tmp_path_factory.mktemp("synthetic-run")
-    env = make_training_env(ENV_ID, n_envs=8, seed=0, env_kwargs=SYNTHETIC)
-    model = PPO("MlpPolicy", env, n_steps=32, batch_size=256, n_epochs=1, seed=0, device="cpu",
-                policy_kwargs={"net_arch": [8]})  # fmt: skip
-    model.learn(2048, callback=AVFDataCallback(run, checkpoint_freq=1024))
-    model.save(run / "model.zip")
-    AVFTrainer("mlp", max_steps=300, seed=0).fit(FailureDataset.load(run / "dataset")).save(run / "avf")
+    run = train_synthetic_run(tmp_path_factory.mktemp("synthetic-run"))
     assert main(evaluate_args(run, run / "out")) == 0
     return run
 
