@@ -15,8 +15,15 @@ Reported: each one's coverage (binomial s.d. ≤ 1.6 points at 200 trials), and 
 width and each interval's coverage there. A narrower headline is worth shipping only where it keeps
 ≥ 95 % coverage on every agent.
 
+With ``--adaptive``, instead: the adaptive estimator (:class:`advgym.AdaptiveAVFEstimator`, its
+defaults: stratified by P_X's components, two stages, α from the first) beside the plain one at the
+same T and seeds, T from a grid that includes the coverage table's 1x and 4x budgets of the plain
+estimator: coverage of both upper ends, median ci_high/p, median p̂/p and P(p̂ ∉ (p/3, 3p)), in
+``interval_width_adaptive.{json,md}``.
+
     python benchmarks/interval_width.py                    # the three final agents (≈ 20 min under load)
     python benchmarks/interval_width.py --domain cartpole --trials 100
+    python benchmarks/interval_width.py --adaptive --trials 300
 """
 
 from __future__ import annotations
@@ -33,9 +40,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from harness.agent_pools import AgentPool, fit_avf, load_agents
 from harness.agents import RESULTS, get_domain
+from harness.pool_components import components
 
 from advgym.estimation.estimates import gamma_interval
 from advgym.estimation.estimators import AVFEstimator
+from advgym.estimation.stratified import AdaptiveAVFEstimator
 
 SEED = 10_000
 """The trial seeds of benchmarks/coverage.py."""
@@ -77,6 +86,59 @@ def cell(agent: AgentPool, budget: str, episodes: int, trials: int) -> dict[str,
     return row
 
 
+ADAPTIVE_GRID = {"cartpole": (500, 2000), "highway": (100, 1000), "humanoid": (100, 400)}
+"""Budgets beside the coverage table's two (the adaptive estimator's interval at small and large T)."""
+
+
+def adaptive_cell(agent: AgentPool, episodes: int, trials: int) -> list[dict[str, Any]]:
+    """The plain and the adaptive estimator at T = ``episodes``, the same seeds: coverage, widths, accuracy."""
+    assert agent.scores is not None
+    pool, p = agent.pool, agent.p
+    score, sample_components = pool.scorer(agent.scores), pool.component_sampler(components(pool))
+    runs = {
+        "avf": lambda seed: AVFEstimator(None).run(pool.sample, pool.evaluate, episodes=episodes, seed=seed,
+                                                   score=score),
+        "avf-adaptive": lambda seed: AdaptiveAVFEstimator(None).run(
+            pool.sample, pool.evaluate, episodes=episodes, seed=seed, score=score,
+            sample_components=sample_components),
+    }  # fmt: skip
+    rows = []
+    for name, run in runs.items():
+        ests = [run(SEED + t).estimate for t in range(trials)]
+        p_hat = np.array([e.p for e in ests])
+        high = np.array([e.ci_high for e in ests])
+        certified = np.array([e.certified_high or 1.0 for e in ests])
+        rows.append({"domain": agent.domain, "agent": agent.name, "p": p, "episodes": episodes, "trials": trials,
+                     "estimator": name,
+                     "coverage": float(np.mean([e.ci_low <= p <= e.ci_high for e in ests])),
+                     "certified_coverage": float(np.mean(p <= certified)),
+                     "median_ci_high_over_p": float(np.median(high / p)),
+                     "median_certified_over_p": float(np.median(certified / p)),
+                     "median_p_hat_over_p": float(np.median(p_hat / p)),
+                     "outside_3": float(np.mean((p_hat < p / 3) | (p_hat > 3 * p)))})  # fmt: skip
+    return rows
+
+
+def adaptive_markdown(rows: list[dict[str, Any]]) -> str:
+    lines = [
+        f"## The adaptive estimator's interval beside the plain one's ({rows[0]['trials']} trials per row)", "",
+        "Both estimators at the same T with the same trial seeds, on the final agents' pools (P_X := uniform over "
+        "the pool, p exact). Coverage: the share of trials whose 95 % interval holds p (binomial s.d. ≤ "
+        f"{100 * np.sqrt(0.05 * 0.95 / rows[0]['trials']):.1f} points at 95 %); widths are medians over the trials "
+        "as multiples of p; the last column is the share of estimates outside (p/3, 3p).", "",
+        "| domain | agent | p | T | estimator | headline coverage | median ci_high / p | certified coverage "
+        "| median certified / p | median p̂/p | P(p̂ ∉ (p/3, 3p)) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]  # fmt: skip
+    for r in sorted(rows, key=lambda r: (r["domain"], r["episodes"], r["estimator"])):
+        lines.append(
+            f"| {r['domain']} | {r['agent']} | {r['p']:.2e} | {r['episodes']} | {r['estimator']} | "
+            f"{100 * r['coverage']:.1f} % | {r['median_ci_high_over_p']:.1f} | {100 * r['certified_coverage']:.1f} % | "
+            f"{r['median_certified_over_p']:.0f} | {r['median_p_hat_over_p']:.2f} | {100 * r['outside_3']:.1f} % |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def _columns(rows: list[dict[str, float]]) -> dict[str, list[float]]:
     return {k: [row[k] for row in rows] for k in rows[0]}
 
@@ -113,11 +175,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--domain", action="append", help="cartpole, highway or humanoid (default: all)")
     parser.add_argument("--agent", action="append", help="agents (default: s0-final)")
     parser.add_argument("--trials", type=int, default=200)
+    parser.add_argument("--adaptive", action="store_true", help="the adaptive estimator beside the plain one")
     parser.add_argument("--out", default=str(RESULTS))
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     budgets = json.loads((Path(RESULTS) / "coverage.json").read_text())["rows"]
+    if args.adaptive:
+        return adaptive_main(args, out, budgets)
     path = out / "interval_width.json"
     rows: list[dict[str, Any]] = json.loads(path.read_text())["rows"] if path.is_file() else []
     done = {(r["domain"], r["agent"], r["budget"]) for r in rows}
@@ -136,6 +201,30 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"[{name}/{agent.name}] T = {b['episodes']}: {time.perf_counter() - start:.0f} s", flush=True)
     text = markdown(rows)
     (out / "interval_width.md").write_text(text)
+    print(text)
+    return 0
+
+
+def adaptive_main(args: argparse.Namespace, out: Path, budgets: list[dict[str, Any]]) -> int:
+    path = out / "interval_width_adaptive.json"
+    rows: list[dict[str, Any]] = json.loads(path.read_text())["rows"] if path.is_file() else []
+    done = {(r["domain"], r["agent"], r["episodes"]) for r in rows}
+    for name in args.domain or ["cartpole", "highway", "humanoid"]:
+        for agent in load_agents(get_domain(name)):
+            if agent.name not in (args.agent or ["s0-final"]):
+                continue
+            fit_avf(agent)
+            plain = [int(b["episodes"]) for b in budgets
+                     if (b["domain"], b["agent"], b["estimator"]) == (agent.domain, agent.name, "avf")]  # fmt: skip
+            for episodes in sorted({*plain, *ADAPTIVE_GRID.get(name, ())}):
+                if (agent.domain, agent.name, episodes) in done:
+                    continue
+                start = time.perf_counter()
+                rows += adaptive_cell(agent, episodes, args.trials)
+                path.write_text(json.dumps({"seed": SEED, "rows": rows}, indent=2))  # resumable, T by T
+                print(f"[{name}/{agent.name}] T = {episodes}: {time.perf_counter() - start:.0f} s", flush=True)
+    text = adaptive_markdown(rows)
+    (out / "interval_width_adaptive.md").write_text(text)
     print(text)
     return 0
 

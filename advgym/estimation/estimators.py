@@ -231,10 +231,14 @@ class AVFEstimator:
         ]
         return np.concatenate(parts) if parts else np.zeros(0)
 
-    def proposal(self, f_pilot: np.ndarray) -> Proposal:
-        """Fix the acceptance function h from AVF values on a pilot sample of P_X."""
+    def proposal(self, f_pilot: np.ndarray, reference: np.ndarray | None = None) -> Proposal:
+        """Fix the acceptance function h from AVF values on a pilot sample of P_X.
+
+        ``reference``: the AVF values whose mean of f^α fixes ε (default: ``f_pilot``); the adaptive
+        estimator passes all of P_X's pilot when ``f_pilot`` is one component's share of it.
+        """
         g = np.power(f_pilot, self.alpha)
-        epsilon = self.floor * float(g.mean())
+        epsilon = self.floor * float(np.power(f_pilot if reference is None else reference, self.alpha).mean())
         cap = float(np.maximum(g, epsilon).max())
         if cap <= 0.0:
             raise ValueError("the AVF predicts 0 on every pilot draw; use floor > 0 with an AVF that is positive")

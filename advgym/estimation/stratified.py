@@ -30,6 +30,14 @@ an option and each unbiased for any AVF:
   reweighting them (their own weights Ẑ / h times 1 / h_α). It recalibrates how sharp f is, where
   κ_c recalibrates its level.
 
+Every component's proposal has the same floor ε = ``floor`` · E_{P_X}[f^α] (over the whole pilot,
+as the plain estimator's) and its own cap. A floor relative to each component's own mean would sit
+high in a component where the AVF is high: on CartPole's final agent it put ~90 % of the hard
+component's mass below the floor, where only the AVF's calibration trend speaks for the failure
+rate, and the headline interval took the trend's wide limit over that mass: tens of times p wide.
+The shared floor is as accurate and its interval is compared with the plain estimator's at the same
+T by ``benchmarks/interval_width.py --adaptive``.
+
 The headline interval rests, as the plain estimator's does, on the AVF covering the failure
 regions (:data:`ADAPTIVE_INTERVAL_ASSUMPTION`); ``certified_high`` assumes nothing (a union bound
 over the stage × component cells). :mod:`advgym.estimation.cells` gives both in full, with the cells
@@ -146,7 +154,8 @@ class AdaptiveAVFEstimator:
         avf: Any object with ``predict(x, theta=None)``; None if ``score`` is passed to :meth:`run`.
         alpha: The proposal's exponent, or ``"pilot"``: ½ in the first stage, then per component the
             best of :data:`ALPHA_CANDIDATES` by the earlier stages' episodes.
-        floor: ε as a fraction of E_c[f^α], per component (as :class:`~advgym.estimation.estimators.AVFEstimator`).
+        floor: ε as a fraction of E_{P_X}[f^α] over all of P_X, one ε for every component (the plain
+            :class:`~advgym.estimation.estimators.AVFEstimator`'s ε; see the module docstring).
         stratify: Stratify by the components of ``sample_components`` (else one component, P_X).
         stages: Number of stages (1: no adaptation).
         first_stage: The first stage's share of the episodes (the rest split evenly over the others).
@@ -240,11 +249,13 @@ class AdaptiveAVFEstimator:
         rest = allocate(episodes - first, np.ones(self.stages - 1), 0.0)
         return np.concatenate([[first], rest])
 
-    def _proposal(self, f: np.ndarray, alpha: float) -> Proposal:
-        """The acceptance h for exponent α from the pilot's AVF values in one component (as the plain estimator's)."""
-        return AVFEstimator(None, alpha=alpha, floor=self.floor).proposal(f)
+    def _proposal(self, f: np.ndarray, alpha: float, f_all: np.ndarray) -> Proposal:
+        """Acceptance h for exponent α in one component: the cap from its pilot values ``f``, ε from all, ``f_all``."""
+        return AVFEstimator(None, alpha=alpha, floor=self.floor).proposal(f, reference=f_all)
 
-    def _choose_alpha(self, component: str, f_pilot: np.ndarray, share: float, past: list[Cell]) -> float:
+    def _choose_alpha(
+        self, component: str, f_pilot: np.ndarray, share: float, past: list[Cell], f_all: np.ndarray
+    ) -> float:
         """α for the next stage in ``component``: ½, or the candidate with the smallest estimated second moment."""
         if self.alpha != "pilot":
             return float(self.alpha)
@@ -253,7 +264,7 @@ class AdaptiveAVFEstimator:
             return _FIRST_ALPHA
         best, best_m = _FIRST_ALPHA, math.inf
         for a in ALPHA_CANDIDATES:
-            h = self._proposal(f_pilot, a)
+            h = self._proposal(f_pilot, a, f_all)
             z = share * float(h(f_pilot).mean())  # Ẑ_c for q_α, from the pilot
             # E_{P_X}[C 1_c / h_α] by reweighting each earlier episode by its own weight Ẑ / h.
             terms = [c.failure * (c.normalizer / c.acceptance) / h(c.f) for c in cells]
@@ -305,8 +316,8 @@ class AdaptiveAVFEstimator:
         start = 0
         for k, n_k in enumerate(self.stage_sizes(int(episodes))):
             f_c = {c: f_pilot[labels == c] for c in names}
-            alphas = {c: self._choose_alpha(c, f_c[c], share[c], past) for c in names}
-            props = {c: self._proposal(f_c[c], alphas[c]) for c in names}
+            alphas = {c: self._choose_alpha(c, f_c[c], share[c], past, f_pilot) for c in names}
+            props = {c: self._proposal(f_c[c], alphas[c], f_pilot) for c in names}
             kappa = {c: _recalibration(c, past) for c in names}
             weights = np.array([share[c] * math.sqrt(max(kappa[c] * rate[c], 0.0)) for c in names])
             counts = allocate(int(n_k), weights, self.min_share)
