@@ -27,6 +27,11 @@ Synthetic-v0 (p ≈ 1.0e-3) enters through a pool of its own episodes built here
 "AVF"), CartPole through its committed pools.
 
     nice -n 10 python benchmarks/peers.py --domain synthetic --domain cartpole --trials 100
+    python benchmarks/peers.py --domain cartpole --trials 30 --method avf-adaptive   # one method again
+
+The results (``--out``, default ``benchmarks/results/peers.{json,md}``) are merged: a run replaces
+the rows of the domains it runs (with ``--method``, only those methods' entries) and keeps the rest,
+and each command is recorded in the JSON.
 """
 
 from __future__ import annotations
@@ -48,6 +53,7 @@ from harness.designs import bootstrap_range, needed
 from harness.pool_stats import percentile_range, search_summary
 from harness.search_costs import candidates_for
 
+from advgym.data.dataset import atomic_write_bytes, atomic_write_json
 from advgym.engine.envs import EnvSpec, get_initial_condition_wrapper
 from advgym.engine.rollout import episode_seeds, run_episodes
 from advgym.estimation.cross_entropy import CrossEntropyEstimator
@@ -219,10 +225,11 @@ def _rng(r: list[float] | None) -> str:
     return "" if not r else f" ({_fmt(r[0])}–{_fmt(r[1])})"
 
 
-def markdown(rows: list[dict[str, Any]], trials: int) -> str:
-    lines = [f"# advgym beside the peer methods ({trials} trials per point)", ""]
+def markdown(rows: list[dict[str, Any]]) -> str:
+    lines = ["# advgym beside the peer methods", ""]
     for row in rows:
-        lines += [f"## {row['domain']} / {row['agent']} — p = {row['p']:.3g} ({row['pool_size']:,} pool entries)", "",
+        lines += [f"## {row['domain']} / {row['agent']} — p = {row['p']:.3g} ({row['pool_size']:,} pool entries, "
+                  f"{row['failures']:,} failures; {row['trials']} trials per point)", "",
                   "| method | episodes to a first failure (95 % range) "
                   "| episodes to a 3-approximation at 95 % (range) |",
                   "|---|---|---|"]  # fmt: skip
@@ -251,33 +258,50 @@ def _winner(values: dict[str, float | None]) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--domain", action="append", choices=("synthetic", "cartpole", "highway"), required=True)
+    parser.add_argument("--method", action="append", choices=METHODS,
+                        help="only these (repeatable; default: all); the rest are kept from --out")  # fmt: skip
     parser.add_argument("--trials", type=int, default=100)
     parser.add_argument("--search-budget", type=int, default=20_000)
     parser.add_argument("--t-cap", type=int, default=60_000, help="largest budget the estimation walk tries")
     parser.add_argument("--synthetic-episodes", type=int, default=100_000)
     parser.add_argument("--out", default=str(RESULTS / "peers"))
     args = parser.parse_args(argv)
-    rows = []
+    out = Path(args.out)
+    saved = json.loads(out.with_suffix(".json").read_text()) if out.with_suffix(".json").is_file() else {}
+    rows: list[dict[str, Any]] = saved.get("rows", [])
+    commands: list[str] = saved.get("commands", [])
+    commands.append("python benchmarks/peers.py " + " ".join(sys.argv[1:] if argv is None else argv))
+    methods = [m for m in METHODS if not args.method or m in args.method]
     for domain in args.domain:
         targets = [synthetic_target(args.synthetic_episodes)] if domain == "synthetic" else pool_targets(domain)
         if not targets:
             print(f"[{domain}] no final agent's pool records robustness; skipped", flush=True)
         for target in targets:
             start = time.perf_counter()
-            row: dict[str, Any] = {"domain": domain, "agent": target.name, "p": target.p, "pool_size": target.n,
-                                   "failures": int(target.failure.sum()), "search": {}, "estimation": {}}  # fmt: skip
-            rows.append(row)
-            out = Path(args.out)
-            for m in METHODS:  # written after each method, so a bounded run keeps what it finished
+            row = next((r for r in rows if (r["domain"], r["agent"]) == (domain, target.name)), None)
+            if row is not None and (row.get("trials") != args.trials or row.get("pool_size") != target.n):
+                if args.method:
+                    raise SystemExit(f"{out.with_suffix('.json')}: {domain}/{target.name} was run with "
+                                     f"{row.get('trials')} trials on {row.get('pool_size')} entries; rerun every "
+                                     "method (no --method) or pass the same --trials")  # fmt: skip
+                rows.remove(row)
+                row = None
+            if row is None:
+                row = {"domain": domain, "agent": target.name, "p": target.p, "pool_size": target.n,
+                       "failures": int(target.failure.sum()), "trials": args.trials,
+                       "search": {}, "estimation": {}}  # fmt: skip
+                rows.append(row)
+            for m in methods:  # written after each method, so a bounded run keeps what it finished
                 row["search"][m] = search_row(m, target, args.trials, args.search_budget)
                 row["estimation"][m] = estimation_row(m, target, args.trials, args.t_cap)
                 done = [k for k in METHODS if k in row["estimation"]]
                 row["winner_search"] = _winner({k: row["search"][k].get("mean") for k in done})
                 row["winner_estimation"] = _winner({k: row["estimation"][k].get("episodes_to_95") for k in done})
-                row["seconds"] = time.perf_counter() - start
-                out.with_suffix(".json").write_text(json.dumps({"trials": args.trials, "rows": rows}, indent=1) + "\n")
-                out.with_suffix(".md").write_text(markdown(rows, args.trials))
-            print(markdown([row], args.trials), flush=True)
+                row.setdefault("seconds_by_method", {})[m] = time.perf_counter() - start
+                start = time.perf_counter()
+                atomic_write_json(out.with_suffix(".json"), {"commands": commands, "rows": rows})
+                atomic_write_bytes(out.with_suffix(".md"), lambda f: f.write(markdown(rows).encode()))
+            print(markdown([row]), flush=True)
     return 0
 
 

@@ -239,3 +239,22 @@ def test_percentile_range_is_numpys_and_inf_where_replicates_are() -> None:
     # A search that found no failure in some bootstrap replicates costs inf there; np.quantile gives nan.
     assert percentile_range(np.array([1.0, 2.0, 3.0, np.inf])) == [pytest.approx(1.075), np.inf]
     assert percentile_range(np.full(5, np.inf)) == [np.inf, np.inf]
+
+
+def test_peers_reruns_one_method_and_keeps_the_others(tmp_path: Path) -> None:
+    import peers
+
+    out = tmp_path / "peers"
+    small = ["--domain", "synthetic", "--trials", "2", "--search-budget", "100", "--t-cap", "150",
+             "--synthetic-episodes", "2000", "--out", str(out)]  # fmt: skip
+    assert peers.main(small) == 0
+    first = json.loads(out.with_suffix(".json").read_text())
+    assert set(first["rows"][0]["estimation"]) == set(peers.METHODS)
+    assert peers.main([*small, "--method", "avf"]) == 0
+    second = json.loads(out.with_suffix(".json").read_text())
+    assert len(second["rows"]) == 1 and len(second["commands"]) == 2
+    for m in set(peers.METHODS) - {"avf"}:  # kept as the first run wrote them
+        assert second["rows"][0]["estimation"][m] == first["rows"][0]["estimation"][m]
+    assert "synthetic / action0" in out.with_suffix(".md").read_text()
+    with pytest.raises(SystemExit, match="was run with 2 trials"):
+        peers.main([*small[:3], "3", *small[4:], "--method", "avf"])
