@@ -25,7 +25,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from advgym.wrappers.synthetic import ConstantActionPolicy
-from agents import RESULTS
+from harness.agents import RESULTS
 
 from advgym.engine.envs import EnvSpec, get_initial_condition_wrapper
 from advgym.engine.rollout import RolloutEngine, episode_seeds, run_episodes

@@ -286,3 +286,14 @@ def test_every_old_package_name_has_its_modules() -> None:
     for package, holders in _compat.MOVED_PACKAGE_NAMES.items():
         assert package in MODULES and MODULES[package].stem == "__init__"
         assert all(h in MODULES for h in holders), holders
+
+
+BENCHMARKS = ROOT / "benchmarks"
+
+
+@pytest.mark.parametrize("script", sorted(p.stem for p in BENCHMARKS.glob("*.py")))
+def test_every_benchmark_script_imports(script: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Each script's imports resolve in the current layout (a moved module breaks the command its docs give)."""
+    monkeypatch.syspath_prepend(str(BENCHMARKS))
+    module = importlib.import_module(script)
+    assert callable(getattr(module, "main", None)), f"benchmarks/{script}.py has no main()"
