@@ -16,7 +16,6 @@ and the mean episodes.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -27,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from advgym.wrappers.synthetic import ConstantActionPolicy
 from harness.agents import RESULTS
 
+from advgym.data.dataset import atomic_write_bytes, atomic_write_json
 from advgym.engine.envs import EnvSpec, get_initial_condition_wrapper
 from advgym.engine.rollout import RolloutEngine, episode_seeds, run_episodes
 from advgym.estimation.cross_entropy import CrossEntropyEstimator
@@ -84,16 +84,16 @@ def main(argv: list[str] | None = None) -> int:
             rows.append({"where": "live (latent space)", "p": p_live, "method": name, **summarise(p_live, ests)})
             print(rows[-1], flush=True)
     out = Path(args.out)
-    out.with_suffix(".json").write_text(json.dumps({"runs": args.runs, "rows": rows}, indent=1) + "\n")
+    atomic_write_json(out.with_suffix(".json"), {"runs": args.runs, "rows": rows})
     lines = ["| P_X | p | method | mean p̂/p ± s.e. | coverage of the 95 % interval (± s.e.) | mean episodes |",
              "|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
         mean = f"{r['mean_p_hat_over_p']:.3f} ± {r['se']:.3f}"
         cover = f"{100 * r['coverage']:.1f} % (± {100 * r['coverage_se']:.1f})"
         lines.append(f"| {r['where']} | {r['p']:.3g} | {r['method']} | {mean} | {cover} | {r['mean_episodes']:,.0f} |")
-    out.with_suffix(".md").write_text(
-        f"Synthetic-v0, {args.runs} runs per row (run r: seed r).\n\n" + "\n".join(lines) + "\n"
-    )
+    text = f"Synthetic-v0, {args.runs} runs per row (run r: seed r).\n\n" + "\n".join(lines) + "\n"
+    atomic_write_bytes(out.with_suffix(".md"), lambda f: f.write(text.encode()))
+    print(text)
     return 0
 
 
