@@ -19,7 +19,8 @@ With ``--adaptive``, instead: the adaptive estimator (:class:`advgym.AdaptiveAVF
 defaults: stratified by P_X's components, two stages, α from the first) beside the plain one at the
 same T and seeds, T from a grid that includes the coverage table's 1x and 4x budgets of the plain
 estimator: coverage of both upper ends, median ci_high/p, median p̂/p and P(p̂ ∉ (p/3, 3p)), in
-``interval_width_adaptive.{json,md}``.
+``interval_width_adaptive.{json,md}``; with them, as an ablation, the adaptive estimator whose
+floor in each component is relative to that component's own mean of f^α (:class:`ComponentFloorEstimator`).
 
     python benchmarks/interval_width.py                    # the three final agents (≈ 20 min under load)
     python benchmarks/interval_width.py --domain cartpole --trials 100
@@ -90,21 +91,35 @@ ADAPTIVE_GRID = {"cartpole": (500, 2000), "highway": (100, 1000), "humanoid": (1
 """Budgets beside the coverage table's two (the adaptive estimator's interval at small and large T)."""
 
 
-def adaptive_cell(agent: AgentPool, episodes: int, trials: int) -> list[dict[str, Any]]:
-    """The plain and the adaptive estimator at T = ``episodes``, the same seeds: coverage, widths, accuracy."""
+class ComponentFloorEstimator(AdaptiveAVFEstimator):
+    """The adaptive estimator with each component's floor relative to that component's own mean of f^α.
+
+    An ablation: the library's estimator has one floor for all components, relative to all of P_X.
+    """
+
+    def _proposal(self, f: np.ndarray, alpha: float, f_all: np.ndarray) -> Any:
+        return super()._proposal(f, alpha, f)
+
+
+ESTIMATORS = ("avf", "avf-adaptive", "avf-adaptive, per-component floor")
+
+
+def adaptive_cell(agent: AgentPool, episodes: int, trials: int, names: list[str]) -> list[dict[str, Any]]:
+    """The estimators ``names`` at T = ``episodes``, the same seeds: coverage, widths, accuracy."""
     assert agent.scores is not None
     pool, p = agent.pool, agent.p
     score, sample_components = pool.scorer(agent.scores), pool.component_sampler(components(pool))
-    runs = {
-        "avf": lambda seed: AVFEstimator(None).run(pool.sample, pool.evaluate, episodes=episodes, seed=seed,
-                                                   score=score),
-        "avf-adaptive": lambda seed: AdaptiveAVFEstimator(None).run(
-            pool.sample, pool.evaluate, episodes=episodes, seed=seed, score=score,
-            sample_components=sample_components),
-    }  # fmt: skip
+
+    def run(name: str, seed: int) -> Any:
+        if name == "avf":
+            return AVFEstimator(None).run(pool.sample, pool.evaluate, episodes=episodes, seed=seed, score=score)
+        estimator = AdaptiveAVFEstimator(None) if name == "avf-adaptive" else ComponentFloorEstimator(None)
+        return estimator.run(pool.sample, pool.evaluate, episodes=episodes, seed=seed, score=score,
+                             sample_components=sample_components)  # fmt: skip
+
     rows = []
-    for name, run in runs.items():
-        ests = [run(SEED + t).estimate for t in range(trials)]
+    for name in names:
+        ests = [run(name, SEED + t).estimate for t in range(trials)]
         p_hat = np.array([e.p for e in ests])
         high = np.array([e.ci_high for e in ests])
         certified = np.array([e.certified_high or 1.0 for e in ests])
@@ -130,7 +145,7 @@ def adaptive_markdown(rows: list[dict[str, Any]]) -> str:
         "| median certified / p | median p̂/p | P(p̂ ∉ (p/3, 3p)) |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]  # fmt: skip
-    for r in sorted(rows, key=lambda r: (r["domain"], r["episodes"], r["estimator"])):
+    for r in sorted(rows, key=lambda r: (r["domain"], r["episodes"], ESTIMATORS.index(r["estimator"]))):
         lines.append(
             f"| {r['domain']} | {r['agent']} | {r['p']:.2e} | {r['episodes']} | {r['estimator']} | "
             f"{100 * r['coverage']:.1f} % | {r['median_ci_high_over_p']:.1f} | {100 * r['certified_coverage']:.1f} % | "
@@ -208,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
 def adaptive_main(args: argparse.Namespace, out: Path, budgets: list[dict[str, Any]]) -> int:
     path = out / "interval_width_adaptive.json"
     rows: list[dict[str, Any]] = json.loads(path.read_text())["rows"] if path.is_file() else []
-    done = {(r["domain"], r["agent"], r["episodes"]) for r in rows}
+    done = {(r["domain"], r["agent"], r["episodes"], r["estimator"]) for r in rows}
     for name in args.domain or ["cartpole", "highway", "humanoid"]:
         for agent in load_agents(get_domain(name)):
             if agent.name not in (args.agent or ["s0-final"]):
@@ -217,10 +232,11 @@ def adaptive_main(args: argparse.Namespace, out: Path, budgets: list[dict[str, A
             plain = [int(b["episodes"]) for b in budgets
                      if (b["domain"], b["agent"], b["estimator"]) == (agent.domain, agent.name, "avf")]  # fmt: skip
             for episodes in sorted({*plain, *ADAPTIVE_GRID.get(name, ())}):
-                if (agent.domain, agent.name, episodes) in done:
+                names = [n for n in ESTIMATORS if (agent.domain, agent.name, episodes, n) not in done]
+                if not names:
                     continue
                 start = time.perf_counter()
-                rows += adaptive_cell(agent, episodes, args.trials)
+                rows += adaptive_cell(agent, episodes, args.trials, names)
                 path.write_text(json.dumps({"seed": SEED, "rows": rows}, indent=2))  # resumable, T by T
                 print(f"[{name}/{agent.name}] T = {episodes}: {time.perf_counter() - start:.0f} s", flush=True)
     text = adaptive_markdown(rows)
