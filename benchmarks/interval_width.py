@@ -33,6 +33,7 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +44,7 @@ from harness.agent_pools import AgentPool, fit_avf, load_agents
 from harness.agents import RESULTS, get_domain
 from harness.pool_components import components
 
+from advgym.data.dataset import atomic_write_json
 from advgym.estimation.estimates import gamma_interval
 from advgym.estimation.estimators import AVFEstimator
 from advgym.estimation.stratified import AdaptiveAVFEstimator
@@ -201,44 +203,45 @@ def main(argv: list[str] | None = None) -> int:
     path = out / "interval_width.json"
     rows: list[dict[str, Any]] = json.loads(path.read_text())["rows"] if path.is_file() else []
     done = {(r["domain"], r["agent"], r["budget"]) for r in rows}
-    for name in args.domain or ["cartpole", "highway", "humanoid"]:
-        for agent in load_agents(get_domain(name)):
-            if agent.name not in (args.agent or ["s0-final"]):
+    for agent in chosen_agents(args):
+        for b in budgets:
+            key = (agent.domain, agent.name, b["budget"])
+            if (b["domain"], b["agent"], b["estimator"]) != (agent.domain, agent.name, "avf") or key in done:
                 continue
-            fit_avf(agent)
-            for b in budgets:
-                key = (agent.domain, agent.name, b["budget"])
-                if (b["domain"], b["agent"], b["estimator"]) != (agent.domain, agent.name, "avf") or key in done:
-                    continue
-                start = time.perf_counter()
-                rows.append(cell(agent, b["budget"], int(b["episodes"]), args.trials))
-                path.write_text(json.dumps({"seed": SEED, "rows": rows}, indent=2))  # resumable, cell by cell
-                print(f"[{name}/{agent.name}] T = {b['episodes']}: {time.perf_counter() - start:.0f} s", flush=True)
+            start = time.perf_counter()
+            rows.append(cell(agent, b["budget"], int(b["episodes"]), args.trials))
+            atomic_write_json(path, {"seed": SEED, "rows": rows})  # resumable, cell by cell
+            print(f"[{agent.domain}/{agent.name}] T = {b['episodes']}: {time.perf_counter() - start:.0f} s", flush=True)
     text = markdown(rows)
     (out / "interval_width.md").write_text(text)
     print(text)
     return 0
 
 
+def chosen_agents(args: argparse.Namespace) -> Iterator[AgentPool]:
+    """The agents ``--domain`` and ``--agent`` name (default: each domain's final agent), their AVFs fitted."""
+    for name in args.domain or ["cartpole", "highway", "humanoid"]:
+        for agent in load_agents(get_domain(name)):
+            if agent.name in (args.agent or ["s0-final"]):
+                fit_avf(agent)
+                yield agent
+
+
 def adaptive_main(args: argparse.Namespace, out: Path, budgets: list[dict[str, Any]]) -> int:
     path = out / "interval_width_adaptive.json"
     rows: list[dict[str, Any]] = json.loads(path.read_text())["rows"] if path.is_file() else []
     done = {(r["domain"], r["agent"], r["episodes"], r["estimator"]) for r in rows}
-    for name in args.domain or ["cartpole", "highway", "humanoid"]:
-        for agent in load_agents(get_domain(name)):
-            if agent.name not in (args.agent or ["s0-final"]):
+    for agent in chosen_agents(args):
+        plain = [int(b["episodes"]) for b in budgets
+                 if (b["domain"], b["agent"], b["estimator"]) == (agent.domain, agent.name, "avf")]  # fmt: skip
+        for episodes in sorted({*plain, *ADAPTIVE_GRID.get(agent.domain, ())}):
+            names = [n for n in ESTIMATORS if (agent.domain, agent.name, episodes, n) not in done]
+            if not names:
                 continue
-            fit_avf(agent)
-            plain = [int(b["episodes"]) for b in budgets
-                     if (b["domain"], b["agent"], b["estimator"]) == (agent.domain, agent.name, "avf")]  # fmt: skip
-            for episodes in sorted({*plain, *ADAPTIVE_GRID.get(name, ())}):
-                names = [n for n in ESTIMATORS if (agent.domain, agent.name, episodes, n) not in done]
-                if not names:
-                    continue
-                start = time.perf_counter()
-                rows += adaptive_cell(agent, episodes, args.trials, names)
-                path.write_text(json.dumps({"seed": SEED, "rows": rows}, indent=2))  # resumable, T by T
-                print(f"[{name}/{agent.name}] T = {episodes}: {time.perf_counter() - start:.0f} s", flush=True)
+            start = time.perf_counter()
+            rows += adaptive_cell(agent, episodes, args.trials, names)
+            atomic_write_json(path, {"seed": SEED, "rows": rows})  # resumable, T by T
+            print(f"[{agent.domain}/{agent.name}] T = {episodes}: {time.perf_counter() - start:.0f} s", flush=True)
     text = adaptive_markdown(rows)
     (out / "interval_width_adaptive.md").write_text(text)
     print(text)
