@@ -17,8 +17,11 @@ robustness r (≤ 0 at a failure):
    p̂ = mean(w_t C_t) with the exact weights w = p_X / q ≤ 1 / β. Only this stage enters p̂, so it is
    unbiased whatever the stages fitted: E_q[w C] = E_{P_X}[C].
 
-The interval is Fay & Feuer's gamma interval on the weighted mean (as the AVF estimator's), with
-the "one more failure" step at the largest failure weight seen (1 / β with none); ``certified_high``
+The interval is Fay & Feuer's gamma interval on the weighted mean with the AVF estimator's "one
+more failure": up to :data:`~advgym.estimation.estimates.TAIL_FACTOR` (5) × the largest failure weight
+seen, no heavier than the heaviest episode (1 / β with no failure); with the largest failure weight
+seen alone, Fay and Feuer's own step, it under-covered on Synthetic-v0, as it does for the AVF
+estimator; ``certified_high``
 is the betting bound on y = β w C ∈ [0, 1] (Waudby-Smith & Ramdas 2023), valid at finite T with no
 assumption. The hybrid starts from the AVF instead of P_X: g_0 is the mixture fitted to P_X draws
 weighted by f^α (the CE projection of the AVF's proposal q ∝ f^α p_X), at no episode cost.
@@ -54,14 +57,21 @@ from advgym.engine.sampling import (
     live,
 )
 from advgym.estimation.bounds import betting_upper_bound
-from advgym.estimation.estimates import Estimate, check_confidence, failure_weight_warnings, gamma_interval
+from advgym.estimation.estimates import (
+    TAIL_FACTOR,
+    Estimate,
+    check_confidence,
+    failure_weight_warnings,
+    gamma_interval,
+)
 from advgym.estimation.peer_space import FiniteSpace, GaussianMixture, LatentSpace, latent_space
 
 __all__ = ["CrossEntropyEstimator", "PeerRecord", "first_failure"]
 
 _STAGE_STREAM, _FINAL_STREAM, _START_STREAM = 41, 42, 43
 CEM_ASSUMPTION = (
-    "a gamma approximation to the weighted mean of the final stage; certified_high assumes nothing "
+    "a gamma approximation to the weighted mean of the final stage (an unseen failure weighs at most 5x the "
+    "heaviest seen); certified_high assumes nothing "
     "(the defensive mixture bounds every weight)"
 )
 
@@ -241,7 +251,9 @@ class CrossEntropyEstimator:
         var = float(y.var(ddof=1) / n) if n > 1 else 0.0
         w_max = 1.0 / self.defensive
         fw = w[c]
-        step = float(fw.max()) if len(fw) else w_max
+        # "One more failure" as the AVF estimator's: up to TAIL_FACTOR x the heaviest failure seen, no heavier
+        # than the heaviest episode (the heaviest seen alone under-covers when the weights' tail is heavy).
+        step = max(float(fw.max()), min(TAIL_FACTOR * float(fw.max()), float(w.max()))) if len(fw) else w_max
         low, high = gamma_interval(p, var, step / n, self.confidence)
         certified = betting_upper_bound(np.clip(y * self.defensive, 0.0, 1.0), 1.0 - self.confidence) / self.defensive
         return Estimate(
@@ -255,7 +267,7 @@ class CrossEntropyEstimator:
             method=self.name,
             effective_sample_size=float(w.sum() ** 2 / np.sum(w**2)),
             failure_effective_sample_size=float(fw.sum() ** 2 / np.sum(fw**2)) if len(fw) else 0.0,
-            max_weight=step,
+            max_weight=float(fw.max()) if len(fw) else w_max,
             warnings=failure_weight_warnings(n, fw, high),
             certified_high=min(1.0, certified),
             assumption=CEM_ASSUMPTION,
