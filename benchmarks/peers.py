@@ -245,19 +245,27 @@ def markdown(rows: list[dict[str, Any]]) -> str:
             e_text = ("> grid" if e_val is None else _fmt(e_val)) + _rng(e.get("episodes_to_95_range"))
             e_text += " exact" if e.get("exact") else ""
             lines.append(f"| {m} | {s_text} | {e_text} |")
-        lines += ["", f"Fewest episodes to a first failure: **{row['winner_search']}**; to a 3-approximation at "
-                  f"95 %: **{row['winner_estimation']}**.", ""]  # fmt: skip
+        done = [k for k in METHODS if k in row["estimation"]]
+        search = _winner({k: row["search"][k].get("mean") for k in done})
+        estimation = _winner({k: row["estimation"][k].get("episodes_to_95") for k in done})
+        lines += ["", f"Fewest episodes to a first failure: **{search}**; to a 3-approximation at "
+                  f"95 %: **{estimation}**.", ""]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
 def _winner(values: dict[str, float | None]) -> str:
+    """The method with the fewest episodes; several, joined, when they tie."""
     finite = {k: v for k, v in values.items() if v is not None and np.isfinite(v)}
-    return min(finite, key=lambda k: finite[k]) if finite else "none"
+    if not finite:
+        return "none"
+    best = min(finite.values())
+    tied = [k for k in finite if finite[k] == best]
+    return tied[0] if len(tied) == 1 else ", ".join(tied) + " (tied)"
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--domain", action="append", choices=("synthetic", "cartpole", "highway"), required=True)
+    parser.add_argument("--domain", action="append", choices=("synthetic", "cartpole", "highway"))
     parser.add_argument("--method", action="append", choices=METHODS,
                         help="only these (repeatable; default: all); the rest are kept from --out")  # fmt: skip
     parser.add_argument("--trials", type=int, default=100)
@@ -265,10 +273,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--t-cap", type=int, default=60_000, help="largest budget the estimation walk tries")
     parser.add_argument("--synthetic-episodes", type=int, default=100_000)
     parser.add_argument("--out", default=str(RESULTS / "peers"))
+    parser.add_argument("--render", action="store_true", help="only write the .md again from --out's JSON")
     args = parser.parse_args(argv)
     out = Path(args.out)
     saved = json.loads(out.with_suffix(".json").read_text()) if out.with_suffix(".json").is_file() else {}
     rows: list[dict[str, Any]] = saved.get("rows", [])
+    if args.render:
+        atomic_write_bytes(out.with_suffix(".md"), lambda f: f.write(markdown(rows).encode()))
+        return 0
+    if not args.domain:
+        parser.error("the following arguments are required: --domain (unless --render)")
     commands: list[str] = saved.get("commands", [])
     commands.append("python benchmarks/peers.py " + " ".join(sys.argv[1:] if argv is None else argv))
     methods = [m for m in METHODS if not args.method or m in args.method]

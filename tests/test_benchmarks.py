@@ -255,6 +255,10 @@ def test_peers_reruns_one_method_and_keeps_the_others(tmp_path: Path) -> None:
     assert len(second["rows"]) == 1 and len(second["commands"]) == 2
     for m in set(peers.METHODS) - {"avf"}:  # kept as the first run wrote them
         assert second["rows"][0]["estimation"][m] == first["rows"][0]["estimation"][m]
-    assert "synthetic / action0" in out.with_suffix(".md").read_text()
+    written = out.with_suffix(".md").read_text()
+    assert "synthetic / action0" in written
+    out.with_suffix(".md").unlink()
+    assert peers.main(["--render", "--out", str(out)]) == 0  # the table again from the JSON alone
+    assert out.with_suffix(".md").read_text() == written
     with pytest.raises(SystemExit, match="was run with 2 trials"):
         peers.main([*small[:3], "3", *small[4:], "--method", "avf"])
