@@ -89,9 +89,10 @@ def design_row(agent: AgentPool, labels: np.ndarray, design: dict[str, Any], sta
     else:
         while miss(t) >= DELTA and t < t_cap:
             t = min(t_cap, round(t * STEP))
-        for _ in range(2):  # two more above the first point below δ, for the bootstrap to stand on
+        below = 0  # on until two points in a row are below δ (the bootstrap stands on them), or the cap
+        while below < 2 and t < t_cap:
             t = min(t_cap, round(t * STEP))
-            miss(t)
+            below = below + 1 if miss(t) < DELTA else 0
     rows = sorted(points.values(), key=lambda r: r["episodes"])
     summary = [{"episodes": r["episodes"], "outside": float(np.mean(r["outside"])),
                 "coverage": float(np.mean(r["covered"])), "certified_coverage": float(np.mean(r["certified"])),
