@@ -12,9 +12,9 @@ agent's AVF at its θ, exactly as :mod:`risk_estimation` runs the plain estimato
 A stratified or staged design is fixed for its own T, so a prefix of a run is no estimate at a
 smaller T (unlike the plain estimator's ``running_p``): every T runs its own ``trials`` estimates
 (seeds ``seed + t``). T walks a grid of ratio 1.25 from VMC's episodes / ``--start-ratio`` (10) — down while
-P(p̂ ∉ (p/3, 3p)) < δ (until two points in a row are not), up until it is and two more points in a row are — and the episodes to
-95 % is the smallest T from which every evaluated larger T is below δ (the curve is taken to be
-monotone beyond the grid's top). Its uncertainty: the 2.5-97.5 % range of that T over 200
+P(p̂ ∉ (p/3, 3p)) < δ (until two points in a row are not), up until it is and two more points in a
+row are — and the episodes to 95 % is the smallest T from which every evaluated larger T is below
+δ (the curve is taken to be monotone beyond the grid's top). Its uncertainty: the 2.5-97.5 % range of that T over 200
 bootstrap resamples of each T's trials. VMC's episodes and the hindsight α = ½ / 1 rows are the
 committed ``risk_estimation_<domain>.json`` (1000 trials), not recomputed.
 
