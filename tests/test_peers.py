@@ -167,13 +167,14 @@ def test_pools_with_and_without_robustness_load() -> None:
     sys.path.insert(0, str(REPO / "benchmarks"))
     from harness.outcome_pool import OutcomePool
 
-    old = OutcomePool.load(REPO / "benchmarks/pools/highway/s0-final")
+    old = OutcomePool.load(REPO / "benchmarks/pools/highway/s0-ckpt010k")
     assert old.robustness is None
     with pytest.raises(ValueError, match="records no robustness"):
         old.evaluate_robustness(np.array([0]), np.array([0]))
-    new = OutcomePool.load(REPO / "benchmarks/pools/cartpole/s0-ckpt020k")
-    assert new.robustness is not None and np.all(new.robustness[new.failure] <= 0.0)
-    assert np.all(new.robustness[~new.failure] > 0.0)
+    for pool in ("cartpole/s0-ckpt020k", "highway/s0-final"):  # robustness ≤ 0 exactly where the episode failed
+        new = OutcomePool.load(REPO / "benchmarks/pools" / pool)
+        assert new.robustness is not None and np.all(new.robustness[new.failure] <= 0.0)
+        assert np.all(new.robustness[~new.failure] > 0.0)
 
 
 def test_splitting_record_keeps_what_ran() -> None:
