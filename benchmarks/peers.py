@@ -24,7 +24,7 @@ resamples of each T's trials (``designs.bootstrap_range``). AMS has no budget kn
 grid is the particle count (×1.5 from 20) and its T is the mean episodes it used there.
 
 Synthetic-v0 (p ≈ 1.0e-3) enters through a pool of its own episodes built here (the oracle f* as the
-"AVF"), CartPole through its committed pools.
+"AVF"), CartPole and highway through their committed pools.
 
     nice -n 10 python benchmarks/peers.py --domain synthetic --domain cartpole --trials 100
     python benchmarks/peers.py --domain cartpole --trials 30 --method avf-adaptive   # one method again
