@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import signal
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -68,3 +69,11 @@ def ctrl_c_after() -> Callable[[int], contextlib.AbstractContextManager[None]]:
             EpisodeLog.append = original  # type: ignore[method-assign]
 
     return interrupting
+
+
+def default_sigint() -> None:
+    """``preexec_fn`` for a child a test Ctrl-C's: SIGINT back to its default, so the child's Python turns it into
+    KeyboardInterrupt as under a terminal. A shell without job control starts a background job (``cmd &``, CI's
+    runner, ``nohup``) with SIGINT ignored, and a child inherits that: Python then installs no handler for it."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGINT])

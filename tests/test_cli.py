@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 import torch
 from advgym.wrappers.synthetic import SyntheticScenario
+from conftest import default_sigint
 from stable_baselines3 import PPO
 
 import advgym
@@ -340,7 +341,8 @@ def test_killed_subprocess_resumes_to_the_same_result(
     out = tmp_path / "killed"
     args = [a if a != str(full_out) else str(out) for a in full_args]
     command = [sys.executable, "-c", "import sys; from advgym.cli import main; sys.exit(main(sys.argv[1:]))", *args]
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               preexec_fn=default_sigint)  # fmt: skip
     log = out / "episodes.jsonl"
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline and (not log.is_file() or len(log.read_text().splitlines()) < 10):

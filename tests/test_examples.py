@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import default_sigint
 
 from advgym import FailureDataset
 
@@ -72,7 +73,7 @@ def test_ctrl_c_keeps_what_was_recorded_in_one_line(tmp_path: Path) -> None:
     run = tmp_path / "run"
     process = subprocess.Popen([sys.executable, str(EXAMPLES / "train_cartpole.py"), "--run-dir", str(run),
                                 "--total-timesteps", "10000000", "--n-envs", "2"], stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE, text=True)  # fmt: skip
+                               stderr=subprocess.PIPE, text=True, preexec_fn=default_sigint)  # fmt: skip
     try:
         deadline = time.monotonic() + 120
         while not (run / "dataset" / "meta.json").is_file():  # training has started
