@@ -58,11 +58,11 @@ from advgym.engine.sampling import (
 )
 from advgym.estimation.bounds import betting_upper_bound
 from advgym.estimation.estimates import (
-    TAIL_FACTOR,
     Estimate,
     check_confidence,
     failure_weight_warnings,
     gamma_interval,
+    tail_weight,
 )
 from advgym.estimation.peer_space import FiniteSpace, GaussianMixture, LatentSpace, latent_space
 
@@ -251,9 +251,7 @@ class CrossEntropyEstimator:
         var = float(y.var(ddof=1) / n) if n > 1 else 0.0
         w_max = 1.0 / self.defensive
         fw = w[c]
-        # "One more failure" as the AVF estimator's: up to TAIL_FACTOR x the heaviest failure seen, no heavier
-        # than the heaviest episode (the heaviest seen alone under-covers when the weights' tail is heavy).
-        step = max(float(fw.max()), min(TAIL_FACTOR * float(fw.max()), float(w.max()))) if len(fw) else w_max
+        step = tail_weight(fw, w) if len(fw) else w_max  # the AVF estimator's "one more failure"
         low, high = gamma_interval(p, var, step / n, self.confidence)
         certified = betting_upper_bound(np.clip(y * self.defensive, 0.0, 1.0), 1.0 - self.confidence) / self.defensive
         return Estimate(

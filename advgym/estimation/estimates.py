@@ -275,6 +275,15 @@ def certified_upper_bound(
     return min(1.0, z_high * mu_high / b + below)
 
 
+def tail_weight(failure_weights: np.ndarray, weights: np.ndarray) -> float:
+    """The tail assumption's "one more failure": up to :data:`TAIL_FACTOR` × the heaviest failure weight seen.
+
+    No heavier than the heaviest episode's weight, and never lighter than the heaviest failure. Needs a failure.
+    """
+    heaviest = float(np.max(failure_weights))
+    return max(heaviest, min(TAIL_FACTOR * heaviest, float(np.max(weights))))
+
+
 def unseen_failure_weight(
     failure: np.ndarray,
     acceptance: np.ndarray,
@@ -302,7 +311,7 @@ def unseen_failure_weight(
     if not c.any():
         return w_max, w_max
     fw = w[c]
-    w_star = max(float(fw.max()), min(TAIL_FACTOR * float(fw.max()), float(w.max())))
+    w_star = tail_weight(fw, w)
     at_floor = h <= min_acceptance * (1 + 1e-9)
     a_floor = float(floor_mass) if floor_mass is not None else z * float(at_floor.sum()) / (t * min_acceptance)
     if a_floor > 0.0:
