@@ -245,12 +245,17 @@ def markdown(rows: list[dict[str, Any]]) -> str:
             e_text = ("> grid" if e_val is None else _fmt(e_val)) + _rng(e.get("episodes_to_95_range"))
             e_text += " exact" if e.get("exact") else ""
             lines.append(f"| {m} | {s_text} | {e_text} |")
-        done = [k for k in METHODS if k in row["estimation"]]
-        search = _winner({k: row["search"][k].get("mean") for k in done})
-        estimation = _winner({k: row["estimation"][k].get("episodes_to_95") for k in done})
+        search, estimation = winners(row)
         lines += ["", f"Fewest episodes to a first failure: **{search}**; to a 3-approximation at "
                   f"95 %: **{estimation}**.", ""]  # fmt: skip
     return "\n".join(lines) + "\n"
+
+
+def winners(row: dict[str, Any]) -> tuple[str, str]:
+    """The fewest episodes to a first failure and to a 3-approximation, among the methods the row has run."""
+    done = [k for k in METHODS if k in row["estimation"]]
+    return (_winner({k: row["search"][k].get("mean") for k in done}),
+            _winner({k: row["estimation"][k].get("episodes_to_95") for k in done}))  # fmt: skip
 
 
 def _winner(values: dict[str, float | None]) -> str:
@@ -308,9 +313,6 @@ def main(argv: list[str] | None = None) -> int:
             for m in methods:  # written after each method, so a bounded run keeps what it finished
                 row["search"][m] = search_row(m, target, args.trials, args.search_budget)
                 row["estimation"][m] = estimation_row(m, target, args.trials, args.t_cap)
-                done = [k for k in METHODS if k in row["estimation"]]
-                row["winner_search"] = _winner({k: row["search"][k].get("mean") for k in done})
-                row["winner_estimation"] = _winner({k: row["estimation"][k].get("episodes_to_95") for k in done})
                 row.setdefault("seconds_by_method", {})[m] = time.perf_counter() - start
                 start = time.perf_counter()
                 atomic_write_json(out.with_suffix(".json"), {"commands": commands, "rows": rows})
