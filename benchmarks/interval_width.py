@@ -33,8 +33,8 @@ import argparse
 import json
 import sys
 import time
-from collections.abc import Callable, Iterator
-from functools import partial
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -209,21 +209,20 @@ def main(argv: list[str] | None = None) -> int:
             key = (agent.domain, agent.name, b["budget"])
             if (b["domain"], b["agent"], b["estimator"]) != (agent.domain, agent.name, "avf") or key in done:
                 continue
-            rows_of = partial(lambda *a: [cell(*a)], agent, b["budget"], int(b["episodes"]), args.trials)
-            _add(path, rows, agent, int(b["episodes"]), rows_of)
+            with _timed(agent, int(b["episodes"])):
+                rows.append(cell(agent, b["budget"], int(b["episodes"]), args.trials))
+                atomic_write_json(path, {"seed": SEED, "rows": rows})  # resumable, cell by cell
     text = markdown(rows)
     (out / "interval_width.md").write_text(text)
     print(text)
     return 0
 
 
-def _add(
-    path: Path, rows: list[dict[str, Any]], agent: AgentPool, episodes: int, make: Callable[[], list[dict[str, Any]]]
-) -> None:
-    """Append the rows ``make()`` measures at T = ``episodes`` and save them all (resumable, T by T)."""
+@contextmanager
+def _timed(agent: AgentPool, episodes: int) -> Iterator[None]:
+    """Print how long the block took for ``agent`` at T = ``episodes``."""
     start = time.perf_counter()
-    rows += make()
-    atomic_write_json(path, {"seed": SEED, "rows": rows})
+    yield
     print(f"[{agent.domain}/{agent.name}] T = {episodes}: {time.perf_counter() - start:.0f} s", flush=True)
 
 
@@ -247,7 +246,9 @@ def adaptive_main(args: argparse.Namespace, out: Path, budgets: list[dict[str, A
             names = [n for n in ESTIMATORS if (agent.domain, agent.name, episodes, n) not in done]
             if not names:
                 continue
-            _add(path, rows, agent, episodes, partial(adaptive_cell, agent, episodes, args.trials, names))
+            with _timed(agent, episodes):
+                rows += adaptive_cell(agent, episodes, args.trials, names)
+                atomic_write_json(path, {"seed": SEED, "rows": rows})  # resumable, T by T
     text = adaptive_markdown(rows)
     (out / "interval_width_adaptive.md").write_text(text)
     print(text)
