@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fake_build import FIELDS, other_build
 from scipy import stats
 
 import advgym  # noqa: F401  (registers the env ids)
@@ -42,11 +43,28 @@ def test_build_names_the_libraries_and_the_cpu_kernels() -> None:
     assert {"model", "torch_capability", "numpy_simd"} <= set(here["cpu"])
     assert json.loads(json.dumps(here)) == here  # plain JSON, as pools and reports store it
     assert build_differences(here, here) == []
-    other = {**here, "versions": {**here["versions"], "mujoco": "0.0"}, "cpu": {**here["cpu"], "numpy_simd": ["V9"]}}
-    differences = build_differences(other, here)
-    assert any(d.startswith("mujoco 0.0 ->") for d in differences)
-    assert any(d.startswith("numpy SIMD V9 ->") for d in differences)
     assert build_differences(None, here) == ["the recording does not say which build made it"]
+    # Every field build() records is one that other_build can flip, so none is left untested below.
+    recorded = {f"{k}.{name}" for k, v in here.items() if isinstance(v, dict) for name in v} | {
+        k for k, v in here.items() if not isinstance(v, dict)
+    }
+    assert recorded - {"versions.advgym"} <= set(FIELDS)
+
+
+# The phrase build_differences starts with, for each field; the other build is made from this host's own.
+PHRASES = {"cpu.model": "CPU ", "cpu.machine": "machine ", "cpu.torch_capability": "torch kernels ",
+           "cpu.numpy_simd": "numpy SIMD ", "platform": "platform ",
+           **{f: f.split(".", 1)[1] + " " for f in FIELDS if f.startswith(("environment.", "versions."))}}  # fmt: skip
+
+
+@pytest.mark.parametrize("field", FIELDS)
+def test_a_build_that_differs_in_one_field_is_named_by_that_field(field: str) -> None:
+    here = build()
+    elsewhere = other_build(here, field)
+    assert elsewhere != here and build() == here  # a copy: the host's own build is untouched
+    differences = build_differences(elsewhere, here)
+    assert len(differences) == 1 and differences[0].startswith(PHRASES[field]), differences
+    assert build_differences(here, elsewhere) != []  # and the other way round
 
 
 @pytest.mark.parametrize("domain", ["humanoid", "highway"])
@@ -149,9 +167,10 @@ def test_replay_on_another_build_says_why_a_failure_may_not_replay(
     from advgym.cli import replay_main
 
     here = build()
-    elsewhere = {**here, "cpu": {**here["cpu"], "model": "Some Other CPU", "torch_capability": "AVX512"}}
+    elsewhere = other_build(here, "cpu.torch_capability")  # whatever this host has, the recording had another
     assert replay_main(["--failures", str(_failure_row(tmp_path, elsewhere)), "--row", "1"]) == 1
     out = capsys.readouterr().out
-    assert "did NOT fail" in out and "recorded on another build" in out and "torch kernels AVX512 ->" in out
+    kernels = f"torch kernels {elsewhere['cpu']['torch_capability']} -> {here['cpu']['torch_capability']}"
+    assert "did NOT fail" in out and "recorded on another build" in out and kernels in out
     assert replay_main(["--failures", str(_failure_row(tmp_path, here)), "--row", "1"]) == 1
     assert "another build" not in capsys.readouterr().out  # the same build: a real non-replay, said plainly

@@ -13,7 +13,8 @@ Example:
     >>> here = build()
     >>> build_differences(here, here)
     []
-    >>> build_differences({**here, "cpu": {**here["cpu"], "torch_capability": "AVX512"}}, here)[0].startswith("torch")
+    >>> elsewhere = "AVX2" if here["cpu"]["torch_capability"] == "AVX512" else "AVX512"  # not what this CPU has
+    >>> build_differences({**here, "cpu": {**here["cpu"], "torch_capability": elsewhere}}, here)[0].startswith("torch")
     True
 
 """
@@ -131,6 +132,10 @@ def build_differences(recorded: dict[str, Any] | None, current: dict[str, Any]) 
         differences.append(f"numpy SIMD {old_simd or 'baseline'} -> {new_simd or 'baseline'}")
     if old_cpu.get("model") != new_cpu.get("model"):
         differences.append(f"CPU {old_cpu.get('model')!r} -> {new_cpu.get('model')!r}")
+    if old_cpu.get("machine") != new_cpu.get("machine"):
+        differences.append(f"machine {old_cpu.get('machine')} -> {new_cpu.get('machine')}")
+    if recorded.get("platform") != current.get("platform"):
+        differences.append(f"platform {recorded.get('platform')} -> {current.get('platform')}")
     old_environment, new_environment = recorded.get("environment") or {}, current.get("environment") or {}
     for name in NUMERIC_ENVIRONMENT:
         if old_environment.get(name) != new_environment.get(name):
