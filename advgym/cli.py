@@ -37,6 +37,7 @@ from advgym.common.defaults import (
     MODES,
     NOISE_LEVELS,
 )
+from advgym.wrappers.registry import USER, EnvSource, UntrustedCodeError
 
 EVALUATE = "advgym-evaluate"
 REPLAY = "advgym-replay"
@@ -145,6 +146,14 @@ def _add_action_mode(parser: argparse.ArgumentParser) -> None:
                        help="sample actions, seeded by each episode's seed (default: deterministic)")  # fmt: skip
 
 
+def _add_trust_env_code(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--trust-env-code", action="store_true",
+                        help="let the data files read (a dataset's meta.json, failures.csv, an rl-zoo3 args.yml or "
+                        "config.yml, evaluation.json) choose the code the env runs: a 'module:id' env id, an "
+                        "entry_point. Without it they may name only registered env ids and plain values; give it "
+                        "only for files you trust (--env and --env-config are yours and need no flag)")  # fmt: skip
+
+
 def evaluate_parser() -> argparse.ArgumentParser:
     """Build the ``advgym-evaluate`` argument parser."""
     budgets = ", ".join(f"{k.split('/')[-1]} {v}" for k, v in DEFAULT_EPISODES.items())
@@ -171,6 +180,7 @@ def evaluate_parser() -> argparse.ArgumentParser:
     p.add_argument("--env-config", type=_json_object, metavar="JSON",
                    help="keyword arguments the env was given in gym.make (highway-env: its config dict) (default: the "
                    "run's recorded wrapper config)")  # fmt: skip
+    _add_trust_env_code(p)
     p.add_argument("--data", metavar="DIR", help="training FailureDataset directory (default: <run>/dataset)")
     p.add_argument(
         "--avf", metavar="DIR", help="fitted AVF directory (default: fit one on the data, cached in <run>/avf-cache)"
@@ -255,6 +265,7 @@ def replay_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", metavar="ZIP", help="SB3 .zip (default with --failures: the row's policy)")
     p.add_argument("--env", metavar="ID", help="env id (default: the row's, or the policy's run directory)")
     p.add_argument("--env-config", type=_json_object, metavar="JSON", help="keyword arguments for gym.make")
+    _add_trust_env_code(p)
     p.add_argument("--seed", type=_non_negative_int, metavar="S", help="episode seed")
     p.add_argument(
         "--initial-condition",
@@ -296,6 +307,9 @@ def _run_body(prog: str, body: Any, argv: list[str]) -> int:
         return 2
     except SystemExit as e:  # --help
         return int(e.code or 0) if isinstance(e.code, int) or e.code is None else 2
+    except UntrustedCodeError as e:
+        print(f"{prog}: error: {_one_line(e)} (if you trust the file, --trust-env-code runs it)", file=sys.stderr)
+        return 2
     except (ValueError, OSError, ImportError, gym.error.Error) as e:
         print(f"{prog}: error: {_one_line(e)}", file=sys.stderr)
         return 2
@@ -394,7 +408,8 @@ def _evaluate(argv: list[str]) -> int:
     from advgym.report.html import plural
     from advgym.report.writer import command_line, summary, write_report
 
-    inputs = resolve_inputs(args.policy, env=args.env, env_config=args.env_config, data=args.data, avf=args.avf)
+    inputs = resolve_inputs(args.policy, env=args.env, env_config=args.env_config, data=args.data, avf=args.avf,
+                            trust_code=args.trust_env_code)  # fmt: skip
     out = Path(args.out) if args.out else default_out_dir(inputs, args.mode, args.seed, args.estimator)
     command = command_line(EVALUATE, argv)
     estimator = "" if args.estimator == "avf" else f", estimator {args.estimator}"
@@ -528,7 +543,11 @@ def _replay(argv: list[str]) -> int:
     policy, env_id, env_config = args.policy, args.env, args.env_config
     seed, x_text, deterministic = args.seed, args.initial_condition, args.deterministic
     recorded_build: Any = None
+    source = USER  # who named the env: the user, or the failures.csv row (which may not choose code)
     if args.failures is not None:
+        where = f"{args.failures} row {args.row}"
+        source = EnvSource(env_id=None if env_id else f"{where}: env",
+                           env_config=None if env_config is not None else f"{where}: env_config")  # fmt: skip
         entry = _read_failure_row(args.failures, args.row)
         recorded_build = _recorded_build(entry)
         policy = policy or entry["policy"]
@@ -539,20 +558,23 @@ def _replay(argv: list[str]) -> int:
         deterministic = deterministic and entry.get("deterministic", "True") == "True"
     if policy is None or seed is None or x_text is None:
         raise UsageError("give --policy, --seed and --initial-condition, or --failures FILE --row N")
+    if args.trust_env_code:
+        source = USER
     if env_id is None:
         from advgym.evaluation.pipeline import resolve_inputs
 
-        inputs = resolve_inputs(policy, env_config=env_config)
-        env_id, env_config = inputs.env_id, inputs.env_config
+        inputs = resolve_inputs(policy, env_config=env_config, trust_code=args.trust_env_code)
+        env_id, env_config, source = inputs.env_id, inputs.env_config, inputs.env_source
     from advgym.data.zoo import build_policy_for
     from advgym.engine.replay import replay_episode
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         # Built as the evaluation built it: the policy's folder (rl-zoo3's vecnormalize.pkl, ...) applied.
-        built = build_policy_for(policy, env_id, env_config or {}, deterministic=deterministic, device=args.device)
+        built = build_policy_for(policy, env_id, env_config or {}, deterministic=deterministic, device=args.device,
+                                 source=source)  # fmt: skip
         outcome = replay_episode(built, env_id, _parse_x(x_text), seed, env_config or {}, deterministic, args.video,
-                                 args.device)  # fmt: skip
+                                 args.device, source=source)  # fmt: skip
     what = f"episode (seed {seed}) on {env_id}: {outcome.length} steps, return {outcome.episode_return:.4g}"
     if args.video:
         what += f"; video written to {args.video}"

@@ -12,17 +12,28 @@ from __future__ import annotations
 import gymnasium as gym
 from advgym.wrappers.base import InitialConditionWrapper
 from advgym.wrappers.noise import ExplorationNoise
-from advgym.wrappers.registry import WRAPPED_ENVS, domain_for, make_domain, register_domain
+from advgym.wrappers.registry import (
+    USER,
+    WRAPPED_ENVS,
+    EnvSource,
+    UntrustedCodeError,
+    domain_for,
+    make_domain,
+    register_domain,
+)
 
 __all__ = [
+    "USER",
     "WRAPPED_ENVS",
     "CartPoleScenario",
+    "EnvSource",
     "ExplorationNoise",
     "HighwayScenario",
     "HumanoidStandScenario",
     "InitialConditionWrapper",
     "StockHighwayScenario",
     "StockLocomotionScenario",
+    "UntrustedCodeError",
     "domain_for",
     "make_domain",
     "register_domain",

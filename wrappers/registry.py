@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
@@ -115,15 +116,81 @@ def import_env_module(env_id: str) -> str:
     return name
 
 
-def domain_for(env_id: str, env_config: dict[str, Any] | None = None) -> tuple[str, dict[str, Any] | None]:
+class UntrustedCodeError(ValueError):
+    """A data file named code to import or call: a ``"module:id"`` env id, or an ``entry_point``.
+
+    advgym's data files (a dataset's ``meta.json``, ``failures.csv``, an rl-zoo3 ``args.yml`` or ``config.yml``, a
+    run's ``evaluation.json``) may name only registered env ids and plain values. The code an env runs is chosen by
+    the user, on the command line or in Python, or by a file the user trusts explicitly
+    (``resolve_inputs(..., trust_code=True)``).
+    """
+
+
+@dataclass(frozen=True)
+class EnvSource:
+    """Who named an env's id and its configuration: the user (``None``), or a data file (its path and field).
+
+    A part a data file named may not choose code (:func:`domain_for` refuses it with :class:`UntrustedCodeError`).
+    """
+
+    env_id: str | None = None
+    """The file and field that named the env id (``"run/dataset/meta.json: env_id"``); None: the user did."""
+    env_config: str | None = None
+    """The file and field that gave the configuration (``"failures.csv row 3: env_config"``); None: the user did."""
+
+
+USER = EnvSource()
+"""An env the user named (command line or Python): its id may be ``"module:id"``, its config an ``entry_point``."""
+
+
+def _shown(value: object, limit: int = 200) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
+def _refuse_module_from_file(env_id: str, source: EnvSource) -> None:
+    module, sep, _ = env_id.rpartition(":")
+    if sep and source.env_id is not None:
+        raise UntrustedCodeError(
+            f"{source.env_id} = {_shown(env_id)} names the module {_shown(module)} to import; a data file may name "
+            "only a registered env id, never code"
+        )
+
+
+def _refuse_entry_point_from_file(name: str, env_config: dict[str, Any] | None, source: EnvSource) -> None:
+    """An ``entry_point`` a data file gives is refused unless it is the one the user's own registration names."""
+    if source.env_config is None or not env_config or "entry_point" not in env_config:
+        return
+    registered = WRAPPED_ENVS.get(name, ("", {}))[1].get("entry_point")
+    if env_config["entry_point"] != registered:
+        raise UntrustedCodeError(
+            f"{source.env_config}.entry_point = {_shown(env_config['entry_point'])} names code to import and call; "
+            "a data file may name only a registered env id and plain values, never code"
+        )
+
+
+def domain_for(
+    env_id: str, env_config: dict[str, Any] | None = None, *, source: EnvSource = USER
+) -> tuple[str, dict[str, Any] | None]:
     """The domain id and ``gym.make`` keyword arguments that evaluate a policy trained on ``env_id``.
 
     ``env_id`` may be ``"module:id"``: the module is imported first (it may call
     :func:`register_domain`). An id :data:`WRAPPED_ENVS` maps gives its domain, with ``env_config`` (the
     keyword arguments the user gave ``gym.make``) added to the entry's; any other id is returned as is
     (``module:`` prefix kept, so ``gym.make`` imports it in worker processes) with ``env_config`` unchanged.
+
+    Every env advgym makes from an id is resolved here, so this is where a data file is kept from choosing code:
+    a part of the spec ``source`` says a file named may not be ``"module:id"`` nor give an ``entry_point`` (other
+    than the one the user's :func:`register_domain` gave the id).
+
+    Raises:
+        UntrustedCodeError: a data file named a module or an entry point.
+        ValueError: the module cannot be imported, or the id has no failure to count.
+
     """
+    _refuse_module_from_file(env_id, source)
     name = import_env_module(env_id)
+    _refuse_entry_point_from_file(name, env_config, source)
     if name in NO_FAILURE and name not in WRAPPED_ENVS:
         raise ValueError(f"{NO_FAILURE[name]}; to define one, see the guide 'Your own env' (register_domain)")
     if name not in WRAPPED_ENVS:

@@ -37,9 +37,9 @@ import numpy as np
 
 from advgym.data.checkpoints import index_path, read_index
 from advgym.data.dataset import atomic_write_json, read_meta
-from advgym.data.zoo import ZooRun, advgym_env_for, find_zoo_run
+from advgym.data.zoo import ARGS_FILE, ZooRun, advgym_env_for, find_zoo_run
 from advgym.engine.envs import EnvSpec
-from advgym.wrappers import WRAPPED_ENVS, domain_for
+from advgym.wrappers import USER, WRAPPED_ENVS, EnvSource, UntrustedCodeError, domain_for
 
 
 @dataclass
@@ -58,6 +58,8 @@ class EvaluationInputs:
     theta_source: str = "final agent (progress 1, noise 0)"
     zoo: ZooRun | None = None
     """The rl-zoo3 run folder the policy sits in (its env id and ``vecnormalize.pkl``), if it does."""
+    env_source: EnvSource = USER
+    """Which data files named ``env_id`` and ``env_config`` (they may not choose code), or the user."""
 
 
 def find_run_dir(policy: Path) -> Path | None:
@@ -99,14 +101,21 @@ def resolve_inputs(
     env_config: dict[str, Any] | None = None,
     data: str | os.PathLike[str] | None = None,
     avf: str | os.PathLike[str] | None = None,
+    *,
+    trust_code: bool = False,
 ) -> EvaluationInputs:
     """Fill in what is not given from the policy's run directory.
 
     The env configuration is ``env_config`` if given, else the run's ``evaluation.json``, else the
     one the dataset was recorded with.
 
+    An env id or configuration read from a file (``meta.json``, ``evaluation.json``, rl-zoo3's ``args.yml`` or
+    ``config.yml``) may name only registered ids and plain values: a ``"module:id"`` or an ``entry_point`` there is
+    refused, unless ``trust_code`` says the files are trusted to choose the code the env runs.
+
     Raises:
         FileNotFoundError: the policy, data or AVF path does not exist.
+        UntrustedCodeError: a file names a module or an entry point, and ``trust_code`` is False.
         ValueError: the env cannot be told, or the data was recorded on another env.
 
     """
@@ -123,15 +132,23 @@ def resolve_inputs(
     if data_dir is not None and not data_dir.is_dir():
         raise FileNotFoundError(f"dataset directory {data_dir} does not exist; pass the dataset/ of a training run")
     meta = read_meta(data_dir) if data_dir is not None else None
+    meta_file = data_dir / "meta.json" if data_dir is not None else None
     data_env = meta.get("env_id") if meta is not None else None
     zoo = find_zoo_run(policy_path) if run_dir is None else None
     zoo_env = advgym_env_for(zoo.env_id) if zoo is not None and env is None and data_env is None else None
     zoo_kwargs = False  # whether the zoo run's env_kwargs make the config (then checked below, naming their file)
+    zoo_kwargs_field = f"{zoo.env_kwargs_file}: env_kwargs" if zoo is not None else None
     if env is not None:  # a stock id (highway-fast-v0, Hopper-v5, one of register_domain's) -> its domain
         if env_config is None and zoo is not None and zoo.env_kwargs and env.rpartition(":")[2] == zoo.env_id:
             env_config, zoo_kwargs = dict(zoo.env_kwargs), True  # --env names the id the run trained on
-        env, env_config = domain_for(env, env_config)
+        read = EnvSource(env_config=zoo_kwargs_field if zoo_kwargs and not trust_code else None)
+        env, env_config = domain_for(env, env_config, source=read)  # from here on, the user's (checked) choice
     env_id = env or data_env or (zoo_env[0] if zoo_env is not None else None)
+    id_field = None  # the file and field the env id was read from (None: the user's)
+    if env is None and data_env is not None:
+        id_field = f"{meta_file}: env_id"
+    elif env is None and zoo is not None:
+        id_field = f"{zoo.stats_dir / ARGS_FILE}: env"
     if env_id is None:
         raise ValueError(
             f"cannot tell which env {policy_path} was trained on: no run directory with dataset/meta.json beside it "
@@ -146,21 +163,26 @@ def resolve_inputs(
         )
     if data_env is not None and data_env != env_id:
         raise ValueError(f"the dataset {data_dir} was recorded on {data_env}, not {env_id}; pass data from {env_id}")
+    config_field: str | None = None  # the file and field the configuration was read from (None: the user's)
     if env_config is not None:
         config = dict(env_config)
     elif run_dir is not None and (run_dir / EVALUATION_FILE).is_file():
         config = read_evaluation_config(run_dir / EVALUATION_FILE)
+        config_field = f"{run_dir / EVALUATION_FILE}: env_config"
     elif zoo is not None:  # the domain's mapping of the stock env, with the env_kwargs the policy was trained with
         config = {**(zoo_env[1] if zoo_env is not None else {}), **zoo.env_kwargs}
-        zoo_kwargs = bool(zoo.env_kwargs)
+        zoo_kwargs, config_field = bool(zoo.env_kwargs), zoo_kwargs_field
     else:
         config = dict((meta or {}).get("env_config") or {})
+        config_field = f"{meta_file}: env_config" if meta is not None else None
+    source = USER if trust_code else EnvSource(env_id=id_field, env_config=config_field)
+    domain_for(env_id, config, source=source)  # a file naming code is refused now, before anything runs
     if zoo is not None and zoo_kwargs:
-        _check_zoo_env_kwargs(zoo, env_id, config)
+        _check_zoo_env_kwargs(zoo, env_id, config, source)
     avf_path = Path(avf) if avf is not None else None
     if avf_path is not None and not avf_path.exists():
         raise FileNotFoundError(f"AVF {avf_path} does not exist; pass a directory written by AVF.save")
-    inputs = EvaluationInputs(policy_path, env_id, config, run_dir, data_dir, avf_path, zoo=zoo)
+    inputs = EvaluationInputs(policy_path, env_id, config, run_dir, data_dir, avf_path, zoo=zoo, env_source=source)
     if run_dir is not None and index_path(run_dir / "checkpoints").is_file():
         for entry in read_index(run_dir / "checkpoints"):
             if entry.path.resolve() == policy_path.resolve():
@@ -169,10 +191,12 @@ def resolve_inputs(
     return inputs
 
 
-def _check_zoo_env_kwargs(zoo: ZooRun, env_id: str, config: dict[str, Any]) -> None:
+def _check_zoo_env_kwargs(zoo: ZooRun, env_id: str, config: dict[str, Any], source: EnvSource) -> None:
     """Make ``env_id`` with the rl-zoo3 run's env_kwargs once: a bad one is refused now, naming its file."""
     try:
-        EnvSpec(env_id=env_id, kwargs=config).make().close()
+        EnvSpec(env_id=env_id, kwargs=config, source=source).make().close()
+    except UntrustedCodeError:
+        raise
     except (TypeError, ValueError) as e:
         reason = " ".join(str(e).split()).split(" was raised from the environment creator")[0]
         raise ValueError(

@@ -45,7 +45,7 @@ import yaml
 from advgym.common.hashing import file_sha256, json_sha256
 from advgym.engine.envs import EnvSpec
 from advgym.engine.policies import ObservationNormalizer, Policy, load_policy
-from advgym.wrappers import WRAPPED_ENVS
+from advgym.wrappers import USER, WRAPPED_ENVS, EnvSource
 
 __all__ = [
     "ZooRun",
@@ -285,11 +285,14 @@ def build_policy(
 
 def build_policy_for(
     policy: Any, env_id: str, env_config: dict[str, Any] | None = None, *, deterministic: bool = True,
-    device: str = "cpu",
+    device: str = "cpu", source: EnvSource = USER,
 ) -> Policy:  # fmt: skip
-    """:func:`build_policy` for ``gym.make(env_id, **env_config)`` (made to check the policy against, then closed)."""
+    """:func:`build_policy` for ``gym.make(env_id, **env_config)`` (made to check the policy against, then closed).
+
+    ``source`` says which data file named the env, if one did (it may not choose code).
+    """
     try:
-        env = EnvSpec(env_id=env_id, kwargs=dict(env_config or {})).make()
+        env = EnvSpec(env_id=env_id, kwargs=dict(env_config or {}), source=source).make()
     except TypeError as e:
         raise ValueError(f"env {env_id} does not accept the configuration {env_config}: {e}") from e
     try:

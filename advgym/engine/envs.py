@@ -28,7 +28,7 @@ from typing import Any, Union
 import gymnasium as gym
 
 import advgym.wrappers  # noqa: F401  (registers the advgym/* ids)
-from advgym.wrappers import WRAPPED_ENVS, domain_for
+from advgym.wrappers import USER, WRAPPED_ENVS, EnvSource, domain_for
 from advgym.wrappers.base import InitialConditionWrapper
 
 EnvLike = Union[str, Callable[[], gym.Env], gym.Env]  # noqa: UP007  (a runtime alias; py3.10 needs Union here)
@@ -61,8 +61,9 @@ def get_initial_condition_wrapper(env: gym.Env) -> InitialConditionWrapper:
     )
 
 
-def _make_from_id(env_id: str, kwargs: dict[str, Any]) -> gym.Env:
-    domain, config = domain_for(env_id, kwargs)  # a stock id (highway-fast-v0, Hopper-v5, ...) makes its domain
+def _make_from_id(env_id: str, kwargs: dict[str, Any], source: EnvSource = USER) -> gym.Env:
+    # A stock id (highway-fast-v0, Hopper-v5, ...) makes its domain; what a data file named may not choose code.
+    domain, config = domain_for(env_id, kwargs, source=source)
     if domain.rpartition(":")[2] not in gym.registry:
         raise ValueError(f"unknown env id {env_id!r}; registered advgym ids: {', '.join(_registered_advgym_ids())}")
     return gym.make(domain, **(config or {}))
@@ -112,12 +113,15 @@ class EnvSpec:
     """Keyword arguments for ``gym.make`` (only with an id string)."""
     factory: Callable[[], gym.Env] | gym.Env | None = None
     """A zero-argument factory, or an env instance."""
+    source: EnvSource = USER
+    """Who named ``env_id`` and ``kwargs``: the user, or a data file, which may not choose code
+    (:class:`~advgym.wrappers.registry.UntrustedCodeError`)."""
 
     def make(self) -> gym.Env:
         """Build the env this spec describes."""
         if self.env_id is not None:
             if isinstance(self.env_id, str):
-                return make_env(_make_from_id(self.env_id, self.kwargs))
+                return make_env(_make_from_id(self.env_id, self.kwargs, self.source))
             return make_env(gym.make(self.env_id))
         assert self.factory is not None
         return make_env(self.factory)

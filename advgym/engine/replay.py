@@ -31,6 +31,7 @@ from advgym.engine.envs import EnvSpec, get_initial_condition_wrapper
 from advgym.engine.policies import load_policy
 from advgym.engine.rendering import check_mujoco_rendering
 from advgym.engine.rollout import EpisodeOutcome, run_episode
+from advgym.wrappers import USER, EnvSource
 
 VIDEO_SUFFIXES = (".gif", ".mp4", ".webm", ".avi", ".mkv", ".mov")
 
@@ -252,6 +253,8 @@ def replay_episode(
     deterministic: bool = True,
     video: str | os.PathLike[str] | None = None,
     device: str = "cpu",
+    *,
+    source: EnvSource = USER,
 ) -> EpisodeOutcome:
     """Run one episode of ``policy`` in ``gym.make(env_id, **env_config)`` from x with ``seed``.
 
@@ -267,18 +270,23 @@ def replay_episode(
         video: If given, a ``.gif`` or ``.mp4`` path to record the episode to (``render_mode="rgb_array"``),
             every simulation frame, in real time (:func:`write_video`).
         device: Torch device for the policy.
+        source: Which data file named ``env_id`` and ``env_config`` (e.g. a ``failures.csv`` row), if one did:
+            what a file names may not choose code (:class:`~advgym.wrappers.registry.UntrustedCodeError`).
 
     Raises:
+        UntrustedCodeError: a data file (``source``) names a module or an entry point.
         ValueError: x does not fit the env, the policy does not fit the env, or the video cannot be written.
 
     """
     if video is None:
-        return _run(policy, env_id, initial_condition, seed, env_config, deterministic, device, render=False).outcome
+        return _run(
+            policy, env_id, initial_condition, seed, env_config, deterministic, device, render=False, source=source
+        ).outcome
     if Path(video).suffix.lower() not in VIDEO_SUFFIXES:
         raise ValueError(f"video file {video} should end in one of {', '.join(VIDEO_SUFFIXES)}")
     gif = Path(video).suffix.lower() == ".gif"  # a GIF shows at most 50 frames a second: render no more
     recording = record_episode(policy, env_id, initial_condition, seed, env_config, deterministic, device,
-                               max_fps=1 / MIN_GIF_FRAME_S if gif else None)  # fmt: skip
+                               max_fps=1 / MIN_GIF_FRAME_S if gif else None, source=source)  # fmt: skip
     write_video(video, recording.frames, recording.frames_per_sec)
     return recording.outcome
 
@@ -292,6 +300,8 @@ def record_episode(
     deterministic: bool = True,
     device: str = "cpu",
     max_fps: float | None = None,
+    *,
+    source: EnvSource = USER,
 ) -> Recording:
     """Replay episode (x, ``seed``) as :func:`replay_episode` does, rendering every simulation frame off-screen.
 
@@ -309,7 +319,7 @@ def record_episode(
     if "XDG_RUNTIME_DIR" not in os.environ:  # else SDL (pygame: highway-env, CartPole) prints an error line per env
         os.environ["XDG_RUNTIME_DIR"] = tempfile.mkdtemp(prefix="advgym-xdg-")  # private (0700), as SDL wants
     return _run(policy, env_id, initial_condition, seed, env_config, deterministic, device, render=True,
-                max_fps=max_fps)  # fmt: skip
+                max_fps=max_fps, source=source)  # fmt: skip
 
 
 def _run(
@@ -322,12 +332,13 @@ def _run(
     device: str,
     render: bool,
     max_fps: float | None = None,
+    source: EnvSource = USER,
 ) -> Recording:
     kwargs = dict(env_config or {})
     if render:
         kwargs["render_mode"] = "rgb_array"
     try:
-        env = EnvSpec(env_id=env_id, kwargs=kwargs).make()
+        env = EnvSpec(env_id=env_id, kwargs=kwargs, source=source).make()
     except TypeError as e:
         raise ValueError(f"env {env_id} does not accept the configuration {kwargs}: {e}") from e
     try:

@@ -73,11 +73,16 @@ AVF_DATA_FILE = "avf-data.json"
 """Beside ``avf/``: its key (:func:`advgym.avf.cache.avf_key`); a rerun reuses it only under the same key."""
 
 
-def _make_env(env_id: str, env_config: dict[str, Any]) -> Any:
+def _env_spec(inputs: EvaluationInputs) -> EnvSpec:
+    """The env the inputs name, with who named it (a data file may not choose code)."""
+    return EnvSpec(env_id=inputs.env_id, kwargs=inputs.env_config, source=inputs.env_source)
+
+
+def _make_env(inputs: EvaluationInputs) -> Any:
     try:
-        return EnvSpec(env_id=env_id, kwargs=env_config).make()
+        return _env_spec(inputs).make()
     except TypeError as e:  # gym.make(**config) with a keyword the env does not take
-        raise ValueError(f"env {env_id} does not accept the configuration {env_config}: {e}") from e
+        raise ValueError(f"env {inputs.env_id} does not accept the configuration {inputs.env_config}: {e}") from e
 
 
 def _saved_avf_key(out_dir: Path) -> str | None:
@@ -145,7 +150,7 @@ def _evaluate(inputs: EvaluationInputs, out: Path, settings: EvaluationSettings,
     episodes = settings.budget(inputs.env_id)
     timings: dict[str, float] = {}
     start = time.perf_counter()
-    env = _make_env(inputs.env_id, inputs.env_config)
+    env = _make_env(inputs)
     wrapper = get_initial_condition_wrapper(env)
     names = tuple(wrapper.initial_condition_names)
     algorithm = detect_algorithm(inputs.policy)
@@ -172,7 +177,7 @@ def _evaluate(inputs: EvaluationInputs, out: Path, settings: EvaluationSettings,
     dataset, data_dir, continuation, no_avf = None, inputs.data_dir, 0, None
     if data_dir is None and inputs.avf_path is None:  # nothing to learn the AVF from: make continuation data
         t = time.perf_counter()
-        dataset = continuation_dataset(policy, EnvSpec(env_id=inputs.env_id, kwargs=inputs.env_config), out,
+        dataset = continuation_dataset(policy, _env_spec(inputs), out,
                                        episodes=int(settings.continuation_episodes), seed=settings.seed,
                                        deterministic=settings.deterministic, workers=settings.workers,
                                        backend=settings.backend, progress=progress, policy_key=identity,

@@ -164,9 +164,10 @@ def _render(result: Evaluation, item: FailureToWatch) -> FailureVideo:
         deterministic, device = bool(result.settings["deterministic"]), str(result.settings.get("device", "cpu"))
         # Built as the evaluation built it (rl-zoo3's vecnormalize.pkl and all), so the failure shows as met.
         policy = build_policy_for(item.policy, inputs.env_id, inputs.env_config, deterministic=deterministic,
-                                  device=device)  # fmt: skip
+                                  device=device, source=inputs.env_source)  # fmt: skip
         recording = record_episode(policy, inputs.env_id, item.initial_condition, item.seed, inputs.env_config,
-                                   deterministic, device, max_fps=1 / MIN_GIF_FRAME_S)  # fmt: skip
+                                   deterministic, device, max_fps=1 / MIN_GIF_FRAME_S,
+                                   source=inputs.env_source)  # fmt: skip
         path = write_video(result.out_dir / relative, recording.frames, recording.frames_per_sec, MAX_WIDTH)
     except Exception as e:  # no OpenGL, no renderer, ...: the report says why, and keeps its numbers
         video.error = " ".join(f"{type(e).__name__}: {e}".split())

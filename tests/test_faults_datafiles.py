@@ -1,0 +1,200 @@
+"""advgym's data files, written by a hostile hand: they may not choose code, leave their folder, or drive a terminal.
+
+Each test writes the file as an attacker would and runs the command a user would run on it. A canary (a file
+the named code would create, a module that creates one on import) shows whether anything ran; the user sees one
+line naming the file and the field, and exit code 2.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+from advgym.wrappers import WRAPPED_ENVS, EnvSource, UntrustedCodeError, register_domain
+from test_faults_input import one_error_line
+
+from advgym.cli import main, replay_main
+from advgym.data.rundir import resolve_inputs
+from advgym.engine.envs import EnvSpec
+
+SYNTHETIC = {"radius": 0.2, "width": 0.005, "action_scales": [1.0, 1.0]}
+"""One-step episodes (tests/test_cli.py's Synthetic-v0): an evaluation costs next to nothing."""
+
+
+@pytest.fixture(scope="module")
+def run(synthetic_run_factory: Callable[[dict[str, Any]], Path]) -> Path:
+    """A Synthetic-v0 run directory: model.zip, dataset/, avf/ (shared: copy before changing it)."""
+    return synthetic_run_factory(SYNTHETIC)
+
+
+def evaluate_args(policy: Path, out: Path, *more: str) -> list[str]:
+    return ["--policy", str(policy), "--episodes", "20", "--workers", "1", "--no-progress", "--no-video",
+            "--out", str(out), *more]  # fmt: skip
+
+
+# -- 1, 2: data files never choose code ------------------------------------------------------------
+def os_system(canary: Path) -> dict[str, Any]:
+    """The configuration that made advgym/Custom-v0 call os.system('touch <canary>')."""
+    return {"entry_point": "os:system", "command": f"touch {canary}"}
+
+
+@pytest.fixture
+def canary_module(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> tuple[str, Path]:
+    """An importable module that creates a canary file when imported: (its name, the canary)."""
+    canary = tmp_path / "PWNED_import"
+    folder = tmp_path / "modules"
+    folder.mkdir()
+    (folder / "advgym_canary_module.py").write_text(f"open({str(canary)!r}, 'w').close()\n")
+    monkeypatch.syspath_prepend(str(folder))
+    sys.modules.pop("advgym_canary_module", None)
+    yield "advgym_canary_module", canary
+    sys.modules.pop("advgym_canary_module", None)
+
+
+def dataset_with(run: Path, tmp_path: Path, **fields: Any) -> Path:
+    """A copy of the run's dataset with ``fields`` written into its meta.json."""
+    data = tmp_path / "dataset"
+    shutil.copytree(run / "dataset", data)
+    meta = json.loads((data / "meta.json").read_text())
+    (data / "meta.json").write_text(json.dumps({**meta, **fields}))
+    return data
+
+
+def test_a_dataset_meta_naming_an_entry_point_runs_nothing(
+    run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """advgym-evaluate --policy model.zip --data DIR, meta.json: env_id advgym/Custom-v0, env_config os:system."""
+    canary = tmp_path / "PWNED_meta"
+    data = dataset_with(run, tmp_path, env_id="advgym/Custom-v0", env_config=os_system(canary))
+    line = one_error_line(capsys, main(evaluate_args(run / "model.zip", tmp_path / "out", "--data", str(data))))
+    assert not canary.exists()
+    assert f"{data / 'meta.json'}: env_config.entry_point = 'os:system'" in line and "--trust-env-code" in line
+
+
+def test_a_dataset_meta_naming_a_module_imports_nothing(
+    run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], canary_module: tuple[str, Path]
+) -> None:
+    """meta.json: "env_id": "this:CartPole-v0" imported the module ``this``; here a module that leaves a canary."""
+    module, canary = canary_module
+    data = dataset_with(run, tmp_path, env_id=f"{module}:advgym/Synthetic-v0")
+    line = one_error_line(capsys, main(evaluate_args(run / "model.zip", tmp_path / "out", "--data", str(data))))
+    assert not canary.exists() and module not in sys.modules
+    assert f"{data / 'meta.json'}: env_id = '{module}:advgym/Synthetic-v0' names the module '{module}'" in line
+    data = dataset_with(run, tmp_path / "this", env_id="this:CartPole-v0")  # the issue's own value
+    line = one_error_line(capsys, main(evaluate_args(run / "model.zip", tmp_path / "out", "--data", str(data))))
+    assert "names the module 'this'" in line and "Zen of Python" not in capsys.readouterr().out
+
+
+def test_an_evaluation_json_naming_an_entry_point_runs_nothing(
+    run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A run's evaluation.json gives the env configuration too: the same refusal, naming it."""
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy, ignore=shutil.ignore_patterns("avf-cache"))
+    meta = json.loads((copy / "dataset" / "meta.json").read_text())
+    (copy / "dataset" / "meta.json").write_text(json.dumps({**meta, "env_id": "advgym/Custom-v0"}))
+    canary = tmp_path / "PWNED_evaluation"
+    (copy / "evaluation.json").write_text(json.dumps({"env_config": os_system(canary)}))
+    line = one_error_line(capsys, main(evaluate_args(copy / "model.zip", tmp_path / "out")))
+    assert not canary.exists() and f"{copy / 'evaluation.json'}: env_config.entry_point" in line
+
+
+def failures_csv(path: Path, policy: Path, env: str, env_config: dict[str, Any]) -> Path:
+    """A failures.csv of one row, with the columns advgym-evaluate writes."""
+    row = {"row": 1, "phase": "search/avf", "episode": 1, "seed": 0, "initial_condition": "0.0,0.0",
+           "policy": str(policy), "env": env, "env_config": json.dumps(env_config), "deterministic": "True",
+           "command": "", "build": ""}  # fmt: skip
+    with open(path, "w", newline="", encoding="utf-8") as f:
+        writer = csv.DictWriter(f, fieldnames=list(row))
+        writer.writeheader()
+        writer.writerow(row)
+    return path
+
+
+def test_a_failures_row_naming_an_entry_point_runs_nothing(
+    run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """advgym-replay --failures failures.csv --row 1, the row: env advgym/Custom-v0, env_config os:system."""
+    canary = tmp_path / "PWNED_csv"
+    rows = failures_csv(tmp_path / "failures.csv", run / "model.zip", "advgym/Custom-v0", os_system(canary))
+    line = one_error_line(capsys, replay_main(["--failures", str(rows), "--row", "1"]), "advgym-replay")
+    assert not canary.exists()
+    assert f"{rows} row 1: env_config.entry_point = 'os:system'" in line and "--trust-env-code" in line
+
+
+def test_a_failures_row_naming_a_module_imports_nothing(
+    run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], canary_module: tuple[str, Path]
+) -> None:
+    module, canary = canary_module
+    rows = failures_csv(tmp_path / "failures.csv", run / "model.zip", f"{module}:advgym/Synthetic-v0", SYNTHETIC)
+    line = one_error_line(capsys, replay_main(["--failures", str(rows), "--row", "1"]), "advgym-replay")
+    assert not canary.exists() and module not in sys.modules
+    assert f"{rows} row 1: env = '{module}:advgym/Synthetic-v0' names the module '{module}'" in line
+
+
+def test_a_zoo_args_yml_naming_an_entry_point_runs_nothing(
+    run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """An rl-zoo3 folder around a trusted zip, args.yml: env advgym/Custom-v0, env_kwargs {entry_point: os:system}."""
+    canary = tmp_path / "PWNED_zoo"
+    folder = tmp_path / "logs" / "ppo" / "Custom-v0_1"
+    (folder / "Custom-v0").mkdir(parents=True)
+    shutil.copy(run / "model.zip", folder / "Custom-v0.zip")
+    args = folder / "Custom-v0" / "args.yml"
+    kwargs = f"{{entry_point: 'os:system', command: 'touch {canary}'}}"
+    args.write_text(f"algo: ppo\nenv: advgym/Custom-v0\nenv_kwargs: {kwargs}\n")
+    line = one_error_line(capsys, main(evaluate_args(folder / "Custom-v0.zip", tmp_path / "out")))
+    assert not canary.exists() and f"{args}: env_kwargs.entry_point = 'os:system'" in line
+
+
+def test_the_user_chooses_code_on_the_command_line_or_with_the_flag(
+    run: Path, tmp_path: Path, canary_module: tuple[str, Path]
+) -> None:
+    """What a file may not name, the user may: --env module:id, or --trust-env-code / trust_code=True for a file."""
+    module, canary = canary_module
+    data = dataset_with(run, tmp_path, env_id=f"{module}:advgym/Synthetic-v0")
+    policy = tmp_path / "lone" / "model.zip"  # no dataset beside it
+    policy.parent.mkdir()
+    shutil.copy(run / "model.zip", policy)
+    inputs = resolve_inputs(policy, env=f"{module}:advgym/Synthetic-v0", env_config=SYNTHETIC)
+    assert canary.exists() and inputs.env_id == f"{module}:advgym/Synthetic-v0"
+    canary.unlink()
+    sys.modules.pop(module)
+    inputs = resolve_inputs(policy, data=data, trust_code=True)
+    assert canary.exists() and inputs.env_id == f"{module}:advgym/Synthetic-v0"
+    rows = failures_csv(tmp_path / "failures.csv", policy, f"{module}:advgym/Synthetic-v0", SYNTHETIC)
+    canary.unlink()
+    sys.modules.pop(module)
+    assert replay_main(["--failures", str(rows), "--row", "1", "--trust-env-code"]) in (0, 1)  # it replayed
+    assert canary.exists()
+
+
+def test_the_env_spec_is_where_the_refusal_lives(tmp_path: Path) -> None:
+    """Every env made from an id goes through EnvSpec: one marked as read from a file refuses code however it came."""
+    canary = tmp_path / "PWNED_spec"
+    spec = EnvSpec("advgym/Custom-v0", os_system(canary), source=EnvSource(env_config="x.json: env_config"))
+    with pytest.raises(UntrustedCodeError, match=r"^x\.json: env_config\.entry_point = 'os:system' names code"):
+        spec.make()
+    assert not canary.exists()
+
+
+def test_a_failures_row_of_your_own_domain_replays_when_you_name_its_id(
+    run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The row repeats the entry_point register_domain gave the id: with --env naming that id, the user chose it."""
+    entry_point = "advgym.wrappers.synthetic:make_synthetic"
+    register_domain("advgym-test/Mine-v0", entry_point)
+    try:
+        config = {"entry_point": entry_point, **SYNTHETIC}
+        rows = failures_csv(tmp_path / "failures.csv", run / "model.zip", "advgym/Custom-v0", config)
+        line = one_error_line(capsys, replay_main(["--failures", str(rows), "--row", "1"]), "advgym-replay")
+        assert f"{rows} row 1: env_config.entry_point = '{entry_point}' names code" in line
+        assert replay_main(["--failures", str(rows), "--row", "1", "--env", "advgym-test/Mine-v0"]) in (0, 1)
+    finally:
+        WRAPPED_ENVS.pop("advgym-test/Mine-v0")
