@@ -34,6 +34,7 @@ from advgym.common.defaults import (
     DEFAULT_EPISODES,
     ESTIMATORS,
     FALLBACK_EPISODES,
+    MAX_PLANNED_EPISODES,
     MODES,
     NOISE_LEVELS,
 )
@@ -195,7 +196,8 @@ def evaluate_parser() -> argparse.ArgumentParser:
                    "select: rank the run's checkpoints (checkpoints/index.json)")  # fmt: skip
     p.add_argument("--episodes", type=_positive_int, metavar="N",
                    help=f"episode budget of each adversary and each estimator (default by env: {budgets}; "
-                   f"others {FALLBACK_EPISODES})")  # fmt: skip
+                   f"others {FALLBACK_EPISODES}); a fixed budget plans its episodes ahead and takes at most "
+                   f"{MAX_PLANNED_EPISODES:,}, a search or a --precision/--certify-below cap any number")  # fmt: skip
     target = p.add_mutually_exclusive_group()
     target.add_argument("--precision", type=_precision, metavar="RHO",
                         help="estimate until a 95%% confidence sequence (valid however long the run) puts p within a "
@@ -211,7 +213,8 @@ def evaluate_parser() -> argparse.ArgumentParser:
                    "or --mode search/select); the peer methods, which steer by each episode's robustness and need "
                    "no AVF: cem, cross-entropy importance sampling (O'Kelly et al. 2018); cem-avf, the same started "
                    "from the AVF's proposal; ams, adaptive multilevel splitting on initial conditions (Norden et "
-                   "al. 2019; --episodes caps it); these need a domain with a latent map of P_X (CartPole, "
+                   "al. 2019; --episodes caps it, and must cover its first 200 episodes); cem and ams run "
+                   "without an AVF, cem-avf needs one; these need a domain with a latent map of P_X (CartPole, "
                    "humanoid, Synthetic)")  # fmt: skip
     p.add_argument("--method", dest="estimator", choices=tuple(ESTIMATORS), metavar="NAME",
                    help="the same as --estimator (e.g. --method cem, --method ams)")  # fmt: skip
@@ -328,7 +331,7 @@ def _logged_episodes(out: Path) -> int:
 
     try:
         with open(out / EPISODE_LOG, encoding="utf-8", errors="replace") as f:
-            return sum(1 for line in f if line.strip())
+            return sum(1 for line in f if line.strip() and line.endswith("\n"))  # a torn last line is not an episode
     except OSError:
         return 0
 
@@ -440,12 +443,16 @@ def _evaluate(argv: list[str]) -> int:
         )
         return 130
     except OSError as e:
-        if e.errno != errno.ENOSPC:
+        if e.errno not in _FULL:
             raise
         done = _logged_episodes(out)
-        where = e.filename or f"into {out}"
-        raise OSError(f"no space left on device writing {where}; free some space and run the same command again: "
-                      f"it resumes from the {done} episodes in {out / EPISODE_LOG}") from None  # fmt: skip
+        where = f"into {out}"
+        if e.filename:
+            name = Path(os.fsdecode(e.filename))
+            where = f"into {out} ({name.relative_to(out)})" if name.is_relative_to(out) else str(name)
+        what, fix = _FULL[e.errno]
+        raise OSError(f"{what} writing {where}; {fix} and run the same command again: it resumes from the {done} "
+                      f"episodes in {out / EPISODE_LOG}: {command}") from None  # fmt: skip
     except WorkerError as e:  # not the input's fault, and nothing finished is lost: one line and how to go on
         done = _logged_episodes(out)
         saved = f"the {done} finished episodes are saved in {out / EPISODE_LOG}" if done else "no episode had finished"
@@ -471,6 +478,13 @@ def _evaluate(argv: list[str]) -> int:
         print(f"rendered {len(rendered)} of {len(report['videos']['videos'])} failure videos in "
               f"{report['videos']['render_s']:.1f} s into {out}/videos (--no-video skips them)")  # fmt: skip
     return _anytime_exit(result)
+
+
+_FULL = {errno.ENOSPC: ("no space left on device", "free some space"),
+         errno.EDQUOT: ("disk quota exceeded", "free some space"),
+         errno.EFBIG: ("file too large", "raise the file size limit (ulimit -f)")}  # fmt: skip
+"""The write errors of a full disk (what happened, what to do), which the same command resumes from once there is
+room."""
 
 
 def _anytime_exit(result: Any) -> int:

@@ -19,6 +19,10 @@ COMPARISONS = ("prioritized-replay", "vmc")
 #: 2-core laptop runs in a couple of minutes. Other envs get :data:`FALLBACK_EPISODES`.
 DEFAULT_EPISODES = {"advgym/CartPole-v0": 500, "advgym/Highway-v0": 200, "advgym/HumanoidStand-v0": 300}
 FALLBACK_EPISODES = 300
+MAX_PLANNED_EPISODES = 10_000_000
+"""The most episodes a fixed-budget estimate plans: it draws every episode's x and seed before the first one runs
+(about 1 KB each, with its outcome and log record). A target (``precision``, ``certify_below``) draws them as they
+run, and a failure search streams them: their caps are unbounded."""
 NOISE_LEVELS = (0.0, 0.1, 0.2, 0.3, 0.5)
 """Continuation data's default family: the agent under test (0) and four noisier versions of it (noise levels)."""
 DEFAULT_CONTINUATION_EPISODES = 1000

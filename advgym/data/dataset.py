@@ -256,8 +256,42 @@ class FailureDataset:
         widths = {p["x"].shape[1] for p in parts} | {len(meta["initial_condition_names"])}
         if len(widths) != 1:
             raise ValueError(f"dataset {str(directory)!r}: shards have x widths {sorted(widths)}")
+        _check_no_row_repeated_across(shards, parts)
         arrays = {k: np.concatenate([p[k] for p in parts]) for k in _DTYPES}
         return cls(meta=meta, **arrays)
+
+
+def _check_no_row_repeated_across(shards: list[Path], parts: list[dict[str, np.ndarray]]) -> None:
+    """Refuse a row of one shard that repeats a row of another, every array alike: a shard copied under a new name.
+
+    Rows the callback writes differ at least in (timestep, env_index), so a repeat across shards is a copy,
+    and a copy would put the same episode on both sides of the AVF's held-out split (its reported AUC
+    inflated by the leak). Rows repeated inside one shard are left alone: a dataset made by hand without
+    timesteps (all zeros) may legitimately hold the same x and outcome twice.
+    """
+    if len(parts) < 2:
+        return
+    columns = [np.ascontiguousarray(p[k], dtype=_DTYPES[k]).reshape(len(p["x"]), -1).view(np.uint8)
+               for p in parts for k in _DTYPES]  # fmt: skip
+    per_shard = len(_DTYPES)
+    rows = np.concatenate([np.hstack(columns[i * per_shard : (i + 1) * per_shard]) for i in range(len(parts))])
+    rows = np.ascontiguousarray(rows).view(np.dtype((np.void, rows.shape[1]))).ravel()
+    owner = np.concatenate([np.full(len(p["x"]), i) for i, p in enumerate(parts)])
+    _, first, inverse = np.unique(rows, return_index=True, return_inverse=True)
+    original = first[inverse.ravel()]  # each row's first occurrence, in shard order
+    repeats = np.flatnonzero(owner != owner[original])
+    if len(repeats) == 0:
+        return
+    offsets = np.concatenate([[0], np.cumsum([len(p["x"]) for p in parts])])
+    k = int(repeats[0])
+    copy, source = int(owner[k]), int(owner[original[k]])
+    count, size = int(np.sum(owner[repeats] == copy)), len(parts[copy]["x"])
+    what = "all" if count == size else f"{count} of"
+    raise ValueError(
+        f"{shards[copy]}: {what} its {size} rows repeat rows of {shards[source].name} (row {k - offsets[copy]} is "
+        f"its row {int(original[k]) - offsets[source]}), a shard copied under a new name; the AVF would be fitted "
+        "and held out on the same episodes: remove the copy"
+    )
 
 
 def write_shard(path: Path, arrays: dict[str, np.ndarray]) -> None:

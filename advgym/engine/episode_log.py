@@ -4,8 +4,10 @@ Every adversary and estimator in advgym is deterministic given its seed: it asks
 episodes ``(x, seed)`` in the same order every time. So an evaluation is made resumable by logging
 each finished episode and, on a rerun, answering the episodes already in the log from the log:
 
-* :class:`EpisodeLog` — JSON lines, one per finished episode, flushed as it is written, so a kill
+* :class:`EpisodeLog` — JSON lines, one per finished episode, written as it finishes, so a kill
   loses at most the episode being written (a half-written last line is dropped on the next open).
+  Each record carries a ``digest`` chained to the one before it, so a record edited, duplicated,
+  moved or removed from the middle is refused on the next open, naming its line.
 * :class:`CachedEngine` — wraps a :class:`~advgym.engine.rollout.RolloutEngine`; its ``run(xs, seeds)``
   serves logged episodes from the log and runs only the rest, in input order, logging each. The
   adversaries and estimators take it as their ``engine=``.
@@ -43,6 +45,20 @@ RunningEstimate = Callable[[np.ndarray], tuple[float, float, float]]
 """``running(failures_so_far) -> (p, ci_low, ci_high)``, shown in a phase's progress bar."""
 
 Key = tuple[str, tuple[float, ...], int]
+
+CHAIN_START = json_sha256("advgym episode log, digest chain v1")[:32]
+"""The ``digest`` the first record's is chained to."""
+
+
+def record_digest(previous: str, entry: dict[str, Any]) -> str:
+    """The ``digest`` of a record after one whose digest is ``previous``: SHA-256 of both, as sorted-key JSON.
+
+    It covers every field of the record but ``digest`` itself, and, through ``previous``, every record
+    before it in the file: a record edited, duplicated, moved or taken out of the middle breaks the chain at
+    its line. It is a checksum anyone can recompute, not a signature: it detects edits and damage, and
+    cannot stop someone who rewrites the chain on purpose.
+    """
+    return json_sha256([previous, {k: v for k, v in entry.items() if k != "digest"}])[:32]
 
 
 def context_key(policy_sha256: str, env_id: str, env_config: dict[str, Any], deterministic: bool) -> str:
@@ -87,10 +103,14 @@ class EpisodeLog:
     """An append-only JSON-lines file of finished episodes, keyed by (context, x, seed).
 
     Each line: ``{"context", "phase", "episode", "initial_condition", "seed", "failure",
-    "episode_return", "length"}``, and ``"robustness"`` where the domain reports one (a log without
-    it reads as before). ``context`` (see :func:`context_key`) makes one log safe to
-    share between policies and envs: an episode is only ever answered for the same policy file,
-    env configuration and action mode.
+    "episode_return", "length", "digest"}``, and ``"robustness"`` where the domain reports one.
+    ``context`` (see :func:`context_key`) makes one log safe to share between policies and envs: an
+    episode is only ever answered for the same policy file, env configuration and action mode.
+    ``digest`` (:func:`record_digest`) chains each record to the ones before it, in file order (the
+    order episodes were appended, whatever the workers): reading a log checks the chain and refuses,
+    naming the line, a record that does not follow from those before it. A log written before the
+    digests existed is refused as a whole (its records cannot be checked); a new output directory, or
+    deleting the file, runs its episodes again.
 
     Args:
         path: The log file (created with its directory if missing).
@@ -102,11 +122,12 @@ class EpisodeLog:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._entries: dict[Key, dict[str, Any]] = {}
+        self._last_digest = CHAIN_START
         if truncate or not self.path.exists():
             self.path.write_text("")
         else:
             self._read()
-        self._file = open(self.path, "a", encoding="utf-8")  # held open for appends; see close()
+        self._file = open(self.path, "ab", buffering=0)  # held open for appends; see close()
 
     def _read(self) -> None:
         data = self.path.read_bytes()
@@ -123,13 +144,31 @@ class EpisodeLog:
                 raise ValueError(
                     f"{self.path} line {number} is not an episode record ({e}); delete the file to start over"
                 ) from None
-            problem = _entry_problem(entry)
+            problem = _entry_problem(entry) or self._chain_problem(entry)
             if problem is not None:
                 raise ValueError(
                     f"{self.path} line {number}: {problem}; the log was changed since advgym wrote it: restore it, "
                     "or delete the file to run its episodes again"
                 )
+            self._last_digest = entry["digest"]
             self._entries[self._key(entry["context"], entry["initial_condition"], entry["seed"])] = entry
+
+    def _chain_problem(self, entry: dict[str, Any]) -> str | None:
+        """What breaks the digest chain at this record (see :func:`record_digest`), or None."""
+        if "digest" not in entry:
+            if not self._entries:  # the first record: a log from before the digests
+                raise ValueError(
+                    f"{self.path} was written by an advgym without the digests that make an edited record "
+                    "detectable, so its records cannot be checked; evaluate into a new output directory, or delete "
+                    "the file to run its episodes again"
+                )
+            return 'the record has no "digest"'
+        if entry["digest"] != record_digest(self._last_digest, entry):
+            return (
+                "the record does not follow from the lines before it (its digest does not match): it was edited, "
+                "duplicated or moved, or a line before it was removed"
+            )
+        return None
 
     @staticmethod
     def _key(context: str, initial_condition: Any, seed: Any) -> Key:
@@ -154,7 +193,7 @@ class EpisodeLog:
         )
 
     def append(self, context: str, phase: str, episode: int, outcome: EpisodeOutcome, initial_condition: Any) -> None:
-        """Write one finished episode (``initial_condition`` as requested) and flush it to the OS."""
+        """Write one finished episode (``initial_condition`` as requested) to the OS, chained to the record before."""
         entry = {
             "context": context,
             "phase": phase,
@@ -167,8 +206,14 @@ class EpisodeLog:
         }
         if outcome.robustness is not None:
             entry["robustness"] = float(outcome.robustness)
-        self._file.write(json.dumps(entry) + "\n")
-        self._file.flush()
+        digest = entry["digest"] = record_digest(self._last_digest, entry)
+        line = memoryview((json.dumps(entry) + "\n").encode("utf-8"))
+        try:  # unbuffered: what the OS refuses (a full disk) fails here, naming the file, and not again at close
+            while line:
+                line = line[self._file.write(line) or 0 :]
+        except OSError as e:
+            raise OSError(e.errno, e.strerror, str(self.path)) from e
+        self._last_digest = digest
         self._entries[self._key(context, entry["initial_condition"], entry["seed"])] = entry
 
     def close(self) -> None:

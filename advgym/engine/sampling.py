@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from advgym.common.defaults import MAX_PLANNED_EPISODES
 from advgym.engine.envs import EnvLike, get_initial_condition_wrapper
 from advgym.engine.rollout import RolloutEngine
 
@@ -88,12 +89,28 @@ def check_initial_condition_names(names: Sequence[str] | None, env_names: Sequen
         )
 
 
-def check_run_args(episodes: int, seed: int, name: str = "episodes") -> None:
-    """Raise a one-line ValueError unless ``episodes`` is a positive and ``seed`` a non-negative integer."""
+def check_run_args(episodes: int, seed: int, name: str = "episodes", *, planned: bool = False) -> None:
+    """Raise a one-line ValueError unless ``episodes`` is a positive and ``seed`` a non-negative integer.
+
+    With ``planned`` (a fixed budget whose episodes are all drawn before the first runs), ``episodes`` must
+    also be at most :data:`~advgym.common.defaults.MAX_PLANNED_EPISODES` (:func:`check_planned_episodes`).
+    """
     if not isinstance(episodes, (int, np.integer)) or isinstance(episodes, bool) or episodes < 1:
         raise ValueError(f"{name} must be a positive integer, got {episodes!r}")
     if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    if planned:
+        check_planned_episodes(episodes, name)
+
+
+def check_planned_episodes(episodes: int, name: str = "episodes") -> None:
+    """Refuse a fixed budget too large to plan, in one line, instead of allocating it or drawing it for ever."""
+    if episodes > MAX_PLANNED_EPISODES:
+        raise ValueError(
+            f"{name} {episodes:,} is more than a fixed budget can plan (at most {MAX_PLANNED_EPISODES:,}: every "
+            "episode's x and seed are drawn before the first runs); give fewer, or a target (precision or "
+            "certify_below), whose episodes are drawn as they run"
+        )
 
 
 def avf_scorer(avf: Any, theta: Any = None) -> Scorer:

@@ -192,7 +192,7 @@ class CrossEntropyEstimator:
         ``score`` (the AVF's f at items) makes the run the hybrid. Episode t runs with
         ``episode_seeds(seed, episodes)[t]``; stage k draws from ``default_rng([seed, 41, k])``.
         """
-        check_run_args(episodes, seed)
+        check_run_args(episodes, seed, planned=True)
         space = latent_space(space)
         stage_size = self.stage_size or max(100, episodes // 10)
         budget = int(self.adapt_fraction * episodes)

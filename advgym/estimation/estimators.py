@@ -102,7 +102,7 @@ class VMCEstimator:
         The items come from ``np.random.default_rng([seed, 11])``; episode i runs with
         ``episode_seeds(seed, episodes, start=seed_start)[i]``.
         """
-        check_run_args(episodes, seed)
+        check_run_args(episodes, seed, planned=True)
         items = sample(int(episodes), np.random.default_rng([seed, _VMC_STREAM]))
         seeds = episode_seeds(seed, int(episodes), start=seed_start)
         c = run_episodes(evaluate, items, seeds)
@@ -262,7 +262,7 @@ class AVFEstimator:
 
     def plan(self, sample: Sampler, score: Scorer, episodes: int, seed: int = 0) -> ProposalPlan:
         """Fix h from a pilot, draw ``episodes`` proposals from q and estimate Z (the seed fixes all three)."""
-        check_run_args(episodes, seed)
+        check_run_args(episodes, seed, planned=True)
         f_pilot, h = self.pilot(sample, score, seed)
         items, acceptance, draws = rejection_sample(
             sample,

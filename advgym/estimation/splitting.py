@@ -97,6 +97,18 @@ class SplittingEstimator:
         check_run_args(replicas, 0, name="replicas")
         self.replicas = int(replicas)
 
+    def minimum_episodes(self) -> int:
+        """The fewest episodes a run spends: every replica's first level runs its N particles before any moves."""
+        return self.particles * self.replicas
+
+    def check_cap(self, max_episodes: int) -> None:
+        """Refuse a cap below :meth:`minimum_episodes`, which a run cannot keep to."""
+        if max_episodes < self.minimum_episodes():
+            raise ValueError(
+                f"max_episodes {max_episodes} is below what ams spends before its first move: "
+                f"{self.minimum_episodes()} episodes ({self.replicas} × {self.particles} particles)"
+            )
+
     def run(self, space: Any, evaluate: Evaluator, *, seed: int = 0, max_episodes: int | None = None) -> PeerRecord:
         """Estimate p in ``space``, ``evaluate`` answering ``failure`` and ``robustness`` (see the module docstring).
 
@@ -108,6 +120,7 @@ class SplittingEstimator:
         check_run_args(1, seed)
         space = latent_space(space)
         cap = max_episodes or self.max_episodes or 10**9
+        self.check_cap(cap)
         if self.replicas == 1:
             return self._population(space, evaluate, seed, cap, 0, 0)
         records = []

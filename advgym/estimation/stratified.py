@@ -296,7 +296,7 @@ class AdaptiveAVFEstimator:
             sample_components: P_X with each draw's component (needed with ``stratify``).
 
         """
-        check_run_args(episodes, seed)
+        check_run_args(episodes, seed, planned=True)
         score = AVFEstimator(self.avf).scorer(theta) if score is None else score
         if sample_components is None or not self.stratify:
             if sample is None and sample_components is None:

@@ -53,11 +53,11 @@ def estimate_policy(
     the safeguard's VMC half). With ``estimator="adaptive"`` the estimate is :func:`_estimate_adaptive`'s,
     with a target (``precision`` or ``certify_below``) :func:`_estimate_anytime`'s.
     """
+    estimation = estimation_path(settings)
+    if estimation == "peer":  # cem and ams need no AVF (cem-avf without one is refused before)
+        return _estimate_peer(result, cached, name, theta, episodes, settings)
     if result.avf is None:
         return _estimate_vmc(result, cached, name, episodes, settings), None, None
-    estimation = estimation_path(settings)
-    if estimation == "peer":
-        return _estimate_peer(result, cached, name, theta, episodes, settings)
     if estimation == "adaptive":
         return _estimate_adaptive(result, cached, name, theta, episodes, settings)
     if estimation == "anytime":
@@ -236,7 +236,7 @@ def _estimate_anytime(
 
 def estimate_risk(result: Evaluation, cached: CachedEngine, episodes: int, settings: EvaluationSettings) -> None:
     reported, vmc, guard = estimate_policy(result, cached, "estimate", result.inputs.theta, episodes, settings)
-    if result.avf is None:
+    if result.avf is None and estimation_path(settings) != "peer":
         result.estimates[VMCEstimator.name] = reported
         return
     name = ESTIMATORS[settings.estimator]

@@ -50,11 +50,12 @@ from advgym.engine.envs import EnvSpec, get_initial_condition_wrapper
 from advgym.engine.episode_log import CachedEngine, EpisodeLog, context_key
 from advgym.engine.policies import detect_algorithm
 from advgym.engine.sampling import check_initial_condition_names
+from advgym.estimation.splitting import SplittingEstimator
 from advgym.estimation.stratified import AdaptiveAVFEstimator, has_components
 from advgym.evaluation.estimate import estimate_risk, estimation_path
-from advgym.evaluation.ranking import rank_checkpoints
+from advgym.evaluation.ranking import check_selectable, rank_checkpoints
 from advgym.evaluation.result import Evaluation, collect_episodes
-from advgym.evaluation.settings import EvaluationSettings, rollout_engine
+from advgym.evaluation.settings import ESTIMATORS, PEER_ESTIMATORS, EvaluationSettings, rollout_engine
 from advgym.search.adversaries import AVFAdversary, PrioritizedReplayAdversary, VMCAdversary
 
 __all__ = [
@@ -157,6 +158,11 @@ def _evaluate(inputs: EvaluationInputs, out: Path, settings: EvaluationSettings,
     # Before any fitting: a mismatch is the user's first thing to hear.
     policy = build_policy(inputs.policy, env, deterministic=settings.deterministic, device=settings.device,
                           zoo=inputs.zoo)  # fmt: skip
+    if settings.mode == "select":  # before the continuation episodes and the AVF: select needs the run's checkpoints
+        check_selectable(inputs)
+    if settings.estimator == "ams" and episodes < (least := SplittingEstimator().minimum_episodes()):
+        raise ValueError(f"--method ams needs --episodes >= {least}: its first level runs all {least} particles "
+                         f"before any moves, so a cap of {episodes} cannot hold")  # fmt: skip
     if settings.estimator == "adaptive" and not has_components(wrapper):
         raise ValueError(
             f"--estimator adaptive stratifies by the components of P_X (the wrapper's sample_components), and "
@@ -209,10 +215,16 @@ def _evaluate(inputs: EvaluationInputs, out: Path, settings: EvaluationSettings,
     if no_avf is not None:  # the policy fails nearly always or never: plain Monte Carlo answers, no AVF
         if settings.mode == "select":
             raise ValueError(f"--mode select ranks checkpoints by AVF estimates, and no AVF can be fitted: {no_avf}")
+        if settings.estimator == "cem-avf" and settings.mode != "search":
+            raise ValueError(f"--method cem-avf steers cross-entropy by the AVF, and no AVF can be fitted: {no_avf}; "
+                             "--method cem runs it from P_X")  # fmt: skip
         result.avf_info = {"source": "none", "reason": no_avf}
+        answer = "Failure search and p are plain Monte Carlo (VMC)"
+        if settings.estimator in PEER_ESTIMATORS:  # cem and ams need no AVF: they run as asked
+            answer = f"Failure search is plain Monte Carlo (VMC), and p is {ESTIMATORS[settings.estimator]}'s"
         result.avf_quality = {"decision": "none", "reason": no_avf,
-                              "message": f"No AVF was fitted: {no_avf}. Failure search and p are plain Monte Carlo "
-                                         "(VMC) on the evaluation's own episodes."}  # fmt: skip
+                              "message": f"No AVF was fitted: {no_avf}. {answer} on the evaluation's own "
+                                         "episodes."}  # fmt: skip
     else:  # every mode uses the AVF: search and estimation with it, selection ranks by its estimates
         t = time.perf_counter()
         avf_inputs = dataclasses.replace(inputs, data_dir=data_dir)

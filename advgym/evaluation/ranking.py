@@ -20,7 +20,16 @@ from advgym.evaluation.estimate import estimate_policy
 from advgym.evaluation.result import Evaluation, collect_episodes
 from advgym.evaluation.settings import EvaluationSettings, rollout_engine
 
-__all__ = ["rank_checkpoints"]
+__all__ = ["check_selectable", "rank_checkpoints"]
+
+
+def check_selectable(inputs: Any) -> None:
+    """Refuse ``--mode select`` for a policy whose run directory lists no checkpoints (before any episode runs)."""
+    if inputs.run_dir is None or not index_path(inputs.run_dir / "checkpoints").is_file():
+        raise FileNotFoundError(
+            f"--mode select ranks the checkpoints in checkpoints/index.json of {inputs.policy}'s run directory, "
+            "and there is none; train with AVFDataCallback(checkpoint_freq=...)"
+        )
 
 
 def rank_checkpoints(
@@ -34,11 +43,8 @@ def rank_checkpoints(
 ) -> None:
     """Rank the run's checkpoints (and the policy itself, if not among them) by their AVF estimate."""
     inputs = result.inputs
-    if inputs.run_dir is None or not index_path(inputs.run_dir / "checkpoints").is_file():
-        raise FileNotFoundError(
-            f"--mode select ranks the checkpoints in checkpoints/index.json of {inputs.policy}'s run directory, "
-            "and there is none; train with AVFDataCallback(checkpoint_freq=...)"
-        )
+    check_selectable(inputs)
+    assert inputs.run_dir is not None
     paths, thetas = checkpoints_from_index(inputs.run_dir / "checkpoints")
     candidates: list[tuple[Path, np.ndarray | None]] = list(zip(paths, thetas, strict=True))
     if all(p.resolve() != inputs.policy.resolve() for p in paths):

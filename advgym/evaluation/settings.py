@@ -14,6 +14,7 @@ from advgym.data.continuation import (
 )
 from advgym.engine.policies import Policy
 from advgym.engine.rollout import RolloutEngine
+from advgym.engine.sampling import check_planned_episodes
 
 __all__ = [
     "DEFAULT_EPISODES",
@@ -93,6 +94,9 @@ class EvaluationSettings:
             if self.mode not in ("estimate", "both"):
                 raise ValueError(f"precision and certify_below stop the risk estimation; use mode estimate or both, "
                                  f"not {self.mode}")  # fmt: skip
+        fixed_budget = self.mode != "search" and self.precision is None and self.certify_below is None
+        if self.episodes is not None and fixed_budget:
+            check_planned_episodes(int(self.episodes))  # refused at once, not allocated or drawn for ever
         if self.estimator in PEER_ESTIMATORS and (
             self.mode not in ("estimate", "both") or self.precision is not None or self.certify_below is not None
         ):

@@ -181,16 +181,3 @@ def _end_tables(text: str) -> str:
             out.append("")
         out.append(line)
     return "\n".join(out)
-
-
-def write_html_report(out_dir: Path, markdown_text: str, name: str = "report.html", *,
-                      files: Collection[str] = ()) -> Path:  # fmt: skip
-    """Write :func:`html_report` of ``markdown_text`` to ``out_dir/name``, embedding ``files``; returns the path."""
-    path = Path(out_dir) / name
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        tmp.write_text(html_report(markdown_text, Path(out_dir), files=files), encoding="utf-8")
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path

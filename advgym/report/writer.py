@@ -8,10 +8,13 @@ failing episode met, with its x, its seed and the ``advgym-replay`` command that
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import datetime
+import io
 import json
 import shlex
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +29,7 @@ from advgym.estimation.stratified import StagedPlan
 from advgym.evaluation.result import Evaluation
 from advgym.report.components import component_lines, components_of
 from advgym.report.failure_modes import failure_modes_of, mode_lines
-from advgym.report.html import code_block, code_span, plural, write_html_report
+from advgym.report.html import code_block, code_span, html_report, plural
 from advgym.report.plots import running_curve, write_plots
 from advgym.report.risk_curve import risk_line, write_risk_over_training
 
@@ -89,17 +92,17 @@ def _phase_policy(result: Evaluation, phase: str) -> Path:
     return result.inputs.policy
 
 
-def write_failures_csv(path: Path, result: Evaluation) -> int:
-    """Write ``failures.csv``; returns the number of rows."""
+def failures_csv(result: Evaluation) -> tuple[str, int]:
+    """The text of ``failures.csv``, and its number of rows."""
     rows = failure_rows(result)
     columns = ["row", "phase", "episode", "seed", "initial_condition", *result.initial_condition_names,
                "episode_return", "length", "policy", "env", "env_config", "deterministic", "command",
                "build"]  # fmt: skip
-    with open(path, "w", newline="", encoding="utf-8") as f:
-        writer = csv.DictWriter(f, fieldnames=columns)
-        writer.writeheader()
-        writer.writerows(rows)
-    return len(rows)
+    text = io.StringIO(newline="")
+    writer = csv.DictWriter(text, fieldnames=columns)
+    writer.writeheader()
+    writer.writerows(rows)
+    return text.getvalue(), len(rows)
 
 
 def _phase_counts(records: dict[str, list[EpisodeOutcome]]) -> dict[str, dict[str, int]]:
@@ -269,7 +272,9 @@ def tables(result: Evaluation, markdown: bool) -> list[str]:
 
 def _avf_line(result: Evaluation) -> str:
     if result.avf is None:
-        return "AVF: none fitted (why: below); failure search and p by plain Monte Carlo"
+        peers = ", ".join(name for name in result.estimates if name != "vmc")  # cem and ams run without an AVF
+        ran = f"failure search by plain Monte Carlo, p by {peers}" if peers else "failure search and p by plain"
+        return f"AVF: none fitted (why: below); {ran}" + ("" if peers else " Monte Carlo")
     fit = getattr(result.avf, "fit_report", None)
     arch = getattr(result.avf, "arch", "?")
     source = result.avf_info.get("source", "?")
@@ -343,7 +348,7 @@ def write_report(result: Evaluation, command: str = "", plots: bool = True, vide
     """
     out = result.out_dir
     out.mkdir(parents=True, exist_ok=True)
-    n_failures = write_failures_csv(out / "failures.csv", result)
+    failures_text, n_failures = failures_csv(result)
     plot_files: list[str] = []
     if plots:
         plot_files = write_plots(result)
@@ -373,22 +378,40 @@ def write_report(result: Evaluation, command: str = "", plots: bool = True, vide
         from advgym.report.video import markdown_section
 
         text += "\n".join(markdown_section(report["videos"])) + "\n"
-    _write_atomically(out / "report.md", text)
     images = [*report["files"]["plots"], *report["files"].get("videos", [])]
-    write_html_report(out, text, files=images)
-    # Last: report.json lists report.md and report.html, which exist by now (a full disk stops before it).
-    _write_atomically(out / "report.json", json.dumps(report, indent=2, default=_json_default) + "\n")
+    with report_set(out) as write:  # all four, or none: a full disk leaves the previous report whole
+        write("failures.csv", failures_text)
+        write("report.md", text)
+        write("report.html", html_report(text, out, files=images))
+        write("report.json", json.dumps(report, indent=2, default=_json_default) + "\n")
     return report
 
 
-def _write_atomically(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file, removed if the write fails (a full disk, say)."""
-    tmp = path.with_name(path.name + ".tmp")
+@contextlib.contextmanager
+def report_set(out: Path) -> Iterator[Callable[[str, str], None]]:
+    """``write(name, text)`` into ``out``: each file goes to ``name.tmp``, and all are put in place when the block ends.
+
+    So the report's files are never a mix of two runs: if writing any of them fails (a full disk, a file size
+    limit), none replaces its previous version, the temporary files are removed, and the error names the file.
+    """
+    staged: list[tuple[Path, Path]] = []
+
+    def write(name: str, text: str) -> None:
+        path = out / name
+        tmp = path.with_name(path.name + ".tmp")
+        staged.append((tmp, path))
+        try:
+            tmp.write_text(text, encoding="utf-8", newline="")
+        except OSError as e:
+            raise OSError(e.errno, e.strerror, str(path)) from e
+
     try:
-        tmp.write_text(text, encoding="utf-8")
-        tmp.replace(path)
+        yield write
+        for tmp, path in staged:  # renames within one directory: no space needed, nothing left half-written
+            tmp.replace(path)
     finally:
-        tmp.unlink(missing_ok=True)
+        for tmp, _ in staged:
+            tmp.unlink(missing_ok=True)
 
 
 def _json_default(obj: Any) -> Any:
