@@ -37,7 +37,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from harness.agent_pools import AgentPool, load_agents
 from harness.agents import REPO, RESULTS, get_domain
 from harness.curves import avf_episodes, episodes_needed, grid, vmc_exact
-from harness.fast_policy import pool_policy
 from harness.search_costs import avf_search_cost
 
 from advgym.avf.quality import avf_quality
@@ -45,6 +44,7 @@ from advgym.avf.trainer import AVFTrainer, FitReport, roc_auc
 from advgym.common.hashing import file_sha256
 from advgym.data.continuation import NOISE_LEVELS, continuation_dataset
 from advgym.engine.envs import EnvSpec
+from advgym.engine.policies import load_policy
 
 DATA = REPO / "benchmarks" / "continuation-data"
 BUDGETS = (250, 500, 1000, 2000)
@@ -63,7 +63,7 @@ def continuation_data(agent: AgentPool, env_id: str, episodes: int, seed: int) -
     policy = REPO / agent.info["policy"]
     spec = EnvSpec(env_id=env_id, kwargs=dict(agent.pool.meta.get("env_config") or {}))
     start = time.perf_counter()
-    data = continuation_dataset(pool_policy(policy), spec, DATA / agent.domain, episodes=episodes, seed=seed,
+    data = continuation_dataset(load_policy(policy), spec, DATA / agent.domain, episodes=episodes, seed=seed,
                                 workers=1, progress=True, policy_key=file_sha256(policy))  # fmt: skip
     return data, time.perf_counter() - start
 
@@ -200,7 +200,7 @@ def markdown(results: list[dict[str, Any]], settings: dict[str, Any]) -> str:
             )
         per_level = ", ".join(f"{k}: {v['failures']}/{v['episodes']}" for k, v in r["continuation_per_level"].items())
         lines += ["", f"Continuation failures by noise level (N = {max(settings['budgets'])}): {per_level}; "
-                  f"{r['continuation_seconds_per_episode']:.3f} s per episode here (fast policy, 1 worker, "
+                  f"{r['continuation_seconds_per_episode']:.3f} s per episode here (1 worker, "
                   "core 0, shared machine).", ""]  # fmt: skip
     return "\n".join(lines) + "\n"
 

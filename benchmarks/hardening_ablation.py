@@ -7,8 +7,8 @@ measured by :class:`advgym.VMCEstimator` under the domain's default P_X (Clopper
 interval), and, because a trained CartPole agent's failures start in the 5 % wide-box component
 of P_X (``benchmarks/results/strata_cartpole.md``), also under that component alone
 (``hard_fraction=1``), where they are ≈ 20× more frequent and the comparison has more power. The
-policy is :func:`fast_policy.pool_policy` (the same deterministic actions as ``model.predict``,
-≈ 10× faster; ``benchmarks/harness/fast_policy.py``).
+policy is :func:`advgym.engine.policies.load_policy`'s (the forward pass run directly: the same deterministic
+actions as ``model.predict``, faster; :mod:`advgym.engine.forward`).
 
     nice -n 10 python benchmarks/hardening_ablation.py --seeds 0 1 2 3 4 --arms plain current final
     python benchmarks/hardening_ablation.py --domain highway --arms plain final --timesteps 200000 \
@@ -49,13 +49,13 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "benchmarks"))
 sys.path.insert(0, str(REPO / "examples"))
 
-from harness.fast_policy import pool_policy  # noqa: E402
 from harness.outcome_pool import mixture_interval  # noqa: E402
 from train_hardened import Config  # noqa: E402
 from train_hardened import main as train  # noqa: E402
 
 from advgym import FailureDataset, VMCEstimator  # noqa: E402
 from advgym.engine.envs import EnvSpec  # noqa: E402
+from advgym.engine.policies import load_policy  # noqa: E402
 
 RESULTS = REPO / "benchmarks" / "results"
 DOMAINS: dict[str, dict[str, Any]] = {
@@ -124,7 +124,7 @@ def measure(model_path: Path, env_id: str, env_kwargs: dict[str, Any], episodes:
     if cache.is_file():
         return json.loads(cache.read_text())
     start = time.perf_counter()
-    policy = pool_policy(model_path)
+    policy = load_policy(model_path)
     env = EnvSpec(env_id=env_id, kwargs=env_kwargs).make
     est = VMCEstimator().estimate(policy, env, episodes=episodes, seed=seed, workers=1, progress=False)
     result = {

@@ -4,9 +4,9 @@ Pools built before the domains reported robustness lack it; the peer methods (cr
 importance sampling, multilevel splitting) steer by it. For each block of a CartPole pool without
 the column, this replays the block's 1000 episodes side by side: CartPole's own equations
 (``gymnasium.envs.classic_control.cartpole.CartPoleEnv.step``, the same float64 operations in the
-same order) on all episodes at once, and the agent's actions from one batched float32 forward pass
-whose argmax is accepted only where :mod:`fast_policy`'s error bound certifies it (any other step
-is decided by :class:`fast_policy.FastActorPolicy` alone, as the pool's builder decided it). The
+same order) on all episodes at once, and the agent's actions from one batched forward pass
+(:meth:`advgym.engine.policies.Policy.act_batch`: each action is ``model.predict``'s, certified by a
+float32 error bound or computed again for that row alone; :mod:`advgym.engine.forward`). The
 robustness is the least of :func:`advgym.wrappers.cartpole.cartpole_margin` over the start and every
 step, as the wrapper reports it.
 
@@ -37,40 +37,14 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 from harness.agents import REPO, get_domain, pool_dir
-from harness.fast_policy import FastActorPolicy
 from harness.outcome_pool import OutcomePool, block_path, done_blocks, read_meta, write_block
 
 from advgym.engine.envs import EnvSpec
+from advgym.engine.policies import Policy, load_policy
 from advgym.engine.rollout import RolloutEngine
 
 
-def batched_actions(policy: FastActorPolicy, obs: np.ndarray) -> np.ndarray:
-    """The deterministic action of each row of ``obs`` (float32), exactly as ``policy(obs_row)`` gives it."""
-    _ = policy.model
-    layers = policy._layers
-    if layers is None or policy._obs_norm is not None:
-        return np.array([int(policy(o)) for o in obs])
-    h = obs.astype(np.float32)
-    scalar = np.zeros(len(h))
-    previous = None
-    for weight, bias, activation, _, row_sum, bias_max, gamma in layers:
-        size = np.ones(len(h)) if previous is np.tanh else np.abs(h).max(axis=1).astype(np.float64)
-        scalar = row_sum * scalar + 2 * gamma * (row_sum * size + bias_max)
-        h = h @ weight.T + bias
-        if activation is not None:
-            h = activation(h)
-        previous = activation
-    order = np.argsort(h, axis=1)
-    top, second = order[:, -1], order[:, -2]
-    rows = np.arange(len(h))
-    gap = (h[rows, top] - h[rows, second]).astype(np.float64)
-    actions = top.copy()
-    for i in np.flatnonzero(~(gap > 8 * scalar + 1e-30)):  # not certified by the scalar bound: the one-row path
-        actions[i] = int(policy(obs[i]))
-    return actions
-
-
-def replay_block(policy: FastActorPolicy, x: np.ndarray, horizon: int) -> dict[str, np.ndarray]:
+def replay_block(policy: Policy, x: np.ndarray, horizon: int) -> dict[str, np.ndarray]:
     """C, length, return and robustness of CartPole episodes from each row of ``x``, side by side."""
     env = CartPoleEnv()
     tau, force_mag, gravity = env.tau, env.force_mag, env.gravity
@@ -87,7 +61,7 @@ def replay_block(policy: FastActorPolicy, x: np.ndarray, horizon: int) -> dict[s
             break
         s = [v[idx] for v in state]
         obs = np.stack(s, axis=1).astype(np.float32)
-        action = batched_actions(policy, obs)
+        action = np.array([int(a) for a in policy.act_batch(list(obs))])
         xx, x_dot, theta, theta_dot = s
         force = np.where(action == 1, force_mag, -force_mag)
         costheta = np.cos(theta)
@@ -116,15 +90,13 @@ def replay_block(policy: FastActorPolicy, x: np.ndarray, horizon: int) -> dict[s
 def extend_by_engine(directory: Path, blocks: int | None = None) -> dict[str, Any]:
     """Add robustness to the first ``blocks`` blocks (all: None) of any pool by running them again through the engine.
 
-    The pool's own policy path (:func:`fast_policy.pool_policy`, as the builder ran it); every
+    The library's policy path (``load_policy``, the forward pass run directly); every
     episode's C, length and return must equal the stored ones, or nothing is written for its block.
     """
-    from harness.fast_policy import pool_policy
-
     meta = read_meta(directory)
     spec = EnvSpec(env_id=meta["env_id"], kwargs=meta.get("env_kwargs") or {})
     start, written = time.perf_counter(), 0
-    with RolloutEngine(pool_policy(REPO / meta["policy"]), spec.make, workers=1, progress=False) as engine:
+    with RolloutEngine(REPO / meta["policy"], spec.make, workers=1, progress=False) as engine:
         for block in sorted(done_blocks(directory))[:blocks]:
             path = block_path(directory, block)
             with np.load(path, allow_pickle=False) as data:
@@ -151,7 +123,7 @@ def extend_pool(directory: Path, check: int = 100) -> dict[str, Any]:
     if meta["env_id"] != "advgym/CartPole-v0":
         raise ValueError(f"{directory}: only CartPole pools are replayed side by side here, not {meta['env_id']}")
     horizon = int(meta.get("env_config", {}).get("horizon", 200))
-    policy = FastActorPolicy(REPO / meta["policy"])
+    policy = load_policy(REPO / meta["policy"])
     spec = EnvSpec(env_id=meta["env_id"], kwargs=meta.get("env_kwargs") or {})
     rerun = 0
     start = time.perf_counter()

@@ -26,8 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
 import strata
 from harness import curves, pool_components
 from harness.agent_pools import fit_avf, load_agents
-from harness.agents import REPO, Agent, get_domain
-from harness.fast_policy import FastActorPolicy
+from harness.agents import Agent, get_domain
 from harness.outcome_pool import OutcomePool, SearchSeam, block_path
 from harness.pool_builder import build
 from run_all import run_domain
@@ -75,16 +74,6 @@ def test_failures_replay_with_the_library_policy(pools: Path) -> None:
     assert meta["verification"]["failures_replayed"] == pool.failures
     assert meta["verification"]["mismatches"] == []
     assert meta["seconds_per_episode"] > 0
-
-
-def test_fast_policy_acts_as_predict() -> None:
-    from advgym.engine.policies import load_policy
-
-    path = REPO / AGENT.policy
-    fast, reference = FastActorPolicy(path), load_policy(path)
-    rng = np.random.default_rng(0)
-    obs = (rng.normal(size=(300, 4)) * [0.5, 0.5, 0.05, 0.5]).astype(np.float32)
-    assert [fast(o) for o in obs] == [int(reference(o)) for o in obs]
 
 
 def test_vmc_replay_matches_the_binomial_law(pools: Path) -> None:

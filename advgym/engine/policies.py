@@ -29,6 +29,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from advgym.engine.forward import DirectForward
+
 # Policy classes' modules (``data["policy_class"]["__module__"]`` in an SB3 zip) -> algorithm.
 # On-policy algorithms share ActorCriticPolicy and are told apart in :func:`_algorithm_from_data`.
 _ALGORITHM_BY_POLICY_MODULE = {
@@ -221,6 +223,7 @@ class Policy:
         deterministic: bool = True,
         device: str = "cpu",
         obs_norm: ObservationNormalizer | None = None,
+        direct: bool = True,
     ) -> None:
         self._model = model
         self._path = path
@@ -234,6 +237,9 @@ class Policy:
         self._recurrent_state: Any = None
         """A recurrent policy's hidden state (RecurrentPPO's LSTM states), carried through the episode."""
         self._episode_start = True
+        self.direct = direct
+        """Deterministic actions from the forward pass run directly (:mod:`advgym.engine.forward`), not ``predict``."""
+        self._forward: DirectForward | None = None
 
     # -- what the policy is ---------------------------------------------------------------------
     @property
@@ -293,6 +299,32 @@ class Policy:
         """Whether the policy carries a hidden state through an episode (sb3-contrib's RecurrentPPO)."""
         return self._fn is None and hasattr(getattr(self.model, "policy", None), "lstm_actor")
 
+    @property
+    def forward(self) -> DirectForward | None:
+        """The direct forward pass of a deterministic SB3 policy (None: a callable, sampling, ``direct=False``)."""
+        if self._forward is None and self._fn is None and self.deterministic and self.direct:
+            self._forward = DirectForward(self.model)
+        return self._forward
+
+    @property
+    def batched(self) -> bool:
+        """Whether :meth:`act_batch` runs one forward pass for a batch of observations (else one per row)."""
+        forward = self.forward
+        return forward is not None and forward.batched and not forward.recurrent
+
+    def act_batch(self, observations: list[Any]) -> list[Any]:
+        """The actions for several episodes' observations at once; each is the action ``self(obs)`` gives.
+
+        Only for a policy that carries no state through an episode (not recurrent, not sampling).
+        """
+        forward = self.forward
+        if forward is None or forward.recurrent:
+            raise RuntimeError(f"{self!r} acts one episode at a time (it samples, is recurrent or a callable)")
+        batch = np.stack([np.asarray(o) for o in observations])
+        if self.obs_norm is not None:
+            batch = self.obs_norm(batch)  # elementwise: each row exactly as self(obs) normalises it
+        return forward.act_batch(batch)
+
     def reset(self, seed: int) -> None:
         """Start an episode: seed stochastic action sampling from the episode's ``seed``; clear a recurrent state."""
         self._recurrent_state, self._episode_start = None, True
@@ -338,6 +370,13 @@ class Policy:
         return action
 
     def _predict(self, model: Any, obs: Any, deterministic: bool) -> Any:
+        forward = self.forward if deterministic else None
+        if forward is not None and forward.recurrent:
+            action, self._recurrent_state = forward.act_recurrent(obs, self._recurrent_state, self._episode_start)
+            self._episode_start = False
+            return action
+        if forward is not None:
+            return forward.act(obs)
         if not self.recurrent:
             return model.predict(obs, deterministic=deterministic)[0]
         # RecurrentPPO: the LSTM state of the step before, and episode_start at an episode's first step (as
@@ -355,13 +394,14 @@ class Policy:
             return self
         other = copy.copy(self)
         other.deterministic = deterministic
-        other._sampling_state = None
+        other._sampling_state, other._forward = None, None
         other._recurrent_state, other._episode_start = None, True
         return other
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         state["_sampling_state"], state["_recurrent_state"], state["_episode_start"] = None, None, True
+        state["_forward"] = None  # rebuilt from the model in the worker
         if self._path is not None or self._fn is not None:
             state["_model"] = None  # reloaded from the path in the worker, once
         elif self._model_bytes is None and hasattr(self._model, "save"):
@@ -387,6 +427,7 @@ def load_policy(
     deterministic: bool = True,
     device: str = "cpu",
     obs_norm: str | os.PathLike[str] | ObservationNormalizer | None = None,
+    direct: bool | None = None,
 ) -> Policy:
     """Wrap an SB3 model, a path to an SB3 ``.zip`` or a callable ``obs -> action`` in a :class:`Policy`.
 
@@ -407,6 +448,9 @@ def load_policy(
         device: Torch device to load the model on.
         obs_norm: An :class:`ObservationNormalizer`, or the path to its ``.npz``; overrides the one
             found beside the zip.
+        direct: Deterministic actions from the policy's forward pass run directly (default; the same
+            actions as ``model.predict``, see :mod:`advgym.engine.forward`), or ``False``: through
+            ``model.predict`` itself. None keeps a :class:`Policy`'s own choice.
 
     Returns:
         The policy; ``policy(obs)`` gives an action for one observation.
@@ -433,19 +477,28 @@ def load_policy(
         if normalizer is not None:
             policy = copy.copy(policy)
             policy.obs_norm = normalizer
+        if direct is not None and direct != policy.direct:
+            policy = copy.copy(policy)
+            policy.direct, policy._forward = direct, None
         return policy.with_options(deterministic=deterministic)
     if isinstance(policy, (str, os.PathLike)):
         path = _resolve_zip(policy)
         package, name = _algorithm_from_data(_read_sb3_data(path), path)
         if normalizer is None and (found := find_obs_norm(path)) is not None:
             normalizer = ObservationNormalizer.load(found)
-        result = Policy(path=path, deterministic=deterministic, device=device, obs_norm=normalizer)
+        result = Policy(
+            path=path, deterministic=deterministic, device=device, obs_norm=normalizer, direct=direct is not False
+        )
         result._algorithm = _algorithm_class(package, name, path)
         return result
     if _is_sb3_model(policy):
-        return Policy(model=policy, deterministic=deterministic, device=device, obs_norm=normalizer)
+        return Policy(
+            model=policy, deterministic=deterministic, device=device, obs_norm=normalizer, direct=direct is not False
+        )
     if callable(policy):
-        return Policy(fn=policy, deterministic=deterministic, device=device, obs_norm=normalizer)
+        return Policy(
+            fn=policy, deterministic=deterministic, device=device, obs_norm=normalizer, direct=direct is not False
+        )
     raise ValueError(
         f"policy must be an SB3 model, a path to an SB3 .zip or a callable obs -> action, got {type(policy).__name__}"
     )

@@ -3,7 +3,6 @@
 * ``agents`` — the domains and agents (policy files, θ, training data, pool sizes), paths.
 * ``outcome_pool`` — outcome pools: N stored episodes of one agent from P_X, replayed by lookup.
 * ``pool_builder`` — builds and verifies them (``python benchmarks/build_pool.py``).
-* ``fast_policy`` — the deterministic SB3 policy the pool builder runs (same actions, less overhead).
 * ``pool_components`` — the P_X component each pool entry came from.
 * ``agent_pools`` — each agent with its pool, its training data and the AVF fitted on it.
 * ``pool_stats`` — exact pool quantities (search costs, ratios) and their bootstrap ranges.

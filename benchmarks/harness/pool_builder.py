@@ -11,9 +11,9 @@ block atomically, so any number of builders can share a pool, be killed at any t
 restarted (in this or a later session) to continue where they stopped: the blocks are fixed by
 the pool seed (:mod:`harness.outcome_pool`). A pool is complete when its contiguous prefix has
 ``min_episodes`` episodes and ``min_failures`` failures (or ``max_episodes``; see :mod:`harness.agents`).
-When it is, the builder replays every failure and a sample of successes with the plain
-``advgym.engine.policies.load_policy`` policy (``--verify``), checks they repeat exactly, and records the
-seconds per episode of that library path in ``meta.json``.
+When it is, the builder replays every failure and a sample of successes through ``model.predict``
+itself (``load_policy(..., direct=False)``, ``--verify``), checks they repeat exactly, and records the
+seconds per episode of that path in ``meta.json``.
 
 A single agent outside the domain table: ``--policy ZIP --env ID --out DIR --episodes N``. The
 rare-regime benchmark's pools, one per P_X component of each final agent (``agents.RARE``)::
@@ -36,9 +36,9 @@ from advgym.common.hashing import file_sha256
 from advgym.common.versions import build as build_info
 from advgym.common.versions import versions
 from advgym.engine.envs import EnvSpec, get_initial_condition_wrapper
+from advgym.engine.policies import load_policy
 from advgym.engine.rollout import RolloutEngine
 from harness.agents import RARE, REPO, Agent, agent_info, get_agent, get_domain, pool_dir
-from harness.fast_policy import pool_policy
 from harness.outcome_pool import (
     META_FILE,
     OutcomePool,
@@ -120,11 +120,9 @@ def build(
 ) -> OutcomePool:  # fmt: skip
     """Build (or continue) one pool; return it (its contiguous prefix) when complete."""
     meta = prepare(directory, env_id, agent, seed, block_size)
-    policy = pool_policy(REPO / meta["policy"], fast=fast)
-    meta_fast = (
-        type(getattr(policy, "_fn", None)).__name__ if getattr(policy, "_fn", None) is not None else "load_policy"
-    )
-    print(f"[{agent.name}] pool {directory} (policy {meta['policy']}, {meta_fast})", flush=True)
+    policy = load_policy(REPO / meta["policy"], direct=fast)
+    path = "the forward pass run directly" if fast else "model.predict"
+    print(f"[{agent.name}] pool {directory} (policy {meta['policy']}, {path})", flush=True)
     spec = EnvSpec(env_id=env_id, kwargs=agent.env_config)
     with RolloutEngine(policy, spec.make, workers=workers, progress=False) as engine:
         wrapper = get_initial_condition_wrapper(engine.env)
@@ -163,7 +161,7 @@ def build(
 
 
 def record_verification(directory: Path, pool: OutcomePool, env_id: str, successes: int, seed: int) -> None:
-    """Replay up to 100 failures and ``successes`` random successes with ``load_policy``; store the check in meta."""
+    """Replay up to 100 failures and ``successes`` random successes with ``model.predict``; store the check in meta."""
     rng = np.random.default_rng([seed, 99])
     fails = np.flatnonzero(pool.failure)
     fails = rng.choice(fails, size=min(100, len(fails)), replace=False) if len(fails) else fails
@@ -173,7 +171,8 @@ def record_verification(directory: Path, pool: OutcomePool, env_id: str, success
     meta = read_meta(directory)
     start = time.perf_counter()
     spec = EnvSpec(env_id=env_id, kwargs=meta.get("env_kwargs") or {})
-    with RolloutEngine(REPO / meta["policy"], spec.make, workers=1, progress=False) as engine:
+    reference = load_policy(REPO / meta["policy"], direct=False)
+    with RolloutEngine(reference, spec.make, workers=1, progress=False) as engine:
         outcomes = list(engine.run(pool.x[rows], pool.seed[rows]))
     wall = time.perf_counter() - start
     mismatch = [int(pool.index[r]) for r, o in zip(rows, outcomes, strict=True)
@@ -217,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--block-size", type=int, default=None)
     parser.add_argument("--part", default="0/1", help="k/K: this process runs blocks b with b %% K == k")
     parser.add_argument("--workers", type=int, default=1, help="rollout worker processes per builder")
-    parser.add_argument("--no-fast", action="store_true", help="run model.predict instead of FastActorPolicy")
+    parser.add_argument("--no-fast", action="store_true", help="act through model.predict, not the direct forward pass")
     parser.add_argument("--verify", type=int, default=50, help="successes replayed to check the pool (0: skip)")
     parser.add_argument(
         "--reverify",

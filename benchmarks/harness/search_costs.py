@@ -15,7 +15,6 @@ from advgym.engine.rollout import RolloutEngine, episode_seeds
 from advgym.search.adversaries import Adversary, AVFAdversary, PrioritizedReplayAdversary, SearchResult
 from harness.agent_pools import AgentPool
 from harness.agents import REPO
-from harness.fast_policy import pool_policy
 from harness.outcome_pool import SearchSeam
 
 
@@ -33,7 +32,7 @@ def replay_outcomes(agent: AgentPool, seeds: list[int], env_id: str) -> tuple[Pr
     replay = adversary.replay_list
     outcomes = np.zeros((len(seeds), len(replay)), dtype=bool)
     if len(replay):
-        with RolloutEngine(pool_policy(REPO / agent.info["policy"]), env_id, workers=1, progress=False) as engine:
+        with RolloutEngine(REPO / agent.info["policy"], env_id, workers=1, progress=False) as engine:
             for i, s in enumerate(seeds):
                 # The search stops at its first failure, so later entries are never needed: they stay
                 # False (a humanoid agent's list holds ~10^4 training failures).
