@@ -17,6 +17,8 @@ Example:
 from __future__ import annotations
 
 import sys
+from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -25,7 +27,7 @@ import numpy as np
 
 from advgym.engine.policies import Policy
 
-__all__ = ["EpisodeOutcome", "Task", "WorkerError", "episode_seeds", "one_torch_thread", "run_episode"]
+__all__ = ["EpisodeOutcome", "Task", "WorkerError", "episode_seeds", "one_torch_thread", "run_episode", "run_tasks"]
 
 Task = tuple[int, np.ndarray, int]
 """One episode to run: ``(index, initial_condition, seed)``."""
@@ -138,6 +140,48 @@ def episode_seeds(seed: int, n: int, start: int = 0) -> np.ndarray:
     return (z >> np.uint64(32)).astype(np.int64)
 
 
+class _Tally:
+    """The running C, return, length and robustness of one episode, from its reset info and each step."""
+
+    def __init__(self, index: int, seed: int, info: dict[str, Any]) -> None:
+        self.index, self.seed = int(index), int(seed)
+        self.failure = bool(info.get("failure", False))
+        self.robustness = info.get("robustness")
+        self.episode_return = 0.0
+        self.length = 0
+        self.info = info
+
+    def step(self, reward: Any, terminated: Any, truncated: Any, info: dict[str, Any]) -> bool:
+        """Add one step; whether the episode is over."""
+        self.episode_return += float(reward)
+        self.length += 1
+        self.failure = self.failure or bool(info.get("failure", False))
+        if info.get("robustness") is not None:
+            step_margin = float(info["robustness"])
+            self.robustness = step_margin if self.robustness is None else min(float(self.robustness), step_margin)
+        self.info = info
+        return bool(terminated or truncated)
+
+    def outcome(self) -> EpisodeOutcome:
+        return EpisodeOutcome(
+            index=self.index,
+            initial_condition=np.array(self.info["initial_condition"], dtype=np.float64),
+            seed=self.seed,
+            failure=self.failure,
+            episode_return=self.episode_return,
+            length=self.length,
+            robustness=None if self.robustness is None else float(self.robustness),
+        )
+
+
+def _start(policy: Policy | Any, env: gym.Env, task: Task) -> tuple[Any, _Tally]:
+    index, initial_condition, seed = task
+    obs, info = env.reset(seed=int(seed), options={"initial_condition": initial_condition})
+    if isinstance(policy, Policy):
+        policy.reset(int(seed))
+    return obs, _Tally(index, seed, info)
+
+
 def run_episode(
     policy: Policy | Any, env: gym.Env, initial_condition: Any, seed: int, index: int = 0
 ) -> EpisodeOutcome:
@@ -146,32 +190,44 @@ def run_episode(
     C is True if any step reported ``info["failure"]``; the robustness is the least
     ``info["robustness"]`` reported at the reset and the steps (None if none was).
     """
-    obs, info = env.reset(seed=int(seed), options={"initial_condition": initial_condition})
-    if isinstance(policy, Policy):
-        policy.reset(int(seed))
-    failure = bool(info.get("failure", False))
-    robustness = info.get("robustness")
-    episode_return = 0.0
-    length = 0
+    obs, tally = _start(policy, env, (index, initial_condition, seed))
     done = False
     while not done:
         obs, reward, terminated, truncated, info = env.step(policy(obs))
-        episode_return += float(reward)
-        length += 1
-        failure = failure or bool(info.get("failure", False))
-        if info.get("robustness") is not None:
-            step_margin = float(info["robustness"])
-            robustness = step_margin if robustness is None else min(float(robustness), step_margin)
-        done = bool(terminated or truncated)
-    return EpisodeOutcome(
-        index=int(index),
-        initial_condition=np.array(info["initial_condition"], dtype=np.float64),
-        seed=int(seed),
-        failure=failure,
-        episode_return=episode_return,
-        length=length,
-        robustness=None if robustness is None else float(robustness),
-    )
+        done = tally.step(reward, terminated, truncated, info)
+    return tally.outcome()
+
+
+def run_tasks(policy: Policy | Any, envs: Sequence[gym.Env], tasks: Sequence[Task]) -> list[EpisodeOutcome]:
+    """Run ``tasks`` side by side in ``envs``, one batched forward pass per step; outcomes in the order of ``tasks``.
+
+    Each env runs one episode at a time; when one ends, the next task starts in it. Every episode is the
+    one :func:`run_episode` gives for its ``(x, seed)``: each env is reset with the episode's seed, and
+    :meth:`Policy.act_batch` gives each row the action ``policy(obs)`` gives it (on any machine; see
+    :mod:`advgym.engine.forward`). A policy that cannot batch (:attr:`Policy.batched` false) or a single
+    env runs the tasks one after another in ``envs[0]``.
+    """
+    if len(envs) <= 1 or not (isinstance(policy, Policy) and policy.batched):
+        return [run_episode(policy, envs[0], x, s, i) for i, x, s in tasks]
+    queue = deque(tasks)
+    outcomes: dict[int, EpisodeOutcome] = {}
+    running: dict[int, tuple[Any, _Tally]] = {}  # env slot -> (its observation, its episode's tally)
+    for slot in range(min(len(envs), len(queue))):
+        running[slot] = _start(policy, envs[slot], queue.popleft())
+    while running:
+        slots = sorted(running)
+        actions = policy.act_batch([running[slot][0] for slot in slots])
+        for slot, action in zip(slots, actions, strict=True):
+            tally = running[slot][1]
+            obs, reward, terminated, truncated, info = envs[slot].step(action)
+            if tally.step(reward, terminated, truncated, info):
+                outcomes[tally.index] = tally.outcome()
+                del running[slot]
+                if queue:
+                    running[slot] = _start(policy, envs[slot], queue.popleft())
+            else:
+                running[slot] = (obs, tally)
+    return [outcomes[int(i)] for i, _, _ in tasks]
 
 
 def one_torch_thread() -> int | None:

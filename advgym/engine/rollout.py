@@ -32,7 +32,7 @@ import sys
 import time
 import warnings
 from collections import deque
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from types import FrameType
@@ -44,7 +44,15 @@ from tqdm.auto import tqdm
 
 from advgym.common.parent_death import exit_with_parent
 from advgym.engine.envs import EnvLike, EnvSpec, env_name, env_spec, get_initial_condition_wrapper, make_env
-from advgym.engine.episode import EpisodeOutcome, Task, WorkerError, episode_seeds, one_torch_thread, run_episode
+from advgym.engine.episode import (
+    EpisodeOutcome,
+    Task,
+    WorkerError,
+    episode_seeds,
+    one_torch_thread,
+    run_episode,
+    run_tasks,
+)
 from advgym.engine.policies import Policy, load_policy
 from advgym.engine.ray_backend import RayBackend
 
@@ -60,6 +68,21 @@ __all__ = [
     "run_episode",
     "run_episodes",
 ]
+
+
+DEFAULT_BATCH_SIZE = 16
+"""Episodes a worker runs side by side, with one batched forward pass per step, where the policy batches."""
+
+
+def _envs_for(
+    envs: list[gym.Env], make: Callable[[], gym.Env] | None, policy: Policy, tasks: int, batch: int
+) -> list[gym.Env]:
+    """The envs to run ``tasks`` episodes in: up to ``batch`` where the policy batches (made as needed), else one."""
+    want = min(tasks, batch) if make is not None and policy.batched else 1
+    while len(envs) < want:
+        assert make is not None
+        envs.append(make())
+    return envs[: max(want, 1)]
 
 
 # -- backends --------------------------------------------------------------------------------------
@@ -85,16 +108,18 @@ class InProcessBackend:
 
     max_in_flight = 1
 
-    def __init__(self, policy: Policy, env: gym.Env) -> None:
+    def __init__(self, policy: Policy, env: gym.Env, make: Callable[[], gym.Env] | None = None, batch: int = 1) -> None:
         self.workers = 1
         self._policy = policy
-        self._env = env
+        self._envs = [env]
+        self._make, self._batch = make, batch
 
     def submit(self, tasks: list[Task]) -> Future[list[EpisodeOutcome]]:
         future: Future[list[EpisodeOutcome]] = Future()
         previous = one_torch_thread()  # as in the workers, so results do not depend on the worker count
         try:
-            future.set_result([run_episode(self._policy, self._env, x, s, i) for i, x, s in tasks])
+            envs = _envs_for(self._envs, self._make, self._policy, len(tasks), self._batch)
+            future.set_result(run_tasks(self._policy, envs, tasks))
         except BaseException as e:
             future.set_exception(e)
         finally:
@@ -108,10 +133,10 @@ class InProcessBackend:
         pass
 
 
-_worker_state: tuple[Policy, gym.Env] | None = None
+_worker_state: tuple[Policy, list[gym.Env], EnvSpec, int] | None = None
 
 
-def _init_worker(policy: Policy, spec: EnvSpec, owner_pid: int) -> None:
+def _init_worker(policy: Policy, spec: EnvSpec, batch: int, owner_pid: int) -> None:
     global _worker_state
     exit_with_parent(owner_pid)  # a SIGKILLed evaluation leaves no worker behind
     import advgym  # noqa: F401  (registers the advgym/* ids in this process)
@@ -121,19 +146,19 @@ def _init_worker(policy: Policy, spec: EnvSpec, owner_pid: int) -> None:
 
     _ = policy.model  # load the model once per worker (None for a plain callable)
     one_torch_thread()
-    _worker_state = (policy, spec.make())
+    _worker_state = (policy, [spec.make()], spec, batch)
 
 
 def _run_chunk(tasks: list[Task]) -> list[EpisodeOutcome]:
     assert _worker_state is not None, "worker not initialised"
-    policy, env = _worker_state
-    return [run_episode(policy, env, x, s, i) for i, x, s in tasks]
+    policy, envs, spec, batch = _worker_state
+    return run_tasks(policy, _envs_for(envs, spec.make, policy, len(tasks), batch), tasks)
 
 
 class ProcessBackend:
     """A pool of ``workers`` processes (forkserver on Linux, spawn elsewhere), started on first use."""
 
-    def __init__(self, policy: Policy, spec: EnvSpec, workers: int) -> None:
+    def __init__(self, policy: Policy, spec: EnvSpec, workers: int, batch: int = 1) -> None:
         self.workers = workers
         self.max_in_flight = 2 * workers
         try:
@@ -143,7 +168,7 @@ class ProcessBackend:
                 f"policy {policy!r} cannot be sent to worker processes (not picklable: {e}); "
                 "pass a module-level function or an SB3 model/zip, or use workers=1"
             ) from e
-        self._initargs = (policy, spec)
+        self._initargs = (policy, spec, batch)
         self._executor: ProcessPoolExecutor | None = None
 
     def _pool(self) -> ProcessPoolExecutor:
@@ -206,15 +231,29 @@ class ProcessBackend:
         self._executor = None
 
 
-def _make_backend(name: str, policy: Policy, env: gym.Env, spec: EnvSpec | None, workers: int) -> Backend:
+def _copies(env_like: EnvLike, env: gym.Env) -> Callable[[], gym.Env] | None:
+    """How to build more copies of ``env`` in this process (None if it can be neither rebuilt nor remade)."""
+    if isinstance(env_like, str):
+        return EnvSpec(env_id=env_like).make
+    if callable(env_like) and not isinstance(env_like, gym.Env):
+        return lambda: make_env(env_like)
+    spec = env.spec
+    if spec is not None and all(w.kwargs is not None for w in spec.additional_wrappers):
+        return EnvSpec(env_id=spec).make
+    return None
+
+
+def _make_backend(
+    name: str, policy: Policy, env: gym.Env, spec: EnvSpec | None, workers: int, env_like: EnvLike, batch: int
+) -> Backend:
     if name == "local":
         if workers > 1:
             assert spec is not None
             problem = _main_module_problem(policy, spec)
             if problem is None:
-                return ProcessBackend(policy, spec, workers)
+                return ProcessBackend(policy, spec, workers, batch)
             _warn_in_process(workers, problem)
-        return InProcessBackend(policy, env)
+        return InProcessBackend(policy, env, _copies(env_like, env) if batch > 1 else None, batch)
     if name == "ray":
         assert spec is not None
         return RayBackend(policy, spec, workers)
@@ -328,6 +367,11 @@ class RolloutEngine:
         backend: ``"local"`` (processes on this machine) or ``"ray"`` (``advgym.engine.ray_backend``).
         chunk_size: Episodes per task sent to a worker; default chosen from the request size (small,
             so stopping early wastes little).
+        batch_size: Episodes a worker runs side by side, with one batched forward pass per step
+            (default :data:`DEFAULT_BATCH_SIZE`; 1: one episode at a time). Only a policy whose batched
+            actions are exactly its one-by-one actions batches (:attr:`Policy.batched`: a deterministic
+            MLP with ``Discrete`` actions, see :mod:`advgym.engine.forward`), so the outcomes do not depend
+            on it. The extra envs are copies rebuilt from the env's id, factory or Gymnasium spec.
 
     Use it as a context manager (the worker pool is started on the first :meth:`run` and kept
     until :meth:`close`)::
@@ -353,6 +397,7 @@ class RolloutEngine:
         backend: str = "local",
         *,
         chunk_size: int | None = None,
+        batch_size: int | None = None,
     ) -> None:
         if backend not in ("local", "ray"):
             raise ValueError(f"unknown backend {backend!r}; use 'local' (processes on this machine) or 'ray'")
@@ -366,10 +411,13 @@ class RolloutEngine:
         self._wrapper = get_initial_condition_wrapper(self.env)
         self.progress = progress
         self.chunk_size = chunk_size
+        self.batch_size = DEFAULT_BATCH_SIZE if batch_size is None else max(int(batch_size), 1)
         spec = None
         if self.workers > 1 or backend != "local":  # other backends always run episodes elsewhere
             spec = EnvSpec(env_id=env) if isinstance(env, str) else env_spec(env)
-        self._backend = _make_backend(backend, self.policy, self.env, spec, 0 if cluster_wide else self.workers)
+        self._backend = _make_backend(
+            backend, self.policy, self.env, spec, 0 if cluster_wide else self.workers, env, self.batch_size
+        )
         self.workers = self._backend.workers
 
     @property
@@ -390,8 +438,11 @@ class RolloutEngine:
     def _chunk_size(self, n: int) -> int:
         if self.chunk_size is not None:
             return max(int(self.chunk_size), 1)
+        batch = self.batch_size if self.policy.batched else 1
         if self._backend.workers <= 1:
-            return 1
+            return 2 * batch if batch > 1 else 1  # two envs' worth of episodes per slot keeps the batch full
+        if batch > 1:  # ~4 chunks per worker at least, at most two batches' worth each
+            return int(min(2 * batch, max(1, n // (4 * self._backend.workers))))
         # ~16 chunks per worker at least, at most 8 episodes per chunk.
         return int(min(8, max(1, n // (16 * self._backend.workers))))
 
