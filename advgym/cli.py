@@ -38,6 +38,7 @@ from advgym.common.defaults import (
     MODES,
     NOISE_LEVELS,
 )
+from advgym.common.text import escape_control
 from advgym.wrappers.registry import USER, EnvSource, UntrustedCodeError
 
 EVALUATE = "advgym-evaluate"
@@ -285,13 +286,18 @@ def replay_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _print(text: str = "", file: Any = None) -> None:
+    """Print ``text`` with its control characters escaped: a path or a name from the input never drives the terminal."""
+    print(escape_control(text), file=sys.stdout if file is None else file)
+
+
 def _one_line(e: BaseException) -> str:
     return " ".join((str(e) or type(e).__name__).split())
 
 
 def _warning_printer(prog: str) -> Any:
     def show(message: Warning | str, *_: Any, **__: Any) -> None:  # as warnings.showwarning is called
-        print(f"{prog}: warning: {' '.join(str(message).split())}", file=sys.stderr)
+        _print(f"{prog}: warning: {' '.join(str(message).split())}", file=sys.stderr)
 
     return show
 
@@ -306,15 +312,15 @@ def _run_body(prog: str, body: Any, argv: list[str]) -> int:
     try:
         return int(body(argv))
     except UsageError as e:
-        print(f"{prog}: error: {_one_line(e)} (see {prog} --help)", file=sys.stderr)
+        _print(f"{prog}: error: {_one_line(e)} (see {prog} --help)", file=sys.stderr)
         return 2
     except SystemExit as e:  # --help
         return int(e.code or 0) if isinstance(e.code, int) or e.code is None else 2
     except UntrustedCodeError as e:
-        print(f"{prog}: error: {_one_line(e)} (if you trust the file, --trust-env-code runs it)", file=sys.stderr)
+        _print(f"{prog}: error: {_one_line(e)} (if you trust the file, --trust-env-code runs it)", file=sys.stderr)
         return 2
     except (ValueError, OSError, ImportError, gym.error.Error) as e:
-        print(f"{prog}: error: {_one_line(e)}", file=sys.stderr)
+        _print(f"{prog}: error: {_one_line(e)}", file=sys.stderr)
         return 2
 
 
@@ -336,15 +342,22 @@ def _logged_episodes(out: Path) -> int:
         return 0
 
 
+def _policy_pickles(policy: str | Path, zoo: Any) -> list[Path]:
+    """The pickles loading ``policy`` loads: the zip, and the rl-zoo3 run's ``vecnormalize.pkl`` if it has one."""
+    return [Path(policy), *([Path(zoo.vecnormalize)] if zoo is not None and zoo.vecnormalize is not None else [])]
+
+
 def _pickles(inputs: Any, mode: str) -> list[Path]:
     """The pickles an evaluation loads: the policy's zip, the run's checkpoints (mode select), ``vecnormalize.pkl``."""
-    zoo = getattr(inputs, "zoo", None)
-    found = [Path(inputs.policy)]
+    found = _policy_pickles(inputs.policy, getattr(inputs, "zoo", None))
     if mode == "select" and inputs.run_dir is not None:
-        found.append(Path(inputs.run_dir) / "checkpoints" / "*.zip")
-    if zoo is not None and zoo.vecnormalize is not None:
-        found.append(Path(zoo.vecnormalize))
+        found.insert(1, Path(inputs.run_dir) / "checkpoints" / "*.zip")
     return found
+
+
+def _pickles_notice(prog: str, pickles: list[Path]) -> str:
+    """The line both commands print before they load a pickle: which ones, and that they must be trusted."""
+    return f"{prog}: loads the pickles {', '.join(map(str, pickles))} (they must be files you trust)"
 
 
 _FLAG_NAMES = re.compile(
@@ -416,10 +429,9 @@ def _evaluate(argv: list[str]) -> int:
     out = Path(args.out) if args.out else default_out_dir(inputs, args.mode, args.seed, args.estimator)
     command = command_line(EVALUATE, argv)
     estimator = "" if args.estimator == "avf" else f", estimator {args.estimator}"
-    print(f"{EVALUATE}: {inputs.policy} on {inputs.env_id}, mode {args.mode}{estimator}, seed {args.seed}; "
+    _print(f"{EVALUATE}: {inputs.policy} on {inputs.env_id}, mode {args.mode}{estimator}, seed {args.seed}; "
           f"output in {out}")  # fmt: skip
-    pickles = ", ".join(map(str, _pickles(inputs, args.mode)))
-    print(f"{EVALUATE}: loads the pickles {pickles} (they must be files you trust)")
+    _print(_pickles_notice(EVALUATE, _pickles(inputs, args.mode)))
     try:
         with output_lock(out):  # one writer per output directory, from the first episode to the report
             with warnings.catch_warnings():
@@ -437,7 +449,7 @@ def _evaluate(argv: list[str]) -> int:
     except KeyboardInterrupt:
         done = _logged_episodes(out)
         saved = f"{done} finished episodes are saved in {out / EPISODE_LOG}" if done else "no episode had finished yet"
-        print(
+        _print(
             f"\n{EVALUATE}: interrupted; {saved}.\nRun the same command again to resume where it stopped:\n  {command}",
             file=sys.stderr,
         )
@@ -456,26 +468,26 @@ def _evaluate(argv: list[str]) -> int:
     except WorkerError as e:  # not the input's fault, and nothing finished is lost: one line and how to go on
         done = _logged_episodes(out)
         saved = f"the {done} finished episodes are saved in {out / EPISODE_LOG}" if done else "no episode had finished"
-        print(f"{EVALUATE}: error: {_one_line(e)}; {saved}; to resume, run the same command again: {command}",
+        _print(f"{EVALUATE}: error: {_one_line(e)}; {saved}; to resume, run the same command again: {command}",
               file=sys.stderr)  # fmt: skip
         return WORKERS_LOST
-    print()
-    print(summary(result))
+    _print()
+    _print(summary(result))
     cost = result.cost
     if cost.get("continuation_episodes"):
-        print(
+        _print(
             f"\ncost: {cost['continuation_episodes']} continuation episodes (the AVF's data: the policy under "
             f"exploration noise) + {cost['evaluation_episodes']} evaluation episodes = {cost['total_episodes']}"
         )
     if result.avf_quality.get("decision") != "ok":
-        print(f"\n{result.avf_quality.get('message', '')}")
-    print(
+        _print(f"\n{result.avf_quality.get('message', '')}")
+    _print(
         f"\nwrote {out}/report.json, report.md, report.html, failures.csv "
         f"({plural(report['failures']['count'], 'failure')}), " + ", ".join(report["files"]["plots"])
     )
     if "videos" in report:
         rendered = [v for v in report["videos"]["videos"] if v["file"]]
-        print(f"rendered {len(rendered)} of {len(report['videos']['videos'])} failure videos in "
+        _print(f"rendered {len(rendered)} of {len(report['videos']['videos'])} failure videos in "
               f"{report['videos']['render_s']:.1f} s into {out}/videos (--no-video skips them)")  # fmt: skip
     return _anytime_exit(result)
 
@@ -494,7 +506,7 @@ def _anytime_exit(result: Any) -> int:
         return 0
     for name, est in result.estimates.items():
         if est.anytime is not None:
-            print(f"\n{name}: {est.anytime.message}")
+            _print(f"\n{name}: {est.anytime.message}")
     stopped = reported.anytime.stopped
     return CERTIFIED_ABOVE if stopped == "above" else UNDECIDED if stopped == "cap" else 0
 
@@ -579,9 +591,11 @@ def _replay(argv: list[str]) -> int:
 
         inputs = resolve_inputs(policy, env_config=env_config, trust_code=args.trust_env_code)
         env_id, env_config, source = inputs.env_id, inputs.env_config, inputs.env_source
-    from advgym.data.zoo import build_policy_for
+    from advgym.data.zoo import build_policy_for, find_zoo_run
     from advgym.engine.replay import replay_episode
 
+    if Path(policy).is_file():
+        _print(_pickles_notice(REPLAY, _policy_pickles(policy, find_zoo_run(policy))))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         # Built as the evaluation built it: the policy's folder (rl-zoo3's vecnormalize.pkl, ...) applied.
@@ -596,11 +610,11 @@ def _replay(argv: list[str]) -> int:
 
     differences = [] if args.failures is None else build_differences(recorded_build, build())
     if outcome.failure:
-        print(f"{REPLAY}: failed again, as recorded: {what}")
+        _print(f"{REPLAY}: failed again, as recorded: {what}")
         return 0
-    print(f"{REPLAY}: did NOT fail: {what}")
+    _print(f"{REPLAY}: did NOT fail: {what}")
     if differences:
-        print(
+        _print(
             f"{REPLAY}: the failure was recorded on another build ({'; '.join(differences)}). One episode of a "
             "chaotic simulator can diverge from the last bit of a floating-point difference, so it need not "
             "replay across builds; the failure rate does. Exact replay holds on the build that recorded it."

@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import json
 import shutil
+import subprocess
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -198,3 +199,51 @@ def test_a_failures_row_of_your_own_domain_replays_when_you_name_its_id(
         assert replay_main(["--failures", str(rows), "--row", "1", "--env", "advgym-test/Mine-v0"]) in (0, 1)
     finally:
         WRAPPED_ENVS.pop("advgym-test/Mine-v0")
+
+
+# -- 10, 11: what reaches the terminal --------------------------------------------------------------
+HOSTILE = "run\x1b]0;owned\x07\x1b[2J\x9b31m"
+"""A folder name holding an OSC sequence (retitle the window), a CSI one (clear the screen) and a C1 CSI."""
+
+
+def shell_words(command: str) -> list[str]:
+    """What bash makes of ``command``'s words (it reads the ``$'\\x1b'`` quoting the commands use)."""
+    done = subprocess.run(["bash", "-c", f"printf '%s\\0' {command}"], capture_output=True, check=True)
+    return done.stdout.decode().split("\0")[:-1]
+
+
+def test_control_characters_in_a_path_are_escaped_on_stdout_stderr_and_in_failures_csv(
+    run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """advgym-evaluate --policy '<ESC ] 0;owned BEL ...>/model.zip': nothing raw reaches the terminal or the CSV."""
+    policy = tmp_path / HOSTILE / "model.zip"
+    policy.parent.mkdir()
+    shutil.copy(run / "model.zip", policy)
+    out = tmp_path / "out"
+    args = evaluate_args(policy, out, "--env", "advgym/Synthetic-v0", "--env-config", json.dumps(SYNTHETIC),
+                         "--avf", str(run / "avf"), "--mode", "search")  # fmt: skip
+    assert main(args) == 0
+    captured = capsys.readouterr()
+    raw = ("\x1b", "\x07", "\x9b")
+    assert not any(c in captured.out + captured.err for c in raw)
+    shown = str(policy).replace("\x1b", "\\x1b").replace("\x07", "\\x07").replace("\x9b", "\\x9b")
+    assert f"advgym-evaluate: {shown} on advgym/Synthetic-v0" in captured.out
+    assert f"advgym-evaluate: loads the pickles {shown} (they must be files you trust)" in captured.out
+    text = (out / "failures.csv").read_text(encoding="utf-8")
+    assert not any(c in text for c in raw)
+    rows = list(csv.DictReader(text.splitlines()))
+    assert rows and rows[0]["policy"] == shown
+    words = shell_words(rows[0]["command"])  # the command is printable and still names the real file
+    assert words[:3] == ["advgym-replay", "--policy", str(policy)]
+    assert one_error_line(capsys, main(evaluate_args(policy.with_name("missing.zip"), out)))
+    assert all(c not in capsys.readouterr().err for c in raw)
+
+
+def test_replay_names_the_pickles_it_loads_as_evaluate_does(
+    run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """advgym-replay --failures failures.csv --row 1 loads the row's zip: it says so first, in evaluate's words."""
+    rows = failures_csv(tmp_path / "failures.csv", run / "model.zip", "advgym/Synthetic-v0", SYNTHETIC)
+    assert replay_main(["--failures", str(rows), "--row", "1"]) in (0, 1)
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first == f"advgym-replay: loads the pickles {run / 'model.zip'} (they must be files you trust)"

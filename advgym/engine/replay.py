@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import os
-import shlex
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +26,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from advgym.common.text import shell_join
 from advgym.engine.envs import EnvSpec, get_initial_condition_wrapper
 from advgym.engine.policies import load_policy
 from advgym.engine.rendering import check_mujoco_rendering
@@ -398,11 +398,12 @@ def replay_command(
     initial_condition: Any,
     deterministic: bool = True,
 ) -> str:
-    """Return the ``advgym-replay`` command line that re-runs episode (x, seed), quoted for a POSIX shell.
+    r"""Return the ``advgym-replay`` command line that re-runs episode (x, seed), quoted for a shell.
 
     Each component of x is written as the shortest string that reads back as the same float. The
     policy path is relative to the working directory when the policy lies under it (so the commands
-    of a report committed with a repository work in any clone of it, run from its root), else absolute.
+    of a report committed with a repository work in any clone of it, run from its root), else absolute. Control
+    characters are quoted as ``$'\x1b'`` (:func:`~advgym.common.text.shell_join`): safe to print, and it runs.
     """
     x = ",".join(repr(float(v)) for v in initial_condition)
     path = Path(policy).resolve()
@@ -416,4 +417,4 @@ def replay_command(
     parts += ["--seed", str(int(seed)), f"--initial-condition={x}"]
     if not deterministic:
         parts.append("--stochastic")
-    return " ".join(shlex.quote(p) for p in parts)
+    return shell_join(parts)

@@ -34,6 +34,8 @@ from collections.abc import Collection
 from pathlib import Path
 from typing import Any
 
+from advgym.common.text import escape_control
+
 MEDIA_TYPES = {".png": "image/png", ".gif": "image/gif", ".jpg": "image/jpeg", ".jpeg": "image/jpeg",
                ".webp": "image/webp"}  # fmt: skip
 
@@ -61,7 +63,6 @@ img { max-width: 100%; height: auto; border: 1px solid #eee; }
 _IMG = re.compile(r'<img\b([^>]*?)\bsrc="([^"]*)"([^>]*)>')
 _ALT = re.compile(r'\balt="([^"]*)"')
 _SUMMARY = re.compile(r"<summary>(.*)</summary>")
-_CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f]")
 
 
 def code_span(text: Any) -> str:
@@ -72,7 +73,7 @@ def code_span(text: Any) -> str:
         '`` a`b ``'
 
     """
-    value = _CONTROL.sub(lambda m: repr(m.group(0))[1:-1], str(text)).replace("\n", " ")
+    value = escape_control(text).replace("\n", " ")
     fence = "`" * (1 + max((len(run) for run in re.findall(r"`+", value)), default=0))
     pad = " " if value.startswith("`") or value.endswith("`") or fence != "`" else ""
     return f"{fence}{pad}{value}{pad}{fence}"
@@ -91,7 +92,7 @@ def plural(n: int, word: str, many: str | None = None) -> str:
 
 def code_block(text: Any) -> list[str]:
     """Return ``text`` as the lines of a fenced Markdown code block, shown verbatim whatever it holds."""
-    value = _CONTROL.sub(lambda m: repr(m.group(0))[1:-1], str(text))
+    value = escape_control(text)
     fence = "`" * max(3, 1 + max((len(run) for run in re.findall(r"`+", value)), default=0))
     return [fence, *value.split("\n"), fence]
 

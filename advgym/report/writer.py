@@ -13,13 +13,13 @@ import csv
 import datetime
 import io
 import json
-import shlex
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from advgym.common.text import escape_control, shell_join
 from advgym.common.versions import build, versions
 from advgym.data.theta import THETA_NAMES, theta_column
 from advgym.engine.replay import replay_command
@@ -93,7 +93,11 @@ def _phase_policy(result: Evaluation, phase: str) -> Path:
 
 
 def failures_csv(result: Evaluation) -> tuple[str, int]:
-    """The text of ``failures.csv``, and its number of rows."""
+    r"""The text of ``failures.csv``, and its number of rows.
+
+    Control characters in its values (a policy path holding ESC) are written escaped (``\x1b``), so that the file
+    is safe to ``cat``; the ``command`` column quotes them as ``$'\x1b'`` and still runs.
+    """
     rows = failure_rows(result)
     columns = ["row", "phase", "episode", "seed", "initial_condition", *result.initial_condition_names,
                "episode_return", "length", "policy", "env", "env_config", "deterministic", "command",
@@ -101,7 +105,7 @@ def failures_csv(result: Evaluation) -> tuple[str, int]:
     text = io.StringIO(newline="")
     writer = csv.DictWriter(text, fieldnames=columns)
     writer.writeheader()
-    writer.writerows(rows)
+    writer.writerows({k: escape_control(v) if isinstance(v, str) else v for k, v in row.items()} for row in rows)
     return text.getvalue(), len(rows)
 
 
@@ -325,7 +329,7 @@ def _cost_and_quality(result: Evaluation) -> list[str]:
 
 def summary(result: Evaluation) -> str:
     """Return the plain-text summary printed at the end of ``advgym-evaluate``."""
-    return "\n".join(_header(result) + tables(result, markdown=False))
+    return escape_control("\n".join(_header(result) + tables(result, markdown=False)))  # for a terminal
 
 
 def markdown(result: Evaluation, command: str, n_failures: int, plots: list[str]) -> str:
@@ -425,5 +429,8 @@ def _json_default(obj: Any) -> Any:
 
 
 def command_line(prog: str, argv: list[str]) -> str:
-    """``prog argv...`` quoted for a POSIX shell."""
-    return " ".join(shlex.quote(a) for a in [prog, *argv])
+    r"""``prog argv...`` quoted for a shell (:func:`~advgym.common.text.shell_join`), control characters as ``$'\x1b'``.
+
+    Safe to print, and it runs.
+    """
+    return shell_join([prog, *argv])
