@@ -144,6 +144,20 @@ def test_committed_pool_episodes_replay_exactly_on_a_verified_build(domain: str,
     assert np.array_equal(returns, pool.episode_return[rows])
 
 
+def test_every_committed_pool_names_the_build_it_was_recorded_or_verified_on() -> None:
+    # A pool's episodes replay exactly only on a build it names; one that names none cannot say where they do.
+    unnamed = []
+    for meta_file in sorted(POOLS.glob("*/*/meta.json")):
+        meta = json.loads(meta_file.read_text())
+        builds = [meta.get("build"), *(check.get("build") for check in meta.get("verifications", []))]
+        named = [b for b in builds if isinstance(b, dict) and {"model", "torch_capability"} <= set(b.get("cpu", {}))]
+        if not named or not all({"mujoco", "highway_env"} <= set(b.get("versions", {})) for b in named):
+            unnamed.append(str(meta_file.parent.relative_to(POOLS)))
+        for check in meta.get("verifications", []):  # each check says what it found, or why it could not run
+            assert "unverifiable" in check or {"replayed", "mismatches"} <= set(check), meta_file
+    assert len(list(POOLS.glob("*/*/meta.json"))) >= 26 and unnamed == []
+
+
 def _failure_row(tmp_path: Path, recorded_build: dict | None) -> Path:
     # One failures.csv row, as advgym-evaluate writes it, for an episode that does not fail here (the
     # committed CartPole agent from the upright start: p ≈ 1.6e-4 under P_X, and this x is the easiest).

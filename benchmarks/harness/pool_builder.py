@@ -13,7 +13,8 @@ the pool seed (:mod:`harness.outcome_pool`). A pool is complete when its contigu
 ``min_episodes`` episodes and ``min_failures`` failures (or ``max_episodes``; see :mod:`harness.agents`).
 When it is, the builder replays every failure and a sample of successes through ``model.predict``
 itself (``load_policy(..., direct=False)``, ``--verify``), checks they repeat exactly, and records the
-seconds per episode of that path in ``meta.json``.
+seconds per episode of that path in ``meta.json``. A finished pool made on another machine is
+checked on this one, building nothing, with ``--reverify POOL ...`` (see :func:`reverify`).
 
 A single agent outside the domain table: ``--policy ZIP --env ID --out DIR --episodes N``. The
 rare-regime benchmark's pools, one per P_X component of each final agent (``agents.RARE``)::
@@ -34,7 +35,7 @@ import numpy as np
 
 from advgym.common.hashing import file_sha256
 from advgym.common.versions import build as build_info
-from advgym.common.versions import versions
+from advgym.common.versions import build_differences, versions
 from advgym.engine.envs import EnvSpec, get_initial_condition_wrapper
 from advgym.engine.policies import load_policy
 from advgym.engine.rollout import RolloutEngine
@@ -116,7 +117,7 @@ def next_block(directory: Path, part: int, parts: int, running: set[int]) -> int
 
 def build(
     directory: Path, env_id: str, agent: Agent, seed: int = 0, block_size: int = 1000, part: int = 0, parts: int = 1,
-    workers: int = 1, fast: bool = True, verify: int = 50, fixed_blocks: int | None = None, reverify: bool = False,
+    workers: int = 1, fast: bool = True, verify: int = 50, fixed_blocks: int | None = None,
 ) -> OutcomePool:  # fmt: skip
     """Build (or continue) one pool; return it (its contiguous prefix) when complete."""
     meta = prepare(directory, env_id, agent, seed, block_size)
@@ -155,16 +156,25 @@ def build(
     pool = OutcomePool.load(directory)
     print(f"[{agent.name}] {pool.summary()}", flush=True)
     verified = read_meta(directory).get("verification", {}).get("pool_episodes", 0)
-    if verify and part == 0 and (verified < len(pool) or reverify):
+    if verify and part == 0 and verified < len(pool):
         record_verification(directory, pool, env_id, verify, seed)
     return pool
 
 
-def record_verification(directory: Path, pool: OutcomePool, env_id: str, successes: int, seed: int) -> None:
-    """Replay up to 100 failures and ``successes`` random successes with ``model.predict``; store the check in meta."""
+def record_verification(
+    directory: Path, pool: OutcomePool, env_id: str, successes: int, seed: int, failures: int = 100,
+    after_build: bool = True,
+) -> dict[str, Any]:  # fmt: skip
+    """Replay up to ``failures`` failures and ``successes`` random successes with ``model.predict``; store the check.
+
+    The check joins ``meta["verifications"]`` (one entry per build, replacing this build's). With
+    ``after_build`` (the check of a pool just built or grown) it also becomes ``meta["verification"]`` and
+    sets the library path's ``seconds_per_episode``, which the benchmark tables use; a re-verification
+    leaves both as they were.
+    """
     rng = np.random.default_rng([seed, 99])
     fails = np.flatnonzero(pool.failure)
-    fails = rng.choice(fails, size=min(100, len(fails)), replace=False) if len(fails) else fails
+    fails = rng.choice(fails, size=min(failures, len(fails)), replace=False) if len(fails) else fails
     oks = np.flatnonzero(~pool.failure)
     oks = rng.choice(oks, size=min(successes, len(oks)), replace=False)
     rows = np.sort(np.concatenate([fails, oks]))
@@ -191,15 +201,49 @@ def record_verification(directory: Path, pool: OutcomePool, env_id: str, success
     }
     # The first check stays as "verification"; "verifications" holds one entry per build the pool was replayed
     # on, and exact replay is promised on a build whose entry has no mismatch.
-    if "verification" not in meta or meta["verification"].get("pool_episodes", 0) < len(pool):
+    if after_build and ("verification" not in meta or meta["verification"].get("pool_episodes", 0) < len(pool)):
         meta["verification"] = check
-    others = [v for v in meta.get("verifications", []) if v.get("build") != check["build"]]
-    meta["verifications"] = [*others, {k: check[k] for k in ("build", "replayed", "mismatches")}]
-    meta["seconds_per_episode"] = float(wall / max(steps, 1) * pool.length.mean())
-    meta["builder_seconds_per_episode"] = pool.wall_time_s / len(pool)
+    others = [v for v in meta.get("verifications", []) if build_differences(v.get("build"), check["build"])]
+    entry = {k: check[k] for k in ("build", "replayed", "failures_replayed", "mismatches")}
+    meta["verifications"] = [*others, {**entry, "date": time.strftime("%Y-%m-%d", time.gmtime())}]
+    if after_build:
+        meta["seconds_per_episode"] = float(wall / max(steps, 1) * pool.length.mean())
+        meta["builder_seconds_per_episode"] = pool.wall_time_s / len(pool)
     write_meta(directory, meta)
-    print(f"verification on this build: {len(rows)} replayed, {len(mismatch)} mismatches; "
-          f"{meta['seconds_per_episode']:.3f} s/episode with load_policy", flush=True)  # fmt: skip
+    print(f"[{directory.name}] verification on this build: {len(rows)} replayed ({len(fails)} failures), "
+          f"{len(mismatch)} mismatches, {wall:.1f} s", flush=True)  # fmt: skip
+    return check
+
+
+def reverify(directory: Path, successes: int, failures: int) -> None:
+    """Replay a sample of a committed pool on this build and record it in its ``meta.json`` (nothing else changes).
+
+    A pool already checked on this very build keeps its check. One that cannot be replayed here (its
+    policy file is gone or is not the file the pool was built with) records why instead, under
+    ``verifications`` with this build, so its meta still names the build that looked at it.
+    """
+    meta = read_meta(directory)
+    here = build_info()
+    if any(
+        not build_differences(v.get("build"), here) and "unverifiable" not in v for v in meta.get("verifications", [])
+    ):
+        print(f"[{directory.name}] already verified on this build", flush=True)
+        return
+    policy = REPO / meta["policy"]
+    reason = None
+    if not policy.is_file():
+        reason = f"its policy {meta['policy']} is not in the repository"
+    elif file_sha256(policy) != meta.get("policy_sha256"):
+        reason = f"{meta['policy']} is no longer the policy file the pool was built with (sha256 differs)"
+    if reason is None:
+        record_verification(directory, OutcomePool.load(directory), meta["env_id"], successes, meta.get("seed", 0),
+                            failures=failures, after_build=False)  # fmt: skip
+        return
+    others = [v for v in meta.get("verifications", []) if build_differences(v.get("build"), here)]
+    meta["verifications"] = [*others, {"build": here, "unverifiable": reason,
+                                       "date": time.strftime("%Y-%m-%d", time.gmtime())}]  # fmt: skip
+    write_meta(directory, meta)
+    print(f"[{directory.name}] cannot be re-verified: {reason}", flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -218,12 +262,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=1, help="rollout worker processes per builder")
     parser.add_argument("--no-fast", action="store_true", help="act through model.predict, not the direct forward pass")
     parser.add_argument("--verify", type=int, default=50, help="successes replayed to check the pool (0: skip)")
+    parser.add_argument("--verify-failures", type=int, default=100, help="failures replayed to check the pool")
     parser.add_argument(
         "--reverify",
-        action="store_true",
-        help="replay the check on this build again and record it (a pool of another machine)",
+        nargs="+",
+        type=Path,
+        metavar="POOL",
+        help="build nothing: replay a sample of these finished pools on this build (--verify successes, "
+        "--verify-failures failures) and record it in their meta.json (pools of another machine)",
     )
     args = parser.parse_args(argv)
+    if args.reverify:
+        for directory in args.reverify:
+            reverify(directory, args.verify, args.verify_failures)
+        return 0
     try:
         part, parts = (int(v) for v in args.part.split("/"))
         if not 0 <= part < parts:
@@ -255,7 +307,7 @@ def main(argv: list[str] | None = None) -> int:
             agent = replace(agent, min_failures=args.min_failures)
         fixed = None if args.episodes is None else -(-args.episodes // block_size)
         build(directory, env_id, agent, seed, block_size, part, parts, args.workers, not args.no_fast,
-              args.verify, fixed, args.reverify)  # fmt: skip
+              args.verify, fixed)  # fmt: skip
     return 0
 
 
