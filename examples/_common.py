@@ -89,3 +89,18 @@ def load_vec_normalize(vec_normalize: VecNormalize, path: Path) -> None:
     with np.load(path, allow_pickle=False) as data:
         for k, r in {"obs": vec_normalize.obs_rms, "ret": vec_normalize.ret_rms}.items():
             r.mean, r.var, r.count = data[f"{k}_mean"], data[f"{k}_var"], float(data[f"{k}_count"])
+
+
+def drop_shards_after(dataset_dir: Path, num_timesteps: int) -> None:
+    """Drop the episodes recorded after ``num_timesteps`` (a resumed run records them again), shard by shard."""
+    for shard in sorted(dataset_dir.glob("shard-*.npz")):
+        with np.load(shard, allow_pickle=False) as data:
+            keep = data["timestep"] <= num_timesteps
+            if keep.all():
+                continue
+            arrays = {k: data[k][keep] for k in data.files}
+        if keep.any():
+            np.savez(shard.with_suffix(".tmp.npz"), **arrays)
+            shard.with_suffix(".tmp.npz").replace(shard)
+        else:
+            shard.unlink()

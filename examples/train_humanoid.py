@@ -31,7 +31,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _common import json_option, load_vec_normalize, new_run_dir, run, save_config, save_vec_normalize
+from _common import (
+    drop_shards_after,
+    json_option,
+    load_vec_normalize,
+    new_run_dir,
+    run,
+    save_config,
+    save_vec_normalize,
+)
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.vec_env import VecNormalize
@@ -184,7 +192,7 @@ def main(config: Config) -> None:
         remaining = config.total_timesteps - state["num_timesteps"]
         print(f"resuming at {state['num_timesteps']} timesteps, {remaining} to go")
         # Episodes recorded after the last resumable save would be recorded twice: drop them.
-        _drop_shards_after(run_dir / "dataset", state["num_timesteps"])
+        drop_shards_after(run_dir / "dataset", state["num_timesteps"])
         if recorded["total_timesteps"] != config.total_timesteps:  # a longer run
             rescale_progress(run_dir, config.total_timesteps)
     elif config.init_from:
@@ -247,20 +255,6 @@ def load_obs_normalization(vec_normalize: VecNormalize, model_path: str) -> None
     with np.load(f"{stem}.obs_norm.npz", allow_pickle=False) as data:
         vec_normalize.obs_rms.mean, vec_normalize.obs_rms.var = data["mean"].copy(), data["var"].copy()
         vec_normalize.obs_rms.count = 1e6  # a trained agent's statistics: let new data move them slowly
-
-
-def _drop_shards_after(dataset_dir: Path, num_timesteps: int) -> None:
-    for shard in sorted(dataset_dir.glob("shard-*.npz")):
-        with np.load(shard, allow_pickle=False) as data:
-            keep = data["timestep"] <= num_timesteps
-            if keep.all():
-                continue
-            arrays = {k: data[k][keep] for k in data.files}
-        if keep.any():
-            np.savez(shard.with_suffix(".tmp.npz"), **arrays)
-            shard.with_suffix(".tmp.npz").replace(shard)
-        else:
-            shard.unlink()
 
 
 if __name__ == "__main__":

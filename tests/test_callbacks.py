@@ -318,6 +318,34 @@ def test_env_without_initial_condition_wrapper_is_refused(tmp_path: Path) -> Non
         model.learn(16, callback=AVFDataCallback(tmp_path / "run"))
 
 
+def test_a_stock_id_trains_on_its_domain_and_evaluation_takes_the_recorded_data(tmp_path: Path) -> None:
+    """make_training_env("highway-fast-v0") records stock-env episodes: x is the stock scene, C the crash."""
+    from advgym.wrappers import make_domain
+
+    from advgym.data.rundir import resolve_inputs
+    from advgym.engine.envs import get_initial_condition_wrapper
+
+    config = {"config": {"vehicles_count": 4, "duration": 4}}
+    env = make_training_env("highway-fast-v0", n_envs=2, seed=0, env_kwargs=config)
+    model = PPO("MlpPolicy", env, n_steps=16, batch_size=32, n_epochs=1, policy_kwargs=dict(TINY), seed=0)
+    model.learn(32, callback=AVFDataCallback(tmp_path / "run"))
+    model.save(tmp_path / "run" / "model.zip")
+    dataset = FailureDataset.load(tmp_path / "run" / "dataset")
+    domain = get_initial_condition_wrapper(make_domain("highway-fast-v0", **config))
+    assert dataset.meta["env_id"] == "advgym/StockHighway-v0"
+    assert dataset.meta["env_config"] == domain.config() and dataset.meta["env_config"]["env_id"] == "highway-fast-v0"
+    assert dataset.initial_condition_names == domain.initial_condition_names and len(dataset) > 0
+    # Each recorded x is a stock scene: the domain started there shows the ego where x puts it.
+    ego_x = dataset.initial_condition_names.index("ego:x")
+    for x in dataset.x[:3]:
+        domain.reset(seed=0, options={"initial_condition": x})
+        assert domain.unwrapped.vehicle.position[0] == pytest.approx(x[ego_x])
+    inputs = resolve_inputs(tmp_path / "run" / "model.zip", env="highway-fast-v0", env_config=config)
+    assert inputs.data_dir == tmp_path / "run" / "dataset" and inputs.env_id == dataset.meta["env_id"]
+    # CartPole-v1's domain is not CartPole-v1 (its own P_X and horizon): it trains as is.
+    assert make_training_env("CartPole-v1").get_attr("spec")[0].id == "CartPole-v1"
+
+
 def test_bad_arguments_are_refused(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="flush_every must be >= 1, got 0"):
         AVFDataCallback(tmp_path, flush_every=0)

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import importlib
+import json
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from conftest import default_sigint
 
@@ -88,3 +90,26 @@ def test_ctrl_c_keeps_what_was_recorded_in_one_line(tmp_path: Path) -> None:
     assert stderr.strip().splitlines()[-1] == f"interrupted: the episodes recorded so far are kept in {run}"
     assert "Traceback" not in stderr
     assert len(FailureDataset.load(run / "dataset")) > 0  # flushed on the way out
+
+
+def test_train_stock_ppo_records_the_stock_env_and_resumes_without_counting_twice(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:  # fmt: skip
+    run = tmp_path / "run"
+    ppo = '{"n_steps": 128, "batch_size": 64, "n_epochs": 1, "policy_kwargs": {"net_arch": [8]}}'
+    args = ["--env-id", "InvertedDoublePendulum-v5", "--run-dir", str(run), "--checkpoint-freq", "256",
+            "--ppo-kwargs", ppo]  # fmt: skip
+    assert _script("train_stock_ppo.py", *args, "--total-timesteps", "512", capsys=capsys)[0] == 0
+    first = FailureDataset.load(run / "dataset")
+    assert first.meta["env_id"] == "advgym/StockLocomotion-v0"
+    assert first.meta["env_config"]["env_id"] == "InvertedDoublePendulum-v5" and first.failure.any()
+    (run / "model.zip").unlink()  # as if stopped after its last checkpoint, at 512 steps
+    code, stderr = _script("train_stock_ppo.py", *args, "--total-timesteps", "768", capsys=capsys)
+    assert code == 0, stderr
+    resumed = FailureDataset.load(run / "dataset")
+    # The episodes after the checkpoint were dropped and recorded again, once each.
+    arrays = [np.load(shard) for shard in sorted((run / "dataset").glob("shard-*.npz"))]
+    timesteps = np.concatenate([a["timestep"] for a in arrays])
+    assert len(np.unique(timesteps)) == len(timesteps) and timesteps.max() <= 768 + 128
+    assert len(resumed) > len(first) and resumed.meta["total_timesteps"] == 768
+    assert json.loads((run / "train.json").read_text())["steps"] >= 768

@@ -27,7 +27,7 @@ HIGHWAY_CASES = [
     ("roundabout-v0", {}),
     ("intersection-v0", {"spawn_probability": 0.0}),
 ]
-LOCOMOTION = ("Hopper-v5", "Walker2d-v5", "Ant-v5", "Humanoid-v5")
+LOCOMOTION = ("Hopper-v5", "Walker2d-v5", "Ant-v5", "Humanoid-v5", "InvertedPendulum-v5", "InvertedDoublePendulum-v5")
 KS_ALPHA = 1e-3
 """Two-sample KS tests reject at this level: a correct domain fails one such test with probability 1e-3."""
 
@@ -129,7 +129,7 @@ def test_locomotion_domain_is_the_stock_env(env_id: str) -> None:
         assert b[2] == a[2] and b[4]["failure"] == a[2]
 
 
-@pytest.mark.parametrize("env_id", ["Hopper-v5", "Ant-v5"])
+@pytest.mark.parametrize("env_id", ["Hopper-v5", "Ant-v5", "InvertedPendulum-v5", "InvertedDoublePendulum-v5"])
 def test_locomotion_p_x_is_the_stock_reset_noise(env_id: str) -> None:
     """Domain x against the stock env's reset perturbations, component by component (KS, level 1e-3)."""
     n = 300
@@ -163,6 +163,44 @@ def test_locomotion_failure_is_the_unhealthy_termination_and_push_is_off_by_defa
         make_domain("HalfCheetah-v5")
     with pytest.raises(ValueError, match="terminate_when_unhealthy=False"):
         make_domain("Hopper-v5", terminate_when_unhealthy=False)
+
+
+@pytest.mark.parametrize("env_id", ["InvertedPendulum-v5", "InvertedDoublePendulum-v5"])
+def test_pendulum_failure_is_the_stock_termination_read_off_the_physics(env_id: str) -> None:
+    """The pendulum fails exactly when the stock env's own test says it fell, step by step, until it does.
+
+    Gymnasium's ``step``: InvertedPendulum terminates when the pole's angle qpos[1] leaves ±0.2 rad (or the
+    state is not finite); InvertedDoublePendulum when the tip's height (site_xpos[0], z) falls to 1 or below.
+    """
+    env = make_domain(env_id)
+    inner = env.unwrapped
+    env.reset(seed=0)
+    rng = np.random.default_rng(1)
+    for _ in range(1000):
+        _, _, terminated, truncated, info = env.step(rng.uniform(-1.0, 1.0, size=env.action_space.shape))
+        fell = abs(inner.data.qpos[1]) > 0.2 if env_id == "InvertedPendulum-v5" else inner.data.site_xpos[0][2] <= 1
+        assert info["failure"] == terminated == bool(fell)
+        if terminated or truncated:
+            break
+    assert terminated, "random actions keep a pendulum up for 1,000 steps"
+
+
+def test_an_id_no_domain_wraps_is_refused_before_any_episode_naming_the_guide(
+    tmp_path, capsys: pytest.CaptureFixture[str]
+) -> None:  # fmt: skip
+    from stable_baselines3 import PPO
+
+    from advgym.cli import main
+
+    with pytest.raises(ValueError, match=r"Pendulum-v1 has no InitialConditionWrapper.*docs/guide/your-own-env\.md"):
+        make_env("Pendulum-v1")
+    policy = tmp_path / "model.zip"
+    PPO("MlpPolicy", "Pendulum-v1", n_steps=16, batch_size=16, policy_kwargs={"net_arch": [8]}).save(policy)
+    out = tmp_path / "out"
+    code = main(["--policy", str(policy), "--env", "Pendulum-v1", "--no-progress", "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "docs/guide/your-own-env.md" in err[0], err
+    assert not (out / "episodes.jsonl").exists() and not (out / "continuation").exists()
 
 
 def test_evaluate_resolves_a_stock_id_and_records_its_config(tmp_path) -> None:

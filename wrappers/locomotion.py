@@ -1,9 +1,13 @@
-"""Gymnasium MuJoCo locomotion envs by their own ids (``Hopper-v5``, …) as domains; id ``advgym/StockLocomotion-v0``.
+"""Gymnasium MuJoCo envs with an unhealthy termination, by their own ids, as domains; id ``advgym/StockLocomotion-v0``.
 
 A policy trained on ``gymnasium.make("Hopper-v5", **kwargs)`` is evaluated on exactly that env (the
 same observation, reward, termination and time limit); the domain makes the start explicit. x is the
 perturbation the env's ``reset_model`` adds to its initial pose and velocity, and P_X is the env's
-own ``reset_noise_scale`` distribution.
+own ``reset_noise_scale`` distribution. The ids: the locomotion envs ``Hopper-v5``, ``Walker2d-v5``,
+``Ant-v5`` and ``Humanoid-v5`` (failure: the body falls or leaves its healthy range) and the pendulums
+``InvertedPendulum-v5`` (failure: the pole's angle leaves ±0.2 rad, or the state is not finite) and
+``InvertedDoublePendulum-v5`` (failure: the tip's height falls to 1 or below). Every env of Gymnasium's
+MuJoCo suite that terminates does so only at such a state, so its termination is the failure.
 
 Example:
     >>> import gymnasium as gym, advgym
@@ -21,23 +25,25 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from advgym.wrappers.base import InitialConditionWrapper, check_fraction
-from advgym.wrappers.registry import NO_FAILURE
+from advgym.wrappers.registry import NO_FAILURE, OWN_ENV_GUIDE
 from gymnasium import spaces
 
 LOCOMOTION_QVEL_NOISE = {"Hopper-v5": "uniform", "Walker2d-v5": "uniform", "Ant-v5": "normal",
-                         "Humanoid-v5": "uniform"}  # fmt: skip
+                         "Humanoid-v5": "uniform", "InvertedPendulum-v5": "uniform",
+                         "InvertedDoublePendulum-v5": "normal"}  # fmt: skip
 """The ids this domain takes, and how each env's ``reset_model`` draws the velocity noise (its position
-noise is uniform on ±``reset_noise_scale`` in all four; ``"normal"``: ``reset_noise_scale`` × N(0, 1))."""
+noise is uniform on ±``reset_noise_scale`` in all of them; ``"normal"``: ``reset_noise_scale`` × N(0, 1))."""
 
 NORMAL_TAIL = 8.0
 """Normal velocity noise is cut at ±8 standard deviations (a draw lands beyond with probability 1.2e-15)."""
 
 
 class StockLocomotionScenario(InitialConditionWrapper):
-    """A Gymnasium MuJoCo locomotion env, as ``gym.make(env_id, **kwargs)`` makes it, started from an explicit x.
+    """A Gymnasium MuJoCo env with an unhealthy termination, as ``gym.make(env_id, **kwargs)`` makes it, from an x.
 
     Args:
-        env_id: ``Hopper-v5``, ``Walker2d-v5``, ``Ant-v5`` or ``Humanoid-v5``.
+        env_id: ``Hopper-v5``, ``Walker2d-v5``, ``Ant-v5``, ``Humanoid-v5``, ``InvertedPendulum-v5`` or
+            ``InvertedDoublePendulum-v5``.
         push_fraction: Share of P_X that is a larger push (default 0: P_X is the env's own).
         push_scale: The push's noise scale (default: 10 × the env's ``reset_noise_scale``).
         render_mode: As for ``gym.make``.
@@ -47,7 +53,7 @@ class StockLocomotionScenario(InitialConditionWrapper):
     x = (``qpos:<i>`` for every position coordinate, ``qvel:<i>`` for every velocity coordinate): the
     noise added to the env's ``init_qpos``/``init_qvel``. P_X: with probability ``1 - push_fraction``
     the env's own reset noise (positions uniform on ±``reset_noise_scale``; velocities the same, or
-    ``reset_noise_scale`` × N(0, 1) for Ant), else the same law at ``push_scale``.
+    ``reset_noise_scale`` × N(0, 1) for Ant and InvertedDoublePendulum), else the same law at ``push_scale``.
 
     Failure C: the env's unhealthy termination (the body falls, or leaves its healthy range); its time
     limit is a success. ``terminate_when_unhealthy=False`` leaves no failure and is refused.
@@ -62,10 +68,10 @@ class StockLocomotionScenario(InitialConditionWrapper):
         **kwargs: Any,
     ) -> None:
         if env_id in NO_FAILURE:
-            raise ValueError(f"{NO_FAILURE[env_id]}; to define one, see the guide 'Your own env' (register_domain)")
+            raise ValueError(f"{NO_FAILURE[env_id]}; to define one, see the guide {OWN_ENV_GUIDE} (register_domain)")
         if env_id not in LOCOMOTION_QVEL_NOISE:
             raise ValueError(
-                f"env_id {env_id!r} is not a locomotion id this domain takes; use one of {list(LOCOMOTION_QVEL_NOISE)}"
+                f"env_id {env_id!r} is not a MuJoCo id this domain takes; use one of {list(LOCOMOTION_QVEL_NOISE)}"
             )
         if not kwargs.get("terminate_when_unhealthy", True):
             raise ValueError(f"{env_id} with terminate_when_unhealthy=False has no failure (its unhealthy termination)")

@@ -39,7 +39,14 @@ STOCK_HIGHWAY_IDS = (
 )
 """highway-env ids the ``advgym/StockHighway-v0`` domain takes (single agent, IDM/MOBIL traffic)."""
 
-LOCOMOTION_IDS = ("Hopper-v5", "Walker2d-v5", "Ant-v5", "Humanoid-v5")
+LOCOMOTION_IDS = (
+    "Hopper-v5",
+    "Walker2d-v5",
+    "Ant-v5",
+    "Humanoid-v5",
+    "InvertedPendulum-v5",
+    "InvertedDoublePendulum-v5",
+)
 """Gymnasium MuJoCo ids the ``advgym/StockLocomotion-v0`` domain takes (those with an unhealthy termination)."""
 
 NO_FAILURE = {
@@ -48,6 +55,9 @@ NO_FAILURE = {
 }
 """MuJoCo ids refused, and why. A failure predicate of your own (e.g. a flipped HalfCheetah) makes one a
 domain: subclass :class:`~advgym.wrappers.InitialConditionWrapper` and :func:`register_domain` it."""
+
+OWN_ENV_GUIDE = "docs/guide/your-own-env.md"
+"""The guide that makes an env no domain wraps a domain of its own; every refusal of such an env names it."""
 
 CUSTOM_DOMAIN_ID = "advgym/Custom-v0"
 """The id under which :func:`register_domain`'s domains are made (``entry_point`` among its kwargs)."""
@@ -64,6 +74,12 @@ The keyword arguments the user gave ``gym.make`` for the trained-on id are added
 (:func:`domain_for`). The highway-env and MuJoCo domains are those envs themselves, with their own
 reset distribution as P_X; the CartPole ids map to ``advgym/CartPole-v0`` with its own P_X and horizon.
 """
+
+
+STOCK_ENV_DOMAINS = ("advgym/StockHighway-v0", "advgym/StockLocomotion-v0", CUSTOM_DOMAIN_ID)
+"""Domains that are the trained-on env itself (its observation, reward, termination and reset distribution),
+so an agent can train on them: ``advgym/CartPole-v0`` is not (its own P_X and horizon), so ``CartPole-v1``
+trains on ``CartPole-v1``."""
 
 
 def register_domain(env_id: str, entry_point: str | Callable[..., gym.Env], **kwargs: Any) -> None:
@@ -192,11 +208,24 @@ def domain_for(
     name = import_env_module(env_id)
     _refuse_entry_point_from_file(name, env_config, source)
     if name in NO_FAILURE and name not in WRAPPED_ENVS:
-        raise ValueError(f"{NO_FAILURE[name]}; to define one, see the guide 'Your own env' (register_domain)")
+        raise ValueError(f"{NO_FAILURE[name]}; to define one, see the guide {OWN_ENV_GUIDE} (register_domain)")
     if name not in WRAPPED_ENVS:
         return env_id, env_config  # "module:id" kept: gym.make imports the module in worker processes too
     domain, base = WRAPPED_ENVS[name]
     return domain, {**base, **(env_config or {})}
+
+
+def training_domain_for(env_id: str, env_config: dict[str, Any] | None = None) -> tuple[str, dict[str, Any]]:
+    """The id and ``gym.make`` keyword arguments to train an agent for ``env_id`` on, recording x and C.
+
+    A stock id whose domain is that env itself (:data:`STOCK_ENV_DOMAINS`: highway-env's, Gymnasium MuJoCo's,
+    :func:`register_domain`'s) gives its domain, so training episodes start from the stock reset and carry x
+    and the failure flag; any other id (an advgym domain, ``CartPole-v1``) is trained on as it is.
+    """
+    domain, config = domain_for(env_id, env_config)
+    if domain in STOCK_ENV_DOMAINS:
+        return domain, config or {}
+    return env_id, dict(env_config or {})
 
 
 def make_domain(env_id: str, **config: Any) -> gym.Env:

@@ -39,10 +39,15 @@ from advgym.data.dataset import (
 )
 from advgym.data.theta import THETA_NAMES, theta_index, theta_vector
 from advgym.wrappers.noise import ExplorationNoise
+from advgym.wrappers.registry import training_domain_for
 
 
 class _TrainingEnvFactory:
-    """Picklable factory for one training sub-env: ``Monitor(ExplorationNoise(gym.make(env_id)))``."""
+    """Picklable factory for one training sub-env: ``Monitor(ExplorationNoise(gym.make(env_id)))``.
+
+    A stock id whose domain is the env itself (``highway-fast-v0``, ``Hopper-v5``) is made as that domain
+    (:func:`~advgym.wrappers.registry.training_domain_for`), so its episodes carry x and C.
+    """
 
     def __init__(self, env_id: str, env_kwargs: dict[str, Any], noise_level: float) -> None:
         self.env_id, self.env_kwargs, self.noise_level = env_id, env_kwargs, noise_level
@@ -50,7 +55,8 @@ class _TrainingEnvFactory:
     def __call__(self) -> gym.Env:
         import advgym  # noqa: F401  (registers the advgym/* ids inside a worker process)
 
-        env = gym.make(self.env_id, **self.env_kwargs)
+        env_id, env_kwargs = training_domain_for(self.env_id, self.env_kwargs)
+        env = gym.make(env_id, **env_kwargs)
         return Monitor(ExplorationNoise(env, self.noise_level))
 
 
@@ -65,7 +71,9 @@ def make_training_env(
     """Build a VecEnv whose sub-envs explore with different noise levels, as the paper's actors did.
 
     Args:
-        env_id: a registered id, e.g. ``"advgym/CartPole-v0"``.
+        env_id: a registered id, e.g. ``"advgym/CartPole-v0"``, or a stock id whose advgym domain is that env
+            itself (``"highway-fast-v0"``, ``"InvertedDoublePendulum-v5"``): its sub-envs are that domain, so
+            x is drawn from the stock reset distribution and every episode records x and C.
         n_envs: number of sub-envs.
         noise_levels: one :class:`~advgym.wrappers.ExplorationNoise` level per sub-env; default is
             evenly spread from 0 to 0.4 (the paper's σ range), so sub-env 0 is noise-free.

@@ -28,8 +28,9 @@ from typing import Any, Union
 import gymnasium as gym
 
 import advgym.wrappers  # noqa: F401  (registers the advgym/* ids)
-from advgym.wrappers import USER, WRAPPED_ENVS, EnvSource, domain_for
+from advgym.wrappers import USER, EnvSource, domain_for
 from advgym.wrappers.base import InitialConditionWrapper
+from advgym.wrappers.registry import OWN_ENV_GUIDE
 
 EnvLike = Union[str, Callable[[], gym.Env], gym.Env]  # noqa: UP007  (a runtime alias; py3.10 needs Union here)
 """What the evaluation API accepts as ``env``: an env id, a zero-argument factory or an env."""
@@ -53,11 +54,11 @@ def get_initial_condition_wrapper(env: gym.Env) -> InitialConditionWrapper:
         if not isinstance(current, gym.Wrapper):
             break
         current = current.env
+    name = env.spec.id if env.spec is not None else env
     raise ValueError(
-        f"env {env} has no InitialConditionWrapper; use an advgym domain (registered ids: "
-        f"{', '.join(_registered_advgym_ids())}), a stock id one wraps ({', '.join(WRAPPED_ENVS)}), or wrap your "
-        "env in a subclass of advgym.wrappers.InitialConditionWrapper and map its id with "
-        "advgym.wrappers.register_domain (the guide 'Your own env')"
+        f"env {name} has no InitialConditionWrapper (no domain wraps it: no x, no failure flag); pass the id "
+        f"of an advgym domain or a stock id one wraps (advgym.wrappers.WRAPPED_ENVS), or make it a domain as the "
+        f"guide {OWN_ENV_GUIDE} shows (an InitialConditionWrapper subclass, mapped with register_domain)"
     )
 
 
