@@ -21,6 +21,7 @@ from advgym.wrappers import WRAPPED_ENVS, EnvSource, UntrustedCodeError, registe
 from test_faults_input import one_error_line
 
 from advgym.cli import main, replay_main
+from advgym.data.checkpoints import CheckpointEntry, read_index, write_index
 from advgym.data.rundir import resolve_inputs
 from advgym.engine.envs import EnvSpec
 
@@ -247,3 +248,46 @@ def test_replay_names_the_pickles_it_loads_as_evaluate_does(
     assert replay_main(["--failures", str(rows), "--row", "1"]) in (0, 1)
     first = capsys.readouterr().out.splitlines()[0]
     assert first == f"advgym-replay: loads the pickles {run / 'model.zip'} (they must be files you trust)"
+
+
+# -- 9: a symlink inside the folder is no way out ----------------------------------------------------
+def test_a_checkpoint_symlink_pointing_outside_the_folder_is_refused(
+    run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """index.json names ckpt-b.zip, a plain name; it is a symlink to a zip elsewhere: --mode select must not load it."""
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy, ignore=shutil.ignore_patterns("avf-cache"))
+    checkpoints = copy / "checkpoints"
+    checkpoints.mkdir()
+    shutil.copy(run / "model.zip", checkpoints / "ckpt-a.zip")
+    (tmp_path / "elsewhere").mkdir()
+    outside = tmp_path / "elsewhere" / "model.zip"
+    shutil.copy(run / "model.zip", outside)
+    (checkpoints / "ckpt-b.zip").symlink_to(outside)
+    write_index(checkpoints, [CheckpointEntry("ckpt-a.zip", 1024, 0.5), CheckpointEntry("ckpt-b.zip", 2048, 1.0)])
+    out = tmp_path / "out"
+    line = one_error_line(capsys, main(evaluate_args(copy / "model.zip", out, "--mode", "select", "--avf",
+                                                     str(run / "avf"))))  # fmt: skip
+    assert f"'ckpt-b.zip', a symlink to {outside.resolve()}, outside it" in line
+    assert "must be a file name in the index's directory" in line and not (out / "episodes.jsonl").exists()
+    (checkpoints / "ckpt-b.zip").unlink()  # a symlink to a file inside the folder is fine
+    (checkpoints / "ckpt-b.zip").symlink_to("ckpt-a.zip")
+    assert [e.name for e in read_index(checkpoints)] == ["ckpt-a.zip", "ckpt-b.zip"]
+    (checkpoints / "ckpt-b.zip").unlink()  # and a loop is refused, not a RecursionError
+    (checkpoints / "ckpt-b.zip").symlink_to("ckpt-b.zip")
+    with pytest.raises(ValueError, match=r"ckpt-b\.zip.*does not resolve"):
+        read_index(checkpoints)
+
+
+def test_avf_weights_that_are_a_symlink_outside_the_avf_directory_are_refused(
+    run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    avf = tmp_path / "avf"
+    shutil.copytree(run / "avf", avf)
+    (tmp_path / "elsewhere").mkdir()
+    outside = tmp_path / "elsewhere" / "weights.safetensors"
+    (avf / "weights.safetensors").rename(outside)
+    (avf / "weights.safetensors").symlink_to(outside)
+    line = one_error_line(capsys, main(evaluate_args(run / "model.zip", tmp_path / "out", "--avf", str(avf))))
+    assert f'{avf / "avf.json"}: "weights" must be a file name in the AVF\'s directory' in line
+    assert f"a symlink to {outside.resolve()}, outside it" in line

@@ -28,6 +28,7 @@ import torch
 
 from advgym.avf.networks import DNDNetwork, MLPNetwork
 from advgym.common.hashing import file_sha256
+from advgym.common.paths import file_in_directory
 from advgym.common.versions import versions
 from advgym.data.dataset import atomic_write_bytes
 from advgym.data.theta import THETA_NAMES, final_theta
@@ -395,13 +396,12 @@ class NeuralAVF(AVF):
             raise ValueError(f'{json_path} is not an advgym AVF file (no "format": "{FORMAT}")')
         if meta.get("format_version", 0) > FORMAT_VERSION:
             raise ValueError(f"{json_path} has format_version {meta['format_version']}; upgrade advgym to read it")
-        name = meta.get("weights", WEIGHTS_NAME)
-        if not isinstance(name, str) or name in ("", ".", "..") or Path(name).name != name:
-            raise ValueError(
-                f'{json_path}: "weights" must be a file name in the AVF\'s directory, got {name!r}; '
-                "an AVF reads only the weights beside its avf.json"
-            )
-        weights = json_path.parent / name
+        try:
+            weights = file_in_directory(json_path.parent, meta.get("weights", WEIGHTS_NAME), field='"weights"',
+                                        place="the AVF's directory", hint="an AVF reads only the weights beside its "
+                                        "avf.json")  # fmt: skip
+        except ValueError as e:
+            raise ValueError(f"{json_path}: {e}") from None
         if not weights.is_file():
             raise FileNotFoundError(f"AVF weights {weights} not found (named in {json_path})")
         if "weights_sha256" in meta and file_sha256(weights) != meta["weights_sha256"]:

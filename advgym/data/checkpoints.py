@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from advgym.common.paths import file_in_directory
 from advgym.data.dataset import atomic_write_json
 from advgym.data.theta import THETA_NAMES, theta_vector
 
@@ -54,11 +55,8 @@ class CheckpointEntry:
     """The index's directory (set by :func:`read_index`)."""
 
     def __post_init__(self) -> None:
-        if not isinstance(self.name, str) or self.name in ("", ".", "..") or Path(self.name).name != self.name:
-            raise ValueError(
-                f"'path' must be a file name in the index's directory, got {self.name!r}; "
-                "an index lists only the checkpoints beside it"
-            )
+        file_in_directory(Path(self.directory), self.name, field="'path'", place="the index's directory",
+                          hint="an index lists only the checkpoints beside it")  # fmt: skip
         if isinstance(self.timesteps, bool) or not isinstance(self.timesteps, (int, np.integer)) or self.timesteps < 0:
             raise ValueError(f"'timesteps' must be a non-negative integer, got {self.timesteps!r}")
         for key in ("progress", "noise"):

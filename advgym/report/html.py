@@ -34,6 +34,7 @@ from collections.abc import Collection
 from pathlib import Path
 from typing import Any
 
+from advgym.common.paths import resolved_inside
 from advgym.common.text import escape_control
 
 MEDIA_TYPES = {".png": "image/png", ".gif": "image/gif", ".jpg": "image/jpeg", ".jpeg": "image/jpeg",
@@ -154,8 +155,8 @@ def html_report(
         alt = _ALT.search(match.group(1) + match.group(3))
         if src not in allowed:
             return f"<em>[image not embedded: {alt.group(1) if alt else 'image'}]</em>"
-        path = (root / src).resolve()
-        if not path.is_relative_to(root):
+        path = resolved_inside(root, src)
+        if path is None:
             raise ValueError(f"cannot inline {src} in report.html: it is outside {root}")
         media_type = MEDIA_TYPES.get(path.suffix.lower())
         if media_type is None:
