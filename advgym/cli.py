@@ -39,6 +39,7 @@ from advgym.common.defaults import (
     NOISE_LEVELS,
 )
 from advgym.common.text import escape_control
+from advgym.wrappers.config import loads_json, shown
 from advgym.wrappers.registry import USER, EnvSource, UntrustedCodeError
 
 EVALUATE = "advgym-evaluate"
@@ -123,11 +124,11 @@ def _threshold(text: str) -> float:
 
 def _json_object(text: str) -> dict[str, Any]:
     try:
-        value = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise argparse.ArgumentTypeError(f"not valid JSON ({e}): {text!r}") from None
+        value = loads_json(text, "")  # argparse names the flag
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
     if not isinstance(value, dict):
-        raise argparse.ArgumentTypeError(f"expected a JSON object like '{{\"horizon\": 200}}', got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected a JSON object like '{{\"horizon\": 200}}', got {shown(text)}")
     return value
 
 
@@ -206,7 +207,7 @@ def evaluate_parser() -> argparse.ArgumentParser:
     target.add_argument("--certify-below", type=_threshold, metavar="P0",
                         help="estimate until a 95%% confidence sequence decides p < P0 (exit 0) or p > P0 (exit 4); "
                         "--episodes is the cap (exit 5: undecided)")  # fmt: skip
-    p.add_argument("--estimator", choices=tuple(ESTIMATORS), default="avf",
+    p.add_argument("--estimator", choices=tuple(ESTIMATORS),
                    help="risk estimator: avf, importance sampling from q ∝ f^alpha p_X (default); adaptive, the "
                    "same stratified by the env's P_X components (sample_components) in two stages, the second's "
                    "allocation and alpha from the first's outcomes (advgym.estimation.stratified.AdaptiveAVFEstimator, "
@@ -217,7 +218,7 @@ def evaluate_parser() -> argparse.ArgumentParser:
                    "al. 2019; --episodes caps it, and must cover its first 200 episodes); cem and ams run "
                    "without an AVF, cem-avf needs one; these need a domain with a latent map of P_X (CartPole, "
                    "humanoid, Synthetic)")  # fmt: skip
-    p.add_argument("--method", dest="estimator", choices=tuple(ESTIMATORS), metavar="NAME",
+    p.add_argument("--method", choices=tuple(ESTIMATORS), metavar="NAME",
                    help="the same as --estimator (e.g. --method cem, --method ams)")  # fmt: skip
     p.add_argument("--alpha", type=_positive_float, metavar="A",
                    help="exponent of the AVF estimator's proposal q ∝ f^alpha p_X (default: 0.5; with --estimator "
@@ -292,7 +293,8 @@ def _print(text: str = "", file: Any = None) -> None:
 
 
 def _one_line(e: BaseException) -> str:
-    return " ".join((str(e) or type(e).__name__).split())
+    text = " ".join((str(e) or type(e).__name__).split())
+    return text[len("Error: ") :] if text.lower().startswith("error: ") else text  # SB3's style; we say "error:"
 
 
 def _warning_printer(prog: str) -> Any:
@@ -410,8 +412,16 @@ def _check_environment(device: str) -> None:
     _check_device(device)
 
 
+def _chosen_estimator(args: argparse.Namespace) -> str:
+    """``--estimator`` or its synonym ``--method`` (default avf); the two naming different methods is refused."""
+    if args.estimator is not None and args.method is not None and args.estimator != args.method:
+        raise UsageError(f"--estimator {args.estimator} and --method {args.method} name two methods; give one")
+    return str(args.estimator or args.method or "avf")
+
+
 def _evaluate(argv: list[str]) -> int:
     args = evaluate_parser().parse_args(argv)
+    args.estimator = _chosen_estimator(args)
     _check_environment(args.device)
     if args.ray_address is not None:
         if args.backend != "ray":
@@ -525,8 +535,11 @@ def _read_failure_row(path: str, row: int | None) -> dict[str, str]:
         raise UsageError("--failures needs --row N (the 'row' column of the file)")
     if not Path(path).is_file():
         raise FileNotFoundError(f"failures file {path} does not exist; pass the failures.csv of an evaluation")
-    with open(path, newline="", encoding="utf-8") as f:
-        rows = list(csv.DictReader(f))
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            rows = list(csv.DictReader(f))
+    except (UnicodeDecodeError, csv.Error) as e:
+        raise ValueError(f"{path} is not a failures.csv written by advgym-evaluate (not CSV text: {e})") from None
     if rows and not {"policy", "env", "seed", "initial_condition"} <= set(rows[0]):
         raise ValueError(f"{path} is not a failures.csv written by advgym-evaluate (missing columns)")
     for entry in rows:
@@ -538,20 +551,25 @@ def _read_failure_row(path: str, row: int | None) -> dict[str, str]:
 def _row_env_config(path: str, row: int, entry: dict[str, str]) -> dict[str, Any]:
     """The ``env_config`` of a failures.csv row: a JSON object, or a one-line error naming the file and row."""
     text = entry.get("env_config") or "{}"
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path} row {row}: env_config is not valid JSON ({e.msg}): {text!r}") from None
+    value = loads_json(text, f"{path} row {row}: env_config")
     if not isinstance(value, dict):
-        raise ValueError(f"{path} row {row}: env_config must be a JSON object of the env's options, got {text!r}")
+        raise ValueError(f"{path} row {row}: env_config must be a JSON object of the env's options, got {shown(text)}")
     return value
+
+
+def _row_deterministic(path: str, row: int, entry: dict[str, str]) -> bool:
+    """The action mode a failures.csv row was recorded in: ``True`` or ``False``, nothing else."""
+    text = entry.get("deterministic", "True")
+    if text not in ("True", "False"):
+        raise ValueError(f"{path} row {row}: deterministic must be True or False, got {shown(text)}")
+    return text == "True"
 
 
 def _row_seed(path: str, row: int, entry: dict[str, str]) -> int:
     try:
         return int(entry["seed"])
     except (TypeError, ValueError):
-        raise ValueError(f"{path} row {row}: seed must be an integer, got {entry['seed']!r}") from None
+        raise ValueError(f"{path} row {row}: seed must be an integer, got {shown(entry['seed'])}") from None
 
 
 def _parse_x(text: str) -> list[float]:
@@ -581,7 +599,7 @@ def _replay(argv: list[str]) -> int:
         env_config = env_config if env_config is not None else _row_env_config(args.failures, args.row, entry)
         seed = _row_seed(args.failures, args.row, entry) if seed is None else seed
         x_text = x_text or entry["initial_condition"]
-        deterministic = deterministic and entry.get("deterministic", "True") == "True"
+        deterministic = deterministic and _row_deterministic(args.failures, args.row, entry)
     if policy is None or seed is None or x_text is None:
         raise UsageError("give --policy, --seed and --initial-condition, or --failures FILE --row N")
     if args.trust_env_code:

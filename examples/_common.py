@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
+from advgym.wrappers.config import loads_json
 from stable_baselines3.common.vec_env import VecNormalize
 
 T = TypeVar("T")
@@ -56,10 +57,7 @@ def run(main: Callable[[T], Any], cls: type[T], argv: list[str] | None = None) -
 
 def json_option(text: str, flag: str) -> Any:
     """Return the JSON value of option ``flag``, or raise a ``ValueError`` that names it."""
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{flag} is not valid JSON ({e.msg} at character {e.pos}): {text!r}") from None
+    return loads_json(text, flag)  # strict: no NaN or Infinity, no key given twice
 
 
 def new_run_dir(run_dir: Path) -> None:

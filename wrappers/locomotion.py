@@ -20,13 +20,16 @@ Example:
 
 from __future__ import annotations
 
+import inspect
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from advgym.wrappers.base import InitialConditionWrapper, check_fraction
+from advgym.wrappers.config import check_like_defaults
 from advgym.wrappers.registry import NO_FAILURE, OWN_ENV_GUIDE
 from gymnasium import spaces
+from gymnasium.envs.registration import load_env_creator
 
 LOCOMOTION_QVEL_NOISE = {"Hopper-v5": "uniform", "Walker2d-v5": "uniform", "Ant-v5": "normal",
                          "Humanoid-v5": "uniform", "InvertedPendulum-v5": "uniform",
@@ -76,6 +79,7 @@ class StockLocomotionScenario(InitialConditionWrapper):
         if not kwargs.get("terminate_when_unhealthy", True):
             raise ValueError(f"{env_id} with terminate_when_unhealthy=False has no failure (its unhealthy termination)")
         check_fraction("push_fraction", push_fraction)
+        check_like_defaults(kwargs, _env_defaults(env_id), env_id)
         env = gym.make(env_id, render_mode=render_mode, disable_env_checker=True, **kwargs)
         super().__init__(env)
         mujoco_env: Any = env.unwrapped
@@ -146,6 +150,15 @@ class StockLocomotionScenario(InitialConditionWrapper):
 
     def _is_failure(self, obs: Any, terminated: bool, truncated: bool, info: dict) -> bool:
         return terminated
+
+
+def _env_defaults(env_id: str) -> dict[str, Any]:
+    """The default of each keyword argument ``gym.make(env_id, ...)`` takes: the env class's, and the time limit's."""
+    spec = gym.spec(env_id)
+    creator: Any = spec.entry_point if callable(spec.entry_point) else load_env_creator(str(spec.entry_point))
+    defaults = {name: p.default for name, p in inspect.signature(creator).parameters.items()
+                if p.default is not inspect.Parameter.empty}  # fmt: skip
+    return {**defaults, "max_episode_steps": spec.max_episode_steps}
 
 
 def make_stock_locomotion(**kwargs: Any) -> gym.Env:

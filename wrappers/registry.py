@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
+from advgym.wrappers.config import check_plain, check_positive, cut, shown
 
 STOCK_HIGHWAY_IDS = (
     "highway-v0",
@@ -116,7 +117,7 @@ def import_env_module(env_id: str) -> str:
     """Import the module of a ``"module:id"`` env id (Gymnasium's convention) and return the bare id.
 
     Raises:
-        ValueError: the module cannot be imported (with what to do).
+        ValueError: the module cannot be imported, or its import raised or exited (one line, naming the module).
 
     """
     module, sep, name = env_id.rpartition(":")
@@ -126,9 +127,18 @@ def import_env_module(env_id: str) -> str:
         importlib.import_module(module)
     except ImportError as e:
         raise ValueError(
-            f"cannot import module {module!r} named in env id {env_id!r} ({e}); install it or put its folder on "
-            "PYTHONPATH (e.g. PYTHONPATH=. advgym-evaluate ...)"
+            f"cannot import module {shown(module)} named in env id {shown(env_id)} ({e}); install it or put its "
+            "folder on PYTHONPATH (e.g. PYTHONPATH=. advgym-evaluate ...)"
         ) from e
+    except (Exception, SystemExit) as e:  # its own code failed (a SyntaxError, a raise, sys.exit): not a traceback
+        what = (
+            f"exited (sys.exit({shown(e.code)}))"
+            if isinstance(e, SystemExit)
+            else f"raised {type(e).__name__}: {cut(str(e))}"
+        )
+        raise ValueError(
+            f"importing module {shown(module)} named in env id {shown(env_id)} {what}; fix that module"
+        ) from None
     return name
 
 
@@ -197,13 +207,17 @@ def domain_for(
 
     Every env advgym makes from an id is resolved here, so this is where a data file is kept from choosing code:
     a part of the spec ``source`` says a file named may not be ``"module:id"`` nor give an ``entry_point`` (other
-    than the one the user's :func:`register_domain` gave the id).
+    than the one the user's :func:`register_domain` gave the id). It is also where every configuration is checked
+    for what no env takes (:mod:`advgym.wrappers.config`); the domain checks its own keys when made.
 
     Raises:
         UntrustedCodeError: a data file named a module or an entry point.
-        ValueError: the module cannot be imported, or the id has no failure to count.
+        ValueError: the module cannot be imported, or the id has no failure to count; ``env_config`` holds a
+            non-finite number, is nested too deeply, or sets ``max_episode_steps`` to a non-positive number.
 
     """
+    check_plain(env_config or {}, "env_config")
+    check_positive({k: v for k, v in (env_config or {}).items() if k == "max_episode_steps"}, "env_config")
     _refuse_module_from_file(env_id, source)
     name = import_env_module(env_id)
     _refuse_entry_point_from_file(name, env_config, source)

@@ -25,6 +25,7 @@ import gymnasium as gym
 import highway_env  # noqa: F401  (registers highway-env's ids)
 import numpy as np
 from advgym.wrappers.base import InitialConditionWrapper, check_fraction
+from advgym.wrappers.config import check_like_defaults, shown
 from advgym.wrappers.highway_scene import SceneCodec
 from advgym.wrappers.registry import STOCK_HIGHWAY_IDS
 from gymnasium.envs.registration import load_env_creator
@@ -139,7 +140,15 @@ class StockHighwayScenario(InitialConditionWrapper):
                 f"{env_id} has no config key(s) {unknown}; its config keys are {sorted(known)} "
                 "(pass highway-env's config as config={...} or as these keywords)"
             )
+        both = sorted(set(config or {}) & set(config_entries))
+        if both:
+            key = both[0]
+            raise ValueError(
+                f"{env_id}: both config.{key} ({shown((config or {})[key])}) and {key} ({shown(config_entries[key])}) "
+                "are given; give one"
+            )
         merged = {**(config or {}), **config_entries}
+        _check_config(env_id, merged, known)
         self.env_id, self.highway_config, self._render_mode = env_id, merged, render_mode
         self.tailgater_fraction = float(tailgater_fraction)
         scene_spec = dataclasses.replace(spec, entry_point=_scene_class(base), disable_env_checker=True)  # type: ignore[arg-type]
@@ -227,16 +236,34 @@ class StockHighwayScenario(InitialConditionWrapper):
         super().close()
 
 
+SUPPORTED_OTHER_VEHICLES = f"{IDMVehicle.__module__}.{IDMVehicle.__name__}"  # highway_env.vehicle.behavior.IDMVehicle
+"""The one ``other_vehicles_type`` the scene x holds exactly (highway-env's default)."""
+
+
+def _check_config(env_id: str, config: dict[str, Any], defaults: dict[str, Any]) -> None:
+    """Refuse, before highway-env reads it, a config whose values are mistyped or make the episodes meaningless.
+
+    ``other_vehicles_type`` is checked here because highway-env imports the class it names.
+    """
+    other = config.get("other_vehicles_type", SUPPORTED_OTHER_VEHICLES)
+    if other != SUPPORTED_OTHER_VEHICLES:
+        raise ValueError(
+            f"{env_id}: other_vehicles_type {shown(other)} is not supported; the default {SUPPORTED_OTHER_VEHICLES} is"
+        )
+    check_like_defaults(config, defaults, f"{env_id} config")
+    simulation = config.get("simulation_frequency", defaults.get("simulation_frequency"))
+    policy = config.get("policy_frequency", defaults.get("policy_frequency"))
+    if simulation is not None and policy is not None and policy > simulation:
+        raise ValueError(
+            f"{env_id} config policy_frequency ({shown(policy)}) exceeds simulation_frequency ({shown(simulation)}): "
+            "each action would run no simulation step"
+        )
+
+
 def _check_supported(env_id: str, env: Any) -> None:
     """Refuse, in one line, configs whose scene x cannot hold exactly."""
     if isinstance(env, MultiAgentIntersectionEnv) or len(env.controlled_vehicles) != 1:
         raise ValueError(f"{env_id}: one controlled vehicle is supported (config controlled_vehicles=1)")
-    other = utils.class_from_path(env.config["other_vehicles_type"])
-    if other is not IDMVehicle:
-        raise ValueError(
-            f"{env_id}: other_vehicles_type {env.config['other_vehicles_type']!r} is not supported; "
-            "the default highway_env.vehicle.behavior.IDMVehicle is"
-        )
     ego = env.controlled_vehicles[0]
     if type(ego) not in (MDPVehicle, Vehicle):
         raise ValueError(f"{env_id}: an ego {type(ego).__name__} is not supported (meta-actions or non-dynamical "

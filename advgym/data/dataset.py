@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from advgym.data.theta import THETA_NAMES
+from advgym.wrappers.config import loads_json, shown
 
 FORMAT_VERSION = 1
 META_FILE = "meta.json"
@@ -326,25 +327,25 @@ def read_meta(directory: Path) -> dict[str, Any]:
             hint = "is it a FailureDataset directory?"
         raise FileNotFoundError(f"dataset {str(directory)!r} has no {META_FILE}; {hint}")
     try:
-        meta = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        meta = loads_json(path.read_text(), str(path))
+    except UnicodeDecodeError as e:
         raise ValueError(f"{path}: not valid JSON ({e})") from e
     version = meta.get("format_version") if isinstance(meta, dict) else None
     if version != FORMAT_VERSION:
         raise ValueError(
-            f"{path}: unknown dataset format_version {version!r}; this advgym reads version {FORMAT_VERSION}"
+            f"{path}: unknown dataset format_version {shown(version)}; this advgym reads version {FORMAT_VERSION}"
         )
     for key in ("initial_condition_names", "theta_names"):
         names = meta.get(key)
         if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
-            raise ValueError(f"{path}: missing or malformed {key!r} (a list of names: strings), got {names!r}")
+            raise ValueError(f"{path}: missing or malformed {key!r} (a list of names: strings), got {shown(names)}")
     for key, (kind, what, minimum) in _META_FIELDS.items():
         value = meta.get(key)
         if value is None:
             continue
         wrong_type = not isinstance(value, kind) or isinstance(value, bool)
         if wrong_type or (minimum is not None and value < minimum):
-            raise ValueError(f"{path}: {key!r} must be {what}, got {value!r}; fix it or record the dataset again")
+            raise ValueError(f"{path}: {key!r} must be {what}, got {shown(value)}; fix it or record the dataset again")
     return meta
 
 

@@ -26,7 +26,6 @@ Example:
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,7 +38,9 @@ from advgym.data.checkpoints import index_path, read_index
 from advgym.data.dataset import atomic_write_json, read_meta
 from advgym.data.zoo import ARGS_FILE, ZooRun, advgym_env_for, find_zoo_run
 from advgym.engine.envs import EnvSpec
+from advgym.engine.policies import check_policy_file
 from advgym.wrappers import USER, WRAPPED_ENVS, EnvSource, UntrustedCodeError, domain_for
+from advgym.wrappers.config import cut, loads_json, shown
 
 
 @dataclass
@@ -80,11 +81,11 @@ EVALUATION_FILE = "evaluation.json"
 def read_evaluation_config(path: Path) -> dict[str, Any]:
     """The ``env_config`` of a run's ``evaluation.json``, checked."""
     try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        data = loads_json(path.read_text(), str(path))
+    except UnicodeDecodeError as e:
         raise ValueError(f"{path}: not valid JSON ({e})") from e
     if not isinstance(data, dict) or not isinstance(data.get("env_config"), dict):
-        raise ValueError(f'{path}: expected {{"env_config": {{...}}}}, got {data!r}')
+        raise ValueError(f'{path}: expected {{"env_config": {{...}}}}, got {shown(data)}')
     return dict(data["env_config"])
 
 
@@ -120,8 +121,7 @@ def resolve_inputs(
 
     """
     policy_path = Path(policy)
-    if not policy_path.is_file():
-        raise FileNotFoundError(f"policy file {policy_path} does not exist; pass the .zip written by model.save()")
+    check_policy_file(policy_path)
     run_dir = find_run_dir(policy_path.resolve())
     data_dir = Path(data) if data is not None else None
     if data_dir is None and run_dir is not None and (run_dir / "dataset" / "meta.json").is_file():
@@ -158,11 +158,13 @@ def resolve_inputs(
     if env_id.rpartition(":")[2] not in gym.registry:
         known = ", ".join(sorted(i for i in gym.registry if i.startswith("advgym/")))
         raise ValueError(
-            f"unknown env id {env_id!r}; pass an id a domain wraps ({', '.join(WRAPPED_ENVS)}), an advgym id "
+            f"unknown env id {shown(env_id)}; pass an id a domain wraps ({', '.join(WRAPPED_ENVS)}), an advgym id "
             f"({known}), or 'module:id' for an id your module registers with advgym.wrappers.register_domain"
         )
     if data_env is not None and data_env != env_id:
-        raise ValueError(f"the dataset {data_dir} was recorded on {data_env}, not {env_id}; pass data from {env_id}")
+        raise ValueError(
+            f"the dataset {data_dir} was recorded on {shown(data_env)}, not {env_id}; pass data from {env_id}"
+        )
     config_field: str | None = None  # the file and field the configuration was read from (None: the user's)
     if env_config is not None:
         config = dict(env_config)
@@ -200,8 +202,8 @@ def _check_zoo_env_kwargs(zoo: ZooRun, env_id: str, config: dict[str, Any], sour
     except (TypeError, ValueError) as e:
         reason = " ".join(str(e).split()).split(" was raised from the environment creator")[0]
         raise ValueError(
-            f"{zoo.env_kwargs_file}: env_kwargs {zoo.env_kwargs} do not make {env_id} ({reason}); fix them there, "
-            "or pass the env's configuration with --env-config"
+            f"{zoo.env_kwargs_file}: env_kwargs {shown(zoo.env_kwargs)} do not make {env_id} ({cut(reason)}); fix them "
+            "there, or pass the env's configuration with --env-config"
         ) from e
 
 

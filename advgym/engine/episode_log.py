@@ -40,6 +40,7 @@ from tqdm.auto import tqdm
 
 from advgym.common.hashing import json_sha256
 from advgym.engine.rollout import EpisodeOutcome, RolloutEngine, WorkerError
+from advgym.wrappers.config import cut
 
 RunningEstimate = Callable[[np.ndarray], tuple[float, float, float]]
 """``running(failures_so_far) -> (p, ci_low, ci_high)``, shown in a phase's progress bar."""
@@ -95,7 +96,9 @@ def _entry_problem(entry: Any) -> str | None:
         if name not in entry:
             return f'the record has no "{name}"'
         if not ok(entry[name]):
-            return f'"{name}" must be {expected}, got {json.dumps(entry[name])}'
+            return f'"{name}" must be {expected}, got {cut(json.dumps(entry[name]))}'
+    if entry.get("robustness") is not None and not _is_number(entry["robustness"]):  # optional: not every domain's
+        return f'"robustness" must be a number, got {cut(json.dumps(entry["robustness"]))}'
     return None
 
 

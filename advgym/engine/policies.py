@@ -13,6 +13,7 @@ file reads its JSON ``data`` entry only; nothing is unpickled until the model it
 from __future__ import annotations
 
 import copy
+import errno
 import importlib
 import io
 import json
@@ -67,6 +68,7 @@ def _read_sb3_data(path: Path) -> dict[str, Any]:
             raise ValueError(f"{corrupt} (its end is a zip stored inside it); save or copy the model again")
         if "data" not in archive.namelist():
             raise ValueError(f"Error: the zip file {path} is not a Stable-Baselines3 model (it has no 'data' entry)")
+        names = archive.namelist()
         try:
             bad = archive.testzip()  # every entry's CRC: SB3 would call a bad one "not a zip-file"
             raw = archive.read("data")
@@ -82,6 +84,11 @@ def _read_sb3_data(path: Path) -> dict[str, Any]:
             ) from e
     if not isinstance(data, dict) or not isinstance(data.get("policy_class"), dict):
         raise ValueError(f"Error: {path} has no 'policy_class' in its data; the file is not a Stable-Baselines3 model")
+    if "policy.pth" not in names:
+        raise ValueError(
+            f"Error: the zip file {path} has no 'policy.pth' entry (the policy's weights), so it is not a whole "
+            "Stable-Baselines3 model; save or copy the model again"
+        )
     return data
 
 
@@ -127,12 +134,39 @@ def detect_algorithm(path: str | os.PathLike[str]) -> str:
     return _algorithm_from_data(_read_sb3_data(resolved), resolved)[1]
 
 
+def check_policy_file(path: Path) -> None:
+    """Refuse, in one line, a policy path that is not a file: it does not exist, is a directory, or a broken link.
+
+    Raises:
+        FileNotFoundError: nothing at ``path``, or a symlink to nothing.
+        IsADirectoryError: ``path`` is a directory.
+        OSError: ``path`` is a symlink loop.
+
+    """
+    if path.is_file():
+        return
+    what = "pass the .zip written by model.save()"
+    if path.is_dir():
+        inside = sorted(path.glob("*.zip"))
+        hint = f"pass the .zip in it, e.g. {inside[0]}" if inside else what
+        raise IsADirectoryError(f"policy {path} is a directory, not a file; {hint}")
+    if path.is_symlink():
+        try:
+            path.stat()
+        except OSError as e:
+            if e.errno == errno.ELOOP:
+                raise OSError(f"policy {path} is a symlink loop (its links lead back to themselves); {what}") from None
+        raise FileNotFoundError(f"policy {path} is a symlink to {os.readlink(path)}, which does not exist; {what}")
+    if path.exists():
+        raise OSError(f"policy {path} is not a regular file; {what}")
+    raise FileNotFoundError(f"policy file {path} does not exist; {what}")
+
+
 def _resolve_zip(path: str | os.PathLike[str]) -> Path:
     resolved = Path(path)
     if not resolved.is_file() and resolved.suffix != ".zip" and resolved.with_name(resolved.name + ".zip").is_file():
         resolved = resolved.with_name(resolved.name + ".zip")  # as SB3's own load does
-    if not resolved.is_file():
-        raise FileNotFoundError(f"policy file {path} does not exist; pass the .zip written by model.save()")
+    check_policy_file(resolved)
     return resolved
 
 

@@ -57,6 +57,7 @@ from advgym.evaluation.ranking import check_selectable, rank_checkpoints
 from advgym.evaluation.result import Evaluation, collect_episodes
 from advgym.evaluation.settings import ESTIMATORS, PEER_ESTIMATORS, EvaluationSettings, rollout_engine
 from advgym.search.adversaries import AVFAdversary, PrioritizedReplayAdversary, VMCAdversary
+from advgym.wrappers.config import cut, shown
 
 __all__ = [
     "Evaluation",
@@ -83,7 +84,10 @@ def _make_env(inputs: EvaluationInputs) -> Any:
     try:
         return _env_spec(inputs).make()
     except TypeError as e:  # gym.make(**config) with a keyword the env does not take
-        raise ValueError(f"env {inputs.env_id} does not accept the configuration {inputs.env_config}: {e}") from e
+        reason = str(e).split(" was raised from the environment creator")[0]  # gym.make then repeats the config
+        raise ValueError(
+            f"env {inputs.env_id} does not accept the configuration {shown(inputs.env_config)}: {cut(reason)}"
+        ) from e
 
 
 def _saved_avf_key(out_dir: Path) -> str | None:
