@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from advgym.wrappers import EnvSource
 from harness.agent_pools import AgentPool, load_agents
 from harness.agents import REPO, RESULTS, get_domain
 from harness.curves import avf_episodes, episodes_needed, grid, vmc_exact
@@ -61,7 +62,8 @@ def final_agent(domain: str) -> AgentPool:
 def continuation_data(agent: AgentPool, env_id: str, episodes: int, seed: int) -> tuple[Any, float]:
     """The agent's continuation dataset of ``episodes`` episodes (run once, then read from disk) and its wall time."""
     policy = REPO / agent.info["policy"]
-    spec = EnvSpec(env_id=env_id, kwargs=dict(agent.pool.meta.get("env_config") or {}))
+    read = EnvSource(env_config=f"{agent.pool.directory}/meta.json: env_config")  # a data file's kwargs: no code
+    spec = EnvSpec(env_id=env_id, kwargs=dict(agent.pool.meta.get("env_config") or {}), source=read)
     start = time.perf_counter()
     data = continuation_dataset(load_policy(policy), spec, DATA / agent.domain, episodes=episodes, seed=seed,
                                 workers=1, progress=True, policy_key=file_sha256(policy))  # fmt: skip

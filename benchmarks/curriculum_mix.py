@@ -20,23 +20,25 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from advgym.wrappers import EnvSource
 from harness.agent_pools import relative
 from harness.agents import RESULTS
 
 import advgym  # noqa: F401  (registers the advgym/* envs)
 from advgym.data.dataset import FailureDataset, atomic_write_json
-from advgym.engine.envs import get_initial_condition_wrapper, make_env
+from advgym.engine.envs import EnvSpec, get_initial_condition_wrapper
 
 
 def mix(directory: Path, bin_steps: int) -> dict[str, Any]:
     """Per ``bin_steps`` of training: episodes, component shares (all; the proposal's), source share, failure rates."""
     dataset = FailureDataset.load(directory / "dataset")
     meta = dataset.meta
-    env = make_env(gym.make(meta["env_id"], **(meta.get("env_config") or {})))
+    where = directory / "dataset" / "meta.json"  # a data file: it may name no code
+    source = EnvSource(env_id=f"{where}: env_id", env_config=f"{where}: env_config")
+    env = EnvSpec(env_id=meta["env_id"], kwargs=dict(meta.get("env_config") or {}), source=source).make()
     labels = np.asarray(get_initial_condition_wrapper(env).component_of(np.asarray(dataset.x, dtype=np.float64)))
     env.close()
     names = sorted(set(labels.tolist()))

@@ -37,9 +37,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 from harness.agents import REPO, get_domain, pool_dir
-from harness.outcome_pool import OutcomePool, block_path, done_blocks, read_meta, write_block
+from harness.outcome_pool import OutcomePool, block_path, done_blocks, pool_env_spec, read_meta, write_block
 
-from advgym.engine.envs import EnvSpec
 from advgym.engine.policies import Policy, load_policy
 from advgym.engine.rollout import RolloutEngine
 
@@ -94,7 +93,7 @@ def extend_by_engine(directory: Path, blocks: int | None = None) -> dict[str, An
     episode's C, length and return must equal the stored ones, or nothing is written for its block.
     """
     meta = read_meta(directory)
-    spec = EnvSpec(env_id=meta["env_id"], kwargs=meta.get("env_kwargs") or {})
+    spec = pool_env_spec(directory, meta)
     start, written = time.perf_counter(), 0
     with RolloutEngine(REPO / meta["policy"], spec.make, workers=1, progress=False) as engine:
         for block in sorted(done_blocks(directory))[:blocks]:
@@ -124,7 +123,7 @@ def extend_pool(directory: Path, check: int = 100) -> dict[str, Any]:
         raise ValueError(f"{directory}: only CartPole pools are replayed side by side here, not {meta['env_id']}")
     horizon = int(meta.get("env_config", {}).get("horizon", 200))
     policy = load_policy(REPO / meta["policy"])
-    spec = EnvSpec(env_id=meta["env_id"], kwargs=meta.get("env_kwargs") or {})
+    spec = pool_env_spec(directory, meta)
     rerun = 0
     start = time.perf_counter()
     with RolloutEngine(REPO / meta["policy"], spec.make, workers=1, progress=False) as engine:

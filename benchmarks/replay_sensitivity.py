@@ -48,18 +48,17 @@ PATHS: dict[str, dict[str, str]] = {
 
 def record(pool_dir: Path, rows: list[int], out: Path) -> None:
     """In this process: run ``rows`` of the pool, saving every step's observation, normalised observation, action."""
-    import gymnasium as gym
 
     import advgym  # noqa: F401  (registers the advgym/* ids)
     from advgym.engine.policies import load_policy
 
     sys.path.insert(0, str(REPO / "benchmarks"))
-    from harness.outcome_pool import OutcomePool
+    from harness.outcome_pool import OutcomePool, pool_env_spec
 
     pool = OutcomePool.load(pool_dir)
     meta = json.loads((pool_dir / "meta.json").read_text())
     policy = load_policy(REPO / meta["policy"])
-    env = gym.make(meta["env_id"], **(meta.get("env_kwargs") or {}))
+    env = pool_env_spec(pool_dir, meta).make()
     nudge = float(os.environ.get("ADVGYM_SENSITIVITY_NUDGE", "0"))
     arrays: dict[str, np.ndarray] = {}
     for row in rows:

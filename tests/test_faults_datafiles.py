@@ -291,3 +291,22 @@ def test_avf_weights_that_are_a_symlink_outside_the_avf_directory_are_refused(
     line = one_error_line(capsys, main(evaluate_args(run / "model.zip", tmp_path / "out", "--avf", str(avf))))
     assert f'{avf / "avf.json"}: "weights" must be a file name in the AVF\'s directory' in line
     assert f"a symlink to {outside.resolve()}, outside it" in line
+
+
+def test_an_outcome_pool_meta_naming_code_runs_nothing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, canary_module: tuple[str, Path]
+) -> None:
+    """The benchmarks make a pool's env from its meta.json: the same refusal, naming the pool's file and field."""
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from harness.outcome_pool import pool_env_spec
+
+    module, canary = canary_module
+    meta = {"env_id": f"{module}:advgym/CartPole-v0", "env_kwargs": {}}
+    with pytest.raises(UntrustedCodeError, match=f"^{tmp_path / 'meta.json'}: env_id = '{module}:"):
+        pool_env_spec(tmp_path, meta).make()
+    assert not canary.exists()
+    command = tmp_path / "PWNED_pool"
+    meta = {"env_id": "advgym/Custom-v0", "env_config": os_system(command)}
+    with pytest.raises(UntrustedCodeError, match=f"^{tmp_path / 'meta.json'}: env_config.entry_point = 'os:system'"):
+        pool_env_spec(tmp_path, meta, "env_config").make()
+    assert not command.exists()

@@ -35,8 +35,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from advgym.wrappers import EnvSource
 
 from advgym.data.dataset import atomic_write_bytes, atomic_write_json
+from advgym.engine.envs import EnvSpec
 from advgym.engine.rollout import episode_seeds
 
 FORMAT = "advgym-outcome-pool"
@@ -105,6 +107,17 @@ def read_meta(directory: Path) -> dict[str, Any]:
     if meta.get("format") != FORMAT or meta.get("format_version") != FORMAT_VERSION:
         raise ValueError(f"{path}: not an outcome pool of format version {FORMAT_VERSION}")
     return dict(meta)
+
+
+def pool_env_spec(directory: Path | None, meta: dict[str, Any], kwargs_key: str = "env_kwargs") -> EnvSpec:
+    """The env a pool ran in, as its meta.json names it (a data file: no module:id, no entry_point, see EnvSource).
+
+    ``kwargs_key``: ``"env_kwargs"`` (what the builder passed to ``gym.make``) or ``"env_config"`` (the wrapper's full
+    configuration).
+    """
+    where = META_FILE if directory is None else Path(directory) / META_FILE
+    return EnvSpec(env_id=meta["env_id"], kwargs=dict(meta.get(kwargs_key) or {}),
+                   source=EnvSource(env_id=f"{where}: env_id", env_config=f"{where}: {kwargs_key}"))  # fmt: skip
 
 
 def write_meta(directory: Path, meta: dict[str, Any]) -> None:

@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from advgym.wrappers import EnvSource
 
 from advgym.common.hashing import file_sha256
 from advgym.common.versions import build as build_info
@@ -180,7 +181,8 @@ def record_verification(
     rows = np.sort(np.concatenate([fails, oks]))
     meta = read_meta(directory)
     start = time.perf_counter()
-    spec = EnvSpec(env_id=env_id, kwargs=meta.get("env_kwargs") or {})
+    read = EnvSource(env_config=f"{directory / META_FILE}: env_kwargs")  # the kwargs a data file names: no code
+    spec = EnvSpec(env_id=env_id, kwargs=meta.get("env_kwargs") or {}, source=read)
     reference = load_policy(REPO / meta["policy"], direct=False)
     with RolloutEngine(reference, spec.make, workers=1, progress=False) as engine:
         outcomes = list(engine.run(pool.x[rows], pool.seed[rows]))

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import gymnasium as gym
 import numpy as np
 
 import advgym  # noqa: F401  (registers the env ids)
-from advgym.engine.envs import get_initial_condition_wrapper, make_env
-from harness.outcome_pool import OutcomePool, block_components
+from advgym.engine.envs import get_initial_condition_wrapper
+from harness.outcome_pool import OutcomePool, block_components, pool_env_spec
 
 
 def components(pool: OutcomePool) -> np.ndarray:
@@ -18,7 +17,7 @@ def components(pool: OutcomePool) -> np.ndarray:
     x it was not drawn with.
     """
     meta = pool.meta
-    env = make_env(gym.make(meta["env_id"], **(meta.get("env_config") or {})))
+    env = pool_env_spec(pool.directory, meta, "env_config").make()
     wrapper = get_initial_condition_wrapper(env)
     seed, size = int(meta["seed"]), int(meta["block_size"])
     labels = np.empty(len(pool), dtype=object)
