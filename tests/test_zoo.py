@@ -4,17 +4,23 @@ from __future__ import annotations
 
 import csv
 import json
+import pickle
 import shlex
 from collections import OrderedDict
 from pathlib import Path
+from typing import Any
 
+import highway_env  # noqa: F401  (rl-zoo3's --gym-packages highway_env: registers highway-env's ids)
+import numpy as np
 import pytest
 import yaml
+from advgym.wrappers import WRAPPED_ENVS
 from zoo_runs import train_zoo_run
 
 from advgym.cli import main, replay_main
 from advgym.data.rundir import resolve_inputs
 from advgym.data.zoo import build_policy_for, find_zoo_run
+from advgym.engine.envs import env_spec, get_initial_condition_wrapper
 from advgym.engine.replay import replay_episode
 
 CARTPOLE = "advgym/CartPole-v0"
@@ -96,3 +102,50 @@ def test_env_naming_the_domain_works_with_a_zoo_folder_and_worker_processes(
     assert main(args) == 0
     report = json.loads((out / "report.json").read_text())
     assert report["inputs"]["env_id"] == CARTPOLE and report["inputs"]["zoo"]["env_id"] == "CartPole-v1"
+
+
+def _zoo_env_of(tmp_path: Path, env_id: str) -> Any:
+    """The env evaluation builds for a PPO zoo folder of ``env_id`` (untrained: its spaces are what matter)."""
+    from advgym.evaluation.pipeline import _make_env
+
+    return _make_env(resolve_inputs(train_zoo_run(tmp_path, "ppo", env_id, n_timesteps=0)))
+
+
+@pytest.mark.parametrize("env_id", sorted(WRAPPED_ENVS))
+def test_every_mapped_id_from_a_zoo_folder_is_rebuilt_in_workers_by_id(tmp_path: Path, env_id: str) -> None:
+    """Worker processes rebuild the env from its id and kwargs, never a pickled instance (which may not pickle)."""
+    env = _zoo_env_of(tmp_path, env_id)
+    env.unwrapped.not_picklable = lambda: None  # whatever an instance holds, the recipe is what workers get
+    spec = env_spec(env)
+    assert spec.factory is None and spec.env_id == env.spec.id and spec.kwargs == env.spec.kwargs
+    rebuilt = pickle.loads(pickle.dumps(spec)).make()
+    assert rebuilt.spec == env.spec
+    x = get_initial_condition_wrapper(env).sample_initial_conditions(1, np.random.default_rng(0))[0]
+    first, again = (e.reset(seed=3, options={"initial_condition": x})[0] for e in (env, rebuilt))
+    np.testing.assert_array_equal(first, again)
+
+
+def test_a_cartpole_v1_zoo_folder_evaluates_with_the_default_workers(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:  # fmt: skip
+    """rl-zoo3's CartPole-v1 folder as a user has it: the default worker count, an AVF fitted on continuation data."""
+    model = train_zoo_run(tmp_path, "ppo", "CartPole-v1", n_timesteps=2048)
+    out = tmp_path / "out"
+    args = ["--policy", str(model), "--mode", "estimate", "--episodes", "40", "--continuation-episodes", "60",
+            "--workers", "2", "--no-progress", "--no-video", "--out", str(out)]  # fmt: skip
+    assert main(args) == 0, capsys.readouterr().err
+    report = json.loads((out / "report.json").read_text())
+    assert report["settings"]["workers"] == 2 and report["inputs"]["zoo"]["env_id"] == "CartPole-v1"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("env_id", sorted(WRAPPED_ENVS))
+def test_every_mapped_id_zoo_folder_evaluates_with_two_workers(
+    tmp_path: Path, env_id: str, capsys: pytest.CaptureFixture[str]
+) -> None:  # fmt: skip
+    model = train_zoo_run(tmp_path, "ppo", env_id, n_timesteps=0)
+    out = tmp_path / "out"
+    args = ["--policy", str(model), "--mode", "estimate", "--episodes", "6", "--continuation-episodes", "12",
+            "--workers", "2", "--no-progress", "--no-video", "--out", str(out)]  # fmt: skip
+    assert main(args) == 0, capsys.readouterr().err
+    assert json.loads((out / "report.json").read_text())["cost"]["total_episodes"] > 0

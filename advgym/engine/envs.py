@@ -145,13 +145,32 @@ def _is_picklable(obj: object) -> bool:
     return True
 
 
+def _remade_by_id(spec: gym.envs.registration.EnvSpec) -> bool:
+    """Whether ``gym.make(spec.id, **spec.kwargs)`` makes an env of exactly this Gymnasium ``spec``.
+
+    A domain's entry point returns its :class:`InitialConditionWrapper` itself, so the spec lists that
+    wrapper without constructor arguments and ``gym.make(spec)`` cannot rebuild it (and would add a second
+    time limit); made by id and kwargs, the entry point applies it again. Made once here, in the caller's
+    process, so an env that does not rebuild is known before any episode runs.
+    """
+    try:
+        pickle.dumps(dict(spec.kwargs))
+        fresh = gym.make(spec.id, **spec.kwargs)
+    except Exception:  # kwargs that do not pickle, or an id that no longer makes
+        return False
+    same = fresh.spec == spec
+    fresh.close()
+    return same
+
+
 def env_spec(env: EnvLike) -> EnvSpec:
     """Return an :class:`EnvSpec` from which a worker process can rebuild ``env``.
 
     An id is kept as an id. A factory is kept if it pickles (a module-level function or a
-    ``functools.partial`` of one). An instance made by ``gym.make`` is rebuilt from its Gymnasium
-    spec when every wrapper in it records its constructor arguments; otherwise the instance itself
-    is used if it pickles.
+    ``functools.partial`` of one). An instance made by ``gym.make`` is rebuilt from its id and kwargs when
+    it is an advgym domain they make again (:func:`_remade_by_id`: every domain made by id, those an
+    rl-zoo3 folder or a stock id names included), else from its Gymnasium spec when every wrapper in it
+    records its constructor arguments; otherwise the instance itself is used if it pickles.
 
     Raises:
         ValueError: if ``env`` can be neither rebuilt nor pickled; pass an env id or a module-level
@@ -163,6 +182,9 @@ def env_spec(env: EnvLike) -> EnvSpec:
         return EnvSpec(env_id=env)
     if isinstance(env, gym.Env):
         spec = env.spec
+        # advgym's ids are registered in every worker (it imports advgym); another module's might not be.
+        if spec is not None and spec.id.startswith("advgym/") and spec.additional_wrappers and _remade_by_id(spec):
+            return EnvSpec(env_id=spec.id, kwargs=dict(spec.kwargs))
         if spec is not None and all(w.kwargs is not None for w in spec.additional_wrappers):
             return EnvSpec(env_id=spec)
         if _is_picklable(env):

@@ -46,7 +46,7 @@ from advgym.data.continuation import (
 from advgym.data.dataset import FailureDataset, atomic_write_json
 from advgym.data.rundir import EvaluationInputs, default_out_dir, find_run_dir, resolve_inputs
 from advgym.data.zoo import build_policy, policy_identity
-from advgym.engine.envs import EnvSpec, get_initial_condition_wrapper
+from advgym.engine.envs import EnvSpec, env_spec, get_initial_condition_wrapper
 from advgym.engine.episode_log import CachedEngine, EpisodeLog, context_key
 from advgym.engine.policies import detect_algorithm
 from advgym.engine.sampling import check_initial_condition_names
@@ -162,6 +162,8 @@ def _evaluate(inputs: EvaluationInputs, out: Path, settings: EvaluationSettings,
     # Before any fitting: a mismatch is the user's first thing to hear.
     policy = build_policy(inputs.policy, env, deterministic=settings.deterministic, device=settings.device,
                           zoo=inputs.zoo)  # fmt: skip
+    if (settings.workers or os.cpu_count() or 1) > 1 or settings.backend != "local":
+        env_spec(env)  # an env worker processes cannot rebuild is refused now, not after the continuation episodes
     if settings.mode == "select":  # before the continuation episodes and the AVF: select needs the run's checkpoints
         check_selectable(inputs)
     if settings.estimator == "ams" and episodes < (least := SplittingEstimator().minimum_episodes()):
