@@ -382,6 +382,8 @@ def _settings(cls: Any, **kwargs: Any) -> Any:
 
 def _check_device(device: str) -> None:
     """Refuse a ``--device`` that torch cannot use here, in one line (before any work)."""
+    if device == "cpu":  # the default, always there: no need to import torch (seconds) before the first line
+        return
     import torch
 
     try:
@@ -427,21 +429,25 @@ def _evaluate(argv: list[str]) -> int:
         if args.backend != "ray":
             raise UsageError("--ray-address needs --backend ray")
         os.environ["RAY_ADDRESS"] = args.ray_address  # ray.init() connects to it
-    from advgym.common.output_lock import output_lock
-    from advgym.engine.rollout import WorkerError
-    from advgym.evaluation.pipeline import EPISODE_LOG, default_out_dir, evaluate, resolve_inputs
-    from advgym.evaluation.settings import EvaluationSettings
-    from advgym.report.html import plural
-    from advgym.report.writer import command_line, summary, write_report
+    from advgym.data.rundir import default_out_dir, resolve_inputs  # no torch: the first line comes in a second
 
     inputs = resolve_inputs(args.policy, env=args.env, env_config=args.env_config, data=args.data, avf=args.avf,
                             trust_code=args.trust_env_code)  # fmt: skip
     out = Path(args.out) if args.out else default_out_dir(inputs, args.mode, args.seed, args.estimator)
-    command = command_line(EVALUATE, argv)
     estimator = "" if args.estimator == "avf" else f", estimator {args.estimator}"
     _print(f"{EVALUATE}: {inputs.policy} on {inputs.env_id}, mode {args.mode}{estimator}, seed {args.seed}; "
           f"output in {out}")  # fmt: skip
     _print(_pickles_notice(EVALUATE, _pickles(inputs, args.mode)))
+    _print(f"{EVALUATE}: importing torch and Stable-Baselines3 …")
+    sys.stdout.flush()
+    from advgym.common.output_lock import output_lock
+    from advgym.engine.rollout import WorkerError
+    from advgym.evaluation.pipeline import EPISODE_LOG, evaluate
+    from advgym.evaluation.settings import EvaluationSettings
+    from advgym.report.html import plural
+    from advgym.report.writer import command_line, summary, write_report
+
+    command = command_line(EVALUATE, argv)
     try:
         with output_lock(out):  # one writer per output directory, from the first episode to the report
             with warnings.catch_warnings():

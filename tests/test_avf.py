@@ -325,3 +325,14 @@ def test_a_fit_report_written_before_the_held_out_fields_still_loads(fitted):
     for key in ("held_out", "min_progress", "n_validation", "validation_log_loss", "min_progress_validation_log_loss"):
         data.pop(key)
     assert FitReport.from_dict(data).held_out == "random"
+
+
+def test_a_fit_that_stops_early_ends_its_bar_full_and_says_so(capsys: pytest.CaptureFixture[str]) -> None:
+    # The bar of a fit stopped by early stopping ended at "50% 2500/5000", as if it had been cut off.
+    avf = AVFTrainer("mlp", seed=0, max_steps=20_000, eval_every=50, patience=2, progress=True).fit(
+        training_run(400, 0)
+    )
+    report = avf.fit_report
+    assert report is not None and report.stopped_early
+    last = capsys.readouterr().err.split("\r")[-1]
+    assert f"{report.steps}/{report.steps}" in last and "100%" in last and "stopped early" in last

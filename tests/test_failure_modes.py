@@ -162,3 +162,8 @@ def test_evaluation_reports_the_two_planted_modes(two_disc_run: Path, tmp_path: 
     assert row["component"] == "P_X" and row["p"] == pytest.approx(est["p"]) and row["episodes"] == 300
     md = (out / "report.md").read_text()
     assert "## Failure modes" in md and "## Where p comes from" in md and "mode 2:" in md
+    # The modes group the search's failure too, so they count one more than the estimate: the report says so.
+    sources = report["failure_modes_method"]["sources"]
+    assert sources == {"search": 1, "estimate": est["failures"]}
+    assert sum(m["failures"] for m in modes) == sum(sources.values())
+    assert f"(1 in the failure search and {est['failures']} in the estimate)" in md

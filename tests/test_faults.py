@@ -311,6 +311,7 @@ def test_a_second_evaluation_into_the_same_out_is_refused(
         first.kill()
         first.communicate()
     assert main(evaluate_args(run / "model.zip", out, "--avf", str(run / "avf"), "--mode", "search")) == 0
+    assert not (out / ".lock").exists()  # a finished evaluation leaves no lock file behind
 
 
 # -- killed processes ------------------------------------------------------------------------------

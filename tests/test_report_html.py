@@ -156,6 +156,47 @@ def test_report_html_renders_in_headless_chromium(cartpole_report: Path, tmp_pat
     assert pixels.shape == (1600, 1200) and (pixels < 128).mean() > 0.01
 
 
+# What Chromium made of each table cell: its text and on how many lines it is laid out.
+CELL_PROBE = """<script>
+window.addEventListener('load', () => {
+  const cells = [...document.querySelectorAll('td')].map(td => {
+    const range = document.createRange();
+    range.selectNodeContents(td);
+    return [td.textContent, new Set([...range.getClientRects()].map(r => Math.round(r.top))).size];
+  });
+  const probe = document.createElement('pre');
+  probe.id = 'advgym-probe';
+  probe.textContent = JSON.stringify(cells);
+  document.body.appendChild(probe);
+});
+</script>"""
+
+
+def test_a_number_in_a_table_never_breaks_across_lines(tmp_path: Path) -> None:
+    # In a narrow window, the P_X table's "8.73e-05" broke at its hyphen and read "8.73e-" over "05".
+    if CHROMIUM is None:
+        if REQUIRE_CHROMIUM:
+            pytest.fail("ADVGYM_REQUIRE_CHROMIUM=1 but no chromium on PATH")
+        pytest.skip("no chromium on PATH (Debian: apt-get install chromium)")
+    header = ["estimator", "component", "share of P_X", "episodes", "failures", "p_c", "95% CI", "share of p",
+              "rate p_c/π_c"]  # fmt: skip
+    row = ["avf", "hard", "0.0498", "82", "3", "8.73e-05", "[1.53e-05, 0.000884]", "100%", "0.00175 [0.000307, 0.0177]"]
+    table = "\n".join("| " + " | ".join(cells) + " |" for cells in (header, ["---"] * len(header), row))
+    page = tmp_path / "page.html"
+    page.write_text(
+        html_report(table + "\n", tmp_path).replace(CSP_META, "").replace("</body>", CELL_PROBE + "</body>")
+    )
+    browser = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--window-size=480,800",
+               "--virtual-time-budget=5000", f"--user-data-dir={tmp_path / 'profile'}", "--dump-dom",
+               page.as_uri()]  # fmt: skip
+    dom = subprocess.run(browser, capture_output=True, text=True, timeout=120, check=True).stdout
+    found = re.search(r'<pre id="advgym-probe">(.*?)</pre>', dom, re.S)
+    assert found, "the page did not finish loading in Chromium"
+    cells = json.loads(found.group(1).replace("&quot;", '"').replace("&amp;", "&"))
+    assert len(cells) == 9 and "8.73e-05" in [text for text, _ in cells]
+    assert [text for text, lines in cells if lines != 1] == []
+
+
 def _dom(page: Path, tmp_path: Path) -> str:
     """The page's DOM after Chromium has loaded it and run whatever it would run."""
     browser = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--virtual-time-budget=5000",

@@ -327,6 +327,23 @@ def test_progress_bar_shows_episodes_and_failures(capsys: pytest.CaptureFixture[
     assert "4/4" in err and "failures=1" in err
 
 
+def test_a_phase_that_stops_before_its_budget_ends_full_with_the_budget_beside(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # A search that found its failure at episode 7 of 500 ended its bar at "7/500 ... failures=0": the counts
+    # were refreshed at most every 0.5 s, and the bar looked cut off.
+    from advgym.engine.episode_log import CachedEngine, EpisodeLog
+
+    xs = np.zeros((2, 4))
+    xs[1] = [0.0, 0.6, 0.06, 0.6]  # the balancer cannot recover it
+    with RolloutEngine(pd_policy, ENV_ID, workers=1) as engine, EpisodeLog(tmp_path / "episodes.jsonl") as log:
+        cached = CachedEngine(engine, log, "pd", progress=True)
+        with cached.phase("search/pd", 500):
+            assert [o.failure for o in cached.run(xs, [0, 1])] == [False, True]
+    last = capsys.readouterr().err.split("\r")[-1]
+    assert "2/2" in last and "failures=1" in last and "budget=500" in last
+
+
 def test_outcome_round_trips_through_json() -> None:
     outcome = run_episode(pd_policy, make_env(ENV_ID), [0.1, 0.0, 0.02, 0.0], seed=5)
     restored = EpisodeOutcome.from_dict(json.loads(json.dumps(outcome.to_dict())))

@@ -400,6 +400,11 @@ class AVFTrainer:
                     if evals_since_best >= self.patience:
                         stopped_early = True
                         break
+        if stopped_early and not bar.disable:  # a finished fit ends full, not at "50% 2500/5000"
+            bar.set_description_str(
+                f"fit AVF ({self.arch}), stopped early (best at step {best_step} of {self.max_steps})"
+            )
+            bar.total = step
         bar.close()
         with torch.no_grad():
             for name, param in network.named_parameters():

@@ -3,9 +3,10 @@
 Two evaluations into one directory would each run every episode and append it to the same
 ``episodes.jsonl``: the numbers stay right, but the work doubles silently and the log fills with
 duplicates. :func:`output_lock` holds an exclusive ``flock`` on ``<out>/.lock`` while an evaluation
-writes there. The kernel drops the lock when its process ends, however it ends (SIGKILL too), so
-a stale lock never blocks the next run; the file names the holder's process id for the message
-the second writer gets. Where ``fcntl`` does not exist (Windows) nothing is locked.
+writes there. The file names the holder's process id for the message the second writer gets, and
+is removed when the evaluation ends. The kernel drops the lock when its process ends, however it
+ends (SIGKILL too), so the file a killed run leaves behind never blocks the next run. Where
+``fcntl`` does not exist (Windows) nothing is locked.
 
 Example:
     >>> import tempfile
@@ -14,6 +15,9 @@ Example:
     >>> with output_lock(out):
     ...     with output_lock(out):  # the same thread may take it again (advgym-evaluate, then evaluate())
     ...         pass
+    >>> import os
+    >>> os.listdir(out)  # a finished evaluation leaves no lock file
+    []
 
 """
 
@@ -82,6 +86,8 @@ def output_lock(directory: str | os.PathLike[str]) -> Iterator[Path]:
                 path.rmdir()
             raise
         finally:
+            with contextlib.suppress(FileNotFoundError):
+                (path / LOCK_FILE).unlink()  # still held: a writer that opened it sees another inode and retries
             os.close(fd)  # releases the lock
     finally:
         with _held_guard:

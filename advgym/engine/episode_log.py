@@ -234,30 +234,49 @@ class EpisodeLog:
 class _Phase:
     """One named stage of an evaluation (e.g. ``"estimate/avf"``): its outcomes, in order, and its bar."""
 
-    def __init__(self, name: str, total: int, running: RunningEstimate | None, progress: bool) -> None:
+    def __init__(
+        self, name: str, total: int, running: RunningEstimate | None, progress: bool, status: str = ""
+    ) -> None:
         self.name, self.running = name, running
         self.outcomes: list[EpisodeOutcome] = []
         self.failures = 0
         self.resumed = 0
         self._last_postfix = 0.0
-        self.bar = tqdm(total=total, desc=name, unit="ep", disable=not progress, dynamic_ncols=True)
+        self.bar = tqdm(total=total, desc=name, unit="ep", disable=not progress, dynamic_ncols=True, postfix=status)
 
     def add(self, outcome: EpisodeOutcome, resumed: bool) -> None:
         self.outcomes.append(outcome)
         self.failures += bool(outcome.failure)
         self.resumed += resumed
-        self.bar.update(1)
         now = time.monotonic()
         if not self.bar.disable and (now - self._last_postfix > 0.5 or len(self.outcomes) == self.bar.total):
             self._last_postfix = now
-            postfix: dict[str, Any] = {"failures": self.failures}
-            if self.resumed:
-                postfix["from_log"] = self.resumed
-            if self.running is not None:
-                p, low, high = self.running(np.array([o.failure for o in self.outcomes], dtype=bool))
-                postfix["p"] = f"{p:.3g}"
-                postfix["ci"] = f"[{low:.3g}, {high:.3g}]"
+            self.bar.set_postfix(self._postfix(), refresh=False)  # drawn by the update
+        self.bar.update(1)
+
+    def _postfix(self) -> dict[str, Any]:
+        postfix: dict[str, Any] = {"failures": self.failures}
+        if self.resumed:
+            postfix["from_log"] = self.resumed
+        if self.running is not None:
+            p, low, high = self.running(np.array([o.failure for o in self.outcomes], dtype=bool))
+            postfix["p"] = f"{p:.3g}"
+            postfix["ci"] = f"[{low:.3g}, {high:.3g}]"
+        return postfix
+
+    def finish(self) -> None:
+        """End the bar with the phase's final counts.
+
+        A phase that stopped before its budget (a search at its first failure, an estimate that reached
+        its precision) ends full at the episodes it ran, with the budget beside them, not at "7/500".
+        """
+        if not self.bar.disable:
+            postfix = self._postfix()
+            if self.bar.n < (self.bar.total or 0):
+                postfix["budget"] = self.bar.total
+                self.bar.total = self.bar.n
             self.bar.set_postfix(postfix, refresh=False)
+        self.bar.close()  # draws the bar once more, as it ends
 
 
 class CachedEngine:
@@ -296,12 +315,20 @@ class CachedEngine:
     @contextlib.contextmanager
     def phase(self, name: str, total: int, running: RunningEstimate | None = None) -> Iterator[_Phase]:
         """Group the episodes run inside the ``with`` block under ``name`` (``total`` sizes the bar)."""
-        current = _Phase(name, total, running, self.progress)
+        # The first phase starts the worker processes (each imports torch and loads the policy: seconds).
+        pids = getattr(self.engine.backend, "worker_pids", None)
+        starting = self.engine.workers > 1 and callable(pids) and not pids()
+        status = f"starting {self.engine.workers} worker processes" if starting else ""
+        current = _Phase(name, total, running, self.progress, status)
         self._phase = current
         try:
             yield current
+        except BaseException:
+            current.bar.close()  # interrupted: the bar stays where the phase stopped
+            raise
+        else:
+            current.finish()
         finally:
-            current.bar.close()
             self.records[name] = current.outcomes
             self._phase = None
 

@@ -148,11 +148,14 @@ class FailureModes:
     bic: dict[int, float] = field(default_factory=dict)
     """BIC of each k tried."""
     distinct_failures: int = 0
+    sources: dict[str, int] = field(default_factory=dict)
+    """The failures clustered, by the stage of the evaluation that met them ("search", "estimate")."""
 
     def method(self) -> dict[str, Any]:
-        """JSON-able: the rule, the BIC of each k and the failures clustered."""
+        """JSON-able: the rule, the BIC of each k and the failures clustered (with the stages they came from)."""
         return {"rule": self.rule, "bic": {str(k): v for k, v in self.bic.items()},
-                "distinct_failures": self.distinct_failures, "modes": len(self.modes)}  # fmt: skip
+                "distinct_failures": self.distinct_failures, "modes": len(self.modes),
+                "sources": dict(self.sources)}  # fmt: skip
 
 
 def _fmt(v: float) -> str:
@@ -344,6 +347,7 @@ def evaluation_failure_modes(result: Evaluation, wrapper: Any) -> FailureModes:
     seeds: list[int] = []
     weights: list[float] = []
     seen: dict[tuple[bytes, int], int] = {}  # an episode met in two phases (x, seed) counts once
+    sources: dict[str, int] = {}
     for phase, outcomes in result.records.items():
         if phase.startswith("select/"):
             continue
@@ -361,6 +365,8 @@ def evaluation_failure_modes(result: Evaluation, wrapper: Any) -> FailureModes:
                 weights[seen[key]] += weight
                 continue
             seen[key] = len(xs)
+            stage = phase.split("/", 1)[0]
+            sources[stage] = sources.get(stage, 0) + 1
             xs.append(x)
             seeds.append(int(o.seed))
             weights.append(weight)
@@ -377,6 +383,7 @@ def evaluation_failure_modes(result: Evaluation, wrapper: Any) -> FailureModes:
         reference_components=reference_components,
         components=wrapper.component_of(x), seeds=np.array(seeds), seed=int(result.settings["seed"]),
     )  # fmt: skip
+    modes.sources = sources
     inputs, deterministic = result.inputs, bool(result.settings["deterministic"])
     for mode in modes.modes:
         rep = mode.representative
@@ -397,6 +404,9 @@ def failure_modes_of(result: Evaluation) -> FailureModes | None:
     return result.failure_modes
 
 
+_STAGES = {"search": "failure search", "estimate": "estimate", "select": "checkpoint ranking"}
+
+
 def mode_lines(modes: FailureModes | None, markdown: bool) -> list[str]:
     """The "Failure modes" section of ``report.md`` (``markdown``) or of the printed summary."""
     if modes is None or not modes.modes:
@@ -409,6 +419,11 @@ def mode_lines(modes: FailureModes | None, markdown: bool) -> list[str]:
         lines.append(f"{bullet}mode {m.mode}: {plural(m.failures, 'failure')}{share}{origin} — {m.description()}")
         if not markdown:
             lines.append(f"    replay: {m.representative.replay}")
+    estimated = any(m.share_of_p is not None for m in modes.modes)
+    if estimated and set(modes.sources) - {"estimate"}:  # the search's failures: in the modes, not in the estimate
+        met = " and ".join(f"{n} in the {_STAGES.get(stage, stage)}" for stage, n in modes.sources.items())
+        lines.append(f"{bullet}the modes group every failure met ({met}); p and its shares come from the "
+                     "estimate's failures alone, so a mode can count more failures than the estimate")  # fmt: skip
     lines.append(f"{bullet}{plural(len(modes.modes), 'mode')} of {modes.distinct_failures} distinct failing x: "
                  f"{modes.rule}; a mode is described by the components whose distribution in it differs from that "
                  "of the rest of its P_X component, then of P_X (Kolmogorov–Smirnov ≥ 0.4, significant at 5 % with "
