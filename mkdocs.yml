@@ -5,6 +5,7 @@ strict: true
 
 theme:
   name: material
+  font: false  # the system's fonts: no request to Google Fonts, and the site reads the same offline
   features:
     - navigation.sections
     - navigation.indexes
@@ -44,6 +45,9 @@ markdown_extensions:
       check_paths: true
 
 plugins:
+  # Search runs in a web worker, which browsers refuse to pages opened from disk (file://): the site's search
+  # works served (mkdocs serve, python -m http.server), the pages read the same either way (docs/getting-started.md).
+  # Material's offline plugin would fetch a worker shim from unpkg.com at view time instead: not offline either.
   - search
   - mkdocstrings:
       default_handler: python
