@@ -77,6 +77,8 @@ def test_a_dataset_meta_naming_an_entry_point_runs_nothing(
     line = one_error_line(capsys, main(evaluate_args(run / "model.zip", tmp_path / "out", "--data", str(data))))
     assert not canary.exists()
     assert f"{data / 'meta.json'}: env_config.entry_point = 'os:system'" in line and "--trust-env-code" in line
+    args = evaluate_args(run / "model.zip", tmp_path / "out", "--data", str(data), "--trust-env-code")
+    assert main(args) == 2 and canary.exists()  # trusted, the file's entry point ran (and returned no env)
 
 
 def test_a_dataset_meta_naming_a_module_imports_nothing(
@@ -140,19 +142,24 @@ def test_a_failures_row_naming_a_module_imports_nothing(
     assert f"{rows} row 1: env = '{module}:advgym/Synthetic-v0' names the module '{module}'" in line
 
 
-def test_a_zoo_args_yml_naming_an_entry_point_runs_nothing(
-    run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+@pytest.mark.parametrize("where", ["args.yml", "config.yml"])
+def test_a_zoo_yml_naming_an_entry_point_runs_nothing(
+    run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], where: str
 ) -> None:
-    """An rl-zoo3 folder around a trusted zip, args.yml: env advgym/Custom-v0, env_kwargs {entry_point: os:system}."""
+    """An rl-zoo3 folder around a trusted zip: env advgym/Custom-v0, env_kwargs {entry_point: os:system} (in args.yml,
+    or in config.yml when the command gave none)."""
     canary = tmp_path / "PWNED_zoo"
     folder = tmp_path / "logs" / "ppo" / "Custom-v0_1"
     (folder / "Custom-v0").mkdir(parents=True)
     shutil.copy(run / "model.zip", folder / "Custom-v0.zip")
-    args = folder / "Custom-v0" / "args.yml"
-    kwargs = f"{{entry_point: 'os:system', command: 'touch {canary}'}}"
-    args.write_text(f"algo: ppo\nenv: advgym/Custom-v0\nenv_kwargs: {kwargs}\n")
+    kwargs = f"env_kwargs: {{entry_point: 'os:system', command: 'touch {canary}'}}\n"
+    (folder / "Custom-v0" / "args.yml").write_text(
+        "algo: ppo\nenv: advgym/Custom-v0\n" + (kwargs if where == "args.yml" else "")
+    )
+    if where == "config.yml":
+        (folder / "Custom-v0" / "config.yml").write_text(kwargs)
     line = one_error_line(capsys, main(evaluate_args(folder / "Custom-v0.zip", tmp_path / "out")))
-    assert not canary.exists() and f"{args}: env_kwargs.entry_point = 'os:system'" in line
+    assert not canary.exists() and f"{folder / 'Custom-v0' / where}: env_kwargs.entry_point = 'os:system'" in line
 
 
 def test_the_user_chooses_code_on_the_command_line_or_with_the_flag(
