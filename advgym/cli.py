@@ -479,8 +479,8 @@ def _evaluate(argv: list[str]) -> int:
             name = Path(os.fsdecode(e.filename))
             where = f"into {out} ({name.relative_to(out)})" if name.is_relative_to(out) else str(name)
         what, fix = _FULL[e.errno]
-        raise OSError(f"{what} writing {where}; {fix} and run the same command again: it resumes from the {done} "
-                      f"episodes in {out / EPISODE_LOG}: {command}") from None  # fmt: skip
+        saved = f"it resumes from the {done} episodes in {out / EPISODE_LOG}" if done else "no episode had finished"
+        raise OSError(f"{what} writing {where}; {fix} and run the same command again ({saved}): {command}") from None
     except WorkerError as e:  # not the input's fault, and nothing finished is lost: one line and how to go on
         done = _logged_episodes(out)
         saved = f"the {done} finished episodes are saved in {out / EPISODE_LOG}" if done else "no episode had finished"

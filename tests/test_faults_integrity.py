@@ -218,32 +218,44 @@ def test_select_without_checkpoints_is_refused_before_any_episode(
 
 
 # -- a full disk: the file named, the command to resume, the report set whole -------------------
+def _under_file_size_limit(limit: int, args: list[str]) -> int:
+    """``main(args)`` with files limited to ``limit`` bytes, as under ``ulimit -f``."""
+    import resource
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (limit, hard))  # Python ignores SIGXFSZ: writes fail with EFBIG
+    try:
+        return main(args)
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+
+
 def test_a_file_size_limit_names_the_file_and_the_command_and_the_rerun_resumes(
     run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    import resource
-
     full = tmp_path / "full"
     assert main(estimate_args(run, full, "--episodes", "80")) == 0  # the uninterrupted run
     out = tmp_path / "out"
     args = estimate_args(run, out, "--episodes", "80")
-    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
-    # Files may grow to 20 kB (`ulimit -f 20`): the AVF's weights fit, the episode log stops after ~60 episodes.
-    resource.setrlimit(resource.RLIMIT_FSIZE, (20_000, hard))  # Python ignores SIGXFSZ: writes fail with EFBIG
-    try:
-        code = main(args)
-    finally:
-        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
-    error = one_error_line(capsys, code)
+    # Files may grow to 20 kB: the AVF's weights (14 kB) fit, the episode log stops after ~60 episodes.
+    error = one_error_line(capsys, _under_file_size_limit(20_000, args))
     logged = (out / LOG).read_text().count("\n")  # whole records (the one being written may be cut short)
     assert f"file too large writing into {out} ({LOG})" in error and "raise the file size limit" in error
-    assert f"it resumes from the {logged} episodes in {out / LOG}: advgym-evaluate --policy" in error
+    assert f"it resumes from the {logged} episodes in {out / LOG}): advgym-evaluate --policy" in error
     assert error.endswith(f"--out {out} --episodes 80")
     assert 0 < logged < 80
     assert main(args) == 0
     resumed = json.loads((out / "report.json").read_text())
     assert resumed["episodes"]["resumed_from_log"] == logged
     assert numbers(resumed) == numbers(json.loads((full / "report.json").read_text()))
+
+
+def test_a_file_size_limit_on_the_avf_copy_names_it(run: Path, tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
+    out = tmp_path / "out"
+    error = one_error_line(capsys, _under_file_size_limit(10_000, estimate_args(run, out)))  # weights: 14 kB
+    assert f"file too large writing into {out} ({Path('avf') / 'weights.safetensors'})" in error
+    assert "(no episode had finished): advgym-evaluate" in error and not list((out / "avf").glob("*.tmp"))
 
 
 @pytest.mark.skipif(not Path("/dev/full").exists(), reason="no /dev/full here to write a full disk to")

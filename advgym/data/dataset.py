@@ -87,8 +87,10 @@ def atomic_write_bytes(path: Path, write: Any) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(e, OSError) and e.filename is None:  # a write refused (a full disk): name the file
+            raise OSError(e.errno, e.strerror, str(path)) from e
         raise
 
 
