@@ -14,7 +14,9 @@ evaluation through its own episode log, the Monte Carlo through a JSON-lines fil
 
 Monte Carlo stops at ``--episodes`` (default 1,000) or, with ``--min-failures k``, at the first
 50-episode boundary with at least k failures; the record says which. Its interval is
-Clopper–Pearson's at 95 % (computed as for a fixed number of episodes).
+Clopper–Pearson's at 95 % (computed as for a fixed number of episodes). ``--batch B`` runs B stock envs
+in lockstep with one batched ``model.predict(obs, deterministic=True)`` per step (SB3's own call, no
+advgym code on the policy's path): the same episodes, B at a time, for long ones (1,000-step pendulums).
 """
 
 from __future__ import annotations
@@ -59,6 +61,11 @@ CASES = {
         env="highway-fast-v0",
         evaluate_args=("--mode", "estimate", "--continuation-episodes", "50", "--episodes", "50"),
     ),
+    "idp-ppo": Case(
+        policy="examples/agents/idp_ppo_s0/model.zip",
+        env="InvertedDoublePendulum-v5",
+        evaluate_args=("--mode", "estimate"),
+    ),
     "drift-ppo": Case(
         policy="examples/agents/drift_ppo_s0/model.zip",
         env="drift_env:Drift-v0",
@@ -74,7 +81,23 @@ def _env_for_mc(case: Case) -> gym.Env:
     return gym.make(case.env, disable_env_checker=True, **case.env_config)
 
 
-def run_mc(name: str, episodes: int, min_failures: int | None) -> dict[str, Any]:
+def _run_lockstep(envs: list[gym.Env], act: Any, seeds: list[int], *, batched: bool) -> list[dict[str, Any]]:
+    """One episode per env, from ``env.reset(seed)``, stepped together; ``act`` takes one obs or a batch."""
+    obs = [env.reset(seed=seed)[0] for env, seed in zip(envs, seeds, strict=True)]
+    results: list[dict[str, Any] | None] = [None] * len(envs)
+    lengths = [0] * len(envs)
+    while active := [i for i, r in enumerate(results) if r is None]:
+        actions = act(np.stack([obs[i] for i in active])) if batched else [act(obs[i]) for i in active]
+        for i, action in zip(active, actions, strict=True):
+            obs[i], _, terminated, truncated, info = envs[i].step(action)
+            lengths[i] += 1
+            if terminated or truncated:
+                failure = bool(info["crashed"]) if "crashed" in info else bool(terminated)
+                results[i] = {"seed": seeds[i], "failure": failure, "length": lengths[i]}
+    return [r for r in results if r is not None]
+
+
+def run_mc(name: str, episodes: int, min_failures: int | None, batch: int = 1) -> dict[str, Any]:
     """Plain Monte Carlo of the case's policy on the stock env; resumable through ``stock_envs_<name>_mc.jsonl``."""
     import highway_env  # noqa: F401  (registers highway-env's ids)
 
@@ -83,23 +106,25 @@ def run_mc(name: str, episodes: int, min_failures: int | None) -> dict[str, Any]
     case = CASES[name]
     log = RESULTS / f"stock_envs_{name}_mc.jsonl"
     done = [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
-    env, policy = _env_for_mc(case), load_policy(ROOT / case.policy)
+    policy = load_policy(ROOT / case.policy)
+    envs = [_env_for_mc(case) for _ in range(batch)]
+
+    def act(obs: np.ndarray) -> Any:
+        if batch == 1:
+            return policy(obs)
+        normalized = obs if policy.obs_norm is None else policy.obs_norm(obs)
+        return policy.model.predict(normalized, deterministic=True)[0]
+
     start, stop = time.time(), "episodes"
     with log.open("a") as out:
         while len(done) < episodes:
             if min_failures is not None and len(done) % CHUNK == 0 and sum(e["failure"] for e in done) >= min_failures:
                 stop = "failures"
                 break
-            seed = case.mc_seed + len(done)
-            obs, info = env.reset(seed=seed)
-            terminated = truncated = False
-            length = 0
-            while not (terminated or truncated):
-                obs, _, terminated, truncated, info = env.step(policy(obs))
-                length += 1
-            failure = bool(info["crashed"]) if "crashed" in info else bool(terminated)
-            done.append({"seed": seed, "failure": failure, "length": length})
-            out.write(json.dumps(done[-1]) + "\n")
+            seeds = [case.mc_seed + len(done) + i for i in range(min(batch, episodes - len(done)))]
+            for episode in _run_lockstep(envs[: len(seeds)], act, seeds, batched=batch > 1):
+                done.append(episode)
+                out.write(json.dumps(episode) + "\n")
             out.flush()
     n, k = len(done), sum(e["failure"] for e in done)
     ci = stats.binomtest(k, n).proportion_ci(0.95, method="exact")
@@ -107,7 +132,7 @@ def run_mc(name: str, episodes: int, min_failures: int | None) -> dict[str, Any]
         "case": name, "policy": case.policy, "env": case.env, "env_config": case.env_config,
         "episodes": n, "failures": k, "p": k / n, "ci_low": ci.low, "ci_high": ci.high,
         "stopped_by": stop if n < episodes else "episodes", "seeds": [case.mc_seed, case.mc_seed + n - 1],
-        "wall_time_s_this_run": time.time() - start,
+        "wall_time_s_this_run": time.time() - start, "batch": batch,
     }  # fmt: skip
     (RESULTS / f"stock_envs_{name}_mc.json").write_text(json.dumps(record, indent=2) + "\n")
     print(f"{name}: plain MC p = {k}/{n} = {k / n:.4g}, 95% CI [{ci.low:.3g}, {ci.high:.3g}] ({stop})")
@@ -208,6 +233,7 @@ def main() -> None:
     parser.add_argument("--case", choices=tuple(CASES))
     parser.add_argument("--episodes", type=int, default=1000, help="Monte Carlo episodes at most")
     parser.add_argument("--min-failures", type=int, help="stop the Monte Carlo at a 50-episode boundary with this many")
+    parser.add_argument("--batch", type=int, default=1, help="stock envs stepped in lockstep, one batched forward")
     args = parser.parse_args()
     if args.what == "table":
         table()
@@ -221,7 +247,7 @@ def main() -> None:
         record_evaluation(args.case, old["command"], old["wall_time_s"])
     elif args.what == "mc":
         np.seterr(all="ignore")
-        run_mc(args.case, args.episodes, args.min_failures)
+        run_mc(args.case, args.episodes, args.min_failures, args.batch)
     else:
         run_evaluate(args.case)
 

@@ -251,3 +251,22 @@ def test_peers_reruns_one_method_and_keeps_the_others(tmp_path: Path) -> None:
     assert out.with_suffix(".md").read_text() == written
     with pytest.raises(SystemExit, match="was run with 2 trials"):
         peers.main([*small[:3], "3", *small[4:], "--method", "avf"])
+
+
+def test_stock_envs_lockstep_monte_carlo_runs_the_same_episodes_batched() -> None:
+    """B stock envs stepped together with one batched predict: the episodes one-at-a-time gives, seed for seed."""
+    import gymnasium as gym
+    import stock_envs
+    from stable_baselines3 import PPO
+
+    model = PPO("MlpPolicy", "CartPole-v1", n_steps=64, batch_size=64, policy_kwargs={"net_arch": [8]}, seed=0)
+    model.learn(128)
+    seeds = [5, 6, 7, 8]
+    one = [
+        stock_envs._run_lockstep([gym.make("CartPole-v1")], lambda o: model.predict(o, deterministic=True)[0], [s],
+                                 batched=False)[0]
+        for s in seeds
+    ]  # fmt: skip
+    envs = [gym.make("CartPole-v1") for _ in seeds]
+    batched = stock_envs._run_lockstep(envs, lambda o: model.predict(o, deterministic=True)[0], seeds, batched=True)
+    assert batched == one and len({e["length"] for e in one}) > 1  # episodes of different lengths, all kept apart
