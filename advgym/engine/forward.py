@@ -53,10 +53,15 @@ class _Layer:
     """One ``Linear`` (and the activation after it) of a certified MLP, with what its error bound needs."""
 
     def __init__(self, linear: Any, activation: Any) -> None:
-        self.linear, self.activation = linear, activation
-        weight = linear.weight.detach().cpu().numpy().astype(np.float64)
+        import torch
+
+        self.weight, self.bias = linear.weight.detach(), linear.bias.detach()
+        self.activation = {torch.nn.Tanh: torch.tanh, torch.nn.ReLU: torch.relu}.get(type(activation))
+        weight = self.weight.cpu().numpy().astype(np.float64)
         self.abs_weight_t = np.abs(weight).T.copy()
-        self.abs_bias = np.abs(linear.bias.detach().cpu().numpy().astype(np.float64))
+        self.abs_bias = np.abs(self.bias.cpu().numpy().astype(np.float64))
+        self.row_sum = float(self.abs_weight_t.sum(axis=0).max())  # max over outputs of Σ_j |W_ij|
+        self.bias_max = float(self.abs_bias.max())
         n = weight.shape[1]
         self.gamma = n * _U / (1 - n * _U)
 
@@ -182,7 +187,8 @@ class DirectForward:
         obs_tensor, _ = self.policy.obs_to_tensor(obs)
         with torch.inference_mode():
             actions = self._mode(obs_tensor)
-        return self._postprocess(actions)[0]
+        out = self._postprocess(actions)[0]
+        return int(out) if self._discrete else out
 
     def act_recurrent(self, obs: Any, state: Any, episode_start: bool) -> tuple[Any, Any]:
         """A recurrent policy's action and next LSTM state; ``state`` None at the first step (zeros, as predict)."""
@@ -197,14 +203,16 @@ class DirectForward:
                 state = (zeros, zeros)
             starts = torch.tensor([float(episode_start)], dtype=torch.float32, device=policy.device)
             actions, state = policy._predict(obs_tensor, lstm_states=state, episode_starts=starts, deterministic=True)
-        return self._postprocess(actions)[0], state
+        out = self._postprocess(actions)[0]
+        return (int(out) if self._discrete else out), state
 
     # -- the batched path ------------------------------------------------------------------------
     def act_batch(self, obs: np.ndarray) -> list[Any]:
-        """The action for each row of ``obs`` (shape ``(K, *obs_shape)``), each bit for bit :meth:`act`'s."""
+        """The action for each row of ``obs`` (shape ``(K, *obs_shape)``), each the one :meth:`act` gives it."""
         if self._layers is None or len(obs) == 1:
             return [self.act(row) for row in obs]
         import torch
+        import torch.nn.functional as F
 
         self._eval_mode()
         with torch.inference_mode():
@@ -212,24 +220,38 @@ class DirectForward:
             inputs = []
             for layer in self._layers:
                 inputs.append(h.numpy())
-                h = layer.linear(h)
+                h = F.linear(h, layer.weight, layer.bias)
                 if layer.activation is not None:
                     h = layer.activation(h)
             logits = h.numpy().astype(np.float64)
+        # First a scalar bound per row (the same for every action: max row sums of |W|, max |input|).
+        scalar = np.zeros(len(logits))
+        for layer, x in zip(self._layers, inputs, strict=True):
+            size = np.abs(x).max(axis=1).astype(np.float64) + scalar  # bounds predict's own |x| as well
+            scalar = layer.row_sum * scalar + 2 * layer.gamma * (layer.row_sum * size + layer.bias_max)
+        top2 = np.sort(logits, axis=1)[:, -2:] if logits.shape[1] > 1 else np.repeat(logits, 2, axis=1)
+        floor = self._softmax_margin(logits)
+        best = np.argmax(logits, axis=1)
+        certified = (top2[:, 1] - top2[:, 0] > 8 * scalar + floor) | (logits.shape[1] == 1)
+        actions: list[Any] = [int(a) for a in best]
+        for i in np.flatnonzero(~certified):
+            if not self._certified_elementwise(logits[i], [x[i] for x in inputs], int(best[i])):
+                self.rows_recomputed += 1
+                actions[i] = self.act(obs[i])
+        return actions
+
+    @staticmethod
+    def _softmax_margin(logits: np.ndarray) -> np.ndarray:
+        """The softmax (logsumexp, subtraction, exp) rounds each probability by a few ulps of its log-argument."""
+        return 32 * _U * (np.abs(logits).max(axis=-1) + math.log(logits.shape[-1]) + 1)
+
+    def _certified_elementwise(self, logits: np.ndarray, inputs: list[np.ndarray], best: int) -> bool:
+        """Whether the elementwise bound (``|W| @ ...`` per layer) certifies ``best`` as predict's action (one row)."""
+        assert self._layers is not None
         error = np.zeros_like(inputs[0], dtype=np.float64)
         for layer, x in zip(self._layers, inputs, strict=True):
             magnitude = np.abs(x).astype(np.float64) + error  # bounds |x| for predict's own x as well
             error = error @ layer.abs_weight_t + 2 * layer.gamma * (magnitude @ layer.abs_weight_t + layer.abs_bias)
-        rows = np.arange(len(logits))
-        best = np.argmax(logits, axis=1)
-        n_actions = logits.shape[1]
-        # The softmax (logsumexp, subtraction, exp) rounds each probability by a few ulps of its log-argument.
-        floor = 32 * _U * (np.abs(logits).max(axis=1) + math.log(n_actions) + 1)
-        gap = logits[rows, best][:, None] - logits - 4 * (error[rows, best][:, None] + error) - floor[:, None]
-        gap[rows, best] = np.inf
-        certified = (gap > 0).all(axis=1)
-        actions: list[Any] = [np.int64(a) for a in best]
-        for i in np.flatnonzero(~certified):
-            self.rows_recomputed += 1
-            actions[i] = self.act(obs[i])
-        return actions
+        gap = logits[best] - logits - 4 * (error[best] + error) - self._softmax_margin(logits)
+        gap[best] = np.inf
+        return bool((gap > 0).all())
