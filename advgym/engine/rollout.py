@@ -441,8 +441,8 @@ class RolloutEngine:
         batch = self.batch_size if self.policy.batched else 1
         if self._backend.workers <= 1:
             return 2 * batch if batch > 1 else 1  # two envs' worth of episodes per slot keeps the batch full
-        if batch > 1:  # ~4 chunks per worker at least, at most two batches' worth each
-            return int(min(2 * batch, max(1, n // (4 * self._backend.workers))))
+        if batch > 1:  # ~2 chunks per worker at least, at most two batches' worth each
+            return int(min(2 * batch, max(1, -(-n // (2 * self._backend.workers)))))
         # ~16 chunks per worker at least, at most 8 episodes per chunk.
         return int(min(8, max(1, n // (16 * self._backend.workers))))
 
