@@ -335,3 +335,28 @@ def test_bad_arguments_raise_value_errors():
         bad.plan(ENV.sample_initial_conditions, bad.avf.predict, 10)
     with pytest.raises(ValueError, match="episodes"):
         VMCEstimator().estimate(ConstantActionPolicy(0), "advgym/Synthetic-v0", episodes=0, workers=1)
+
+
+# -- the normaliser's sample count --------------------------------------------------------------------
+@pytest.mark.parametrize("avf", [EXACT, BLURRED, CONSTANT], ids=["exact", "blurred", "constant"])
+def test_the_default_normaliser_takes_the_draws_the_variance_needs(avf):
+    estimator = AVFEstimator(avf, pilot_samples=5000)
+    f_pilot, h = estimator.pilot(ENV.sample_initial_conditions, avf.predict, seed=0)
+    h_pilot, episodes = h(f_pilot), 100
+    m = estimator.default_normalizer_samples(h_pilot, episodes, f_pilot)
+    z, u = h_pilot.mean(), h_pilot.var() / h_pilot.mean() ** 2
+    v = z * (f_pilot / h_pilot).mean() / f_pilot.mean() ** 2 - 1
+    # Ẑ's predicted share of p̂'s relative variance (u / m against v / T) is at most 1/11, and m no larger
+    # than that needs (or the floor of 1000 draws): more than the former floor of 100,000 for the exact AVF
+    # (a peaked h on a rare failure), fewer for the others.
+    assert u / m <= v / (10 * episodes) * (1 + 1e-9)
+    assert m == max(1000, int(np.ceil(10 * episodes * u / v)))
+    # Without the AVF on the pilot (a sequential run), the former rule: 2 % relative error, at least 1e5.
+    assert estimator.default_normalizer_samples(h_pilot, episodes) == max(int(u / 0.02**2), 100_000)
+
+
+def test_the_estimate_with_the_default_normaliser_is_unbiased_and_covers():
+    # 200 trials, T = 100, m from the pilot (tolerances: the module docstring's, R = 200: 92 %).
+    estimates = avf_trials(BLURRED, trials=200, episodes=100, normalizer_samples=None, pilot_samples=5000)
+    check_unbiased_and_covering(estimates, min_coverage=0.92)
+    assert max(e.normalizer_samples for e in estimates) < 100_000

@@ -26,6 +26,7 @@ Example:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -187,7 +188,8 @@ class AVFEstimator:
         avf: Any object with ``predict(x, theta=None)`` returning probabilities in [0, 1].
         alpha: The exponent α of the proposal.
         floor: ε as a fraction of E_{P_X}[f^α] (0 gives the paper's estimator, unbiased only where f > 0).
-        normalizer_samples: m; default from the pilot: 2% relative error of Ẑ, at least max(100 T, 1e5).
+        normalizer_samples: m; default from the pilot: enough that Ẑ adds at most 1/11 of p̂'s variance
+            (:meth:`default_normalizer_samples`).
         pilot_samples: P_X draws that fix ε and the cap.
         confidence: Interval level.
         safeguard: Section 4.4's safeguard: spend half the episodes on VMC and report VMC's estimate
@@ -245,14 +247,25 @@ class AVFEstimator:
         return Proposal(self.alpha, epsilon, cap)
 
     @staticmethod
-    def default_normalizer_samples(h_pilot: np.ndarray, episodes: int) -> int:
-        """Return m: enough P_X draws for a 2% relative error of Ẑ by the pilot's variance, in [max(100 T, 1e5), 1e7].
+    def default_normalizer_samples(h_pilot: np.ndarray, episodes: int, f_pilot: np.ndarray | None = None) -> int:
+        """Return m, the P_X draws of Ẑ: as many as p̂'s variance needs (with ``f_pilot``), at most 1e7.
 
-        Chosen from the pilot, before the normaliser's own draws, so Ẑ stays unbiased.
+        p̂ = Ẑ · mean(C / h) has relative variance ≈ v / T + u / m (the delta method; the two factors are
+        independent), with u = Var_P(h) / Z² from the normaliser and v = Z · E_P[f / h] / p² − 1 from T
+        episodes drawn from q = h p_X / Z, where C ~ Bernoulli(f): the AVF's f on the pilot stands in for
+        the unknown C. m = 10 T u / v makes Ẑ's share of the variance at most 1/11 (the interval ≈ 5 %
+        wider than with the exact Z), and at least max(T, 1000). Without ``f_pilot`` (a sequential run,
+        whose T is not known in advance), or where the pilot gives no such v: a 2 % relative error of Ẑ, at
+        least max(100 T, 1e5). Chosen from the pilot, before the normaliser's own draws, so Ẑ stays
+        unbiased; the interval accounts for Ẑ's variance whatever m is.
         """
-        mean = float(h_pilot.mean())
-        needed = float(h_pilot.var()) / (0.02 * mean) ** 2 if mean > 0 else 0.0
-        return int(min(max(needed, 100 * episodes, 100_000), 10_000_000))
+        z = float(h_pilot.mean())
+        u = float(h_pilot.var()) / z**2 if z > 0 else 0.0
+        if f_pilot is not None and z > 0 and float(f_pilot.mean()) > 0:
+            v = z * float((f_pilot / h_pilot).mean()) / float(f_pilot.mean()) ** 2 - 1.0
+            if v > 1e-9:
+                return int(min(max(math.ceil(10 * episodes * u / v), episodes, 1000), 10_000_000))
+        return int(min(max(u / 0.02**2, 100 * episodes, 100_000), 10_000_000))
 
     def scorer(self, theta: Any = None) -> Scorer:
         """``score(x)``: this estimator's AVF at θ (None: the final agent)."""
@@ -271,7 +284,7 @@ class AVFEstimator:
             np.random.default_rng([seed, _PROPOSAL_STREAM]),
             batch_size=self.batch_size,
         )
-        m = self.normalizer_samples or self.default_normalizer_samples(h(f_pilot), episodes)
+        m = self.normalizer_samples or self.default_normalizer_samples(h(f_pilot), episodes, f_pilot)
         z, var_z, floor_mass, lowest = self.normalizer(sample, score, h, m, seed)
         return ProposalPlan(items, acceptance, h, z, var_z, m, draws, floor_mass, lowest)
 
