@@ -35,7 +35,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
-from harness.bench_models import format_row, make_model
+from harness.bench_models import fixed_action_loop, format_row, make_model
 from stable_baselines3 import PPO
 
 import advgym
@@ -109,20 +109,6 @@ def bench_env(env_id: str, episodes: int, worker_counts: list[int], directory: P
         row[f"w{workers}_cpu_ms_per_ep"] = 1e3 * cpu / episodes  # main process + workers
         row[f"w{workers}_startup_s"] = startup_s
     return row
-
-
-def fixed_action_loop(env: gym.Env, xs: np.ndarray, seeds: np.ndarray, steps: list[int]) -> int:
-    """The raw simulator alone: episode i replays ``steps[i]`` steps (the policy's length) of one fixed action."""
-    action = env.action_space.sample() * 0  # a fixed action: zeros (Box) or action 0 (Discrete)
-    total = 0
-    for x, seed, n in zip(xs, seeds, steps, strict=True):
-        env.reset(seed=int(seed), options={"initial_condition": x})
-        for _ in range(n):
-            _, _, terminated, truncated, _ = env.step(action)
-            total += 1
-            if terminated or truncated:
-                env.reset(seed=int(seed), options={"initial_condition": x})
-    return total
 
 
 def alternate_env(env_id: str, episodes: int, rounds: int, directory: Path) -> dict:
