@@ -39,6 +39,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from advgym.common.hashing import json_sha256
+from advgym.common.text import escape_control
 from advgym.engine.rollout import EpisodeOutcome, RolloutEngine, WorkerError
 from advgym.wrappers.config import cut
 
@@ -242,7 +243,9 @@ class _Phase:
         self.failures = 0
         self.resumed = 0
         self._last_postfix = 0.0
-        self.bar = tqdm(total=total, desc=name, unit="ep", disable=not progress, dynamic_ncols=True, postfix=status)
+        # A phase may name a checkpoint file (select/<name>): its control characters never reach the terminal raw.
+        self.bar = tqdm(total=total, desc=escape_control(name), unit="ep", disable=not progress, dynamic_ncols=True,
+                        postfix=status)  # fmt: skip
 
     def add(self, outcome: EpisodeOutcome, resumed: bool) -> None:
         self.outcomes.append(outcome)
