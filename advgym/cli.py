@@ -40,7 +40,7 @@ from advgym.common.defaults import (
 )
 from advgym.common.text import escape_control
 from advgym.wrappers.config import loads_json, shown
-from advgym.wrappers.registry import USER, EnvSource, UntrustedCodeError
+from advgym.wrappers.registry import USER, EnvSource, UntrustedCodeError, domain_for
 
 EVALUATE = "advgym-evaluate"
 REPLAY = "advgym-replay"
@@ -618,6 +618,7 @@ def _replay(argv: list[str]) -> int:
     from advgym.data.zoo import build_policy_for, find_zoo_run
     from advgym.engine.replay import replay_episode
 
+    domain_for(env_id, env_config or {}, source=source)  # a row that names code is refused before anything loads
     if Path(policy).is_file():
         _print(_pickles_notice(REPLAY, _policy_pickles(policy, find_zoo_run(policy))))
     with warnings.catch_warnings():
