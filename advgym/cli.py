@@ -292,9 +292,14 @@ def _print(text: str = "", file: Any = None) -> None:
     print(escape_control(text), file=sys.stdout if file is None else file)
 
 
+LONGEST_MESSAGE = 2000
+"""An error line is cut to this many characters: each value in it is cut to 200 where it is named, this is the net."""
+
+
 def _one_line(e: BaseException) -> str:
     text = " ".join((str(e) or type(e).__name__).split())
-    return text[len("Error: ") :] if text.lower().startswith("error: ") else text  # SB3's style; we say "error:"
+    text = text[len("Error: ") :] if text.lower().startswith("error: ") else text  # SB3's style; we say "error:"
+    return text if len(text) <= LONGEST_MESSAGE else f"{text[:LONGEST_MESSAGE]}… ({len(text)} characters)"
 
 
 def _warning_printer(prog: str) -> Any:

@@ -257,18 +257,23 @@ def test_a_policy_that_is_a_directory_or_a_symlink_loop_says_so(
     assert "is a directory, not a file" in line
 
 
-@pytest.mark.parametrize("field", ["env_id", "algorithm"])
+HUGE = "x" * 10_000_000
+
+
+@pytest.mark.parametrize(
+    "edit",
+    [{"env_id": HUGE}, {"algorithm": [HUGE]}, {"env_config": {"horizon": HUGE}},
+     {"env_config": {HUGE: 1}}, {"env_id": "advgym/Custom-v0", "env_config": {"entry_point": HUGE}}],
+)  # fmt: skip
 def test_a_huge_value_in_meta_json_is_shown_cut_to_200_characters(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str], field: str
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], edit: dict
 ) -> None:
     run = tmp_path / "run"
     shutil.copytree(AGENTS / "cartpole", run, ignore=shutil.ignore_patterns("avf-cache", "checkpoints"))
     meta_path = run / "dataset" / "meta.json"
-    meta = json.loads(meta_path.read_text())
-    meta[field] = "x" * 10_000_000 if field == "env_id" else ["y" * 10_000_000]
-    meta_path.write_text(json.dumps(meta))
+    meta_path.write_text(json.dumps({**json.loads(meta_path.read_text()), **edit}))
     line = one_error_line(capsys, main(evaluate(tmp_path, run / "model.zip")))
-    assert len(line) < 1000 and f"… ({len(repr(meta[field]))} characters)" in line, line[:1000]
+    assert len(line) < 1000 and "characters)" in line and "x" * 201 not in line, line[:1000]
 
 
 def test_messages_never_start_error_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -13,6 +13,7 @@ from typing import Any, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
+from advgym.wrappers.config import shown
 from gymnasium import spaces
 
 ALLOWED_RESET_OPTIONS = frozenset({"initial_condition"})
@@ -119,7 +120,7 @@ class InitialConditionWrapper(gym.Wrapper):
             x = np.asarray(initial_condition, dtype=np.float64)
         except (TypeError, ValueError) as e:
             raise ValueError(
-                f"initial_condition must be a vector of {len(names)} floats, got {initial_condition!r}"
+                f"initial_condition must be a vector of {len(names)} floats, got {shown(initial_condition)}"
             ) from e
         if x.shape != (len(names),):
             raise ValueError(
@@ -191,13 +192,13 @@ def check_int(name: str, value: Any, minimum: int = 1, unit: str = "") -> None:
     """Raise a one-line ``ValueError`` unless ``value`` is an integer >= ``minimum`` (a constructor check)."""
     if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < minimum:
         what = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
-        raise ValueError(f"{name} must be {what}{f' ({unit})' if unit else ''}, got {value!r}")
+        raise ValueError(f"{name} must be {what}{f' ({unit})' if unit else ''}, got {shown(value)}")
 
 
 def check_fraction(name: str, value: Any) -> None:
     """Raise a one-line ``ValueError`` unless ``value`` is a number in [0, 1]."""
     if not isinstance(value, (int, float, np.floating)) or isinstance(value, bool) or not 0.0 <= value <= 1.0:
-        raise ValueError(f"{name} must be in [0, 1], got {value!r}")
+        raise ValueError(f"{name} must be in [0, 1], got {shown(value)}")
 
 
 def box_mixture_components(

@@ -8,6 +8,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from advgym.wrappers.base import InitialConditionWrapper, check_fraction, check_int
+from advgym.wrappers.config import shown
 from gymnasium import spaces
 from highway_env import utils
 from highway_env.envs.common.observation import KinematicObservation, ObservationType
@@ -135,7 +136,7 @@ class HighwayScenario(InitialConditionWrapper):
         check_fraction("hard_fraction", hard_fraction)
         # vehicles_count=0: highway-fast's random traffic is never made; _create_vehicles builds the scene x.
         if not isinstance(collision_reward, (int, float)) or collision_reward >= 0:
-            raise ValueError(f"collision_reward must be a negative number, got {collision_reward!r}")
+            raise ValueError(f"collision_reward must be a negative number, got {shown(collision_reward)}")
         highway_config = {
             "lanes_count": lanes_count,
             "vehicles_count": 0,

@@ -13,6 +13,7 @@ from advgym.wrappers.base import (
     check_fraction,
     check_int,
 )
+from advgym.wrappers.config import shown
 from gymnasium import spaces
 
 _ROOT_QPOS = ("root_z", "root_qw", "root_qx", "root_qy", "root_qz")
@@ -81,9 +82,9 @@ class HumanoidStandScenario(InitialConditionWrapper):
         if not isinstance(stance_cost_weight, (int, float)) or isinstance(stance_cost_weight, bool):
             raise TypeError(f"stance_cost_weight must be a number, got {type(stance_cost_weight).__name__}")
         if not 0.0 <= stance_cost_weight < np.inf:
-            raise ValueError(f"stance_cost_weight must be finite and >= 0, got {stance_cost_weight!r}")
+            raise ValueError(f"stance_cost_weight must be finite and >= 0, got {shown(stance_cost_weight)}")
         if not 0.0 < small_scale <= large_scale:
-            raise ValueError(f"need 0 < small_scale <= large_scale, got {small_scale!r}, {large_scale!r}")
+            raise ValueError(f"need 0 < small_scale <= large_scale, got {shown(small_scale)}, {shown(large_scale)}")
         check_fraction("hard_fraction", hard_fraction)
         reduced = not full_observation
         env = gym.make(

@@ -26,7 +26,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from advgym.wrappers.base import InitialConditionWrapper, check_fraction
-from advgym.wrappers.config import check_like_defaults
+from advgym.wrappers.config import check_like_defaults, shown
 from advgym.wrappers.registry import NO_FAILURE, OWN_ENV_GUIDE
 from gymnasium import spaces
 from gymnasium.envs.registration import load_env_creator
@@ -74,7 +74,7 @@ class StockLocomotionScenario(InitialConditionWrapper):
             raise ValueError(f"{NO_FAILURE[env_id]}; to define one, see the guide {OWN_ENV_GUIDE} (register_domain)")
         if env_id not in LOCOMOTION_QVEL_NOISE:
             raise ValueError(
-                f"env_id {env_id!r} is not a MuJoCo id this domain takes; use one of {list(LOCOMOTION_QVEL_NOISE)}"
+                f"env_id {shown(env_id)} is not a MuJoCo id this domain takes; use one of {list(LOCOMOTION_QVEL_NOISE)}"
             )
         if not kwargs.get("terminate_when_unhealthy", True):
             raise ValueError(f"{env_id} with terminate_when_unhealthy=False has no failure (its unhealthy termination)")

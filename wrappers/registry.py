@@ -259,8 +259,10 @@ def make_custom_domain(entry_point: str, **kwargs: Any) -> gym.Env:
     try:
         factory = load_env_creator(entry_point)
     except (ImportError, AttributeError, ValueError) as e:
-        raise ValueError(f"cannot load the domain entry point {entry_point!r} ({e})") from e
+        raise ValueError(f"cannot load the domain entry point {shown(entry_point)} ({e})") from e
     env = factory(**kwargs)
     if not isinstance(env, gym.Env):
-        raise ValueError(f"domain entry point {entry_point!r} returned {type(env).__name__}, expected a gymnasium.Env")
+        raise ValueError(
+            f"domain entry point {shown(entry_point)} returned {type(env).__name__}, expected a gymnasium.Env"
+        )
     return env

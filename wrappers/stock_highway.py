@@ -25,7 +25,7 @@ import gymnasium as gym
 import highway_env  # noqa: F401  (registers highway-env's ids)
 import numpy as np
 from advgym.wrappers.base import InitialConditionWrapper, check_fraction
-from advgym.wrappers.config import check_like_defaults, shown
+from advgym.wrappers.config import check_like_defaults, cut, shown
 from advgym.wrappers.highway_scene import SceneCodec
 from advgym.wrappers.registry import STOCK_HIGHWAY_IDS
 from gymnasium.envs.registration import load_env_creator
@@ -127,7 +127,7 @@ class StockHighwayScenario(InitialConditionWrapper):
         check_fraction("tailgater_fraction", tailgater_fraction)
         if env_id not in STOCK_HIGHWAY_IDS:
             raise ValueError(
-                f"env_id {env_id!r} is not a highway-env id this domain takes; use one of {STOCK_HIGHWAY_IDS}"
+                f"env_id {shown(env_id)} is not a highway-env id this domain takes; use one of {STOCK_HIGHWAY_IDS}"
             )
         if config is not None and not isinstance(config, dict):
             raise TypeError(f"config must be a dict (highway-env's config), got {type(config).__name__}")
@@ -137,7 +137,7 @@ class StockHighwayScenario(InitialConditionWrapper):
         unknown = sorted(set(config_entries) - set(known))
         if unknown:
             raise ValueError(
-                f"{env_id} has no config key(s) {unknown}; its config keys are {sorted(known)} "
+                f"{env_id} has no config key(s) {cut(str(unknown))}; its config keys are {sorted(known)} "
                 "(pass highway-env's config as config={...} or as these keywords)"
             )
         both = sorted(set(config or {}) & set(config_entries))

@@ -21,6 +21,7 @@ from typing import Any, SupportsFloat
 import gymnasium as gym
 import numpy as np
 from advgym.wrappers.base import InitialConditionWrapper
+from advgym.wrappers.config import shown
 from gymnasium import spaces
 from scipy import integrate, special
 
@@ -108,7 +109,7 @@ class SyntheticScenario(InitialConditionWrapper):
         near: float | None = None,
     ) -> None:
         if not isinstance(dim, int) or dim < 1:
-            raise ValueError(f"dim must be a positive integer, got {dim!r}")
+            raise ValueError(f"dim must be a positive integer, got {shown(dim)}")
         k = min(dim, 2)
         if centers is not None and center is not None:
             raise ValueError("give center (one disc) or centers (several), not both")
@@ -117,9 +118,11 @@ class SyntheticScenario(InitialConditionWrapper):
             raise ValueError("centers must name at least one point")
         all_centers = np.array([np.full(k, 0.5) if c is None else np.asarray(c, dtype=np.float64) for c in points])
         if all_centers.shape != (len(points), k):
-            raise ValueError(f"each center must have {k} components (the bump lives on the first {k}), got {points!r}")
+            raise ValueError(
+                f"each center must have {k} components (the bump lives on the first {k}), got {shown(points)}"
+            )
         if not (radius > 0.0 and width > 0.0):
-            raise ValueError(f"radius and width must be positive, got radius={radius!r}, width={width!r}")
+            raise ValueError(f"radius and width must be positive, got radius={shown(radius)}, width={shown(width)}")
         edge = float(np.min(np.minimum(all_centers, 1.0 - all_centers)))
         if edge < radius + _TAIL_WIDTHS * width:
             raise ValueError(
@@ -137,12 +140,12 @@ class SyntheticScenario(InitialConditionWrapper):
             isinstance(near, bool) or not isinstance(near, (int, float)) or not 0.0 < near < np.inf
         ):
             raise ValueError(
-                f"near must be a positive number (the half-width of the box around each center), got {near!r}"
+                f"near must be a positive number (the half-width of the box around each center), got {shown(near)}"
             )
         center_arr = all_centers[0]
         scales = np.asarray(action_scales, dtype=np.float64)
         if scales.ndim != 1 or len(scales) == 0 or np.any(scales < 0.0) or np.any(scales > 1.0):
-            raise ValueError(f"action_scales must be a non-empty list of numbers in [0, 1], got {action_scales!r}")
+            raise ValueError(f"action_scales must be a non-empty list of numbers in [0, 1], got {shown(action_scales)}")
         self.dim = dim
         self.center = center_arr
         self.centers = all_centers
