@@ -71,10 +71,10 @@ def test_a_module_that_fails_on_import_is_one_line_naming_it(
     ("config", "expected"),
     [('{"a":' * 100_000 + "1" + "}" * 100_000, "nested deeper than 20 levels"),
      ('{"a":' * 25 + "1" + "}" * 25, "nested deeper than 20 levels"),
-     ('{"horizon": Infinity}', "Infinity is not a finite number"),
-     ('{"hard_fraction": NaN}', "NaN is not a finite number"),
-     ('{"hard_fraction": -Infinity}', "-Infinity is not a finite number"),
-     ('{"hard_fraction": 1e999}', "'1e999' is too large for a finite number"),
+     ('{"horizon": Infinity}', "field horizon is Infinity, not a finite number"),
+     ('{"hard_fraction": NaN}', "field hard_fraction is NaN, not a finite number"),
+     ('{"hard_fraction": -Infinity}', "field hard_fraction is -Infinity, not a finite number"),
+     ('{"hard_fraction": 1e999}', "field hard_fraction is 1e999, not a finite number"),
      ('{"horizon": 100, "horizon": 200}', "the key 'horizon' is given twice (100 and 200)")],
 )  # fmt: skip
 def test_env_config_that_is_not_strict_json_is_refused_in_one_line(
@@ -91,12 +91,14 @@ def test_a_non_finite_value_in_a_data_file_is_refused_naming_the_file(
     run = tmp_path / "run"
     shutil.copytree(AGENTS / "cartpole", run, ignore=shutil.ignore_patterns("avf-cache", "checkpoints"))
     meta = run / "dataset" / "meta.json"
-    meta.write_text(meta.read_text().replace('"env_config": {', '"env_config": {"hard_fraction": NaN, ', 1))
+    recorded = json.loads(meta.read_text())
+    recorded["env_config"]["hard_fraction"] = "NOT A NUMBER"
+    meta.write_text(json.dumps(recorded).replace('"NOT A NUMBER"', "NaN"))  # as json.dumps writes float("nan")
     line = one_error_line(capsys, main(evaluate(tmp_path, run / "model.zip")))
-    assert f"{meta}: NaN is not a finite number" in line, line
+    assert f"{meta} field env_config.hard_fraction is NaN, not a finite number" in line, line
     failures = _failures_csv(tmp_path, env_config='{"hard_fraction": Infinity}')
     line = one_error_line(capsys, replay_main(["--failures", str(failures), "--row", "1"]), "advgym-replay")
-    assert f"{failures} row 1: env_config: Infinity is not a finite number" in line, line
+    assert f"{failures} row 1: env_config field hard_fraction is Infinity, not a finite number" in line, line
 
 
 # -- 8: highway-env never imports what other_vehicles_type names --------------------------------------
@@ -213,7 +215,8 @@ def test_highway_counts_name_their_field(tmp_path: Path, capsys: pytest.CaptureF
     args = evaluate(tmp_path, HIGHWAY, "--env", "highway-fast-v0", "--env-config", '{"lanes_count": 0}')
     assert "highway-fast-v0 config lanes_count must be a positive integer, got 0" in one_error_line(capsys, main(args))
     args = evaluate(tmp_path, HIGHWAY, "--env", "highway-fast-v0", "--env-config", '{"simulation_frequency": NaN}')
-    assert "argument --env-config: NaN is not a finite number" in one_error_line(capsys, main(args))
+    line = one_error_line(capsys, main(args))
+    assert "argument --env-config: field simulation_frequency is NaN, not a finite number" in line, line
 
 
 def test_a_failures_csv_of_random_bytes_names_the_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

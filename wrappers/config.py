@@ -16,7 +16,7 @@ Example:
     >>> loads_json('{"duration": NaN}', "--env-config")
     Traceback (most recent call last):
     ...
-    ValueError: --env-config: NaN is not a finite number; give a finite one
+    ValueError: --env-config field duration is NaN, not a finite number; give a finite one
     >>> check_like_defaults({"reset_noise_scale": True}, {"reset_noise_scale": 0.005}, "Hopper-v5")
     Traceback (most recent call last):
     ...
@@ -71,21 +71,19 @@ def _at(where: str, problem: str) -> str:
     return f"{where}: {problem}" if where else problem
 
 
-def _refuse_constant(where: str) -> Any:
-    def refuse(name: str) -> Any:
-        raise ValueError(_at(where, f"{name} is not a finite number; give a finite one"))
+class _NonFinite:
+    """What ``NaN``, ``Infinity`` or an overflowing number parse to, so that :func:`check_plain` names its field."""
 
-    return refuse
+    def __init__(self, text: str) -> None:
+        self.text = text
+
+    def __repr__(self) -> str:
+        return self.text
 
 
-def _finite_float(where: str) -> Any:
-    def parse(text: str) -> float:
-        value = float(text)
-        if not math.isfinite(value):
-            raise ValueError(_at(where, f"{shown(text)} is too large for a finite number; give a finite one"))
-        return value
-
-    return parse
+def _finite_float(text: str) -> float | _NonFinite:
+    value = float(text)
+    return value if math.isfinite(value) else _NonFinite(text)
 
 
 def _no_repeated_keys(where: str) -> Any:
@@ -119,8 +117,8 @@ def loads_json(text: str, where: str) -> Any:
     try:
         value = json.loads(
             text,
-            parse_constant=_refuse_constant(where),
-            parse_float=_finite_float(where),
+            parse_constant=_NonFinite,  # refused by check_plain below, which names the field
+            parse_float=_finite_float,
             object_pairs_hook=_no_repeated_keys(where),
         )
     except json.JSONDecodeError as e:
@@ -141,8 +139,8 @@ def check_plain(value: Any, where: str) -> None:
     while stack:
         item, field, depth = stack.pop()
         name = " ".join(part for part in (where, f"field {field}" if field else "") if part) or "the value"
-        if isinstance(item, float) and not math.isfinite(item):
-            raise ValueError(f"{name} is {item}, not a finite number; give a finite one")
+        if isinstance(item, _NonFinite) or (isinstance(item, float) and not math.isfinite(item)):
+            raise ValueError(f"{name} is {cut(repr(item))}, not a finite number; give a finite one")
         if not isinstance(item, (dict, list, tuple)):
             continue
         if depth >= MAX_DEPTH:
