@@ -402,7 +402,7 @@ class AVFTrainer:
                         break
         if stopped_early and not bar.disable:  # a finished fit ends full, not at "50% 2500/5000"
             bar.set_description_str(
-                f"fit AVF ({self.arch}), stopped early (best at step {best_step} of {self.max_steps})"
+                f"fit AVF ({self.arch}), stopped early (best at step {best_step} of {self.max_steps})", refresh=False
             )
             bar.total = step
         bar.close()
