@@ -156,6 +156,24 @@ def test_a_huge_fixed_budget_is_refused_at_once(
     assert "--precision or --certify-below" in error and not out.exists()
 
 
+def test_huge_continuation_data_is_refused_at_once(run: Path, tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:  # fmt: skip
+    alone = tmp_path / "alone"
+    alone.mkdir()
+    shutil.copy(run / "model.zip", alone / "model.zip")  # no run directory beside it: continuation data is made
+    out = tmp_path / "out"
+    args = ["--policy", str(alone / "model.zip"), "--env", ENV_ID, "--env-config", json.dumps(SYNTHETIC),
+            "--mode", "search", "--continuation-episodes", "1000000000000", "--no-progress", "--out",
+            str(out)]  # fmt: skip
+    error = one_error_line(capsys, main(args))
+    assert "--continuation-episodes 1,000,000,000,000 is more than a fixed budget can plan" in error
+    assert not out.exists()
+    with pytest.raises(ValueError, match="continuation episodes 1,000,000,000,000 is more than a fixed budget"):
+        from advgym.data.continuation import continuation_dataset
+
+        continuation_dataset(lambda obs: 0, ENV_ID, tmp_path, episodes=10**12)
+
+
 def test_a_huge_cap_with_a_target_or_for_a_search_starts_at_once(run: Path, tmp_path: Path) -> None:
     args = estimate_args(run, tmp_path / "a", "--episodes", "1000000000000", "--precision", "3")
     assert main(args) in (0, 5)  # certified, or stopped undecided at its own limit

@@ -52,6 +52,7 @@ from advgym.engine.envs import EnvLike, EnvSpec, env_spec, get_initial_condition
 from advgym.engine.episode import episode_seeds
 from advgym.engine.episode_log import CachedEngine, EpisodeLog, context_key
 from advgym.engine.rollout import RolloutEngine
+from advgym.engine.sampling import check_planned_episodes, check_run_args
 from advgym.wrappers.noise import ExplorationNoise
 
 __all__ = [
@@ -92,10 +93,8 @@ def continuation_plan(
 
 
 def _check(episodes: int, noise_levels: Sequence[float], seed: int) -> tuple[float, ...]:
-    if not isinstance(episodes, (int, np.integer)) or isinstance(episodes, bool) or episodes < 1:
-        raise ValueError(f"continuation episodes must be a positive integer, got {episodes!r}")
-    if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    check_run_args(episodes, seed, "continuation episodes")
+    check_planned_episodes(int(episodes), "continuation episodes", targets=False)  # all planned before the first
     levels = tuple(float(v) for v in noise_levels)
     if not levels or any(not 0.0 <= v <= 1.0 for v in levels) or len(set(levels)) != len(levels):
         raise ValueError(f"noise_levels must be distinct numbers in [0, 1], got {tuple(noise_levels)!r}")

@@ -103,13 +103,16 @@ def check_run_args(episodes: int, seed: int, name: str = "episodes", *, planned:
         check_planned_episodes(episodes, name)
 
 
-def check_planned_episodes(episodes: int, name: str = "episodes") -> None:
-    """Refuse a fixed budget too large to plan, in one line, instead of allocating it or drawing it for ever."""
+def check_planned_episodes(episodes: int, name: str = "episodes", *, targets: bool = True) -> None:
+    """Refuse a fixed budget too large to plan, in one line, instead of allocating it or drawing it for ever.
+
+    ``targets``: the message names precision and certify_below, which take any cap (not for continuation data).
+    """
     if episodes > MAX_PLANNED_EPISODES:
+        instead = ", or a target (precision or certify_below), whose episodes are drawn as they run" if targets else ""
         raise ValueError(
             f"{name} {episodes:,} is more than a fixed budget can plan (at most {MAX_PLANNED_EPISODES:,}: every "
-            "episode's x and seed are drawn before the first runs); give fewer, or a target (precision or "
-            "certify_below), whose episodes are drawn as they run"
+            f"episode's x and seed are drawn before the first runs); give fewer{instead}"
         )
 
 

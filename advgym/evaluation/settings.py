@@ -87,6 +87,7 @@ class EvaluationSettings:
         n = self.continuation_episodes
         if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 2:
             raise ValueError(f"continuation_episodes must be an integer >= 2, got {n!r}")
+        check_planned_episodes(int(n), "continuation_episodes", targets=False)
         if self.precision is not None or self.certify_below is not None:
             from advgym.estimation.anytime import stopping_rule
 
