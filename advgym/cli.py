@@ -219,7 +219,8 @@ def evaluate_parser() -> argparse.ArgumentParser:
                    "without an AVF, cem-avf needs one; these need a domain with a latent map of P_X (CartPole, "
                    "humanoid, Synthetic)")  # fmt: skip
     p.add_argument("--method", choices=tuple(ESTIMATORS), metavar="NAME",
-                   help="the same as --estimator (e.g. --method cem, --method ams)")  # fmt: skip
+                   help="the same as --estimator (e.g. --method cem, --method ams); both naming two methods is "
+                   "refused")  # fmt: skip
     p.add_argument("--alpha", type=_positive_float, metavar="A",
                    help="exponent of the AVF estimator's proposal q ∝ f^alpha p_X (default: 0.5; with --estimator "
                    "adaptive: 1/2 in its first stage, then chosen per component; A fixes it in every "
