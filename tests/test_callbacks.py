@@ -402,9 +402,9 @@ def test_sigkill_mid_training_leaves_every_flushed_episode(tmp_path: Path) -> No
     assert ds.theta[:, 0].max() < 1e-3  # killed long before the 10^8-step run ended
 
 
-def _tiny_learn(run: Path, env_kwargs: dict[str, Any], **callback_kwargs: Any) -> AVFDataCallback:
-    env = make_training_env(CARTPOLE, n_envs=2, seed=0, env_kwargs=env_kwargs)
-    model = PPO("MlpPolicy", env, n_steps=32, batch_size=64, n_epochs=1, policy_kwargs=dict(TINY), seed=0)
+def _tiny_learn(run: Path, env_kwargs: dict[str, Any], seed: int = 0, **callback_kwargs: Any) -> AVFDataCallback:
+    env = make_training_env(CARTPOLE, n_envs=2, seed=seed, env_kwargs=env_kwargs)
+    model = PPO("MlpPolicy", env, n_steps=32, batch_size=64, n_epochs=1, policy_kwargs=dict(TINY), seed=seed)
     callback = AVFDataCallback(run, flush_every=5, checkpoint_freq=64, **callback_kwargs)
     model.learn(128, callback=callback)
     return callback
@@ -422,7 +422,9 @@ def test_a_directory_holding_another_run_is_refused_or_appended_to_on_request(
     assert len(FailureDataset.load(run / "dataset")) == recorded  # nothing was added by the refused run
     with pytest.raises(ValueError, match=r"meta\.json records env_config .*the same domain"):
         _tiny_learn(run, {"horizon": 40}, append=True)
-    second = _tiny_learn(run, CARTPOLE_KWARGS, append=True, verbose=1)
+    # A second run with another seed: the same seed would record the very same episodes again, which the
+    # dataset refuses (a row in two shards would be fitted on and held out at once).
+    second = _tiny_learn(run, CARTPOLE_KWARGS, seed=1, append=True, verbose=1)
     assert "appending to the" in capsys.readouterr().out
     assert len(FailureDataset.load(run / "dataset")) == recorded + second.episodes
     names = [e["path"] for e in json.loads((run / "checkpoints" / "index.json").read_text())]
