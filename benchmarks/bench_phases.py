@@ -7,10 +7,10 @@
   extrapolated from the measured seconds per episode.
 * ``main``: the main job, ``advgym-evaluate --policy <copy of examples/agents/cartpole>/model.zip
   --episodes N --workers 1 --no-video --no-progress``, *after* with this checkout's command and
-  *before* with ``--before-python``: the Python of a checkout of the commit before the change (with
-  advgym installed in it), e.g. ``git worktree add --detach /tmp/before c4eab4f``.
+  *before* with the code of ``--before``, a checkout of the commit before the change (with a venv in
+  ``.venv`` where advgym is installed), e.g. ``git worktree add --detach /tmp/before c4eab4f``.
 
-    python benchmarks/bench_phases.py --before-python /tmp/before/.venv/bin/python --rounds 3
+    PYTHONPATH=. python benchmarks/bench_phases.py --before /tmp/before --rounds 3
 """
 
 from __future__ import annotations
@@ -46,13 +46,17 @@ def continuation_seconds(policy: Any, episodes: int, seed: int, directory: Path)
     return time.perf_counter() - start
 
 
-def main_job_seconds(python: str, episodes: int, directory: Path) -> float:
+def main_job_seconds(checkout: Path, episodes: int, directory: Path) -> float:
+    """Seconds of one main job by ``checkout``'s code (its ``.venv`` if it has one), on a fresh copy of the agent."""
+    venv = checkout / ".venv" / "bin" / "python"
+    python = str(venv) if venv.exists() else sys.executable
     agent = directory / "agent"
     shutil.copytree(CARTPOLE, agent)  # a fresh copy: no AVF cache, nothing written into the repo
     command = [python, "-m", "advgym.cli", "--policy", str(agent / "model.zip"), "--episodes", str(episodes),
                "--workers", "1", "--no-video", "--no-progress", "--out", str(directory / "out")]  # fmt: skip
     start = time.perf_counter()
-    subprocess.run(command, check=True, capture_output=True, cwd=directory)
+    env = {**os.environ, "PYTHONPATH": str(checkout)}  # that checkout's advgym, whatever else is installed
+    subprocess.run(command, check=True, capture_output=True, cwd=directory, env=env)
     seconds = time.perf_counter() - start
     report = json.loads((directory / "out" / "report.json").read_text())
     assert report["timings"]["total_s"] <= seconds
@@ -70,7 +74,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--episodes", type=int, default=8, help="continuation episodes per run")
     parser.add_argument("--main-episodes", type=int, default=100, help="--episodes of the main job")
-    parser.add_argument("--before-python", default=None, help="python of the checkout before (skip main: none)")
+    parser.add_argument("--before", type=Path, default=None, help="checkout of the code before (none: no main job)")
     parser.add_argument("--out", type=Path, default=RESULTS / "phases.json")
     args = parser.parse_args()
     load_before = os.getloadavg()
@@ -80,12 +84,9 @@ def main() -> None:
         for r in range(args.rounds):
             for label, policy, out in (("before", load_policy(DQN, direct=False), before_c), ("after", DQN, after_c)):
                 out.append(continuation_seconds(policy, args.episodes, r, Path(tmp) / f"c{r}{label}"))
-            if args.before_python:
-                for label, python, out in (
-                    ("before", args.before_python, before_m),
-                    ("after", sys.executable, after_m),
-                ):
-                    out.append(main_job_seconds(python, args.main_episodes, Path(tmp) / f"m{r}{label}"))
+            if args.before:
+                for label, checkout, out in (("before", args.before, before_m), ("after", REPO, after_m)):
+                    out.append(main_job_seconds(checkout, args.main_episodes, Path(tmp) / f"m{r}{label}"))
             main_job = f"; main job {before_m[-1]:.1f} s -> {after_m[-1]:.1f} s" if before_m else ""
             print(f"round {r + 1}: continuation {before_c[-1]:.1f} s -> {after_c[-1]:.1f} s{main_job}", flush=True)
     rows["continuation"] = {**_summary(before_c, after_c), "episodes": args.episodes,
