@@ -128,7 +128,7 @@ def test_quality_gate_decisions() -> None:
     # 40 failures and 60 successes: a random ranking's AUC has sd sqrt(101 / (12·40·60)) = 0.059, so 0.5 + 2 sd.
     poor = avf_quality(fit_report(0.6, 0.3))
     assert poor["decision"] == "poor" and poor["protect"] and poor["auc_threshold"] == pytest.approx(0.6184, abs=1e-3)
-    assert "AUC 0.600" in poor["message"] and "safeguard" in poor["message"]
+    assert "AUC 0.600" in poor["message"] and "plain Monte Carlo" in poor["message"]
     # The message says what the estimation does about it; a search alone makes no estimate to protect.
     assert poor["message"].endswith(POOR_AVF_ESTIMATION["safeguard"])
     assert avf_quality(fit_report(0.6, 0.3), "adaptive")["message"].endswith(POOR_AVF_ESTIMATION["adaptive"])
@@ -173,11 +173,11 @@ def test_a_useless_avf_is_reported_and_the_estimate_protected(
     report = json.loads((out / "report.json").read_text())
     gate = report["avf"]["quality"]
     assert gate["decision"] == "poor" and gate["protect"] and gate["estimate"]["safeguard"]
-    assert "safeguard-vmc" in report["estimates"]  # VMC beside the protected estimate
-    assert report["estimates"]["safeguard-vmc"]["episodes"] == 30
+    assert "safeguard-vmc" in report["estimates"] and "avf" not in report["estimates"]  # plain MC is the answer
+    assert report["estimates"]["safeguard-vmc"]["episodes"] == 60  # every estimation episode
     assert "POOR" in stdout and "safeguard" in stdout and "AVF quality: POOR" in (out / "report.md").read_text()
     assert POOR_AVF_ESTIMATION["safeguard"] in gate["message"]
-    assert report["avf"]["cost"]["continuation_episodes"] == 0 and report["avf"]["cost"]["evaluation_episodes"] >= 30
+    assert report["avf"]["cost"]["continuation_episodes"] == 0 and report["avf"]["cost"]["evaluation_episodes"] == 60
 
 
 @pytest.mark.parametrize(

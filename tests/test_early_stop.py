@@ -12,7 +12,7 @@ import torch
 from stable_baselines3 import PPO
 
 from advgym.cli import main
-from advgym.data.continuation import HOPELESS_MIN_EPISODES, PERFECT_MIN_EPISODES, EarlyStop
+from advgym.data.continuation import HOPELESS_MIN_EPISODES, NOISE_FREE_PROBE, PERFECT_MIN_EPISODES, EarlyStop
 from advgym.engine.envs import get_initial_condition_wrapper
 
 SYNTHETIC = "advgym/Synthetic-v0"
@@ -56,8 +56,8 @@ def test_a_policy_that_fails_nearly_always_is_answered_by_plain_mc(tmp_path: Pat
 
 def test_a_policy_that_never_fails_is_answered_by_plain_mc(tmp_path: Path) -> None:
     report = _evaluate(tmp_path, PERFECT, episodes=300)
-    # 20 episodes without noise, then 59 at the largest level, none failing: the rule fires.
-    assert report["avf"]["cost"]["continuation_episodes"] == HOPELESS_MIN_EPISODES + PERFECT_MIN_EPISODES
+    # 40 episodes without noise, then 59 at the largest level, none failing: the rule fires.
+    assert report["avf"]["cost"]["continuation_episodes"] == NOISE_FREE_PROBE + PERFECT_MIN_EPISODES
     assert "no failure to learn an AVF from" in report["avf"]["reason"]
     est = report["estimates"]["vmc"]
     assert est["p"] == 0.0 and est["failures"] == 0 and est["ci_low"] == 0.0
@@ -85,3 +85,28 @@ def test_the_perfect_rule_needs_59_failure_free_episodes_at_the_largest_noise() 
     failure = np.zeros(100, dtype=bool)
     failure[3] = True  # one failure anywhere: an AVF has something to learn from
     assert rule.check(np.ones(100, dtype=int), failure, np.ones(100, dtype=bool)) is None
+
+
+@pytest.mark.parametrize(
+    ("f0", "n0", "budget", "fires"),
+    # 95 % one-sided Clopper-Pearson lower bound on p, times the budget, against 10 failures:
+    # 2 of 20 -> 0.0181 (x 1200 = 21.7); 1 of 20 -> 0.00256 (3.1); 2 of 40 -> 0.00910 (10.9);
+    # 2 of 50 -> 0.00720 (8.6); 4 of 200 -> 0.00683 (8.2 of 1200, but 13.7 of 2000); 19 of 19 fires the
+    # hopeless rule's threshold only from 20 episodes on, and not this one either.
+    [
+        (2, 20, 1200, True),
+        (1, 20, 1200, False),
+        (2, 40, 1200, True),
+        (2, 50, 1200, False),
+        (4, 200, 1200, False),
+        (4, 200, 2000, True),
+        (2, 19, 1200, False),
+        (2, 20, None, False),
+    ],
+)
+def test_the_not_rare_rule_is_a_lower_bound_on_the_failures_the_budget_would_see(
+    f0: int, n0: int, budget: int | None, fires: bool
+) -> None:  # fmt: skip
+    failure = np.arange(n0) < f0
+    verdict = EarlyStop((0.0, 0.5), budget).check(np.zeros(n0, dtype=int), failure, np.ones(n0, dtype=bool))
+    assert (verdict is not None and verdict["answer"] == "not rare for this budget") is fires

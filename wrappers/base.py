@@ -14,6 +14,7 @@ from typing import Any, SupportsFloat
 import gymnasium as gym
 import numpy as np
 from advgym.wrappers.config import shown
+from advgym.wrappers.features import FeatureMap, IdentityFeatures
 from gymnasium import spaces
 
 ALLOWED_RESET_OPTIONS = frozenset({"initial_condition"})
@@ -87,6 +88,10 @@ class InitialConditionWrapper(gym.Wrapper):
     def config(self) -> dict[str, Any]:
         """The wrapper's configuration as JSON-able values (recorded in datasets and reports)."""
         return {}
+
+    def avf_feature_map(self) -> FeatureMap:
+        """What the AVF learns from: x itself, unless the domain declares a map (:mod:`advgym.wrappers.features`)."""
+        return IdentityFeatures(self.initial_condition_names)
 
     def _robustness(self, obs: Any, info: dict) -> float | None:
         """How far the state just reached is from a failure (≤ 0 at one); None: the domain defines none."""

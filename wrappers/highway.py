@@ -9,6 +9,7 @@ import gymnasium as gym
 import numpy as np
 from advgym.wrappers.base import InitialConditionWrapper, check_fraction, check_int
 from advgym.wrappers.config import shown
+from advgym.wrappers.features import DrivingSceneFeatures
 from gymnasium import spaces
 from highway_env import utils
 from highway_env.envs.common.observation import KinematicObservation, ObservationType
@@ -172,6 +173,11 @@ class HighwayScenario(InitialConditionWrapper):
             "hard_fraction": self.hard_fraction,
             "collision_reward": self.collision_reward,
         }
+
+    def avf_feature_map(self) -> DrivingSceneFeatures:
+        """The AVF learns from the nearest cars per lane, their gaps and closing speeds, beside x itself."""
+        return DrivingSceneFeatures(self.initial_condition_names, layout="highway", lanes_count=self.lanes_count,
+                                    with_x=True)  # fmt: skip
 
     # -- P_X ------------------------------------------------------------------------------------
     def sample_initial_conditions(self, n: int, rng: np.random.Generator) -> np.ndarray:

@@ -26,6 +26,7 @@ import highway_env  # noqa: F401  (registers highway-env's ids)
 import numpy as np
 from advgym.wrappers.base import InitialConditionWrapper, check_fraction
 from advgym.wrappers.config import check_like_defaults, cut, shown
+from advgym.wrappers.features import DrivingSceneFeatures
 from advgym.wrappers.highway_scene import SceneCodec
 from advgym.wrappers.registry import STOCK_HIGHWAY_IDS
 from gymnasium.envs.registration import load_env_creator
@@ -172,6 +173,16 @@ class StockHighwayScenario(InitialConditionWrapper):
         if self.tailgater_fraction > 0:
             config["tailgater_fraction"] = self.tailgater_fraction
         return config
+
+    def avf_feature_map(self) -> DrivingSceneFeatures:
+        """The AVF learns from the nearest vehicles per lane in the ego's frame, not from x's spawn-order slots.
+
+        The lane-exists features need the lane count: known on highway-env's straight highways (lane i at
+        y = 4 i), left out on the other roads.
+        """
+        inner = self._sampler.unwrapped
+        lanes = int(inner.config["lanes_count"]) if isinstance(inner, HighwayEnv) else None
+        return DrivingSceneFeatures(self.initial_condition_names, layout="scene", lanes_count=lanes)
 
     def sample_initial_conditions(self, n: int, rng: np.random.Generator) -> np.ndarray:
         return self.sample_components(n, rng)[0]

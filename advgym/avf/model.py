@@ -32,6 +32,7 @@ from advgym.common.paths import file_in_directory
 from advgym.common.versions import versions
 from advgym.data.dataset import atomic_write_bytes
 from advgym.data.theta import THETA_NAMES, final_theta
+from advgym.wrappers.features import FeatureMap, IdentityFeatures, feature_map_from_record
 
 #: Predictions are clipped to [EPS, 1 - EPS] so that they are strictly inside (0, 1).
 EPS = 1e-6
@@ -101,6 +102,8 @@ class AVF:
         env_id: Gymnasium id of the env the AVF belongs to (None if unknown).
         env_config: that env's wrapper config.
         fit_report: held-out metrics of the fit (None if not fitted).
+        feature_map: what the AVF computes from x before it predicts (:mod:`advgym.wrappers.features`;
+            the identity unless the domain declares another).
 
     """
 
@@ -127,6 +130,7 @@ class AVF:
         self.env_id = env_id
         self.env_config = dict(env_config or {})
         self.fit_report: FitReport | None = None
+        self.feature_map: FeatureMap = IdentityFeatures(self.initial_condition_names)
 
     # -- prediction -----------------------------------------------------------------------------
     def predict(self, x: np.ndarray | Sequence[float], theta: np.ndarray | Sequence[float] | None = None) -> np.ndarray:
@@ -185,8 +189,13 @@ class AVF:
         return inputs, single
 
     # -- compatibility and files ----------------------------------------------------------------
-    def check_compatible(self, initial_condition_names: Sequence[str], env_id: str | None = None) -> None:
-        """Raise ValueError unless this AVF was fitted on an env with these x names (and env id, if both known)."""
+    def check_compatible(
+        self, initial_condition_names: Sequence[str], env_id: str | None = None, feature_map: FeatureMap | None = None
+    ) -> None:
+        """Raise ValueError unless this AVF was fitted on an env with these x names (and env id, if both known).
+
+        With ``feature_map`` (the one the env declares): also unless the AVF was fitted on that map.
+        """
         names = tuple(initial_condition_names)
         if names != self.initial_condition_names:
             raise ValueError(
@@ -196,6 +205,11 @@ class AVF:
         if env_id is not None and self.env_id is not None and env_id != self.env_id:
             raise ValueError(
                 f"this AVF was fitted on env {self.env_id!r}, not {env_id!r}; fit an AVF on this env's data"
+            )
+        if feature_map is not None and feature_map.record() != self.feature_map.record():
+            raise ValueError(
+                f"this AVF was fitted on the feature map {self.feature_map.record()} but the env declares "
+                f"{feature_map.record()}; fit an AVF on this env's data with its feature map"
             )
 
     def save(self, path: str | Path) -> Path:
@@ -302,10 +316,15 @@ class NeuralAVF(AVF):
         env_config: Mapping[str, Any] | None = None,
         training_config: Mapping[str, Any] | None = None,
         fit_report: FitReport | None = None,
+        feature_map: FeatureMap | None = None,
         device: str | torch.device = "cpu",
     ) -> None:
         super().__init__(initial_condition_names, theta_names, theta_default, env_id, env_config)
-        width = len(self.initial_condition_names) + len(self.theta_names)
+        if feature_map is not None:
+            if feature_map.initial_condition_names != self.initial_condition_names:
+                raise ValueError("the feature map reads other x names than the AVF's")
+            self.feature_map = feature_map
+        width = len(self.feature_map.names) + len(self.theta_names)
         self.input_mean = np.asarray(input_mean, dtype=np.float64)
         self.input_std = np.asarray(input_std, dtype=np.float64)
         if (
@@ -315,7 +334,7 @@ class NeuralAVF(AVF):
             or not (np.isfinite(self.input_std) & (self.input_std > 0)).all()
         ):
             raise ValueError(
-                f"input_mean and input_std must be {width} finite numbers (std > 0) for x and theta, got "
+                f"input_mean and input_std must be {width} finite numbers (std > 0) for the features and theta, got "
                 f"{self.input_mean.tolist()} and {self.input_std.tolist()}"
             )
         self.arch = arch
@@ -332,8 +351,15 @@ class NeuralAVF(AVF):
         return self
 
     def standardise(self, inputs: np.ndarray) -> np.ndarray:
-        """Return the network's view of ``inputs`` (n, d + k): see :func:`standardise`."""
-        return standardise(inputs, self.input_mean, self.input_std)
+        """Return the network's view of ``inputs`` (n, d + k): x's features beside θ, see :func:`standardise`."""
+        return standardise(self.network_inputs(inputs), self.input_mean, self.input_std)
+
+    def network_inputs(self, inputs: np.ndarray) -> np.ndarray:
+        """``inputs`` (n, d + k) = x and θ side by side, with x replaced by its features (before standardising)."""
+        if isinstance(self.feature_map, IdentityFeatures):
+            return inputs
+        d = len(self.initial_condition_names)
+        return np.concatenate([self.feature_map(inputs[:, :d]), inputs[:, d:]], axis=1)
 
     def _probability(self, inputs: np.ndarray) -> np.ndarray:
         u = torch.from_numpy(self.standardise(inputs)).to(self.device)
@@ -365,6 +391,7 @@ class NeuralAVF(AVF):
             "env_config": self.env_config,
             "versions": versions(("advgym", "torch", "numpy", "safetensors")),
             "fit_report": None if self.fit_report is None else self.fit_report.to_dict(),
+            "feature_map": self.feature_map.record(),
             "weights": WEIGHTS_NAME,
             "weights_sha256": file_sha256(weights),
         }
@@ -412,7 +439,9 @@ class NeuralAVF(AVF):
             raise ValueError(f"{weights} is not a readable safetensors file ({e}); save or fit the AVF again") from e
         try:
             names, theta_names = meta["initial_condition_names"], meta["theta_names"]
-            network = build_network(meta["arch"], len(names) + len(theta_names), meta["network_config"], tensors)
+            feature_map = feature_map_from_record(meta.get("feature_map"), names)
+            width = len(feature_map.names) + len(theta_names)
+            network = build_network(meta["arch"], width, meta["network_config"], tensors)
             network.load_state_dict(tensors)
             report = meta.get("fit_report")
             return cls(
@@ -428,6 +457,7 @@ class NeuralAVF(AVF):
                 env_config=meta.get("env_config"),
                 training_config=meta.get("training_config"),
                 fit_report=None if report is None else FitReport.from_dict(report),
+                feature_map=feature_map,
                 device=device,
             )
         except (KeyError, TypeError) as e:

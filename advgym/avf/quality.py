@@ -15,9 +15,9 @@ variance, and its search is a random one. :func:`avf_quality` judges the fit on 
   above 0.75 counts as a ranking. A held-out part without failures cannot show one, and fails.
 
 An evaluation whose AVF fails the gate says so and says what its risk estimation does about it
-(:data:`POOR_AVF_ESTIMATION`): the plain fixed-budget AVF estimate runs with the paper's safeguard
-(Section 4.4: half the episodes on VMC, whose estimate is reported if it saw enough failures) and
-reports that VMC estimate beside the AVF's; the adaptive estimator and the anytime-valid targets
+(:data:`POOR_AVF_ESTIMATION`): the plain fixed-budget estimate spends every episode on VMC instead and
+reports VMC's Clopper-Pearson interval (docs/statistics.md, "Never worse than plain Monte Carlo"); the
+adaptive estimator and the anytime-valid targets
 (``precision``, ``certify_below``) run without one, their bounds holding for any AVF. An AVF
 without a fit report (a given callable) is ``"unchecked"`` and used as is.
 
@@ -39,8 +39,8 @@ from typing import Any
 MIN_AUC_MARGIN, MAX_AUC_MARGIN = 0.05, 0.25
 """The AUC must exceed 0.5 by 2 σ₀, but by at least the first and at most the second of these, to pass."""
 POOR_AVF_ESTIMATION = {
-    "safeguard": "its estimate is protected: half of the estimation episodes go to vanilla Monte Carlo (the paper's "
-    "safeguard, Section 4.4), reported beside it",
+    "safeguard": "it is not used to weight episodes: every estimation episode runs as plain Monte Carlo, whose "
+    "Clopper-Pearson interval is reported",
     "adaptive": "the adaptive estimator has no safeguard: its estimate stays unbiased and certified_high holds for any "
     "AVF, but a poor AVF can make it noisier than VMC; --estimator avf spends half the episodes on VMC instead",
     "peer": "the peer methods (cem, ams) do not weight by the AVF (cem-avf only starts from it), so their estimate "

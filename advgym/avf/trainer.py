@@ -30,6 +30,7 @@ from tqdm.auto import tqdm
 from advgym.avf.model import AVF, EPS, CallableAVF, FitReport, NeuralAVF, build_network, standardise
 from advgym.avf.networks import DNDNetwork
 from advgym.data.dataset import FailureDataset
+from advgym.wrappers.features import FeatureMap, IdentityFeatures
 
 __all__ = ["AVF", "AVFTrainer", "CallableAVF", "FitReport", "NeuralAVF", "brier_score", "log_loss", "roc_auc"]
 
@@ -127,6 +128,9 @@ class AVFTrainer:
         num_threads: torch CPU threads while fitting (restored afterwards); None keeps torch's
             setting. One is the default because these networks are tiny: on a busy 2-core machine
             two threads made MLP steps 60× slower.
+        feature_map: what the network sees of x (:mod:`advgym.wrappers.features`, the one the domain
+            declares: ``env.avf_feature_map()``); None: x itself. It must read the dataset's x names, and
+            the AVF records it.
 
     """
 
@@ -155,6 +159,7 @@ class AVFTrainer:
         log_dir: str | Path | None = None,
         progress: bool = False,
         num_threads: int | None = 1,
+        feature_map: FeatureMap | None = None,
     ) -> None:
         if arch not in ARCHS:
             raise ValueError(f"unknown AVF arch {arch!r}; use one of {ARCHS}")
@@ -196,6 +201,7 @@ class AVFTrainer:
         self.log_dir = None if log_dir is None else Path(log_dir)
         self.progress = progress
         self.num_threads = num_threads
+        self.feature_map = None if isinstance(feature_map, IdentityFeatures) else feature_map
 
     def config(self) -> dict[str, Any]:
         """Return the trainer's hyperparameters as JSON-able values (recorded in the AVF file)."""
@@ -204,6 +210,8 @@ class AVFTrainer:
         config = {key: getattr(self, key) for key in keys}
         if self.held_out != "random":  # recorded only when not the former behaviour, so old cache keys hold
             config["held_out"] = self.held_out
+        if self.feature_map is not None:  # likewise: the identity is not recorded
+            config["feature_map"] = self.feature_map.record()
         return config
 
     def network_config(self) -> dict[str, Any]:
@@ -284,10 +292,18 @@ class AVFTrainer:
                 f"cannot fit an AVF: the training part has {len(train)} episodes with {n_fail} failures and the "
                 f"held-out part {len(held)} episodes; record more episodes (with both failures and successes)"
             )
+        names = tuple(dataset.meta.get("initial_condition_names", [f"x{i}" for i in range(train.x.shape[1])]))
+        if self.feature_map is not None and self.feature_map.initial_condition_names != names:
+            raise ValueError(
+                f"the feature map reads x with {len(self.feature_map.initial_condition_names)} components, the "
+                f"dataset's x has {len(names)}: fit with the feature map of the dataset's own env"
+            )
         inputs = np.concatenate([train.x, train.theta], axis=1)
         finite = [np.isfinite(part).all() for part in (inputs, held.x, held.theta, valid.x, valid.theta)]
         if not all(finite):
             raise ValueError("the dataset's x or theta holds NaN or inf; drop those episodes before fitting")
+        if self.feature_map is not None:
+            inputs = np.concatenate([self.feature_map(train.x), train.theta], axis=1)
         mean, std = inputs.mean(axis=0), inputs.std(axis=0)
         std = np.where(std > 1e-12, std, 1.0)  # a constant column (e.g. noise never used) stays as it is
         u = torch.from_numpy(standardise(inputs, mean, std))
@@ -304,14 +320,13 @@ class AVFTrainer:
             input_mean=mean,
             input_std=std,
             network_config=self.network_config(),
-            initial_condition_names=dataset.meta.get(
-                "initial_condition_names", [f"x{i}" for i in range(train.x.shape[1])]
-            ),
+            initial_condition_names=names,
             theta_names=theta_names,
             theta_default=self.theta_default,
             env_id=dataset.meta.get("env_id"),
             env_config=dataset.meta.get("env_config"),
             training_config={**self.config(), "min_progress": min_progress},
+            feature_map=self.feature_map,
             device=self.device,
         )
         writer = self._writer()

@@ -127,6 +127,7 @@ def continuation_dataset(
     policy_key: str | None = None,
     log_path: str | os.PathLike[str] | None = None,
     stop_early: bool = False,
+    evaluation_episodes: int | None = None,
 ) -> FailureDataset:
     """Run ``policy`` under exploration noise on P_X draws and return (and save) the episodes as a FailureDataset.
 
@@ -149,8 +150,11 @@ def continuation_dataset(
             default: the SHA-256 of a policy file (an in-memory policy without a key is run afresh
             on every call).
         log_path: The episode log (default ``out_dir/episodes.jsonl``).
-        stop_early: Stop as soon as :class:`EarlyStop` finds the policy failing nearly always or never (then
+        stop_early: Stop as soon as :class:`EarlyStop` finds the policy failing nearly always or never, or
+            (with ``evaluation_episodes``) failing too often for an AVF to pay for itself (then
             ``meta["early_stop"]`` says which and why, and the dataset holds the episodes run).
+        evaluation_episodes: The episodes the evaluation will spend after the continuation data: with
+            ``episodes``, the budget :class:`EarlyStop`'s "not rare for this budget" rule judges by.
 
     Returns:
         The dataset: x, θ = (progress 1, noise level), C, return and length of every episode, in
@@ -163,6 +167,9 @@ def continuation_dataset(
     env_config = dict(spec.kwargs)
     settings = {"policy": identity, "env_id": spec.name, "env_config": env_config, "episodes": int(episodes),
                 "noise_levels": list(levels), "seed": int(seed), "deterministic": bool(deterministic)}  # fmt: skip
+    budget = None if evaluation_episodes is None else int(episodes) + int(evaluation_episodes)
+    if stop_early and budget is not None:  # the verdict depends on it: a dataset made under another is not reused
+        settings["budget"] = budget
     directory = Path(out_dir) / CONTINUATION_DIR
     if recognisable and (directory / "meta.json").is_file():
         try:
@@ -179,10 +186,12 @@ def continuation_dataset(
     returns = np.zeros(len(xs))
     lengths = np.zeros(len(xs), dtype=np.int64)
     ran = np.zeros(len(xs), dtype=bool)
-    rule = EarlyStop(levels) if stop_early else None
+    rule = EarlyStop(levels, budget) if stop_early else None
     verdict: dict[str, Any] | None = None
     with EpisodeLog(Path(log_path) if log_path is not None else Path(out_dir) / "episodes.jsonl") as log:
-        for i, rows in _stages(level_index, levels, stop_early):
+        for i, rows, perfect_probe in _stages(level_index, levels, stop_early):
+            if perfect_probe and failure[ran].any():
+                continue  # a failure was seen: "never fails" cannot fire, and these rows run in their turn
             level = levels[i]
             factory = functools.partial(noisy_env, spec, level)
             context = context_key(identity, spec.name, {**env_config, "exploration_noise": level}, deterministic)
@@ -212,22 +221,24 @@ def continuation_dataset(
     return dataset
 
 
-def _stages(level_index: np.ndarray, levels: tuple[float, ...], stop_early: bool) -> list[tuple[int, np.ndarray]]:
-    """(level, rows) in the order they run; with ``stop_early``, the two probes :class:`EarlyStop` decides on first.
+def _stages(level_index: np.ndarray, levels: tuple[float, ...], stop_early: bool) -> list[tuple[int, np.ndarray, bool]]:
+    """(level, rows, whether it is the "never fails" probe) in the order they run; with ``stop_early``, probes first.
 
-    Without: each level's rows in turn. With: the first :data:`HOPELESS_MIN_EPISODES` rows without noise,
-    then the first :data:`PERFECT_MIN_EPISODES` rows at the largest level, then every level's rows (those
-    already run are answered from the log), level 0 and the largest first.
+    Without: each level's rows in turn. With: the first :data:`NOISE_FREE_PROBE` rows without noise (the
+    plain Monte Carlo draws :class:`EarlyStop`'s "fails nearly always" and "not rare for this budget" rules
+    judge), then the first :data:`PERFECT_MIN_EPISODES` rows at the largest level (its "never fails"
+    probe, skipped once any episode has failed), then every level's rows (those already run are answered
+    from the log), level 0 and the largest first.
     """
     by_level = [(i, np.flatnonzero(level_index == i)) for i in range(len(levels))]
     by_level = [(i, rows) for i, rows in by_level if len(rows)]
     if not stop_early:
-        return by_level
+        return [(i, rows, False) for i, rows in by_level]
     noisiest = int(np.argmax(levels))
     order = sorted(by_level, key=lambda item: (levels[item[0]] != 0.0, item[0] != noisiest, item[0]))
-    probes = [(i, rows[:HOPELESS_MIN_EPISODES]) for i, rows in by_level if levels[i] == 0.0]
-    probes += [(i, rows[:PERFECT_MIN_EPISODES]) for i, rows in by_level if i == noisiest]
-    return probes + order
+    probes = [(i, rows[:NOISE_FREE_PROBE], False) for i, rows in by_level if levels[i] == 0.0]
+    probes += [(i, rows[:PERFECT_MIN_EPISODES], True) for i, rows in by_level if i == noisiest]
+    return probes + [(i, rows, False) for i, rows in order]
 
 
 HOPELESS_P = 0.5
@@ -240,22 +251,34 @@ PERFECT_P = 0.05
 the failure rate at the largest noise level is below this, ``1 - 0.05 ** (1 / n) < PERFECT_P``, i.e. ``n >= 59``
 failure-free episodes there."""
 PERFECT_MIN_EPISODES = 59
+NOISE_FREE_PROBE = 40
+"""Continuation episodes without noise run first, before the "never fails" probe at the largest level: failures
+that are not rare show there within a few dozen episodes, and the continuation stops before it costs more."""
+NOT_RARE_FAILURES = 10
+"""Stop when failures are not rare for the budget: the one-sided 95 % Clopper-Pearson lower bound on p (from the
+continuation episodes without noise) times the evaluation's whole budget N (continuation + estimation episodes)
+is at least this many failures. Plain Monte Carlo on N episodes then sees ≳ 10 failures, a ≈ ±60 % interval,
+and an AVF fitted on continuation data cannot repay the continuation episodes it costs."""
 
 
 class EarlyStop:
-    """The sequential rule that ends continuation data early for a policy that fails nearly always or never.
+    """The sequential rule that ends continuation data early when an AVF cannot beat plain Monte Carlo.
 
-    Both answers need no AVF: when failures are not rare (p > :data:`HOPELESS_P` at 95 %), plain Monte Carlo
+    Every answer needs no AVF: when failures are common (p > :data:`HOPELESS_P` at 95 %), plain Monte Carlo
     estimates p to a relative error ≈ sqrt((1 - p) / (p T)) ≤ 1 / sqrt(T), better than any AVF could improve on;
-    when not even the noisiest member of the family fails (its failure rate < :data:`PERFECT_P` at 95 %),
-    there is no failure to learn an AVF from, and plain Monte Carlo's bound on p (3.7 / T for no failure in T
-    episodes) is the answer. The check after every episode is a sequential test at each of the two
-    thresholds; the evaluation then estimates p on its own, fresh episodes, so the stopping decision does
-    not bias the reported interval.
+    when, with a ``budget`` N, failures are not rare for it (the 95 % lower bound on p times N is at least
+    :data:`NOT_RARE_FAILURES`), plain Monte Carlo on the estimation episodes is within a small factor of its
+    width at the whole budget, which an AVF learnt from the rest of the continuation would have to beat
+    several times over; when not even the noisiest member of the family fails (its failure rate <
+    :data:`PERFECT_P` at 95 %), there is no failure to learn an AVF from, and plain Monte Carlo's bound on p
+    (3.7 / T for no failure in T episodes) is the answer. The check after every episode is a sequential test
+    at each threshold; the evaluation then estimates p on its own, fresh episodes, so the stopping decision
+    does not bias the reported interval (docs/statistics.md, "Never worse than plain Monte Carlo").
     """
 
-    def __init__(self, levels: tuple[float, ...]) -> None:
+    def __init__(self, levels: tuple[float, ...], budget: int | None = None) -> None:
         self.levels = levels
+        self.budget = budget
         self.zero = levels.index(0.0) if 0.0 in levels else None
         self.noisiest = int(np.argmax(levels))
 
@@ -272,6 +295,16 @@ class EarlyStop:
                         "reason": f"the policy failed {f0} of {n0} continuation episodes without noise (95 % lower "
                                   f"bound on its failure rate {low:.2f} > {HOPELESS_P:g}): failures are not rare, so "
                                   "plain Monte Carlo estimates p well and an AVF has nothing to add"}  # fmt: skip
+            if n0 >= HOPELESS_MIN_EPISODES and f0 > 0 and self.budget is not None:
+                low = float(beta.ppf(0.05, f0, n0 - f0 + 1))
+                if low * self.budget >= NOT_RARE_FAILURES:
+                    return {"answer": "not rare for this budget", "episodes": int(ran.sum()),
+                            "failures_at_noise_0": [f0, n0], "budget": int(self.budget),
+                            "reason": f"the policy failed {f0} of {n0} continuation episodes without noise (95 % "
+                                      f"lower bound on its failure rate {low:.3g}, {low * self.budget:.1f} failures "
+                                      f"expected in the budget of {self.budget} episodes >= {NOT_RARE_FAILURES}): "
+                                      "failures are not rare for this budget, so plain Monte Carlo on the "
+                                      "estimation episodes is the answer"}  # fmt: skip
         at_max = ran & (level_index == self.noisiest)
         n_max = int(at_max.sum())
         if not failure[ran].any() and n_max >= PERFECT_MIN_EPISODES:

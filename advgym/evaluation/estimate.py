@@ -47,11 +47,11 @@ def estimate_policy(
 ) -> tuple[Estimate, Estimate | None, Estimate | None]:
     """The AVF estimate of the engine's policy (phase ``<name>/avf``), and VMC's with ``compare_vmc`` (``/vmc``).
 
-    When the AVF failed the quality gate the estimator runs with the paper's safeguard (Section
-    4.4): half the episodes on VMC first (phase ``<name>/safeguard-vmc``), whose estimate is the one
-    reported if it saw enough failures. Returns (the reported estimate, VMC's with ``compare_vmc``,
-    the safeguard's VMC half). With ``estimator="adaptive"`` the estimate is :func:`_estimate_adaptive`'s,
-    with a target (``precision`` or ``certify_below``) :func:`_estimate_anytime`'s.
+    When the AVF failed the quality gate every episode runs as plain Monte Carlo instead
+    (:func:`_estimate_poor_avf`, phase ``<name>/safeguard-vmc``), and that estimate is reported.
+    Returns (the reported estimate, VMC's with ``compare_vmc``, the poor AVF's VMC estimate or None).
+    With ``estimator="adaptive"`` the estimate is :func:`_estimate_adaptive`'s, with a target
+    (``precision`` or ``certify_below``) :func:`_estimate_anytime`'s.
     """
     estimation = estimation_path(settings)
     if estimation == "peer":  # cem and ams need no AVF (cem-avf without one is refused before)
@@ -62,31 +62,40 @@ def estimate_policy(
         return _estimate_adaptive(result, cached, name, theta, episodes, settings)
     if estimation == "anytime":
         return _estimate_anytime(result, cached, name, theta, episodes, settings)
+    if result.avf_quality.get("protect"):  # the AVF failed the gate, decided on the continuation or training data
+        guard = _estimate_poor_avf(result, cached, name, episodes, settings)
+        return guard, _vmc_beside(result, cached, name, episodes, settings), guard
     wrapper = get_initial_condition_wrapper(cached.env)
     t = time.perf_counter()
-    protect = bool(result.avf_quality.get("protect"))
-    estimator = AVFEstimator(result.avf, alpha=cast(float, settings.alpha), safeguard=protect)
-    n_guard = episodes // 2 if protect else 0
-    plan = estimator.plan(wrapper.sample_initial_conditions, estimator.scorer(theta), episodes - n_guard,
-                          settings.seed)  # fmt: skip
+    estimator = AVFEstimator(result.avf, alpha=cast(float, settings.alpha))
+    plan = estimator.plan(wrapper.sample_initial_conditions, estimator.scorer(theta), episodes, settings.seed)
     result.plans[name] = plan
-    guard_phase = [(f"{name}/safeguard-vmc", n_guard, running_vmc)] if n_guard else []
-    phases = iter([*guard_phase, (f"{name}/avf", episodes - n_guard, running_avf(plan, estimator.confidence))])
-
-    def evaluate(items: np.ndarray, seeds: np.ndarray) -> Any:  # each call of the estimator is one phase
-        phase, total, running = next(phases)
-        with cached.phase(phase, total, running):
-            yield from cached.run(items, seeds)
-
-    record = estimator.run(wrapper.sample_initial_conditions, evaluate, episodes=episodes, seed=settings.seed,
-                           plan=plan)  # fmt: skip
-    guard = None
-    if record.safeguard is not None:  # the safeguard ran and the AVF half is reported
-        guard = record.safeguard.estimate
-    elif n_guard and record.method == VMCEstimator.name:  # the VMC half saw enough failures and is reported
-        guard = record.estimate
+    with cached.phase(f"{name}/avf", episodes, running_avf(plan, estimator.confidence)):
+        record = estimator.run(wrapper.sample_initial_conditions, cached.run, episodes=episodes, seed=settings.seed,
+                               plan=plan)  # fmt: skip
     result.timings[f"{name}/avf_s"] = time.perf_counter() - t
-    return record.estimate, _vmc_beside(result, cached, name, episodes, settings), guard
+    return record.estimate, _vmc_beside(result, cached, name, episodes, settings), None
+
+
+def _estimate_poor_avf(
+    result: Evaluation, cached: CachedEngine, name: str, episodes: int, settings: EvaluationSettings
+) -> Estimate:
+    """Plain Monte Carlo on every estimation episode (phase ``<name>/safeguard-vmc``): the answer for a POOR AVF.
+
+    The rule (docs/statistics.md, "Never worse than plain Monte Carlo"): an AVF that failed the quality
+    gate on its held-out data is not used to weight episodes; the whole budget goes to VMC, whose
+    Clopper-Pearson interval is reported. The gate is decided before these episodes run, on other data,
+    so the interval keeps its coverage.
+    """
+    t = time.perf_counter()
+    with cached.phase(f"{name}/safeguard-vmc", episodes, running_vmc):
+        guard = VMCEstimator().run(get_initial_condition_wrapper(cached.env).sample_initial_conditions, cached.run,
+                                   episodes=episodes, seed=settings.seed).estimate  # fmt: skip
+    guard.method = "vmc (poor AVF)"
+    guard.warnings.append("the AVF failed the quality gate, so every estimation episode ran as plain Monte Carlo "
+                          "and its Clopper-Pearson interval is reported")  # fmt: skip
+    result.timings[f"{name}/safeguard-vmc_s"] = time.perf_counter() - t
+    return guard
 
 
 def estimation_path(settings: EvaluationSettings) -> str | None:

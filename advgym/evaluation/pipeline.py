@@ -58,6 +58,7 @@ from advgym.evaluation.result import Evaluation, collect_episodes
 from advgym.evaluation.settings import ESTIMATORS, PEER_ESTIMATORS, EvaluationSettings, rollout_engine
 from advgym.search.adversaries import AVFAdversary, PrioritizedReplayAdversary, VMCAdversary
 from advgym.wrappers.config import cut, shown
+from advgym.wrappers.features import FeatureMap
 
 __all__ = [
     "Evaluation",
@@ -101,15 +102,22 @@ def _saved_avf_key(out_dir: Path) -> str | None:
 
 
 def _obtain_avf(
-    inputs: EvaluationInputs, dataset: FailureDataset | None, out_dir: Path, arch: str, device: str, progress: bool
+    inputs: EvaluationInputs,
+    dataset: FailureDataset | None,
+    out_dir: Path,
+    settings: EvaluationSettings,
+    feature_map: FeatureMap,
+    progress: bool,
 ) -> tuple[Any, dict[str, Any]]:
     """Return the AVF to use: ``--avf``, else the one a previous run of this evaluation saved, else cached or fitted.
 
-    A saved or cached AVF is reused only under the same key (:func:`advgym.avf.cache.avf_key`: the
-    data, the trainer's settings and the advgym version).
+    A fitted AVF learns from the env's declared ``feature_map``. A saved or cached AVF is reused only under
+    the same key (:func:`advgym.avf.cache.avf_key`: the data, the trainer's settings, the feature map
+    among them, and the advgym version).
     """
     from advgym.avf.trainer import AVF, AVFTrainer
 
+    arch, device = settings.arch, settings.device
     if inputs.avf_path is not None:
         return AVF.load(inputs.avf_path, device=device), {"source": "given", "path": str(inputs.avf_path)}
     if dataset is None or inputs.data_dir is None:
@@ -117,7 +125,7 @@ def _obtain_avf(
             f"no training data for {inputs.policy} (no dataset/ in its run directory) and no AVF given; "
             "pass --data DIR (a FailureDataset) or --avf DIR"
         )
-    trainer = AVFTrainer(arch, seed=0, device=device, progress=progress)
+    trainer = AVFTrainer(arch, seed=0, device=device, progress=progress, feature_map=feature_map)
     key = avf_key(inputs.data_dir, trainer)
     saved = out_dir / AVF_DIR
     if (saved / "avf.json").is_file() and _saved_avf_key(out_dir) == key:
@@ -193,7 +201,7 @@ def _evaluate(inputs: EvaluationInputs, out: Path, settings: EvaluationSettings,
                                        episodes=int(settings.continuation_episodes), seed=settings.seed,
                                        deterministic=settings.deterministic, workers=settings.workers,
                                        backend=settings.backend, progress=progress, policy_key=identity,
-                                       stop_early=True)  # fmt: skip
+                                       stop_early=True, evaluation_episodes=episodes)  # fmt: skip
         data_dir, continuation = out / CONTINUATION_DIR, len(dataset)
         no_avf = unusable_reason(dataset)
         timings["continuation_s"] = time.perf_counter() - t
@@ -234,8 +242,9 @@ def _evaluate(inputs: EvaluationInputs, out: Path, settings: EvaluationSettings,
     else:  # every mode uses the AVF: search and estimation with it, selection ranks by its estimates
         t = time.perf_counter()
         avf_inputs = dataclasses.replace(inputs, data_dir=data_dir)
-        avf, info = _obtain_avf(avf_inputs, dataset, out, settings.arch, settings.device, progress)
-        avf.check_compatible(names, inputs.env_id)
+        feature_map = wrapper.avf_feature_map()
+        avf, info = _obtain_avf(avf_inputs, dataset, out, settings, feature_map, progress)
+        avf.check_compatible(names, inputs.env_id, feature_map)
         timings["avf_s"] = time.perf_counter() - t
         result.avf, result.avf_info = avf, info
         result.avf_quality = avf_quality(getattr(avf, "fit_report", None), estimation_path(settings))
