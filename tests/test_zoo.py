@@ -149,3 +149,28 @@ def test_every_mapped_id_zoo_folder_evaluates_with_two_workers(
             "--workers", "2", "--no-progress", "--no-video", "--out", str(out)]  # fmt: skip
     assert main(args) == 0, capsys.readouterr().err
     assert json.loads((out / "report.json").read_text())["cost"]["total_episodes"] > 0
+
+
+def unsendable_cartpole() -> Any:
+    """A CartPole domain holding state that does not pickle, registered under an id that is not advgym's."""
+    from advgym.wrappers.cartpole import CartPoleScenario
+
+    env = CartPoleScenario()
+    env.unwrapped.not_picklable = lambda: None
+    return env
+
+
+def test_an_env_workers_cannot_rebuild_is_refused_before_the_continuation_episodes(tmp_path: Path) -> None:
+    import gymnasium as gym
+
+    from advgym.evaluation.pipeline import evaluate
+    from advgym.evaluation.settings import EvaluationSettings
+
+    if "UnsendableCartPole-v0" not in gym.registry:
+        gym.register("UnsendableCartPole-v0", entry_point=unsendable_cartpole)
+    model = train_zoo_run(tmp_path, "ppo", "CartPole-v1", n_timesteps=0)
+    inputs = resolve_inputs(model, env="UnsendableCartPole-v0")
+    out = tmp_path / "out"
+    with pytest.raises(ValueError, match="cannot be sent to worker processes"):
+        evaluate(inputs, out, EvaluationSettings(mode="estimate", workers=2), progress=False)
+    assert not (out / "continuation").exists() and not (out / "episodes.jsonl").exists()
