@@ -36,8 +36,17 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
-from harness.agents import REPO, get_domain, pool_dir
-from harness.outcome_pool import OutcomePool, block_path, done_blocks, pool_env_spec, read_meta, write_block
+from harness.agents import get_domain, pool_dir
+from harness.outcome_pool import (
+    REFUSED,
+    OutcomePool,
+    block_path,
+    done_blocks,
+    pool_env_spec,
+    pool_policy,
+    read_meta,
+    write_block,
+)
 
 from advgym.engine.policies import Policy, load_policy
 from advgym.engine.rollout import RolloutEngine
@@ -95,7 +104,7 @@ def extend_by_engine(directory: Path, blocks: int | None = None) -> dict[str, An
     meta = read_meta(directory)
     spec = pool_env_spec(directory, meta)
     start, written = time.perf_counter(), 0
-    with RolloutEngine(REPO / meta["policy"], spec.make, workers=1, progress=False) as engine:
+    with RolloutEngine(pool_policy(directory, meta), spec.make, workers=1, progress=False) as engine:
         for block in sorted(done_blocks(directory))[:blocks]:
             path = block_path(directory, block)
             with np.load(path, allow_pickle=False) as data:
@@ -122,11 +131,11 @@ def extend_pool(directory: Path, check: int = 100) -> dict[str, Any]:
     if meta["env_id"] != "advgym/CartPole-v0":
         raise ValueError(f"{directory}: only CartPole pools are replayed side by side here, not {meta['env_id']}")
     horizon = int(meta.get("env_config", {}).get("horizon", 200))
-    policy = load_policy(REPO / meta["policy"])
+    policy = load_policy(pool_policy(directory, meta))
     spec = pool_env_spec(directory, meta)
     rerun = 0
     start = time.perf_counter()
-    with RolloutEngine(REPO / meta["policy"], spec.make, workers=1, progress=False) as engine:
+    with RolloutEngine(pool_policy(directory, meta), spec.make, workers=1, progress=False) as engine:
         for block in sorted(done_blocks(directory)):
             path = block_path(directory, block)
             with np.load(path, allow_pickle=False) as data:
@@ -185,10 +194,12 @@ def main(argv: list[str] | None = None) -> int:
         directory = pool_dir(domain.name, agent.name)
         if not (directory / "meta.json").is_file():
             continue
-        if domain.name == "cartpole":
-            print(extend_pool(directory), flush=True)
-        else:
-            print(extend_by_engine(directory, args.blocks), flush=True)
+        try:
+            print(extend_pool(directory) if domain.name == "cartpole" else extend_by_engine(directory, args.blocks),
+                  flush=True)  # fmt: skip
+        except REFUSED as e:  # its meta.json names a policy outside the repository, or code
+            print(f"error: {e}", file=sys.stderr)
+            return 2
     return 0
 
 

@@ -31,13 +31,15 @@ from typing import Any
 
 import numpy as np
 
+from advgym.common.versions import numpy_dispatch_targets
+
 REPO = Path(__file__).resolve().parent.parent
 RESULTS = REPO / "benchmarks" / "results"
 
 PATHS: dict[str, dict[str, str]] = {
     "default": {},
     "torch generic kernels": {"ATEN_CPU_CAPABILITY": "default"},
-    "numpy without SIMD dispatch": {"NPY_DISABLE_CPU_FEATURES": "X86_V3 X86_V4"},
+    "numpy without SIMD dispatch": {"NPY_DISABLE_CPU_FEATURES": " ".join(numpy_dispatch_targets())},
     "OpenBLAS Sandybridge kernels": {"OPENBLAS_CORETYPE": "Sandybridge"},
     "MKL SSE4.2 kernels": {"MKL_ENABLE_INSTRUCTIONS": "SSE4_2"},
     "MKL reproducible mode": {"MKL_CBWR": "COMPATIBLE"},
@@ -53,11 +55,11 @@ def record(pool_dir: Path, rows: list[int], out: Path) -> None:
     from advgym.engine.policies import load_policy
 
     sys.path.insert(0, str(REPO / "benchmarks"))
-    from harness.outcome_pool import OutcomePool, pool_env_spec
+    from harness.outcome_pool import OutcomePool, pool_env_spec, pool_policy
 
     pool = OutcomePool.load(pool_dir)
     meta = json.loads((pool_dir / "meta.json").read_text())
-    policy = load_policy(REPO / meta["policy"])
+    policy = load_policy(pool_policy(pool_dir, meta))
     env = pool_env_spec(pool_dir, meta).make()
     nudge = float(os.environ.get("ADVGYM_SENSITIVITY_NUDGE", "0"))
     arrays: dict[str, np.ndarray] = {}
@@ -128,11 +130,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.record is not None:
         record(args.pool, [int(r) for r in args.row_list.split(",")], args.record)
         return 0
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    from harness.outcome_pool import REFUSED, OutcomePool, pool_policy, read_meta
+
+    try:
+        pool_policy(args.pool, read_meta(args.pool))  # refused here, before a child process would unpickle it
+    except REFUSED as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     failure = np.load(args.pool / "failure.npy") if (args.pool / "failure.npy").is_file() else None
     if failure is None:
-        sys.path.insert(0, str(REPO / "benchmarks"))
-        from harness.outcome_pool import OutcomePool
-
         failure = OutcomePool.load(args.pool).failure
     fails, oks = np.flatnonzero(failure), np.flatnonzero(~failure)
     n_fail = min(len(fails), args.rows // 2)

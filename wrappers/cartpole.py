@@ -14,6 +14,7 @@ from advgym.wrappers.base import (
     check_fraction,
     check_int,
 )
+from advgym.wrappers.config import check_arguments
 from gymnasium import spaces
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 from gymnasium.wrappers import TimeLimit
@@ -53,6 +54,7 @@ class CartPoleScenario(InitialConditionWrapper):
     """
 
     def __init__(self, horizon: int = 200, hard_fraction: float = 0.05, render_mode: str | None = None) -> None:
+        check_arguments(CartPoleScenario.__init__, locals(), "advgym/CartPole-v0")  # a bool is not a number
         check_int("horizon", horizon)
         check_fraction("hard_fraction", hard_fraction)
         super().__init__(TimeLimit(CartPoleEnv(render_mode=render_mode), max_episode_steps=horizon))

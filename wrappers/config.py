@@ -7,7 +7,8 @@ that records them is not valid JSON), and so are a key given twice and nesting d
 :data:`MAX_DEPTH`. :func:`check_plain` applies the same rules to Python values, and
 :func:`check_like_defaults` checks each value against the type of the env's own default: a bool is
 not a number (``true`` is not 1.0), a string is not a pair. Durations, frequencies and counts must be
-positive (:data:`POSITIVE`): a non-positive one would make every episode meaningless. Every message
+positive (:data:`POSITIVE`): a non-positive one would make every episode meaningless. An advgym domain's
+constructor checks its own arguments against its type hints the same way (:func:`check_arguments`). Every message
 names the field, and shows at most :data:`SHOWN` characters of the value (:func:`shown`).
 
 Example:
@@ -26,9 +27,13 @@ Example:
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
-from collections.abc import Mapping
+import numbers
+import types
+import typing
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 MAX_DEPTH = 20
@@ -206,3 +211,81 @@ def check_positive(config: Mapping[str, Any], where: str) -> None:
         right_type = _is_number(value) if kind is float else isinstance(value, int) and not isinstance(value, bool)
         if not right_type or not 0 < value < math.inf:
             raise ValueError(f"{where} {key} must be {what}, got {shown(value)}")
+
+
+_SCALARS: dict[Any, tuple[Callable[[Any], bool], str, str]] = {
+    float: (lambda v: isinstance(v, numbers.Real) and not isinstance(v, bool), "a number", "numbers"),
+    int: (lambda v: isinstance(v, numbers.Integral) and not isinstance(v, bool), "an integer", "integers"),
+    bool: (lambda v: isinstance(v, bool), "true or false", "true or false values"),
+    str: (lambda v: isinstance(v, str), "a string", "strings"),
+}
+"""The type hints :func:`check_arguments` checks: a test of a value, what it must be (one; several)."""
+
+
+def _parts(hint: Any) -> tuple[Any, tuple[Any, ...]]:
+    """(the hint's kind: a scalar type, ``Sequence`` or ``Union``, its arguments); (None, ()) for one not checked."""
+    if hint in _SCALARS:
+        return hint, ()
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (types.UnionType, typing.Union) or (origin is Sequence and len(args) == 1):
+        return origin, args
+    return None, ()
+
+
+def _describe(hint: Any, plural: bool = False) -> str | None:
+    """What a value of type ``hint`` must be (``"null or a list of numbers"``); None for a hint not checked."""
+    kind, args = _parts(hint)
+    if kind in _SCALARS:
+        return _SCALARS[kind][2] if plural else _SCALARS[kind][1]
+    if kind is Sequence:
+        inner = _describe(args[0], plural=True)
+        return None if inner is None else f"{'lists' if plural else 'a list'} of {inner}"
+    if kind is None:
+        return None
+    said = [_describe(a, plural) for a in args if a is not type(None)]
+    if any(s is None for s in said):
+        return None
+    return " or ".join([*(["null"] if type(None) in args else []), *(s for s in said if s)])
+
+
+def _fits(value: Any, hint: Any) -> bool:
+    """Whether ``value`` is of type ``hint`` (one :func:`_describe` describes).
+
+    A sequence other than a list or a tuple (a numpy array, from Python) is left to the constructor.
+    """
+    kind, args = _parts(hint)
+    if kind in _SCALARS:
+        return _SCALARS[kind][0](value)
+    if kind is Sequence:
+        if isinstance(value, (list, tuple)):
+            return all(_fits(v, args[0]) for v in value)
+        return not isinstance(value, (str, bytes, bool, numbers.Number, Mapping)) and value is not None
+    return (value is None and type(None) in args) or any(_fits(value, a) for a in args if a is not type(None))
+
+
+def check_arguments(function: Callable[..., Any], arguments: Mapping[str, Any], where: str) -> None:
+    """Check each of a constructor's ``arguments`` against its type hint: a bool is not a number, a number not a bool.
+
+    The rule of :func:`check_like_defaults`, for an advgym domain's own arguments: ``float`` takes a number (an
+    int too) but not ``true``, ``int`` an integer but not ``true``, ``bool`` only ``true``/``false``, ``str`` a
+    string; ``X | None`` also null, ``Sequence[X]`` a list of them. Other hints are left to the constructor.
+
+    Args:
+        function: The constructor (its type hints and defaults are read).
+        arguments: Its arguments by name (``locals()`` at its first line; names without a hint are skipped).
+        where: The domain as the message names it (``"advgym/HumanoidStand-v0"``).
+
+    Raises:
+        ValueError: one line naming ``where``, the field, what it must be, its default and (cut) its value.
+
+    """
+    hints = typing.get_type_hints(function)
+    parameters = inspect.signature(function).parameters
+    for name, value in arguments.items():
+        if name not in hints or name not in parameters or name == "return":
+            continue
+        what = _describe(hints[name])
+        if what is not None and not _fits(value, hints[name]):
+            default = parameters[name].default
+            said = "" if default is inspect.Parameter.empty else f" (default {shown(default)})"
+            raise ValueError(f"{where} {name} must be {what}{said}, got {shown(value)}")

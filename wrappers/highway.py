@@ -8,7 +8,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from advgym.wrappers.base import InitialConditionWrapper, check_fraction, check_int
-from advgym.wrappers.config import shown
+from advgym.wrappers.config import check_arguments, shown
 from advgym.wrappers.features import DrivingSceneFeatures
 from gymnasium import spaces
 from highway_env import utils
@@ -131,6 +131,7 @@ class HighwayScenario(InitialConditionWrapper):
         collision_reward: float = -1.0,
         render_mode: str | None = None,
     ) -> None:
+        check_arguments(HighwayScenario.__init__, locals(), "advgym/Highway-v0")  # a bool is not a number
         check_int("vehicles_count", vehicles_count, minimum=3)
         check_int("lanes_count", lanes_count, minimum=2)
         check_int("duration", duration, unit="policy steps")

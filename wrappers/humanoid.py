@@ -13,7 +13,7 @@ from advgym.wrappers.base import (
     check_fraction,
     check_int,
 )
-from advgym.wrappers.config import shown
+from advgym.wrappers.config import check_arguments, shown
 from gymnasium import spaces
 
 _ROOT_QPOS = ("root_z", "root_qw", "root_qx", "root_qy", "root_qz")
@@ -78,6 +78,7 @@ class HumanoidStandScenario(InitialConditionWrapper):
         stance_cost_weight: float = 0.0,
         render_mode: str | None = None,
     ) -> None:
+        check_arguments(HumanoidStandScenario.__init__, locals(), "advgym/HumanoidStand-v0")  # a bool is not a number
         check_int("horizon", horizon)
         if not isinstance(stance_cost_weight, (int, float)) or isinstance(stance_cost_weight, bool):
             raise TypeError(f"stance_cost_weight must be a number, got {type(stance_cost_weight).__name__}")

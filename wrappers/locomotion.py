@@ -26,7 +26,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from advgym.wrappers.base import InitialConditionWrapper, check_fraction
-from advgym.wrappers.config import check_like_defaults, shown
+from advgym.wrappers.config import check_arguments, check_like_defaults, shown
 from advgym.wrappers.registry import NO_FAILURE, OWN_ENV_GUIDE
 from gymnasium import spaces
 from gymnasium.envs.registration import load_env_creator
@@ -70,6 +70,7 @@ class StockLocomotionScenario(InitialConditionWrapper):
         render_mode: str | None = None,
         **kwargs: Any,
     ) -> None:
+        check_arguments(StockLocomotionScenario.__init__, locals(), "advgym/StockLocomotion-v0")
         if env_id in NO_FAILURE:
             raise ValueError(f"{NO_FAILURE[env_id]}; to define one, see the guide {OWN_ENV_GUIDE} (register_domain)")
         if env_id not in LOCOMOTION_QVEL_NOISE:

@@ -25,7 +25,7 @@ import gymnasium as gym
 import highway_env  # noqa: F401  (registers highway-env's ids)
 import numpy as np
 from advgym.wrappers.base import InitialConditionWrapper, check_fraction
-from advgym.wrappers.config import check_like_defaults, cut, shown
+from advgym.wrappers.config import check_arguments, check_like_defaults, cut, shown
 from advgym.wrappers.features import DrivingSceneFeatures
 from advgym.wrappers.highway_scene import SceneCodec
 from advgym.wrappers.registry import STOCK_HIGHWAY_IDS
@@ -125,6 +125,7 @@ class StockHighwayScenario(InitialConditionWrapper):
         tailgater_fraction: float = 0.0,
         **config_entries: Any,
     ) -> None:
+        check_arguments(StockHighwayScenario.__init__, locals(), "advgym/StockHighway-v0")  # a bool is not a number
         check_fraction("tailgater_fraction", tailgater_fraction)
         if env_id not in STOCK_HIGHWAY_IDS:
             raise ValueError(

@@ -21,7 +21,7 @@ from typing import Any, SupportsFloat
 import gymnasium as gym
 import numpy as np
 from advgym.wrappers.base import InitialConditionWrapper
-from advgym.wrappers.config import shown
+from advgym.wrappers.config import check_arguments, shown
 from gymnasium import spaces
 from scipy import integrate, special
 
@@ -108,6 +108,7 @@ class SyntheticScenario(InitialConditionWrapper):
         centers: Sequence[Sequence[float]] | None = None,
         near: float | None = None,
     ) -> None:
+        check_arguments(SyntheticScenario.__init__, locals(), "advgym/Synthetic-v0")  # a bool is not a number
         if not isinstance(dim, int) or dim < 1:
             raise ValueError(f"dim must be a positive integer, got {shown(dim)}")
         k = min(dim, 2)

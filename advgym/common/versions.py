@@ -67,13 +67,26 @@ def _cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def numpy_dispatch_targets() -> list[str]:
+    """Every SIMD target this numpy build can dispatch to, on any CPU (``X86_V3 X86_V4 AVX512_ICL …`` on x86-64).
+
+    ``NPY_DISABLE_CPU_FEATURES`` set to all of them runs numpy's baseline kernels only; a list written by hand
+    would miss the targets of a CPU it did not foresee (AVX-512 ones where the writer had AVX2).
+    """
+    try:
+        from numpy._core._multiarray_umath import __cpu_dispatch__
+    except ImportError:  # numpy < 2
+        from numpy.core._multiarray_umath import __cpu_dispatch__  # type: ignore[no-redef]
+    return list(__cpu_dispatch__)
+
+
 def _numpy_simd() -> list[str]:
     """The SIMD extensions numpy dispatches to on this CPU (after ``NPY_DISABLE_CPU_FEATURES``)."""
     try:
-        from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+        from numpy._core._multiarray_umath import __cpu_features__
     except ImportError:  # numpy < 2
-        from numpy.core._multiarray_umath import __cpu_dispatch__, __cpu_features__  # type: ignore[no-redef]
-    return [name for name in __cpu_dispatch__ if __cpu_features__.get(name)]
+        from numpy.core._multiarray_umath import __cpu_features__  # type: ignore[no-redef]
+    return [name for name in numpy_dispatch_targets() if __cpu_features__.get(name)]
 
 
 def _torch_capability() -> str:

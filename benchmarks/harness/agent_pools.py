@@ -18,7 +18,7 @@ import numpy as np
 from advgym.avf.trainer import AVFTrainer
 from advgym.data.dataset import FailureDataset
 from harness.agents import POOLS, REPO, Domain, agent_info, training_data
-from harness.outcome_pool import OutcomePool
+from harness.outcome_pool import OutcomePool, pool_policy
 
 
 @dataclass
@@ -86,7 +86,7 @@ def pool_agent_info(pool: OutcomePool) -> dict[str, Any]:
     the index (a run that was extended after the pool was built changes every checkpoint's progress) is
     an error, not a silent choice between the two.
     """
-    info = agent_info(pool.meta["policy"])
+    info = agent_info(pool_policy(pool.directory, pool.meta))
     stale = {k: (pool.meta.get(k), v) for k, v in info.items() if pool.meta.get(k) != v}
     if stale:
         raise ValueError(f"pool {pool.directory}: meta.json disagrees with the run's checkpoint index on "

@@ -35,11 +35,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from advgym.wrappers import EnvSource
+from advgym.wrappers import EnvSource, UntrustedCodeError
 
+from advgym.common.paths import resolved_inside
 from advgym.data.dataset import atomic_write_bytes, atomic_write_json
 from advgym.engine.envs import EnvSpec
 from advgym.engine.rollout import episode_seeds
+from harness.agents import REPO
 
 FORMAT = "advgym-outcome-pool"
 FORMAT_VERSION = 1
@@ -118,6 +120,35 @@ def pool_env_spec(directory: Path | None, meta: dict[str, Any], kwargs_key: str 
     where = META_FILE if directory is None else Path(directory) / META_FILE
     return EnvSpec(env_id=meta["env_id"], kwargs=dict(meta.get(kwargs_key) or {}),
                    source=EnvSource(env_id=f"{where}: env_id", env_config=f"{where}: {kwargs_key}"))  # fmt: skip
+
+
+class PoolFileError(ValueError):
+    """A pool's meta.json names a file it may not: its policy outside the repository."""
+
+
+REFUSED = (PoolFileError, UntrustedCodeError)
+"""What a pool's meta.json is refused with; a script prints it as one line and exits 2."""
+
+
+def pool_policy(directory: Path | None, meta: dict[str, Any]) -> Path:
+    """The policy zip a pool's meta.json names (a data file): a path that resolves inside the repository, else refused.
+
+    The zip is unpickled, so a ``policy`` that is absolute, climbs out with ``..`` or is a symlink whose target lies
+    outside the repository is refused (:class:`PoolFileError`) in one line naming the file and the field, before
+    anything is read.
+    """
+    where = META_FILE if directory is None else Path(directory) / META_FILE
+    name = meta.get("policy")
+    if not isinstance(name, str) or not name:
+        raise PoolFileError(f"{where}: policy = {name!r} is not a path; a pool names its policy file in the repository")
+    if resolved_inside(REPO, name) is None:
+        try:
+            target = f"resolves to {(REPO / name).resolve()}"
+        except (OSError, RuntimeError) as e:
+            target = f"does not resolve ({e})"
+        raise PoolFileError(f"{where}: policy = {name!r} {target}, outside the repository {REPO}; "
+                         "a pool may name only a policy file in the repository")  # fmt: skip
+    return REPO / name
 
 
 def write_meta(directory: Path, meta: dict[str, Any]) -> None:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -43,9 +44,11 @@ from advgym.engine.rollout import RolloutEngine
 from harness.agents import RARE, REPO, Agent, agent_info, get_agent, get_domain, pool_dir
 from harness.outcome_pool import (
     META_FILE,
+    REFUSED,
     OutcomePool,
     block_inputs,
     done_blocks,
+    pool_policy,
     read_meta,
     write_block,
     write_meta,
@@ -122,7 +125,7 @@ def build(
 ) -> OutcomePool:  # fmt: skip
     """Build (or continue) one pool; return it (its contiguous prefix) when complete."""
     meta = prepare(directory, env_id, agent, seed, block_size)
-    policy = load_policy(REPO / meta["policy"], direct=fast)
+    policy = load_policy(pool_policy(directory, meta), direct=fast)
     path = "the forward pass run directly" if fast else "model.predict"
     print(f"[{agent.name}] pool {directory} (policy {meta['policy']}, {path})", flush=True)
     spec = EnvSpec(env_id=env_id, kwargs=agent.env_config)
@@ -183,7 +186,7 @@ def record_verification(
     start = time.perf_counter()
     read = EnvSource(env_config=f"{directory / META_FILE}: env_kwargs")  # the kwargs a data file names: no code
     spec = EnvSpec(env_id=env_id, kwargs=meta.get("env_kwargs") or {}, source=read)
-    reference = load_policy(REPO / meta["policy"], direct=False)
+    reference = load_policy(pool_policy(directory, meta), direct=False)
     with RolloutEngine(reference, spec.make, workers=1, progress=False) as engine:
         outcomes = list(engine.run(pool.x[rows], pool.seed[rows]))
     wall = time.perf_counter() - start
@@ -231,7 +234,7 @@ def reverify(directory: Path, successes: int, failures: int) -> None:
     ):
         print(f"[{directory.name}] already verified on this build", flush=True)
         return
-    policy = REPO / meta["policy"]
+    policy = pool_policy(directory, meta)
     reason = None
     if not policy.is_file():
         reason = f"its policy {meta['policy']} is not in the repository"
@@ -274,6 +277,15 @@ def main(argv: list[str] | None = None) -> int:
         "--verify-failures failures) and record it in their meta.json (pools of another machine)",
     )
     args = parser.parse_args(argv)
+    try:
+        return run(parser, args)
+    except REFUSED as e:  # a pool's meta.json names a policy outside the repository, or code
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    """What ``main`` does with its parsed arguments."""
     if args.reverify:
         for directory in args.reverify:
             reverify(directory, args.verify, args.verify_failures)
