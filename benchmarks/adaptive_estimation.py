@@ -37,6 +37,7 @@ from harness.agent_pools import fit_avf, load_agents
 from harness.agents import get_domain
 from harness.curves import DELTA
 from harness.designs import DESIGNS, STEP, bootstrap_range, design_row
+from harness.outcome_pool import refused_in_one_line
 from harness.pool_components import components
 from risk_estimation import RESULTS
 
@@ -137,4 +138,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(refused_in_one_line(main))

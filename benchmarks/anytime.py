@@ -36,6 +36,7 @@ from scipy import stats
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from harness.agent_pools import AgentPool, fit_avf, load_agents
 from harness.agents import RESULTS, get_domain
+from harness.outcome_pool import refused_in_one_line
 from harness.sequences import CHUNK, SEED, trial_sequences
 
 from advgym.estimation.anytime import bounds_path, check_schedule
@@ -197,4 +198,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(refused_in_one_line(main))

@@ -38,6 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from harness.agent_pools import AgentPool, load_agents
 from harness.agents import RESULTS, get_domain
 from harness.curves import proposal_weights
+from harness.outcome_pool import refused_in_one_line
 from harness.pool_stats import exact_search, is_variance_ratio, percentile_range
 from harness.search_costs import candidates_for
 
@@ -154,4 +155,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(refused_in_one_line(main))

@@ -38,6 +38,7 @@ from advgym.wrappers import EnvSource
 from harness.agent_pools import AgentPool, load_agents
 from harness.agents import REPO, RESULTS, get_domain
 from harness.curves import avf_episodes, episodes_needed, grid, vmc_exact
+from harness.outcome_pool import refused_in_one_line
 from harness.search_costs import avf_search_cost
 
 from advgym.avf.quality import avf_quality
@@ -229,4 +230,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(refused_in_one_line(main))

@@ -38,6 +38,7 @@ from advgym.wrappers.synthetic import SyntheticScenario
 from harness.agent_pools import fit_avf, load_agents
 from harness.agents import RESULTS, get_domain
 from harness.curves import episodes_needed, grid, outside, vmc_exact
+from harness.outcome_pool import refused_in_one_line
 
 import advgym  # noqa: F401  (registers the env ids)
 from advgym.estimation.estimates import Estimate, gamma_interval
@@ -295,4 +296,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(refused_in_one_line(main))

@@ -45,6 +45,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from harness.agent_pools import AgentPool, fit_report, fitted, load_agents
 from harness.agents import RESULTS, get_domain
+from harness.outcome_pool import refused_in_one_line
 from harness.pool_stats import BOOTSTRAP_REPLICATES, search_summary
 from harness.search_costs import MIN_POOL_PER_CANDIDATE, avf_search_cost, candidates_for, pool_search, replay_outcomes
 
@@ -261,4 +262,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(refused_in_one_line(main))

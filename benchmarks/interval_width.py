@@ -43,6 +43,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from harness.agent_pools import AgentPool, fit_avf, load_agents
 from harness.agents import RESULTS, get_domain
+from harness.outcome_pool import refused_in_one_line
 from harness.pool_components import components
 
 from advgym.data.dataset import atomic_write_json
@@ -256,4 +257,4 @@ def adaptive_main(args: argparse.Namespace, out: Path, budgets: list[dict[str, A
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(refused_in_one_line(main))

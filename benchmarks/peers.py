@@ -50,6 +50,7 @@ from harness.agent_pools import fitted, load_agents
 from harness.agents import RESULTS, get_domain
 from harness.curves import DELTA, NORMALIZER_SAMPLES, outside, vmc_exact
 from harness.designs import bootstrap_range, needed
+from harness.outcome_pool import refused_in_one_line
 from harness.pool_stats import percentile_range, search_summary
 from harness.search_costs import candidates_for
 
@@ -322,4 +323,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(refused_in_one_line(main))

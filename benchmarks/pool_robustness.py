@@ -38,13 +38,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 from harness.agents import get_domain, pool_dir
 from harness.outcome_pool import (
-    REFUSED,
     OutcomePool,
     block_path,
     done_blocks,
     pool_env_spec,
     pool_policy,
     read_meta,
+    refused_in_one_line,
     write_block,
 )
 
@@ -194,14 +194,12 @@ def main(argv: list[str] | None = None) -> int:
         directory = pool_dir(domain.name, agent.name)
         if not (directory / "meta.json").is_file():
             continue
-        try:
-            print(extend_pool(directory) if domain.name == "cartpole" else extend_by_engine(directory, args.blocks),
-                  flush=True)  # fmt: skip
-        except REFUSED as e:  # its meta.json names a policy outside the repository, or code
-            print(f"error: {e}", file=sys.stderr)
-            return 2
+        if domain.name == "cartpole":
+            print(extend_pool(directory), flush=True)
+        else:
+            print(extend_by_engine(directory, args.blocks), flush=True)
     return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(refused_in_one_line(main))

@@ -131,13 +131,9 @@ def main(argv: list[str] | None = None) -> int:
         record(args.pool, [int(r) for r in args.row_list.split(",")], args.record)
         return 0
     sys.path.insert(0, str(REPO / "benchmarks"))
-    from harness.outcome_pool import REFUSED, OutcomePool, pool_policy, read_meta
+    from harness.outcome_pool import OutcomePool, pool_policy, read_meta
 
-    try:
-        pool_policy(args.pool, read_meta(args.pool))  # refused here, before a child process would unpickle it
-    except REFUSED as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    pool_policy(args.pool, read_meta(args.pool))  # refused here, before a child process would unpickle it
     failure = np.load(args.pool / "failure.npy") if (args.pool / "failure.npy").is_file() else None
     if failure is None:
         failure = OutcomePool.load(args.pool).failure
@@ -175,4 +171,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    from harness.outcome_pool import refused_in_one_line
+
+    sys.exit(refused_in_one_line(main))

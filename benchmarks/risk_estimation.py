@@ -50,6 +50,7 @@ from harness.curves import (
     vmc_exact,
     vmc_exact_every_t,
 )
+from harness.outcome_pool import refused_in_one_line
 
 from advgym.estimation.estimators import AVFEstimator, VMCEstimator
 
@@ -322,4 +323,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(refused_in_one_line(main))

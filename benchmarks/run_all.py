@@ -25,6 +25,7 @@ import strata
 from harness import curves
 from harness.agent_pools import fitted, load_agents
 from harness.agents import DOMAINS, POOLS, RESULTS, get_domain
+from harness.outcome_pool import refused_in_one_line
 
 
 def run_domain(name: str, out: Path, search_seeds: int, pr_seeds: int, trials: int, avf_arch: str,
@@ -97,4 +98,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(refused_in_one_line(main))

@@ -83,8 +83,10 @@ def test_a_pool_policy_that_leaves_the_repository_is_refused_naming_the_file_and
 def test_the_benchmarks_refuse_such_a_pool_before_loading_its_policy(
     tmp_path: Path, harness: Any, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """build_pool.py --reverify and replay_sensitivity.py: one line on stderr, exit 2; the agents' loader raises."""
+    """build_pool.py --reverify and replay_sensitivity.py: one line on stderr, exit 2, as every script that loads the
+    agents' pools (``refused_in_one_line`` around its main); the agents' loader raises."""
     from harness.agent_pools import pool_agent_info
+    from harness.outcome_pool import refused_in_one_line
     from harness.pool_builder import main as build_pool_main
     from replay_sensitivity import main as sensitivity_main
 
@@ -93,7 +95,7 @@ def test_the_benchmarks_refuse_such_a_pool_before_loading_its_policy(
     pool = pool_meta(tmp_path / "pool", str(outside))
     expected = f"error: {pool / 'meta.json'}: policy = {str(outside)!r} resolves to {outside}, outside the repository"
     for run in (lambda: build_pool_main(["--reverify", str(pool)]), lambda: sensitivity_main(["--pool", str(pool)])):
-        code = run()
+        code = refused_in_one_line(run)
         err = capsys.readouterr().err.strip().splitlines()
         assert code == 2 and len(err) == 1 and err[0].startswith(expected), err
     with pytest.raises(harness.PoolFileError, match="outside the repository"):

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -127,7 +128,16 @@ class PoolFileError(ValueError):
 
 
 REFUSED = (PoolFileError, UntrustedCodeError)
-"""What a pool's meta.json is refused with; a script prints it as one line and exits 2."""
+"""What a pool's meta.json is refused with: a script's :func:`refused_in_one_line`."""
+
+
+def refused_in_one_line(main: Callable[[], int]) -> int:
+    """``main()``; a pool's meta.json refused (:data:`REFUSED`) is one line on stderr and exit code 2."""
+    try:
+        return main()
+    except REFUSED as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
 
 
 def pool_policy(directory: Path | None, meta: dict[str, Any]) -> Path:

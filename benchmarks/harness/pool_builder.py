@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -44,12 +43,12 @@ from advgym.engine.rollout import RolloutEngine
 from harness.agents import RARE, REPO, Agent, agent_info, get_agent, get_domain, pool_dir
 from harness.outcome_pool import (
     META_FILE,
-    REFUSED,
     OutcomePool,
     block_inputs,
     done_blocks,
     pool_policy,
     read_meta,
+    refused_in_one_line,
     write_block,
     write_meta,
 )
@@ -277,15 +276,6 @@ def main(argv: list[str] | None = None) -> int:
         "--verify-failures failures) and record it in their meta.json (pools of another machine)",
     )
     args = parser.parse_args(argv)
-    try:
-        return run(parser, args)
-    except REFUSED as e:  # a pool's meta.json names a policy outside the repository, or code
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-
-
-def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
-    """What ``main`` does with its parsed arguments."""
     if args.reverify:
         for directory in args.reverify:
             reverify(directory, args.verify, args.verify_failures)
@@ -326,4 +316,4 @@ def run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(refused_in_one_line(main))
