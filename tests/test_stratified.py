@@ -154,3 +154,54 @@ def test_on_an_outcome_pool_it_is_unbiased_for_the_pools_failure_fraction():
     assert np.array_equal(record.components, labels[record.initial_conditions])
     with pytest.raises(ValueError, match="one component per pool entry"):
         pool.component_sampler(labels[:10])
+
+
+def test_default_normalizer_uses_the_avf_estimators_rule(monkeypatch):
+    # Without normalizer_samples, every stage's m is the plain AVF estimator's rule, one call per cell
+    # with the cell's episodes and its component's share, and m is the most over the cells.
+    from advgym.estimation.estimators import AVFEstimator
+
+    rule, calls = AVFEstimator.default_normalizer_samples, []
+
+    def spy(h_pilot, episodes, f_pilot=None, share=1.0):
+        calls.append((episodes, share, rule(h_pilot, episodes, f_pilot, share)))
+        return calls[-1][2]
+
+    monkeypatch.setattr(AVFEstimator, "default_normalizer_samples", staticmethod(spy))
+    estimator = AdaptiveAVFEstimator(BLURRED, pilot_samples=5000)
+    record = estimator.run(None, simulate, sample_components=mixture, episodes=200, seed=3, score=BLURRED.predict)
+    assert len(calls) == sum(len(stage.cells) for stage in record.stages) == 4
+    for k, stage in enumerate(record.stages):
+        stage_calls = calls[2 * k : 2 * k + 2]
+        assert [(c.episodes, c.normalizer_samples) for c in stage.cells] == [
+            (episodes, max(m for _, _, m in stage_calls)) for episodes, _, _ in stage_calls
+        ]
+        assert sorted(share for _, share, _ in stage_calls) == pytest.approx([WIDE_SHARE, 1 - WIDE_SHARE], abs=0.02)
+
+
+def test_normalizer_rule_for_a_component_is_the_rule_on_its_indicator():
+    # Ẑ_c averages h · 1[c] over all of P_X: the share only changes u, to that of the indicator's h.
+    from advgym.estimation.estimators import AVFEstimator
+
+    rng = np.random.default_rng(0)
+    f = rng.beta(0.5, 20, size=4000)
+    h = np.maximum(np.sqrt(f), 0.01)
+    share, episodes = 0.2, 3000
+    m = AVFEstimator.default_normalizer_samples(h, episodes, f, share)
+    h_all = np.concatenate([h, np.zeros(16_000)])  # the other component's draws: h · 1[c] = 0
+    u = h_all.var() / h_all.mean() ** 2
+    v = h.mean() * (f / h).mean() / f.mean() ** 2 - 1
+    assert abs(m - np.ceil(10 * episodes * u / v)) <= 1
+    assert m > AVFEstimator.default_normalizer_samples(h, episodes, f)  # fewer draws land in the component
+
+
+def test_adaptive_default_normalizer_is_unbiased_and_covers():
+    records = [
+        AdaptiveAVFEstimator(BLURRED, pilot_samples=5000).run(
+            None, simulate, sample_components=mixture, episodes=100, seed=t, score=BLURRED.predict
+        )
+        for t in range(200)
+    ]
+    check(records)
+    # The former rule drew at least 100,000 per stage; the nominal cells' few episodes need 1,000.
+    assert min(cell.normalizer_samples for r in records for s in r.stages for cell in s.cells) < 100_000

@@ -247,7 +247,9 @@ class AVFEstimator:
         return Proposal(self.alpha, epsilon, cap)
 
     @staticmethod
-    def default_normalizer_samples(h_pilot: np.ndarray, episodes: int, f_pilot: np.ndarray | None = None) -> int:
+    def default_normalizer_samples(
+        h_pilot: np.ndarray, episodes: int, f_pilot: np.ndarray | None = None, share: float = 1.0
+    ) -> int:
         """Return m, the P_X draws of Ẑ: as many as p̂'s variance needs (with ``f_pilot``), at most 1e7.
 
         p̂ = Ẑ · mean(C / h) has relative variance ≈ v / T + u / m (the delta method; the two factors are
@@ -258,9 +260,13 @@ class AVFEstimator:
         whose T is not known in advance), or where the pilot gives no such v: a 2 % relative error of Ẑ, at
         least max(100 T, 1e5). Chosen from the pilot, before the normaliser's own draws, so Ẑ stays
         unbiased; the interval accounts for Ẑ's variance whatever m is.
+
+        ``share``: the pilot is one component of P_X with that share, and Ẑ is the mean of h · 1[x in it]
+        over m draws of all of P_X (the adaptive estimator's Ẑ_c), whose u is (1 + u_c) / share − 1.
         """
         z = float(h_pilot.mean())
         u = float(h_pilot.var()) / z**2 if z > 0 else 0.0
+        u = u if share == 1.0 else (1.0 + u) / share - 1.0
         if f_pilot is not None and z > 0 and float(f_pilot.mean()) > 0:
             v = z * float((f_pilot / h_pilot).mean()) / float(f_pilot.mean()) ** 2 - 1.0
             if v > 1e-9:

@@ -163,8 +163,9 @@ class AdaptiveAVFEstimator:
         alpha_min_failures: Failures a component's earlier episodes must hold before its α is chosen.
         pilot_samples: P_X draws (no episodes) that fix the components, their shares, ε, the caps and
             the AVF's mean rate per component.
-        normalizer_samples: m per stage; default: 2 % relative error of every Ẑ_c by the pilot, in
-            [max(100 T, 1e5), 1e7].
+        normalizer_samples: m per stage; default: as many as each cell's p̂_c needs, by the plain AVF
+            estimator's rule (:meth:`~advgym.estimation.estimators.AVFEstimator.default_normalizer_samples`
+            with the cell's episodes and the component's share), the most over the cells.
         confidence: Interval level.
         batch_size: AVF evaluations per call.
 
@@ -321,7 +322,10 @@ class AdaptiveAVFEstimator:
             kappa = {c: _recalibration(c, past) for c in names}
             weights = np.array([share[c] * math.sqrt(max(kappa[c] * rate[c], 0.0)) for c in names])
             counts = allocate(int(n_k), weights, self.min_share)
-            m = self.normalizer_samples or self._default_m(props, f_c, share, int(episodes))
+            m = self.normalizer_samples or max(
+                AVFEstimator.default_normalizer_samples(props[c](f_c[c]), int(n_c), f_c[c], share[c])
+                for c, n_c in zip(names, counts, strict=True)
+            )
             norm = cell_normalizers(sample_components, score, props, names, m,
                                     np.random.default_rng([seed, _NORMALIZER_STREAM, k]),
                                     batch_size=self.batch_size, pilot_samples=self.pilot_samples)  # fmt: skip
@@ -352,18 +356,6 @@ class AdaptiveAVFEstimator:
             np.concatenate([r[2] for r in ran]), estimate, acceptance=np.concatenate([r[3] for r in ran]),
             stages=stages, components=components,
         )  # fmt: skip
-
-    def _default_m(
-        self, props: dict[str, Proposal], f_c: dict[str, np.ndarray], share: dict[str, float], t: int
-    ) -> int:
-        """m: 2 % relative error of every Ẑ_c by the pilot, in [max(100 T, 1e5), 1e7] (fixed before the draws)."""
-        needed = 0.0
-        for c, prop in props.items():
-            h = prop(f_c[c])
-            second, mean = share[c] * float((h * h).mean()), share[c] * float(h.mean())
-            if mean > 0:
-                needed = max(needed, (second - mean * mean) / (0.02 * mean) ** 2)
-        return int(min(max(needed, 100 * t, 100_000), 10_000_000))
 
     def estimate(
         self,
