@@ -61,6 +61,11 @@ CASES = {
         env="highway-fast-v0",
         evaluate_args=("--mode", "estimate", "--continuation-episodes", "50", "--episodes", "50"),
     ),
+    "highway-fast-dqn-12k": Case(
+        policy="examples/agents/highway_fast_dqn_12k_s0/model.zip",
+        env="highway-fast-v0",
+        evaluate_args=("--episodes", "100", "--seed", "0", "--workers", "1"),
+    ),
     "idp-ppo": Case(
         policy="examples/agents/idp_ppo_s0/model.zip",
         env="InvertedDoublePendulum-v5",
@@ -166,11 +171,20 @@ def record_evaluation(name: str, command: str, wall_time_s: float) -> dict[str, 
         "p": estimate["p"], "ci_low": estimate["ci_low"], "ci_high": estimate["ci_high"],
         "episodes": estimate["episodes"], "failures": estimate["failures"],
         "continuation_episodes": (report.get("dataset") or {}).get("episodes"),
+        "total_episodes": report["avf"]["cost"]["total_episodes"],
+        "plain_mc_width_same_total": clopper_pearson_width(estimate["p"], report["avf"]["cost"]["total_episodes"]),
         "timings_s": report["timings"],
     }  # fmt: skip
+    record["width_ratio"] = (estimate["ci_high"] - estimate["ci_low"]) / record["plain_mc_width_same_total"]
     (RESULTS / f"stock_envs_{name}_evaluate.json").write_text(json.dumps(record, indent=2) + "\n")
     print(json.dumps(record, indent=2))
     return record
+
+
+def clopper_pearson_width(p: float, episodes: int) -> float:
+    """Width of plain Monte Carlo's 95 % Clopper-Pearson interval at failure rate p over this many episodes."""
+    ci = stats.binomtest(round(p * episodes), episodes).proportion_ci(0.95, method="exact")
+    return float(ci.high - ci.low)
 
 
 def time_draws(name: str, n: int = 200) -> dict[str, Any]:
@@ -196,8 +210,8 @@ def table() -> str:
     """The Markdown table of every case with both records."""
     rows = [
         "| case | command | wall-clock (under load) | advgym estimate [95 % CI] "
-        "| plain MC on the stock env [95 % CI] | covered |",
-        "|---|---|---|---|---|---|",
+        "| plain MC on the stock env [95 % CI] | covered | width ÷ plain MC's at the same total episodes |",
+        "|---|---|---|---|---|---|---|",
     ]
     for name in CASES:
         paths = [RESULTS / f"stock_envs_{name}_{kind}.json" for kind in ("evaluate", "mc")]
@@ -211,15 +225,17 @@ def table() -> str:
         if not paths[0].exists():
             case = CASES[name]
             rows.append(f"| {name} | `advgym-evaluate --policy {case.policy} --env {case.env} "
-                        f"{shlex.join(case.evaluate_args)}` | not completed | — | {mc_text} | — |")  # fmt: skip
+                        f"{shlex.join(case.evaluate_args)}` | not completed | — | {mc_text} | — | — |")  # fmt: skip
             continue
         ev = json.loads(paths[0].read_text())
         covered = ev["ci_low"] <= mc["p"] <= ev["ci_high"]
+        total = ev.get("total_episodes")
+        ratio = "—" if "width_ratio" not in ev else f"{ev['width_ratio']:.2f} ({total:,} episodes in all)"
         rows.append(
             f"| {name} | `{ev['command']}` | {ev['wall_time_s'] / 60:.1f} min | {ev['p']:.3g} "
             f"[{ev['ci_low']:.3g}, {ev['ci_high']:.3g}] ({ev['episodes']} + {ev['continuation_episodes']} continuation "
             "episodes) | "
-            f"{mc_text} | {'yes' if covered else 'no'} |"
+            f"{mc_text} | {'yes' if covered else 'no'} | {ratio} |"
         )
     text = "\n".join(rows) + "\n"
     (RESULTS / "stock_envs.md").write_text(text)
