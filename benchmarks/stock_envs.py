@@ -165,12 +165,14 @@ def record_evaluation(name: str, command: str, wall_time_s: float) -> dict[str, 
     """The evaluation's record from its report.json: the command, its wall-clock, the estimate and interval."""
     report = json.loads((ROOT / "runs" / f"stock_envs_{name}" / "report.json").read_text())
     estimate = next(iter(report["estimates"].values()))
+    data, cost = report.get("dataset") or {}, report["avf"].get("cost", {})
     record = {
         "case": name, "command": command, "wall_time_s": wall_time_s,
         "env": report["inputs"]["env_id"], "env_config": report["inputs"]["env_config"],
         "p": estimate["p"], "ci_low": estimate["ci_low"], "ci_high": estimate["ci_high"],
         "episodes": estimate["episodes"], "failures": estimate["failures"],
-        "continuation_episodes": (report.get("dataset") or {}).get("episodes"),
+        "continuation_episodes": cost.get("continuation_episodes", data.get("episodes")),
+        "training_episodes": data["episodes"] if data.get("source") == "training" else 0,
         "total_episodes": report["avf"]["cost"]["total_episodes"],
         "plain_mc_width_same_total": clopper_pearson_width(estimate["p"], report["avf"]["cost"]["total_episodes"]),
         "timings_s": report["timings"],
@@ -231,10 +233,12 @@ def table() -> str:
         covered = ev["ci_low"] <= mc["p"] <= ev["ci_high"]
         total = ev.get("total_episodes")
         ratio = "—" if "width_ratio" not in ev else f"{ev['width_ratio']:.2f} ({total:,} episodes in all)"
+        data = f"{ev['continuation_episodes']} continuation episodes"
+        if ev.get("training_episodes"):
+            data = f"the AVF fitted on {ev['training_episodes']:,} recorded training episodes, no continuation"
         rows.append(
             f"| {name} | `{ev['command']}` | {ev['wall_time_s'] / 60:.1f} min | {ev['p']:.3g} "
-            f"[{ev['ci_low']:.3g}, {ev['ci_high']:.3g}] ({ev['episodes']} + {ev['continuation_episodes']} continuation "
-            "episodes) | "
+            f"[{ev['ci_low']:.3g}, {ev['ci_high']:.3g}] ({ev['episodes']} episodes; {data}) | "
             f"{mc_text} | {'yes' if covered else 'no'} | {ratio} |"
         )
     text = "\n".join(rows) + "\n"
