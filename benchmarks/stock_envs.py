@@ -9,7 +9,7 @@ evaluation through its own episode log, the Monte Carlo through a JSON-lines fil
     python benchmarks/stock_envs.py mc --case highway-fast-dqn        # plain MC on highway-fast-v0
     python benchmarks/stock_envs.py evaluate --case highway-fast-dqn  # advgym-evaluate, timed
     python benchmarks/stock_envs.py record --case highway-fast-dqn    # the record again, from its report.json
-    python benchmarks/stock_envs.py draws --case highway-fast-dqn     # ms per P_X draw (an env reset each)
+    python benchmarks/stock_envs.py draws --case highway-fast-dqn     # P_X draws/s: reset, scene, in processes
     python benchmarks/stock_envs.py table                             # benchmarks/results/stock_envs.md
 
 Monte Carlo stops at ``--episodes`` (default 1,000) or, with ``--min-failures k``, at the first
@@ -189,9 +189,14 @@ def clopper_pearson_width(p: float, episodes: int) -> float:
     return float(ci.high - ci.low)
 
 
-def time_draws(name: str, n: int = 200) -> dict[str, Any]:
-    """Wall-clock of P_X draws on the case's domain (one env reset each on the stock highway envs)."""
-    from advgym.wrappers import domain_for
+def time_draws(name: str, n: int = 2000, rounds: int = 3) -> dict[str, Any]:
+    """P_X draws per second on the case's domain: the stock env's full reset, the scene alone, the scene in processes.
+
+    Each round times, one after the other, 200 full ``reset(seed=s)`` of the stock env, n scenes drawn in
+    this process (what a draw ran before it forked) and n scenes drawn as users get them (forked into one
+    process per usable core); the record holds every round and the medians.
+    """
+    from advgym.wrappers import domain_for, stock_highway
 
     from advgym.engine.envs import get_initial_condition_wrapper
 
@@ -200,11 +205,34 @@ def time_draws(name: str, n: int = 200) -> dict[str, Any]:
         sys.path.insert(0, str(ROOT / case.pythonpath))
     domain, kwargs = domain_for(case.env, case.env_config)
     wrapper = get_initial_condition_wrapper(gym.make(domain, **(kwargs or {})))
-    start = time.time()
-    wrapper.sample_initial_conditions(n, np.random.default_rng(0))
-    record = {"case": name, "draws": n, "ms_per_draw": 1000 * (time.time() - start) / n}
+    rates: dict[str, list[float]] = {"stock reset": [], "scene, this process": [], "scene, processes": []}
+    for k in range(rounds):
+        if isinstance(wrapper, stock_highway.StockHighwayScenario):
+            stock = gym.make(wrapper.env_id, config=dict(wrapper.highway_config))
+            start = time.perf_counter()
+            for s in range(200):
+                stock.reset(seed=k * 1000 + s)
+            rates["stock reset"].append(200 / (time.perf_counter() - start))
+        serial = stock_highway._draw_processes
+        stock_highway._draw_processes = lambda n: 1  # type: ignore[assignment]
+        try:
+            start = time.perf_counter()
+            here = wrapper.sample_initial_conditions(n, np.random.default_rng(k))
+            rates["scene, this process"].append(n / (time.perf_counter() - start))
+        finally:
+            stock_highway._draw_processes = serial
+        start = time.perf_counter()
+        forked = wrapper.sample_initial_conditions(n, np.random.default_rng(k))
+        rates["scene, processes"].append(n / (time.perf_counter() - start))
+        assert np.array_equal(here, forked), "the forked draws differ from this process's"
+        print(k, {key: round(v[-1], 1) for key, v in rates.items() if v}, flush=True)
+    record = {
+        "case": name, "draws": n, "rounds": rounds, "processes": stock_highway._draw_processes(n),
+        "load_average": os.getloadavg(), "draws_per_s": rates,
+        "median_draws_per_s": {key: float(np.median(v)) for key, v in rates.items() if v},
+    }  # fmt: skip
     (RESULTS / f"stock_envs_{name}_draws.json").write_text(json.dumps(record, indent=2) + "\n")
-    print(record)
+    print(json.dumps(record["median_draws_per_s"]))
     return record
 
 

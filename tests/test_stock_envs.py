@@ -270,3 +270,42 @@ def test_a_made_stock_domain_can_be_sent_to_worker_processes(env_id: str) -> Non
         rebuilt.reset(seed=1, options={"initial_condition": x})[0],
         env.reset(seed=1, options={"initial_condition": x})[0],
     )
+
+
+@pytest.mark.parametrize(
+    ("env_id", "config"),
+    [
+        ("highway-fast-v0", {}),
+        ("highway-fast-v0", {"vehicles_count": 12, "lanes_count": 3}),
+        ("highway-v0", {"lanes_count": 2, "vehicles_count": 5}),
+        ("merge-v0", {}),
+    ],
+)
+def test_highway_p_x_draws_in_processes_are_the_draws_in_this_one(monkeypatch, env_id: str, config: dict) -> None:
+    """Draws forked into processes give the same x, row for row, as this process's, each its seed's stock reset."""
+    from advgym.wrappers import stock_highway
+
+    wrapper = get_initial_condition_wrapper(make_domain(env_id, **config))
+    stock = _stock(env_id, config)
+    for seed in (0, 5):
+        here = wrapper.sample_initial_conditions(7, np.random.default_rng(seed))
+        with monkeypatch.context() as patch:
+            patch.setattr(stock_highway, "_draw_processes", lambda n: 3)
+            forked = wrapper.sample_initial_conditions(7, np.random.default_rng(seed))
+        np.testing.assert_array_equal(forked, here)
+        for x, s in zip(forked, np.random.default_rng(seed).integers(0, 2**63 - 1, size=7), strict=True):
+            stock.reset(seed=int(s))
+            np.testing.assert_array_equal(x, wrapper.scene_of(stock))
+
+
+def test_highway_p_x_draw_processes(monkeypatch) -> None:
+    """One process per core, at least DRAWS_PER_PROCESS draws each; none forked from a child process."""
+    import multiprocessing
+
+    from advgym.wrappers import stock_highway
+
+    monkeypatch.setattr(stock_highway.os, "sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
+    per = stock_highway.DRAWS_PER_PROCESS
+    assert [stock_highway._draw_processes(n) for n in (1, 2 * per - 1, 2 * per, 3 * per, 100 * per)] == [1, 1, 2, 3, 4]
+    monkeypatch.setattr(multiprocessing, "parent_process", lambda: object())
+    assert stock_highway._draw_processes(100 * per) == 1

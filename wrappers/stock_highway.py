@@ -19,6 +19,10 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import multiprocessing
+import os
+import signal
+from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
 import gymnasium as gym
@@ -212,13 +216,36 @@ class StockHighwayScenario(InitialConditionWrapper):
         """Draw n scenes as the env's own reset does: a second instance's ``reset(seed=s)``, s drawn from ``rng``.
 
         The draw runs what that reset runs up to the scene (seed the generator, ``_reset``), not the
-        observation, so it is the same scene (``tests/test_stock_envs.py`` checks it).
+        observation, so it is the same scene (``tests/test_stock_envs.py`` checks it). A call of at least
+        2 × :data:`DRAWS_PER_PROCESS` draws forks up to one process per core this process may use; every
+        scene depends only on its own seed, so they draw the same x in the same order.
         """
         if not isinstance(n, (int, np.integer)) or n < 0:
             raise ValueError(f"n must be a non-negative integer, got {n!r}")
-        xs = np.zeros((n, len(self.initial_condition_names)))
+        seeds = rng.integers(0, 2**63 - 1, size=n)
+        processes = _draw_processes(n)
+        if processes < 2:
+            return self._scenes_of(seeds)
+        # Each scene is a function of its own seed, so forked copies of this sampler draw the same x.
+        global _forked
+        _forked = self
+        context = multiprocessing.get_context("fork")
+        pool = ProcessPoolExecutor(processes, mp_context=context, initializer=signal.signal, initargs=_NO_SIGINT)
+        try:
+            return np.concatenate(list(pool.map(_forked_scenes, np.array_split(seeds, 4 * processes))))
+        except BaseException:  # Ctrl-C or a failed draw: no process keeps drawing
+            for process in (getattr(pool, "_processes", None) or {}).values():
+                process.kill()
+            raise
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+            _forked = None
+
+    def _scenes_of(self, seeds: np.ndarray) -> np.ndarray:
+        """The scene each seed's stock ``reset(seed=s)`` builds, one row per seed."""
+        xs = np.zeros((len(seeds), len(self.initial_condition_names)))
         sampler: Any = self._sampler.unwrapped
-        for i, seed in enumerate(rng.integers(0, 2**63 - 1, size=n)):
+        for i, seed in enumerate(seeds):
             # What reset(seed=seed) does up to the scene, without the observation: about 3x cheaper.
             sampler.np_random = seeding.np_random(int(seed))[0]
             sampler.time = sampler.steps = 0
@@ -246,6 +273,29 @@ class StockHighwayScenario(InitialConditionWrapper):
     def close(self) -> None:
         self._sampler.close()
         super().close()
+
+
+DRAWS_PER_PROCESS = 1000
+"""Draws of one call that make it worth forking one more process to draw them (a draw takes 15-30 ms)."""
+
+_forked: StockHighwayScenario | None = None
+_NO_SIGINT = (signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the parent, which stops the scene processes
+
+
+def _draw_processes(n: int) -> int:
+    """Processes to draw n scenes in: one per core this process may use, each with at least DRAWS_PER_PROCESS.
+
+    1 (this process) inside a child process (an engine worker's draws stay its own) and where fork is missing.
+    """
+    if multiprocessing.parent_process() is not None or "fork" not in multiprocessing.get_all_start_methods():
+        return 1
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return max(1, min(cores, n // DRAWS_PER_PROCESS))
+
+
+def _forked_scenes(seeds: np.ndarray) -> np.ndarray:
+    assert _forked is not None, "a scene process runs from a fork of stock_scenes"
+    return _forked._scenes_of(seeds)
 
 
 SUPPORTED_OTHER_VEHICLES = f"{IDMVehicle.__module__}.{IDMVehicle.__name__}"  # highway_env.vehicle.behavior.IDMVehicle
