@@ -12,9 +12,6 @@ import importlib
 from typing import Any
 
 from advgym import wrappers as wrappers  # registers the advgym/* env ids
-from advgym._compat import install as _install_moved_paths
-
-_install_moved_paths()  # the flat module paths of advgym 0.1 (advgym.estimators, ...), deprecated
 
 __version__ = "0.1.0"
 
@@ -23,9 +20,9 @@ _EXPORTS = {
     "AVFCurriculumCallback": "advgym.hardening.curriculum",
     "make_training_env": "advgym.data.callbacks",
     "FailureDataset": "advgym.data.dataset",
-    "AVF": "advgym.avf.trainer",
+    "AVF": "advgym.avf.model",
     "AVFTrainer": "advgym.avf.trainer",
-    "EpisodeOutcome": "advgym.engine.rollout",
+    "EpisodeOutcome": "advgym.engine.episode",
     "RolloutEngine": "advgym.engine.rollout",
     "run_episodes": "advgym.engine.rollout",
     "load_policy": "advgym.engine.policies",
@@ -33,10 +30,14 @@ _EXPORTS = {
     "PrioritizedReplayAdversary": "advgym.search.adversaries",
     "AVFAdversary": "advgym.search.adversaries",
     "SearchResult": "advgym.search.adversaries",
-    "VMCEstimator": "advgym.estimation.estimators",
-    "AVFEstimator": "advgym.estimation.estimators",
+    "Estimator": "advgym.estimation.base",
+    "VMCEstimator": "advgym.estimation.vmc",
+    "AVFEstimator": "advgym.estimation.importance",
     "AdaptiveAVFEstimator": "advgym.estimation.stratified",
-    "Estimate": "advgym.estimation.estimators",
+    "CrossEntropyEstimator": "advgym.estimation.peers.cross_entropy",
+    "SplittingEstimator": "advgym.estimation.peers.splitting",
+    "Estimate": "advgym.estimation.base",
+    "RolloutOptions": "advgym.estimation.base",
     "select_most_reliable": "advgym.estimation.selection",
 }
 

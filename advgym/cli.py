@@ -20,7 +20,6 @@ import argparse
 import errno
 import json
 import os
-import re
 import sys
 import warnings
 from pathlib import Path
@@ -38,6 +37,7 @@ from advgym.common.defaults import (
     MODES,
     NOISE_LEVELS,
 )
+from advgym.common.errors import SettingError
 from advgym.common.text import escape_control
 from advgym.wrappers.config import loads_json, shown
 from advgym.wrappers.registry import USER, EnvSource, UntrustedCodeError, domain_for
@@ -108,18 +108,12 @@ def _positive_float(text: str) -> float:
     return value
 
 
-def _precision(text: str) -> float:
-    value = _positive_float(text)
-    if not value > 1.0:
-        raise argparse.ArgumentTypeError(f"must be a factor above 1 (e.g. 3: p to within 3x), got {value:g}")
-    return value
-
-
-def _threshold(text: str) -> float:
-    value = _positive_float(text)
-    if not value < 1.0:
-        raise argparse.ArgumentTypeError(f"must be a probability in (0, 1), got {value:g}")
-    return value
+def _number(text: str) -> float:
+    """A number (its range is the settings' to check: :class:`~advgym.evaluation.settings.EvaluationSettings`)."""
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
 
 
 def _json_object(text: str) -> dict[str, Any]:
@@ -201,10 +195,10 @@ def evaluate_parser() -> argparse.ArgumentParser:
                    f"others {FALLBACK_EPISODES}); a fixed budget plans its episodes ahead and takes at most "
                    f"{MAX_PLANNED_EPISODES:,}, a search or a --precision/--certify-below cap any number")  # fmt: skip
     target = p.add_mutually_exclusive_group()
-    target.add_argument("--precision", type=_precision, metavar="RHO",
+    target.add_argument("--precision", type=_number, metavar="RHO",
                         help="estimate until a 95%% confidence sequence (valid however long the run) puts p within a "
                         "factor RHO (upper/lower <= RHO^2); --episodes is the cap (exit 5 if not reached)")  # fmt: skip
-    target.add_argument("--certify-below", type=_threshold, metavar="P0",
+    target.add_argument("--certify-below", type=_number, metavar="P0",
                         help="estimate until a 95%% confidence sequence decides p < P0 (exit 0) or p > P0 (exit 4); "
                         "--episodes is the cap (exit 5: undecided)")  # fmt: skip
     p.add_argument("--estimator", choices=tuple(ESTIMATORS),
@@ -324,6 +318,9 @@ def _run_body(prog: str, body: Any, argv: list[str]) -> int:
         return 2
     except SystemExit as e:  # --help
         return int(e.code or 0) if isinstance(e.code, int) or e.code is None else 2
+    except SettingError as e:  # a bad setting, named as this command spells it
+        _print(f"{prog}: error: {' '.join(e.render(flag).split())}", file=sys.stderr)
+        return 2
     except UntrustedCodeError as e:
         _print(f"{prog}: error: {_one_line(e)} (if you trust the file, --trust-env-code runs it)", file=sys.stderr)
         return 2
@@ -368,22 +365,17 @@ def _pickles_notice(prog: str, pickles: list[Path]) -> str:
     return f"{prog}: loads the pickles {', '.join(map(str, pickles))} (they must be files you trust)"
 
 
-_FLAG_NAMES = re.compile(
-    r"\b(precision|certify_below|continuation_episodes|compare_vmc)\b|\b(mode|estimator) (?=[a-z])"
-)
+def flag(setting: str) -> str:
+    """A setting as the command line spells it: ``certify_below`` is ``--certify-below``."""
+    return "--" + setting.replace("_", "-")
 
 
 def _settings(cls: Any, **kwargs: Any) -> Any:
-    """``EvaluationSettings(**kwargs)``, its errors in flags: ``certify_below`` is ``--certify-below`` here."""
+    """``EvaluationSettings(**kwargs)``, its errors in flags (:meth:`~advgym.common.errors.SettingError.render`)."""
     try:
         return cls(**kwargs)
-    except ValueError as e:
-
-        def flag(m: re.Match[str]) -> str:
-            return "--" + (m.group(1) or m.group(2)).replace("_", "-") + ("" if m.group(1) else " ")
-
-        text = _FLAG_NAMES.sub(flag, str(e))
-        raise UsageError(text) from None
+    except SettingError as e:
+        raise UsageError(e.render(flag)) from None
 
 
 def _check_device(device: str) -> None:
@@ -528,7 +520,8 @@ def _anytime_exit(result: Any) -> int:
         return 0
     for name, est in result.estimates.items():
         if est.anytime is not None:
-            _print(f"\n{name}: {est.anytime.message}")
+            more = f"; raise {flag('episodes')} to go on" if est.anytime.reached_cap else ""
+            _print(f"\n{name}: {est.anytime.message}{more}")
     stopped = reported.anytime.stopped
     return CERTIFIED_ABOVE if stopped == "above" else UNDECIDED if stopped == "cap" else 0
 

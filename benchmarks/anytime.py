@@ -2,12 +2,12 @@
 
 For each agent (P_X := uniform over its pool, p exact) and each estimator, ``--trials`` (500)
 independent runs of the library's anytime method (:mod:`advgym.estimation.anytime`) with the pool as sampler
-and evaluator: VMC on the items of :func:`advgym.estimation.stopping.vmc_items`, the AVF estimator (its
-defaults: α = ½, floor 0.1) on the plan of :func:`advgym.estimation.stopping.anytime_plan` (its own pilot,
+and evaluator: VMC on the items of :func:`advgym.estimation.anytime.vmc_items`, the AVF estimator (its
+defaults: α = ½, floor 0.1) on the plan of :meth:`advgym.estimation.AVFEstimator.anytime_plan` (its own pilot,
 rejection sampler and Ẑ from the pool's draws), the AVF fitted on the agent's training data only.
 Each run goes to a cap of ``--cap-factor`` / p episodes, and its confidence sequence is read at the
-library's look times (:func:`advgym.estimation.anytime.check_schedule`) by
-:func:`advgym.estimation.anytime.bounds_path`, which is what :func:`advgym.estimation.stopping.run_anytime`
+library's look times (:func:`advgym.estimation.anytime.sequence.check_schedule`) by
+:func:`advgym.estimation.anytime.sequence.bounds_path`, which is what :func:`advgym.estimation.anytime.run_sequence`
 computes as it goes (``tests/test_anytime.py`` checks that it stops at the first look that meets its target).
 From one run, four stopping rules:
 

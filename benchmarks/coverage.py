@@ -41,8 +41,7 @@ from harness.curves import episodes_needed, grid, outside, vmc_exact
 from harness.outcome_pool import refused_in_one_line
 
 import advgym  # noqa: F401  (registers the env ids)
-from advgym.estimation.estimates import Estimate, gamma_interval
-from advgym.estimation.estimators import AVFEstimator, VMCEstimator
+from advgym.estimation import AVFEstimator, Estimate, Seam, VMCEstimator, gamma_interval
 
 SEED = 10_000
 """Trial t of every cell uses seed SEED + t (the budget searches use 0..199, so the two never share draws)."""
@@ -51,12 +50,12 @@ SEED = 10_000
 # -- one cell: many estimates of one p ----------------------------------------------------------
 def run_vmc(sample: Any, evaluate: Any, episodes: int, seed: int) -> Estimate:
     """The library's VMC estimate from ``episodes`` draws of ``sample``, run by ``evaluate``."""
-    return VMCEstimator().run(sample, evaluate, episodes=episodes, seed=seed).estimate
+    return VMCEstimator().run(Seam(sample, evaluate), episodes=episodes, seed=seed).estimate
 
 
 def run_avf(sample: Any, evaluate: Any, score: Any, episodes: int, seed: int) -> Estimate:
     """The library's AVF estimate (its defaults: α = ½, floor 0.1, its own pilot, sampler and normaliser)."""
-    return AVFEstimator(None).run(sample, evaluate, episodes=episodes, seed=seed, score=score).estimate
+    return AVFEstimator(None).run(Seam(sample, evaluate, score=score), episodes=episodes, seed=seed).estimate
 
 
 def coverage_cell(run: Callable[[int], Estimate], p: float, trials: int) -> dict[str, Any]:
@@ -151,7 +150,7 @@ def avf_budget(seam: SyntheticSeam, avf: Callable[[np.ndarray], np.ndarray], p: 
         ts = grid(t_max)
         miss = np.zeros(len(ts))
         for trial in range(200):
-            record = estimator.run(seam.sample, seam.evaluate, episodes=t_max, seed=trial, score=avf)
+            record = estimator.run(Seam(seam.sample, seam.evaluate, score=avf), episodes=t_max, seed=trial)
             miss += outside(record.running_p()[ts - 1], p)
         need = episodes_needed(ts, miss / 200)
         if (need is not None and miss[-1] / 200 < 0.025) or t_max >= t_cap:

@@ -56,6 +56,7 @@ from train_hardened import main as train  # noqa: E402
 from advgym import FailureDataset, VMCEstimator  # noqa: E402
 from advgym.engine.envs import EnvSpec  # noqa: E402
 from advgym.engine.policies import load_policy  # noqa: E402
+from advgym.estimation import RolloutOptions  # noqa: E402
 
 RESULTS = REPO / "benchmarks" / "results"
 DOMAINS: dict[str, dict[str, Any]] = {
@@ -126,7 +127,9 @@ def measure(model_path: Path, env_id: str, env_kwargs: dict[str, Any], episodes:
     start = time.perf_counter()
     policy = load_policy(model_path)
     env = EnvSpec(env_id=env_id, kwargs=env_kwargs).make
-    est = VMCEstimator().estimate(policy, env, episodes=episodes, seed=seed, workers=1, progress=False)
+    est = VMCEstimator().estimate(
+        policy, env, episodes=episodes, seed=seed, rollout=RolloutOptions(workers=1, progress=False)
+    )
     result = {
         "p": est.p,
         "ci_low": est.ci_low,

@@ -4,13 +4,13 @@ On each committed agent's pool (P_X := uniform over the pool, p exact), ``--tria
 runs of each method, with the same trial seeds (20_000 + t) as ``benchmarks/anytime.py``:
 
 * ``vmc``: VMC's anytime run (:mod:`advgym.estimation.anytime`), its episodes
-  :func:`advgym.estimation.estimators.vmc_items`;
+  :func:`advgym.estimation.anytime.vmc_items`;
 * ``avf``: the AVF estimator's anytime run alone (the AVF fitted on the agent's training data);
-* ``hedged``: :func:`advgym.estimation.hedged.decide_runs`, :func:`~advgym.estimation.hedged.run_hedged`'s
+* ``hedged``: :func:`advgym.estimation.anytime.decide_runs`, :func:`~advgym.estimation.anytime.run_hedged`'s
   rule, on the *same* VMC and AVF episode streams as the two above (so a trial's hedged run and VMC
   run share their VMC episodes): one confidence sequence
-  (:class:`advgym.estimation.hedged.HedgedSequence`), its source chosen before each batch by
-  :func:`advgym.estimation.hedged.next_source` (VMC while the data point to p < p₀, the faster
+  (:class:`advgym.estimation.anytime.hedged.HedgedSequence`), its source chosen before each batch by
+  :func:`advgym.estimation.anytime.hedged.next_source` (VMC while the data point to p < p₀, the faster
   source while they point above).
 
 Thresholds p₀ = 3p and 10p (the right answer is "p < p₀"), p/3 and p/10 ("p > p₀"), and the
@@ -40,10 +40,8 @@ from harness.agents import RESULTS, get_domain
 from harness.outcome_pool import refused_in_one_line
 from harness.sequences import SEED, trial_sequences
 
-from advgym.estimation.anytime import bounds_path, check_schedule
-from advgym.estimation.estimators import AVFEstimator
-from advgym.estimation.hedged import decide_runs, hedged_scale
-from advgym.estimation.stopping import anytime_plan
+from advgym.estimation import AVFEstimator
+from advgym.estimation.anytime import bounds_path, check_schedule, decide_runs, hedged_scale
 
 RELATIVE = {"p0=3p": 3.0, "p0=10p": 10.0, "p0=p/3": 1 / 3, "p0=p/10": 1 / 10}
 CHUNK = 25
@@ -86,7 +84,7 @@ def agent_rows(agent: AgentPool, trials: int, cap_factor: float, absolute: list[
         for s in seeds:
             estimator = AVFEstimator(None)
             assert agent.scores is not None
-            plan = anytime_plan(estimator, agent.pool.sample, agent.pool.scorer(agent.scores), cap, s)
+            plan = estimator.anytime_plan(agent.pool.sample, agent.pool.scorer(agent.scores), cap, s)
             c = agent.pool.evaluate(plan.initial_conditions[:], plan.initial_conditions[:])
             y_avf.append(c * (plan.proposal.min_acceptance / plan.acceptance[:]))
             scales.append(hedged_scale(plan, estimator.confidence))

@@ -6,7 +6,7 @@ table (``results/coverage.json``: each estimator's episodes to a 3-approximation
 the headline column repeats that table's first trials). For each, three 95 % intervals of the same p̂:
 
 * ``headline``: the library's (Fay–Feuer gamma with "one more failure" of weight w*, w* up to
-  :data:`advgym.estimation.estimates.TAIL_FACTOR` × the heaviest failure seen, and the floor allowance);
+  :data:`advgym.estimation.intervals.TAIL_FACTOR` × the heaviest failure seen, and the floor allowance);
 * ``fay-feuer``: the same gamma interval with Fay & Feuer's own step, the heaviest failure seen;
 * ``normal``: p̂ ± 1.96 se.
 
@@ -47,9 +47,7 @@ from harness.outcome_pool import refused_in_one_line
 from harness.pool_components import components
 
 from advgym.data.dataset import atomic_write_json
-from advgym.estimation.estimates import gamma_interval
-from advgym.estimation.estimators import AVFEstimator
-from advgym.estimation.stratified import AdaptiveAVFEstimator
+from advgym.estimation import AdaptiveAVFEstimator, AVFEstimator, Seam, gamma_interval
 
 SEED = 10_000
 """The trial seeds of benchmarks/coverage.py."""
@@ -59,17 +57,20 @@ EFFECTIVE_FAILURES = 10
 def trial(agent: AgentPool, episodes: int, seed: int) -> dict[str, float]:
     """One AVF estimate on the pool: its three intervals and its effective failures."""
     assert agent.scores is not None
-    record = AVFEstimator(None).run(agent.pool.sample, agent.pool.evaluate, episodes=episodes, seed=seed,
-                                    score=agent.pool.scorer(agent.scores))  # fmt: skip
+    record = AVFEstimator(None).run(
+        Seam(agent.pool.sample, agent.pool.evaluate, score=agent.pool.scorer(agent.scores)),
+        episodes=episodes,
+        seed=seed,
+    )
     est, plan = record.estimate, record.plan
     assert plan is not None and record.acceptance is not None
     weights = plan.normalizer / record.acceptance
     failing = weights[record.failure]
-    step = float(failing.max()) / episodes if failing.size else float(est.max_weight or 0.0) / episodes
+    step = float(failing.max()) / episodes if failing.size else float(est.details.max_weight or 0.0) / episodes
     ff_low, ff_high = gamma_interval(est.p, est.std_error**2, step, est.confidence)
     return {"p_hat": est.p, "low": est.ci_low, "high": est.ci_high, "ff_low": ff_low, "ff_high": ff_high,
             "n_low": est.p - 1.96 * est.std_error, "n_high": est.p + 1.96 * est.std_error,
-            "ess_f": est.failure_effective_sample_size}  # fmt: skip
+            "ess_f": est.details.failure_effective_sample_size}  # fmt: skip
 
 
 def cell(agent: AgentPool, budget: str, episodes: int, trials: int) -> dict[str, Any]:
@@ -116,10 +117,13 @@ def adaptive_cell(agent: AgentPool, episodes: int, trials: int, names: list[str]
 
     def run(name: str, seed: int) -> Any:
         if name == "avf":
-            return AVFEstimator(None).run(pool.sample, pool.evaluate, episodes=episodes, seed=seed, score=score)
+            return AVFEstimator(None).run(Seam(pool.sample, pool.evaluate, score=score), episodes=episodes, seed=seed)
         estimator = AdaptiveAVFEstimator(None) if name == "avf-adaptive" else ComponentFloorEstimator(None)
-        return estimator.run(pool.sample, pool.evaluate, episodes=episodes, seed=seed, score=score,
-                             sample_components=sample_components)  # fmt: skip
+        return estimator.run(
+            Seam(pool.sample, pool.evaluate, score=score, sample_components=sample_components),
+            episodes=episodes,
+            seed=seed,
+        )
 
     rows = []
     for name in names:

@@ -26,7 +26,7 @@ import advgym
 from advgym.data.rundir import resolve_inputs
 from advgym.data.zoo import build_policy
 from advgym.engine.envs import EnvSpec, get_initial_condition_wrapper
-from advgym.estimation.estimators import VMCEstimator
+from advgym.estimation import RolloutOptions, VMCEstimator
 
 
 def main() -> None:
@@ -48,7 +48,9 @@ def main() -> None:
     config = get_initial_condition_wrapper(env).config()
     policy = build_policy(args.policy, env, zoo=inputs.zoo)  # as advgym-evaluate builds it
     start = time.time()
-    est = VMCEstimator().estimate(policy, spec.make, episodes=args.episodes, seed=args.seed, workers=args.workers)
+    est = VMCEstimator().estimate(
+        policy, spec.make, episodes=args.episodes, seed=args.seed, rollout=RolloutOptions(workers=args.workers)
+    )
     wall = time.time() - start
     print(
         f"{args.policy} on {inputs.env_id} {config}: p = {est.p:.4g} ({est.failures}/{est.episodes}), "

@@ -35,7 +35,7 @@ from advgym.common.hashing import file_sha256
 from advgym.data.checkpoints import index_path, read_index
 from advgym.data.dataset import FailureDataset, atomic_write_json, read_meta
 from advgym.engine.envs import EnvSpec
-from advgym.estimation.estimators import VMCEstimator
+from advgym.estimation import RolloutOptions, VMCEstimator
 
 
 def policies(run_dir: Path) -> list[tuple[Path, int]]:
@@ -57,7 +57,9 @@ def measure(policy: Path, env_id: str, env_config: dict[str, Any], episodes: int
     """VMC on ``policy``: p, its Clopper–Pearson interval, failures and episodes, wall time."""
     start = time.time()
     spec = EnvSpec(env_id=env_id, kwargs=env_config)
-    est = VMCEstimator().estimate(str(policy), spec.make, episodes=episodes, seed=seed, workers=1, progress=False)
+    est = VMCEstimator().estimate(
+        str(policy), spec.make, episodes=episodes, seed=seed, rollout=RolloutOptions(workers=1, progress=False)
+    )
     return {
         "p": est.p,
         "ci_low": est.ci_low,

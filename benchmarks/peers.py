@@ -8,11 +8,11 @@ trial seeds (trial t uses seed t for every method):
 * AVF — the AVF adversary (n candidates, exact on the pool with its bootstrap range,
   ``pool_stats.search_summary``) and :class:`advgym.AVFEstimator` (α = ½);
 * adaptive AVF — :class:`advgym.AdaptiveAVFEstimator` (its defaults; estimation only);
-* CEM — :class:`advgym.estimation.cross_entropy.CrossEntropyEstimator` from P_X;
+* CEM — :class:`advgym.estimation.peers.cross_entropy.CrossEntropyEstimator` from P_X;
 * hybrid — the same started from the AVF's proposal (``score=``);
-* AMS — :class:`advgym.estimation.splitting.SplittingEstimator`, splitting on initial conditions.
+* AMS — :class:`advgym.estimation.peers.splitting.SplittingEstimator`, splitting on initial conditions.
 
-The peer methods move in the pool's :class:`advgym.estimation.peer_space.FiniteSpace` (x Gaussianised by
+The peer methods move in the pool's :class:`advgym.estimation.peers.space.FiniteSpace` (x Gaussianised by
 rank; the kernel a k-nearest-neighbour Metropolis move). Episodes to a first failure of a peer: the
 mean over ``--trials`` runs (each run's budget ``--search-budget``; a run without a failure counts
 as that budget, so the mean is then a lower bound, marked ≥), with a bootstrap 95 % range over the
@@ -57,11 +57,14 @@ from harness.search_costs import candidates_for
 from advgym.data.dataset import atomic_write_bytes, atomic_write_json
 from advgym.engine.envs import EnvSpec, get_initial_condition_wrapper
 from advgym.engine.rollout import episode_seeds, run_episodes
-from advgym.estimation.cross_entropy import CrossEntropyEstimator
-from advgym.estimation.estimators import AVFEstimator
-from advgym.estimation.peer_space import FiniteSpace
-from advgym.estimation.splitting import SplittingEstimator
-from advgym.estimation.stratified import AdaptiveAVFEstimator
+from advgym.estimation import (
+    AdaptiveAVFEstimator,
+    AVFEstimator,
+    CrossEntropyEstimator,
+    FiniteSpace,
+    Seam,
+    SplittingEstimator,
+)
 
 STEP = 1.5
 METHODS = ("vmc", "cem", "cem+avf", "ams", "avf", "avf-adaptive")
@@ -132,17 +135,27 @@ def run_estimate(method: str, target: Target, t: int, seed: int) -> tuple[float,
     """(p̂, episodes used) of one run of ``method`` at budget ``t`` (AMS: ``t`` particles)."""
     if method == "avf":
         est = AVFEstimator(None, normalizer_samples=NORMALIZER_SAMPLES)
-        e = est.run(target.sample, target.evaluate, episodes=t, seed=seed, score=target.score).estimate
+        e = est.run(Seam(target.sample, target.evaluate, score=target.score), episodes=t, seed=seed).estimate
     elif method == "avf-adaptive":
         est = AdaptiveAVFEstimator(None, normalizer_samples=NORMALIZER_SAMPLES)
-        e = est.run(target.sample, target.evaluate, episodes=t, seed=seed, score=target.score,
-                    sample_components=target.sample_components).estimate  # fmt: skip
+        e = est.run(
+            Seam(target.sample, target.evaluate, score=target.score, sample_components=target.sample_components),
+            episodes=t,
+            seed=seed,
+        ).estimate
     elif method in ("cem", "cem+avf"):
         score = target.score if method == "cem+avf" else None
-        e = CrossEntropyEstimator().run(target.space, target.evaluate_robustness, episodes=t, seed=seed,
-                                        score=score).estimate  # fmt: skip
+        e = (
+            CrossEntropyEstimator()
+            .run(Seam(None, target.evaluate_robustness, space=target.space, score=score), episodes=t, seed=seed)
+            .estimate
+        )
     elif method == "ams":
-        e = SplittingEstimator(particles=t).run(target.space, target.evaluate_robustness, seed=seed).estimate
+        e = (
+            SplittingEstimator(particles=t)
+            .run(Seam(None, target.evaluate_robustness, space=target.space), seed=seed)
+            .estimate
+        )
     else:
         raise ValueError(method)
     return e.p, e.episodes
@@ -198,13 +211,21 @@ def search_row(method: str, target: Target, trials: int, budget: int) -> dict[st
     firsts = []
     for s in range(trials):
         if method == "ams":
-            record = SplittingEstimator(particles=100).run(target.space, target.evaluate_robustness, seed=s,
-                                                           max_episodes=budget)  # fmt: skip
+            record = SplittingEstimator(particles=100).run(
+                Seam(None, target.evaluate_robustness, space=target.space), seed=s, episodes=budget
+            )
         else:
             # Searching, the stages are small (100 episodes; the estimation default grows with the budget).
             record = CrossEntropyEstimator(stage_size=100).run(
-                target.space, target.evaluate_robustness, episodes=budget, seed=s,
-                score=target.score if method == "cem+avf" else None)  # fmt: skip
+                Seam(
+                    None,
+                    target.evaluate_robustness,
+                    space=target.space,
+                    score=target.score if method == "cem+avf" else None,
+                ),
+                episodes=budget,
+                seed=s,
+            )
         firsts.append(record.first_failure or min(budget, len(record.failure)))
     values = np.array(firsts, dtype=np.float64)
     rng = np.random.default_rng(0)

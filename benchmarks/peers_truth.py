@@ -1,10 +1,10 @@
 """The peer methods against a known truth on Synthetic-v0: bias and interval coverage, live and on a finite P_X.
 
 * live: the default scenario (p = 1.019e-3, exact by integration), episodes run by the engine in
-  this process; the methods move in the latent space of P_X (:class:`~advgym.estimation.peer_space.LatentSpace`);
+  this process; the methods move in the latent space of P_X (:class:`~advgym.estimation.peers.space.LatentSpace`);
 * finite: a pool of 4,000 real episodes of a wider disc (radius 0.05, width 0.01), P_X uniform over
   it, so p is its failure fraction exactly; the methods move in its
-  :class:`~advgym.estimation.peer_space.FiniteSpace` (a k-nearest-neighbour kernel for splitting).
+  :class:`~advgym.estimation.peers.space.FiniteSpace` (a k-nearest-neighbour kernel for splitting).
 
 Run r uses seed r. Per method: the mean of p̂ / p with its standard error over the runs (unbiased:
 1 within about 2 s.e.), the share of runs whose 95 % interval covers p (binomial s.e. in brackets),
@@ -29,9 +29,7 @@ from harness.agents import RESULTS
 from advgym.data.dataset import atomic_write_bytes, atomic_write_json
 from advgym.engine.envs import EnvSpec, get_initial_condition_wrapper
 from advgym.engine.rollout import RolloutEngine, episode_seeds, run_episodes
-from advgym.estimation.cross_entropy import CrossEntropyEstimator
-from advgym.estimation.peer_space import FiniteSpace, LatentSpace
-from advgym.estimation.splitting import SplittingEstimator
+from advgym.estimation import CrossEntropyEstimator, FiniteSpace, LatentSpace, Seam, SplittingEstimator
 
 METHODS: dict[str, Any] = {
     "cem (T = 1000)": (CrossEntropyEstimator(), {"episodes": 1000}),
@@ -72,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     space, evaluate, p = finite_pool()
     for name, (method, kw) in METHODS.items():
-        ests = [method.run(space, evaluate, seed=s, **kw).estimate for s in range(args.runs)]
+        ests = [method.run(Seam(None, evaluate, space=space), seed=s, **kw).estimate for s in range(args.runs)]
         rows.append({"where": "finite (4,000 entries)", "p": p, "method": name, **summarise(p, ests)})
         print(rows[-1], flush=True)
     env = EnvSpec("advgym/Synthetic-v0").make()
@@ -80,7 +78,10 @@ def main(argv: list[str] | None = None) -> int:
     p_live = wrapper.true_failure_probability()
     with RolloutEngine(ConstantActionPolicy(0), env, workers=1, progress=False) as engine:
         for name, (method, kw) in METHODS.items():
-            ests = [method.run(LatentSpace(wrapper), engine.run, seed=s, **kw).estimate for s in range(args.runs)]
+            ests = [
+                method.run(Seam(None, engine.run, space=LatentSpace(wrapper)), seed=s, **kw).estimate
+                for s in range(args.runs)
+            ]
             rows.append({"where": "live (latent space)", "p": p_live, "method": name, **summarise(p_live, ests)})
             print(rows[-1], flush=True)
     out = Path(args.out)

@@ -30,7 +30,7 @@ from harness.outcome_pool import OutcomePool
 from harness.pool_components import components
 
 from advgym.data.dataset import atomic_write_json
-from advgym.estimation.estimates import clopper_pearson
+from advgym.estimation import clopper_pearson
 
 
 def aligned(pools: dict[str, OutcomePool]) -> tuple[np.ndarray, dict[str, np.ndarray]]:

@@ -52,7 +52,7 @@ from harness.curves import (
 )
 from harness.outcome_pool import refused_in_one_line
 
-from advgym.estimation.estimators import AVFEstimator, VMCEstimator
+from advgym.estimation import AVFEstimator, Seam, VMCEstimator
 
 SENSITIVITY_ALPHAS = (0.25, 1.0)
 """The AVF estimator is also replayed with these α (the headline uses the paper's ½)."""
@@ -116,13 +116,13 @@ def sweep_agent(agent: AgentPool, trials: int, seed: int = 0) -> dict[str, Any]:
     ts = sweep_grid(p)
     assert agent.scores is not None
     vmc = VMCEstimator()
-    vmc_p = trial_estimates(lambda t_max, s: vmc.run(pool.sample, pool.evaluate, episodes=t_max, seed=s), ts, trials,
-                            seed)  # fmt: skip
+    seam = Seam(pool.sample, pool.evaluate)
+    vmc_p = trial_estimates(lambda t_max, s: vmc.run(seam, episodes=t_max, seed=s), ts, trials, seed)
     estimator = AVFEstimator(None, alpha=ALPHA, floor=FLOOR, normalizer_samples=NORMALIZER_SAMPLES)
     score = pool.scorer(agent.scores)
 
     def avf_run(t_max: int, s: int) -> Any:
-        return estimator.run(pool.sample, pool.evaluate, episodes=t_max, seed=s, score=score)
+        return estimator.run(Seam(pool.sample, pool.evaluate, score=score), episodes=t_max, seed=s)
 
     horizon = 1024
     while True:

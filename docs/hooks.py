@@ -31,15 +31,28 @@ def _help(tool: str) -> str:
     return parser.format_help()
 
 
-def _modules(package: str) -> str:
-    name = package.split(".", 1)[1]
-    folder = _ROOT / ("wrappers" if name == "wrappers" else f"advgym/{name}")  # package_dir in setup.cfg
+def _module_names(folder: Path) -> list[str]:
+    """The modules of the package in ``folder``: as its docstring names them (the base class first), then the rest.
+
+    A subpackage stands in the list for its own modules, in its own docstring's order.
+    """
     modules = sorted(p.stem for p in folder.glob("*.py") if not p.stem.startswith("_"))
+    modules += sorted(p.parent.name for p in folder.glob("*/__init__.py"))
     init = (folder / "__init__.py").read_text()
     doc = init.split('"""')[1] if init.lstrip().startswith('"""') else ""
     doc = doc.split("Modules:", 1)[-1]  # the list of modules, when the docstring has one
     named = [w for w in dict.fromkeys(["base", *re.findall(r"[a-z_]+", doc)]) if w in modules]  # the base class first
-    return "\n\n".join(f"::: {package}.{m}" for m in [*named, *(m for m in modules if m not in named)])
+    out = []
+    for m in [*named, *(m for m in modules if m not in named)]:
+        sub = folder / m
+        out += [f"{m}.{s}" for s in _module_names(sub)] if (sub / "__init__.py").is_file() else [m]
+    return out
+
+
+def _modules(package: str) -> str:
+    name = package.split(".", 1)[1]
+    folder = _ROOT / ("wrappers" if name == "wrappers" else f"advgym/{name}")  # package_dir in setup.cfg
+    return "\n\n".join(f"::: {package}.{m}" for m in _module_names(folder))
 
 
 def on_page_markdown(markdown: str, **_: Any) -> str:

@@ -215,7 +215,7 @@ def test_an_avf_trained_on_weaker_agents_finds_failures_and_estimates_p():
     # wider disc (radius 0.06 at progress 0, the final agent's 0.0165 at progress 1, wider with
     # noise); an MLP AVF fitted on their episodes is queried at the final agent (θ = (1, 0)).
     from advgym import AVFTrainer
-    from advgym.estimation.estimators import AVFEstimator
+    from advgym.estimation import AVFEstimator
 
     rng = np.random.default_rng(0)
     n = 30_000

@@ -17,23 +17,15 @@ from advgym.wrappers.synthetic import ConstantActionPolicy, SyntheticScenario
 from scipy import optimize, stats
 
 import advgym  # noqa: F401
-from advgym.estimation.anytime import (
-    UPPER_STAKES,
-    UPPER_WEIGHTS,
-    BettingConfidenceSequence,
-    bounds_path,
-    check_schedule,
-    stopping_rule,
-)
-from advgym.estimation.estimates import clopper_pearson
-from advgym.estimation.estimators import AVFEstimator, VMCEstimator
-from advgym.estimation.stopping import run_anytime
+from advgym.estimation import AVFEstimator, RolloutOptions, Seam, VMCEstimator, clopper_pearson
+from advgym.estimation.anytime import BettingConfidenceSequence, bounds_path, check_schedule, stopping_rule
+from advgym.estimation.anytime.sequence import UPPER_STAKES, UPPER_WEIGHTS
 
 ENV = SyntheticScenario(radius=0.05, width=0.008)  # p ≈ 0.01: the default's rare regime at a tenth of the cost
 P = ENV.true_failure_probability()
 
 
-class Seam:
+class Domain:
     """Synthetic-v0 as sampler and evaluator; episode i's coin is its seed / 2³² (the seeds are SplitMix64 outputs).
 
     So an episode's outcome depends on its (x, seed) alone, as a live episode's does, and a resumed run
@@ -104,8 +96,9 @@ def test_bad_input_gets_one_line_errors():
     with pytest.raises(ValueError, match="observations in"):
         BettingConfidenceSequence().update([0.5, 2.0])
     with pytest.raises(ValueError, match="safeguard"):
-        run_anytime(AVFEstimator(None, safeguard=True), Seam().sample, Seam().evaluate, episodes=10,
-                    precision=2.0, score=ENV.failure_probability)  # fmt: skip
+        AVFEstimator(None, safeguard=True).run_anytime(
+            Seam(Domain().sample, Domain().evaluate, score=ENV.failure_probability), episodes=10, precision=2.0
+        )
 
 
 def test_vmc_sequence_covers_at_every_look_where_a_rechecked_interval_does_not():
@@ -138,7 +131,7 @@ def test_avf_weights_sequence_covers_at_every_look():
     estimator = AVFEstimator(None, normalizer_samples=300_000, pilot_samples=2000)
     plan = estimator.plan(ENV.sample_initial_conditions, ENV.failure_probability, runs * n, seed=0)
     seeds = np.random.default_rng(1).integers(0, 2**32, runs * n)
-    c = np.fromiter(Seam().evaluate(plan.initial_conditions, seeds), dtype=bool)
+    c = np.fromiter(Domain().evaluate(plan.initial_conditions, seeds), dtype=bool)
     y = (c * plan.proposal.min_acceptance / plan.acceptance).reshape(runs, n)
     mu = plan.proposal.min_acceptance * P / plan.normalizer
     path = bounds_path(y, check_schedule(n), split=0.9)
@@ -164,9 +157,10 @@ def test_avf_sequence_covers_at_the_stopping_time_for_any_avf(name):
     estimator = AVFEstimator(None, normalizer_samples=20_000, pilot_samples=2000)
     runs, covered, precise, within = 100, 0, 0, 0
     for trial in range(runs):
-        seam = Seam()
-        record = run_anytime(estimator, seam.sample, seam.evaluate, episodes=4000, seed=trial, precision=3.0,
-                             score=avf)  # fmt: skip
+        seam = Domain()
+        record = estimator.run_anytime(
+            Seam(seam.sample, seam.evaluate, score=avf), episodes=4000, seed=trial, precision=3.0
+        )
         result = record.estimate.anytime
         covered += result.low <= P <= result.high
         precise += result.stopped == "precision"
@@ -178,10 +172,10 @@ def test_avf_sequence_covers_at_the_stopping_time_for_any_avf(name):
 
 
 def test_a_run_stops_at_the_first_look_that_meets_the_target():
-    seam = Seam()
-    record = run_anytime(VMCEstimator(), seam.sample, seam.evaluate, episodes=5000, seed=4, precision=3.0)
+    seam = Domain()
+    record = VMCEstimator().run_anytime(Seam(seam.sample, seam.evaluate), episodes=5000, seed=4, precision=3.0)
     result = record.estimate.anytime
-    full = run_anytime(VMCEstimator(), Seam().sample, Seam().evaluate, episodes=5000, seed=4, precision=1.01)
+    full = VMCEstimator().run_anytime(Seam(Domain().sample, Domain().evaluate), episodes=5000, seed=4, precision=1.01)
     times = check_schedule(5000)
     path = bounds_path(full.failure.astype(np.float64), times)
     first = int(np.argmax(path[:, 1] <= 9 * path[:, 0] * (path[:, 0] > 0)))
@@ -193,13 +187,23 @@ def test_a_run_stops_at_the_first_look_that_meets_the_target():
 def test_zero_failures_vmc_certifies_at_its_rule_and_the_avf_pays_its_largest_weight():
     """No failure at all: VMC certifies p < p0 after ≈ 4.3 / p0 episodes, the AVF alone (any AVF) w_max × later."""
     p0 = 0.01
-    vmc = run_anytime(VMCEstimator(), Seam(never_fails).sample, Seam(never_fails).evaluate, episodes=1000,
-                      certify_below=p0).estimate.anytime  # fmt: skip
+    vmc = (
+        VMCEstimator()
+        .run_anytime(Seam(Domain(never_fails).sample, Domain(never_fails).evaluate), episodes=1000, certify_below=p0)
+        .estimate.anytime
+    )
     n = next(t for t in range(300, 5000) if sure_bound(0.05, t) < p0)  # the first n whose bound is below p0
     assert vmc.decision == "p < p0" and n <= vmc.episodes <= math.ceil(n * 1.05) + 1
-    avf = run_anytime(AVFEstimator(None, normalizer_samples=20_000, pilot_samples=2000), Seam(never_fails).sample,
-                      Seam(never_fails).evaluate, episodes=10_000, certify_below=p0, score=ENV.failure_probability,
-                      hedge=False).estimate.anytime  # fmt: skip
+    avf = (
+        AVFEstimator(None, normalizer_samples=20_000, pilot_samples=2000)
+        .run_anytime(
+            Seam(Domain(never_fails).sample, Domain(never_fails).evaluate, score=ENV.failure_probability),
+            episodes=10_000,
+            certify_below=p0,
+            hedge=False,
+        )
+        .estimate.anytime
+    )
     # The AVF alone (not hedged with VMC, see tests/test_hedged.py): y = C h_min / h; with none seen its bound on p
     # is w_max × the zero-event bound at δ' = 0.9 δ.
     w_max = avf.max_weight
@@ -211,22 +215,24 @@ def test_zero_failures_vmc_certifies_at_its_rule_and_the_avf_pays_its_largest_we
 
 
 def test_certify_decides_both_ways_on_the_known_p():
-    seam = Seam()
-    below = run_anytime(AVFEstimator(None, normalizer_samples=20_000, pilot_samples=2000), seam.sample, seam.evaluate,
-                        episodes=10_000, certify_below=10 * P, score=ENV.failure_probability)  # fmt: skip
-    above = run_anytime(AVFEstimator(None, normalizer_samples=20_000, pilot_samples=2000), seam.sample, seam.evaluate,
-                        episodes=10_000, certify_below=P / 5, score=ENV.failure_probability)  # fmt: skip
+    seam = Domain()
+    below = AVFEstimator(None, normalizer_samples=20_000, pilot_samples=2000).run_anytime(
+        Seam(seam.sample, seam.evaluate, score=ENV.failure_probability), episodes=10_000, certify_below=10 * P
+    )
+    above = AVFEstimator(None, normalizer_samples=20_000, pilot_samples=2000).run_anytime(
+        Seam(seam.sample, seam.evaluate, score=ENV.failure_probability), episodes=10_000, certify_below=P / 5
+    )
     assert below.estimate.anytime.decision == "p < p0" and below.estimate.anytime.message.startswith("certified: p <")
     assert above.estimate.anytime.decision == "p > p0" and above.estimate.anytime.message.startswith("certified: p >")
     # p0 = p cannot be decided: at the cap the run says so.
-    undecided = run_anytime(VMCEstimator(), Seam().sample, Seam().evaluate, episodes=2000, certify_below=P)
+    undecided = VMCEstimator().run_anytime(Seam(Domain().sample, Domain().evaluate), episodes=2000, certify_below=P)
     assert undecided.estimate.anytime.decision == "undecided" and undecided.estimate.anytime.episodes == 2000
 
 
 def test_resume_with_a_tighter_precision_reuses_the_episodes_and_extends_them():
     """A run stopped at ρ = 3, resumed at ρ = 2 with a larger cap: the first run's episodes are the second's prefix."""
     cached: dict[tuple[tuple[float, ...], int], bool] = {}
-    seam = Seam()
+    seam = Domain()
 
     def evaluate(items, seeds):  # an episode log: answer the logged episodes, run the rest
         for x, s in zip(items, seeds, strict=True):
@@ -236,11 +242,13 @@ def test_resume_with_a_tighter_precision_reuses_the_episodes_and_extends_them():
             yield cached[key]
 
     estimator = AVFEstimator(None, normalizer_samples=20_000, pilot_samples=2000)
-    first = run_anytime(estimator, seam.sample, evaluate, episodes=2000, seed=1, precision=3.0,
-                        score=ENV.failure_probability)  # fmt: skip
+    first = estimator.run_anytime(
+        Seam(seam.sample, evaluate, score=ENV.failure_probability), episodes=2000, seed=1, precision=3.0
+    )
     ran = seam.calls
-    second = run_anytime(estimator, seam.sample, evaluate, episodes=8000, seed=1, precision=2.0,
-                         score=ENV.failure_probability)  # fmt: skip
+    second = estimator.run_anytime(
+        Seam(seam.sample, evaluate, score=ENV.failure_probability), episodes=8000, seed=1, precision=2.0
+    )
     n1 = first.estimate.anytime.episodes
     assert second.initial_conditions[:n1].tolist() == first.initial_conditions.tolist()
     assert second.failure[:n1].tolist() == first.failure.tolist()
@@ -251,7 +259,8 @@ def test_resume_with_a_tighter_precision_reuses_the_episodes_and_extends_them():
 
 def test_estimate_with_precision_runs_live_to_the_target():
     easy = functools.partial(SyntheticScenario, radius=0.25, width=0.005)  # p ≈ 0.2
-    est = VMCEstimator().estimate(ConstantActionPolicy(0), easy,
-                                  episodes=3000, precision=3.0, workers=1, progress=False)  # fmt: skip
+    est = VMCEstimator().estimate(
+        ConstantActionPolicy(0), easy, episodes=3000, precision=3.0, rollout=RolloutOptions(workers=1, progress=False)
+    )
     assert est.anytime.stopped == "precision" and est.episodes == est.anytime.episodes < 3000
     assert est.anytime.low <= est.p <= est.anytime.high

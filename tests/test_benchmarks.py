@@ -19,7 +19,7 @@ import pytest
 import advgym  # noqa: F401  (registers the env ids)
 from advgym.engine.envs import get_initial_condition_wrapper, make_env
 from advgym.engine.rollout import episode_seeds
-from advgym.estimation.estimators import AVFEstimator, VMCEstimator
+from advgym.estimation import AVFEstimator, Seam, VMCEstimator
 from advgym.search.adversaries import AVFAdversary, VMCAdversary
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
@@ -91,12 +91,12 @@ def test_the_benchmark_runs_the_library_estimators_on_the_pool(pools: Path) -> N
     pool = OutcomePool.load(pools / "cartpole" / AGENT.name)
     scores = np.linspace(0.01, 0.5, len(pool))  # any positive f gives an unbiased estimator
     estimator = AVFEstimator(None, normalizer_samples=curves.NORMALIZER_SAMPLES)
-    record = estimator.run(pool.sample, pool.evaluate, episodes=300, seed=7, score=pool.scorer(scores))
+    record = estimator.run(Seam(pool.sample, pool.evaluate, score=pool.scorer(scores)), episodes=300, seed=7)
     assert np.array_equal(record.failure, pool.failure[record.initial_conditions])
     # One trial of the curve at seed 7 is that run: its point at T = 300 is the run's estimate.
     miss = curves.avf_curve(pool, scores, np.array([50, 300]), trials=1, seed=7)
     assert miss[-1] == float(curves.outside(np.array([record.estimate.p]), pool.p)[0])
-    vmc = VMCEstimator().run(pool.sample, pool.evaluate, episodes=500, seed=3)
+    vmc = VMCEstimator().run(Seam(pool.sample, pool.evaluate), episodes=500, seed=3)
     assert vmc.estimate.p == pool.failure[vmc.initial_conditions].mean()
 
 
@@ -197,7 +197,7 @@ def test_mixture_pool_draws_p_x_at_the_mixing_weights_and_its_p_is_exact() -> No
     # The share of hard draws is Binomial(n, 0.02): within 4 standard deviations.
     assert abs(in_hard.mean() - 0.02) < 4 * np.sqrt(0.02 * 0.98 / n)
     # The library's VMC on the mixture is unbiased for its exact p (4 s.e. of 20k Bernoulli draws).
-    record = VMCEstimator().run(mixture.sample, mixture.evaluate, episodes=20_000, seed=3)
+    record = VMCEstimator().run(Seam(mixture.sample, mixture.evaluate), episodes=20_000, seed=3)
     assert abs(record.estimate.p - mixture.p) < 4 * np.sqrt(mixture.p * (1 - mixture.p) / 20_000)
     with pytest.raises(ValueError, match="sum to 1"):
         MixturePool([hard, benign], [0.5, 0.6])

@@ -1,4 +1,4 @@
-"""The finite-sample bounds of advgym.estimation.bounds, checked against distributions whose mean is known.
+"""The finite-sample bounds of advgym.estimation.intervals, checked against distributions whose mean is known.
 
 Coverage tolerances: a bound that held with probability exactly 1 - δ = 0.95 would hold in
 Binomial(R, 0.95) of R independent trials, standard deviation sqrt(0.95 · 0.05 / R): 0.49 points at
@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from advgym.estimation.bounds import betting_upper_bound, empirical_bernstein_upper_bound
+from advgym.estimation import betting_upper_bound, empirical_bernstein_upper_bound
 
 
 @pytest.mark.parametrize(

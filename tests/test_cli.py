@@ -198,10 +198,7 @@ def test_building_the_parser_loads_no_heavy_module() -> None:
 def test_the_parser_defaults_are_the_evaluation_defaults() -> None:
     from advgym.common import defaults
     from advgym.data import continuation
-    from advgym.estimation.cross_entropy import CrossEntropyEstimator
-    from advgym.estimation.estimators import AVFEstimator
-    from advgym.estimation.splitting import SplittingEstimator
-    from advgym.estimation.stratified import AdaptiveAVFEstimator
+    from advgym.estimation import AdaptiveAVFEstimator, AVFEstimator, CrossEntropyEstimator, SplittingEstimator
     from advgym.evaluation.settings import ESTIMATORS, EvaluationSettings
 
     assert ESTIMATORS is defaults.ESTIMATORS

@@ -12,7 +12,8 @@ import pytest
 from advgym.wrappers.synthetic import SyntheticScenario
 
 from advgym.cli import main
-from advgym.estimation.stratified import ADAPTIVE_INTERVAL_ASSUMPTION, AdaptiveAVFEstimator
+from advgym.estimation import AdaptiveAVFEstimator
+from advgym.estimation.stratified import ADAPTIVE_INTERVAL_ASSUMPTION
 
 SYNTHETIC = {"radius": 0.2, "width": 0.005, "action_scales": [1.0, 1.0]}
 # The same P_X, its draws labelled "near" (the box [0.25, 0.75]² around the disc) and "far": two components.

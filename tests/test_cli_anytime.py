@@ -55,7 +55,8 @@ def test_certify_below_exits_0_4_or_5_as_decided(run: Path, tmp_path: Path, caps
     assert "anytime-valid" in text and "valid for any AVF" in text
 
 
-def test_precision_resumes_from_the_log_with_a_tighter_target(run: Path, tmp_path: Path):
+def test_precision_resumes_from_the_log_with_a_tighter_target(run: Path, tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture[str]):  # fmt: skip
     out = tmp_path / "out"
     assert main(args(run, out, "--precision", "3", "--episodes", "4000")) == 0
     first = json.loads((out / "report.json").read_text())
@@ -69,15 +70,19 @@ def test_precision_resumes_from_the_log_with_a_tighter_target(run: Path, tmp_pat
     # Every episode of the first run came from the log; only the rest ran.
     assert second["episodes"]["resumed_from_log"] >= n1
     assert second["episodes"]["run"] == result["episodes"] - n1
-    # A cap too small for the target: exit 5, and the report says why it stopped.
+    # A cap too small for the target: exit 5, and the report says why it stopped; the command says what to do.
+    capsys.readouterr()
     assert main(args(run, tmp_path / "small", "--precision", "1.1", "--episodes", "50")) == UNDECIDED
     assert anytime(tmp_path / "small")["stopped"] == "cap"
+    said = [line for line in capsys.readouterr().out.splitlines() if line.startswith("avf: precision 1.1 not")]
+    assert len(said) == 1 and said[0].endswith("; raise --episodes to go on")
+    assert "--episodes" not in anytime(tmp_path / "small")["message"]  # the library's message names no flag
 
 
 def test_bad_targets_are_one_line_exit_2(run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]):
     out = ["--out", str(tmp_path / "bad")]
-    for bad, message in [(["--precision", "1"], "must be a factor above 1"),
-                         (["--certify-below", "1.5"], "must be a probability in (0, 1)"),
+    for bad, message in [(["--precision", "1"], "--precision must be a factor rho > 1"),
+                         (["--certify-below", "1.5"], "--certify-below must be a threshold p0 in (0, 1)"),
                          (["--precision", "2", "--certify-below", "0.1"], "not allowed with argument"),
                          (["--precision", "2", "--mode", "search"], "use --mode estimate or both")]:  # fmt: skip
         code = main(["--policy", str(run / "model.zip"), "--avf", str(run / "avf"), "--no-progress", *bad, *out])
@@ -97,8 +102,7 @@ def test_a_huge_cap_draws_the_plan_as_the_episodes_need_it(run: Path, tmp_path: 
 
 def test_block_sequences_draw_only_the_blocks_read():
     from advgym.engine.episode import episode_seeds
-    from advgym.estimation.blocks import BlockRows, EpisodeSeeds
-    from advgym.estimation.stopping import vmc_items
+    from advgym.estimation.anytime import BlockRows, EpisodeSeeds, vmc_items
 
     draws: list[int] = []
     items = vmc_items(lambda n, rng: (draws.append(n), rng.random((n, 2)))[1], 10**12, seed=3)

@@ -8,7 +8,7 @@ import pytest
 
 import advgym  # noqa: F401  (registers the env ids)
 from advgym.engine.envs import get_initial_condition_wrapper
-from advgym.estimation.estimators import AVFEstimator, VMCEstimator
+from advgym.estimation import AVFEstimator, Seam, VMCEstimator
 from advgym.report.components import component_shares, component_table
 
 # CartPole's P_X: nominal box ±0.05 w.p. 0.95, wide box (pole angle ±0.06 rad) w.p. 0.05. Let an episode
@@ -33,7 +33,7 @@ def evaluate(items: np.ndarray, seeds: np.ndarray) -> np.ndarray:
 def test_importance_sampling_split_adds_up_and_covers_the_truth(wrapper) -> None:
     estimator = AVFEstimator(None, floor=0.1, normalizer_samples=200_000)
     score = lambda x: np.where(np.abs(x[:, 2]) > 0.04, 0.9, 0.01)  # noqa: E731  (an AVF that knows roughly where)
-    record = estimator.run(wrapper.sample_initial_conditions, evaluate, episodes=400, seed=1, score=score)
+    record = estimator.run(Seam(wrapper.sample_initial_conditions, evaluate, score=score), episodes=400, seed=1)
     shares = component_shares(wrapper, seed=0)
     rows = component_table(wrapper.component_of(record.initial_conditions), record.failure, shares, record.plan)
     by = {r["component"]: r for r in rows}
@@ -49,7 +49,7 @@ def test_importance_sampling_split_adds_up_and_covers_the_truth(wrapper) -> None
 
 
 def test_vmc_split_counts_each_components_episodes(wrapper) -> None:
-    record = VMCEstimator().run(wrapper.sample_initial_conditions, evaluate, episodes=4000, seed=2)
+    record = VMCEstimator().run(Seam(wrapper.sample_initial_conditions, evaluate), episodes=4000, seed=2)
     labels = wrapper.component_of(record.initial_conditions)
     rows = component_table(labels, record.failure, {"nominal": 0.95, "hard": 0.05})
     by = {r["component"]: r for r in rows}

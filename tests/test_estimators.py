@@ -23,16 +23,19 @@ from scipy import integrate, stats
 
 import advgym  # noqa: F401
 from advgym.engine.rollout import episode_seeds
-from advgym.estimation.bounds import betting_upper_bound
-from advgym.estimation.estimates import (
-    AVF_INTERVAL_ASSUMPTION,
+from advgym.estimation import (
+    AVFEstimator,
+    RolloutOptions,
+    Seam,
+    VMCEstimator,
+    betting_upper_bound,
     certified_upper_bound,
     clopper_pearson,
-    floor_rate_upper,
     importance_sampling_estimate,
     vmc_estimate,
 )
-from advgym.estimation.estimators import AVFEstimator, VMCEstimator
+from advgym.estimation.intervals import floor_rate_upper
+from advgym.estimation.proposal import AVF_INTERVAL_ASSUMPTION
 
 ENV = SyntheticScenario()
 P = ENV.true_failure_probability()
@@ -110,11 +113,16 @@ def test_vmc_intervals_cover_p():
 
 
 def test_vmc_estimator_end_to_end_equals_simulation():
-    est = VMCEstimator().estimate(ConstantActionPolicy(0), "advgym/Synthetic-v0", episodes=4000, seed=5, workers=1,
-                                  progress=False)  # fmt: skip
+    est = VMCEstimator().estimate(
+        ConstantActionPolicy(0),
+        "advgym/Synthetic-v0",
+        episodes=4000,
+        seed=5,
+        rollout=RolloutOptions(workers=1, progress=False),
+    )
     xs = ENV.sample_initial_conditions(4000, np.random.default_rng([5, 11]))
     assert est.failures == int(simulate(xs, episode_seeds(5, 4000)).sum())
-    assert est.episodes == 4000 and est.method == "vmc" and est.effective_sample_size is None
+    assert est.episodes == 4000 and est.method == "vmc" and est.details is None
 
 
 # -- the AVF estimator's proposal --------------------------------------------------------------------
@@ -158,7 +166,7 @@ def test_avf_estimator_with_the_exact_avf_beats_vmc():
     # VMC with 100 episodes has relative standard deviation sqrt((1 - p) / (100 p)) ≈ 3.1.
     assert p_hat.std() / P < 0.5
     assert min(e.failures for e in estimates) > 10
-    assert np.median([e.failure_effective_sample_size for e in estimates]) > 10
+    assert np.median([e.details.failure_effective_sample_size for e in estimates]) > 10
 
 
 def test_avf_estimator_warns_about_a_misplaced_avf():
@@ -231,8 +239,8 @@ def test_avf_estimator_unbiased_and_covering_many_trials(avf):
 # -- the AVF estimator: arrays, diagnostics ------------------------------------------------------------
 def test_constant_avf_reduces_to_vmc():
     est = avf_trials(CONSTANT, trials=1, episodes=2000, normalizer_samples=1000)[0]
-    assert est.normalizer == 1.0 and est.max_weight == 1.0 and est.proposal_draws == 2000
-    assert est.p == est.failures / 2000 and est.effective_sample_size == pytest.approx(2000)
+    assert est.details.normalizer == 1.0 and est.details.max_weight == 1.0 and est.details.proposal_draws == 2000
+    assert est.p == est.failures / 2000 and est.details.effective_sample_size == pytest.approx(2000)
 
 
 def test_zero_failures_give_an_upper_bound_through_the_largest_weight():
@@ -251,7 +259,7 @@ def test_uneven_weights_raise_warnings():
     h = np.full(1000, 0.5)
     h[0] = 0.001  # one failure with a 500× larger weight
     est = importance_sampling_estimate(c, h, normalizer=0.3, min_acceptance=0.001)
-    assert est.failure_effective_sample_size < 1.1
+    assert est.details.failure_effective_sample_size < 1.1
     assert any("effective failures" in w for w in est.warnings)
     assert any("one failure carries" in w for w in est.warnings)
 
@@ -279,8 +287,10 @@ def test_estimators_run_on_any_sampler_and_evaluator_and_are_unbiased_on_a_finit
     def evaluate(items, seeds):
         return c[items]
 
-    avf = [AVFEstimator(None).run(sample, evaluate, episodes=100, seed=k, score=lambda i: f[i]) for k in range(300)]
-    vmc = [VMCEstimator().run(sample, evaluate, episodes=5000, seed=k) for k in range(300)]
+    avf = [
+        AVFEstimator(None).run(Seam(sample, evaluate, score=lambda i: f[i]), episodes=100, seed=k) for k in range(300)
+    ]
+    vmc = [VMCEstimator().run(Seam(sample, evaluate), episodes=5000, seed=k) for k in range(300)]
     for records in (avf, vmc):
         p_hat = np.array([r.estimate.p for r in records])
         # The mean of 300 unbiased estimates: 4 of its standard errors is a 6e-5 two-sided band.
@@ -292,16 +302,19 @@ def test_estimators_run_on_any_sampler_and_evaluator_and_are_unbiased_on_a_finit
     assert prefix.episodes == 10 and record.running_p()[9] == pytest.approx(prefix.p, rel=1e-12)
     assert vmc[0].running_p()[-1] == vmc[0].estimate.p
     with pytest.raises(ValueError, match="score"):
-        AVFEstimator(None).run(sample, evaluate, episodes=10)
+        AVFEstimator(None).run(Seam(sample, evaluate), episodes=10)
 
 
 # -- end to end -------------------------------------------------------------------------------------
 def test_avf_estimator_end_to_end_equals_simulation():
     seen = []
     est = AVFEstimator(EXACT, normalizer_samples=20_000).estimate(
-        ConstantActionPolicy(0), "advgym/Synthetic-v0", episodes=200, seed=7, workers=1, progress=False,
-        on_outcome=seen.append,
-    )  # fmt: skip
+        ConstantActionPolicy(0),
+        "advgym/Synthetic-v0",
+        episodes=200,
+        seed=7,
+        rollout=RolloutOptions(workers=1, progress=False, on_outcome=seen.append),
+    )
     plan = AVFEstimator(EXACT, normalizer_samples=20_000).plan(ENV.sample_initial_conditions, EXACT.predict, 200, 7)
     assert len(seen) == 200 and [o.index for o in seen] == list(range(200))
     assert np.array_equal([o.failure for o in seen], simulate(plan.initial_conditions, episode_seeds(7, 200)))
@@ -313,12 +326,14 @@ def test_safeguard_reports_vmc_when_failures_are_common():
     easy = SyntheticScenario(radius=0.25, width=0.005)  # p ≈ 0.2: VMC sees plenty of failures
     avf = FunctionAVF(easy.failure_probability)
     est = AVFEstimator(avf, safeguard=True, normalizer_samples=10_000).estimate(
-        ConstantActionPolicy(0), functools.partial(SyntheticScenario, radius=0.25, width=0.005), episodes=400,
-        workers=1, progress=False,
-    )  # fmt: skip
+        ConstantActionPolicy(0),
+        functools.partial(SyntheticScenario, radius=0.25, width=0.005),
+        episodes=400,
+        rollout=RolloutOptions(workers=1, progress=False),
+    )
     assert est.method == "vmc (safeguard)" and est.episodes == 200
     rare = AVFEstimator(EXACT, safeguard=True, normalizer_samples=10_000).estimate(
-        ConstantActionPolicy(0), "advgym/Synthetic-v0", episodes=400, workers=1, progress=False
+        ConstantActionPolicy(0), "advgym/Synthetic-v0", episodes=400, rollout=RolloutOptions(workers=1, progress=False)
     )
     assert rare.method == "avf (safeguard)" and rare.episodes == 200
 
@@ -334,7 +349,9 @@ def test_bad_arguments_raise_value_errors():
     with pytest.raises(ValueError, match="probabilities"):
         bad.plan(ENV.sample_initial_conditions, bad.avf.predict, 10)
     with pytest.raises(ValueError, match="episodes"):
-        VMCEstimator().estimate(ConstantActionPolicy(0), "advgym/Synthetic-v0", episodes=0, workers=1)
+        VMCEstimator().estimate(
+            ConstantActionPolicy(0), "advgym/Synthetic-v0", episodes=0, rollout=RolloutOptions(workers=1)
+        )
 
 
 # -- the normaliser's sample count --------------------------------------------------------------------
@@ -359,4 +376,4 @@ def test_the_estimate_with_the_default_normaliser_is_unbiased_and_covers():
     # 200 trials, T = 100, m from the pilot (tolerances: the module docstring's, R = 200: 92 %).
     estimates = avf_trials(BLURRED, trials=200, episodes=100, normalizer_samples=None, pilot_samples=5000)
     check_unbiased_and_covering(estimates, min_coverage=0.92)
-    assert max(e.normalizer_samples for e in estimates) < 100_000
+    assert max(e.details.normalizer_samples for e in estimates) < 100_000

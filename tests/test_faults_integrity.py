@@ -133,7 +133,7 @@ def test_ams_refuses_a_cap_below_its_first_level_before_any_episode(
 ) -> None:
     out = tmp_path / "out"
     error = one_error_line(capsys, main(estimate_args(run, out, "--method", "ams", "--episodes", "1")))
-    assert "--method ams needs --episodes >= 200" in error and "a cap of 1 cannot hold" in error
+    assert "--estimator ams needs --episodes >= 200" in error and "a cap of 1 cannot hold" in error
     assert not (out / LOG).exists()
 
 
@@ -152,7 +152,7 @@ def test_a_huge_fixed_budget_is_refused_at_once(
     out = tmp_path / "out"
     more = ["--compare", "vmc"] if method == "vmc-only" else ["--method", method]
     error = one_error_line(capsys, main(estimate_args(run, out, "--episodes", "1000000000000", *more)))
-    assert "episodes 1,000,000,000,000 is more than a fixed budget can plan (at most 10,000,000" in error
+    assert "--episodes 1,000,000,000,000 is more than a fixed budget can plan (at most 10,000,000" in error
     assert "--precision or --certify-below" in error and not out.exists()
 
 
@@ -183,9 +183,10 @@ def test_a_huge_cap_with_a_target_or_for_a_search_starts_at_once(run: Path, tmp_
 
 def test_the_library_refuses_a_huge_fixed_budget_in_one_line() -> None:
     from advgym import VMCEstimator
+    from advgym.estimation import Seam
 
     with pytest.raises(ValueError, match="more than a fixed budget can plan"):
-        VMCEstimator().run(lambda n, rng: rng.random((n, 1)), lambda xs, seeds: iter(()), episodes=10**12)
+        VMCEstimator().run(Seam(lambda n, rng: rng.random((n, 1)), lambda xs, seeds: iter(())), episodes=10**12)
 
 
 # -- what is reported is what ran -----------------------------------------------------------------

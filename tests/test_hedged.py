@@ -17,11 +17,8 @@ import pytest
 from advgym.wrappers.synthetic import SyntheticScenario
 
 import advgym  # noqa: F401
-from advgym.estimation.anytime import check_schedule
-from advgym.estimation.estimators import AVFEstimator, VMCEstimator
-from advgym.estimation.hedged import decide_runs, hedged_scale
-from advgym.estimation.proposal import Proposal
-from advgym.estimation.stopping import run_anytime
+from advgym.estimation import AVFEstimator, Proposal, Seam, VMCEstimator
+from advgym.estimation.anytime import check_schedule, decide_runs, hedged_scale
 
 RUNS = 300
 TOLERANCE = 0.05 + 3 * math.sqrt(0.05 * 0.95 / RUNS)
@@ -111,7 +108,7 @@ def _vmc_alone(vmc: np.ndarray, times: np.ndarray, p0: float) -> np.ndarray:
 ENV = SyntheticScenario(radius=0.05, width=0.008)
 
 
-class Seam:
+class Domain:
     """Synthetic-v0 as sampler and evaluator; an episode's coin is its seed / 2³², so (x, seed) fixes its outcome."""
 
     def __init__(self, fstar=ENV.failure_probability) -> None:
@@ -126,27 +123,35 @@ class Seam:
 
 
 def test_with_no_failure_the_hedged_run_is_vmcs_run_to_the_episode():
-    seam = Seam(lambda x: np.zeros(len(x)))
-    vmc = run_anytime(VMCEstimator(), seam.sample, seam.evaluate, episodes=5000, certify_below=0.01)
-    hedged = run_anytime(AVFEstimator(None, normalizer_samples=20_000, pilot_samples=2000), seam.sample,
-                         seam.evaluate, episodes=5000, certify_below=0.01, score=ENV.failure_probability)  # fmt: skip
+    seam = Domain(lambda x: np.zeros(len(x)))
+    vmc = VMCEstimator().run_anytime(Seam(seam.sample, seam.evaluate), episodes=5000, certify_below=0.01)
+    hedged = AVFEstimator(None, normalizer_samples=20_000, pilot_samples=2000).run_anytime(
+        Seam(seam.sample, seam.evaluate, score=ENV.failure_probability), episodes=5000, certify_below=0.01
+    )
     a, b = vmc.estimate.anytime, hedged.estimate.anytime
     assert b.decision == a.decision == "p < p0"
     assert b.episodes == a.episodes and b.high == pytest.approx(a.high, rel=1e-5)
     assert np.array_equal(hedged.initial_conditions, vmc.initial_conditions)  # VMC's own episodes, in order
     assert hedged.estimate.p == 0.0 and any("hedged" in note for note in b.notes)
-    alone = run_anytime(AVFEstimator(None, normalizer_samples=20_000, pilot_samples=2000), seam.sample,
-                        seam.evaluate, episodes=50_000, certify_below=0.01, score=ENV.failure_probability,
-                        hedge=False).estimate.anytime  # fmt: skip
+    alone = (
+        AVFEstimator(None, normalizer_samples=20_000, pilot_samples=2000)
+        .run_anytime(
+            Seam(seam.sample, seam.evaluate, score=ENV.failure_probability),
+            episodes=50_000,
+            certify_below=0.01,
+            hedge=False,
+        )
+        .estimate.anytime
+    )
     assert alone.episodes > 5 * a.episodes  # the AVF alone pays its largest weight
 
 
 def test_the_hedged_run_decides_above_on_the_avf_and_records_both_sources():
-    seam = Seam()
+    seam = Domain()
     p = ENV.true_failure_probability()
-    record = run_anytime(AVFEstimator(None, normalizer_samples=20_000, pilot_samples=2000), seam.sample,
-                         seam.evaluate, episodes=20_000, seed=3, certify_below=p / 4,
-                         score=ENV.failure_probability)  # fmt: skip
+    record = AVFEstimator(None, normalizer_samples=20_000, pilot_samples=2000).run_anytime(
+        Seam(seam.sample, seam.evaluate, score=ENV.failure_probability), episodes=20_000, seed=3, certify_below=p / 4
+    )
     result = record.estimate.anytime
     assert result.decision == "p > p0" and result.low > p / 4
     assert len(record.failure) == result.episodes == len(record.acceptance)

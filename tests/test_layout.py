@@ -12,14 +12,12 @@ from __future__ import annotations
 import ast
 import importlib
 import sys
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
 import advgym
-from advgym import _compat
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = {"advgym": ROOT / "advgym", "advgym.wrappers": ROOT / "wrappers"}
@@ -28,7 +26,6 @@ OPTIONAL = {"advgym.engine.ray_backend": "ray"}
 
 LAYERS: dict[str, int] = {
     "advgym.wrappers": 0,
-    "advgym._compat": 0,
     "advgym.common": 1,
     "advgym.engine": 2,
     "advgym.data": 3,
@@ -45,7 +42,7 @@ LAYERS: dict[str, int] = {
 FACADE = "advgym"
 """``advgym/__init__.py``: any module may ``import advgym`` (it registers the env ids; its names load lazily)."""
 FACADE_LAYER = 1
-"""The facade itself imports layer 0 only (the wrappers and the alias finder)."""
+"""The facade itself imports layer 0 only (the wrappers)."""
 
 
 def module_files() -> dict[str, Path]:
@@ -237,7 +234,7 @@ def test_the_graph_includes_imports_inside_functions() -> None:
 def test_the_checks_fail_on_a_broken_synthetic_graph() -> None:
     down = Edge("advgym.report.writer", "advgym.engine.rollout", ("RolloutEngine",), 1)
     up = Edge("advgym.engine.rollout", "advgym.report.writer", ("write_report",), 2)
-    sideways = Edge("advgym.search.adversaries", "advgym.estimation.estimators", ("AVFEstimator",), 3)
+    sideways = Edge("advgym.search.adversaries", "advgym.estimation.importance", ("AVFEstimator",), 3)
     inside = Edge("advgym.engine.rollout", "advgym.engine.episode", ("run_episode",), 4)
     facade = Edge("advgym.engine.rollout", "advgym", (), 5)
     unknown = Edge("advgym.engine.rollout", "advgym.nowhere.thing", ("x",), 6)
@@ -255,37 +252,48 @@ def test_the_checks_fail_on_a_broken_synthetic_graph() -> None:
     ]
 
 
-def test_an_old_module_path_is_the_new_module_and_warns(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.delitem(sys.modules, "advgym.estimators", raising=False)
-    with pytest.warns(DeprecationWarning, match=r"advgym\.estimators moved to advgym\.estimation\.estimators") as seen:
-        from advgym.estimators import AVFEstimator  # the flat path of advgym 0.1
-    assert AVFEstimator is advgym.AVFEstimator
-    assert sys.modules["advgym.estimators"] is importlib.import_module("advgym.estimation.estimators")
-    assert seen[0].filename == __file__  # the warning points at the import that used the old path
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        importlib.import_module("advgym.estimation.estimators")  # the new path does not warn
+@pytest.mark.parametrize(
+    "old",
+    [
+        "advgym.estimators",
+        "advgym.rollout",
+        "advgym.estimation.estimators",
+        "advgym.estimation.stopping",
+        "advgym.estimation.cross_entropy",
+    ],
+)
+def test_an_old_module_path_is_gone(old: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Before a first release a moved module is deleted, not aliased: its old path does not import."""
+    monkeypatch.delitem(sys.modules, old, raising=False)
+    with pytest.raises(ModuleNotFoundError):
+        importlib.import_module(old)
 
 
-def test_a_name_of_an_old_module_that_is_now_a_package_warns() -> None:
-    with pytest.warns(DeprecationWarning, match=r"advgym\.evaluation\.evaluate moved to advgym\.evaluation\.pipeline"):
-        from advgym.evaluation import evaluate
-    assert evaluate is importlib.import_module("advgym.evaluation.pipeline").evaluate
-    with pytest.raises(AttributeError, match="no attribute 'nothing_here'"):
-        _ = importlib.import_module("advgym.avf").nothing_here
+def test_every_public_name_of_advgym_is_its_definition() -> None:
+    """``advgym.X`` loads X from the module that defines it (no re-export in between)."""
+    for name, module in advgym._EXPORTS.items():
+        assert getattr(advgym, name).__module__ == module, name
 
 
-@pytest.mark.parametrize("old", sorted(_compat.MOVED_MODULES))
-def test_every_old_path_points_at_a_module(old: str) -> None:
-    new = _compat.MOVED_MODULES[old]
-    assert new in MODULES, f"{old} -> {new}, which is no module"
-    assert old not in MODULES, f"{old} is both an old alias and a module"
+def test_every_estimator_subclasses_the_one_base_and_estimate_is_written_once() -> None:
+    import advgym.estimation as estimation
+
+    classes = [getattr(estimation, n) for n in estimation.__all__ if n.endswith("Estimator") and n != "Estimator"]
+    assert {c.__name__ for c in classes} == {"VMCEstimator", "AVFEstimator", "AdaptiveAVFEstimator",
+                                             "CrossEntropyEstimator", "SplittingEstimator"}  # fmt: skip
+    for cls in classes:
+        assert issubclass(cls, estimation.Estimator), cls
+        assert "estimate" not in vars(cls), f"{cls.__name__} writes its own estimate()"
 
 
-def test_every_old_package_name_has_its_modules() -> None:
-    for package, holders in _compat.MOVED_PACKAGE_NAMES.items():
-        assert package in MODULES and MODULES[package].stem == "__init__"
-        assert all(h in MODULES for h in holders), holders
+def test_every_estimation_package_exports_what_its_modules_make_public() -> None:
+    """A package ``__init__`` is the public surface: each name in it imports, from the module that defines it."""
+    for package in ("advgym.estimation", "advgym.estimation.anytime", "advgym.estimation.peers"):
+        module = importlib.import_module(package)
+        for name in module.__all__:
+            value = getattr(module, name)
+            defined = getattr(value, "__module__", package)
+            assert defined.startswith("advgym.estimation"), (package, name, defined)
 
 
 BENCHMARKS = ROOT / "benchmarks"

@@ -13,7 +13,7 @@ import p_curve
 from harness.agents import REPO
 
 from advgym.engine.envs import EnvSpec
-from advgym.estimation.estimators import VMCEstimator
+from advgym.estimation import RolloutOptions, VMCEstimator
 
 RUN = REPO / "examples" / "agents" / "cartpole"
 
@@ -28,9 +28,12 @@ def test_curve_lists_every_policy_matches_vmc_and_resumes(tmp_path: Path) -> Non
     assert rows[-1]["policy"] == "model.zip"
     # Each row is VMC at that seed: the same x and episode seeds as VMCEstimator gives directly.
     first = VMCEstimator().estimate(
-        str(RUN / "checkpoints" / "ckpt-000020000.zip"), EnvSpec("advgym/CartPole-v0").make,
-        episodes=40, seed=3, workers=1, progress=False,
-    )  # fmt: skip
+        str(RUN / "checkpoints" / "ckpt-000020000.zip"),
+        EnvSpec("advgym/CartPole-v0").make,
+        episodes=40,
+        seed=3,
+        rollout=RolloutOptions(workers=1, progress=False),
+    )
     assert (rows[0]["failures"], rows[0]["episodes"]) == (first.failures, 40)
     assert np.isclose(rows[0]["ci_high"], first.ci_high)
     assert "| 20,000 |" in (tmp_path / "p_curve_t.md").read_text()

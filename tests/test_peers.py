@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -13,9 +14,8 @@ from advgym.wrappers.synthetic import ConstantActionPolicy
 from advgym.engine.envs import EnvSpec, get_initial_condition_wrapper, make_env
 from advgym.engine.episode_log import EpisodeLog
 from advgym.engine.rollout import EpisodeOutcome, episode_seeds, run_episode, run_episodes
-from advgym.estimation.cross_entropy import CrossEntropyEstimator
-from advgym.estimation.peer_space import FiniteSpace, GaussianMixture, LatentSpace
-from advgym.estimation.splitting import SplittingEstimator
+from advgym.estimation import CrossEntropyEstimator, FiniteSpace, LatentSpace, RolloutOptions, Seam, SplittingEstimator
+from advgym.estimation.peers import GaussianMixture
 from advgym.evaluation.settings import EvaluationSettings
 
 REPO = Path(__file__).resolve().parents[1]
@@ -112,7 +112,10 @@ def test_cross_entropy_is_unbiased_and_covers_on_a_known_truth() -> None:
     p = c.mean()
     space, evaluate = FiniteSpace(x), lookup(c, r)
     runs = 60
-    est = [CrossEntropyEstimator().run(space, evaluate, episodes=300, seed=s).estimate for s in range(runs)]
+    est = [
+        CrossEntropyEstimator().run(Seam(None, evaluate, space=space), episodes=300, seed=s).estimate
+        for s in range(runs)
+    ]
     p_hat = np.array([e.p for e in est])
     # Unbiased (the final stage's weights are exact): the mean of 60 runs is within 4 of its standard
     # errors of p (the s.e. measured from the runs; 4 s.e. is a two-sided false-alarm rate of 6e-5).
@@ -131,7 +134,8 @@ def test_splitting_is_unbiased_on_a_known_truth() -> None:
     space, evaluate = FiniteSpace(x), lookup(c, r)
     runs = 60
     p_hat = np.array([
-        SplittingEstimator(particles=200, moves=10).run(space, evaluate, seed=s).estimate.p for s in range(runs)
+        SplittingEstimator(particles=200, moves=10).run(Seam(None, evaluate, space=space), seed=s).estimate.p
+        for s in range(runs)
     ])  # fmt: skip
     assert abs(p_hat.mean() - p) < 4 * p_hat.std(ddof=1) / np.sqrt(runs)
 
@@ -148,10 +152,12 @@ def test_hybrid_starts_from_the_avf() -> None:
 
 def test_peer_methods_run_live_on_synthetic() -> None:
     env = make_env("advgym/Synthetic-v0")
-    est = CrossEntropyEstimator().estimate(ConstantActionPolicy(0), env, episodes=400, workers=1, progress=False)
+    est = CrossEntropyEstimator().estimate(
+        ConstantActionPolicy(0), env, episodes=400, rollout=RolloutOptions(workers=1, progress=False)
+    )
     assert est.episodes == 400 and est.method == "cem" and est.ci_low <= est.p <= est.ci_high
     ams = SplittingEstimator(particles=50, moves=2).estimate(
-        ConstantActionPolicy(0), env, episodes=3000, workers=1, progress=False
+        ConstantActionPolicy(0), env, episodes=3000, rollout=RolloutOptions(workers=1, progress=False)
     )
     assert ams.method == "ams" and ams.episodes <= 3000
 
@@ -187,9 +193,29 @@ def test_splitting_record_keeps_what_ran() -> None:
         asked.append(np.array(items, copy=True))
         return evaluate(items, seeds)
 
-    record = SplittingEstimator(particles=40, moves=2).run(FiniteSpace(x), recording, seed=0)
+    record = SplittingEstimator(particles=40, moves=2).run(Seam(None, recording, space=FiniteSpace(x)), seed=0)
     items = np.concatenate(asked)
-    assert np.array_equal(record.items, items)
+    assert np.array_equal(record.initial_conditions, items)
     assert np.array_equal(record.failure, c[items]) and np.array_equal(record.robustness, r[items])
     first = record.first_failure
     assert first is None or (c[items[first - 1]] and not c[items[: first - 1]].any())
+
+
+@pytest.mark.parametrize("domain", ["highway", pytest.param("cartpole", marks=pytest.mark.slow)])  # 312,000 entries
+def test_a_pool_based_estimate_equals_its_committed_figure(domain: str) -> None:
+    """The committed peers table's first splitting point, run again on the same pool with the same seeds: the same
+    numbers (``benchmarks/peers.py``: trial t with seed t, 20 particles, the pool's rank-Gaussianised space)."""
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    from harness.outcome_pool import OutcomePool
+
+    row = next(r for r in json.loads((REPO / "benchmarks/results/peers.json").read_text())["rows"]
+               if r["domain"] == domain and r["agent"] == "s0-final")  # fmt: skip
+    point = row["estimation"]["ams"]["points"][0]
+    pool = OutcomePool.load(REPO / "benchmarks/pools" / domain / "s0-final")
+    seam = Seam(None, pool.evaluate_robustness, space=FiniteSpace(pool.x))
+    runs = [SplittingEstimator(particles=point["knob"]).run(seam, seed=s).estimate for s in range(row["trials"])]
+    p_hat, p = np.array([e.p for e in runs]), float(pool.failure.mean())
+    assert p == row["p"]
+    assert float(np.mean([e.episodes for e in runs])) == point["episodes"]
+    assert float(p_hat.mean() / p) == pytest.approx(point["mean_p_hat_over_p"], rel=1e-12)
+    assert float(np.mean((p_hat <= p / 3) | (p_hat >= 3 * p))) == point["outside"]

@@ -13,6 +13,7 @@ from advgym.wrappers.synthetic import SyntheticScenario
 from stable_baselines3 import PPO
 
 from advgym import AVFAdversary, AVFDataCallback, AVFEstimator, AVFTrainer, FailureDataset, make_training_env
+from advgym.estimation import RolloutOptions
 
 ENV_ID = "advgym/Synthetic-v0"
 # Both actions fail with probability f*(x): whatever the agent learns, its failure probability is exactly
@@ -80,6 +81,8 @@ def test_recorded_data_fit_avf_find_and_estimate_the_known_failures(run_dir: Pat
     h = np.maximum(g, 0.1 * g.mean())
     variance = float(h.mean() * np.mean(truth.failure_probability(x) / h) - p * p)
     assert variance < 0.1 * p * (1 - p)  # ... ten times less than VMC's per episode, with this AVF
-    est = estimator.estimate(run_dir / "model.zip", env, episodes=episodes_budget, seed=0, workers=1, progress=False)
+    est = estimator.estimate(
+        run_dir / "model.zip", env, episodes=episodes_budget, seed=0, rollout=RolloutOptions(workers=1, progress=False)
+    )
     assert est.episodes == episodes_budget and est.failures > 0.2 * episodes_budget  # q puts mass where C = 1
     assert abs(est.p - p) < 4 * np.sqrt(variance / episodes_budget + (0.02 * p) ** 2)

@@ -19,7 +19,7 @@ import advgym  # noqa: F401  (registers the advgym/* ids)
 from advgym.engine.envs import get_initial_condition_wrapper, make_env
 from advgym.engine.policies import load_policy
 from advgym.engine.rollout import RolloutEngine, episode_seeds, run_episodes
-from advgym.estimation.estimators import AVFEstimator, VMCEstimator
+from advgym.estimation import AVFEstimator, RolloutOptions, VMCEstimator
 
 pytestmark = pytest.mark.ray
 
@@ -131,8 +131,10 @@ def test_estimates_identical_to_local(ray_instance) -> None:
     with RolloutEngine(rate_policy, ENV_ID, progress=False, backend="ray") as remote:
         assert remote.workers == int(ray_instance.cluster_resources()["CPU"])
         for estimator in (VMCEstimator(), AVFEstimator(EdgeAVF(), pilot_samples=2000)):
-            expected = estimator.estimate(rate_policy, ENV_ID, episodes=60, seed=5, engine=local)
-            got = estimator.estimate(rate_policy, ENV_ID, episodes=60, seed=5, engine=remote)
+            expected = estimator.estimate(
+                rate_policy, ENV_ID, episodes=60, seed=5, rollout=RolloutOptions(engine=local)
+            )
+            got = estimator.estimate(rate_policy, ENV_ID, episodes=60, seed=5, rollout=RolloutOptions(engine=remote))
             assert json.dumps(got.to_dict()) == json.dumps(expected.to_dict())  # NaN-safe field-by-field equality
             assert 0 < expected.failures < 60  # a non-trivial estimate (and importance weights) to agree on
 

@@ -9,9 +9,8 @@ import pytest
 from advgym.wrappers.synthetic import ConstantActionPolicy, SyntheticScenario
 
 import advgym  # noqa: F401
-from advgym.estimation.estimates import vmc_estimate
-from advgym.estimation.estimators import AVFEstimator
-from advgym.estimation.selection import SelectionResult, checkpoints_from_index, fresh_seed, rank, select_most_reliable
+from advgym.estimation import AVFEstimator, RolloutOptions, SelectionResult, select_most_reliable, vmc_estimate
+from advgym.estimation.selection import checkpoints_from_index, fresh_seed, rank
 
 ENV = SyntheticScenario()  # action_scales (1, 0.5, 0.25, 0.1)
 AGENTS = [ConstantActionPolicy(a) for a in range(4)]
@@ -27,9 +26,16 @@ class AgentAwareAVF:
 
 
 def test_ranks_agents_by_avf_estimated_failure_probability():
-    ranking = select_most_reliable(AGENTS, AgentAwareAVF(), "advgym/Synthetic-v0", episodes=300,
-                                   thetas=[[a] for a in range(4)], seed=1, workers=1, progress=False,
-                                   reestimate=False)  # fmt: skip
+    ranking = select_most_reliable(
+        AGENTS,
+        AgentAwareAVF(),
+        "advgym/Synthetic-v0",
+        episodes=300,
+        thetas=[[a] for a in range(4)],
+        seed=1,
+        reestimate=False,
+        rollout=RolloutOptions(workers=1, progress=False),
+    )
     # Adjacent agents differ by 2-2.5× in p; with the exact AVF the estimates' relative standard
     # error at 300 episodes is ≈ 8% (test_estimators), so the order is recovered with room to spare.
     assert [r.index for r in ranking] == [3, 2, 1, 0]
@@ -68,32 +74,68 @@ def test_the_earliest_of_several_zero_failure_checkpoints_is_the_worst():
     # With 100 VMC episodes each, none fails (seed 0; P(no failure at all) ≈ 0.82): the data cannot
     # tell them apart. Sorting by p̂ and then input order picked the first, the worst; now they are
     # a tied set in a seeded random order.
-    ranking = select_most_reliable(AGENTS, None, "advgym/Synthetic-v0", episodes=100, seed=0, workers=1,
-                                   progress=False, reestimate=False)  # fmt: skip
+    ranking = select_most_reliable(
+        AGENTS,
+        None,
+        "advgym/Synthetic-v0",
+        episodes=100,
+        seed=0,
+        reestimate=False,
+        rollout=RolloutOptions(workers=1, progress=False),
+    )
     assert all(r.estimate.failures == 0 for r in ranking)
     assert all(r.tied == [0, 1, 2, 3] for r in ranking)
-    chosen = {select_most_reliable(AGENTS, None, "advgym/Synthetic-v0", episodes=100, seed=s, workers=1,
-                                   progress=False, reestimate=False)[0].index for s in range(6)}  # fmt: skip
+    chosen = {
+        select_most_reliable(
+            AGENTS,
+            None,
+            "advgym/Synthetic-v0",
+            episodes=100,
+            seed=s,
+            reestimate=False,
+            rollout=RolloutOptions(workers=1, progress=False),
+        )[0].index
+        for s in range(6)
+    }
     assert len(chosen) >= 2  # not always the earliest
     # The AVF estimator, queried at each checkpoint's θ, finds the weak ones' failures and separates them.
-    ranking = select_most_reliable(AGENTS, AgentAwareAVF(), "advgym/Synthetic-v0", episodes=300,
-                                   thetas=[[a] for a in range(4)], seed=1, workers=1, progress=False)  # fmt: skip
+    ranking = select_most_reliable(
+        AGENTS,
+        AgentAwareAVF(),
+        "advgym/Synthetic-v0",
+        episodes=300,
+        thetas=[[a] for a in range(4)],
+        seed=1,
+        rollout=RolloutOptions(workers=1, progress=False),
+    )
     assert ranking[0].index == 3 and ranking[-1].index == 0 and ranking[0].tied == [3]
 
 
 def test_the_chosen_policy_is_estimated_again_on_fresh_episodes():
-    ranking = select_most_reliable(AGENTS, AgentAwareAVF(), "advgym/Synthetic-v0", episodes=200,
-                                   thetas=[[a] for a in range(4)], seed=2, workers=1, progress=False,
-                                   reestimate_episodes=300)  # fmt: skip
+    ranking = select_most_reliable(
+        AGENTS,
+        AgentAwareAVF(),
+        "advgym/Synthetic-v0",
+        episodes=200,
+        thetas=[[a] for a in range(4)],
+        seed=2,
+        reestimate_episodes=300,
+        rollout=RolloutOptions(workers=1, progress=False),
+    )
     best = ranking[0]
     again = best.reestimate
     assert again is not None and again.episodes == 300 and again.method == "avf"
     assert all(r.reestimate is None for r in ranking[1:])
     assert fresh_seed(2) != 2
     # The re-estimate is the estimator's own run at the fresh seed: nothing of the ranking's draws is reused.
-    direct = AVFEstimator(AgentAwareAVF()).estimate(best.policy, "advgym/Synthetic-v0", episodes=300,
-                                                    seed=fresh_seed(2), theta=best.theta, workers=1,
-                                                    progress=False)  # fmt: skip
+    direct = AVFEstimator(AgentAwareAVF()).estimate(
+        best.policy,
+        "advgym/Synthetic-v0",
+        episodes=300,
+        seed=fresh_seed(2),
+        theta=best.theta,
+        rollout=RolloutOptions(workers=1, progress=False),
+    )
     assert again.p == direct.p and again.failures == direct.failures
     # Its 95 % interval holds the true p (a 1-in-20 event otherwise, fixed seed).
     assert again.ci_low <= TRUE_P[best.index] <= again.ci_high
@@ -115,9 +157,11 @@ def test_reads_checkpoints_and_thetas_from_the_callbacks_index(tmp_path):
 
 def test_bad_arguments():
     with pytest.raises(ValueError, match="one θ per policy"):
-        select_most_reliable(AGENTS, AgentAwareAVF(), "advgym/Synthetic-v0", thetas=[[0]], workers=1)
+        select_most_reliable(
+            AGENTS, AgentAwareAVF(), "advgym/Synthetic-v0", thetas=[[0]], rollout=RolloutOptions(workers=1)
+        )
     with pytest.raises(ValueError, match="at least one"):
-        select_most_reliable([], AgentAwareAVF(), "advgym/Synthetic-v0", workers=1)
+        select_most_reliable([], AgentAwareAVF(), "advgym/Synthetic-v0", rollout=RolloutOptions(workers=1))
 
 
 def test_ranks_checkpoints_with_an_advgym_avf_queried_at_each_theta():
@@ -129,7 +173,14 @@ def test_ranks_checkpoints_with_an_advgym_avf_queried_at_each_theta():
 
     avf = CallableAVF(f, ["x0", "x1"], uses_theta=True)
     thetas = [np.array([a / 3, 0.0]) for a in range(4)]
-    ranking = select_most_reliable(AGENTS, avf, "advgym/Synthetic-v0", episodes=200, thetas=thetas, seed=2,
-                                   workers=1, progress=False)  # fmt: skip
+    ranking = select_most_reliable(
+        AGENTS,
+        avf,
+        "advgym/Synthetic-v0",
+        episodes=200,
+        thetas=thetas,
+        seed=2,
+        rollout=RolloutOptions(workers=1, progress=False),
+    )
     assert [r.index for r in ranking] == [3, 2, 1, 0]
     assert ranking[0].to_dict()["theta"] == [1.0, 0.0]

@@ -23,7 +23,8 @@ import pytest
 from advgym.wrappers.synthetic import ConstantActionPolicy
 from test_estimators import BLURRED, CONSTANT, ENV, EXACT, MISPLACED, P, simulate
 
-from advgym.estimation.stratified import AdaptiveAVFEstimator, allocate
+from advgym.estimation import AdaptiveAVFEstimator, RolloutOptions, Seam
+from advgym.estimation.stratified import allocate
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
 from harness.outcome_pool import OutcomePool
@@ -43,7 +44,7 @@ def mixture(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
 def trials(avf, n_trials: int, episodes: int, **options) -> list:
     estimator = AdaptiveAVFEstimator(avf, pilot_samples=5000, normalizer_samples=20_000, **options)
     return [
-        estimator.run(None, simulate, sample_components=mixture, episodes=episodes, seed=t, score=avf.predict)
+        estimator.run(Seam(None, simulate, sample_components=mixture, score=avf.predict), episodes=episodes, seed=t)
         for t in range(n_trials)
     ]
 
@@ -67,7 +68,7 @@ def test_stratified_estimator_is_unbiased_and_covers(name):
     # The misplaced AVF puts the failures below its floor in "wide": still unbiased, and both upper ends hold.
     records = default_trials(name, 1, 0.5)
     check(records)
-    allocation = records[0].stages[0].cells
+    allocation = records[0].plan.stages[0].cells
     assert [c.component for c in allocation] == ["nominal", "wide"]
     if name == "exact":  # the exact AVF says "nominal" never fails: it gets only its minimum share
         assert [c.episodes for c in allocation] == [2, 98]
@@ -79,11 +80,11 @@ def test_stages_with_alpha_from_the_pilot_stage_are_unbiased():
     # with fixed weights n_k / T stays unbiased.
     records = default_trials("exact", 3, "pilot")
     check(records)
-    weights = [s.weight for s in records[0].stages]
+    weights = [s.weight for s in records[0].plan.stages]
     assert weights == [0.25, 0.38, 0.37]  # T = 100: 25, then 75 split evenly
-    chosen = {c.alpha for r in records for c in r.stages[-1].cells if c.component == "wide"}
+    chosen = {c.alpha for r in records for c in r.plan.stages[-1].cells if c.component == "wide"}
     assert len(chosen) > 1  # the data chose, and not always the same α
-    assert all(c.alpha == 0.5 for r in records for c in r.stages[0].cells)
+    assert all(c.alpha == 0.5 for r in records for c in r.plan.stages[0].cells)
 
 
 @pytest.mark.slow
@@ -109,12 +110,12 @@ def test_a_component_the_pilot_missed_is_an_error_not_a_bias():
 
     estimator = AdaptiveAVFEstimator(EXACT, pilot_samples=100, normalizer_samples=50_000)
     with pytest.raises(ValueError, match=r"\['rare'\] never appeared in the pilot"):
-        estimator.run(None, simulate, sample_components=rare, episodes=50, score=EXACT.predict)
+        estimator.run(Seam(None, simulate, sample_components=rare, score=EXACT.predict), episodes=50)
 
 
 def test_a_prefix_is_no_estimate_and_the_options_are_checked():
     record = trials(EXACT, 1, 40, stages=2)[0]
-    assert len(record.failure) == len(record.seeds) == len(record.components) == 40
+    assert len(record.failure) == len(record.seeds) == len(record.labels) == 40
     with pytest.raises(ValueError, match="a prefix of its episodes is no estimate"):
         record.running_p()
     for bad in ({"alpha": "best"}, {"stages": 0}, {"first_stage": 1.0}, {"min_share": 2.0}):
@@ -125,12 +126,18 @@ def test_a_prefix_is_no_estimate_and_the_options_are_checked():
 def test_live_run_uses_the_wrappers_components_and_equals_simulation():
     # Synthetic-v0's P_X is not a mixture: one component, "P_X"; the live run is the seam run on the env.
     estimator = AdaptiveAVFEstimator(EXACT, pilot_samples=2000, normalizer_samples=20_000)
-    est = estimator.estimate(ConstantActionPolicy(0), "advgym/Synthetic-v0", episodes=120, seed=3, workers=1,
-                             progress=False)  # fmt: skip
-    record = estimator.run(None, simulate, sample_components=ENV.sample_components, episodes=120, seed=3,
-                           score=EXACT.predict)  # fmt: skip
+    est = estimator.estimate(
+        ConstantActionPolicy(0),
+        "advgym/Synthetic-v0",
+        episodes=120,
+        seed=3,
+        rollout=RolloutOptions(workers=1, progress=False),
+    )
+    record = estimator.run(
+        Seam(None, simulate, sample_components=ENV.sample_components, score=EXACT.predict), episodes=120, seed=3
+    )
     assert est.p == record.estimate.p and est.failures == record.estimate.failures > 0
-    assert {c.component for s in record.stages for c in s.cells} == {"P_X"}
+    assert {c.component for s in record.plan.stages for c in s.cells} == {"P_X"}
 
 
 def test_on_an_outcome_pool_it_is_unbiased_for_the_pools_failure_fraction():
@@ -145,13 +152,17 @@ def test_on_an_outcome_pool_it_is_unbiased_for_the_pools_failure_fraction():
                        index=np.arange(n))  # fmt: skip
     score, sample_components = pool.scorer(EXACT.predict(x)), pool.component_sampler(labels)
     estimator = AdaptiveAVFEstimator(None, pilot_samples=5000, normalizer_samples=20_000)
-    records = [estimator.run(pool.sample, pool.evaluate, episodes=60, seed=t, score=score,
-                             sample_components=sample_components) for t in range(150)]  # fmt: skip
+    records = [
+        estimator.run(
+            Seam(pool.sample, pool.evaluate, score=score, sample_components=sample_components), episodes=60, seed=t
+        )
+        for t in range(150)
+    ]
     p_hat = np.array([r.estimate.p for r in records])
     assert abs(p_hat.mean() - pool.p) < 4 * p_hat.std(ddof=1) / np.sqrt(len(p_hat))
     record = records[0]
     assert np.array_equal(record.failure, c[record.initial_conditions])
-    assert np.array_equal(record.components, labels[record.initial_conditions])
+    assert np.array_equal(record.labels, labels[record.initial_conditions])
     with pytest.raises(ValueError, match="one component per pool entry"):
         pool.component_sampler(labels[:10])
 
@@ -159,7 +170,7 @@ def test_on_an_outcome_pool_it_is_unbiased_for_the_pools_failure_fraction():
 def test_default_normalizer_uses_the_avf_estimators_rule(monkeypatch):
     # Without normalizer_samples, every stage's m is the plain AVF estimator's rule, one call per cell
     # with the cell's episodes and its component's share, and m is the most over the cells.
-    from advgym.estimation.estimators import AVFEstimator
+    from advgym.estimation import AVFEstimator
 
     rule, calls = AVFEstimator.default_normalizer_samples, []
 
@@ -169,9 +180,9 @@ def test_default_normalizer_uses_the_avf_estimators_rule(monkeypatch):
 
     monkeypatch.setattr(AVFEstimator, "default_normalizer_samples", staticmethod(spy))
     estimator = AdaptiveAVFEstimator(BLURRED, pilot_samples=5000)
-    record = estimator.run(None, simulate, sample_components=mixture, episodes=200, seed=3, score=BLURRED.predict)
-    assert len(calls) == sum(len(stage.cells) for stage in record.stages) == 4
-    for k, stage in enumerate(record.stages):
+    record = estimator.run(Seam(None, simulate, sample_components=mixture, score=BLURRED.predict), episodes=200, seed=3)
+    assert len(calls) == sum(len(stage.cells) for stage in record.plan.stages) == 4
+    for k, stage in enumerate(record.plan.stages):
         stage_calls = calls[2 * k : 2 * k + 2]
         assert [(c.episodes, c.normalizer_samples) for c in stage.cells] == [
             (episodes, max(m for _, _, m in stage_calls)) for episodes, _, _ in stage_calls
@@ -181,7 +192,7 @@ def test_default_normalizer_uses_the_avf_estimators_rule(monkeypatch):
 
 def test_normalizer_rule_for_a_component_is_the_rule_on_its_indicator():
     # Ẑ_c averages h · 1[c] over all of P_X: the share only changes u, to that of the indicator's h.
-    from advgym.estimation.estimators import AVFEstimator
+    from advgym.estimation import AVFEstimator
 
     rng = np.random.default_rng(0)
     f = rng.beta(0.5, 20, size=4000)
@@ -198,10 +209,10 @@ def test_normalizer_rule_for_a_component_is_the_rule_on_its_indicator():
 def test_adaptive_default_normalizer_is_unbiased_and_covers():
     records = [
         AdaptiveAVFEstimator(BLURRED, pilot_samples=5000).run(
-            None, simulate, sample_components=mixture, episodes=100, seed=t, score=BLURRED.predict
+            Seam(None, simulate, sample_components=mixture, score=BLURRED.predict), episodes=100, seed=t
         )
         for t in range(200)
     ]
     check(records)
     # The former rule drew at least 100,000 per stage; the nominal cells' few episodes need 1,000.
-    assert min(cell.normalizer_samples for r in records for s in r.stages for cell in s.cells) < 100_000
+    assert min(cell.normalizer_samples for r in records for s in r.plan.stages for cell in s.cells) < 100_000

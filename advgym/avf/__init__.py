@@ -6,14 +6,3 @@ than knowing nothing about x).
 
 May import: advgym.wrappers, advgym.common, advgym.engine, advgym.data.
 """
-
-from __future__ import annotations
-
-from typing import Any
-
-from advgym._compat import moved_attribute
-
-
-def __getattr__(name: str) -> Any:
-    # The names of the flat module ``advgym.avf`` of advgym 0.1, for one release (with a DeprecationWarning).
-    return moved_attribute(__name__, name)

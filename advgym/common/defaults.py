@@ -12,7 +12,7 @@ MODES = ("search", "estimate", "both", "select")
 ESTIMATORS = {"avf": "avf", "adaptive": "avf-adaptive", "cem": "cem", "cem-avf": "cem+avf", "ams": "ams"}
 """The risk estimators ``estimator`` names, and the name each estimate is reported under."""
 PEER_ESTIMATORS = ("cem", "cem-avf", "ams")
-"""The peer methods, which steer by robustness (:mod:`~advgym.estimation.cross_entropy`, ``splitting``)."""
+"""The peer methods, which steer by robustness (:mod:`~advgym.estimation.peers.cross_entropy`, ``splitting``)."""
 COMPARISONS = ("prioritized-replay", "vmc")
 """The baselines ``--compare`` runs beside the AVF methods, on the same budget."""
 #: Default episode budget per method (each adversary's search, each estimator), by env id: what a

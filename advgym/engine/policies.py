@@ -24,7 +24,7 @@ import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol, Union, runtime_checkable
 
 import gymnasium as gym
 import numpy as np
@@ -50,6 +50,24 @@ _UNSUPPORTED_POLICY_MODULES = {
         "domains give none, so it would act on other rules than it was trained with"
     ),
 }
+
+
+@runtime_checkable
+class PolicyPredictor(Protocol):
+    """What SB3 models have (SB3's own ``PolicyPredictor``): ``predict(obs, state, episode_start, deterministic)``."""
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]: ...
+
+
+PolicyLike = Union[PolicyPredictor, "Policy", Callable[[np.ndarray], Any], str, "os.PathLike[str]"]
+"""What the evaluation API takes as a policy: an SB3 model, a :class:`Policy`, a callable ``obs -> action``, or the
+path of an SB3 ``.zip``."""
 
 
 def _read_sb3_data(path: Path) -> dict[str, Any]:
@@ -456,7 +474,7 @@ def _is_sb3_model(obj: object) -> bool:
 
 
 def load_policy(
-    policy: Any,
+    policy: PolicyLike,
     *,
     deterministic: bool = True,
     device: str = "cpu",

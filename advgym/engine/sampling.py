@@ -31,13 +31,16 @@ from __future__ import annotations
 import contextlib
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from advgym.common.defaults import MAX_PLANNED_EPISODES
+from advgym.common.errors import SettingError
 from advgym.engine.envs import EnvLike, get_initial_condition_wrapper
+from advgym.engine.policies import PolicyLike
 from advgym.engine.rollout import RolloutEngine
+from advgym.wrappers.base import InitialConditionWrapper
 
 Sampler = Callable[[int, np.random.Generator], np.ndarray]
 """``sample(n, rng)``: n i.i.d. draws from P_X (rows of x, or items a finite P_X can evaluate)."""
@@ -49,6 +52,27 @@ ComponentSampler = Callable[[int, np.random.Generator], tuple[np.ndarray, np.nda
 """``sample_components(n, rng) -> (items, labels)``: n i.i.d. draws from P_X with the mixture component
 each was drawn from (:meth:`~advgym.wrappers.InitialConditionWrapper.sample_components`), for the
 stratified estimator."""
+
+Theta = np.ndarray | Sequence[float] | None
+"""θ, the features of the agent an AVF is queried for (:mod:`advgym.data.theta`); None: the final agent."""
+
+
+class AVFLike(Protocol):
+    """What the AVF methods use of an AVF (an :class:`advgym.AVF`): its failure probabilities at x for the agent θ."""
+
+    def predict(self, x: np.ndarray, theta: Theta = None) -> np.ndarray: ...
+
+
+class EngineLike(Protocol):
+    """A running engine to reuse: a :class:`RolloutEngine` or an episode log's ``CachedEngine``."""
+
+    @property
+    def env(self) -> Any: ...
+
+    @property
+    def workers(self) -> int: ...
+
+    def run(self, xs: np.ndarray, seeds: np.ndarray) -> Iterable[Any]: ...
 
 
 def failure_flags(outcomes: Iterable[Any]) -> np.ndarray:
@@ -90,15 +114,16 @@ def check_initial_condition_names(names: Sequence[str] | None, env_names: Sequen
 
 
 def check_run_args(episodes: int, seed: int, name: str = "episodes", *, planned: bool = False) -> None:
-    """Raise a one-line ValueError unless ``episodes`` is a positive and ``seed`` a non-negative integer.
+    """Raise a one-line :class:`~advgym.common.errors.SettingError` unless ``episodes`` > 0 and ``seed`` >= 0.
 
-    With ``planned`` (a fixed budget whose episodes are all drawn before the first runs), ``episodes`` must
-    also be at most :data:`~advgym.common.defaults.MAX_PLANNED_EPISODES` (:func:`check_planned_episodes`).
+    The one check of a budget and a seed (a SettingError is a ValueError). With ``planned`` (a fixed budget whose
+    episodes are all drawn before the first runs), ``episodes`` must also be at most
+    :data:`~advgym.common.defaults.MAX_PLANNED_EPISODES` (:func:`check_planned_episodes`).
     """
     if not isinstance(episodes, (int, np.integer)) or isinstance(episodes, bool) or episodes < 1:
-        raise ValueError(f"{name} must be a positive integer, got {episodes!r}")
+        raise SettingError(f"{{{name}}} must be a positive integer, got {episodes!r}", name)
     if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+        raise SettingError(f"{{seed}} must be a non-negative integer, got {seed!r}", "seed")
     if planned:
         check_planned_episodes(episodes, name)
 
@@ -109,14 +134,19 @@ def check_planned_episodes(episodes: int, name: str = "episodes", *, targets: bo
     ``targets``: the message names precision and certify_below, which take any cap (not for continuation data).
     """
     if episodes > MAX_PLANNED_EPISODES:
-        instead = ", or a target (precision or certify_below), whose episodes are drawn as they run" if targets else ""
-        raise ValueError(
-            f"{name} {episodes:,} is more than a fixed budget can plan (at most {MAX_PLANNED_EPISODES:,}: every "
-            f"episode's x and seed are drawn before the first runs); give fewer{instead}"
+        instead = (
+            ", or a target ({precision} or {certify_below}), whose episodes are drawn as they run" if targets else ""
+        )
+        raise SettingError(
+            f"{{{name}}} {episodes:,} is more than a fixed budget can plan (at most {MAX_PLANNED_EPISODES:,}: every "
+            f"episode's x and seed are drawn before the first runs); give fewer{instead}",
+            name,
+            "precision",
+            "certify_below",
         )
 
 
-def avf_scorer(avf: Any, theta: Any = None) -> Scorer:
+def avf_scorer(avf: AVFLike, theta: Theta = None) -> Scorer:
     """``score(x) = avf.predict(x, theta)``, checked: one probability in [0, 1] per row."""
 
     def score(x: np.ndarray) -> np.ndarray:
@@ -139,7 +169,7 @@ def checked_probabilities(f: Any, n: int) -> np.ndarray:
 class LiveSeam:
     """The seam for a policy in an env: P_X of the env's wrapper and the engine's ``run``."""
 
-    wrapper: Any
+    wrapper: InitialConditionWrapper
     """The env's :class:`~advgym.wrappers.InitialConditionWrapper`."""
     evaluate: Evaluator
     workers: int
@@ -147,12 +177,12 @@ class LiveSeam:
     @property
     def sample(self) -> Sampler:
         """P_X: the wrapper's ``sample_initial_conditions``."""
-        return self.wrapper.sample_initial_conditions  # type: ignore[no-any-return]
+        return self.wrapper.sample_initial_conditions
 
     @property
     def sample_components(self) -> ComponentSampler:
         """P_X with each draw's mixture component: the wrapper's ``sample_components``."""
-        return self.wrapper.sample_components  # type: ignore[no-any-return]
+        return self.wrapper.sample_components
 
     @property
     def initial_condition_names(self) -> tuple[str, ...]:
@@ -161,12 +191,12 @@ class LiveSeam:
 
 @contextlib.contextmanager
 def live(
-    policy: Any,
+    policy: PolicyLike | None,
     env: EnvLike,
     *,
     workers: int | None = None,
     backend: str = "local",
-    engine: Any = None,
+    engine: EngineLike | None = None,
     progress: bool = False,
 ) -> Iterator[LiveSeam]:
     """Sampler and evaluator for ``policy`` in ``env``: a new :class:`RolloutEngine` (closed on exit), or ``engine``.

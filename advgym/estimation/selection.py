@@ -18,11 +18,11 @@ of several noisy estimates biases the winner's own estimate low (the winner's cu
 policy is estimated again on fresh episodes, from a different seed stream (``reestimate``).
 
 Example:
-    >>> import advgym
-    >>> from advgym.estimation.selection import select_most_reliable
+    >>> from advgym.estimation import RolloutOptions, select_most_reliable
     >>> from advgym.wrappers.synthetic import ConstantActionPolicy
     >>> ranking = select_most_reliable([ConstantActionPolicy(0), ConstantActionPolicy(3)], None,
-    ...                                "advgym/Synthetic-v0", episodes=3000, workers=1, progress=False)
+    ...                                "advgym/Synthetic-v0", episodes=3000,
+    ...                                rollout=RolloutOptions(workers=1, progress=False))
     >>> ranking[0].index
     1
 
@@ -34,14 +34,19 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from advgym.data.checkpoints import read_index
 from advgym.engine.envs import EnvLike
-from advgym.estimation.estimates import Estimate
-from advgym.estimation.estimators import AVFEstimator, VMCEstimator
+from advgym.engine.policies import PolicyLike
+from advgym.engine.sampling import AVFLike, Theta
+from advgym.estimation.base import Estimate, EstimationError, Estimator, RolloutOptions
+from advgym.estimation.importance import AVFEstimator
+from advgym.estimation.vmc import VMCEstimator
+
+__all__ = ["RANK_BY", "SelectionResult", "checkpoints_from_index", "fresh_seed", "rank", "ranking_score",
+           "select_most_reliable"]  # fmt: skip
 
 
 @dataclass
@@ -52,8 +57,8 @@ class SelectionResult:
     """1 = the lowest estimated failure probability."""
     index: int
     """Its position in the ``policies`` given."""
-    policy: Any
-    theta: Any
+    policy: PolicyLike
+    theta: Theta
     """The θ the AVF was queried at (None: the AVF's final agent)."""
     estimate: Estimate
     tied: list[int] = field(default_factory=list)
@@ -63,7 +68,14 @@ class SelectionResult:
     """The chosen policy only (rank 1, with ``reestimate``): its estimate on fresh episodes, free of the
     selection's bias."""
 
-    def to_dict(self) -> dict[str, Any]:
+    @property
+    def path(self) -> Path:
+        """The policy's file (what an evaluation ranks: its checkpoints), or a TypeError for a policy object."""
+        if not isinstance(self.policy, (str, os.PathLike)):
+            raise TypeError(f"policy {self.policy!r} is no file")
+        return Path(self.policy)
+
+    def to_dict(self) -> dict[str, object]:
         """JSON-able form (the policy as its path, or its repr)."""
         policy = str(self.policy) if isinstance(self.policy, (str, os.PathLike)) else repr(self.policy)
         theta = None if self.theta is None else np.asarray(self.theta, dtype=np.float64).tolist()
@@ -92,7 +104,7 @@ def ranking_score(estimate: Estimate, by: str = "certified_high") -> float:
     An estimate without a certified bound (made before there was one) is ranked by ``ci_high``.
     """
     if by not in RANK_BY:
-        raise ValueError(f"unknown ranking {by!r}; use one of {', '.join(RANK_BY)}")
+        raise EstimationError(f"unknown ranking {by!r}; use one of {', '.join(RANK_BY)}")
     if by == "certified_high" and estimate.certified_high is not None:
         return float(estimate.certified_high)
     return float(estimate.ci_high if by != "p" else estimate.p)
@@ -133,20 +145,18 @@ def fresh_seed(seed: int) -> int:
 
 
 def select_most_reliable(
-    policies: Sequence[Any] | str | os.PathLike[str],
-    avf: Any,
+    policies: Sequence[PolicyLike] | str | os.PathLike[str],
+    avf: AVFLike | None,
     env: EnvLike,
     *,
     episodes: int = 1000,
-    thetas: Sequence[Any] | None = None,
+    thetas: Sequence[Theta] | None = None,
     seed: int = 0,
-    workers: int | None = None,
-    progress: bool = True,
-    backend: str = "local",
+    rollout: RolloutOptions | None = None,
     by: str = "certified_high",
     reestimate: bool = True,
     reestimate_episodes: int | None = None,
-    **estimator_kwargs: Any,
+    estimator: Estimator | None = None,
 ) -> list[SelectionResult]:
     """Estimate every policy's failure probability and rank them by an upper bound on it, most reliable first.
 
@@ -158,15 +168,13 @@ def select_most_reliable(
         episodes: Episodes per policy.
         thetas: One θ per policy for the AVF (None: every policy is treated as the final agent).
         seed: The same seed for every policy.
-        workers: Worker processes per estimate.
-        progress: Show progress bars.
-        backend: Where the episodes run: ``"local"`` (processes on this machine) or ``"ray"``.
+        rollout: How the episodes run (workers, backend, progress bars).
         by: What :func:`rank` sorts on: ``"certified_high"`` (default), ``"ci_high"`` or ``"p"``.
         reestimate: Estimate the chosen policy again on ``reestimate_episodes`` fresh episodes (seed
             :func:`fresh_seed`), into its ``reestimate``: the estimate to report for the winner.
         reestimate_episodes: Episodes of the re-estimate (default: ``episodes``).
-        **estimator_kwargs: Passed to :class:`~advgym.estimation.estimators.AVFEstimator` (e.g. ``alpha``) or
-            :class:`~advgym.estimation.estimators.VMCEstimator` (``confidence``).
+        estimator: What estimates each policy (default: ``AVFEstimator(avf)``, or ``VMCEstimator()`` without an
+            AVF).
 
     Returns:
         One :class:`SelectionResult` per policy, ordered by :func:`rank` (ties in an order drawn from
@@ -179,22 +187,19 @@ def select_most_reliable(
         policies, thetas = paths, (index_thetas if thetas is None else thetas)
     policies = list(policies)
     if not policies:
-        raise ValueError("select_most_reliable needs at least one policy")
+        raise EstimationError("select_most_reliable needs at least one policy")
     if thetas is not None and len(thetas) != len(policies):
-        raise ValueError(f"got {len(thetas)} thetas for {len(policies)} policies; give one θ per policy")
-    estimator = VMCEstimator(**estimator_kwargs) if avf is None else AVFEstimator(avf, **estimator_kwargs)
+        raise EstimationError(f"got {len(thetas)} thetas for {len(policies)} policies; give one θ per policy")
+    if estimator is None:
+        estimator = VMCEstimator() if avf is None else AVFEstimator(avf)
     results = []
     for i, policy in enumerate(policies):
         theta = None if thetas is None else thetas[i]
-        estimate = estimator.estimate(
-            policy, env, episodes=episodes, seed=seed, workers=workers, theta=theta, progress=progress, backend=backend
-        )
+        estimate = estimator.estimate(policy, env, episodes=episodes, seed=seed, theta=theta, rollout=rollout)
         results.append(SelectionResult(0, i, policy, theta, estimate))
     ranked = rank(results, by=by, seed=seed)
     if reestimate:
         best = ranked[0]
-        best.reestimate = estimator.estimate(
-            best.policy, env, episodes=reestimate_episodes or episodes, seed=fresh_seed(seed), workers=workers,
-            theta=best.theta, progress=progress, backend=backend,
-        )  # fmt: skip
+        best.reestimate = estimator.estimate(best.policy, env, episodes=reestimate_episodes or episodes,
+                                             seed=fresh_seed(seed), theta=best.theta, rollout=rollout)  # fmt: skip
     return ranked

@@ -1,29 +1,128 @@
-"""The risk estimation phase of an evaluation: the AVF estimate (fixed, adaptive or anytime) or a peer's, and VMC's."""
+"""The risk estimation phase of an evaluation: one table of estimators (:data:`ESTIMATION`) and one phase runner.
+
+:data:`ESTIMATION` says, for each ``estimator`` setting (and ``"vmc"``, the estimate without an AVF), how its
+:class:`~advgym.estimation.Estimator` is built and which phase of the episode log its episodes run in;
+:func:`run_estimator` runs any of them on the evaluation's engine, fixed-budget or to a target
+(``precision``, ``certify_below``), with the running estimate its plan gives while the episodes run.
+A rerun into the same output directory answers the logged episodes from the log: the plans and
+proposals are fixed by the seed (and, for the adaptive designs, by the logged outcomes before them).
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
-from typing import Any, cast
+from dataclasses import dataclass
 
 import numpy as np
 
 from advgym.avf.quality import POOR_AVF_ESTIMATION
 from advgym.engine.envs import get_initial_condition_wrapper
 from advgym.engine.episode_log import CachedEngine
-from advgym.estimation.estimates import Estimate, vmc_estimate
-from advgym.estimation.estimators import AVFEstimator, VMCEstimator
-from advgym.estimation.proposal import ProposalPlan
-from advgym.estimation.stopping import anytime_plan, run_anytime
-from advgym.estimation.stratified import AdaptiveAVFEstimator, StagedPlan
+from advgym.engine.sampling import AVFLike, Theta
+from advgym.estimation import (
+    AdaptiveAVFEstimator,
+    AVFEstimator,
+    CrossEntropyEstimator,
+    Estimate,
+    EstimationRecord,
+    Estimator,
+    Plan,
+    Seam,
+    SplittingEstimator,
+    VMCEstimator,
+    vmc_estimate,
+)
 from advgym.evaluation.result import Evaluation
-from advgym.evaluation.settings import ESTIMATORS, PEER_ESTIMATORS, EvaluationSettings
+from advgym.evaluation.settings import ESTIMATORS, EvaluationSettings
 
-__all__ = ["estimate_policy", "estimate_risk", "estimation_path", "running_avf", "running_vmc"]
+__all__ = [
+    "ESTIMATION",
+    "POOR_AVF_WARNING",
+    "Method",
+    "estimate_policy",
+    "estimate_risk",
+    "estimation_path",
+    "method_key",
+    "run_estimator",
+    "running_estimate",
+    "running_vmc",
+]
+
+Running = Callable[[np.ndarray], tuple[float, float, float]]
+"""``running(c)``: the estimate and interval after the episodes ``c`` (shown while a phase runs)."""
 
 
-def running_avf(plan: ProposalPlan, confidence: float = 0.95) -> Callable[[np.ndarray], tuple[float, float, float]]:
-    """Return ``running(c)``: the AVF estimate and interval after the first ``len(c)`` planned episodes."""
+@dataclass(frozen=True)
+class Method:
+    """How the evaluation runs one ``estimator`` setting."""
+
+    build: Callable[[AVFLike | None, EvaluationSettings], Estimator]
+    """``build(avf, settings)``: the estimator."""
+    phase: str
+    """The phase its episodes run in (``{name}``: the estimate's name, ``estimate`` or a checkpoint's)."""
+    poor_avf: str
+    """What it does with an AVF that failed the quality gate (a key of
+    :data:`~advgym.avf.quality.POOR_AVF_ESTIMATION`)."""
+
+
+def _alpha(settings: EvaluationSettings) -> float:
+    assert isinstance(settings.alpha, (int, float))  # EvaluationSettings fixes it for the plain estimator
+    return float(settings.alpha)
+
+
+ESTIMATION: dict[str, Method] = {
+    "vmc": Method(lambda avf, s: VMCEstimator(), "{name}/vmc", "safeguard"),
+    "poor-avf": Method(lambda avf, s: VMCEstimator(), "{name}/safeguard-vmc", "safeguard"),
+    "avf": Method(lambda avf, s: AVFEstimator(avf, alpha=_alpha(s)), "{name}/avf", "safeguard"),
+    "adaptive": Method(
+        lambda avf, s: AdaptiveAVFEstimator(avf, alpha=s.alpha or "pilot"), "{name}/avf-adaptive", "adaptive"
+    ),
+    "cem": Method(lambda avf, s: CrossEntropyEstimator(), "peer/cem", "peer"),
+    "cem-avf": Method(lambda avf, s: CrossEntropyEstimator(avf), "peer/cem+avf", "peer"),
+    "ams": Method(lambda avf, s: SplittingEstimator(), "peer/ams", "peer"),
+}
+"""Each ``estimator`` setting and how the evaluation runs it; ``"vmc"`` is the estimate without an AVF, and
+``"poor-avf"`` the plain AVF estimator's with an AVF that failed the quality gate (:func:`method_key`)."""
+POOR_AVF_WARNING = (
+    "the AVF failed the quality gate, so every estimation episode ran as plain Monte Carlo and its Clopper-Pearson "
+    "interval is reported"
+)
+
+
+def method_key(settings: EvaluationSettings, has_avf: bool, protect: bool) -> str:
+    """The :data:`ESTIMATION` entry the risk estimate runs: the setting's, or the rule's answer in its place.
+
+    The rule ("Never worse than plain Monte Carlo", docs/statistics.md), fixed before the episodes it
+    decides on: without an AVF the estimate is VMC's (cem and ams need none; cem-avf without one is
+    refused before); with an AVF that failed the quality gate (decided on the continuation or training
+    data, not on these episodes), the plain fixed-budget AVF estimator gives way to VMC on every
+    episode, whose Clopper-Pearson interval is reported. The adaptive, anytime-valid and peer
+    estimates keep a poor AVF: their bounds hold for any AVF, and their estimate says what it costs.
+    """
+    path = estimation_path(settings)
+    if not has_avf and path != "peer":
+        return "vmc"
+    if protect and path == "safeguard":
+        return "poor-avf"
+    return settings.estimator
+
+
+def estimation_path(settings: EvaluationSettings) -> str | None:
+    """What the risk estimation does with a poor AVF (a key of :data:`~advgym.avf.quality.POOR_AVF_ESTIMATION`).
+
+    None for a search alone; ``"anytime"`` for the AVF estimator run to a target, else its table entry's.
+    """
+    if settings.mode == "search":
+        return None
+    if settings.estimator == "avf" and (settings.precision is not None or settings.certify_below is not None):
+        return "anytime"
+    return ESTIMATION[settings.estimator].poor_avf
+
+
+def running_estimate(plan: Plan, confidence: float = 0.95) -> Running:
+    """``running(c)``: the plan's estimate and interval after its first ``len(c)`` episodes."""
 
     def running(c: np.ndarray) -> tuple[float, float, float]:
         if len(c) == 0:
@@ -42,208 +141,79 @@ def running_vmc(c: np.ndarray) -> tuple[float, float, float]:
     return est.p, est.ci_low, est.ci_high
 
 
-def estimate_policy(
-    result: Evaluation, cached: CachedEngine, name: str, theta: Any, episodes: int, settings: EvaluationSettings
-) -> tuple[Estimate, Estimate | None, Estimate | None]:
-    """The AVF estimate of the engine's policy (phase ``<name>/avf``), and VMC's with ``compare_vmc`` (``/vmc``).
+def run_estimator(
+    result: Evaluation,
+    cached: CachedEngine,
+    estimator: Estimator,
+    phase: str,
+    theta: Theta,
+    episodes: int,
+    settings: EvaluationSettings,
+    plan_as: str | None = None,
+) -> EstimationRecord:
+    """Run ``estimator`` on the engine in ``phase``: fixed-budget, or to the settings' target.
 
-    When the AVF failed the quality gate every episode runs as plain Monte Carlo instead
-    (:func:`_estimate_poor_avf`, phase ``<name>/safeguard-vmc``), and that estimate is reported.
-    Returns (the reported estimate, VMC's with ``compare_vmc``, the poor AVF's VMC estimate or None).
-    With ``estimator="adaptive"`` the estimate is :func:`_estimate_adaptive`'s, with a target
-    (``precision`` or ``certify_below``) :func:`_estimate_anytime`'s.
+    The plan it fixes ahead (the AVF estimator's) shows the running estimate while the episodes run
+    (VMC's is its failure fraction; a design that adapts to its outcomes shows none), and is kept in
+    ``result.plans[plan_as]`` with the plan the episodes ran with.
     """
-    estimation = estimation_path(settings)
-    if estimation == "peer":  # cem and ams need no AVF (cem-avf without one is refused before)
-        return _estimate_peer(result, cached, name, theta, episodes, settings)
-    if result.avf is None:
-        return _estimate_vmc(result, cached, name, episodes, settings), None, None
-    if estimation == "adaptive":
-        return _estimate_adaptive(result, cached, name, theta, episodes, settings)
-    if estimation == "anytime":
-        return _estimate_anytime(result, cached, name, theta, episodes, settings)
-    if result.avf_quality.get("protect"):  # the AVF failed the gate, decided on the continuation or training data
-        guard = _estimate_poor_avf(result, cached, name, episodes, settings)
-        return guard, _vmc_beside(result, cached, name, episodes, settings), guard
     wrapper = get_initial_condition_wrapper(cached.env)
+    seam = Seam(wrapper.sample_initial_conditions, cached.run, score=estimator.scorer(theta),
+                sample_components=wrapper.sample_components, wrapper=wrapper)  # fmt: skip
+    anytime = settings.precision is not None or settings.certify_below is not None
     t = time.perf_counter()
-    estimator = AVFEstimator(result.avf, alpha=cast(float, settings.alpha))
-    plan = estimator.plan(wrapper.sample_initial_conditions, estimator.scorer(theta), episodes, settings.seed)
-    result.plans[name] = plan
-    with cached.phase(f"{name}/avf", episodes, running_avf(plan, estimator.confidence)):
-        record = estimator.run(wrapper.sample_initial_conditions, cached.run, episodes=episodes, seed=settings.seed,
-                               plan=plan)  # fmt: skip
-    result.timings[f"{name}/avf_s"] = time.perf_counter() - t
-    return record.estimate, _vmc_beside(result, cached, name, episodes, settings), None
+    plan = estimator.plan_ahead(seam, episodes=episodes, seed=settings.seed, anytime=anytime)
+    if plan_as is not None and plan is not None:
+        result.plans[plan_as] = plan
+    running: Running | None = running_vmc if isinstance(estimator, VMCEstimator) else None
+    if plan is not None and settings.certify_below is None:  # a hedged run mixes VMC in: shown from its record
+        running = running_estimate(plan, estimator.confidence)
+    with cached.phase(phase, episodes, running):
+        record = estimator.execute(seam, episodes=episodes, seed=settings.seed, plan=plan,
+                                   precision=settings.precision, certify_below=settings.certify_below)  # fmt: skip
+    if plan_as is not None and record.plan is not None:
+        result.plans[plan_as] = record.plan  # the episodes as they ran (a hedged run's VMC episodes have weight 1)
+    result.timings[f"{phase}_s"] = time.perf_counter() - t
+    return record
 
 
-def _estimate_poor_avf(
-    result: Evaluation, cached: CachedEngine, name: str, episodes: int, settings: EvaluationSettings
-) -> Estimate:
-    """Plain Monte Carlo on every estimation episode (phase ``<name>/safeguard-vmc``): the answer for a POOR AVF.
-
-    The rule (docs/statistics.md, "Never worse than plain Monte Carlo"): an AVF that failed the quality
-    gate on its held-out data is not used to weight episodes; the whole budget goes to VMC, whose
-    Clopper-Pearson interval is reported. The gate is decided before these episodes run, on other data,
-    so the interval keeps its coverage.
-    """
-    t = time.perf_counter()
-    with cached.phase(f"{name}/safeguard-vmc", episodes, running_vmc):
-        guard = VMCEstimator().run(get_initial_condition_wrapper(cached.env).sample_initial_conditions, cached.run,
-                                   episodes=episodes, seed=settings.seed).estimate  # fmt: skip
-    guard.method = "vmc (poor AVF)"
-    guard.warnings.append("the AVF failed the quality gate, so every estimation episode ran as plain Monte Carlo "
-                          "and its Clopper-Pearson interval is reported")  # fmt: skip
-    result.timings[f"{name}/safeguard-vmc_s"] = time.perf_counter() - t
-    return guard
-
-
-def estimation_path(settings: EvaluationSettings) -> str | None:
-    """How the risk estimation runs (a key of :data:`~advgym.avf.quality.POOR_AVF_ESTIMATION`), None for a search alone.
-
-    ``"adaptive"`` (:func:`_estimate_adaptive`), ``"anytime"`` with a target (:func:`_estimate_anytime`),
-    else ``"safeguard"``: the plain fixed-budget estimate, the only one with the safeguard.
-    """
-    if settings.mode == "search":
-        return None
-    if settings.estimator == "adaptive":
-        return "adaptive"
-    if settings.estimator in PEER_ESTIMATORS:
-        return "peer"
-    if settings.precision is not None or settings.certify_below is not None:
-        return "anytime"
-    return "safeguard"
-
-
-def _vmc_beside(
-    result: Evaluation, cached: CachedEngine, name: str, episodes: int, settings: EvaluationSettings
-) -> Estimate | None:
-    """VMC's estimate on the same budget (phase ``<name>/vmc``) with ``compare_vmc``, else None."""
-    if not settings.compare_vmc:
-        return None
-    t = time.perf_counter()
-    with cached.phase(f"{name}/vmc", episodes, running_vmc):
-        vmc = VMCEstimator().run(get_initial_condition_wrapper(cached.env).sample_initial_conditions, cached.run,
-                                 episodes=episodes, seed=settings.seed).estimate  # fmt: skip
-    result.timings[f"{name}/vmc_s"] = time.perf_counter() - t
-    return vmc
-
-
-def _estimate_vmc(
-    result: Evaluation, cached: CachedEngine, name: str, episodes: int, settings: EvaluationSettings
-) -> Estimate:
-    """Plain Monte Carlo's estimate (phase ``<name>/vmc``), to ``precision`` / ``certify_below`` when given: no AVF."""
-    sample = get_initial_condition_wrapper(cached.env).sample_initial_conditions
-    t = time.perf_counter()
-    with cached.phase(f"{name}/vmc", episodes, running_vmc):
-        if settings.precision is not None or settings.certify_below is not None:
-            estimate = run_anytime(
-                VMCEstimator(),
-                sample,
-                cached.run,
-                episodes=episodes,
-                seed=settings.seed,
-                precision=settings.precision,
-                certify_below=settings.certify_below,
-            ).estimate
-        else:
-            estimate = VMCEstimator().run(sample, cached.run, episodes=episodes, seed=settings.seed).estimate
-    result.timings[f"{name}/vmc_s"] = time.perf_counter() - t
+def _poor_avf_noted(estimate: Estimate, path: str) -> Estimate:
+    """``estimate`` with what a poor AVF means for it, when the estimate itself does not show it."""
+    said = f"the AVF failed the quality gate and {POOR_AVF_ESTIMATION[path]}"
+    if path == "anytime" and estimate.anytime is not None:
+        return estimate.replace(anytime=dataclasses.replace(estimate.anytime, notes=(*estimate.anytime.notes, said)))
+    if path == "adaptive":
+        return estimate.replace(warnings=[said])
     return estimate
 
 
-def _estimate_adaptive(
-    result: Evaluation, cached: CachedEngine, name: str, theta: Any, episodes: int, settings: EvaluationSettings
-) -> tuple[Estimate, Estimate | None, None]:
-    """The stratified, staged AVF estimate (phase ``<name>/avf-adaptive``), and VMC's with ``compare_vmc``.
+def estimate_policy(
+    result: Evaluation, cached: CachedEngine, name: str, theta: Theta, episodes: int, settings: EvaluationSettings
+) -> tuple[Estimate, Estimate | None, Estimate | None]:
+    """The estimate of the engine's policy (phase :attr:`Method.phase`), and VMC's with ``compare_vmc`` (``/vmc``).
 
-    :class:`~advgym.estimation.stratified.AdaptiveAVFEstimator` with its defaults (two stages; α from the first unless
-    ``settings.alpha`` fixes it), stratified by the components of the env's P_X; its stages run in turn in
-    the one phase. Stage k's proposals depend on the outcomes of the stages before it, which a rerun reads
-    from the log, so an interrupted run resumes with the same proposals and the same result. No safeguard,
-    as for the anytime estimate: the estimate is unbiased and its certified bound holds for any AVF; what
-    a poor AVF costs is variance, and the estimate's warnings say so.
+    :func:`method_key` chooses what runs. Returns (the reported estimate, VMC's with ``compare_vmc``, the
+    poor AVF's VMC estimate or None).
     """
-    wrapper = get_initial_condition_wrapper(cached.env)
-    t = time.perf_counter()
-    estimator = AdaptiveAVFEstimator(result.avf, alpha=cast("float | str", settings.alpha))
-    with cached.phase(f"{name}/{estimator.name}", episodes):
-        record = estimator.run(wrapper.sample_initial_conditions, cached.run, episodes=episodes, seed=settings.seed,
-                               theta=theta, sample_components=wrapper.sample_components)  # fmt: skip
-    result.plans[name] = StagedPlan(record.stages, estimator.describe())
-    if result.avf_quality.get("protect"):
-        record.estimate.warnings.append(f"the AVF failed the quality gate and {POOR_AVF_ESTIMATION['adaptive']}")
-    result.timings[f"{name}/{estimator.name}_s"] = time.perf_counter() - t
-    return record.estimate, _vmc_beside(result, cached, name, episodes, settings), None
-
-
-def _estimate_peer(
-    result: Evaluation, cached: CachedEngine, name: str, theta: Any, episodes: int, settings: EvaluationSettings
-) -> tuple[Estimate, Estimate | None, None]:
-    """A peer method's estimate (phase ``peer/<method>``): cross-entropy IS (from P_X, or from the AVF) or splitting.
-
-    Both move x in the env's latent space (:class:`~advgym.estimation.peer_space.LatentSpace`) and steer by the
-    episodes' robustness; their later proposals depend on earlier outcomes, which a rerun reads from
-    the log, so an interrupted run resumes with the same proposals. ``episodes`` is the budget (CE)
-    or the cap (splitting).
-    """
-    from advgym.engine.sampling import avf_scorer
-    from advgym.estimation.cross_entropy import CrossEntropyEstimator
-    from advgym.estimation.peer_space import LatentSpace
-    from advgym.estimation.splitting import SplittingEstimator
-
-    space = LatentSpace(get_initial_condition_wrapper(cached.env))
-    method = ESTIMATORS[settings.estimator]
-    t = time.perf_counter()
-    with cached.phase(f"peer/{method}", episodes):
-        if settings.estimator == "ams":
-            record = SplittingEstimator().run(space, cached.run, seed=settings.seed, max_episodes=episodes)
-        else:
-            score = avf_scorer(result.avf, theta) if settings.estimator == "cem-avf" else None
-            record = CrossEntropyEstimator().run(space, cached.run, episodes=episodes, seed=settings.seed, score=score)
-    record.estimate.method = method
-    result.timings[f"peer/{method}_s"] = time.perf_counter() - t
-    return record.estimate, _vmc_beside(result, cached, name, episodes, settings), None
-
-
-def _estimate_anytime(
-    result: Evaluation, cached: CachedEngine, name: str, theta: Any, episodes: int, settings: EvaluationSettings
-) -> tuple[Estimate, Estimate | None, None]:
-    """The anytime-valid AVF estimate (phase ``<name>/avf``), and VMC's with ``compare_vmc``, each run to its target.
-
-    No safeguard: the confidence sequence holds for any AVF, a poor one only makes it stop later.
-    The plan is the same for every cap (:func:`advgym.estimation.estimators.anytime_plan`), so a rerun into the
-    same output directory with a tighter precision or a larger cap answers the logged episodes from
-    the log and runs only the new ones.
-    """
-    sample = get_initial_condition_wrapper(cached.env).sample_initial_conditions
-    precision, certify_below = settings.precision, settings.certify_below
-    t = time.perf_counter()
-    estimator = AVFEstimator(result.avf, alpha=cast(float, settings.alpha))
-    plan = anytime_plan(estimator, sample, estimator.scorer(theta), episodes, settings.seed)
-    result.plans[name] = plan
-    # A hedged certification mixes VMC episodes in: its running estimate is shown from its own record afterwards.
-    running = running_avf(plan, estimator.confidence) if certify_below is None else None
-    with cached.phase(f"{name}/avf", episodes, running):
-        record = run_anytime(estimator, sample, cached.run, episodes=episodes, seed=settings.seed, plan=plan,
-                             precision=precision, certify_below=certify_below)  # fmt: skip
-    estimate = record.estimate
-    if record.plan is not None:
-        result.plans[name] = record.plan  # the episodes as they ran (a hedged run's VMC episodes have weight 1)
-    if result.avf_quality.get("protect"):
-        estimate.anytime.notes.append(f"the AVF failed the quality gate and {POOR_AVF_ESTIMATION['anytime']}")
-    result.timings[f"{name}/avf_s"] = time.perf_counter() - t
+    protect = result.avf is not None and bool(result.avf_quality.get("protect"))
+    key = method_key(settings, result.avf is not None, protect)
+    method = ESTIMATION[key]
+    record = run_estimator(result, cached, method.build(result.avf, settings), method.phase.format(name=name),
+                           theta, episodes, settings, plan_as=None if key in ("vmc", "poor-avf") else name)  # fmt: skip
+    estimate, guard = record.estimate, None
+    path = estimation_path(settings)
+    if key == "poor-avf":
+        estimate = guard = estimate.replace(method="vmc (poor AVF)", warnings=[POOR_AVF_WARNING])
+    elif protect and path is not None:
+        estimate = _poor_avf_noted(estimate, path)
     vmc = None
-    if settings.compare_vmc:
-        t = time.perf_counter()
-        with cached.phase(f"{name}/vmc", episodes, running_vmc):
-            vmc = run_anytime(VMCEstimator(), sample, cached.run, episodes=episodes, seed=settings.seed,
-                              precision=precision, certify_below=certify_below).estimate  # fmt: skip
-        result.timings[f"{name}/vmc_s"] = time.perf_counter() - t
-    return estimate, vmc, None
+    if settings.compare_vmc and key != "vmc":
+        vmc = run_estimator(result, cached, VMCEstimator(), f"{name}/vmc", theta, episodes, settings).estimate
+    return estimate, vmc, guard
 
 
 def estimate_risk(result: Evaluation, cached: CachedEngine, episodes: int, settings: EvaluationSettings) -> None:
+    """The evaluation's risk estimate (``result.estimates``, under the method's name) and what came with it."""
     reported, vmc, guard = estimate_policy(result, cached, "estimate", result.inputs.theta, episodes, settings)
     if result.avf is None and estimation_path(settings) != "peer":
         result.estimates[VMCEstimator.name] = reported

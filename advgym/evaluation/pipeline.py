@@ -10,9 +10,10 @@ estimation (the AVF estimator or, with ``estimator="adaptive"``, the stratified,
 checkpoints, and returns an :class:`Evaluation`
 that :mod:`advgym.report.writer` writes out. Without training data or a given AVF it first makes
 continuation data from the policy itself (:mod:`advgym.data.continuation`), whose episodes count in the
-evaluation's cost; an AVF that fails the quality gate (:mod:`advgym.avf.quality`) gets a
-safeguarded estimate with VMC beside it from the plain fixed-budget AVF estimator (the adaptive
-estimator and the anytime-valid targets run without one), and the gate's message says which.
+evaluation's cost; with an AVF that fails the quality gate (:mod:`advgym.avf.quality`) the plain
+fixed-budget AVF estimate gives way to VMC on every estimation episode (the adaptive estimator and
+the anytime-valid targets keep the AVF, their bounds holding for any AVF), and the gate's message
+says which (:func:`~advgym.evaluation.estimate.method_key`).
 
 Its parts live beside it: :mod:`~advgym.evaluation.settings` (the options), :mod:`~advgym.evaluation.result`
 (what an evaluation produced), :mod:`~advgym.evaluation.estimate` (the estimation phase) and
@@ -36,6 +37,7 @@ from typing import Any
 
 from advgym.avf.cache import avf_key, load_or_fit_avf
 from advgym.avf.quality import avf_quality
+from advgym.common.errors import SettingError
 from advgym.common.hashing import file_sha256
 from advgym.common.output_lock import output_lock
 from advgym.data.continuation import (
@@ -50,8 +52,8 @@ from advgym.engine.envs import EnvSpec, env_spec, get_initial_condition_wrapper
 from advgym.engine.episode_log import CachedEngine, EpisodeLog, context_key
 from advgym.engine.policies import detect_algorithm
 from advgym.engine.sampling import check_initial_condition_names
-from advgym.estimation.splitting import SplittingEstimator
-from advgym.estimation.stratified import AdaptiveAVFEstimator, has_components
+from advgym.estimation import AdaptiveAVFEstimator, SplittingEstimator
+from advgym.estimation.stratified import has_components
 from advgym.evaluation.estimate import estimate_risk, estimation_path
 from advgym.evaluation.ranking import check_selectable, rank_checkpoints
 from advgym.evaluation.result import Evaluation, collect_episodes
@@ -175,22 +177,29 @@ def _evaluate(inputs: EvaluationInputs, out: Path, settings: EvaluationSettings,
     if settings.mode == "select":  # before the continuation episodes and the AVF: select needs the run's checkpoints
         check_selectable(inputs)
     if settings.estimator == "ams" and episodes < (least := SplittingEstimator().minimum_episodes()):
-        raise ValueError(f"--method ams needs --episodes >= {least}: its first level runs all {least} particles "
-                         f"before any moves, so a cap of {episodes} cannot hold")  # fmt: skip
+        raise SettingError(
+            f"{{estimator}} ams needs {{episodes}} >= {least}: its first level runs all {least} "
+            f"particles before any moves, so a cap of {episodes} cannot hold",
+            "estimator",
+            "episodes",
+        )
     if settings.estimator == "adaptive" and not has_components(wrapper):
-        raise ValueError(
-            f"--estimator adaptive stratifies by the components of P_X (the wrapper's sample_components), and "
-            f"{inputs.env_id} with {inputs.env_config} names none; use --estimator avf"
+        raise SettingError(
+            f"{{estimator}} adaptive stratifies by the components of P_X (the wrapper's sample_components), and "
+            f"{inputs.env_id} with {inputs.env_config} names none; use {{estimator}} avf",
+            "estimator",
         )
     if settings.estimator == "adaptive":  # refused before any fitting: every stage needs an episode per component
         design = AdaptiveAVFEstimator(None)
         strata = design.component_names(wrapper.sample_components, settings.seed)
         least = design.minimum_episodes(len(strata))
         if episodes < least:
-            raise ValueError(
-                f"--estimator adaptive needs --episodes >= {least} on {inputs.env_id}: each of its {design.stages} "
+            raise SettingError(
+                f"{{estimator}} adaptive needs {{episodes}} >= {least} on {inputs.env_id}: each of its {design.stages} "
                 f"stages runs at least one episode in each of P_X's {len(strata)} components ({', '.join(strata)}); "
-                f"got {episodes}"
+                f"got {episodes}",
+                "estimator",
+                "episodes",
             )
     # What the episodes depend on about the policy: its file, and rl-zoo3's observation statistics.
     identity = policy_identity(inputs.policy, inputs.zoo)

@@ -11,11 +11,13 @@ import numpy as np
 
 from advgym.common.hashing import file_sha256
 from advgym.data.checkpoints import index_path
+from advgym.data.rundir import EvaluationInputs
 from advgym.data.zoo import build_policy
+from advgym.engine.envs import EnvLike
 from advgym.engine.episode_log import CachedEngine, EpisodeLog, context_key
 from advgym.engine.policies import Policy
-from advgym.estimation.estimates import Estimate
-from advgym.estimation.selection import SelectionResult, checkpoints_from_index, fresh_seed, rank
+from advgym.estimation import Estimate, SelectionResult
+from advgym.estimation.selection import checkpoints_from_index, fresh_seed, rank
 from advgym.evaluation.estimate import estimate_policy
 from advgym.evaluation.result import Evaluation, collect_episodes
 from advgym.evaluation.settings import EvaluationSettings, rollout_engine
@@ -23,7 +25,7 @@ from advgym.evaluation.settings import EvaluationSettings, rollout_engine
 __all__ = ["check_selectable", "rank_checkpoints"]
 
 
-def check_selectable(inputs: Any) -> None:
+def check_selectable(inputs: EvaluationInputs) -> None:
     """Refuse ``--mode select`` for a policy whose run directory lists no checkpoints (before any episode runs)."""
     if inputs.run_dir is None or not index_path(inputs.run_dir / "checkpoints").is_file():
         raise FileNotFoundError(
@@ -35,7 +37,7 @@ def check_selectable(inputs: Any) -> None:
 def rank_checkpoints(
     result: Evaluation,
     policy: Policy,
-    env: Any,
+    env: EnvLike,
     log: EpisodeLog,
     settings: EvaluationSettings,
     episodes: int,
@@ -74,5 +76,5 @@ def rank_checkpoints(
     # again on fresh episodes (seeds from a stream the ranking never used), the number to report for it.
     best = result.selection[0]
     fresh = dataclasses.replace(settings, seed=fresh_seed(settings.seed))
-    phase = f"select/{Path(best.policy).name.removesuffix('.zip')}/reestimate"
-    best.reestimate = estimate_member(Path(best.policy), best.theta, phase, fresh)
+    phase = f"select/{best.path.name.removesuffix('.zip')}/reestimate"
+    best.reestimate = estimate_member(best.path, best.theta, phase, fresh)

@@ -12,10 +12,7 @@ import numpy as np
 from advgym.data.rundir import EvaluationInputs
 from advgym.engine.episode_log import CachedEngine
 from advgym.engine.rollout import EpisodeOutcome
-from advgym.estimation.estimates import Estimate
-from advgym.estimation.proposal import ProposalPlan
-from advgym.estimation.selection import SelectionResult
-from advgym.estimation.stratified import StagedPlan
+from advgym.estimation import Estimate, Plan, SelectionResult
 from advgym.search.adversaries import SearchResult
 
 __all__ = ["Evaluation", "collect_episodes"]
@@ -38,7 +35,7 @@ class Evaluation:
     dataset_info: dict[str, Any] = field(default_factory=dict)
     search: dict[str, SearchResult] = field(default_factory=dict)
     estimates: dict[str, Estimate] = field(default_factory=dict)
-    plans: dict[str, ProposalPlan | StagedPlan] = field(default_factory=dict)
+    plans: dict[str, Plan] = field(default_factory=dict)
     """The AVF estimator's proposal plan per estimate (acceptance of each episode), for running estimates; for the
     adaptive estimator, the stages it ran (:class:`~advgym.estimation.stratified.StagedPlan`)."""
     selection: list[SelectionResult] = field(default_factory=list)

@@ -4,17 +4,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
 from advgym.common.defaults import DEFAULT_EPISODES, ESTIMATORS, FALLBACK_EPISODES, MODES, PEER_ESTIMATORS
+from advgym.common.errors import SettingError
 from advgym.data.continuation import (
     DEFAULT_CONTINUATION_EPISODES,
 )
+from advgym.engine.envs import EnvLike
 from advgym.engine.policies import Policy
 from advgym.engine.rollout import RolloutEngine
-from advgym.engine.sampling import check_planned_episodes
+from advgym.engine.sampling import check_planned_episodes, check_run_args
+from advgym.estimation.anytime import stopping_rule
 
 __all__ = [
     "DEFAULT_EPISODES",
@@ -39,7 +41,7 @@ class EvaluationSettings:
     """The AVF estimator's exponent α; ``"pilot"`` (adaptive only): ½ in the first stage, then chosen per component
     from the stages before; None: the estimator's default (0.5 for ``"avf"``, ``"pilot"`` for ``"adaptive"``)."""
     estimator: str = "avf"
-    """The risk estimator: ``"avf"`` (:class:`~advgym.estimation.estimators.AVFEstimator`) or ``"adaptive"``
+    """The risk estimator: ``"avf"`` (:class:`~advgym.estimation.importance.AVFEstimator`) or ``"adaptive"``
     (:class:`~advgym.estimation.stratified.AdaptiveAVFEstimator`: stratified by P_X's components, in two stages)."""
     arch: str = "mlp"
     """AVF architecture to fit (``"mlp"`` or ``"dnd"``) when no AVF is given."""
@@ -66,58 +68,57 @@ class EvaluationSettings:
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
-            raise ValueError(f"unknown mode {self.mode!r}; use one of {', '.join(MODES)}")
-        if self.episodes is not None and (
-            not isinstance(self.episodes, (int, np.integer)) or isinstance(self.episodes, bool) or self.episodes < 1
-        ):
-            raise ValueError(f"episodes must be a positive integer, got {self.episodes!r}")
-        if not isinstance(self.seed, (int, np.integer)) or isinstance(self.seed, bool) or self.seed < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+            raise SettingError(f"unknown {{mode}} {self.mode!r}; use one of {', '.join(MODES)}", "mode")
+        if self.episodes is not None:
+            check_run_args(self.episodes, self.seed)
+        check_run_args(1, self.seed)
         if self.estimator not in ESTIMATORS:
-            raise ValueError(f"unknown estimator {self.estimator!r}; use one of {', '.join(ESTIMATORS)}")
+            raise SettingError(f"unknown {{estimator}} {self.estimator!r}; use one of {', '.join(ESTIMATORS)}",
+                               "estimator")  # fmt: skip
         if self.alpha is None:  # the estimator's own default
             object.__setattr__(self, "alpha", "pilot" if self.estimator == "adaptive" else 0.5)
         if self.alpha == "pilot":
             if self.estimator != "adaptive":
-                raise ValueError("alpha 'pilot' (chosen from the first stage) needs estimator adaptive")
+                raise SettingError("{alpha} 'pilot' (chosen from the first stage) needs {estimator} adaptive",
+                                   "alpha", "estimator")  # fmt: skip
         elif not isinstance(self.alpha, (int, float)) or isinstance(self.alpha, bool) or not 0 < self.alpha < math.inf:
-            raise ValueError(
-                f"alpha must be a finite positive number (0.5 is variance-optimal for an exact AVF), got {self.alpha!r}"
-            )
+            raise SettingError(f"{{alpha}} must be a finite positive number (0.5 is variance-optimal for an exact "
+                               f"AVF), got {self.alpha!r}", "alpha")  # fmt: skip
         n = self.continuation_episodes
         if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 2:
-            raise ValueError(f"continuation_episodes must be an integer >= 2, got {n!r}")
+            raise SettingError(f"{{continuation_episodes}} must be an integer >= 2, got {n!r}", "continuation_episodes")
         check_planned_episodes(int(n), "continuation_episodes", targets=False)
+        target = ("precision", "certify_below", "mode")
         if self.precision is not None or self.certify_below is not None:
-            from advgym.estimation.anytime import stopping_rule
-
-            stopping_rule(self.precision, self.certify_below)  # a one-line ValueError for a bad target
+            stopping_rule(self.precision, self.certify_below)  # the one check of a target
             if self.mode not in ("estimate", "both"):
-                raise ValueError(f"precision and certify_below stop the risk estimation; use mode estimate or both, "
-                                 f"not {self.mode}")  # fmt: skip
+                raise SettingError(f"{{precision}} and {{certify_below}} stop the risk estimation; use {{mode}} "
+                                   f"estimate or both, not {self.mode}", *target)  # fmt: skip
         fixed_budget = self.mode != "search" and self.precision is None and self.certify_below is None
         if self.episodes is not None and fixed_budget:
             check_planned_episodes(int(self.episodes))  # refused at once, not allocated or drawn for ever
         if self.estimator in PEER_ESTIMATORS and (
             self.mode not in ("estimate", "both") or self.precision is not None or self.certify_below is not None
         ):
-            raise ValueError(f"estimator {self.estimator} is a fixed-budget risk estimate; use mode estimate or both, "
-                             "without precision or certify_below")  # fmt: skip
+            raise SettingError(f"{{estimator}} {self.estimator} is a fixed-budget risk estimate; use {{mode}} "
+                               "estimate or both, without {precision} or {certify_below}",
+                               "estimator", *target)  # fmt: skip
         if self.estimator == "adaptive":
             if self.mode not in ("estimate", "both"):
-                raise ValueError(f"estimator adaptive runs the risk estimation; use mode estimate or both, "
-                                 f"not {self.mode}")  # fmt: skip
+                raise SettingError(f"{{estimator}} adaptive runs the risk estimation; use {{mode}} estimate or both, "
+                                   f"not {self.mode}", "estimator", "mode")  # fmt: skip
             if self.precision is not None or self.certify_below is not None:
-                raise ValueError("precision and certify_below run the plain AVF estimator's confidence sequence, and "
-                                 "estimator adaptive is a fixed-budget design (its stages and allocation are fixed "
-                                 "by episodes); drop them or use estimator avf")  # fmt: skip
+                raise SettingError("{precision} and {certify_below} run the plain AVF estimator's confidence "
+                                   "sequence, and {estimator} adaptive is a fixed-budget design (its stages and "
+                                   "allocation are fixed by {episodes}); drop them or use {estimator} avf",
+                                   "precision", "certify_below", "estimator", "episodes")  # fmt: skip
 
     def budget(self, env_id: str) -> int:
         """The episode budget per method for ``env_id``."""
         return int(self.episodes) if self.episodes is not None else DEFAULT_EPISODES.get(env_id, FALLBACK_EPISODES)
 
 
-def rollout_engine(policy: Policy, env: Any, settings: EvaluationSettings) -> RolloutEngine:
+def rollout_engine(policy: Policy, env: EnvLike, settings: EvaluationSettings) -> RolloutEngine:
     """A rollout engine for ``policy`` in ``env`` with the settings' workers, actions and backend."""
     return RolloutEngine(policy, env, workers=settings.workers, deterministic=settings.deterministic, progress=False,
                          backend=settings.backend)  # fmt: skip

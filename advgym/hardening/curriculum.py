@@ -40,8 +40,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from advgym.avf.trainer import AVFTrainer, NeuralAVF
 from advgym.data.callbacks import AVFDataCallback
 from advgym.data.dataset import SOURCE_NAMES, FailureDataset, atomic_write_json, write_meta
-from advgym.estimation.estimators import AVFEstimator
-from advgym.estimation.proposal import Proposal, rejection_sample
+from advgym.estimation import AVFEstimator, Proposal, rejection_sample
 
 __all__ = ["AVFCurriculumCallback", "RefitRecord"]
 
@@ -82,7 +81,7 @@ class AVFCurriculumCallback(BaseCallback):
     failures and as many successes, every start is from P_X. Afterwards each new episode of each
     sub-env is, with probability ``beta`` (an independent coin per episode), started from a draw of
     q(x) ∝ max(f(x, θ)^α, ε) · p_X(x): the rejection sampler and proposal of
-    :class:`~advgym.estimation.estimators.AVFEstimator` with its ``floor`` (ε = floor · E_{P_X}[f^α] on a pilot
+    :class:`~advgym.estimation.importance.AVFEstimator` with its ``floor`` (ε = floor · E_{P_X}[f^α] on a pilot
     sample), which keeps q positive wherever P_X is, so the curriculum also keeps visiting starts the
     AVF rates safe and can correct it. α = 1 (the default) makes q = P_X(x | C = 1) when f is exact:
     the starts of the failures P_X would produce, in proportion; α = 1/2 is the estimator's
@@ -117,7 +116,7 @@ class AVFCurriculumCallback(BaseCallback):
             a default one. Pass it here only, not also to ``learn``.
         beta: fraction of episodes started from the AVF proposal once an AVF exists (0 = plain P_X).
         alpha: exponent α of the proposal.
-        floor: ε as a fraction of E_{P_X}[f^α] (see :class:`~advgym.estimation.estimators.AVFEstimator`).
+        floor: ε as a fraction of E_{P_X}[f^α] (see :class:`~advgym.estimation.importance.AVFEstimator`).
         refit_every: timesteps between refits.
         min_failures: failures (and successes) the data need before the first fit.
         theta: ``"current"`` or ``"final"`` (above).

@@ -30,9 +30,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from advgym.estimation.estimates import vmc_estimate
-from advgym.estimation.proposal import ProposalPlan
-from advgym.estimation.stratified import StagedPlan
+from advgym.estimation import Plan, vmc_estimate
 from advgym.wrappers.base import InitialConditionWrapper
 
 if TYPE_CHECKING:
@@ -68,7 +66,7 @@ def component_table(
     labels: np.ndarray,
     failure: np.ndarray,
     shares: dict[str, float],
-    plan: ProposalPlan | StagedPlan | None = None,
+    plan: Plan | None = None,
     confidence: float = 0.95,
 ) -> list[dict[str, Any]]:
     """Per component: episodes, failures, p_c with its interval, the rate p_c / π_c and the share of p̂.

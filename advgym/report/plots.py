@@ -17,9 +17,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from advgym.estimation.estimates import vmc_estimate
-from advgym.estimation.proposal import ProposalPlan
-from advgym.estimation.stratified import StagedPlan
+from advgym.estimation import Plan, StagedPlan, vmc_estimate
 from advgym.evaluation.result import Evaluation
 
 COLORS = {"avf": "tab:blue", "avf-adaptive": "tab:green", "vmc": "tab:orange"}
@@ -27,7 +25,7 @@ _SCORE_STREAM = 41  # P_X draws for the score histogram: np.random.default_rng([
 
 
 def running_curve(
-    failure: np.ndarray, plan: ProposalPlan | StagedPlan | None = None, points: int = 60, confidence: float = 0.95
+    failure: np.ndarray, plan: Plan | None = None, points: int = 60, confidence: float = 0.95
 ) -> dict[str, list]:
     """Return the estimate and interval after the first t episodes, for ~``points`` log-spaced t up to all.
 

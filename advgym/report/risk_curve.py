@@ -66,10 +66,10 @@ def risk_points(result: Evaluation) -> list[dict[str, Any]]:
         steps = {entry.name.removesuffix(".zip"): entry.timesteps for entry in read_index(run_dir / "checkpoints")}
     points = []
     for ranked in result.selection:
-        name = Path(ranked.policy).name.removesuffix(".zip")
+        name = ranked.path.name.removesuffix(".zip")
         step = steps.get(name)
         if step is None:  # not in the index: at its saved num_timesteps, unless a checkpoint holds that step
-            step = saved_timesteps(Path(ranked.policy))
+            step = saved_timesteps(ranked.path)
             if step is None or step in steps.values():
                 continue
         est = ranked.estimate

@@ -24,8 +24,7 @@ from advgym.common.versions import build, versions
 from advgym.data.theta import THETA_NAMES, theta_column
 from advgym.engine.replay import replay_command
 from advgym.engine.rollout import EpisodeOutcome
-from advgym.estimation.estimates import Estimate
-from advgym.estimation.stratified import StagedPlan
+from advgym.estimation import Estimate, StagedPlan, WeightDetails
 from advgym.evaluation.result import Evaluation
 from advgym.report.components import component_lines, components_of
 from advgym.report.failure_modes import failure_modes_of, mode_lines
@@ -87,8 +86,8 @@ def _phase_policy(result: Evaluation, phase: str) -> Path:
     if phase.startswith("select/"):
         name = phase.split("/")[1]
         for entry in result.selection:
-            if Path(entry.policy).name.removesuffix(".zip") == name:
-                return Path(entry.policy)
+            if entry.path.name.removesuffix(".zip") == name:
+                return entry.path
     return result.inputs.policy
 
 
@@ -170,7 +169,7 @@ def report_dict(result: Evaluation, command: str = "", files: dict[str, str] | N
         if isinstance(plan, StagedPlan):  # the adaptive estimator: its stages and their allocation
             report["estimates"][name]["design"] = plan.to_dict()
     for ranked in result.selection:
-        name = Path(ranked.policy).name.removesuffix(".zip")
+        name = ranked.path.name.removesuffix(".zip")
         item = ranked.to_dict()
         item["name"] = name
         if name in result.selection_vmc:
@@ -217,7 +216,7 @@ def tables(result: Evaluation, markdown: bool) -> list[str]:
         rows = [
             [name, f"{e.p:.4g}", _ci(e), "" if e.certified_high is None else f"{e.certified_high:.3g}",
              f"{e.std_error:.2g}", str(e.episodes), str(e.failures),
-             "" if e.effective_sample_size is None else f"{e.effective_sample_size:.0f}"]
+             "" if not isinstance(e.details, WeightDetails) else f"{e.details.effective_sample_size:.0f}"]
             for name, e in result.estimates.items()
         ]  # fmt: skip
         lines += table(["estimator", "p", f"{conf}% CI", f"certified {conf}% bound", "std err", "episodes",
@@ -248,7 +247,7 @@ def tables(result: Evaluation, markdown: bool) -> list[str]:
         lines += _title("Checkpoint ranking, most reliable first", markdown)
         rows = []
         for s in result.selection:
-            name = Path(s.policy).name.removesuffix(".zip")
+            name = s.path.name.removesuffix(".zip")
             progress = "final" if s.theta is None else f"{float(theta_column(s.theta, THETA_NAMES, 'progress')):g}"
             vmc = result.selection_vmc.get(name)
             certified = s.estimate.certified_high
@@ -265,7 +264,7 @@ def tables(result: Evaluation, markdown: bool) -> list[str]:
         if best.reestimate is not None:
             again = best.reestimate
             bound = "" if again.certified_high is None else f", certified bound {again.certified_high:.3g}"
-            lines.append(f"{'- ' if markdown else '  '}{Path(best.policy).name.removesuffix('.zip')} re-estimated on "
+            lines.append(f"{'- ' if markdown else '  '}{best.path.name.removesuffix('.zip')} re-estimated on "
                          f"{again.episodes} fresh episodes: p = {again.p:.4g}, 95% CI {_ci(again)}{bound} (its "
                          f"ranking estimate, {best.estimate.p:.4g}, is biased low by the selection)")  # fmt: skip
     lines += risk_line(result, markdown)

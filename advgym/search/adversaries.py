@@ -43,17 +43,22 @@ from tqdm.auto import tqdm
 
 from advgym.data.dataset import FailureDataset
 from advgym.engine.envs import EnvLike
+from advgym.engine.policies import PolicyLike
 from advgym.engine.rollout import episode_seeds
 from advgym.engine.sampling import (
+    AVFLike,
+    EngineLike,
     Evaluator,
     Sampler,
     Scorer,
+    Theta,
     avf_scorer,
     check_initial_condition_names,
     check_run_args,
     checked_probabilities,
     live,
 )
+from advgym.wrappers.base import InitialConditionWrapper
 
 _ADVERSARY_STREAM = 31  # proposals use np.random.default_rng([seed, _ADVERSARY_STREAM])
 
@@ -166,11 +171,11 @@ class Adversary:
         """Yield items to try, in order, drawn with ``sample``; ``score`` is the AVF's f (AVF adversary only)."""
         raise NotImplementedError
 
-    def _check(self, wrapper: Any) -> Adversary:
+    def _check(self, wrapper: InitialConditionWrapper) -> Adversary:
         """Check the adversary's inputs fit the env behind ``wrapper``; return the adversary to run there."""
         return self
 
-    def _scorer(self, theta: Any) -> Scorer | None:
+    def _scorer(self, theta: Theta) -> Scorer | None:
         """The default ``score`` for :meth:`run` (None for adversaries that use no AVF)."""
         return None
 
@@ -182,7 +187,7 @@ class Adversary:
         max_episodes: int,
         seed: int = 0,
         score: Scorer | None = None,
-        theta: Any = None,
+        theta: Theta = None,
         lookahead: int = 1,
         stop_at_first: bool = True,
         progress: bool = False,
@@ -209,15 +214,15 @@ class Adversary:
 
     def search(
         self,
-        policy: Any,
+        policy: PolicyLike,
         env: EnvLike,
         *,
         max_episodes: int = 10_000,
         seed: int = 0,
         workers: int | None = None,
-        theta: Any = None,
+        theta: Theta = None,
         progress: bool = True,
-        engine: Any = None,
+        engine: EngineLike | None = None,
         stop_at_first: bool = True,
         lookahead: int | None = None,
         backend: str = "local",
@@ -301,7 +306,7 @@ class PrioritizedReplayAdversary(Adversary):
         copy.replay_items = np.asarray(items)
         return copy
 
-    def _check(self, wrapper: Any) -> Adversary:
+    def _check(self, wrapper: InitialConditionWrapper) -> Adversary:
         names = tuple(wrapper.initial_condition_names)
         check_initial_condition_names(self.dataset.initial_condition_names, names, "the training dataset")
         inside = np.array([wrapper.initial_condition_space.contains(x) for x in self.replay_list], dtype=bool)
@@ -331,19 +336,19 @@ class AVFAdversary(Adversary):
 
     name = "avf"
 
-    def __init__(self, avf: Any, n_candidates: int = 1000) -> None:
+    def __init__(self, avf: AVFLike | None, n_candidates: int = 1000) -> None:
         if avf is not None and not callable(getattr(avf, "predict", None)):
             raise ValueError(f"avf must have a predict(x, theta=None) method (an advgym.AVF), got {avf!r}")
         if not isinstance(n_candidates, (int, np.integer)) or n_candidates < 1:
             raise ValueError(f"n_candidates must be a positive integer, got {n_candidates!r}")
         self.avf, self.n_candidates = avf, int(n_candidates)
 
-    def _check(self, wrapper: Any) -> Adversary:
+    def _check(self, wrapper: InitialConditionWrapper) -> Adversary:
         names = getattr(self.avf, "initial_condition_names", None)
         check_initial_condition_names(names, wrapper.initial_condition_names, "the AVF")
         return self
 
-    def _scorer(self, theta: Any) -> Scorer | None:
+    def _scorer(self, theta: Theta) -> Scorer | None:
         if self.avf is None:
             raise ValueError("this AVFAdversary has no AVF; pass score= (the AVF's f at each item)")
         return avf_scorer(self.avf, theta)

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from advgym.estimation.estimators import AVFEstimator, VMCEstimator
+from advgym.estimation import AVFEstimator, Seam, VMCEstimator
 from harness.outcome_pool import OutcomePool
 
 RHO, DELTA = 3.0, 0.05
@@ -39,7 +39,7 @@ def vmc_curve(pool: OutcomePool, ts: np.ndarray, trials: int, seed: int = 0) -> 
     estimator = VMCEstimator()
     misses = np.zeros(len(ts))
     for t in range(trials):
-        record = estimator.run(pool.sample, pool.evaluate, episodes=int(ts[-1]), seed=seed + t)
+        record = estimator.run(Seam(pool.sample, pool.evaluate), episodes=int(ts[-1]), seed=seed + t)
         misses += outside(record.running_p()[ts - 1], pool.p)
     return misses / trials
 
@@ -66,7 +66,7 @@ def avf_curve(
     score = pool.scorer(scores)
     misses = np.zeros(len(ts))
     for t in range(trials):
-        record = estimator.run(pool.sample, pool.evaluate, episodes=int(ts[-1]), seed=seed + t, score=score)
+        record = estimator.run(Seam(pool.sample, pool.evaluate, score=score), episodes=int(ts[-1]), seed=seed + t)
         misses += outside(record.running_p()[ts - 1], pool.p)
     return misses / trials
 

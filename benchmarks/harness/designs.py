@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from advgym.estimation.stratified import AdaptiveAVFEstimator
+from advgym.estimation import AdaptiveAVFEstimator, Seam
 from harness.agent_pools import AgentPool
 from harness.curves import DELTA, NORMALIZER_SAMPLES, outside
 
@@ -32,11 +32,8 @@ def design_point(agent: AgentPool, labels: np.ndarray, design: dict[str, Any], t
     pool, p = agent.pool, agent.p
     estimator = AdaptiveAVFEstimator(None, normalizer_samples=NORMALIZER_SAMPLES, **design)
     score, sample_components = pool.scorer(agent.scores), pool.component_sampler(labels)
-    ests = [
-        estimator.run(pool.sample, pool.evaluate, episodes=t, seed=seed + i, score=score,
-                      sample_components=sample_components).estimate
-        for i in range(trials)
-    ]  # fmt: skip
+    seam = Seam(pool.sample, pool.evaluate, score=score, sample_components=sample_components)
+    ests = [estimator.run(seam, episodes=t, seed=seed + i).estimate for i in range(trials)]
     p_hat = np.array([e.p for e in ests])
     return {
         "episodes": t,

@@ -304,7 +304,7 @@ class OutcomePool:
 
     def summary(self) -> dict[str, Any]:
         """Size, failures and p with a 95% Clopper-Pearson interval."""
-        from advgym.estimation.estimates import clopper_pearson
+        from advgym.estimation import clopper_pearson
 
         low, high = clopper_pearson(self.failures, len(self))
         return {"episodes": len(self), "failures": self.failures, "p": self.p, "p_ci95": [low, high]}
@@ -352,7 +352,7 @@ class SearchSeam:
 def mixture_interval(counts: list[tuple[int, int]], weights: np.ndarray | list[float]) -> tuple[float, float]:
     """95 % interval for Σ_c w_c p_c from each component's (failures, episodes): every component's
     Clopper–Pearson interval at 1 - 0.05/C, mixed with the weights (Bonferroni over the C components)."""
-    from advgym.estimation.estimates import clopper_pearson
+    from advgym.estimation import clopper_pearson
 
     level = 1 - 0.05 / len(counts)
     bounds = np.array([clopper_pearson(f, n, level) for f, n in counts])

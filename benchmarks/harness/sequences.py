@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from advgym.estimation.anytime import avf_scale, vmc_scale
-from advgym.estimation.estimators import AVFEstimator
-from advgym.estimation.stopping import anytime_plan, vmc_items
+from advgym.estimation import AVFEstimator
+from advgym.estimation.anytime import avf_scale, vmc_items, vmc_scale
 from harness.agent_pools import AgentPool
 
 SEED = 20_000
@@ -25,7 +24,7 @@ def trial_sequences(agent: AgentPool, method: str, cap: int, seed: int) -> tuple
         return pool.evaluate(items, items).astype(np.float64), scale.low, scale.high, scale.split
     assert agent.scores is not None
     estimator = AVFEstimator(None)
-    plan = anytime_plan(estimator, pool.sample, pool.scorer(agent.scores), cap, seed)
+    plan = estimator.anytime_plan(pool.sample, pool.scorer(agent.scores), cap, seed)
     scale = avf_scale(plan, estimator.confidence)
     c = pool.evaluate(plan.initial_conditions[:], plan.initial_conditions[:])
     y = c * (plan.proposal.min_acceptance / plan.acceptance[:])

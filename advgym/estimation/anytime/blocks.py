@@ -1,6 +1,6 @@
 """Sequences drawn in blocks as they are read: an anytime run's proposals, x's and seeds, up to any cap.
 
-An anytime run (:func:`advgym.estimation.stopping.run_anytime`) may stop after a few hundred
+An anytime run (:func:`advgym.estimation.anytime.run_sequence`) may stop after a few hundred
 episodes of a cap of a million, or of 10¹²: its episodes are a prefix of one sequence that does not
 depend on the cap (block b of VMC's x's from ``default_rng([seed, 12, b])``, of the AVF's proposals
 from ``default_rng([seed, 24, b])``; episode i's seed from ``(seed, i)``). These classes hold such a

@@ -10,7 +10,7 @@ nested levels of the episode's robustness r, each estimated from a population of
    every particle with r ≥ L is killed (K' ≥ K with ties) and replaced by a copy of a uniformly
    chosen survivor (r < L), which is then moved by ``moves`` steps of a Metropolis kernel that
    leaves P_X restricted to {r < L} invariant: a P_X-reversible proposal
-   (:meth:`~advgym.estimation.peer_space.LatentSpace.propose`; a fresh episode seed each time, itself a draw
+   (:meth:`~advgym.estimation.peers.space.LatentSpace.propose`; a fresh episode seed each time, itself a draw
    from the law of the seed), accepted if its episode has r < L. The level's factor is (N - K') / N.
 3. p̂ = Π_j (N - K'_j) / N × (failures among the final N) / N.
 
@@ -23,16 +23,16 @@ With exact conditional sampling the estimator is unbiased (Bréhier, Gazeau, Gou
 bias shrinking as the moves mix. Its relative variance is, to first order in 1/N (Cérou & Guyader
 2007, Thm 3), (Σ_j (1 - a_j) / a_j + (1 - b) / b) / N with a_j the levels' survival fractions and
 b the final failure fraction; the interval is log-normal with that variance (it assumes the moves
-mix, which the acceptance rate in :attr:`SplittingRecord.acceptance` hints at). A run that
-exhausts ``max_episodes`` before reaching the failure level says so in its warnings: its p̂ then
+mix, which the moves' acceptance rate in ``Estimate.details`` hints at). A run that
+exhausts its cap (``episodes``) before reaching the failure level says so in its warnings: its p̂ then
 counts only the particles that already fail and is biased low.
 
 Example:
-    >>> import advgym
-    >>> from advgym.estimation.splitting import SplittingEstimator
+    >>> from advgym.estimation import RolloutOptions, SplittingEstimator
     >>> from advgym.wrappers.synthetic import ConstantActionPolicy
     >>> est = SplittingEstimator(particles=100).estimate(ConstantActionPolicy(0), "advgym/Synthetic-v0",
-    ...                                                  workers=1, progress=False)
+    ...                                                  episodes=10**6, rollout=RolloutOptions(workers=1,
+    ...                                                  progress=False))
     >>> est.method
     'ams'
 
@@ -41,25 +41,30 @@ Example:
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import numpy as np
 from scipy import stats
 
-from advgym.engine.envs import EnvLike
 from advgym.engine.rollout import episode_seeds
-from advgym.engine.sampling import Evaluator, check_run_args, failures_and_robustness, level_values, live
-from advgym.estimation.cross_entropy import PeerRecord
-from advgym.estimation.estimates import Estimate, check_confidence
-from advgym.estimation.peer_space import LatentSpace, latent_space
+from advgym.engine.sampling import Evaluator, check_run_args, failures_and_robustness, level_values
+from advgym.estimation.base import (
+    Estimate,
+    EstimationError,
+    EstimationRecord,
+    Estimator,
+    Seam,
+    SplittingDetails,
+)
+from advgym.estimation.intervals import check_confidence
+from advgym.estimation.peers.space import FiniteSpace, LatentSpace, seam_space
 
-__all__ = ["SplittingEstimator"]
+__all__ = ["AMS_ASSUMPTION", "SplittingEstimator"]
 
 _STREAM = 51
 AMS_ASSUMPTION = "a log-normal approximation with the first-order variance; assumes the Metropolis moves mix"
 
 
-class SplittingEstimator:
+class SplittingEstimator(Estimator):
     """Adaptive multilevel splitting on initial conditions (see the module docstring): p with an interval.
 
     Args:
@@ -87,7 +92,7 @@ class SplittingEstimator:
     ) -> None:
         check_run_args(particles, 0, name="particles")
         if not 0.0 < kill_fraction < 1.0 or int(kill_fraction * particles) < 1:
-            raise ValueError(
+            raise EstimationError(
                 f"kill_fraction must be in (0, 1) and kill at least one of {particles} particles, got {kill_fraction!r}"
             )
         check_run_args(moves, 0, name="moves")
@@ -101,25 +106,26 @@ class SplittingEstimator:
         """The fewest episodes a run spends: every replica's first level runs its N particles before any moves."""
         return self.particles * self.replicas
 
-    def check_cap(self, max_episodes: int) -> None:
+    def check_cap(self, episodes: int) -> None:
         """Refuse a cap below :meth:`minimum_episodes`, which a run cannot keep to."""
-        if max_episodes < self.minimum_episodes():
-            raise ValueError(
-                f"max_episodes {max_episodes} is below what ams spends before its first move: "
+        if episodes < self.minimum_episodes():
+            raise EstimationError(
+                f"a cap of {episodes} episodes is below what ams spends before its first move: "
                 f"{self.minimum_episodes()} episodes ({self.replicas} × {self.particles} particles)"
             )
 
-    def run(self, space: Any, evaluate: Evaluator, *, seed: int = 0, max_episodes: int | None = None) -> PeerRecord:
-        """Estimate p in ``space``, ``evaluate`` answering ``failure`` and ``robustness`` (see the module docstring).
+    def run(self, seam: Seam, *, episodes: int | None = None, seed: int = 0) -> EstimationRecord:
+        """Estimate p in the seam's space, ``seam.evaluate`` answering ``failure`` and ``robustness``.
 
-        Episodes run with ``episode_seeds(seed, ·)`` in order; replica j draws from
-        ``default_rng([seed, 51, j])``. With ``replicas`` R > 1, p̂ is the mean of R independent
-        populations and the interval is Student's t on them (R - 1 degrees of freedom, lower end
-        clipped at 0): it needs no mixing assumption, at R times the cost.
+        ``episodes`` caps the run (default: ``max_episodes``, else none). Episodes run with
+        ``episode_seeds(seed, ·)`` in order; replica j draws from ``default_rng([seed, 51, j])``. With
+        ``replicas`` R > 1, p̂ is the mean of R independent populations and the interval is Student's t
+        on them (R - 1 degrees of freedom, lower end clipped at 0): it needs no mixing assumption, at R
+        times the cost.
         """
         check_run_args(1, seed)
-        space = latent_space(space)
-        cap = max_episodes or self.max_episodes or 10**9
+        space, evaluate = seam_space(seam), seam.evaluate
+        cap = episodes or self.max_episodes or 10**9
         self.check_cap(cap)
         if self.replicas == 1:
             return self._population(space, evaluate, seed, cap, 0, 0)
@@ -131,30 +137,35 @@ class SplittingEstimator:
         ps = np.array([r.estimate.p for r in records])
         p, se = float(ps.mean()), float(ps.std(ddof=1) / math.sqrt(len(ps)))
         t = float(stats.t.ppf(0.5 + self.confidence / 2, len(ps) - 1))
+        details = [r.estimate.details for r in records]
+        rates = [
+            d.move_acceptance for d in details if isinstance(d, SplittingDetails) and d.move_acceptance is not None
+        ]
+        levels = tuple(lv for d in details if isinstance(d, SplittingDetails) for lv in d.levels)
         estimate = Estimate(
             p=p, std_error=se, ci_low=max(0.0, p - t * se), ci_high=min(1.0, p + t * se), confidence=self.confidence,
             episodes=used, failures=sum(r.estimate.failures for r in records), method=self.name,
-            warnings=sorted({w for r in records for w in r.estimate.warnings}),
+            warnings=tuple(sorted({w for r in records for w in r.estimate.warnings})),
             assumption=f"Student's t on {len(ps)} independent populations",
+            details=SplittingDetails(levels, float(np.mean(rates)) if rates else None),
         )  # fmt: skip
-        rates = [r.acceptance for r in records if r.acceptance is not None]
-        return PeerRecord(
+        return EstimationRecord(
             self.name,
-            np.concatenate([r.items for r in records]),
+            np.concatenate([r.initial_conditions for r in records]),
             np.concatenate([r.seeds for r in records]),
             np.concatenate([r.failure for r in records]),
-            np.concatenate([r.robustness for r in records]),
             estimate,
-            np.concatenate([r.stage for r in records]),
-            [lv for r in records for lv in r.levels],
-            float(np.mean(rates)) if rates else None,
+            robustness=np.concatenate([r.robustness for r in records if r.robustness is not None]),
+            labels=np.concatenate([r.labels for r in records if r.labels is not None]),
         )
 
-    def _population(self, space: Any, evaluate: Evaluator, seed: int, cap: int, replica: int, start: int) -> PeerRecord:
+    def _population(
+        self, space: LatentSpace | FiniteSpace, evaluate: Evaluator, seed: int, cap: int, replica: int, start: int
+    ) -> EstimationRecord:
         """One population of N particles (see the module docstring); its episodes' seeds start at ``start``."""
         rng = np.random.default_rng([seed, _STREAM, replica])
         n, kill = self.particles, int(self.kill_fraction * self.particles)
-        log: dict[str, list[Any]] = {"items": [], "c": [], "r": [], "stage": [], "seeds": []}
+        log: dict[str, list[np.ndarray]] = {"items": [], "c": [], "r": [], "stage": [], "seeds": []}
         used = start
 
         def run_batch(states: np.ndarray, level: int) -> tuple[np.ndarray, np.ndarray]:
@@ -194,7 +205,7 @@ class SplittingEstimator:
                 break
             if used - start + int(killed.sum()) * self.moves > cap:
                 warnings.append(
-                    f"stopped at level {level:.4g} > 0 after {used} episodes (max_episodes {cap}): p̂ counts only the "
+                    f"stopped at level {level:.4g} > 0 after {used} episodes (cap {cap}): p̂ counts only the "
                     "particles that already fail and is biased low"
                 )
                 break
@@ -235,35 +246,16 @@ class SplittingEstimator:
             episodes=used - start,
             failures=int(np.concatenate(log["c"]).sum()),
             method=self.name,
-            warnings=warnings,
+            warnings=tuple(warnings),
             assumption=AMS_ASSUMPTION,
+            details=SplittingDetails(tuple(levels), accepted / proposed if proposed else None),
         )
-        record = PeerRecord(
+        return EstimationRecord(
             self.name,
             np.concatenate(log["items"]),
             np.concatenate(log["seeds"]),
             np.concatenate(log["c"]),
-            np.concatenate(log["r"]),
             estimate,
-            np.concatenate(log["stage"]),
-            levels,
+            robustness=np.concatenate(log["r"]),
+            labels=np.concatenate(log["stage"]),
         )
-        record.acceptance = accepted / proposed if proposed else None
-        return record
-
-    def estimate(
-        self,
-        policy: Any,
-        env: EnvLike,
-        *,
-        episodes: int | None = None,
-        seed: int = 0,
-        workers: int | None = None,
-        progress: bool = True,
-        engine: Any = None,
-        backend: str = "local",
-        **_: Any,
-    ) -> Estimate:
-        """Estimate p for ``policy`` in ``env`` (:meth:`run` on a live engine); ``episodes`` caps the run."""
-        with live(policy, env, workers=workers, backend=backend, engine=engine, progress=progress) as seam:
-            return self.run(LatentSpace(seam.wrapper), seam.evaluate, seed=seed, max_episodes=episodes).estimate

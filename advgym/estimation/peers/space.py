@@ -1,7 +1,7 @@
 """P_X as a space the peer methods move in: draws, Gaussian proposals with exact weights, a P_X-reversible kernel.
 
-Cross-entropy importance sampling and multilevel splitting (:mod:`advgym.estimation.cross_entropy`,
-:mod:`advgym.estimation.splitting`) need more of P_X than the seam's ``sample(n, rng)``: the density ratio
+Cross-entropy importance sampling and multilevel splitting (:mod:`advgym.estimation.peers.cross_entropy`,
+:mod:`advgym.estimation.peers.splitting`) need more of P_X than the seam's ``sample(n, rng)``: the density ratio
 q/p_X of a fitted proposal q, and a Markov kernel that leaves P_X invariant. Both work in a
 *latent* space where P_X is simple:
 
@@ -21,7 +21,7 @@ q/p_X of a fitted proposal q, and a Markov kernel that leaves P_X invariant. Bot
 
 Example:
     >>> import numpy as np
-    >>> from advgym.estimation.peer_space import FiniteSpace, GaussianMixture
+    >>> from advgym.estimation.peers import FiniteSpace, GaussianMixture
     >>> space = FiniteSpace(np.random.default_rng(0).random((500, 2)))
     >>> g = GaussianMixture.standard(2)
     >>> bool(np.allclose(space.log_ratio(g, np.arange(3)), 0.0))
@@ -32,12 +32,14 @@ Example:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from scipy import special, stats
 
-__all__ = ["FiniteSpace", "GaussianMixture", "LatentSpace", "latent_space"]
+from advgym.estimation.base import EstimationError, Seam
+from advgym.wrappers.base import InitialConditionWrapper
+
+__all__ = ["FiniteSpace", "GaussianMixture", "LatentSpace", "seam_space"]
 
 _LOG_2PI = float(np.log(2 * np.pi))
 
@@ -139,10 +141,10 @@ class LatentSpace:
 
     finite = False
 
-    def __init__(self, wrapper: Any) -> None:
+    def __init__(self, wrapper: InitialConditionWrapper) -> None:
         dim = getattr(wrapper, "latent_dim", None)
         if dim is None:
-            raise ValueError(
+            raise EstimationError(
                 f"{type(wrapper).__name__} has no map from the unit cube to P_X (latent_dim); the cross-entropy "
                 "and splitting methods run on it only through an outcome pool"
             )
@@ -192,7 +194,7 @@ class FiniteSpace:
         x = np.atleast_2d(np.asarray(features, dtype=np.float64))
         n = len(x)
         if n < neighbours + 2:
-            raise ValueError(f"a finite P_X needs at least {neighbours + 2} items, got {n}")
+            raise EstimationError(f"a finite P_X needs at least {neighbours + 2} items, got {n}")
         ranks = stats.rankdata(x, axis=0, method="ordinal") - 1
         self.z = special.ndtri((ranks + 0.5) / n)
         self.dim = x.shape[1]
@@ -245,8 +247,12 @@ class FiniteSpace:
         return j, np.where(mutual, 0.0, -np.inf)
 
 
-def latent_space(space_or_wrapper: Any) -> LatentSpace | FiniteSpace:
-    """``space_or_wrapper`` if it is a space, else the :class:`LatentSpace` of a wrapper."""
-    if isinstance(space_or_wrapper, (LatentSpace, FiniteSpace)):
-        return space_or_wrapper
-    return LatentSpace(space_or_wrapper)
+def seam_space(seam: Seam) -> LatentSpace | FiniteSpace:
+    """The space a peer method moves in: the seam's ``space``, else the :class:`LatentSpace` of its live wrapper."""
+    if isinstance(seam.space, (LatentSpace, FiniteSpace)):
+        return seam.space
+    if seam.space is not None:
+        raise EstimationError(f"the peer methods move in a LatentSpace or a FiniteSpace, got {seam.space!r}")
+    if seam.wrapper is None:
+        raise EstimationError("the peer methods move in P_X: the seam needs space (a FiniteSpace) or a live wrapper")
+    return LatentSpace(seam.wrapper)

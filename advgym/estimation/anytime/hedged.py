@@ -11,7 +11,7 @@ failures often, and with small weights).
 
 The hedged run. One confidence sequence for p fed by two sources of episodes: VMC episodes
 (y = C, mean p) and the AVF estimator's planned episodes (y = C h_min / h, mean p h_min / Z). Before
-each batch of episodes (between two looks of :func:`advgym.anytime.check_schedule`) the run picks
+each batch of episodes (between two looks of :func:`~advgym.estimation.anytime.sequence.check_schedule`) the run picks
 the source from what it has seen so far (:func:`next_source`): VMC while the data point to
 "p < p₀" (which VMC certifies fastest), and while they point to "p > p₀" whichever source's
 bettors on "p > p₀" have been growing faster per episode (a good AVF's; a misleading AVF is dropped
@@ -42,7 +42,7 @@ Validity (the sequence holds at every t, so at the stop, whatever the allocation
 
 Example:
     >>> import numpy as np
-    >>> from advgym.estimation.hedged import HedgedSequence
+    >>> from advgym.estimation.anytime import HedgedSequence
     >>> seq = HedgedSequence(0.95, avf_low=np.array([5.0]), avf_high=np.array([5.5]))
     >>> seq.add("vmc", np.zeros((1, 4326)))
     >>> low, high = seq.bounds()
@@ -55,32 +55,30 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
 
 import numpy as np
 
-from advgym.engine.sampling import failure_flags
-from advgym.estimation.anytime import (
+from advgym.engine.sampling import Evaluator, failure_flags
+from advgym.estimation.anytime.blocks import BlockColumn, EpisodeSeeds, proposal_draws
+from advgym.estimation.anytime.sequence import (
     BIN_VALUES,
     SMALLEST_MEAN,
-    AnytimeResult,
     Scale,
     bettor_log_capital,
     bettor_log_weights,
     bin_down,
     bin_up,
     check_schedule,
-    describe,
     weighted_logsumexp,
     y_of,
 )
-from advgym.estimation.blocks import EpisodeSeeds, proposal_draws
-from advgym.estimation.bounds import empirical_bernstein_upper_bound
-from advgym.estimation.estimates import check_confidence
+from advgym.estimation.anytime.stopping import anytime_result
+from advgym.estimation.base import EstimationRecord
+from advgym.estimation.intervals import check_confidence, empirical_bernstein_upper_bound
+from advgym.estimation.proposal import ProposalPlan
 
 __all__ = [
     "NORMALIZER_SHARE",
-    "HedgedRun",
     "HedgedSequence",
     "decide_runs",
     "hedged_scale",
@@ -98,7 +96,7 @@ AVF_TRIAL = 20
 """While the data point to p > p₀, the AVF runs this many episodes (or a tenth of VMC's) before it is judged."""
 
 
-def hedged_scale(plan: Any, confidence: float, share: float = NORMALIZER_SHARE) -> Scale:
+def hedged_scale(plan: ProposalPlan, confidence: float, share: float = NORMALIZER_SHARE) -> Scale:
     """Z's two-sided empirical-Bernstein interval at ``share`` of δ, divided by h_min: p = scale × E[y_AVF]."""
     delta = (1.0 - confidence) * share / 2  # each side
     m, z = int(plan.normalizer_samples), float(plan.normalizer)
@@ -282,28 +280,13 @@ def decide_runs(
             "vmc_episodes": seq.episodes["vmc"].copy(), "avf_episodes": seq.episodes["avf"].copy()}  # fmt: skip
 
 
-@dataclasses.dataclass
-class HedgedRun:
-    """The episodes a hedged run ran, in order, and what it concluded."""
-
-    initial_conditions: np.ndarray
-    seeds: np.ndarray
-    failure: np.ndarray
-    acceptance: np.ndarray
-    """h(x) of each episode as the executed plan has it: Ẑ for a VMC episode (weight 1), the AVF's h for the others."""
-    plan: Any
-    """``plan`` restricted to the episodes that ran, in order, with those acceptances."""
-    estimate: Any
-    """The executed plan's fixed-T estimate (the pooled unbiased p̂), carrying the :class:`AnytimeResult`."""
-
-
 def run_hedged(
-    vmc_items: Any, plan: Any, evaluate: Any, *, episodes: int, seed: int, certify_below: float,
-    confidence: float = 0.95,
-) -> HedgedRun:  # fmt: skip
+    method: str, vmc_items: np.ndarray | BlockColumn, plan: ProposalPlan, evaluate: Evaluator, *, episodes: int,
+    seed: int, certify_below: float, confidence: float = 0.95,
+) -> EstimationRecord:  # fmt: skip
     """Decide p < p₀ or p > p₀ on VMC and AVF episodes together (:class:`HedgedSequence`), up to ``episodes``.
 
-    ``vmc_items`` are VMC's own anytime run's (:func:`advgym.estimation.stopping.vmc_items`;
+    ``vmc_items`` are VMC's own anytime run's (:func:`advgym.estimation.anytime.vmc_items`;
     episode i with seed i), the AVF's are ``plan``'s in order (episode j with seed j), so a resumed
     run answers both from the episode log. The returned plan is ``plan`` restricted to the episodes
     in the order they ran, with each VMC episode's h set to Ẑ (weight 1), so its fixed-T estimate and
@@ -349,17 +332,18 @@ def run_hedged(
     draws = proposal_draws(plan.acceptance, plan.proposal_draws)
     executed = dataclasses.replace(plan, initial_conditions=items, acceptance=acceptance, proposal_draws=draws)
     est = executed.estimate(failure, confidence)
-    result = AnytimeResult(low, high, confidence, done, int(episodes), stopped, None, p0,
-                           estimate=math.sqrt(low * high))  # fmt: skip
-    describe(result, "vmc", None)
     n_vmc, n_avf = int(seq.episodes["vmc"][0]), int(seq.episodes["avf"][0])
-    result.valid_for = ("independent episodes from P_X and from the AVF's proposal, and Ẑ's draws; any AVF (the "
-                        "floor bounds every weight)")  # fmt: skip
-    result.max_weight = scale.high
-    result.notes.append(
+    result = anytime_result(low, high, confidence, done, int(episodes), stopped, precision=None, certify_below=p0,
+                            method="vmc", max_weight=None)  # fmt: skip
+    note = (
         f"valid for any AVF (the floor bounds every weight); hedged: {n_vmc} VMC episodes and {n_avf} AVF episodes in "
         "one confidence sequence (VMC while the data pointed to p < p0, the faster of the two while they pointed "
         "above), so until its first failure the run is VMC's own and stops where VMC's does"
     )
-    est.anytime = result
-    return HedgedRun(items, run_seeds, failure, acceptance, executed, est)
+    result = dataclasses.replace(
+        result, max_weight=scale.high, notes=(*result.notes, note),
+        valid_for="independent episodes from P_X and from the AVF's proposal, and Ẑ's draws; any AVF (the floor "
+        "bounds every weight)",
+    )  # fmt: skip
+    return EstimationRecord(method, items, run_seeds, failure, dataclasses.replace(est, anytime=result),
+                            acceptance=acceptance, plan=executed)  # fmt: skip

@@ -8,11 +8,12 @@ stopped later, and its bounds still hold (Howard, Ramdas, McAuliffe & Sekhon 202
 * :class:`BettingConfidenceSequence` — for the mean of i.i.d. y_t ∈ [0, 1], from the capital of
   bettors against each candidate mean (Waudby-Smith & Ramdas 2023, "Estimating means of bounded
   random variables by betting", JRSS-B, §4-5). VMC bets on y = C; the AVF estimator on
-  y = C h_min / h, the weights the floor bounds (:func:`advgym.estimation.estimates.certified_upper_bound`
+  y = C h_min / h, the weights the floor bounds (:func:`advgym.estimation.intervals.certified_upper_bound`
   does the same at a fixed T).
-* :func:`advgym.estimation.stopping.run_anytime` — run an estimator's episodes in order until the sequence certifies a
-  ρ-approximation (``precision``: high / low ≤ ρ²) or decides p < p₀ or p > p₀ (``certify_below``),
-  or the cap is reached; ``estimate(..., precision=ρ)`` and ``advgym-evaluate --precision`` call it.
+* :func:`advgym.estimation.anytime.run_sequence` — run an estimator's episodes in order until the sequence
+  certifies a ρ-approximation (``precision``: high / low ≤ ρ²) or decides p < p₀ or p > p₀
+  (``certify_below``), or the cap is reached; ``estimate(..., precision=ρ)`` and ``advgym-evaluate
+  --precision`` run it.
 
 What each method can certify. Both bounds hold for *any* AVF: nothing is assumed about where the
 failures are. The price is the largest weight w_max = Ẑ / h_min (≈ 1 + 1/floor): an upper bound
@@ -25,7 +26,7 @@ than VMC's would have to assume that the AVF covers every failure region; this m
 
 Why not ``confseq`` or ``expectation``. confseq's ``betting_cs`` searches a linear grid of
 candidate means (1000 points on [0, 1]), and the means here are 1e-7..1e-2; it also keeps every
-observation. ``expectation`` has no distribution for this Python (as :mod:`advgym.estimation.bounds` found).
+observation. ``expectation`` has no distribution for this Python (as :mod:`advgym.estimation.intervals` found).
 Here the capital is a sum over a fixed mixture of constant bets, so it depends on the data only
 through the counts of y in log-spaced bins (:data:`BIN_RATIO`) — constant memory over 10⁶ episodes,
 and exact for VMC's 0/1 outcomes — and each bound is found by bisection on log m.
@@ -44,21 +45,24 @@ Example:
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
-from typing import Any
+from collections.abc import Iterable
+from dataclasses import dataclass
 
 import numpy as np
 
-from advgym.estimation.bounds import empirical_bernstein_upper_bound
-from advgym.estimation.estimates import check_confidence
+from advgym.estimation.intervals import check_confidence, empirical_bernstein_upper_bound
+from advgym.estimation.proposal import ProposalPlan
 
 __all__ = [
-    "AnytimeResult",
+    "ANYTIME_NORMALIZER_EPISODES",
+    "BLOCK",
     "BettingConfidenceSequence",
+    "Scale",
+    "avf_scale",
     "bounds_path",
     "check_schedule",
-    "stopping_rule",
+    "vmc_scale",
+    "y_of",
 ]
 
 #: Upper bound: the bettors' stakes c, betting λ = c / (1 - m) that y falls below m; c = 1 (the whole
@@ -127,7 +131,7 @@ def bettor_log_weights(upper: bool) -> np.ndarray:
     return np.full(len(LOWER_STAKES), -math.log(len(LOWER_STAKES)))
 
 
-#: Public names of the binning, for sequences built from the same bettors (:mod:`advgym.estimation.hedged`).
+#: Public names of the binning, for sequences built from the same bettors (:mod:`advgym.estimation.anytime.hedged`).
 BIN_VALUES, SMALLEST_MEAN = _VALUES, _SMALLEST
 bin_up, bin_down, weighted_logsumexp = _bin_up, _bin_down, _logsumexp
 
@@ -274,7 +278,7 @@ def vmc_scale() -> Scale:
     return Scale(1.0, 1.0, 1.0)
 
 
-def avf_scale(plan: Any, confidence: float) -> Scale:
+def avf_scale(plan: ProposalPlan, confidence: float) -> Scale:
     """Z's two-sided empirical Bernstein interval over the m normaliser draws (δ/10), divided by h_min.
 
     Ẑ's draws are made before any episode and never change, so its fixed-m interval holds at every t.
@@ -288,94 +292,9 @@ def avf_scale(plan: Any, confidence: float) -> Scale:
     return Scale(max(low, 0.0) / h_min, high / h_min, 0.9)
 
 
-def y_of(failure: np.ndarray, acceptance: np.ndarray | None, plan: Any) -> np.ndarray:
+def y_of(failure: np.ndarray, acceptance: np.ndarray | None, plan: ProposalPlan | None) -> np.ndarray:
     """The bet-on variable: C for VMC, C h_min / h for the AVF estimator."""
     c = np.asarray(failure, dtype=np.float64)
-    if acceptance is None:
+    if acceptance is None or plan is None:
         return c
     return c * (float(plan.proposal.min_acceptance) / np.asarray(acceptance, dtype=np.float64))
-
-
-# -- stopping -----------------------------------------------------------------------------------------
-def stopping_rule(precision: float | None, certify_below: float | None) -> Callable[[float, float], str | None]:
-    """``rule(low, high)``: why to stop now ("precision", "below", "above"), or None to go on."""
-    if (precision is None) == (certify_below is None):
-        raise ValueError("give exactly one of precision (a factor rho > 1) and certify_below (a threshold p0)")
-    if precision is not None:
-        if not 1.0 < precision < float("inf"):
-            raise ValueError(f"precision must be a factor rho > 1 (e.g. 3: p known to within 3x), got {precision!r}")
-        square = float(precision) ** 2
-        return lambda low, high: "precision" if low > 0.0 and high <= square * low else None
-    assert certify_below is not None
-    if not 0.0 < certify_below < 1.0:
-        raise ValueError(f"certify_below must be a threshold p0 in (0, 1), got {certify_below!r}")
-    p0 = float(certify_below)
-    return lambda low, high: "below" if high < p0 else "above" if low > p0 else None
-
-
-@dataclass
-class AnytimeResult:
-    """How an anytime-valid run ended: the sequence's bounds when it stopped, and why it stopped."""
-
-    low: float
-    high: float
-    """The confidence sequence for p at the stop: [low, high] holds at ``confidence``, stopping time and all."""
-    confidence: float
-    episodes: int
-    cap: int
-    stopped: str
-    """``"precision"`` (high / low ≤ ρ²), ``"below"`` (high < p₀), ``"above"`` (low > p₀) or ``"cap"``."""
-    precision: float | None = None
-    certify_below: float | None = None
-    estimate: float | None = None
-    """sqrt(low · high): within a factor sqrt(high / low) of every p in the sequence (ρ with ``precision``)."""
-    decision: str | None = None
-    """With ``certify_below``: ``"p < p0"``, ``"p > p0"`` or ``"undecided"``."""
-    message: str = ""
-    """One line: what was certified, when and why the run stopped."""
-    valid_for: str = ""
-    """What the bounds rest on."""
-    max_weight: float | None = None
-    """The AVF estimator's largest possible weight, Ẑ⁺ / h_min, which the upper bound pays (None for VMC)."""
-    notes: list[str] = field(default_factory=list)
-
-
-VALID_FOR = {
-    "vmc": "independent episodes from P_X; nothing else",
-    "avf": "independent episodes and Ẑ's draws; any AVF (nothing assumed about where the failures are: the floor "
-    "bounds every weight)",
-}
-
-
-def describe(result: AnytimeResult, method: str, w_max: float | None) -> None:
-    """Fill ``result``'s decision, message and notes (what was certified, and what the method could not)."""
-    pct = f"{100 * result.confidence:g} %"
-    where = f"at episode {result.episodes} of {result.cap}"
-    seq = f"[{result.low:.3g}, {result.high:.3g}]"
-    if result.certify_below is not None:
-        p0 = f"{result.certify_below:.3g}"
-        result.decision = {"below": "p < p0", "above": "p > p0"}.get(result.stopped, "undecided")
-        if result.stopped == "below":
-            result.message = f"certified: p < {p0} at {pct} (stopped {where}; confidence sequence {seq})"
-        elif result.stopped == "above":
-            result.message = f"certified: p > {p0} at {pct} (stopped {where}; confidence sequence {seq})"
-        else:
-            result.message = (f"undecided: p0 = {p0} is inside the {pct} confidence sequence {seq} after all "
-                              f"{result.cap} episodes (the cap); raise --episodes to go on")  # fmt: skip
-    elif result.stopped == "precision":
-        result.message = (f"p = {result.estimate:.3g} within a factor {result.precision:g} at {pct} (stopped {where}: "
-                          f"the confidence sequence {seq} has high/low ≤ {result.precision:g}²)")  # fmt: skip
-    else:
-        ratio = "∞" if result.low == 0 else f"{math.sqrt(result.high / result.low):.3g}"
-        result.message = (f"precision {result.precision:g} not reached in {result.cap} episodes (the cap): the {pct} "
-                          f"confidence sequence {seq} is a factor {ratio} wide; raise --episodes to go on")  # fmt: skip
-    result.valid_for = VALID_FOR.get(method, VALID_FOR["avf"])
-    if method != "vmc" and w_max is not None:
-        result.notes.append(
-            f"valid for any AVF, at the price of the largest weight w_max = {w_max:.3g}: with no failure seen, "
-            f"certifying p < p0 takes ≈ {w_max:.3g} × 4.4 / p0 episodes (VMC's sequence: 4.3 / p0); a faster answer "
-            "would rest on the AVF covering every failure region, which these bounds do not assume"
-        )
-    result.notes.append(
-        "the headline ci_low/ci_high is a fixed-T interval, not valid under optional stopping; use these bounds"
-    )

@@ -8,7 +8,7 @@ robustness r (≤ 0 at a failure):
 1. *Adaptive stages.* Draw ``stage_size`` episodes from the current proposal q_k (a defensive
    mixture β P_X + (1 - β) g_k, g_0 = P_X), set the level γ_k = max(ρ-quantile of r, 0), and fit
    g_{k+1} by weighted maximum likelihood to the episodes with r ≤ γ_k, weighted by p_X / q_k (a
-   Gaussian mixture over the latent space of :mod:`advgym.estimation.peer_space`). The elite are taken from
+   Gaussian mixture over the latent space of :mod:`advgym.estimation.peers.space`). The elite are taken from
    every stage so far (each episode with its own stage's weight): with a few dozen per stage the
    fit would otherwise narrow onto part of the failure region. Each fitted covariance is widened
    by ``inflation`` (a hedge against that narrowing, which makes the weights' tail heavy). Stop once γ_k = 0 (the
@@ -18,7 +18,7 @@ robustness r (≤ 0 at a failure):
    unbiased whatever the stages fitted: E_q[w C] = E_{P_X}[C].
 
 The interval is Fay & Feuer's gamma interval on the weighted mean with the AVF estimator's "one
-more failure": up to :data:`~advgym.estimation.estimates.TAIL_FACTOR` (5) × the largest failure weight
+more failure": up to :data:`~advgym.estimation.intervals.TAIL_FACTOR` (5) × the largest failure weight
 seen, no heavier than the heaviest episode (1 / β with no failure); with the largest failure weight
 seen alone, Fay and Feuer's own step, it under-covered on Synthetic-v0, as it does for the AVF
 estimator; ``certified_high``
@@ -27,11 +27,10 @@ assumption. The hybrid starts from the AVF instead of P_X: g_0 is the mixture fi
 weighted by f^α (the CE projection of the AVF's proposal q ∝ f^α p_X), at no episode cost.
 
 Example:
-    >>> import numpy as np, advgym
-    >>> from advgym.estimation.cross_entropy import CrossEntropyEstimator
+    >>> from advgym.estimation import CrossEntropyEstimator, RolloutOptions
     >>> from advgym.wrappers.synthetic import ConstantActionPolicy
     >>> est = CrossEntropyEstimator().estimate(ConstantActionPolicy(0), "advgym/Synthetic-v0", episodes=600,
-    ...                                        workers=1, progress=False)
+    ...                                        rollout=RolloutOptions(workers=1, progress=False))
     >>> est.method, est.episodes
     ('cem', 600)
 
@@ -40,33 +39,28 @@ Example:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
-from advgym.engine.envs import EnvLike
 from advgym.engine.rollout import episode_seeds
 from advgym.engine.sampling import (
-    Evaluator,
+    AVFLike,
     Scorer,
-    avf_scorer,
     check_run_args,
     failures_and_robustness,
     level_values,
-    live,
 )
-from advgym.estimation.bounds import betting_upper_bound
-from advgym.estimation.estimates import (
-    Estimate,
+from advgym.estimation.base import Estimate, EstimationError, EstimationRecord, Estimator, Seam, WeightDetails
+from advgym.estimation.intervals import (
+    betting_upper_bound,
     check_confidence,
     failure_weight_warnings,
     gamma_interval,
     tail_weight,
 )
-from advgym.estimation.peer_space import FiniteSpace, GaussianMixture, LatentSpace, latent_space
+from advgym.estimation.peers.space import FiniteSpace, GaussianMixture, LatentSpace, seam_space
 
-__all__ = ["CrossEntropyEstimator", "PeerRecord", "first_failure"]
+__all__ = ["CEM_ASSUMPTION", "CrossEntropyEstimator"]
 
 _STAGE_STREAM, _FINAL_STREAM, _START_STREAM = 41, 42, 43
 CEM_ASSUMPTION = (
@@ -74,35 +68,6 @@ CEM_ASSUMPTION = (
     "heaviest seen); certified_high assumes nothing "
     "(the defensive mixture bounds every weight)"
 )
-
-
-@dataclass
-class PeerRecord:
-    """What one run of a peer method did: every episode in order, its C and robustness, and the estimate."""
-
-    method: str
-    items: np.ndarray
-    seeds: np.ndarray
-    failure: np.ndarray
-    robustness: np.ndarray
-    estimate: Estimate
-    stage: np.ndarray
-    """The stage (CE) or level (splitting) each episode belongs to; CE's final stage is -1."""
-    levels: list[float] = field(default_factory=list)
-    """The levels γ_k the run went through."""
-    acceptance: float | None = None
-    """Splitting only: the Metropolis moves' acceptance rate."""
-
-    @property
-    def first_failure(self) -> int | None:
-        """Episodes up to and including the first failure (None: no failure)."""
-        return first_failure(self.failure)
-
-
-def first_failure(failure: np.ndarray) -> int | None:
-    """1 + the index of the first True in ``failure``, or None."""
-    hits = np.flatnonzero(np.asarray(failure, dtype=bool))
-    return int(hits[0]) + 1 if len(hits) else None
 
 
 def _draw(
@@ -119,10 +84,11 @@ def _draw(
     return states, -log_q_over_p
 
 
-class CrossEntropyEstimator:
+class CrossEntropyEstimator(Estimator):
     """Cross-entropy adaptive importance sampling (see the module docstring): p with an interval.
 
     Args:
+        avf: With an AVF (or a seam that carries its f, ``Seam.score``) the run is the hybrid: g_0 from the AVF.
         quantile: ρ, the fraction of each stage kept as the elite (0.1 in Rubinstein & Kroese).
         stage_size: Episodes per adaptive stage; default ``max(100, episodes // 10)``.
         adapt_fraction: At most this fraction of the episodes goes to the adaptive stages.
@@ -139,6 +105,7 @@ class CrossEntropyEstimator:
 
     def __init__(
         self,
+        avf: AVFLike | None = None,
         quantile: float = 0.1,
         stage_size: int | None = None,
         adapt_fraction: float = 0.5,
@@ -150,17 +117,18 @@ class CrossEntropyEstimator:
         confidence: float = 0.95,
     ) -> None:
         if not 0.0 < quantile < 1.0:
-            raise ValueError(f"quantile must be in (0, 1), got {quantile!r}")
+            raise EstimationError(f"quantile must be in (0, 1), got {quantile!r}")
         if not 0.0 < defensive <= 1.0:
-            raise ValueError(f"defensive must be in (0, 1] (the weight of P_X in the proposal), got {defensive!r}")
+            raise EstimationError(f"defensive must be in (0, 1] (the weight of P_X in the proposal), got {defensive!r}")
         if not 0.0 <= adapt_fraction < 1.0:
-            raise ValueError(f"adapt_fraction must be in [0, 1), got {adapt_fraction!r}")
+            raise EstimationError(f"adapt_fraction must be in [0, 1), got {adapt_fraction!r}")
         check_confidence(confidence)
+        self.avf = avf
         self.quantile, self.stage_size, self.adapt_fraction = quantile, stage_size, adapt_fraction
         self.defensive, self.components, self.alpha = defensive, int(components), alpha
         self.start_samples, self.confidence = int(start_samples), confidence
         if not inflation >= 1.0:
-            raise ValueError(f"inflation must be >= 1 (a factor on the fitted covariances), got {inflation!r}")
+            raise EstimationError(f"inflation must be >= 1 (a factor on the fitted covariances), got {inflation!r}")
         self.inflation = float(inflation)
 
     def _fit(self, z: np.ndarray, w: np.ndarray, rng: np.random.Generator) -> GaussianMixture:
@@ -177,23 +145,17 @@ class CrossEntropyEstimator:
         w = np.maximum(f, 1e-12) ** self.alpha
         return self._fit(space.features(states), w, rng)
 
-    def run(
-        self,
-        space: Any,
-        evaluate: Evaluator,
-        *,
-        episodes: int,
-        seed: int = 0,
-        score: Scorer | None = None,
-    ) -> PeerRecord:
-        """Estimate p in ``space`` (a :class:`~advgym.estimation.peer_space.LatentSpace` or a ``FiniteSpace``).
+    def run(self, seam: Seam, *, episodes: int, seed: int = 0) -> EstimationRecord:
+        """Estimate p in the seam's space (a :class:`~advgym.estimation.peers.LatentSpace` or a ``FiniteSpace``).
 
-        ``evaluate(items, seeds)`` answers with outcomes that carry ``failure`` and ``robustness``;
-        ``score`` (the AVF's f at items) makes the run the hybrid. Episode t runs with
-        ``episode_seeds(seed, episodes)[t]``; stage k draws from ``default_rng([seed, 41, k])``.
+        ``seam.evaluate(items, seeds)`` answers with outcomes that carry ``failure`` and ``robustness``;
+        the AVF's f (``seam.score``, else this estimator's AVF) makes the run the hybrid. Episode t runs
+        with ``episode_seeds(seed, episodes)[t]``; stage k draws from ``default_rng([seed, 41, k])``.
         """
         check_run_args(episodes, seed, planned=True)
-        space = latent_space(space)
+        space = seam_space(seam)
+        evaluate = seam.evaluate
+        score = seam.score if seam.score is not None else self.scorer()
         stage_size = self.stage_size or max(100, episodes // 10)
         budget = int(self.adapt_fraction * episodes)
         seeds = episode_seeds(seed, int(episodes))
@@ -229,19 +191,21 @@ class CrossEntropyEstimator:
         c, r = failures_and_robustness(evaluate(items, seeds[used:]))
         for key, value in (("items", items), ("c", c), ("r", r), ("stage", np.full(rest, -1))):
             parts[key].append(value)
-        estimate = self.weighted_estimate(c, np.exp(log_w), episodes=int(episodes))
-        return PeerRecord(
-            self.name + ("+avf" if score is not None else ""),
+        method = self.name + ("+avf" if score is not None else "")  # the hybrid's name, in its record and estimate
+        estimate = self.weighted_estimate(c, np.exp(log_w), episodes=int(episodes), method=method)
+        return EstimationRecord(
+            method,
             np.concatenate(parts["items"]),
             seeds,
             np.concatenate(parts["c"]),
-            np.concatenate(parts["r"]),
             estimate,
-            np.concatenate(parts["stage"]),
-            levels,
+            robustness=np.concatenate(parts["r"]),
+            labels=np.concatenate(parts["stage"]),
         )
 
-    def weighted_estimate(self, failure: np.ndarray, weights: np.ndarray, episodes: int) -> Estimate:
+    def weighted_estimate(
+        self, failure: np.ndarray, weights: np.ndarray, episodes: int, method: str | None = None
+    ) -> Estimate:
         """p̂ = mean(w C) over the final stage, its gamma interval and the betting bound (see the module docstring)."""
         c = np.asarray(failure, dtype=bool)
         w = np.asarray(weights, dtype=np.float64)
@@ -254,6 +218,10 @@ class CrossEntropyEstimator:
         step = tail_weight(fw, w) if len(fw) else w_max  # the AVF estimator's "one more failure"
         low, high = gamma_interval(p, var, step / n, self.confidence)
         certified = betting_upper_bound(np.clip(y * self.defensive, 0.0, 1.0), 1.0 - self.confidence) / self.defensive
+        details = WeightDetails(
+            float(w.sum() ** 2 / np.sum(w**2)), float(fw.sum() ** 2 / np.sum(fw**2)) if len(fw) else 0.0,
+            float(fw.max()) if len(fw) else w_max,
+        )  # fmt: skip
         return Estimate(
             p=p,
             std_error=math.sqrt(var),
@@ -262,32 +230,9 @@ class CrossEntropyEstimator:
             confidence=self.confidence,
             episodes=int(episodes),
             failures=int(c.sum()),
-            method=self.name,
-            effective_sample_size=float(w.sum() ** 2 / np.sum(w**2)),
-            failure_effective_sample_size=float(fw.sum() ** 2 / np.sum(fw**2)) if len(fw) else 0.0,
-            max_weight=float(fw.max()) if len(fw) else w_max,
-            warnings=failure_weight_warnings(n, fw, high),
+            method=method or self.name,
+            warnings=tuple(failure_weight_warnings(n, fw, high)),
             certified_high=min(1.0, certified),
             assumption=CEM_ASSUMPTION,
+            details=details,
         )
-
-    def estimate(
-        self,
-        policy: Any,
-        env: EnvLike,
-        *,
-        episodes: int,
-        seed: int = 0,
-        avf: Any = None,
-        theta: Any = None,
-        workers: int | None = None,
-        progress: bool = True,
-        engine: Any = None,
-        backend: str = "local",
-    ) -> Estimate:
-        """Estimate p for ``policy`` in ``env`` (:meth:`run` on a live engine); ``avf`` makes it the hybrid."""
-        with live(policy, env, workers=workers, backend=backend, engine=engine, progress=progress) as seam:
-            score = None if avf is None else avf_scorer(avf, theta)
-            return self.run(
-                LatentSpace(seam.wrapper), seam.evaluate, episodes=episodes, seed=seed, score=score
-            ).estimate
