@@ -76,5 +76,8 @@ def test_train_then_evaluate_as_the_guide_says(
     report = json.loads((out / "report.json").read_text())
     assert report["inputs"]["env_id"] == "advgym/Custom-v0"
     assert report["inputs"]["env_config"] == {"entry_point": "drift_env:DriftDomain"}
-    estimate = report["estimates"]["avf"]
+    # The reported estimate: the AVF's, or plain Monte Carlo's where the AVF fitted on 40 continuation episodes
+    # fails the quality gate (docs/statistics.md, "Never worse than plain Monte Carlo").
+    ((method, estimate),) = report["estimates"].items()
+    assert method in ("avf", "safeguard-vmc")
     assert 0.0 <= estimate["ci_low"] <= estimate["p"] <= estimate["ci_high"] <= 1.0

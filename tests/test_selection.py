@@ -10,7 +10,7 @@ from advgym.wrappers.synthetic import ConstantActionPolicy, SyntheticScenario
 
 import advgym  # noqa: F401
 from advgym.estimation import AVFEstimator, RolloutOptions, SelectionResult, select_most_reliable, vmc_estimate
-from advgym.estimation.selection import checkpoints_from_index, fresh_seed, rank
+from advgym.estimation.selection import SELECTION_NORMALIZER_SAMPLES, checkpoints_from_index, fresh_seed, rank
 
 ENV = SyntheticScenario()  # action_scales (1, 0.5, 0.25, 0.1)
 AGENTS = [ConstantActionPolicy(a) for a in range(4)]
@@ -128,7 +128,9 @@ def test_the_chosen_policy_is_estimated_again_on_fresh_episodes():
     assert all(r.reestimate is None for r in ranking[1:])
     assert fresh_seed(2) != 2
     # The re-estimate is the estimator's own run at the fresh seed: nothing of the ranking's draws is reused.
-    direct = AVFEstimator(AgentAwareAVF()).estimate(
+    # The ranking's estimator draws the same normaliser for every checkpoint: at least 100,000 x.
+    selecting = AVFEstimator(AgentAwareAVF(), normalizer_samples=max(SELECTION_NORMALIZER_SAMPLES, 100 * 200))
+    direct = selecting.estimate(
         best.policy,
         "advgym/Synthetic-v0",
         episodes=300,

@@ -94,6 +94,9 @@ def checkpoints_from_index(directory: str | os.PathLike[str]) -> tuple[list[Path
     return [entry.path for entry in entries], [entry.theta for entry in entries]
 
 
+SELECTION_NORMALIZER_SAMPLES = 100_000
+"""The least P_X draws of each checkpoint's normalising constant, with the default AVF estimator."""
+
 RANK_BY = ("certified_high", "ci_high", "p")
 _TIE_STREAM, _REESTIMATE_STREAM = 41, 42
 
@@ -191,7 +194,11 @@ def select_most_reliable(
     if thetas is not None and len(thetas) != len(policies):
         raise EstimationError(f"got {len(thetas)} thetas for {len(policies)} policies; give one θ per policy")
     if estimator is None:
-        estimator = VMCEstimator() if avf is None else AVFEstimator(avf)
+        # The same generous normaliser for every checkpoint: the ranking compares certified bounds, whose Ẑ part
+        # (an empirical-Bernstein bound over m draws) must be small beside p and alike across checkpoints; the
+        # variance-based default sizes m for p̂'s interval alone, per checkpoint.
+        m = max(SELECTION_NORMALIZER_SAMPLES, 100 * episodes)
+        estimator = VMCEstimator() if avf is None else AVFEstimator(avf, normalizer_samples=m)
     results = []
     for i, policy in enumerate(policies):
         theta = None if thetas is None else thetas[i]
