@@ -34,6 +34,7 @@ from advgym.estimation import (
     importance_sampling_estimate,
     vmc_estimate,
 )
+from advgym.estimation.importance import NORMALIZER_FLOOR
 from advgym.estimation.intervals import floor_rate_upper
 from advgym.estimation.proposal import AVF_INTERVAL_ASSUMPTION
 
@@ -364,10 +365,11 @@ def test_the_default_normaliser_takes_the_draws_the_variance_needs(avf):
     z, u = h_pilot.mean(), h_pilot.var() / h_pilot.mean() ** 2
     v = z * (f_pilot / h_pilot).mean() / f_pilot.mean() ** 2 - 1
     # Ẑ's predicted share of p̂'s relative variance (u / m against v / T) is at most 1/11, and m no larger
-    # than that needs (or the floor of 1000 draws): more than the former floor of 100,000 for the exact AVF
-    # (a peaked h on a rare failure), fewer for the others.
+    # than that needs, or the floor of 100,000 draws (fewer left Ẑ uncertain by over 10 % on the committed
+    # CartPole agent, whose AVF is miscalibrated): more than the floor for the exact AVF (a peaked h on a
+    # rare failure), the floor for the others.
     assert u / m <= v / (10 * episodes) * (1 + 1e-9)
-    assert m == max(1000, int(np.ceil(10 * episodes * u / v)))
+    assert m == max(NORMALIZER_FLOOR, int(np.ceil(10 * episodes * u / v)))
     # Without the AVF on the pilot (a sequential run), the former rule: 2 % relative error, at least 1e5.
     assert estimator.default_normalizer_samples(h_pilot, episodes) == max(int(u / 0.02**2), 100_000)
 
@@ -376,4 +378,4 @@ def test_the_estimate_with_the_default_normaliser_is_unbiased_and_covers():
     # 200 trials, T = 100, m from the pilot (tolerances: the module docstring's, R = 200: 92 %).
     estimates = avf_trials(BLURRED, trials=200, episodes=100, normalizer_samples=None, pilot_samples=5000)
     check_unbiased_and_covering(estimates, min_coverage=0.92)
-    assert max(e.details.normalizer_samples for e in estimates) < 100_000
+    assert min(e.details.normalizer_samples for e in estimates) >= NORMALIZER_FLOOR

@@ -24,6 +24,7 @@ from advgym.wrappers.synthetic import ConstantActionPolicy
 from test_estimators import BLURRED, CONSTANT, ENV, EXACT, MISPLACED, P, simulate
 
 from advgym.estimation import AdaptiveAVFEstimator, RolloutOptions, Seam
+from advgym.estimation.importance import NORMALIZER_FLOOR
 from advgym.estimation.stratified import allocate
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
@@ -197,7 +198,7 @@ def test_normalizer_rule_for_a_component_is_the_rule_on_its_indicator():
     rng = np.random.default_rng(0)
     f = rng.beta(0.5, 20, size=4000)
     h = np.maximum(np.sqrt(f), 0.01)
-    share, episodes = 0.2, 3000
+    share, episodes = 0.2, 60_000  # enough episodes that the rule, not its floor of 100,000, sets m
     m = AVFEstimator.default_normalizer_samples(h, episodes, f, share)
     h_all = np.concatenate([h, np.zeros(16_000)])  # the other component's draws: h · 1[c] = 0
     u = h_all.var() / h_all.mean() ** 2
@@ -214,5 +215,4 @@ def test_adaptive_default_normalizer_is_unbiased_and_covers():
         for t in range(200)
     ]
     check(records)
-    # The former rule drew at least 100,000 per stage; the nominal cells' few episodes need 1,000.
-    assert min(cell.normalizer_samples for r in records for s in r.plan.stages for cell in s.cells) < 100_000
+    assert min(cell.normalizer_samples for r in records for s in r.plan.stages for cell in s.cells) >= NORMALIZER_FLOOR

@@ -49,6 +49,10 @@ __all__ = ["AVFEstimator"]
 _PILOT_STREAM, _PROPOSAL_STREAM, _NORMALIZER_STREAM = 21, 22, 23
 
 
+NORMALIZER_FLOOR = 100_000
+"""The least P_X draws of the AVF estimator's normalising constant when its T is fixed in advance."""
+
+
 class AVFEstimator(Estimator):
     """The AVF estimator (Algorithm 1): importance sampling with q ∝ max(f^α, ε) p_X from an AVF f.
 
@@ -149,7 +153,9 @@ class AVFEstimator(Estimator):
         independent), with u = Var_P(h) / Z² from the normaliser and v = Z · E_P[f / h] / p² − 1 from T
         episodes drawn from q = h p_X / Z, where C ~ Bernoulli(f): the AVF's f on the pilot stands in for
         the unknown C. m = 10 T u / v makes Ẑ's share of the variance at most 1/11 (the interval ≈ 5 %
-        wider than with the exact Z), and at least max(T, 1000). Without ``f_pilot`` (a sequential run,
+        wider than with the exact Z), and at least max(T, :data:`NORMALIZER_FLOOR`): where the AVF is
+        miscalibrated (f a poor stand-in for C) fewer draws left Ẑ uncertain by over 10 % and the certified
+        bound 3× wider on the committed CartPole agent. Without ``f_pilot`` (a sequential run,
         whose T is not known in advance), or where the pilot gives no such v: a 2 % relative error of Ẑ, at
         least max(100 T, 1e5). Chosen from the pilot, before the normaliser's own draws, so Ẑ stays
         unbiased; the interval accounts for Ẑ's variance whatever m is.
@@ -163,7 +169,7 @@ class AVFEstimator(Estimator):
         if f_pilot is not None and z > 0 and float(f_pilot.mean()) > 0:
             v = z * float((f_pilot / h_pilot).mean()) / float(f_pilot.mean()) ** 2 - 1.0
             if v > 1e-9:
-                return int(min(max(math.ceil(10 * episodes * u / v), episodes, 1000), 10_000_000))
+                return int(min(max(math.ceil(10 * episodes * u / v), episodes, NORMALIZER_FLOOR), 10_000_000))
         return int(min(max(u / 0.02**2, 100 * episodes, 100_000), 10_000_000))
 
     def plan(self, sample: Sampler, score: Scorer, episodes: int, seed: int = 0) -> ProposalPlan:
