@@ -57,7 +57,10 @@ def test_a_rerun_into_a_run_directory_is_refused_and_adds_nothing(
     ("option", "message"),
     [
         (["--env-config", "{horizon: 3}"], "error: --env-config is not valid JSON"),
-        (["--env-config", '{"horizon": "abc"}'], "error: horizon must be a positive integer, got 'abc'"),
+        (
+            ["--env-config", '{"horizon": "abc"}'],
+            "error: advgym/CartPole-v0 horizon must be an integer (default 200), got 'abc'",
+        ),
         (["--net-arch", "[64, -1]"], "error: --net-arch must be a JSON list of positive layer sizes"),
         (["--beta", "2"], "error: beta (the fraction of episodes from the AVF proposal) must be in [0, 1], got 2.0"),
         (["--env-id", "nowhere/Nothing-v0"], "error: Namespace nowhere not found"),
