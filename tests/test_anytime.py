@@ -74,16 +74,19 @@ def test_no_event_upper_bound_is_the_closed_form_and_beats_nothing_it_should_not
 
 
 def test_bounds_path_is_the_sequence_updated_to_each_time():
+    """The vectorised path (the benchmarks' trials) and the live sequence give the same bounds, row by row."""
     rng = np.random.default_rng(3)
-    y = np.where(rng.random(3000) < 0.01, rng.uniform(0.05, 1.0, 3000), 0.0)
+    y = np.where(rng.random((3, 3000)) < [[0.01], [0.002], [0.0]], rng.uniform(0.05, 1.0, (3, 3000)), 0.0)
     times = check_schedule(3000)
     path = bounds_path(y, times)
-    cs, start = BettingConfidenceSequence(), 0
-    for j, t in enumerate(times):
-        cs.update(y[start:t])
-        start = t
-        assert cs.bounds() == pytest.approx(tuple(path[j]), rel=1e-12)
-    assert np.all(np.diff(path[:, 0]) >= 0) and np.all(np.diff(path[:, 1]) <= 0)  # running intersection
+    for row in range(3):
+        cs, start = BettingConfidenceSequence(), 0
+        for j, t in enumerate(times):
+            cs.update(y[row, start:t])
+            start = t
+            assert cs.bounds() == tuple(path[row, j])  # exactly: one computation serves both
+    assert np.array_equal(bounds_path(y[0], times), path[0])
+    assert np.all(np.diff(path[..., 0]) >= 0) and np.all(np.diff(path[..., 1]) <= 0)  # running intersection
 
 
 def test_bad_input_gets_one_line_errors():

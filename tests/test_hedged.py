@@ -17,8 +17,9 @@ import pytest
 from advgym.wrappers.synthetic import SyntheticScenario
 
 import advgym  # noqa: F401
+from advgym.engine.rollout import episode_seeds
 from advgym.estimation import AVFEstimator, Proposal, Seam, VMCEstimator
-from advgym.estimation.anytime import check_schedule, decide_runs, hedged_scale
+from advgym.estimation.anytime import check_schedule, decide_runs, hedged_scale, vmc_items
 
 RUNS = 300
 TOLERANCE = 0.05 + 3 * math.sqrt(0.05 * 0.95 / RUNS)
@@ -158,3 +159,33 @@ def test_the_hedged_run_decides_above_on_the_avf_and_records_both_sources():
     weights = record.plan.weights
     assert np.any(weights == 1.0) and np.any(weights != 1.0)  # VMC episodes (weight 1), then the AVF's
     assert record.estimate.p == pytest.approx(np.mean(weights * record.failure))
+
+
+@pytest.mark.parametrize("factor", [0.25, 4.0], ids=["above", "below"])
+def test_the_live_run_and_the_vectorised_rule_agree_on_the_same_episodes(factor):
+    """run_hedged (episodes run as asked for) and decide_runs (stored outcomes, many runs) are one loop."""
+    seam, cap, seed = Domain(), 20_000, 3
+    p0 = factor * ENV.true_failure_probability()
+    estimator = AVFEstimator(None, normalizer_samples=20_000, pilot_samples=2000)
+    live = Seam(seam.sample, seam.evaluate, score=ENV.failure_probability)
+    record = estimator.run_anytime(live, episodes=cap, seed=seed, certify_below=p0)
+    # The same episodes as stored streams: VMC's episode i and the AVF's episode j run with seed i and j.
+    plan = estimator.anytime_plan(seam.sample, ENV.failure_probability, cap, seed)
+    seeds = episode_seeds(seed, cap)
+    vmc = np.fromiter(seam.evaluate(np.asarray(vmc_items(seam.sample, cap, seed)), seeds), bool, cap)
+    avf_c = np.fromiter(seam.evaluate(np.asarray(plan.initial_conditions[:cap]), seeds), bool, cap)
+    avf = avf_c * (plan.proposal.min_acceptance / np.asarray(plan.acceptance[:cap]))
+    scale = hedged_scale(plan, 0.95)
+    # Run 1 is the live run's; runs 0 and 2 are other streams beside it (their rows must not change it).
+    rng = np.random.default_rng(0)
+    vmc_rows = np.stack([rng.random(cap) < 0.01, vmc, rng.random(cap) < 1e-4]).astype(np.float64)
+    avf_rows = np.stack([avf[rng.permutation(cap)], avf, np.zeros(cap)])
+    out = decide_runs(vmc_rows, avf_rows, np.full(3, scale.low), np.full(3, scale.high), check_schedule(cap), p0,
+                      split=scale.split)  # fmt: skip
+    result = record.estimate.anytime
+    assert result.decision == out["decision"][1] == ("p > p0" if factor < 1 else "p < p0")
+    assert result.episodes == out["episodes"][1] == len(record.failure)
+    assert (result.low, result.high) == (out["low"][1], out["high"][1])
+    n_vmc, n_avf = int(out["vmc_episodes"][1]), int(out["avf_episodes"][1])
+    assert f"hedged: {n_vmc} VMC episodes and {n_avf} AVF episodes" in " ".join(result.notes)
+    assert factor > 1 or n_avf > 0  # the run that decides above does so on AVF episodes

@@ -55,6 +55,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
+from functools import partial
 
 import numpy as np
 
@@ -62,25 +64,29 @@ from advgym.engine.sampling import Evaluator, failure_flags
 from advgym.estimation.anytime.blocks import BlockColumn, EpisodeSeeds, proposal_draws
 from advgym.estimation.anytime.sequence import (
     BIN_VALUES,
-    SMALLEST_MEAN,
     Scale,
     bettor_log_capital,
     bettor_log_weights,
+    bin_counts,
     bin_down,
     bin_up,
+    check_observations,
     check_schedule,
+    normalizer_scale,
+    solve_bound,
     weighted_logsumexp,
     y_of,
 )
 from advgym.estimation.anytime.stopping import anytime_result
 from advgym.estimation.base import EstimationRecord
-from advgym.estimation.intervals import check_confidence, empirical_bernstein_upper_bound
+from advgym.estimation.intervals import check_confidence
 from advgym.estimation.proposal import ProposalPlan
 
 __all__ = [
     "NORMALIZER_SHARE",
     "HedgedSequence",
     "decide_runs",
+    "hedged_looks",
     "hedged_scale",
     "next_source",
     "run_hedged",
@@ -98,13 +104,7 @@ AVF_TRIAL = 20
 
 def hedged_scale(plan: ProposalPlan, confidence: float, share: float = NORMALIZER_SHARE) -> Scale:
     """Z's two-sided empirical-Bernstein interval at ``share`` of δ, divided by h_min: p = scale × E[y_AVF]."""
-    delta = (1.0 - confidence) * share / 2  # each side
-    m, z = int(plan.normalizer_samples), float(plan.normalizer)
-    variance = float(plan.normalizer_variance) * m  # the sample variance of h
-    high = empirical_bernstein_upper_bound(z, variance, m, delta)
-    low = 1.0 - empirical_bernstein_upper_bound(1.0 - z, variance, m, delta)
-    h_min = float(plan.proposal.min_acceptance)
-    return Scale(max(low, 0.0) / h_min, high / h_min, 1.0 - share)
+    return normalizer_scale(plan, (1.0 - confidence) * share / 2, 1.0 - share)  # share / 2 of δ each side
 
 
 class HedgedSequence:
@@ -124,6 +124,7 @@ class HedgedSequence:
         check_confidence(confidence)
         self.confidence = confidence
         self.target = math.log(2.0 / ((1.0 - confidence) * split))
+        """ln(2 / δ_sequence): the capital each side must reach to exclude a mean."""
         self.avf_high = np.asarray(avf_high, dtype=np.float64).reshape(-1)
         self.avf_low = np.asarray(avf_low, dtype=np.float64).reshape(-1)
         self.normalizer_over_floor = 0.5 * (self.avf_low + self.avf_high)
@@ -138,13 +139,9 @@ class HedgedSequence:
         """Add each row of ``y`` (one run's new episodes from ``source``, in order) to run ``rows[i]``."""
         v = np.atleast_2d(np.asarray(y, dtype=np.float64))
         rows = np.arange(len(v)) if rows is None else np.asarray(rows)
-        if v.size and (not np.all(np.isfinite(v)) or v.min() < 0.0 or v.max() > 1.0):
-            raise ValueError("a confidence sequence for a mean in [0, 1] needs observations in [0, 1]")
-        bins = len(BIN_VALUES)
-        offset = np.arange(len(rows))[:, None] * bins
+        check_observations(v)
         for upper, binned in ((True, bin_up), (False, bin_down)):
-            new = np.bincount((offset + binned(v)).ravel(), minlength=len(rows) * bins).reshape(len(rows), bins)
-            self.counts[source, upper][rows] += new
+            self.counts[source, upper][rows] += bin_counts(v, binned)
         self.episodes[source][rows] += v.shape[1]
         self.sums[source][rows] += v.sum(axis=1)
         self.failures[source][rows] += (v > 0).sum(axis=1)
@@ -196,21 +193,11 @@ class HedgedSequence:
         """(low, high) for p per run in ``rows`` (default all), intersected with every earlier call's."""
         rows = np.arange(len(self.low)) if rows is None else np.asarray(rows)
         for upper in (True, False):
-            lo = np.full(len(rows), math.log(SMALLEST_MEAN))
-            hi = np.full(len(rows), math.log1p(-1e-12))
-            for _ in range(18):
-                mid = 0.5 * (lo + hi)
-                rejected = self._log_capital(np.exp(mid), rows, upper) >= self.target
-                if upper:
-                    hi, lo = np.where(rejected, mid, hi), np.where(rejected, lo, mid)
-                else:
-                    lo, hi = np.where(rejected, mid, lo), np.where(rejected, hi, mid)
+            bound = solve_bound(partial(self._log_capital, rows=rows, upper=upper), len(rows), self.target, upper)
             if upper:
-                ok = self._log_capital(np.exp(hi), rows, True) >= self.target
-                self.high[rows] = np.minimum(self.high[rows], np.where(ok, np.exp(hi), 1.0))
+                self.high[rows] = np.minimum(self.high[rows], bound)
             else:
-                ok = self._log_capital(np.exp(lo), rows, False) >= self.target
-                self.low[rows] = np.maximum(self.low[rows], np.where(ok, np.exp(lo), 0.0))
+                self.low[rows] = np.maximum(self.low[rows], bound)
         return self.low[rows], self.high[rows]
 
 
@@ -241,20 +228,22 @@ def next_source(seq: HedgedSequence, certify_below: float, rows: np.ndarray | No
     return source
 
 
-def decide_runs(
-    vmc: np.ndarray, avf: np.ndarray, avf_low: np.ndarray, avf_high: np.ndarray, times: np.ndarray,
-    certify_below: float, confidence: float = 0.95, split: float = 1.0 - NORMALIZER_SHARE,
-) -> dict[str, np.ndarray]:  # fmt: skip
-    """:func:`run_hedged`'s rule on R runs at once, from each run's VMC and AVF y streams (rows of ``vmc``, ``avf``).
+#: ``episodes_of(source, rows, first, n)``: the y of episodes first[i] .. first[i] + n - 1 of ``source``, for each
+#: run rows[i] (one row per run).
+Episodes = Callable[[str, np.ndarray, np.ndarray, int], np.ndarray]
 
-    For benchmarks and tests on stored outcomes: y = C for VMC's episodes in order and C h_min / h
-    for the AVF's, each (R, cap). Returns per run ``episodes`` (cap + 1 if undecided), ``decision``
-    ("p < p0", "p > p0", "undecided"), ``low`` and ``high`` at the stop, and the episodes of each source.
+
+def hedged_looks(
+    seq: HedgedSequence, times: np.ndarray, certify_below: float, episodes_of: Episodes
+) -> tuple[np.ndarray, np.ndarray]:
+    """The hedged rule on ``seq``'s runs: before each look the source by :func:`next_source`, then the bounds.
+
+    The one loop behind :func:`run_hedged` (one run, its episodes run as they are asked for) and
+    :func:`decide_runs` (many runs, from stored outcomes). Returns per run the look it stopped at
+    (-1 if undecided) and its decision ("p < p0", "p > p0", "undecided").
     """
-    runs, cap = vmc.shape
-    seq = HedgedSequence(confidence, avf_low, avf_high, split)
-    streams = {"vmc": vmc, "avf": avf}
-    episodes = np.full(runs, cap + 1)
+    runs = len(seq.low)
+    stop = np.full(runs, -1, dtype=np.int64)
     decision = np.full(runs, "undecided", dtype=object)
     active = np.ones(runs, dtype=bool)
     done = 0
@@ -264,20 +253,41 @@ def decide_runs(
         source = next_source(seq, certify_below, rows)
         for name in SOURCES:
             pick = rows[source == name]
-            if pick.size == 0:
-                continue
-            start = seq.episodes[name][pick]
-            n = int(min(want, cap - start.max()))  # a source that runs out at the cap: the rest is not run
-            if n > 0:
-                seq.add(name, streams[name][pick[:, None], start[:, None] + np.arange(n)[None, :]], pick)
+            if pick.size:
+                seq.add(name, episodes_of(name, pick, seq.episodes[name][pick], want), pick)
         low, high = seq.bounds(rows)
         for flag, label in ((high < certify_below, "p < p0"), (low > certify_below, "p > p0")):
             hit = rows[flag & active[rows]]
-            decision[hit], episodes[hit], active[hit] = label, look, False
+            decision[hit], stop[hit], active[hit] = label, look, False
         if not active.any():
             break
-    return {"episodes": episodes, "decision": decision, "low": seq.low.copy(), "high": seq.high.copy(),
-            "vmc_episodes": seq.episodes["vmc"].copy(), "avf_episodes": seq.episodes["avf"].copy()}  # fmt: skip
+    return stop, decision
+
+
+def decide_runs(
+    vmc: np.ndarray, avf: np.ndarray, avf_low: np.ndarray, avf_high: np.ndarray, times: np.ndarray,
+    certify_below: float, confidence: float = 0.95, split: float = 1.0 - NORMALIZER_SHARE,
+) -> dict[str, np.ndarray]:  # fmt: skip
+    """:func:`run_hedged`'s rule on R runs at once, from each run's VMC and AVF y streams (rows of ``vmc``, ``avf``).
+
+    For benchmarks and tests on stored outcomes: y = C for VMC's episodes in order and C h_min / h
+    for the AVF's, each (R, cap), read at the looks ``times`` (at most cap). Returns per run
+    ``episodes`` (cap + 1 if undecided), ``decision`` ("p < p0", "p > p0", "undecided"), ``low`` and
+    ``high`` at the stop, and the episodes of each source.
+    """
+    cap = vmc.shape[1]
+    if len(times) and int(times[-1]) > cap:
+        raise ValueError(f"the last look ({int(times[-1])}) is past the streams' {cap} episodes")
+    seq = HedgedSequence(confidence, avf_low, avf_high, split)
+    streams = {"vmc": vmc, "avf": avf}
+
+    def episodes_of(source: str, rows: np.ndarray, first: np.ndarray, n: int) -> np.ndarray:
+        return streams[source][rows[:, None], first[:, None] + np.arange(n)]
+
+    stop, decision = hedged_looks(seq, times, certify_below, episodes_of)
+    return {"episodes": np.where(stop < 0, cap + 1, stop), "decision": decision, "low": seq.low.copy(),
+            "high": seq.high.copy(), "vmc_episodes": seq.episodes["vmc"].copy(),
+            "avf_episodes": seq.episodes["avf"].copy()}  # fmt: skip
 
 
 def run_hedged(
@@ -299,30 +309,20 @@ def run_hedged(
     seeds = EpisodeSeeds(seed, episodes)
     order: list[tuple[str, int, int]] = []  # (source, first, last) in run order
     failures: list[np.ndarray] = []
-    done, stopped = 0, "cap"
-    low = high = 0.0
-    for look in check_schedule(episodes):
-        want = int(look) - done
-        source = str(next_source(seq, p0)[0])
-        while want > 0:
-            if seq.episodes[source][0] >= episodes:
-                source = "avf" if source == "vmc" else "vmc"
-            first = int(seq.episodes[source][0])
-            n = min(want, episodes - first)
-            c = failure_flags(evaluate(streams[source][first : first + n], seeds[first : first + n]))
-            if len(c) != n:
-                raise RuntimeError(f"evaluate returned {len(c)} outcomes for {n} episodes")
-            y = y_of(c, None if source == "vmc" else plan.acceptance[first : first + n], plan)
-            seq.add(source, y[None, :])
-            order.append((source, first, first + n))
-            failures.append(c)
-            done, want = done + n, want - n
-        lows, highs = seq.bounds()
-        low, high = float(lows[0]), float(highs[0])
-        reason = "below" if high < p0 else "above" if low > p0 else None
-        if reason is not None:
-            stopped = reason
-            break
+
+    def episodes_of(source: str, rows: np.ndarray, first: np.ndarray, n: int) -> np.ndarray:
+        a = int(first[0])
+        c = failure_flags(evaluate(streams[source][a : a + n], seeds[a : a + n]))
+        if len(c) != n:
+            raise RuntimeError(f"evaluate returned {len(c)} outcomes for {n} episodes")
+        order.append((source, a, a + n))
+        failures.append(c)
+        return y_of(c, None if source == "vmc" else plan.acceptance[a : a + n], plan)[None, :]
+
+    _, decision = hedged_looks(seq, check_schedule(episodes), p0, episodes_of)
+    stopped = {"p < p0": "below", "p > p0": "above"}.get(str(decision[0]), "cap")
+    low, high = float(seq.low[0]), float(seq.high[0])
+    done = sum(b - a for _, a, b in order)
     failure = np.concatenate(failures) if failures else np.zeros(0, dtype=bool)
     items = np.concatenate([streams[s][a:b] for s, a, b in order])
     acceptance = np.concatenate(

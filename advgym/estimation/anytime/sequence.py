@@ -45,8 +45,9 @@ Example:
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
@@ -55,13 +56,24 @@ from advgym.estimation.proposal import ProposalPlan
 
 __all__ = [
     "ANYTIME_NORMALIZER_EPISODES",
+    "BIN_VALUES",
     "BLOCK",
+    "SMALLEST_MEAN",
     "BettingConfidenceSequence",
     "Scale",
     "avf_scale",
+    "bettor_log_capital",
+    "bettor_log_weights",
+    "bin_counts",
+    "bin_down",
+    "bin_up",
     "bounds_path",
+    "check_observations",
     "check_schedule",
+    "normalizer_scale",
+    "solve_bound",
     "vmc_scale",
+    "weighted_logsumexp",
     "y_of",
 ]
 
@@ -76,9 +88,9 @@ LOWER_STAKES = tuple(0.25 * 2.0**k for k in range(14))
 #: y is counted in bins with edges BIN_RATIO^-k: rounded up for the upper bound and down for the lower
 #: (each only makes its bettor's capital smaller, so both stay valid); 0 and 1 are exact.
 BIN_RATIO = 1.05
-_SMALLEST = 1e-12
-_N_EDGES = math.ceil(math.log(1 / _SMALLEST) / math.log(BIN_RATIO)) + 1
-_VALUES = np.concatenate([[0.0], BIN_RATIO ** -np.arange(_N_EDGES, dtype=np.float64)])
+SMALLEST_MEAN = 1e-12
+_N_EDGES = math.ceil(math.log(1 / SMALLEST_MEAN) / math.log(BIN_RATIO)) + 1
+BIN_VALUES = np.concatenate([[0.0], BIN_RATIO ** -np.arange(_N_EDGES, dtype=np.float64)])
 """Bin values: 0, then 1, 1/r, 1/r², ..."""
 #: The bounds are checked at episodes 1..20 and then each time the count grows by 5 % (and at the cap):
 #: a stop comes at most 5 % after the episode where it could have, and checking less often is no less valid.
@@ -91,17 +103,20 @@ ANYTIME_NORMALIZER_EPISODES = 10_000
 """Ẑ's default m is the fixed-T default for this T (≥ 10⁶ draws), whatever the cap, so a resumed run keeps its Ẑ."""
 
 
-def _bin_up(y: np.ndarray) -> np.ndarray:
-    k = np.floor(-np.log(np.maximum(y, _SMALLEST)) / math.log(BIN_RATIO) + 1e-9).astype(np.int64)
+def bin_up(y: np.ndarray) -> np.ndarray:
+    """Each y's bin, its value rounded up (0 stays 0): the upper side's counts."""
+    k = np.floor(-np.log(np.maximum(y, SMALLEST_MEAN)) / math.log(BIN_RATIO) + 1e-9).astype(np.int64)
     return np.where(y > 0, 1 + np.minimum(k, _N_EDGES - 1), 0)
 
 
-def _bin_down(y: np.ndarray) -> np.ndarray:
-    k = np.ceil(-np.log(np.maximum(y, _SMALLEST)) / math.log(BIN_RATIO) - 1e-9).astype(np.int64)
+def bin_down(y: np.ndarray) -> np.ndarray:
+    """Each y's bin, its value rounded down (below the smallest bin: 0): the lower side's counts."""
+    k = np.ceil(-np.log(np.maximum(y, SMALLEST_MEAN)) / math.log(BIN_RATIO) - 1e-9).astype(np.int64)
     return np.where((y > 0) & (k < _N_EDGES), 1 + k, 0)
 
 
-def _logsumexp(a: np.ndarray, log_w: np.ndarray) -> np.ndarray:
+def weighted_logsumexp(a: np.ndarray, log_w: np.ndarray) -> np.ndarray:
+    """The log of Σ exp(a + log_w) over the last axis (-inf where every term is)."""
     b = a + log_w
     top = np.max(b, axis=-1)
     safe = np.where(np.isfinite(top), top, 0.0)
@@ -131,37 +146,85 @@ def bettor_log_weights(upper: bool) -> np.ndarray:
     return np.full(len(LOWER_STAKES), -math.log(len(LOWER_STAKES)))
 
 
-#: Public names of the binning, for sequences built from the same bettors (:mod:`advgym.estimation.anytime.hedged`).
-BIN_VALUES, SMALLEST_MEAN = _VALUES, _SMALLEST
-bin_up, bin_down, weighted_logsumexp = _bin_up, _bin_down, _logsumexp
-
-
 def _log_capital(m: np.ndarray, counts: np.ndarray, values: np.ndarray, upper: bool) -> np.ndarray:
     """The log of the mixture capital against mean m, for each row of ``counts`` (observations per bin ``values``)."""
-    return _logsumexp(bettor_log_capital(m, counts, values, upper), bettor_log_weights(upper))
+    return weighted_logsumexp(bettor_log_capital(m, counts, values, upper), bettor_log_weights(upper))
 
 
-def _solve(counts: np.ndarray, values: np.ndarray, target: float, upper: bool, iterations: int = 18) -> np.ndarray:
-    """The sequence's bound for each row of ``counts``: where the capital crosses ``target``, by bisection on ln m.
+def solve_bound(log_capital: Callable[[np.ndarray], np.ndarray], runs: int, target: float, upper: bool,
+                iterations: int = 18) -> np.ndarray:  # fmt: skip
+    """Each run's bound: where ``log_capital(m)`` (one value per run) crosses ``target``, by bisection on ln m.
 
     Upper: the capital grows with m, the bound is the smallest m it rejects (rounded up); lower: it
-    falls with m, the bound is the largest m it rejects (rounded down).
+    falls with m, the bound is the largest m it rejects (rounded down). The one search behind
+    :class:`BettingConfidenceSequence`, :func:`bounds_path` and the hedged sequence.
     """
-    shape = counts.shape[:-1]
-    lo = np.full(shape, math.log(_SMALLEST))
-    hi = np.full(shape, math.log1p(-1e-12))
+    lo = np.full(runs, math.log(SMALLEST_MEAN))
+    hi = np.full(runs, math.log1p(-1e-12))
     for _ in range(iterations):
         mid = 0.5 * (lo + hi)
-        rejected = _log_capital(np.exp(mid), counts, values, upper) >= target
+        rejected = log_capital(np.exp(mid)) >= target
         if upper:
             hi, lo = np.where(rejected, mid, hi), np.where(rejected, lo, mid)
         else:
             lo, hi = np.where(rejected, mid, lo), np.where(rejected, hi, mid)
     if upper:
-        top_rejected = _log_capital(np.exp(hi), counts, values, True) >= target
-        return np.where(top_rejected, np.exp(hi), 1.0)
-    bottom_rejected = _log_capital(np.exp(lo), counts, values, False) >= target
-    return np.where(bottom_rejected, np.exp(lo), 0.0)
+        return np.where(log_capital(np.exp(hi)) >= target, np.exp(hi), 1.0)
+    return np.where(log_capital(np.exp(lo)) >= target, np.exp(lo), 0.0)
+
+
+def check_observations(v: np.ndarray) -> None:
+    """Refuse observations outside [0, 1] (or not finite): the sequences bet on a mean in [0, 1]."""
+    if v.size and (not np.all(np.isfinite(v)) or v.min() < 0.0 or v.max() > 1.0):
+        raise ValueError("a confidence sequence for a mean in [0, 1] needs observations in [0, 1]")
+
+
+def bin_counts(v: np.ndarray, binned: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+    """Per row of ``v`` (runs × new observations), how many fell in each bin of :data:`BIN_VALUES`."""
+    bins = len(BIN_VALUES)
+    offset = np.arange(len(v))[:, None] * bins
+    return np.bincount((offset + binned(v)).ravel(), minlength=len(v) * bins).reshape(len(v), bins)
+
+
+class _Sequences:
+    """R independent betting confidence sequences at once, one per row: what both public forms run.
+
+    :class:`BettingConfidenceSequence` is one row of it, updated as episodes come; :func:`bounds_path`
+    runs many rows over stored observations. Their bounds are the same computation, so a benchmark's
+    trials stop where a live run on the same episodes stops.
+    """
+
+    def __init__(self, runs: int, confidence: float, split: float) -> None:
+        check_confidence(confidence)
+        if not 0.0 < split <= 1.0:
+            raise ValueError(f"split must be in (0, 1], got {split!r}")
+        self.target = math.log(2.0 / ((1.0 - confidence) * split))
+        """ln(2 / δ_sequence): the capital each side must reach to exclude a mean."""
+        self.up = np.zeros((runs, len(BIN_VALUES)), dtype=np.int64)
+        self.down = np.zeros_like(self.up)
+        self.episodes = 0
+        self.low, self.high = np.zeros(runs), np.ones(runs)
+
+    def update(self, v: np.ndarray) -> None:
+        """Add each row's new observations (runs × n, in order)."""
+        check_observations(v)
+        self.up += bin_counts(v, bin_up)
+        self.down += bin_counts(v, bin_down)
+        self.episodes += v.shape[1]
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each row's (low, high) after the observations so far, intersected with every earlier call's."""
+        if self.episodes == 0:
+            return self.low, self.high
+        for counts, upper in ((self.up, True), (self.down, False)):
+            used = np.flatnonzero(counts.any(axis=0))
+            capital = partial(_log_capital, counts=counts[:, used], values=BIN_VALUES[used], upper=upper)
+            bound = solve_bound(capital, len(counts), self.target, upper)
+            if upper:
+                self.high = np.minimum(self.high, bound)
+            else:
+                self.low = np.maximum(self.low, bound)
+        return self.low, self.high
 
 
 class BettingConfidenceSequence:
@@ -187,38 +250,24 @@ class BettingConfidenceSequence:
     """
 
     def __init__(self, confidence: float = 0.95, split: float = 1.0) -> None:
-        check_confidence(confidence)
-        if not 0.0 < split <= 1.0:
-            raise ValueError(f"split must be in (0, 1], got {split!r}")
+        self._run = _Sequences(1, confidence, split)
         self.confidence = confidence
-        self.target = math.log(2.0 / ((1.0 - confidence) * split))
+        self.target = self._run.target
         """ln(2 / δ_sequence): the capital each side must reach to exclude a mean."""
-        self.up = np.zeros(len(_VALUES), dtype=np.int64)
-        self.down = np.zeros(len(_VALUES), dtype=np.int64)
-        self.episodes = 0
-        self.low, self.high = 0.0, 1.0
+
+    @property
+    def episodes(self) -> int:
+        """The observations so far."""
+        return self._run.episodes
 
     def update(self, y: Iterable[float] | np.ndarray) -> None:
         """Add observations y ∈ [0, 1], in order."""
-        v = np.asarray(y, dtype=np.float64).ravel()
-        if v.size and (not np.all(np.isfinite(v)) or v.min() < 0.0 or v.max() > 1.0):
-            raise ValueError("a confidence sequence for a mean in [0, 1] needs observations in [0, 1]")
-        self.up += np.bincount(_bin_up(v), minlength=len(_VALUES))
-        self.down += np.bincount(_bin_down(v), minlength=len(_VALUES))
-        self.episodes += v.size
+        self._run.update(np.asarray(y, dtype=np.float64).reshape(1, -1))
 
     def bounds(self) -> tuple[float, float]:
         """(low, high) for μ after the observations so far, intersected with every earlier call's."""
-        if self.episodes == 0:
-            return self.low, self.high
-        for counts, upper in ((self.up, True), (self.down, False)):
-            used = np.flatnonzero(counts)
-            bound = float(_solve(counts[used][None, :], _VALUES[used], self.target, upper)[0])
-            if upper:
-                self.high = min(self.high, bound)
-            else:
-                self.low = max(self.low, bound)
-        return self.low, self.high
+        low, high = self._run.bounds()
+        return float(low[0]), float(high[0])
 
 
 def check_schedule(cap: int) -> np.ndarray:
@@ -235,31 +284,17 @@ def bounds_path(y: np.ndarray, times: np.ndarray, confidence: float = 0.95, spli
     """The sequence's (low, high) for the mean at each of ``times`` (running intersection), for rows of y.
 
     ``y`` is (T,) or (R, T): R independent runs at once (the benchmarks' trials); the result is
-    (len(times), 2) or (R, len(times), 2). Exactly what :class:`BettingConfidenceSequence` gives when
-    updated up to each time and asked for its bounds.
+    (len(times), 2) or (R, len(times), 2): each row's :class:`BettingConfidenceSequence` updated up
+    to each time and asked for its bounds (the same computation, on all rows at once).
     """
     v = np.atleast_2d(np.asarray(y, dtype=np.float64))
-    target = BettingConfidenceSequence(confidence, split).target
-    runs = len(v)
-    out = np.zeros((runs, len(times), 2))
-    up = np.zeros((runs, len(_VALUES)), dtype=np.int64)
-    down = np.zeros_like(up)
-    low, high, start = np.zeros(runs), np.ones(runs), 0
-    rows = np.arange(runs)[:, None]
+    sequences = _Sequences(len(v), confidence, split)
+    out = np.zeros((len(v), len(times), 2))
+    start = 0
     for j, t in enumerate(times):
-        chunk = v[:, start:t]
-        offset = rows * len(_VALUES)
-        up += np.bincount((offset + _bin_up(chunk)).ravel(), minlength=up.size).reshape(up.shape)
-        down += np.bincount((offset + _bin_down(chunk)).ravel(), minlength=up.size).reshape(up.shape)
+        sequences.update(v[:, start:t])
         start = int(t)
-        for counts, upper in ((up, True), (down, False)):
-            used = np.flatnonzero(counts.any(axis=0))
-            bound = _solve(counts[:, used], _VALUES[used], target, upper)
-            if upper:
-                high = np.minimum(high, bound)
-            else:
-                low = np.maximum(low, bound)
-        out[:, j, 0], out[:, j, 1] = low, high
+        out[:, j, 0], out[:, j, 1] = sequences.bounds()
     return out[0] if np.ndim(y) == 1 else out
 
 
@@ -283,13 +318,17 @@ def avf_scale(plan: ProposalPlan, confidence: float) -> Scale:
 
     Ẑ's draws are made before any episode and never change, so its fixed-m interval holds at every t.
     """
-    delta = (1.0 - confidence) / 20  # each side
+    return normalizer_scale(plan, (1.0 - confidence) / 20, 0.9)  # δ/20 each side
+
+
+def normalizer_scale(plan: ProposalPlan, delta: float, split: float) -> Scale:
+    """Z's two-sided empirical Bernstein interval at ``delta`` each side, divided by h_min; ``split`` left for y."""
     m, z = int(plan.normalizer_samples), float(plan.normalizer)
     variance = float(plan.normalizer_variance) * m  # the sample variance of h
     high = empirical_bernstein_upper_bound(z, variance, m, delta)
     low = 1.0 - empirical_bernstein_upper_bound(1.0 - z, variance, m, delta)
     h_min = float(plan.proposal.min_acceptance)
-    return Scale(max(low, 0.0) / h_min, high / h_min, 0.9)
+    return Scale(max(low, 0.0) / h_min, high / h_min, split)
 
 
 def y_of(failure: np.ndarray, acceptance: np.ndarray | None, plan: ProposalPlan | None) -> np.ndarray:
