@@ -1,6 +1,7 @@
 """advgym's Monte Carlo beside SB3's ``evaluate_policy`` and the simulator alone, in alternating rounds.
 
-For each domain (the committed agents; Hopper-v5 a PPO trained here for a few thousand steps) every
+For each domain (the committed agents, the stock InvertedDoublePendulum-v5 PPO among them; Hopper-v5 a
+PPO trained here for a few thousand steps) every
 round runs, one after the other, with episodes drawn afresh from P_X for the round:
 
 * ``sim``: the simulator alone, one fixed action for as many steps as advgym's episodes had, from
@@ -20,6 +21,7 @@ median and range over the rounds. advgym's outcomes with the direct path are che
 episode, against the ``predict`` path's. The machine may be shared: the load average is recorded.
 
     MUJOCO_GL=egl nice python benchmarks/bench_throughput.py --rounds 3
+    MUJOCO_GL=egl nice python benchmarks/bench_throughput.py --domains idp --out benchmarks/results/throughput_idp.json
 """
 
 from __future__ import annotations
@@ -84,6 +86,13 @@ DOMAINS = {
         8,
     ),
     "hopper": Domain("stock Hopper-v5", "Hopper-v5", "Hopper-v5", None, 8),
+    "idp": Domain(
+        "stock InvertedDoublePendulum-v5",
+        "InvertedDoublePendulum-v5",
+        "InvertedDoublePendulum-v5",
+        "examples/agents/idp_ppo_s0/model.zip",
+        16,
+    ),
 }
 CONTENDERS = ("sim", "evaluate_policy", "evaluate_policy_vec8", "advgym_predict", "advgym_w1", "advgym_w2")
 

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -17,6 +19,7 @@ from advgym.engine.rollout import RolloutEngine, episode_seeds
 REPO = Path(__file__).resolve().parents[1]
 CARTPOLE = REPO / "examples/agents/cartpole/model.zip"
 HIGHWAY = REPO / "examples/agents/highway/model.zip"
+PENDULUM = REPO / "examples/agents/idp_ppo_s0/model.zip"
 
 
 def _draws(env_id: str, n: int, seed: int, **config: float) -> tuple[np.ndarray, np.ndarray]:
@@ -73,3 +76,26 @@ def test_the_outcomes_depend_on_neither_batch_size_nor_workers() -> None:
     assert _run(CARTPOLE, "advgym/CartPole-v0", xs[17:], seeds[17:], workers=1, batch_size=16) == [
         type(o)(**{**o.__dict__, "index": o.index - 17}) for o in one[17:]
     ]
+
+
+def test_batched_pendulum_episodes_are_the_predict_episodes() -> None:
+    # The committed InvertedDoublePendulum PPO (Box actions, row by row on the lean path), from the x of three
+    # of its Monte Carlo failures on the stock env (read back from their seeds) and five P_X draws: the batched
+    # episodes, failures ending mid-batch, are predict's one at a time.
+    import gymnasium as gym
+
+    env_id = "InvertedDoublePendulum-v5"  # the stock id: advgym/StockLocomotion-v0 wraps it
+    log = REPO / "benchmarks/results/stock_envs_idp-ppo_mc.jsonl"
+    failing = [e["seed"] for e in map(json.loads, log.read_text().splitlines()) if e["failure"]][:3]
+    stock: Any = gym.make("InvertedDoublePendulum-v5").unwrapped
+    rebuilt = []
+    for seed in failing:
+        stock.reset(seed=seed)
+        rebuilt.append(np.concatenate([stock.data.qpos - stock.init_qpos, stock.data.qvel - stock.init_qvel]))
+    draws = get_initial_condition_wrapper(make_env(env_id)).sample_initial_conditions(5, np.random.default_rng(4))
+    xs, seeds = np.concatenate([np.array(rebuilt), draws]), episode_seeds(4, 8)
+    assert load_policy(PENDULUM).batched
+    batched = _run(PENDULUM, env_id, xs, seeds, workers=1, batch_size=8)
+    reference = _run(load_policy(PENDULUM, direct=False), env_id, xs, seeds, workers=1, batch_size=1)
+    assert batched == reference
+    assert [o.failure for o in batched[:3]] == [True] * 3 and not any(o.failure for o in batched[3:])

@@ -107,9 +107,29 @@ def _saved(model: Any) -> Any:
     return buffer
 
 
-def test_only_discrete_mlps_are_batched() -> None:
+def test_plain_mlps_are_batched() -> None:
+    # Discrete MLPs in one certified forward pass; Box-action MLPs (the Gaussian's mean) row by row on the lean path.
     batched = {name for name, model in MODELS.items() if DirectForward(model).batched}
-    assert batched == {"PPO-mlp-discrete", "A2C-mlp-discrete", "DQN-mlp"}
+    assert batched == {"PPO-mlp-discrete", "A2C-mlp-discrete", "DQN-mlp", "PPO-mlp-box"}
+
+
+def test_the_committed_pendulum_agent_batched_acts_as_predict_bit_for_bit() -> None:
+    # The committed InvertedDoublePendulum PPO (Box actions, 64-64 tanh MLP): every row of a batch, float64 and
+    # float32 observations alike, is predict's action on that row alone, to the last bit (a batched matrix
+    # product would differ in about one row in eight here).
+    path = REPO / "examples/agents/idp_ppo_s0/model.zip"
+    policy, reference = load_policy(path), load_policy(path, direct=False)
+    assert policy.batched
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(300, *policy.observation_space.shape)) * 2.0
+    expected = np.stack([reference(o) for o in obs])
+    assert np.abs(expected).max() == 1.0  # some rows are clipped to the action bounds
+    for batch in (obs, obs.astype(np.float32)):
+        got = policy.act_batch(list(batch))
+        assert all(a.dtype == np.float32 and a.shape == (1,) for a in got)
+        want = np.stack([reference(o) for o in batch])
+        assert np.array_equal(np.stack(got), want)
+        assert np.array_equal(np.stack([policy(o) for o in batch]), want)
 
 
 def test_the_committed_cartpole_agent_batched_acts_as_predict() -> None:
@@ -125,10 +145,12 @@ def test_the_committed_cartpole_agent_batched_acts_as_predict() -> None:
 def test_the_committed_humanoid_with_its_normalisation_acts_as_predict() -> None:
     path = REPO / "examples/agents/humanoid/model.zip"
     policy, reference = load_policy(path), load_policy(path, direct=False)
-    assert policy.obs_norm is not None and not policy.batched  # Box actions: one row at a time
+    assert policy.obs_norm is not None and policy.batched  # Box actions: row by row on the lean path
     rng = np.random.default_rng(0)
-    for obs in rng.normal(size=(20, *policy.observation_space.shape)):
-        assert np.array_equal(policy(obs), reference(obs))
+    obs = rng.normal(size=(20, *policy.observation_space.shape))
+    for row in obs:
+        assert np.array_equal(policy(row), reference(row))
+    assert np.array_equal(np.stack(policy.act_batch(list(obs))), np.stack([reference(row) for row in obs]))
 
 
 @pytest.mark.parametrize("env_id", ["CartPole-v1", "Pendulum-v1"])

@@ -28,7 +28,16 @@ bias and activation roundings. Both the batched product and ``predict``'s one-ro
 within that bound of the exact logits, so where the batched argmax beats every other action by
 more than four bounds (plus a margin for the softmax's rounding), ``predict`` picks the same
 action; any other row (a few in ten thousand) is computed again on its own, as ``predict`` does.
-Continuous actions are computed one row at a time: their last bits steer the simulation.
+
+Continuous actions have no such margin: their last bits steer the simulation, so a batched product
+cannot stand in for ``predict``'s one-row one (measured on the committed InvertedDoublePendulum PPO:
+about one row in eight of a batched forward differs from ``predict`` in its last bits, whichever of
+``linear``, ``bmm`` or ``matmul`` computes it). For a ``Box``-action MLP (a ``Flatten`` extractor,
+``Linear``/``Tanh``/``ReLU`` layers, then the Gaussian's mean; PPO, A2C) both paths therefore run
+``predict``'s own kernels on ``predict``'s own ``(1, n)`` float32 rows, one row at a time, without
+its overhead: ``F.linear`` and the activation per layer (what the ``Sequential`` of ``nn.Linear`` and
+``nn.Tanh`` calls), the mean clipped to the action bounds. That is the same computation, so the same
+bits, and about half the time of the generic one-row path.
 """
 
 from __future__ import annotations
@@ -131,6 +140,11 @@ class DirectForward:
         self._layers: list[_Layer] | None = None
         self._argmax_of_softmax = self._kind == "categorical"
         box_obs = isinstance(policy.observation_space, spaces.Box) and not is_image_space(policy.observation_space)
+        self._rows: list[_Layer] | None = None
+        """A Box-action MLP's layers, run one row at a time by the lean path (see the module's docstring)."""
+        if self._kind == "gaussian" and self._box and box_obs and not policy.squash_output:
+            modules = [*policy.mlp_extractor.policy_net, policy.action_net]
+            self._rows = _mlp_layers(policy.pi_features_extractor, modules)
         if self._discrete and box_obs:
             if self._kind == "categorical":
                 modules = [*policy.mlp_extractor.policy_net, policy.action_net]
@@ -142,8 +156,12 @@ class DirectForward:
 
     @property
     def batched(self) -> bool:
-        """Whether :meth:`act_batch` computes a batch in one forward pass (else row by row)."""
-        return self._layers is not None
+        """Whether :meth:`act_batch` pays off over one :meth:`act` per row.
+
+        A ``Discrete`` MLP's batch runs in one forward pass; a ``Box``-action MLP's runs row by row on the
+        lean path, one tensor conversion and no module dispatch per row.
+        """
+        return self._layers is not None or self._rows is not None
 
     # -- the exact one-row path -------------------------------------------------------------------
     def _mode(self, obs: Any) -> Any:
@@ -179,11 +197,28 @@ class DirectForward:
         if self.policy.training:  # predict switches to eval mode on every call (batch norm, dropout)
             self.policy.set_training_mode(False)
 
+    def _lean_row(self, obs: Any) -> Any:
+        """A Box-action MLP's mean for one observation: ``predict``'s ``(1, n)`` float32 row through its layers."""
+        import torch
+        import torch.nn.functional as F
+
+        assert self._rows is not None
+        # obs_to_tensor (reshape to one row, as_tensor) + preprocess_obs (.float()) + Flatten.
+        h = torch.as_tensor(np.asarray(obs).reshape(1, -1)).float()
+        for layer in self._rows:
+            h = F.linear(h, layer.weight, layer.bias)
+            if layer.activation is not None:
+                h = layer.activation(h)
+        return h
+
     def act(self, obs: Any) -> Any:
         """The action for one (unbatched) observation, bit for bit ``predict``'s."""
         import torch
 
         self._eval_mode()
+        if self._rows is not None:
+            with torch.inference_mode():
+                return self._postprocess(self._lean_row(obs))[0]
         obs_tensor, _ = self.policy.obs_to_tensor(obs)
         with torch.inference_mode():
             actions = self._mode(obs_tensor)
@@ -209,11 +244,16 @@ class DirectForward:
     # -- the batched path ------------------------------------------------------------------------
     def act_batch(self, obs: np.ndarray) -> list[Any]:
         """The action for each row of ``obs`` (shape ``(K, *obs_shape)``), each the one :meth:`act` gives it."""
-        if self._layers is None or len(obs) == 1:
-            return [self.act(row) for row in obs]
         import torch
         import torch.nn.functional as F
 
+        if self._rows is not None:  # Box actions: predict's one-row kernels, row by row (see the module docstring)
+            self._eval_mode()
+            with torch.inference_mode():
+                means = torch.cat([self._lean_row(row) for row in obs])
+            return list(self._postprocess(means))
+        if self._layers is None or len(obs) == 1:
+            return [self.act(row) for row in obs]
         self._eval_mode()
         with torch.inference_mode():
             h = torch.as_tensor(np.asarray(obs)).float().flatten(1)  # obs_to_tensor + preprocess_obs + Flatten
