@@ -281,16 +281,17 @@ def guarded(script: str) -> str:
 @pytest.mark.parametrize(
     ("how", "workers", "warning"),
     [
-        ("unguarded file", 1, 'outside `if __name__ == "__main__":`'),
         ("guarded stdin", 1, "(<stdin>) is not a file"),
         ("guarded file", 2, None),
+        ("guarded module", 2, None),
     ],
 )
 def test_scripts_run_as_written(how: str, workers: int, warning: str | None, tmp_path: Path) -> None:
-    source = SCRIPT if how == "unguarded file" else guarded(SCRIPT)
+    source = guarded(SCRIPT)
     script = tmp_path / "evaluate.py"
     script.write_text(source)
-    command = [sys.executable, "-"] if how.endswith("stdin") else [sys.executable, str(script)]
+    command = {"guarded stdin": [sys.executable, "-"], "guarded file": [sys.executable, str(script)],
+               "guarded module": [sys.executable, "-m", "evaluate"]}[how]  # fmt: skip
     run = subprocess.run(command, input=source if how.endswith("stdin") else None, capture_output=True, text=True,
                          cwd=tmp_path, timeout=300)  # fmt: skip
     assert run.returncode == 0, run.stderr
@@ -302,15 +303,22 @@ def test_scripts_run_as_written(how: str, workers: int, warning: str | None, tmp
     if warning is None:
         assert lines == []
         return
-    # One warning, at the script's line that started the engine; Python echoes that line after it
-    # when it can read the file (not from stdin).
-    assert len(lines) == (2 if how.endswith("file") else 1), run.stderr
-    assert "Traceback" not in run.stderr
-    location = f"{script}:6:" if how.endswith("file") else "<stdin>:7:"
-    assert lines[0].startswith(f"{location} RuntimeWarning: advgym runs the episodes in this process, not in 2")
+    # One warning, at the script's line that started the engine (the first frame outside advgym).
+    assert len(lines) == 1, run.stderr
+    assert lines[0].startswith("<stdin>:7: RuntimeWarning: advgym runs the episodes in this process, not in 2")
     assert warning in lines[0] and "to use workers (workers=1 silences this)" in lines[0]
-    if how.endswith("file"):
-        assert lines[1].strip().startswith("with RolloutEngine(ConstantActionPolicy(0)")
+
+
+def test_a_script_that_evaluates_outside_the_guard_is_stopped_in_its_workers(tmp_path: Path) -> None:
+    """Each worker runs the main script again: one line from each worker, before any episode; the run fails."""
+    script = tmp_path / "evaluate.py"
+    script.write_text(SCRIPT)
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert run.returncode != 0 and run.stdout == ""
+    mine = [line for line in run.stderr.splitlines() if line.startswith("advgym: a worker process")]
+    assert mine and all("outside `if __name__ == \"__main__\":`; put the script's code under it" in m for m in mine)
+    assert "WorkerError: a rollout worker process died" in run.stderr
+    assert "bootstrapping phase" not in run.stderr  # refused before Python's own check, which is a page long
 
 
 def test_lambda_policy_and_factory_work_in_process() -> None:

@@ -21,9 +21,7 @@ Example:
 
 from __future__ import annotations
 
-import ast
 import inspect
-import linecache
 import multiprocessing
 import os
 import pickle
@@ -35,7 +33,6 @@ from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from types import FrameType
 from typing import Any, Protocol
 
 import gymnasium as gym
@@ -212,7 +209,7 @@ class ProcessBackend:
         if codes[0] == -signal.SIGKILL:
             return "killed by SIGKILL: out of memory, or killed from outside", ""
         how = f"killed by {signal.Signals(-codes[0]).name}" if codes[0] < 0 else f"exit code {codes[0]}"
-        return f"{how}: a crash in the env or policy, or in their set-up", see
+        return f"{how}: a crash in the env or policy, or in their set-up; a worker's own message is printed above", see
 
     def close(self, timeout: float = 30.0) -> None:
         """Cancel queued chunks, let running ones finish for up to ``timeout`` s, then kill the workers."""
@@ -249,7 +246,7 @@ def _make_backend(
     if name == "local":
         if workers > 1:
             assert spec is not None
-            problem = _main_module_problem(policy, spec)
+            problem = _worker_problem(policy, spec)
             if problem is None:
                 return ProcessBackend(policy, spec, workers, batch)
             _warn_in_process(workers, problem)
@@ -262,76 +259,61 @@ def _make_backend(
 
 # -- can worker processes start from here? ---------------------------------------------------------
 # forkserver and spawn workers re-create the main module by running the main script again, as
-# `__mp_main__`, so that what the policy refers to in it can be unpickled there (CPython's
-# multiprocessing.spawn; the fork server does it once, for "__main__" in its preload). That run fails
-# when the main module is not a file (`python - < script.py`), and repeats the very call that starts
-# the workers when a script makes it from its top-level code outside the guard. CPython only notices
-# the second case in the child (spawn._check_not_importing_main), as a traceback per worker; here
-# the parent checks before starting any, and runs the episodes in this process instead.
+# `__mp_main__` (CPython's multiprocessing.spawn), so that what the policy refers to in it can be
+# unpickled there; the code under `if __name__ == "__main__":` does not run again. So the parent checks,
+# before starting any worker, that a worker can do that: the main module is a module or a script file (not
+# `python - < script.py`), or, where workers do not run it (an interactive session, `python -c`), nothing
+# sent to them comes from it. A script that starts an evaluation outside the guard would start it again in
+# each worker; a worker refuses that while it starts (:func:`refuse_while_starting_as_worker`).
 _GUARD = 'if __name__ == "__main__":'
 _warned_in_process = False
 
 
-def _is_main_guard(test: ast.expr) -> bool:
-    """Whether ``test`` is ``__name__ == "__main__"`` (either way round)."""
-    if not (isinstance(test, ast.Compare) and len(test.ops) == 1 and isinstance(test.ops[0], ast.Eq)):
-        return False
-    sides = (test.left, test.comparators[0])
-    return any(isinstance(e, ast.Name) and e.id == "__name__" for e in sides) and any(
-        isinstance(e, ast.Constant) and e.value == "__main__" for e in sides
-    )
-
-
-def _inside_main_guard(source: str, line: int) -> bool:
-    """Whether ``line`` of the module ``source`` lies in the body of an ``if __name__ == "__main__":``."""
-    for node in ast.walk(ast.parse(source)):
-        if isinstance(node, ast.If) and _is_main_guard(node.test):
-            last = node.body[-1]
-            if node.body[0].lineno <= line <= (last.end_lineno or last.lineno):
-                return True
-    return False
-
-
-def _main_top_level_frame() -> FrameType | None:
-    """The frame of the main module's top-level code if it is still running (it called us), else None."""
+def _worker_problem(policy: Policy, spec: EnvSpec) -> str | None:
+    """Why worker processes cannot start from this process, with the fix; None if they can."""
     main = sys.modules.get("__main__")
-    frame = inspect.currentframe() if main is not None else None
-    while frame is not None and not (frame.f_code.co_name == "<module>" and frame.f_globals is vars(main)):
-        frame = frame.f_back
-    return frame
-
-
-def _main_module_problem(policy: Policy, spec: EnvSpec) -> str | None:
-    """Why worker processes started from this call would fail, with the fix; None if they can start."""
-    main = sys.modules.get("__main__")
-    if main is None:
-        return None
+    if main is None or getattr(getattr(main, "__spec__", None), "name", None) is not None:
+        return None  # run as a module (python -m): the workers import it by name
     path = getattr(main, "__file__", None)
-    if getattr(getattr(main, "__spec__", None), "name", None) is None:  # run as a file, not with -m
-        if path is None:  # an interactive session or `python -c`: the workers do not re-create it
-            try:
-                refers_to_main = b"__main__" in pickle.dumps((policy, spec))
-            except Exception:
-                return None  # not picklable: ProcessBackend says so
-            if refers_to_main:
-                return "the policy or env is defined in __main__, which the workers cannot import; move it to a module"
+    if path is not None:
+        if os.path.isfile(path):
             return None
-        if not os.path.isfile(path):
-            return (
-                f"the main script ({path}) is not a file that worker processes can run again; "
-                f"save it to a file, with its code under `{_GUARD}`"
-            )
-    frame = _main_top_level_frame()
-    if frame is None:  # the main module has finished running (e.g. this is a thread it started)
-        return None
-    try:
-        source = "".join(linecache.getlines(frame.f_code.co_filename, vars(main)))
-        guarded = _inside_main_guard(source, frame.f_lineno)
-    except (SyntaxError, ValueError):
-        guarded = False  # cannot read the script: do not risk every worker running it again
-    if guarded:
-        return None
-    return f"this line runs outside `{_GUARD}`, so each worker would run it again; put the script's code under it"
+        return (
+            f"the main script ({path}) is not a file that worker processes can run again; "
+            f"save it to a file, with its code under `{_GUARD}`"
+        )
+    try:  # an interactive session or `python -c`: the workers do not re-create it
+        refers_to_main = b"__main__" in pickle.dumps((policy, spec))
+    except Exception:
+        return None  # not picklable: ProcessBackend says so
+    if refers_to_main:
+        return "the policy or env is defined in __main__, which the workers cannot import; move it to a module"
+    return None
+
+
+def refuse_while_starting_as_worker() -> None:
+    """Stop this process, with one line, if it is starting as a worker and its main script began an evaluation.
+
+    A worker runs the main script again before it starts (see above); an evaluation there is one the
+    script starts outside ``if __name__ == "__main__":``, which every worker would run in full. The worker
+    exits instead (its parent then reports a dead worker), before any policy is loaded or episode run.
+    """
+    if getattr(multiprocessing.current_process(), "_inheriting", False):  # CPython's mark of a starting child
+        sys.stderr.write(
+            "advgym: a worker process ran the main script again and reached an evaluation outside "
+            f"`{_GUARD}`; put the script's code under it (or pass workers=1)\n"
+        )
+        sys.stderr.flush()
+        raise SystemExit(1)
+
+
+def _caller_stacklevel() -> int:
+    """The stacklevel of the first frame outside advgym (a warning points at the user's line that led to it)."""
+    package = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    level, frame = 1, inspect.currentframe()
+    while frame is not None and os.path.abspath(frame.f_code.co_filename).startswith(package + os.sep):
+        level, frame = level + 1, frame.f_back
+    return level - 1  # this function's own frame does not count
 
 
 def _warn_in_process(workers: int, problem: str) -> None:
@@ -340,15 +322,11 @@ def _warn_in_process(workers: int, problem: str) -> None:
     if _warned_in_process:
         return
     _warned_in_process = True
-    # Point the warning at the main script's line that led here (stacklevel 1 is this function).
-    level, frame, target = 1, inspect.currentframe(), _main_top_level_frame()
-    while target is not None and frame is not None and frame is not target:
-        level, frame = level + 1, frame.f_back
     warnings.warn(
         f"advgym runs the episodes in this process, not in {workers} workers: {problem} to use workers "
         "(workers=1 silences this)",
         RuntimeWarning,
-        stacklevel=level if frame is not None else 1,
+        stacklevel=_caller_stacklevel(),
     )
 
 
@@ -381,9 +359,11 @@ class RolloutEngine:
                 if outcome.failure:
                     break
 
-    Workers start with forkserver (spawn where there is none) and run the main script again, so a
-    script gets them only if it makes this call under ``if __name__ == "__main__":`` and is a file;
-    otherwise the episodes run in this process, with one warning saying so.
+    Workers start with forkserver (spawn where there is none) and run the main script again, as any
+    Python worker process does: a script keeps its code under ``if __name__ == "__main__":`` (a worker
+    that reaches an evaluation outside it exits with one line saying so). Where workers could not run
+    the main module again (a script read from stdin; a policy defined in an interactive session) the
+    episodes run in this process, with one warning saying why.
 
     """
 
@@ -399,6 +379,7 @@ class RolloutEngine:
         chunk_size: int | None = None,
         batch_size: int | None = None,
     ) -> None:
+        refuse_while_starting_as_worker()
         if backend not in ("local", "ray"):
             raise ValueError(f"unknown backend {backend!r}; use 'local' (processes on this machine) or 'ray'")
         # Ray with workers=None: one actor per CPU of the cluster (known once connected, below).
