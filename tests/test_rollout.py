@@ -316,7 +316,7 @@ def test_a_script_that_evaluates_outside_the_guard_is_stopped_in_its_workers(tmp
     run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, cwd=tmp_path, timeout=300)
     assert run.returncode != 0 and run.stdout == ""
     mine = [line for line in run.stderr.splitlines() if line.startswith("advgym: a worker process")]
-    assert mine and all("outside `if __name__ == \"__main__\":`; put the script's code under it" in m for m in mine)
+    assert mine and all('outside `if __name__ == "__main__":`; put the script\'s code under it' in m for m in mine)
     assert "WorkerError: a rollout worker process died" in run.stderr
     assert "bootstrapping phase" not in run.stderr  # refused before Python's own check, which is a page long
 
