@@ -62,7 +62,7 @@ TRUST = (
 )
 """The security note of both commands' ``--help``: every pickle advgym loads, by name."""
 WORKERS_LOST = 3
-"""The exit code when the episodes' workers died or could not start (:class:`~advgym.engine.rollout.WorkerError`)."""
+"""The exit code when the episodes' workers died or could not start (:class:`~advgym.engine.episode.WorkerError`)."""
 CERTIFIED_ABOVE = 4
 """The exit code when ``--certify-below p0`` certified p > p0."""
 UNDECIDED = 5
@@ -439,7 +439,7 @@ def _evaluate(argv: list[str]) -> int:
     _print(f"{EVALUATE}: importing torch and Stable-Baselines3 …")
     sys.stdout.flush()
     from advgym.common.output_lock import output_lock
-    from advgym.engine.rollout import WorkerError
+    from advgym.engine.episode import WorkerError
     from advgym.evaluation.pipeline import EPISODE_LOG, evaluate
     from advgym.evaluation.settings import EvaluationSettings
     from advgym.report.html import plural
@@ -610,7 +610,7 @@ def _replay(argv: list[str]) -> int:
     if args.trust_env_code:
         source = USER
     if env_id is None:
-        from advgym.evaluation.pipeline import resolve_inputs
+        from advgym.data.rundir import resolve_inputs
 
         inputs = resolve_inputs(policy, env_config=env_config, trust_code=args.trust_env_code)
         env_id, env_config, source = inputs.env_id, inputs.env_config, inputs.env_source

@@ -61,8 +61,9 @@ from tqdm.auto import tqdm
 import advgym  # noqa: F401  (registers the env ids)
 from advgym.data.dataset import atomic_write_json
 from advgym.engine.envs import get_initial_condition_wrapper
+from advgym.engine.episode import episode_seeds
 from advgym.engine.policies import Policy
-from advgym.engine.rollout import RolloutEngine, episode_seeds
+from advgym.engine.rollout import RolloutEngine
 
 REPO = Path(__file__).resolve().parent.parent
 ENV_ID = "advgym/Highway-v0"

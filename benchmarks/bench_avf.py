@@ -23,7 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from advgym.avf.trainer import AVF, AVFTrainer, roc_auc
+from advgym.avf.model import AVF
+from advgym.avf.trainer import AVFTrainer, roc_auc
 from advgym.data.dataset import FailureDataset
 
 

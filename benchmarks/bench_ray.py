@@ -39,8 +39,9 @@ import numpy as np
 
 import advgym
 from advgym.engine.envs import get_initial_condition_wrapper
+from advgym.engine.episode import EpisodeOutcome, episode_seeds
 from advgym.engine.ray_backend import init_ray
-from advgym.engine.rollout import EpisodeOutcome, RolloutEngine, episode_seeds
+from advgym.engine.rollout import RolloutEngine
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from harness.bench_models import format_row, make_model

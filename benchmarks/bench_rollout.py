@@ -40,7 +40,8 @@ from stable_baselines3 import PPO
 
 import advgym
 from advgym.engine.envs import get_initial_condition_wrapper
-from advgym.engine.rollout import RolloutEngine, episode_seeds
+from advgym.engine.episode import episode_seeds
+from advgym.engine.rollout import RolloutEngine
 
 DEFAULT_EPISODES = {"advgym/CartPole-v0": 200, "advgym/Highway-v0": 60}
 ALTERNATE_EPISODES = {"advgym/CartPole-v0": 40, "advgym/Highway-v0": 12, "advgym/HumanoidStand-v0": 40}

@@ -48,8 +48,9 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 
 import advgym  # noqa: F401  (registers the advgym/* ids)
 from advgym.engine.envs import get_initial_condition_wrapper, make_env
+from advgym.engine.episode import episode_seeds
 from advgym.engine.policies import ObservationNormalizer, find_obs_norm, load_policy
-from advgym.engine.rollout import RolloutEngine, episode_seeds
+from advgym.engine.rollout import RolloutEngine
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"

@@ -41,8 +41,9 @@ from harness.curves import avf_episodes, episodes_needed, grid, vmc_exact
 from harness.outcome_pool import refused_in_one_line
 from harness.search_costs import avf_search_cost
 
+from advgym.avf.model import FitReport
 from advgym.avf.quality import avf_quality
-from advgym.avf.trainer import AVFTrainer, FitReport, roc_auc
+from advgym.avf.trainer import AVFTrainer, roc_auc
 from advgym.common.hashing import file_sha256
 from advgym.data.continuation import NOISE_LEVELS, continuation_dataset
 from advgym.engine.envs import EnvSpec

@@ -56,7 +56,8 @@ from harness.search_costs import candidates_for
 
 from advgym.data.dataset import atomic_write_bytes, atomic_write_json
 from advgym.engine.envs import EnvSpec, get_initial_condition_wrapper
-from advgym.engine.rollout import episode_seeds, run_episodes
+from advgym.engine.episode import episode_seeds
+from advgym.engine.rollout import run_episodes
 from advgym.estimation import (
     AdaptiveAVFEstimator,
     AVFEstimator,

@@ -28,7 +28,8 @@ from harness.agents import RESULTS
 
 from advgym.data.dataset import atomic_write_bytes, atomic_write_json
 from advgym.engine.envs import EnvSpec, get_initial_condition_wrapper
-from advgym.engine.rollout import RolloutEngine, episode_seeds, run_episodes
+from advgym.engine.episode import episode_seeds
+from advgym.engine.rollout import RolloutEngine, run_episodes
 from advgym.estimation import CrossEntropyEstimator, FiniteSpace, LatentSpace, Seam, SplittingEstimator
 
 METHODS: dict[str, Any] = {

@@ -15,7 +15,7 @@ policy path (:func:`extend_by_engine`), resumable block by block; ``--blocks N``
 first N blocks, a prefix that is a pool of its own (``OutcomePool.load(..., robust_prefix=True)``).
 
 Each block is checked before it is written: every episode's C, length and return must equal the
-stored ones (any episode that differs is run again through :class:`advgym.rollout.RolloutEngine`
+stored ones (any episode that differs is run again through :class:`advgym.engine.rollout.RolloutEngine`
 and must match there); the stored x, seeds and outcomes are written back unchanged with the new
 column, atomically, so a kill loses at most the block in progress and a rerun continues. Then a
 sample of episodes of the pool (all its failures, up to 100, and 100 successes) is replayed through

@@ -17,7 +17,8 @@ from advgym.wrappers.synthetic import ConstantActionPolicy, SyntheticScenario
 
 import advgym  # noqa: F401
 from advgym.data.dataset import FailureDataset
-from advgym.engine.rollout import RolloutEngine, episode_seeds, run_episodes
+from advgym.engine.episode import episode_seeds
+from advgym.engine.rollout import RolloutEngine, run_episodes
 from advgym.search.adversaries import AVFAdversary, PrioritizedReplayAdversary, VMCAdversary, run_search
 
 ENV = SyntheticScenario()

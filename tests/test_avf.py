@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from advgym.avf.model import EPS
+from advgym.avf.model import AVF, EPS, CallableAVF, FitReport
 from advgym.avf.networks import DNDNetwork, nearest_neighbours
-from advgym.avf.trainer import AVF, AVFTrainer, CallableAVF, FitReport, brier_score, log_loss, roc_auc
+from advgym.avf.trainer import AVFTrainer, brier_score, log_loss, roc_auc
 from advgym.data.dataset import FailureDataset
 
 NAMES = ("x0", "x1", "x2", "x3")

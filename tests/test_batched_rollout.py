@@ -12,9 +12,10 @@ import pytest
 
 import advgym  # noqa: F401  (registers the advgym/* ids)
 from advgym.engine.envs import get_initial_condition_wrapper, make_env
+from advgym.engine.episode import episode_seeds
 from advgym.engine.policies import load_policy
 from advgym.engine.replay import replay_episode
-from advgym.engine.rollout import RolloutEngine, episode_seeds
+from advgym.engine.rollout import RolloutEngine
 
 REPO = Path(__file__).resolve().parents[1]
 CARTPOLE = REPO / "examples/agents/cartpole/model.zip"

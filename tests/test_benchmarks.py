@@ -18,7 +18,7 @@ import pytest
 
 import advgym  # noqa: F401  (registers the env ids)
 from advgym.engine.envs import get_initial_condition_wrapper, make_env
-from advgym.engine.rollout import episode_seeds
+from advgym.engine.episode import episode_seeds
 from advgym.estimation import AVFEstimator, Seam, VMCEstimator
 from advgym.search.adversaries import AVFAdversary, VMCAdversary
 

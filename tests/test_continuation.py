@@ -21,10 +21,11 @@ from advgym.avf.model import FitReport
 from advgym.avf.quality import POOR_AVF_ESTIMATION, avf_quality
 from advgym.cli import main
 from advgym.data.continuation import CONTINUATION_DIR, SEED_START, continuation_dataset
+from advgym.data.rundir import resolve_inputs
 from advgym.data.zoo import find_zoo_run, read_zoo_yaml
 from advgym.engine.episode import episode_seeds
 from advgym.engine.policies import load_policy
-from advgym.evaluation.pipeline import evaluate, resolve_inputs
+from advgym.evaluation.pipeline import evaluate
 from advgym.evaluation.settings import EvaluationSettings
 
 SYNTHETIC = "advgym/Synthetic-v0"

@@ -22,7 +22,7 @@ from advgym.wrappers.synthetic import ConstantActionPolicy, SyntheticScenario
 from scipy import integrate, stats
 
 import advgym  # noqa: F401
-from advgym.engine.rollout import episode_seeds
+from advgym.engine.episode import episode_seeds
 from advgym.estimation import (
     AVFEstimator,
     RolloutOptions,

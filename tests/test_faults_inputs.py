@@ -24,8 +24,8 @@ import numpy as np
 import pytest
 
 from advgym.cli import main, replay_main
+from advgym.engine.episode import EpisodeOutcome
 from advgym.engine.episode_log import EpisodeLog
-from advgym.engine.rollout import EpisodeOutcome
 
 AGENTS = Path(__file__).resolve().parents[1] / "examples" / "agents"
 CARTPOLE = AGENTS / "cartpole" / "model.zip"

@@ -10,7 +10,8 @@ import pytest
 from advgym.wrappers.features import DrivingSceneFeatures, IdentityFeatures, feature_map_from_record
 
 import advgym  # noqa: F401  (registers the ids)
-from advgym.avf.trainer import AVF, AVFTrainer
+from advgym.avf.model import AVF
+from advgym.avf.trainer import AVFTrainer
 from advgym.data.dataset import FailureDataset
 from advgym.engine.envs import get_initial_condition_wrapper
 

@@ -17,7 +17,7 @@ import pytest
 from advgym.wrappers.synthetic import SyntheticScenario
 
 import advgym  # noqa: F401
-from advgym.engine.rollout import episode_seeds
+from advgym.engine.episode import episode_seeds
 from advgym.estimation import AVFEstimator, Proposal, Seam, VMCEstimator
 from advgym.estimation.anytime import check_schedule, decide_runs, hedged_scale, vmc_items
 

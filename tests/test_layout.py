@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import ast
 import importlib
+import inspect
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -273,6 +274,40 @@ def test_every_public_name_of_advgym_is_its_definition() -> None:
     """``advgym.X`` loads X from the module that defines it (no re-export in between)."""
     for name, module in advgym._EXPORTS.items():
         assert getattr(advgym, name).__module__ == module, name
+
+
+def borrowed_names(path: Path) -> list[str]:
+    """``from advgym.m import X`` in ``path`` where module m only imported X (a package ``__init__`` excepted)."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if not isinstance(node, ast.ImportFrom) or node.level or not (node.module or "").startswith("advgym."):
+            continue
+        if node.module not in MODULES or MODULES[node.module].stem == "__init__" or node.module in OPTIONAL:
+            continue
+        module = importlib.import_module(node.module)
+        for alias in node.names:
+            value = getattr(module, alias.name, None)
+            home = value.__module__ if inspect.isclass(value) or inspect.isfunction(value) else node.module
+            if home != node.module:
+                where = f"{path.relative_to(ROOT)}:{node.lineno}"
+                found.append(f"{where} {alias.name} from {node.module} (defined in {home})")
+    return found
+
+
+def test_every_public_name_has_one_import_path() -> None:
+    """A module lists in ``__all__`` only what it defines, and every import takes a name from its definition."""
+    exported = []
+    for name in sorted(MODULES):
+        if MODULES[name].stem == "__init__" or name in OPTIONAL:
+            continue
+        module = importlib.import_module(name)
+        for attr in getattr(module, "__all__", ()):
+            value = getattr(module, attr)
+            if (inspect.isclass(value) or inspect.isfunction(value)) and value.__module__ != name:
+                exported.append(f"{name}.__all__: {attr} (defined in {value.__module__})")
+    files = [*MODULES.values(), *(p for d in ("tests", "benchmarks", "examples") for p in (ROOT / d).rglob("*.py"))]
+    borrowed = [line for path in files for line in borrowed_names(path)]
+    assert not exported + borrowed, "names with a second import path:\n" + "\n".join(exported + borrowed)
 
 
 def test_every_estimator_subclasses_the_one_base_and_estimate_is_written_once() -> None:

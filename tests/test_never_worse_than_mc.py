@@ -21,8 +21,10 @@ from stable_baselines3 import PPO
 
 from advgym.data.continuation import NOISE_FREE_PROBE
 from advgym.data.dataset import FailureDataset
+from advgym.data.rundir import resolve_inputs
 from advgym.engine.envs import get_initial_condition_wrapper
-from advgym.evaluation.pipeline import EvaluationSettings, evaluate, resolve_inputs
+from advgym.evaluation.pipeline import evaluate
+from advgym.evaluation.settings import EvaluationSettings
 
 SYNTHETIC = "advgym/Synthetic-v0"
 # A disc of radius 0.16 in the unit square, both actions alike: p = π 0.16² ≈ 0.080 whatever the noise.

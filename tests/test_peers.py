@@ -12,8 +12,9 @@ import pytest
 from advgym.wrappers.synthetic import ConstantActionPolicy
 
 from advgym.engine.envs import EnvSpec, get_initial_condition_wrapper, make_env
+from advgym.engine.episode import EpisodeOutcome, episode_seeds, run_episode
 from advgym.engine.episode_log import EpisodeLog
-from advgym.engine.rollout import EpisodeOutcome, episode_seeds, run_episode, run_episodes
+from advgym.engine.rollout import run_episodes
 from advgym.estimation import CrossEntropyEstimator, FiniteSpace, LatentSpace, RolloutOptions, Seam, SplittingEstimator
 from advgym.estimation.peers import GaussianMixture
 from advgym.evaluation.settings import EvaluationSettings

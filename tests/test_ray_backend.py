@@ -17,8 +17,9 @@ import pytest
 
 import advgym  # noqa: F401  (registers the advgym/* ids)
 from advgym.engine.envs import get_initial_condition_wrapper, make_env
+from advgym.engine.episode import episode_seeds
 from advgym.engine.policies import load_policy
-from advgym.engine.rollout import RolloutEngine, episode_seeds, run_episodes
+from advgym.engine.rollout import RolloutEngine, run_episodes
 from advgym.estimation import AVFEstimator, RolloutOptions, VMCEstimator
 
 pytestmark = pytest.mark.ray

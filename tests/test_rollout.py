@@ -18,7 +18,8 @@ from stable_baselines3 import PPO
 
 import advgym
 from advgym.engine.envs import EnvSpec, env_spec, get_initial_condition_wrapper, make_env
-from advgym.engine.rollout import EpisodeOutcome, RolloutEngine, episode_seeds, run_episode, run_episodes
+from advgym.engine.episode import EpisodeOutcome, episode_seeds, run_episode
+from advgym.engine.rollout import RolloutEngine, run_episodes
 
 ENV_ID = "advgym/CartPole-v0"
 
@@ -263,7 +264,8 @@ def test_backends_sit_below_the_engine() -> None:
 # -- scripts as users write them: workers re-run the main script, so it needs the guard -------------
 SCRIPT = """\
 import json
-from advgym.engine.rollout import RolloutEngine, episode_seeds
+from advgym.engine.rollout import RolloutEngine
+from advgym.engine.episode import episode_seeds
 from advgym.wrappers.synthetic import ConstantActionPolicy
 
 xs = [[0.5, 0.5], [0.5 + 0.0165, 0.5], [0.1, 0.1]] * 4  # f* = 1, 1/2, 0: failures that depend on the seed

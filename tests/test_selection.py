@@ -167,7 +167,7 @@ def test_bad_arguments():
 
 
 def test_ranks_checkpoints_with_an_advgym_avf_queried_at_each_theta():
-    from advgym.avf.trainer import CallableAVF
+    from advgym.avf.model import CallableAVF
 
     # θ = (progress, noise) as AVFDataCallback records it; checkpoint a was saved at progress a/3.
     def f(x, theta):

@@ -38,7 +38,7 @@ class InitialConditionWrapper(gym.Wrapper):
       truncation is never a failure.
     * ``info["robustness"]`` (float), where the domain defines one (:meth:`_robustness`): how far
       the current state is from a failure, ≤ 0 at a failure, larger = farther from failing. An
-      episode's robustness is the least over its steps (:func:`advgym.rollout.run_episode`).
+      episode's robustness is the least over its steps (:func:`advgym.engine.episode.run_episode`).
     * :attr:`latent_dim` and :meth:`initial_conditions_from_uniform`, where the domain defines them:
       a map from the unit cube to x that carries the uniform law to ``P_X``, for the methods that
       move x continuously (cross-entropy importance sampling, multilevel splitting).

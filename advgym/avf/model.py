@@ -1,7 +1,7 @@
 """The fitted AVF: predict a failure probability f(x, θ), save and load it, check it fits an env.
 
-Import these from :mod:`advgym.avf.trainer` (or ``advgym``); this module holds the model side of that
-concept, :mod:`advgym.avf.trainer` the trainer.
+This module holds the model side of that concept (``AVF`` is also ``advgym.AVF``), :mod:`advgym.avf.trainer`
+the trainer.
 
 On disk an AVF is a directory::
 

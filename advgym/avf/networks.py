@@ -1,6 +1,6 @@
 """The torch networks behind an AVF: the paper's MLP and its simplified Differentiable Neural Dictionary.
 
-Both take *standardised* inputs ``u = (x, θ)`` (the :class:`~advgym.avf.trainer.AVF` standardises) and
+Both take *standardised* inputs ``u = (x, θ)`` (the :class:`~advgym.avf.model.AVF` standardises) and
 return failure probabilities. Uesato et al. (2019), Appendix E.1:
 
 * :class:`MLPNetwork` — 4 hidden layers of 32 ReLU units and a sigmoid output (Driving).

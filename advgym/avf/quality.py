@@ -3,7 +3,7 @@
 An AVF steers the search and the estimator's proposal; one that learnt nothing still gives
 unbiased estimates (the estimator's floor sees to that) but can cost up to ≈ (1 + 1/floor) × VMC's
 variance, and its search is a random one. :func:`avf_quality` judges the fit on its held-out part
-(:class:`~advgym.avf.trainer.FitReport`) by two tests, either of which fails the gate:
+(:class:`~advgym.avf.model.FitReport`) by two tests, either of which fails the gate:
 
 * **log-loss**: the AVF's held-out log-loss is no lower than the constant predictor's (the
   training failure rate for every episode): it predicts worse than ignoring x and θ;
@@ -60,7 +60,7 @@ def chance_auc_sd(n_failures: int, n_successes: int) -> float:
 
 
 def avf_quality(fit_report: Any, estimation: str | None = "safeguard") -> dict[str, Any]:
-    """Judge an AVF by its held-out fit (a :class:`~advgym.avf.trainer.FitReport`, or None); JSON-able.
+    """Judge an AVF by its held-out fit (a :class:`~advgym.avf.model.FitReport`, or None); JSON-able.
 
     Args:
         fit_report: The AVF's fit report; None for an AVF without one.

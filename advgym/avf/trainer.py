@@ -27,12 +27,12 @@ from scipy.stats import rankdata
 from torch.nn import functional as F
 from tqdm.auto import tqdm
 
-from advgym.avf.model import AVF, EPS, CallableAVF, FitReport, NeuralAVF, build_network, standardise
+from advgym.avf.model import EPS, FitReport, NeuralAVF, build_network, standardise
 from advgym.avf.networks import DNDNetwork
 from advgym.data.dataset import FailureDataset
 from advgym.wrappers.features import FeatureMap, IdentityFeatures
 
-__all__ = ["AVF", "AVFTrainer", "CallableAVF", "FitReport", "NeuralAVF", "brier_score", "log_loss", "roc_auc"]
+__all__ = ["AVFTrainer", "brier_score", "log_loss", "roc_auc"]
 
 ARCHS = ("mlp", "dnd")
 HELD_OUT = ("random", "latest")

@@ -40,7 +40,8 @@ from tqdm.auto import tqdm
 
 from advgym.common.hashing import json_sha256
 from advgym.common.text import escape_control
-from advgym.engine.rollout import EpisodeOutcome, RolloutEngine, WorkerError
+from advgym.engine.episode import EpisodeOutcome, WorkerError
+from advgym.engine.rollout import RolloutEngine
 from advgym.wrappers.config import cut
 
 RunningEstimate = Callable[[np.ndarray], tuple[float, float, float]]

@@ -33,7 +33,8 @@ Ray runs its workers 15 nice levels below the driver; on a machine busy with oth
 driver with ``RAY_worker_niceness=0`` in the environment to run them at its own priority.
 
 Example:
-    >>> from advgym.engine.rollout import RolloutEngine, episode_seeds
+    >>> from advgym.engine.rollout import RolloutEngine
+    >>> from advgym.engine.episode import episode_seeds
     >>> with RolloutEngine("ppo.zip", "advgym/CartPole-v0", workers=8, backend="ray") as engine:  # doctest: +SKIP
     ...     outcomes = list(engine.run(xs, episode_seeds(0, len(xs))))
 

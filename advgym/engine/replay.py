@@ -28,9 +28,9 @@ import numpy as np
 
 from advgym.common.text import shell_join
 from advgym.engine.envs import EnvSpec, get_initial_condition_wrapper
+from advgym.engine.episode import EpisodeOutcome, run_episode
 from advgym.engine.policies import load_policy
 from advgym.engine.rendering import check_mujoco_rendering
-from advgym.engine.rollout import EpisodeOutcome, run_episode
 from advgym.wrappers import USER, EnvSource
 
 VIDEO_SUFFIXES = (".gif", ".mp4", ".webm", ".avi", ".mkv", ".mov")

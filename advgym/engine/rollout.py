@@ -10,7 +10,8 @@ evaluation can persist each outcome as it arrives.
 
 Example:
     >>> import advgym
-    >>> from advgym.engine.rollout import episode_seeds, run_episodes
+    >>> from advgym.engine.rollout import run_episodes
+    >>> from advgym.engine.episode import episode_seeds
     >>> xs = [[0.0, 0.0, 0.05, 0.0], [0.0, 0.6, 0.06, 0.6]]
     >>> balance = lambda obs: int(obs[2] + 0.5 * obs[3] > 0)
     >>> outcomes = run_episodes(balance, "advgym/CartPole-v0", xs, episode_seeds(0, 2), workers=1, progress=False)
@@ -45,9 +46,7 @@ from advgym.engine.episode import (
     EpisodeOutcome,
     Task,
     WorkerError,
-    episode_seeds,
     one_torch_thread,
-    run_episode,
     run_tasks,
 )
 from advgym.engine.policies import Policy, load_policy
@@ -55,14 +54,9 @@ from advgym.engine.ray_backend import RayBackend
 
 __all__ = [
     "Backend",
-    "EpisodeOutcome",
     "InProcessBackend",
     "ProcessBackend",
     "RolloutEngine",
-    "Task",
-    "WorkerError",
-    "episode_seeds",
-    "run_episode",
     "run_episodes",
 ]
 
@@ -439,7 +433,7 @@ class RolloutEngine:
             )
         if len(xs) and (not np.issubdtype(seed_array.dtype, np.integer) or seed_array.min() < 0):
             raise ValueError(
-                "seeds must be non-negative integers; derive them with advgym.engine.rollout.episode_seeds(seed, n)"
+                "seeds must be non-negative integers; derive them with advgym.engine.episode.episode_seeds(seed, n)"
             )
         space = self._wrapper.initial_condition_space
         bad = ~(np.isfinite(xs) & (xs >= space.low) & (xs <= space.high)).all(axis=1)

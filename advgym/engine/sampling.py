@@ -9,7 +9,7 @@ outcome pool:
   hand out anything it can evaluate, e.g. indices into a table of scenarios.
 * ``evaluate(items, seeds) -> outcomes``: run the episodes (item i with episode seed i) and yield
   their outcomes in order: objects with a ``failure`` attribute
-  (:class:`~advgym.engine.rollout.EpisodeOutcome`) or plain failure flags. Closing the iterator early
+  (:class:`~advgym.engine.episode.EpisodeOutcome`) or plain failure flags. Closing the iterator early
   cancels what has not run. :meth:`advgym.engine.rollout.RolloutEngine.run` and
   :meth:`advgym.engine.episode_log.CachedEngine.run` are evaluators.
 * ``score(items) -> f``: the AVF's failure probabilities at the items (for the AVF methods); live,
@@ -217,7 +217,7 @@ def failures_and_robustness(outcomes: Any) -> tuple[np.ndarray, np.ndarray]:
 
     ``outcomes`` is a record array with ``failure`` and ``robustness`` fields (an outcome pool's
     ``evaluate_robustness``) or an iterable of objects with those attributes
-    (:class:`~advgym.rollout.EpisodeOutcome`). A missing robustness is a ValueError: the domain does
+    (:class:`~advgym.engine.episode.EpisodeOutcome`). A missing robustness is a ValueError: the domain does
     not report one.
     """
     if isinstance(outcomes, np.ndarray) and outcomes.dtype.names and "robustness" in outcomes.dtype.names:

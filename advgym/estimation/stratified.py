@@ -97,7 +97,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from advgym.engine.rollout import episode_seeds
+from advgym.engine.episode import episode_seeds
 from advgym.engine.sampling import (
     AVFLike,
     ComponentSampler,

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from advgym.engine.rollout import episode_seeds
+from advgym.engine.episode import episode_seeds
 from advgym.engine.sampling import Sampler, check_run_args, run_episodes
 from advgym.estimation.anytime.sequence import vmc_scale
 from advgym.estimation.anytime.stopping import run_sequence, stopping_rule, vmc_items

@@ -20,7 +20,8 @@ Its parts live beside it: :mod:`~advgym.evaluation.settings` (the options), :mod
 :mod:`~advgym.evaluation.ranking` (``--mode select``).
 
 Example:
-    >>> from advgym.evaluation.pipeline import resolve_inputs, evaluate  # doctest: +SKIP
+    >>> from advgym.evaluation.pipeline import evaluate
+    >>> from advgym.data.rundir import resolve_inputs  # doctest: +SKIP
     >>> inputs = resolve_inputs("runs/cartpole/model.zip")  # doctest: +SKIP
     >>> result = evaluate(inputs, out_dir="advgym-out/cartpole", episodes=500)  # doctest: +SKIP
 
@@ -46,7 +47,7 @@ from advgym.data.continuation import (
     unusable_reason,
 )
 from advgym.data.dataset import FailureDataset, atomic_write_json
-from advgym.data.rundir import EvaluationInputs, default_out_dir, find_run_dir, resolve_inputs
+from advgym.data.rundir import EvaluationInputs
 from advgym.data.zoo import build_policy, policy_identity
 from advgym.engine.envs import EnvSpec, env_spec, get_initial_condition_wrapper
 from advgym.engine.episode_log import CachedEngine, EpisodeLog, context_key
@@ -62,15 +63,7 @@ from advgym.search.adversaries import AVFAdversary, PrioritizedReplayAdversary, 
 from advgym.wrappers.config import cut, shown
 from advgym.wrappers.features import FeatureMap
 
-__all__ = [
-    "Evaluation",
-    "EvaluationInputs",
-    "EvaluationSettings",
-    "default_out_dir",
-    "evaluate",
-    "find_run_dir",
-    "resolve_inputs",
-]
+__all__ = ["evaluate"]
 
 EPISODE_LOG = "episodes.jsonl"
 AVF_DIR = "avf"
@@ -117,7 +110,8 @@ def _obtain_avf(
     the same key (:func:`advgym.avf.cache.avf_key`: the data, the trainer's settings, the feature map
     among them, and the advgym version).
     """
-    from advgym.avf.trainer import AVF, AVFTrainer
+    from advgym.avf.model import AVF
+    from advgym.avf.trainer import AVFTrainer
 
     arch, device = settings.arch, settings.device
     if inputs.avf_path is not None:

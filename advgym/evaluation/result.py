@@ -10,8 +10,8 @@ from typing import Any
 import numpy as np
 
 from advgym.data.rundir import EvaluationInputs
+from advgym.engine.episode import EpisodeOutcome
 from advgym.engine.episode_log import CachedEngine
-from advgym.engine.rollout import EpisodeOutcome
 from advgym.estimation import Estimate, Plan, SelectionResult
 from advgym.search.adversaries import SearchResult
 

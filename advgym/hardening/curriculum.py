@@ -37,7 +37,8 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
-from advgym.avf.trainer import AVFTrainer, NeuralAVF
+from advgym.avf.model import NeuralAVF
+from advgym.avf.trainer import AVFTrainer
 from advgym.data.callbacks import AVFDataCallback
 from advgym.data.dataset import SOURCE_NAMES, FailureDataset, atomic_write_json, write_meta
 from advgym.estimation import AVFEstimator, Proposal, rejection_sample

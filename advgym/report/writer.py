@@ -22,8 +22,8 @@ import numpy as np
 from advgym.common.text import escape_control, shell_join
 from advgym.common.versions import build, versions
 from advgym.data.theta import THETA_NAMES, theta_column
+from advgym.engine.episode import EpisodeOutcome
 from advgym.engine.replay import replay_command
-from advgym.engine.rollout import EpisodeOutcome
 from advgym.estimation import Estimate, StagedPlan, WeightDetails
 from advgym.evaluation.result import Evaluation
 from advgym.report.components import component_lines, components_of

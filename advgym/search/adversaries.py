@@ -43,8 +43,8 @@ from tqdm.auto import tqdm
 
 from advgym.data.dataset import FailureDataset
 from advgym.engine.envs import EnvLike
+from advgym.engine.episode import episode_seeds
 from advgym.engine.policies import PolicyLike
-from advgym.engine.rollout import episode_seeds
 from advgym.engine.sampling import (
     AVFLike,
     EngineLike,

@@ -11,7 +11,7 @@ A pool is a directory::
 Block ``b`` holds episodes ``b * block_size ... (b + 1) * block_size - 1``. Its initial conditions
 are ``sample_initial_conditions(block_size, np.random.default_rng([seed, 7, b]))`` rounded to
 float32 (the stored x *is* what ran: episodes are run from the rounded values) and its episode
-seeds are ``advgym.engine.rollout.episode_seeds(seed, block_size, start=b * block_size)``. So a pool is a
+seeds are ``advgym.engine.episode.episode_seeds(seed, block_size, start=b * block_size)``. So a pool is a
 prefix of one fixed sequence per (env, seed): building it again, in any number of processes, in
 any order, or longer, gives the same episodes, and a build that stops loses at most the blocks in
 progress. Under the benchmark, P_X is *defined* as uniform over the pool, so p = the pool's failure
@@ -41,7 +41,7 @@ from advgym.wrappers import EnvSource, UntrustedCodeError
 from advgym.common.paths import resolved_inside
 from advgym.data.dataset import atomic_write_bytes, atomic_write_json
 from advgym.engine.envs import EnvSpec
-from advgym.engine.rollout import episode_seeds
+from advgym.engine.episode import episode_seeds
 from harness.agents import REPO
 
 FORMAT = "advgym-outcome-pool"

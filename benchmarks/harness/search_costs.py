@@ -11,7 +11,8 @@ from typing import Any
 import numpy as np
 
 from advgym.common.hashing import file_sha256
-from advgym.engine.rollout import RolloutEngine, episode_seeds
+from advgym.engine.episode import episode_seeds
+from advgym.engine.rollout import RolloutEngine
 from advgym.search.adversaries import Adversary, AVFAdversary, PrioritizedReplayAdversary, SearchResult
 from harness.agent_pools import AgentPool
 from harness.agents import REPO

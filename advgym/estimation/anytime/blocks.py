@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from advgym.engine.rollout import episode_seeds
+from advgym.engine.episode import episode_seeds
 
 MAX_ARRAY_ROWS = 10**8
 """The longest sequence :meth:`BlockColumn.__array__` turns into one array; a longer one is read by slices."""
@@ -101,7 +101,7 @@ class BlockColumn:
 
 
 class EpisodeSeeds:
-    """:func:`~advgym.engine.rollout.episode_seeds` of episodes ``0 .. n - 1``, computed for the slices read."""
+    """:func:`~advgym.engine.episode.episode_seeds` of episodes ``0 .. n - 1``, computed for the slices read."""
 
     def __init__(self, seed: int, n: int) -> None:
         self.seed, self.n = seed, int(n)

@@ -42,7 +42,7 @@ import math
 
 import numpy as np
 
-from advgym.engine.rollout import episode_seeds
+from advgym.engine.episode import episode_seeds
 from advgym.engine.sampling import (
     AVFLike,
     Scorer,

@@ -45,7 +45,7 @@ import math
 import numpy as np
 from scipy import stats
 
-from advgym.engine.rollout import episode_seeds
+from advgym.engine.episode import episode_seeds
 from advgym.engine.sampling import Evaluator, check_run_args, failures_and_robustness, level_values
 from advgym.estimation.base import (
     Estimate,
