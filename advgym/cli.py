@@ -98,14 +98,12 @@ def _non_negative_int(text: str) -> int:
     return value
 
 
-def _positive_float(text: str) -> float:
+def _integer(text: str) -> int:
+    """An integer (its range is the settings' to check: :class:`~advgym.evaluation.settings.EvaluationSettings`)."""
     try:
-        value = float(text)
+        return int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not 0 < value < float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a finite positive number, got {value}")
-    return value
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
 
 
 def _number(text: str) -> float:
@@ -114,6 +112,11 @@ def _number(text: str) -> float:
         return float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+
+
+def _alpha(text: str) -> float | str:
+    """A number, or ``pilot`` (the adaptive estimator's choice per component); the settings check the range."""
+    return "pilot" if text.strip() == "pilot" else _number(text)
 
 
 def _json_object(text: str) -> dict[str, Any]:
@@ -183,14 +186,14 @@ def evaluate_parser() -> argparse.ArgumentParser:
         "--avf", metavar="DIR", help="fitted AVF directory (default: fit one on the data, cached in <run>/avf-cache)"
     )
     p.add_argument("--arch", choices=("mlp", "dnd"), default="mlp", help="AVF architecture to fit (default: mlp)")
-    p.add_argument("--continuation-episodes", type=_positive_int, default=DEFAULT_CONTINUATION_EPISODES, metavar="N",
+    p.add_argument("--continuation-episodes", type=_integer, default=DEFAULT_CONTINUATION_EPISODES, metavar="N",
                    help="without training data or --avf: run the policy itself N episodes under exploration noise "
                    f"(levels {', '.join(f'{v:g}' for v in NOISE_LEVELS)} in turn) to fit the AVF on; they count in "
                    f"the cost (default: {DEFAULT_CONTINUATION_EPISODES})")  # fmt: skip
     p.add_argument("--mode", choices=MODES, default="both",
                    help="search: find a failure; estimate: failure probability; both (default); "
                    "select: rank the run's checkpoints (checkpoints/index.json)")  # fmt: skip
-    p.add_argument("--episodes", type=_positive_int, metavar="N",
+    p.add_argument("--episodes", type=_integer, metavar="N",
                    help=f"episode budget of each adversary and each estimator (default by env: {budgets}; "
                    f"others {FALLBACK_EPISODES}); a fixed budget plans its episodes ahead and takes at most "
                    f"{MAX_PLANNED_EPISODES:,}, a search or a --precision/--certify-below cap any number")  # fmt: skip
@@ -215,15 +218,15 @@ def evaluate_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=tuple(ESTIMATORS), metavar="NAME",
                    help="the same as --estimator (e.g. --method cem, --method ams); both naming two methods is "
                    "refused")  # fmt: skip
-    p.add_argument("--alpha", type=_positive_float, metavar="A",
+    p.add_argument("--alpha", type=_alpha, metavar="A",
                    help="exponent of the AVF estimator's proposal q ∝ f^alpha p_X (default: 0.5; with --estimator "
-                   "adaptive: 1/2 in its first stage, then chosen per component; A fixes it in every "
+                   "adaptive: pilot, 1/2 in its first stage, then chosen per component; a number fixes it in every "
                    "stage)")  # fmt: skip
-    p.add_argument("--workers", type=_positive_int, metavar="N",
+    p.add_argument("--workers", type=_integer, metavar="N",
                    help="rollout worker processes (default: one per CPU core; "
                    "with --backend ray, one per CPU of the cluster)")  # fmt: skip
     p.add_argument(
-        "--seed", type=_non_negative_int, default=0, metavar="S", help="seed of every proposal and episode (default: 0)"
+        "--seed", type=_integer, default=0, metavar="S", help="seed of every proposal and episode (default: 0)"
     )
     _add_action_mode(p)
     p.add_argument(
@@ -428,7 +431,16 @@ def _evaluate(argv: list[str]) -> int:
             raise UsageError("--ray-address needs --backend ray")
         os.environ["RAY_ADDRESS"] = args.ray_address  # ray.init() connects to it
     from advgym.data.rundir import default_out_dir, resolve_inputs  # no torch: the first line comes in a second
+    from advgym.evaluation.settings import EvaluationSettings  # no torch either: bad settings are refused first
 
+    settings = _settings(EvaluationSettings,
+        mode=args.mode, episodes=args.episodes, alpha=args.alpha, estimator=args.estimator,
+        arch=args.arch, workers=args.workers, seed=args.seed, deterministic=args.deterministic,
+        compare_vmc=args.compare_vmc or "vmc" in (args.compare or ()),
+        compare_replay="prioritized-replay" in (args.compare or ()),
+        device=args.device, backend=args.backend, continuation_episodes=args.continuation_episodes,
+        precision=args.precision, certify_below=args.certify_below,
+    )  # fmt: skip
     inputs = resolve_inputs(args.policy, env=args.env, env_config=args.env_config, data=args.data, avf=args.avf,
                             trust_code=args.trust_env_code)  # fmt: skip
     out = Path(args.out) if args.out else default_out_dir(inputs, args.mode, args.seed, args.estimator)
@@ -441,7 +453,6 @@ def _evaluate(argv: list[str]) -> int:
     from advgym.common.output_lock import output_lock
     from advgym.engine.episode import WorkerError
     from advgym.evaluation.pipeline import EPISODE_LOG, evaluate
-    from advgym.evaluation.settings import EvaluationSettings
     from advgym.report.html import plural
     from advgym.report.writer import command_line, summary, write_report
 
@@ -450,14 +461,6 @@ def _evaluate(argv: list[str]) -> int:
         with output_lock(out):  # one writer per output directory, from the first episode to the report
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", UserWarning)  # SB3/Gymnasium chatter about spaces and seeding
-                settings = _settings(EvaluationSettings,
-                    mode=args.mode, episodes=args.episodes, alpha=args.alpha, estimator=args.estimator,
-                    arch=args.arch, workers=args.workers, seed=args.seed, deterministic=args.deterministic,
-                    compare_vmc=args.compare_vmc or "vmc" in (args.compare or ()),
-                    compare_replay="prioritized-replay" in (args.compare or ()),
-                    device=args.device, backend=args.backend, continuation_episodes=args.continuation_episodes,
-                    precision=args.precision, certify_below=args.certify_below,
-                )  # fmt: skip
                 result = evaluate(inputs, out, settings, progress=args.progress)
             report = write_report(result, command, videos=args.video)
     except KeyboardInterrupt:

@@ -309,8 +309,32 @@ def test_bad_input_is_one_line_and_exit_2(
     assert "AVF" in line and "x0" in line
     # Non-positive budgets and other bad numbers.
     for bad in (["--episodes", "0"], ["--episodes", "-5"], ["--alpha", "0"], ["--seed", "-1"], ["--workers", "0"]):
-        assert bad[0] in error_line(capsys, main(["--policy", model, *bad, *out]))
+        assert bad[0] in error_line(capsys, main(["--policy", model, *out, *bad]))  # the last value given counts
     assert not (tmp_path / "out").exists()  # nothing was written for bad input
+
+
+@pytest.mark.parametrize(
+    ("option", "text", "setting", "value"),
+    [("--alpha", "inf", "alpha", float("inf")), ("--alpha", "-0.5", "alpha", -0.5), ("--episodes", "0", "episodes", 0),
+     ("--seed", "-1", "seed", -1), ("--workers", "0", "workers", 0),
+     ("--continuation-episodes", "1", "continuation_episodes", 1)],
+)  # fmt: skip
+def test_a_bad_number_is_checked_once_and_the_cli_says_the_librarys_message_in_flags(
+    option: str, text: str, setting: str, value: float, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from advgym.cli import flag
+    from advgym.common.errors import SettingError
+    from advgym.evaluation.settings import EvaluationSettings
+
+    with pytest.raises(SettingError) as library:
+        EvaluationSettings(**{setting: value})
+    if setting == "alpha":  # the estimators' own check is the same one
+        with pytest.raises(SettingError) as estimator:
+            advgym.AVFEstimator(None, alpha=value)
+        assert str(estimator.value) == str(library.value)
+    # Refused before the inputs are read (the policy does not exist), in the library's words with flags.
+    line = error_line(capsys, main(["--policy", str(tmp_path / "missing.zip"), option, text]))
+    assert line == f"advgym-evaluate: error: {library.value.render(flag)} (see advgym-evaluate --help)"
 
 
 def test_replay_bad_input(run_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -40,7 +40,7 @@ from advgym.estimation.anytime.sequence import ANYTIME_NORMALIZER_EPISODES, AVF_
 from advgym.estimation.anytime.stopping import run_sequence, stopping_rule, vmc_items
 from advgym.estimation.base import EstimationError, EstimationRecord, Estimator, Plan, Seam
 from advgym.estimation.intervals import check_confidence
-from advgym.estimation.proposal import Proposal, ProposalPlan, rejection_sample
+from advgym.estimation.proposal import Proposal, ProposalPlan, check_alpha, rejection_sample
 from advgym.estimation.vmc import VMCEstimator
 
 __all__ = ["AVFEstimator"]
@@ -112,8 +112,7 @@ class AVFEstimator(Estimator):
     ) -> None:
         if avf is not None and not callable(getattr(avf, "predict", None)):
             raise EstimationError(f"avf must have a predict(x, theta=None) method (an advgym.AVF), got {avf!r}")
-        if not alpha > 0.0:
-            raise EstimationError(f"alpha must be positive (0.5 is variance-optimal for an exact AVF), got {alpha!r}")
+        check_alpha(alpha)
         if not floor >= 0.0:
             raise EstimationError(f"floor must be >= 0 (a fraction of E[f^alpha], e.g. 0.1), got {floor!r}")
         check_confidence(confidence)

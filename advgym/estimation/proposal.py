@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from advgym.common.errors import SettingError
 from advgym.engine.sampling import Sampler
 from advgym.estimation.base import Estimate, WeightDetails
 from advgym.estimation.intervals import (
@@ -29,6 +30,7 @@ __all__ = [
     "AVF_INTERVAL_ASSUMPTION",
     "Proposal",
     "ProposalPlan",
+    "check_alpha",
     "importance_sampling_estimate",
     "rejection_sample",
 ]
@@ -37,6 +39,24 @@ AVF_INTERVAL_ASSUMPTION = (
     "assumes the AVF covers the failure regions (an unseen failure weighs at most 5x the heaviest seen, "
     "and below the AVF's floor failures follow its calibration trend); certified_high assumes nothing"
 )
+
+
+def check_alpha(alpha: object, *, pilot: bool = False) -> None:
+    """The one check of the proposal's exponent α: a finite positive number (with ``pilot``, also ``"pilot"``).
+
+    The estimators' constructors and :class:`~advgym.evaluation.settings.EvaluationSettings` call it, and
+    ``advgym-evaluate --alpha`` gets its message in flags (a :class:`~advgym.common.errors.SettingError`).
+    """
+    if pilot and isinstance(alpha, str) and alpha == "pilot":
+        return
+    if (
+        not isinstance(alpha, (int, float, np.integer, np.floating))
+        or isinstance(alpha, bool)
+        or not (0.0 < float(alpha) < math.inf)
+    ):
+        also = " or 'pilot'" if pilot else ""
+        raise SettingError(f"{{alpha}} must be a finite positive number{also} (0.5 is variance-optimal for an exact "
+                           f"AVF), got {alpha!r}", "alpha")  # fmt: skip
 
 
 @dataclass(frozen=True)

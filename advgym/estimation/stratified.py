@@ -117,7 +117,7 @@ from advgym.estimation.intervals import (
     gamma_interval,
     unseen_failure_weight,
 )
-from advgym.estimation.proposal import Proposal
+from advgym.estimation.proposal import Proposal, check_alpha
 from advgym.wrappers.base import InitialConditionWrapper
 
 __all__ = [
@@ -475,8 +475,7 @@ class AdaptiveAVFEstimator(Estimator):
         confidence: float = 0.95,
         batch_size: int = 65536,
     ) -> None:
-        if alpha != "pilot" and not (isinstance(alpha, (int, float)) and alpha > 0.0):
-            raise EstimationError(f"alpha must be a positive number or 'pilot', got {alpha!r}")
+        check_alpha(alpha, pilot=True)
         if not (isinstance(stages, int) and stages >= 1):
             raise EstimationError(f"stages must be a positive integer, got {stages!r}")
         if not 0.0 < first_stage <= 1.0 or (stages > 1 and first_stage == 1.0):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,6 +16,7 @@ from advgym.engine.policies import Policy
 from advgym.engine.rollout import RolloutEngine
 from advgym.engine.sampling import check_planned_episodes, check_run_args
 from advgym.estimation.anytime import stopping_rule
+from advgym.estimation.proposal import check_alpha
 
 __all__ = [
     "DEFAULT_EPISODES",
@@ -77,13 +77,14 @@ class EvaluationSettings:
                                "estimator")  # fmt: skip
         if self.alpha is None:  # the estimator's own default
             object.__setattr__(self, "alpha", "pilot" if self.estimator == "adaptive" else 0.5)
-        if self.alpha == "pilot":
-            if self.estimator != "adaptive":
-                raise SettingError("{alpha} 'pilot' (chosen from the first stage) needs {estimator} adaptive",
-                                   "alpha", "estimator")  # fmt: skip
-        elif not isinstance(self.alpha, (int, float)) or isinstance(self.alpha, bool) or not 0 < self.alpha < math.inf:
-            raise SettingError(f"{{alpha}} must be a finite positive number (0.5 is variance-optimal for an exact "
-                               f"AVF), got {self.alpha!r}", "alpha")  # fmt: skip
+        if self.alpha == "pilot" and self.estimator != "adaptive":
+            raise SettingError("{alpha} 'pilot' (chosen from the first stage) needs {estimator} adaptive",
+                               "alpha", "estimator")  # fmt: skip
+        check_alpha(self.alpha, pilot=self.estimator == "adaptive")
+        if self.workers is not None and (
+            not isinstance(self.workers, (int, np.integer)) or isinstance(self.workers, bool) or self.workers < 1
+        ):
+            raise SettingError(f"{{workers}} must be a positive integer, got {self.workers!r}", "workers")
         n = self.continuation_episodes
         if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 2:
             raise SettingError(f"{{continuation_episodes}} must be an integer >= 2, got {n!r}", "continuation_episodes")

@@ -59,6 +59,7 @@ from advgym.estimation.intervals import (
     tail_weight,
 )
 from advgym.estimation.peers.space import FiniteSpace, GaussianMixture, LatentSpace, seam_space
+from advgym.estimation.proposal import check_alpha
 
 __all__ = ["CEM_ASSUMPTION", "CrossEntropyEstimator"]
 
@@ -122,6 +123,7 @@ class CrossEntropyEstimator(Estimator):
             raise EstimationError(f"defensive must be in (0, 1] (the weight of P_X in the proposal), got {defensive!r}")
         if not 0.0 <= adapt_fraction < 1.0:
             raise EstimationError(f"adapt_fraction must be in [0, 1), got {adapt_fraction!r}")
+        check_alpha(alpha)
         check_confidence(confidence)
         self.avf = avf
         self.quantile, self.stage_size, self.adapt_fraction = quantile, stage_size, adapt_fraction
