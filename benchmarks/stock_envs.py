@@ -53,6 +53,8 @@ class Case:
     """A folder to put on PYTHONPATH (the user's own env module), relative to the repository."""
     mc_seed: int = 1000
     """First episode seed of the Monte Carlo (the evaluation uses seed 0 and its own streams)."""
+    mc_of: str | None = None
+    """Another case whose Monte Carlo is this one's too (the same policy on the same env)."""
 
 
 CASES = {
@@ -70,6 +72,12 @@ CASES = {
         policy="examples/agents/idp_ppo_s0/model.zip",
         env="InvertedDoublePendulum-v5",
         evaluate_args=("--mode", "estimate"),
+    ),
+    "idp-ppo-3000": Case(
+        policy="examples/agents/idp_ppo_s0/model.zip",
+        env="InvertedDoublePendulum-v5",
+        evaluate_args=("--mode", "estimate", "--episodes", "3000"),
+        mc_of="idp-ppo",
     ),
     "drift-ppo": Case(
         policy="examples/agents/drift_ppo_s0/model.zip",
@@ -175,6 +183,9 @@ def record_evaluation(name: str, command: str, wall_time_s: float) -> dict[str, 
         "training_episodes": data["episodes"] if data.get("source") == "training" else 0,
         "total_episodes": report["avf"]["cost"]["total_episodes"],
         "plain_mc_width_same_total": clopper_pearson_width(estimate["p"], report["avf"]["cost"]["total_episodes"]),
+        "std_error": estimate.get("std_error"), "max_failure_weight": estimate.get("max_weight"),
+        "plain_mc_std_error_same_total": float(np.sqrt(estimate["p"] * (1 - estimate["p"])
+                                                       / report["avf"]["cost"]["total_episodes"])),
         "timings_s": report["timings"],
     }  # fmt: skip
     record["width_ratio"] = (estimate["ci_high"] - estimate["ci_low"]) / record["plain_mc_width_same_total"]
@@ -244,7 +255,8 @@ def table() -> str:
         "|---|---|---|---|---|---|---|",
     ]
     for name in CASES:
-        paths = [RESULTS / f"stock_envs_{name}_{kind}.json" for kind in ("evaluate", "mc")]
+        mc_name = CASES[name].mc_of or name
+        paths = [RESULTS / f"stock_envs_{name}_evaluate.json", RESULTS / f"stock_envs_{mc_name}_mc.json"]
         if not paths[1].exists():
             continue
         mc = json.loads(paths[1].read_text())
@@ -288,6 +300,8 @@ def main() -> None:
         return
     if args.case is None:
         parser.error("--case is required for mc and evaluate")
+    if args.what == "mc" and CASES[args.case].mc_of:
+        parser.error(f"{args.case}'s Monte Carlo is {CASES[args.case].mc_of}'s: run mc --case {CASES[args.case].mc_of}")
     if args.what == "draws":
         time_draws(args.case)
     elif args.what == "record":  # rebuild the record from report.json, keeping the timed command

@@ -28,6 +28,7 @@ from advgym.engine.policies import load_policy
 from advgym.evaluation.pipeline import evaluate
 from advgym.evaluation.settings import EvaluationSettings
 
+REPO = Path(__file__).resolve().parents[1]
 SYNTHETIC = "advgym/Synthetic-v0"
 # ConstantActionPolicy(0) fails with probability 0.1 f*(x); a random action (ExplorationNoise's ε-random, with
 # probability level) is action 1 half the time, which fails with probability f*(x): noise makes it fail more.
@@ -74,6 +75,55 @@ def test_continuation_resumes_from_its_log_and_a_larger_budget_extends_a_smaller
     again = continuation_dataset(ConstantActionPolicy(0), env, tmp_path, episodes=100, **kwargs)
     assert len(log.read_text().splitlines()) == 100
     np.testing.assert_array_equal(again.failure, big.failure)
+
+
+def _zero_action(obs: np.ndarray) -> np.ndarray:
+    return np.zeros(1, dtype=np.float32)
+
+
+def test_harder_starts_run_the_policy_under_test_from_a_wider_p_x(tmp_path: Path) -> None:
+    # Stock InvertedDoublePendulum-v5 declares its reset noise (scale 0.1) at 1.5x and 2x: two more members, after
+    # the five noise levels, noise-free (theta (1, 0)) from those wider laws; P_X's members are unchanged.
+    env = advgym.engine.envs.EnvSpec("InvertedDoublePendulum-v5")
+    kwargs = {"episodes": 70, "seed": 0, "workers": 1, "progress": False, "policy_key": "zero-action"}
+    data = continuation_dataset(_zero_action, env, tmp_path / "harder", **kwargs)
+    plain = continuation_dataset(_zero_action, env, tmp_path / "plain", harder_starts=False, **kwargs)
+    member = np.arange(70) % 7
+    np.testing.assert_array_equal(data.env_index, member)
+    assert data.meta["continuation"]["harder_starts"] == [{"push_fraction": 1.0, "push_scale": 0.15000000000000002},
+                                                          {"push_fraction": 1.0, "push_scale": 0.2}]  # fmt: skip
+    assert "harder_starts" not in plain.meta["continuation"]  # data made before harder starts are reused as they are
+    np.testing.assert_array_equal(data.theta[member >= 5], np.tile([1.0, 0.0], (20, 1)))
+    np.testing.assert_array_equal(data.theta[member < 5, 1], np.tile([0.0, 0.1, 0.2, 0.3, 0.5], 10))
+    qpos = np.abs(data.x[:, :3])
+    assert qpos[member < 5].max() <= 0.1 and qpos[member == 5].max() <= 0.15 < qpos[member == 6].max() <= 0.2
+    assert qpos[member == 5].max() > 0.1
+    # Episode j on P_X starts where episode j of the plan without harder starts does (one P_X stream for both).
+    np.testing.assert_array_equal(data.x[member < 5], plain.x[member < 5])
+    log = [json.loads(line) for line in (tmp_path / "harder" / "episodes.jsonl").read_text().splitlines()]
+    assert {e["phase"] for e in log} >= {"continuation/harder-start=0", "continuation/harder-start=1"}
+
+
+def test_a_run_directorys_training_data_give_way_to_harder_starts_for_the_final_agent(tmp_path: Path) -> None:
+    # The committed InvertedDoublePendulum run: its final agent is evaluated on continuation data with the
+    # domain's harder starts (the training episodes are its agents under their own exploration); --data keeps
+    # the training data as given, and a checkpoint keeps them for its θ.
+    run = REPO / "examples/agents/idp_ppo_s0"
+    common = ["--mode", "estimate", "--episodes", "10", "--workers", "1", "--no-progress"]
+    assert main(["--policy", str(run / "model.zip"), "--continuation-episodes", "14", *common,
+                 "--out", str(tmp_path / "final")]) == 0  # fmt: skip
+    report = json.loads((tmp_path / "final" / "report.json").read_text())
+    assert report["dataset"]["source"] == "continuation" and report["avf"]["cost"]["continuation_episodes"] == 14
+    made = FailureDataset.load(tmp_path / "final" / CONTINUATION_DIR)
+    assert len(made.meta["continuation"]["harder_starts"]) == 2 and (made.env_index >= 5).sum() == 4
+    given = ["--data", str(run / "dataset")]
+    assert main(["--policy", str(run / "model.zip"), *given, *common, "--out", str(tmp_path / "given")]) == 0
+    report = json.loads((tmp_path / "given" / "report.json").read_text())
+    assert report["dataset"]["source"] == "training" and report["avf"]["cost"]["continuation_episodes"] == 0
+    checkpoint = str(run / "checkpoints" / "ckpt-000100000.zip")
+    assert main(["--policy", checkpoint, *common, "--out", str(tmp_path / "checkpoint")]) == 0
+    report = json.loads((tmp_path / "checkpoint" / "report.json").read_text())
+    assert report["dataset"]["source"] == "training" and report["avf"]["cost"]["continuation_episodes"] == 0
 
 
 def test_continuation_refuses_a_family_without_noise(tmp_path: Path) -> None:

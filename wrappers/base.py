@@ -42,6 +42,8 @@ class InitialConditionWrapper(gym.Wrapper):
     * :attr:`latent_dim` and :meth:`initial_conditions_from_uniform`, where the domain defines them:
       a map from the unit cube to x that carries the uniform law to ``P_X``, for the methods that
       move x continuously (cross-entropy importance sampling, multilevel splitting).
+    * :meth:`harder_starts`, where the domain defines them: configurations whose P_X is this one's made
+      harder, from which continuation data run the policy under test itself (:mod:`advgym.data.continuation`).
     """
 
     initial_condition_space: spaces.Box
@@ -92,6 +94,16 @@ class InitialConditionWrapper(gym.Wrapper):
     def avf_feature_map(self) -> FeatureMap:
         """What the AVF learns from: x itself, unless the domain declares a map (:mod:`advgym.wrappers.features`)."""
         return IdentityFeatures(self.initial_condition_names)
+
+    def harder_starts(self) -> tuple[dict[str, Any], ...]:
+        """Configuration changes that make P_X harder (wider) and nothing else; () where the domain defines none.
+
+        Each is merged into the env's ``gym.make`` keyword arguments. The policy under test, noise-free, fails
+        there more often than on P_X in the way it fails on P_X's harder draws, so continuation data learn its
+        own f(x) from those episodes (θ = the agent under test), where exploration noise may make it fail in
+        another way altogether.
+        """
+        return ()
 
     def _robustness(self, obs: Any, info: dict) -> float | None:
         """How far the state just reached is from a failure (≤ 0 at one); None: the domain defines none."""

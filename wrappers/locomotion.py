@@ -37,6 +37,12 @@ LOCOMOTION_QVEL_NOISE = {"Hopper-v5": "uniform", "Walker2d-v5": "uniform", "Ant-
 """The ids this domain takes, and how each env's ``reset_model`` draws the velocity noise (its position
 noise is uniform on ±``reset_noise_scale`` in all of them; ``"normal"``: ``reset_noise_scale`` × N(0, 1))."""
 
+HARDER_START_SCALES = (1.5, 2.0)
+"""Continuation data's harder starts: the reset noise at these multiples of its scale. Near P_X, so the policy
+fails there as it fails on P_X's edges (an unhealthy state reached within the first steps), yet often enough to
+learn from: the committed InvertedDoublePendulum PPO, which fails 21 of 10,000 stock-env episodes, fails 23 and
+84 of 400 at 1.5× and 2× (``python benchmarks/idp_avf.py``)."""
+
 NORMAL_TAIL = 8.0
 """Normal velocity noise is cut at ±8 standard deviations (a draw lands beyond with probability 1.2e-15)."""
 
@@ -107,6 +113,11 @@ class StockLocomotionScenario(InitialConditionWrapper):
 
     def sample_initial_conditions(self, n: int, rng: np.random.Generator) -> np.ndarray:
         return self.sample_components(n, rng)[0]
+
+    def harder_starts(self) -> tuple[dict[str, Any], ...]:
+        """The env's own reset law at :data:`HARDER_START_SCALES` × P_X's widest scale (as the push component alone)."""
+        widest = self.push_scale if self.push_fraction > 0 else self.scale
+        return tuple({"push_fraction": 1.0, "push_scale": k * widest} for k in HARDER_START_SCALES)
 
     def sample_components(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Draw x and its component: ``"reset_noise"`` (the env's own) or ``"push"`` (``push_scale``)."""

@@ -11,11 +11,21 @@ it is queried at the agent under test, θ = (1, 0), exactly as for a training ru
 AVF file, check and default stays as it is; the noise column is what varies. Level 0 is part of the
 family, so the fit sees the agent under test itself and need not extrapolate to it.
 
+Noise may make an agent fail in another way than it fails on its own: the committed InvertedDoublePendulum
+PPO fails, rarely, within its first 117 steps from a tilted start, and under any noise that makes it fail
+more often it drifts off after hundreds of steps, from any start (an AVF fitted on its continuation data
+ranks its own 10,000 Monte Carlo episodes no better than chance, AUC 0.47 ± 0.06; ``benchmarks/idp_avf.py``).
+Where the domain declares **harder starts** (its wrapper's ``harder_starts()``: P_X made wider, and nothing
+else), each is one more member of the family: the policy under test, without noise, from that harder P_X,
+θ = (1, 0). Its failures are the agent's own, so the AVF learns f(x) itself, only from a wider spread of x
+(AUC 0.99 on the same 10,000 episodes from 800 such episodes).
+
 Every episode is appended to an :class:`~advgym.engine.episode_log.EpisodeLog` as it finishes (one
 context per noise level), so an interrupted run resumes where it stopped; the finished data is a
 normal :class:`~advgym.FailureDataset` (``meta.json`` + one shard), reused as is on a rerun with the
-same settings. Episode j is fixed by (seed, j) alone: its level is ``noise_levels[j % L]``, its x
-the j-th draw of one P_X stream drawn in blocks, its seed ``episode_seeds(seed, ., start=2**40)[j]``
+same settings. Episode j is fixed by (seed, j) alone: its member is ``j % M`` (the L noise levels, then
+the harder starts), its x the j-th draw of that member's stream (P_X's, or its harder start's) drawn in
+blocks, its seed ``episode_seeds(seed, ., start=2**40)[j]``
 (far from the seeds evaluations use, so the AVF's data shares no randomness with the episodes it
 then steers). A larger budget therefore extends a smaller one: the first N episodes of any budget
 are the same.
@@ -33,6 +43,7 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import os
 import uuid
@@ -70,6 +81,8 @@ CONTINUATION_DIR = "continuation"
 """The dataset's directory inside an evaluation's output directory."""
 X_STREAM = 31
 """x of block b: ``sample_initial_conditions(BLOCK, np.random.default_rng([seed, X_STREAM, b]))``."""
+HARDER_STREAM = 32
+"""x of harder start h, block b: its sampler's ``(BLOCK, np.random.default_rng([seed, HARDER_STREAM, h, b]))``."""
 BLOCK = 256
 SEED_START = 1 << 40
 """Continuation episode j has seed ``episode_seeds(seed, ., start=SEED_START)[j]``."""
@@ -81,15 +94,22 @@ def noisy_env(spec: EnvSpec, level: float) -> gym.Env:
 
 
 def continuation_plan(
-    sample: Any, episodes: int, noise_levels: Sequence[float], seed: int
+    sample: Any, episodes: int, noise_levels: Sequence[float], seed: int, harder: Sequence[Any] = ()
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(x, episode seeds, level index) of continuation episodes ``0 .. episodes - 1``; a prefix of any longer plan.
+    """(x, episode seeds, member index) of continuation episodes ``0 .. episodes - 1``; a prefix of any longer plan.
 
-    ``sample`` is P_X (``sample_initial_conditions(n, rng)``).
+    ``sample`` is P_X (``sample_initial_conditions(n, rng)``), ``harder`` the samplers of the domain's harder
+    starts. The members are the noise levels on P_X, then each harder start without noise: episode j runs
+    member ``j % (len(noise_levels) + len(harder))``, from the j-th draw of that member's own stream.
     """
     blocks = -(-episodes // BLOCK)
-    xs = np.concatenate([sample(BLOCK, np.random.default_rng([seed, X_STREAM, b])) for b in range(blocks)])
-    return xs[:episodes], episode_seeds(seed, episodes, start=SEED_START), np.arange(episodes) % len(noise_levels)
+    xs = np.concatenate([sample(BLOCK, np.random.default_rng([seed, X_STREAM, b])) for b in range(blocks)])[:episodes]
+    member = np.arange(episodes) % (len(noise_levels) + len(harder))
+    for h, draw in enumerate(harder):
+        rows = member == len(noise_levels) + h
+        hard = np.concatenate([draw(BLOCK, np.random.default_rng([seed, HARDER_STREAM, h, b])) for b in range(blocks)])
+        xs[rows] = hard[:episodes][rows]
+    return xs, episode_seeds(seed, episodes, start=SEED_START), member
 
 
 def _check(episodes: int, noise_levels: Sequence[float], seed: int) -> tuple[float, ...]:
@@ -128,6 +148,7 @@ def continuation_dataset(
     log_path: str | os.PathLike[str] | None = None,
     stop_early: bool = False,
     evaluation_episodes: int | None = None,
+    harder_starts: bool = True,
 ) -> FailureDataset:
     """Run ``policy`` under exploration noise on P_X draws and return (and save) the episodes as a FailureDataset.
 
@@ -155,6 +176,9 @@ def continuation_dataset(
             ``meta["early_stop"]`` says which and why, and the dataset holds the episodes run).
         evaluation_episodes: The episodes the evaluation will spend after the continuation data: with
             ``episodes``, the budget :class:`EarlyStop`'s "not rare for this budget" rule judges by.
+        harder_starts: Where the domain declares harder starts (``harder_starts()`` of its wrapper) and
+            ``env`` is an id, each is one more member of the family: the policy under test without noise on
+            that harder P_X, θ = (1, 0), the agent under test itself.
 
     Returns:
         The dataset: x, θ = (progress 1, noise level), C, return and length of every episode, in
@@ -165,8 +189,15 @@ def continuation_dataset(
     spec = env if isinstance(env, EnvSpec) else env_spec(env)
     identity, recognisable = _policy_identity(policy, policy_key)
     env_config = dict(spec.kwargs)
+    probe = spec.make()
+    wrapper = get_initial_condition_wrapper(probe)
+    names = list(wrapper.initial_condition_names)
+    harder = [dict(h) for h in wrapper.harder_starts()] if harder_starts and isinstance(spec.env_id, str) else []
+    harder_specs = [dataclasses.replace(spec, kwargs={**env_config, **h}) for h in harder]
     settings = {"policy": identity, "env_id": spec.name, "env_config": env_config, "episodes": int(episodes),
                 "noise_levels": list(levels), "seed": int(seed), "deterministic": bool(deterministic)}  # fmt: skip
+    if harder:  # recorded only when there are some: data made before harder starts existed are reused as they are
+        settings["harder_starts"] = harder
     budget = None if evaluation_episodes is None else int(episodes) + int(evaluation_episodes)
     if stop_early and budget is not None:  # the verdict depends on it: a dataset made under another is not reused
         settings["budget"] = budget
@@ -174,14 +205,18 @@ def continuation_dataset(
     if recognisable and (directory / "meta.json").is_file():
         try:
             if read_meta(directory).get("continuation") == settings:
+                probe.close()
                 return FailureDataset.load(directory)
         except (OSError, ValueError):
             pass  # unreadable or another format: made again below (the log keeps the episodes already run)
-    probe = spec.make()
-    wrapper = get_initial_condition_wrapper(probe)
-    names = list(wrapper.initial_condition_names)
-    xs, seeds, level_index = continuation_plan(wrapper.sample_initial_conditions, int(episodes), levels, int(seed))
+    samplers = []
+    for harder_spec in harder_specs:
+        hard_env = harder_spec.make()
+        samplers.append(get_initial_condition_wrapper(hard_env).sample_initial_conditions)
+    xs, seeds, level_index = continuation_plan(wrapper.sample_initial_conditions, int(episodes), levels, int(seed),
+                                               samplers)  # fmt: skip
     probe.close()
+    member_levels = levels + (0.0,) * len(harder)  # a harder start runs the policy under test without noise
     failure = np.zeros(len(xs), dtype=bool)
     returns = np.zeros(len(xs))
     lengths = np.zeros(len(xs), dtype=np.int64)
@@ -189,16 +224,19 @@ def continuation_dataset(
     rule = EarlyStop(levels, budget) if stop_early else None
     verdict: dict[str, Any] | None = None
     with EpisodeLog(Path(log_path) if log_path is not None else Path(out_dir) / "episodes.jsonl") as log:
-        for i, rows, perfect_probe in _stages(level_index, levels, stop_early):
+        for i, rows, perfect_probe in _stages(level_index, levels, stop_early, len(harder)):
             if perfect_probe and failure[ran].any():
                 continue  # a failure was seen: "never fails" cannot fire, and these rows run in their turn
-            level = levels[i]
-            factory = functools.partial(noisy_env, spec, level)
-            context = context_key(identity, spec.name, {**env_config, "exploration_noise": level}, deterministic)
+            level, h = member_levels[i], i - len(levels)  # h >= 0: harder start h
+            member_spec, change = (spec, {}) if h < 0 else (harder_specs[h], harder[h])
+            factory = functools.partial(noisy_env, member_spec, level)
+            config = {**env_config, **change, "exploration_noise": level}
+            context = context_key(identity, spec.name, config, deterministic)
+            phase = f"continuation/noise={level:g}" if h < 0 else f"continuation/harder-start={h}"
             with RolloutEngine(policy, factory, workers=workers, deterministic=deterministic, progress=False,
                                backend=backend) as engine:  # fmt: skip
                 cached = CachedEngine(engine, log, context, progress)
-                with cached.phase(f"continuation/noise={level:g}", len(rows)):
+                with cached.phase(phase, len(rows)):
                     for outcome in cached.run(xs[rows], seeds[rows]):
                         j = rows[outcome.index]
                         failure[j], returns[j], lengths[j] = outcome.failure, outcome.episode_return, outcome.length
@@ -207,7 +245,7 @@ def continuation_dataset(
                             break  # the episodes not yet started are cancelled
             if verdict is not None:
                 break
-    theta = np.stack([theta_vector(1.0, levels[k], THETA_NAMES) for k in level_index])
+    theta = np.stack([theta_vector(1.0, member_levels[k], THETA_NAMES) for k in level_index])
     meta = {"env_id": spec.name, "env_config": env_config, "initial_condition_names": names,
             "theta_names": list(THETA_NAMES), "versions": versions(), "build": build(),
             "continuation": settings}  # fmt: skip
@@ -221,22 +259,26 @@ def continuation_dataset(
     return dataset
 
 
-def _stages(level_index: np.ndarray, levels: tuple[float, ...], stop_early: bool) -> list[tuple[int, np.ndarray, bool]]:
-    """(level, rows, whether it is the "never fails" probe) in the order they run; with ``stop_early``, probes first.
+def _stages(
+    level_index: np.ndarray, levels: tuple[float, ...], stop_early: bool, harder: int = 0
+) -> list[tuple[int, np.ndarray, bool]]:
+    """(member, rows, whether it is the "never fails" probe) in the order they run; with ``stop_early``, probes first.
 
-    Without: each level's rows in turn. With: the first :data:`NOISE_FREE_PROBE` rows without noise (the
-    plain Monte Carlo draws :class:`EarlyStop`'s "fails nearly always" and "not rare for this budget" rules
-    judge), then the first :data:`PERFECT_MIN_EPISODES` rows at the largest level (its "never fails"
-    probe, skipped once any episode has failed), then every level's rows (those already run are answered
-    from the log), level 0 and the largest first.
+    Members ``0 .. len(levels) - 1`` are the noise levels on P_X, the ``harder`` ones after them the harder
+    starts. Without ``stop_early``: each member's rows in turn. With: the first :data:`NOISE_FREE_PROBE` rows
+    without noise on P_X (the plain Monte Carlo draws :class:`EarlyStop`'s "fails nearly always" and "not rare
+    for this budget" rules judge), then the first :data:`PERFECT_MIN_EPISODES` rows at the largest level (its
+    "never fails" probe, skipped once any episode has failed), then every member's rows (those already run are
+    answered from the log), level 0 and the largest first, the harder starts last.
     """
-    by_level = [(i, np.flatnonzero(level_index == i)) for i in range(len(levels))]
+    by_level = [(i, np.flatnonzero(level_index == i)) for i in range(len(levels) + harder)]
     by_level = [(i, rows) for i, rows in by_level if len(rows)]
     if not stop_early:
         return [(i, rows, False) for i, rows in by_level]
     noisiest = int(np.argmax(levels))
-    order = sorted(by_level, key=lambda item: (levels[item[0]] != 0.0, item[0] != noisiest, item[0]))
-    probes = [(i, rows[:NOISE_FREE_PROBE], False) for i, rows in by_level if levels[i] == 0.0]
+    order = sorted(by_level, key=lambda item: (item[0] >= len(levels), item[0] >= len(levels) or levels[item[0]] != 0.0,
+                                               item[0] != noisiest, item[0]))  # fmt: skip
+    probes = [(i, rows[:NOISE_FREE_PROBE], False) for i, rows in by_level if i < len(levels) and levels[i] == 0.0]
     probes += [(i, rows[:PERFECT_MIN_EPISODES], True) for i, rows in by_level if i == noisiest]
     return probes + [(i, rows, False) for i, rows in order]
 

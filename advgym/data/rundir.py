@@ -61,6 +61,8 @@ class EvaluationInputs:
     """The rl-zoo3 run folder the policy sits in (its env id and ``vecnormalize.pkl``), if it does."""
     env_source: EnvSource = USER
     """Which data files named ``env_id`` and ``env_config`` (they may not choose code), or the user."""
+    data_given: bool = False
+    """Whether the user named ``data_dir`` (``--data``), rather than it being the run directory's ``dataset/``."""
 
 
 def find_run_dir(policy: Path) -> Path | None:
@@ -184,7 +186,8 @@ def resolve_inputs(
     avf_path = Path(avf) if avf is not None else None
     if avf_path is not None and not avf_path.exists():
         raise FileNotFoundError(f"AVF {avf_path} does not exist; pass a directory written by AVF.save")
-    inputs = EvaluationInputs(policy_path, env_id, config, run_dir, data_dir, avf_path, zoo=zoo, env_source=source)
+    inputs = EvaluationInputs(policy_path, env_id, config, run_dir, data_dir, avf_path, zoo=zoo, env_source=source,
+                              data_given=data is not None)  # fmt: skip
     if run_dir is not None and index_path(run_dir / "checkpoints").is_file():
         for entry in read_index(run_dir / "checkpoints"):
             if entry.path.resolve() == policy_path.resolve():

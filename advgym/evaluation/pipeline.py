@@ -10,7 +10,8 @@ estimation (the AVF estimator or, with ``estimator="adaptive"``, the stratified,
 checkpoints, and returns an :class:`Evaluation`
 that :mod:`advgym.report.writer` writes out. Without training data or a given AVF it first makes
 continuation data from the policy itself (:mod:`advgym.data.continuation`), whose episodes count in the
-evaluation's cost; with an AVF that fails the quality gate (:mod:`advgym.avf.quality`) the plain
+evaluation's cost (so it does, in place of a run's own training data, for the final agent of a domain that
+declares harder starts); with an AVF that fails the quality gate (:mod:`advgym.avf.quality`) the plain
 fixed-budget AVF estimate gives way to VMC on every estimation episode (the adaptive estimator and
 the anytime-valid targets keep the AVF, their bounds holding for any AVF), and the gate's message
 says which (:func:`~advgym.evaluation.estimate.method_key`).
@@ -94,6 +95,25 @@ def _saved_avf_key(out_dir: Path) -> str | None:
         return None
     key = saved.get("avf_key") if isinstance(saved, dict) else None
     return key if isinstance(key, str) else None
+
+
+def _harder_starts_first(inputs: EvaluationInputs, wrapper: Any, settings: EvaluationSettings) -> bool:
+    """Whether continuation data with the domain's harder starts replace the training data of the policy's run.
+
+    A training run's episodes are its agents under their own exploration (SB3 samples actions while it
+    trains), which may fail in another way than the final agent does; where the domain declares harder starts,
+    the final agent's own episodes from them show its failures (:mod:`advgym.data.continuation`). So for the
+    final agent, with the run directory's data (not ``--data``) and no ``--avf``, the evaluation makes
+    continuation data instead. A checkpoint's θ, and ``--mode select``'s ranking of checkpoints, need the
+    training data: they keep them.
+    """
+    return (
+        not inputs.data_given
+        and inputs.avf_path is None
+        and inputs.theta is None
+        and settings.mode != "select"
+        and bool(wrapper.harder_starts())
+    )
 
 
 def _obtain_avf(
@@ -198,6 +218,8 @@ def _evaluate(inputs: EvaluationInputs, out: Path, settings: EvaluationSettings,
     # What the episodes depend on about the policy: its file, and rl-zoo3's observation statistics.
     identity = policy_identity(inputs.policy, inputs.zoo)
     dataset, data_dir, continuation, no_avf = None, inputs.data_dir, 0, None
+    if data_dir is not None and _harder_starts_first(inputs, wrapper, settings):
+        data_dir = None  # the run's own training data give way to continuation data with harder starts
     if data_dir is None and inputs.avf_path is None:  # nothing to learn the AVF from: make continuation data
         t = time.perf_counter()
         dataset = continuation_dataset(policy, _env_spec(inputs), out,
