@@ -40,8 +40,8 @@ noise is uniform on ±``reset_noise_scale`` in all of them; ``"normal"``: ``rese
 HARDER_START_SCALES = (1.5, 2.0)
 """Continuation data's harder starts: the reset noise at these multiples of its scale. Near P_X, so the policy
 fails there as it fails on P_X's edges (an unhealthy state reached within the first steps), yet often enough to
-learn from: the committed InvertedDoublePendulum PPO, which fails 21 of 10,000 stock-env episodes, fails 23 and
-84 of 400 at 1.5× and 2× (``python benchmarks/idp_avf.py``)."""
+learn from: the committed InvertedDoublePendulum PPO, which fails 21 of 10,000 stock-env episodes, fails 12 of
+143 and 34 of 142 at 1.5× and 2× in its 1,000 continuation episodes (``python benchmarks/idp_avf.py data``)."""
 
 NORMAL_TAIL = 8.0
 """Normal velocity noise is cut at ±8 standard deviations (a draw lands beyond with probability 1.2e-15)."""

@@ -18,7 +18,8 @@ ranks its own 10,000 Monte Carlo episodes no better than chance, AUC 0.47 ± 0.0
 Where the domain declares **harder starts** (its wrapper's ``harder_starts()``: P_X made wider, and nothing
 else), each is one more member of the family: the policy under test, without noise, from that harder P_X,
 θ = (1, 0). Its failures are the agent's own, so the AVF learns f(x) itself, only from a wider spread of x
-(AUC 0.99 on the same 10,000 episodes from 800 such episodes).
+(AUC 0.97 ± 0.03 on the same 10,000 episodes, from 1,000 continuation episodes, 285 of them from harder
+starts).
 
 Every episode is appended to an :class:`~advgym.engine.episode_log.EpisodeLog` as it finishes (one
 context per noise level), so an interrupted run resumes where it stopped; the finished data is a
