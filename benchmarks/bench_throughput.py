@@ -22,6 +22,7 @@ episode, against the ``predict`` path's. The machine may be shared: the load ave
 
     MUJOCO_GL=egl nice python benchmarks/bench_throughput.py --rounds 3
     MUJOCO_GL=egl nice python benchmarks/bench_throughput.py --domains idp --out benchmarks/results/throughput_idp.json
+    python benchmarks/bench_throughput.py --domains idp --bits   # a batched forward's rows that differ from predict
 """
 
 from __future__ import annotations
@@ -226,12 +227,55 @@ def markdown(rows: list[dict[str, Any]], load: tuple[Any, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def batched_bits(domain: Domain, n: int = 1000) -> dict[str, Any]:
+    """Rows of a batched forward pass whose Box action differs from ``predict``'s on that row alone.
+
+    The observations are those of advgym's own episodes (8 from P_X, every step until n); the batched pass
+    is the policy's own modules on all n rows at once (features, actor MLP, ``action_net``, clipped to the
+    bounds as ``predict`` clips), the way a batched evaluation would compute them.
+    """
+    import torch
+
+    torch.set_num_threads(1)
+    path = REPO / str(domain.policy)
+    model = load_policy(path, direct=False).model
+    env = make_env(domain.env_id)
+    wrapper = get_initial_condition_wrapper(env)
+    observations: list[np.ndarray] = []
+    starts = wrapper.sample_initial_conditions(8, np.random.default_rng(0))
+    for x, seed in zip(starts, episode_seeds(0, 8), strict=True):
+        obs, _ = env.reset(seed=int(seed), options={"initial_condition": x})
+        done = False
+        while not done and len(observations) < n:
+            observations.append(obs)
+            obs, _, terminated, truncated, _ = env.step(model.predict(obs, deterministic=True)[0])
+            done = terminated or truncated
+    batch = np.stack(observations)
+    policy = model.policy
+    with torch.inference_mode():
+        features = policy.extract_features(torch.as_tensor(batch).float(), policy.pi_features_extractor)
+        mean = policy.action_net(policy.mlp_extractor.forward_actor(features)).numpy()
+    batched = np.clip(mean, policy.action_space.low, policy.action_space.high)
+    one_by_one = np.stack([model.predict(o, deterministic=True)[0] for o in batch])
+    differing = int((batched != one_by_one).any(axis=1).sum())
+    record = {"domain": domain.name, "policy": domain.policy, "rows": len(batch), "rows_differing": differing,
+              "largest_difference": float(np.abs(batched - one_by_one).max())}  # fmt: skip
+    print(json.dumps(record))
+    return record
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--domains", nargs="+", default=list(DOMAINS), choices=list(DOMAINS))
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--out", type=Path, default=RESULTS / "throughput.json")
+    parser.add_argument("--bits", action="store_true", help="only count a batched forward's rows that differ "
+                        "from predict's (Box-action domains), into results/forward_bits.json")  # fmt: skip
     args = parser.parse_args()
+    if args.bits:
+        records = [batched_bits(DOMAINS[key]) for key in args.domains]
+        (RESULTS / "forward_bits.json").write_text(json.dumps(records, indent=2) + "\n")
+        return
     load_before = os.getloadavg()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:

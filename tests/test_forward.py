@@ -116,7 +116,7 @@ def test_plain_mlps_are_batched() -> None:
 def test_the_committed_pendulum_agent_batched_acts_as_predict_bit_for_bit() -> None:
     # The committed InvertedDoublePendulum PPO (Box actions, 64-64 tanh MLP): every row of a batch, float64 and
     # float32 observations alike, is predict's action on that row alone, to the last bit (a batched matrix
-    # product would differ in about one row in eight here).
+    # product differs in most rows of its own episodes here: benchmarks/bench_throughput.py --bits).
     path = REPO / "examples/agents/idp_ppo_s0/model.zip"
     policy, reference = load_policy(path), load_policy(path, direct=False)
     assert policy.batched

@@ -30,14 +30,14 @@ more than four bounds (plus a margin for the softmax's rounding), ``predict`` pi
 action; any other row (a few in ten thousand) is computed again on its own, as ``predict`` does.
 
 Continuous actions have no such margin: their last bits steer the simulation, so a batched product
-cannot stand in for ``predict``'s one-row one (measured on the committed InvertedDoublePendulum PPO:
-about one row in eight of a batched forward differs from ``predict`` in its last bits, whichever of
-``linear``, ``bmm`` or ``matmul`` computes it). For a ``Box``-action MLP (a ``Flatten`` extractor,
-``Linear``/``Tanh``/``ReLU`` layers, then the Gaussian's mean; PPO, A2C) both paths therefore run
+cannot stand in for ``predict``'s one-row one (on 1,000 observations of the committed InvertedDoublePendulum
+PPO's own episodes, 758 rows of a batched forward differ from ``predict``'s in their last bits, by at most
+3.6e-7: ``python benchmarks/bench_throughput.py --domains idp --bits``). For a ``Box``-action MLP (a
+``Flatten`` extractor, ``Linear``/``Tanh``/``ReLU`` layers, then the Gaussian's mean; PPO, A2C) both paths run
 ``predict``'s own kernels on ``predict``'s own ``(1, n)`` float32 rows, one row at a time, without
 its overhead: ``F.linear`` and the activation per layer (what the ``Sequential`` of ``nn.Linear`` and
 ``nn.Tanh`` calls), the mean clipped to the action bounds. That is the same computation, so the same
-bits, and about half the time of the generic one-row path.
+bits, without the generic one-row path's module dispatch and input checks.
 """
 
 from __future__ import annotations
