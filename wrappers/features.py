@@ -2,11 +2,12 @@
 
 x is what a domain needs to rebuild an episode exactly, which is not always what a classifier can learn
 from. Stock highway-env's x lists 20 vehicles in spawn order by their absolute positions and lane
-indices (463 numbers): whether the car just ahead of the ego is slower sits in a different column in
-every scene, and an MLP fitted on 1,000 episodes learns nothing from that. A domain therefore declares a
-:class:`FeatureMap` (``InitialConditionWrapper.avf_feature_map``): the identity where x is already
-small and meaningful, and :class:`DrivingSceneFeatures` for driving scenes, which is ego-relative and
-order-free. The AVF file records the map's name and configuration (:meth:`FeatureMap.record`) and is
+indices (511 numbers): whether the car just ahead of the ego is slower sits in a different column in
+every scene. A domain therefore declares a :class:`FeatureMap` (``InitialConditionWrapper.avf_feature_map``):
+the identity where x is already small and meaningful, and :class:`DrivingSceneFeatures` for driving
+scenes, which is ego-relative and order-free. :class:`LaneSceneFeatures`, a richer lane-by-lane
+description, can be given to :class:`~advgym.avf.trainer.AVFTrainer` instead (``benchmarks/stock_avf.py``
+compares them). The AVF file records the map's name and configuration (:meth:`FeatureMap.record`) and is
 refused on an env that declares another; a map is rebuilt from that record by name, from this module's
 own classes only (:func:`feature_map_from_record`): nothing a file names is imported.
 
@@ -25,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["DrivingSceneFeatures", "FeatureMap", "IdentityFeatures", "feature_map_from_record"]
+__all__ = ["DrivingSceneFeatures", "FeatureMap", "IdentityFeatures", "LaneSceneFeatures", "feature_map_from_record"]
 
 
 class FeatureMap:
@@ -226,7 +227,109 @@ class DrivingSceneFeatures(FeatureMap):
         return gap, closing, inverse_ttc, found
 
 
-FEATURE_MAPS: dict[str, type[FeatureMap]] = {"identity": IdentityFeatures, "driving-scene": DrivingSceneFeatures}
+DENSITY_BANDS = ((0.0, 50.0), (50.0, 100.0), (100.0, 200.0))
+"""Metres ahead of the ego in which :class:`LaneSceneFeatures` counts each lane's vehicles."""
+
+
+class LaneSceneFeatures(DrivingSceneFeatures):
+    """Every lane within ``reach`` of the ego, as a driver scans it: the first ``depth`` vehicles ahead, the one behind.
+
+    For each lane offset o = -``reach`` … ``reach`` (negative: left, the lower lane indices): whether the
+    lane exists (with ``lanes_count``); for each of the ``depth`` nearest vehicles ahead in it, the gap
+    [m] (centre distance minus :data:`VEHICLE_LENGTH`, in [0, :data:`RANGE`]; a lane with no vehicle
+    within :data:`RANGE` reads as a gap of :data:`RANGE` and zeros for the rest), the closing speed
+    [m/s], the inverse time to collision [1/s], the vehicle's IDM
+    target speed relative to the ego's speed and its IDM acceleration exponent (``delta``); for the
+    nearest vehicle behind, gap, closing speed and inverse time to collision; and how many vehicles of
+    the lane lie in each band of :data:`DENSITY_BANDS` ahead. Then the ego's speed and its lane counted
+    from the left edge. Vehicles are assigned to lanes as in :class:`DrivingSceneFeatures`, so the
+    features do not depend on the order x lists them in.
+
+    Args:
+        initial_condition_names: x's names (as for :class:`DrivingSceneFeatures`).
+        layout: ``"scene"`` or ``"highway"`` (:data:`LAYOUTS`).
+        lanes_count: Lanes of the (straight) road, for the lane-exists features; None: left out.
+        lane_width: Lane width [m].
+        depth: Vehicles described per lane ahead.
+        reach: Lanes described on each side of the ego's.
+
+    """
+
+    name = "driving-lanes"
+
+    def __init__(
+        self,
+        initial_condition_names: Sequence[str],
+        layout: str = "scene",
+        lanes_count: int | None = None,
+        lane_width: float = 4.0,
+        depth: int = 3,
+        reach: int = 2,
+    ) -> None:
+        super().__init__(initial_condition_names, layout=layout, lanes_count=lanes_count, lane_width=lane_width)
+        if int(depth) < 1 or int(reach) < 0:
+            raise ValueError(f"depth must be at least 1 and reach at least 0, got {depth!r} and {reach!r}")
+        self.depth, self.reach = int(depth), int(reach)
+        index = {n: i for i, n in enumerate(self.initial_condition_names)}
+        try:
+            self._cars["delta"] = np.array([index[f"car{k}:delta"] for k in self.slots])
+        except KeyError as e:
+            raise ValueError(f"x has no component {e.args[0]!r}, which the driving-lanes map reads") from None
+
+    def config(self) -> dict[str, Any]:
+        return {"layout": self.layout, "lanes_count": self.lanes_count, "lane_width": self.lane_width,
+                "depth": self.depth, "reach": self.reach}  # fmt: skip
+
+    def _offsets(self) -> range:
+        return range(-self.reach, self.reach + 1)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        out = []
+        for o in self._offsets():
+            lane = f"lane{o:+d}"
+            if self.lanes_count is not None:
+                out.append(f"{lane}:exists")
+            for j in range(1, self.depth + 1):
+                out += [f"{lane}_ahead{j}:{q}" for q in ("gap", "closing_speed", "inverse_ttc", "target_speed_gain",
+                                                         "delta")]  # fmt: skip
+            out += [f"{lane}_behind:{q}" for q in ("gap", "closing_speed", "inverse_ttc")]
+            out += [f"{lane}:count_{lo:g}_{hi:g}m" for lo, hi in DENSITY_BANDS]
+        return (*out, "ego:speed", "ego:lane")
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        x = np.atleast_2d(np.asarray(x, dtype=np.float64))
+        present, offset, along, speed, ego_speed = self._relative(x)
+        cars = {f: x[:, i] for f, i in self._cars.items()}
+        rows = np.arange(len(x))
+        lane = self._own_lane(x, x[:, self._ego["lane"]])
+        columns: list[np.ndarray] = []
+        for o in self._offsets():
+            if self.lanes_count is not None:
+                columns.append(((lane + o >= 0) & (lane + o <= self.lanes_count - 1)).astype(float))
+            in_lane = present & (offset == o) & (np.abs(along) <= RANGE + VEHICLE_LENGTH)  # beyond: no vehicle
+            ahead = np.where(in_lane & (along > 0), along, np.inf)
+            order = np.argsort(ahead, axis=1)
+            for j in range(self.depth):
+                pick = order[:, min(j, ahead.shape[1] - 1)]
+                gap, closing, inverse_ttc, found = self._nearest(ahead, pick, speed, ego_speed, True)
+                found &= j < ahead.shape[1]
+                columns += [np.where(found, gap, RANGE), np.where(found, closing, 0.0),
+                            np.where(found, inverse_ttc, 0.0),
+                            np.where(found, cars["target_speed"][rows, pick] - ego_speed, 0.0),
+                            np.where(found, cars["delta"][rows, pick], 0.0)]  # fmt: skip
+            behind = np.where(in_lane & (along <= 0), -along, np.inf)
+            columns += list(self._nearest(behind, np.argmin(behind, axis=1), speed, ego_speed, False)[:3])
+            columns += [(in_lane & (along > lo) & (along <= hi)).sum(axis=1).astype(float) for lo, hi in DENSITY_BANDS]
+        columns += [ego_speed, lane]
+        return np.stack(columns, axis=1)
+
+
+FEATURE_MAPS: dict[str, type[FeatureMap]] = {
+    "identity": IdentityFeatures,
+    "driving-scene": DrivingSceneFeatures,
+    "driving-lanes": LaneSceneFeatures,
+}
 """Every feature map an AVF file may name, by name."""
 
 

@@ -31,11 +31,13 @@ import numpy as np
 from advgym.wrappers.base import InitialConditionWrapper, check_fraction
 from advgym.wrappers.config import check_arguments, check_like_defaults, cut, shown
 from advgym.wrappers.features import DrivingSceneFeatures
+from advgym.wrappers.highway import FastKinematicObservation
 from advgym.wrappers.highway_scene import SceneCodec
 from advgym.wrappers.registry import STOCK_HIGHWAY_IDS
 from gymnasium.envs.registration import load_env_creator
 from gymnasium.utils import seeding
 from highway_env import utils
+from highway_env.envs.common.observation import KinematicObservation
 from highway_env.envs.highway_env import HighwayEnv
 from highway_env.envs.intersection_env import IntersectionEnv, MultiAgentIntersectionEnv
 from highway_env.envs.merge_env import MergeEnv, MergeGenericEnv
@@ -72,6 +74,8 @@ class _SceneMixin:
 
     scene: np.ndarray | None = None
     codec: SceneCodec | None = None
+    observation_type: Any  # the env's own attributes (annotations only: the env class sets them)
+    observation_space: Any
 
     def _reset(self) -> None:
         if self.scene is None or self.codec is None:
@@ -83,6 +87,14 @@ class _SceneMixin:
             # IntersectionEnv._make_vehicles sets these on the class; vehicles spawned while stepping use them.
             other_class.DISTANCE_WANTED, other_class.COMFORT_ACC_MAX, other_class.COMFORT_ACC_MIN = 7, 6, -3
         self.codec.build(self, self.scene, other_class)
+
+    def define_spaces(self) -> None:
+        super().define_spaces()  # type: ignore[misc]
+        # highway-env's own Kinematics numbers, bit for bit, without its pandas code: a highway-fast step about
+        # 1.4x cheaper (python benchmarks/stock_avf.py speed --case highway-fast-dqn-12k)
+        if type(self.observation_type) is KinematicObservation:
+            self.observation_type = FastKinematicObservation(self, **self.config["observation"])  # type: ignore[attr-defined]
+            self.observation_space = self.observation_type.space()
 
 
 @functools.cache
@@ -101,8 +113,8 @@ class StockHighwayScenario(InitialConditionWrapper):
 
     x is the scene (:class:`~advgym.wrappers.highway_scene.SceneCodec`): ``road:steps``, the ego's
     state, then one slot per other vehicle (``car<k>:present`` 0 for the slots a scene leaves empty).
-    Its size depends on the env and config (``1 + 9 + r + slots × (28 + r)`` with r the longest
-    route; 463 components for stock ``highway-fast-v0``).
+    Its size depends on the env and config (``1 + 9 + r + slots × (24 + r)`` with r the longest
+    route; 511 components for stock ``highway-fast-v0``).
 
     P_X is the env's own reset distribution: a draw runs the env's reset (a second instance of the
     same class and config, seeded from the generator P_X is given) and reads its scene. So an
