@@ -190,6 +190,14 @@ def evaluate_parser() -> argparse.ArgumentParser:
                    help="without training data or --avf: run the policy itself N episodes under exploration noise "
                    f"(levels {', '.join(f'{v:g}' for v in NOISE_LEVELS)} in turn) to fit the AVF on; they count in "
                    f"the cost (default: {DEFAULT_CONTINUATION_EPISODES})")  # fmt: skip
+    p.add_argument("--harder-starts", action="store_true",
+                   help="fit the AVF on continuation data that also run the policy itself, noise-free, from the "
+                   "domain's harder starts (a wider P_X; the MuJoCo envs: their reset noise at 1.5x and 2x), in "
+                   "place of the final agent's training data (not with --data or --avf). It helps a policy whose "
+                   "rare failures come from its starts while its noisy versions fail another way: on the "
+                   "committed InvertedDoublePendulum PPO the AVF then ranks failures at AUC 0.97 (0.67 from the "
+                   "training data), but its interval can be wider than plain Monte Carlo's at small budgets "
+                   "(6.1x at the default 1,000+300 episodes, 1.5x with --episodes 3000) (default: off)")  # fmt: skip
     p.add_argument("--mode", choices=MODES, default="both",
                    help="search: find a failure; estimate: failure probability; both (default); "
                    "select: rank the run's checkpoints (checkpoints/index.json)")  # fmt: skip
@@ -439,7 +447,7 @@ def _evaluate(argv: list[str]) -> int:
         compare_vmc=args.compare_vmc or "vmc" in (args.compare or ()),
         compare_replay="prioritized-replay" in (args.compare or ()),
         device=args.device, backend=args.backend, continuation_episodes=args.continuation_episodes,
-        precision=args.precision, certify_below=args.certify_below,
+        precision=args.precision, certify_below=args.certify_below, harder_starts=args.harder_starts,
     )  # fmt: skip
     inputs = resolve_inputs(args.policy, env=args.env, env_config=args.env_config, data=args.data, avf=args.avf,
                             trust_code=args.trust_env_code)  # fmt: skip

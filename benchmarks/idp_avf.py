@@ -9,10 +9,10 @@ x at the agent under test's θ = (progress 1, noise 0):
 
 * ``training``: the run's recorded training episodes (``examples/agents/idp_ppo_s0/dataset``);
 * ``continuation, noise only``: the final policy under exploration noise 0, 0.1, 0.2, 0.3, 0.5 on P_X (what
-  ``advgym-evaluate`` made before harder starts; ``harder_starts=False``);
+  ``advgym-evaluate`` makes without ``--harder-starts``; ``harder_starts=False``);
 * ``continuation, small noise only``: the same at noise 0, 0.01, 0.02, 0.03, 0.05;
-* ``continuation with harder starts``: what ``advgym-evaluate`` makes now: those five noise levels, and the
-  policy without noise from the stock env's reset noise at 1.5× and 2× its scale.
+* ``continuation with harder starts``: what ``advgym-evaluate --harder-starts`` makes: those five noise levels,
+  and the policy without noise from the stock env's reset noise at 1.5× and 2× its scale.
 
 Each continuation is 1,000 episodes, seed 0, made once and resumably in ``runs/idp_avf/<name>``. The AUC's
 standard error is Hanley & McNeil's (1982) with 21 failures.

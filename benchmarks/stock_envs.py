@@ -73,10 +73,16 @@ CASES = {
         env="InvertedDoublePendulum-v5",
         evaluate_args=("--mode", "estimate"),
     ),
-    "idp-ppo-3000": Case(
+    "idp-ppo-harder": Case(
         policy="examples/agents/idp_ppo_s0/model.zip",
         env="InvertedDoublePendulum-v5",
-        evaluate_args=("--mode", "estimate", "--episodes", "3000"),
+        evaluate_args=("--mode", "estimate", "--harder-starts"),
+        mc_of="idp-ppo",
+    ),
+    "idp-ppo-harder-3000": Case(
+        policy="examples/agents/idp_ppo_s0/model.zip",
+        env="InvertedDoublePendulum-v5",
+        evaluate_args=("--mode", "estimate", "--harder-starts", "--episodes", "3000"),
         mc_of="idp-ppo",
     ),
     "drift-ppo": Case(

@@ -20,6 +20,7 @@ from advgym import AVFTrainer, FailureDataset
 from advgym.avf.model import FitReport
 from advgym.avf.quality import POOR_AVF_ESTIMATION, avf_quality
 from advgym.cli import main
+from advgym.common.errors import SettingError
 from advgym.data.continuation import CONTINUATION_DIR, SEED_START, continuation_dataset
 from advgym.data.rundir import resolve_inputs
 from advgym.data.zoo import find_zoo_run, read_zoo_yaml
@@ -86,8 +87,8 @@ def test_harder_starts_run_the_policy_under_test_from_a_wider_p_x(tmp_path: Path
     # the five noise levels, noise-free (theta (1, 0)) from those wider laws; P_X's members are unchanged.
     env = advgym.engine.envs.EnvSpec("InvertedDoublePendulum-v5")
     kwargs = {"episodes": 70, "seed": 0, "workers": 1, "progress": False, "policy_key": "zero-action"}
-    data = continuation_dataset(_zero_action, env, tmp_path / "harder", **kwargs)
-    plain = continuation_dataset(_zero_action, env, tmp_path / "plain", harder_starts=False, **kwargs)
+    data = continuation_dataset(_zero_action, env, tmp_path / "harder", harder_starts=True, **kwargs)
+    plain = continuation_dataset(_zero_action, env, tmp_path / "plain", **kwargs)  # off by default
     member = np.arange(70) % 7
     np.testing.assert_array_equal(data.env_index, member)
     assert data.meta["continuation"]["harder_starts"] == [{"push_fraction": 1.0, "push_scale": 0.15000000000000002},
@@ -104,16 +105,19 @@ def test_harder_starts_run_the_policy_under_test_from_a_wider_p_x(tmp_path: Path
     assert {e["phase"] for e in log} >= {"continuation/harder-start=0", "continuation/harder-start=1"}
 
 
-def test_a_run_directorys_training_data_give_way_to_harder_starts_for_the_final_agent(tmp_path: Path) -> None:
-    # The committed InvertedDoublePendulum run: its final agent is evaluated on continuation data with the
-    # domain's harder starts (the training episodes are its agents under their own exploration); --data keeps
-    # the training data as given, and a checkpoint keeps them for its θ.
+def test_with_harder_starts_a_run_directorys_training_data_give_way_to_them_for_the_final_agent(
+    tmp_path: Path,
+) -> None:
+    # The committed InvertedDoublePendulum run with --harder-starts: its final agent is evaluated on continuation
+    # data with the domain's harder starts (the training episodes are its agents under their own exploration);
+    # --data keeps the training data as given, and a checkpoint keeps them for its θ.
     run = REPO / "examples/agents/idp_ppo_s0"
-    common = ["--mode", "estimate", "--episodes", "10", "--workers", "1", "--no-progress"]
+    common = ["--mode", "estimate", "--episodes", "10", "--workers", "1", "--no-progress", "--harder-starts"]
     assert main(["--policy", str(run / "model.zip"), "--continuation-episodes", "14", *common,
                  "--out", str(tmp_path / "final")]) == 0  # fmt: skip
     report = json.loads((tmp_path / "final" / "report.json").read_text())
     assert report["dataset"]["source"] == "continuation" and report["avf"]["cost"]["continuation_episodes"] == 14
+    assert report["settings"]["harder_starts"] is True
     made = FailureDataset.load(tmp_path / "final" / CONTINUATION_DIR)
     assert len(made.meta["continuation"]["harder_starts"]) == 2 and (made.env_index >= 5).sum() == 4
     given = ["--data", str(run / "dataset")]
@@ -124,6 +128,32 @@ def test_a_run_directorys_training_data_give_way_to_harder_starts_for_the_final_
     assert main(["--policy", checkpoint, *common, "--out", str(tmp_path / "checkpoint")]) == 0
     report = json.loads((tmp_path / "checkpoint" / "report.json").read_text())
     assert report["dataset"]["source"] == "training" and report["avf"]["cost"]["continuation_episodes"] == 0
+
+
+def test_without_harder_starts_the_final_agent_keeps_its_training_data_and_continuation_its_noise_levels(
+    tmp_path: Path,
+) -> None:
+    # The default: the committed InvertedDoublePendulum run's final agent is evaluated on its training data, and
+    # the same policy without a run directory on continuation data of the five noise levels alone (as before
+    # harder starts existed: the data such runs made are reused as they are).
+    run = REPO / "examples/agents/idp_ppo_s0"
+    common = ["--mode", "estimate", "--episodes", "10", "--workers", "1", "--no-progress"]
+    assert main(["--policy", str(run / "model.zip"), *common, "--out", str(tmp_path / "final")]) == 0
+    report = json.loads((tmp_path / "final" / "report.json").read_text())
+    assert report["dataset"]["source"] == "training" and report["avf"]["cost"]["continuation_episodes"] == 0
+    assert report["settings"]["harder_starts"] is False
+    alone = tmp_path / "alone" / "model.zip"
+    alone.parent.mkdir()
+    alone.write_bytes((run / "model.zip").read_bytes())
+    assert main(["--policy", str(alone), "--env", "InvertedDoublePendulum-v5", "--continuation-episodes", "14",
+                 *common, "--out", str(tmp_path / "plain")]) == 0  # fmt: skip
+    report = json.loads((tmp_path / "plain" / "report.json").read_text())
+    assert report["dataset"]["source"] == "continuation" and report["avf"]["cost"]["continuation_episodes"] == 14
+    made = FailureDataset.load(tmp_path / "plain" / CONTINUATION_DIR)
+    assert "harder_starts" not in made.meta["continuation"] and made.env_index.max() < 5
+    np.testing.assert_array_equal(made.theta[:, 1], np.tile([0.0, 0.1, 0.2, 0.3, 0.5], 3)[:14])
+    with pytest.raises(SettingError, match="harder_starts"):  # the option is a switch, checked by the settings
+        EvaluationSettings(harder_starts="yes")  # type: ignore[arg-type]
 
 
 def test_continuation_refuses_a_family_without_noise(tmp_path: Path) -> None:

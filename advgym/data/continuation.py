@@ -16,10 +16,10 @@ PPO fails, rarely, within its first 117 steps from a tilted start, and under any
 more often it drifts off after hundreds of steps, from any start (an AVF fitted on its continuation data
 ranks its own 10,000 Monte Carlo episodes no better than chance, AUC 0.47 ± 0.06; ``benchmarks/idp_avf.py``).
 Where the domain declares **harder starts** (its wrapper's ``harder_starts()``: P_X made wider, and nothing
-else), each is one more member of the family: the policy under test, without noise, from that harder P_X,
-θ = (1, 0). Its failures are the agent's own, so the AVF learns f(x) itself, only from a wider spread of x
-(AUC 0.97 ± 0.03 on the same 10,000 episodes, from 1,000 continuation episodes, 285 of them from harder
-starts).
+else) and they are asked for (``harder_starts=True``; ``advgym-evaluate --harder-starts``), each is one more
+member of the family: the policy under test, without noise, from that harder P_X, θ = (1, 0). Its failures are
+the agent's own, so the AVF learns f(x) itself, only from a wider spread of x (AUC 0.97 ± 0.03 on the same
+10,000 episodes, from 1,000 continuation episodes, 285 of them from harder starts).
 
 Every episode is appended to an :class:`~advgym.engine.episode_log.EpisodeLog` as it finishes (one
 context per noise level), so an interrupted run resumes where it stopped; the finished data is a
@@ -149,7 +149,7 @@ def continuation_dataset(
     log_path: str | os.PathLike[str] | None = None,
     stop_early: bool = False,
     evaluation_episodes: int | None = None,
-    harder_starts: bool = True,
+    harder_starts: bool = False,
 ) -> FailureDataset:
     """Run ``policy`` under exploration noise on P_X draws and return (and save) the episodes as a FailureDataset.
 
@@ -179,7 +179,7 @@ def continuation_dataset(
             ``episodes``, the budget :class:`EarlyStop`'s "not rare for this budget" rule judges by.
         harder_starts: Where the domain declares harder starts (``harder_starts()`` of its wrapper) and
             ``env`` is an id, each is one more member of the family: the policy under test without noise on
-            that harder P_X, θ = (1, 0), the agent under test itself.
+            that harder P_X, θ = (1, 0), the agent under test itself. Off (the default): the noise levels alone.
 
     Returns:
         The dataset: x, θ = (progress 1, noise level), C, return and length of every episode, in

@@ -10,11 +10,11 @@ estimation (the AVF estimator or, with ``estimator="adaptive"``, the stratified,
 checkpoints, and returns an :class:`Evaluation`
 that :mod:`advgym.report.writer` writes out. Without training data or a given AVF it first makes
 continuation data from the policy itself (:mod:`advgym.data.continuation`), whose episodes count in the
-evaluation's cost (so it does, in place of a run's own training data, for the final agent of a domain that
-declares harder starts); with an AVF that fails the quality gate (:mod:`advgym.avf.quality`) the plain
-fixed-budget AVF estimate gives way to VMC on every estimation episode (the adaptive estimator and
-the anytime-valid targets keep the AVF, their bounds holding for any AVF), and the gate's message
-says which (:func:`~advgym.evaluation.estimate.method_key`).
+evaluation's cost (so it does, with ``harder_starts``, in place of a run's own training data, for the final
+agent of a domain that declares harder starts); with an AVF that fails the quality gate
+(:mod:`advgym.avf.quality`) the plain fixed-budget AVF estimate gives way to VMC on every estimation episode
+(the adaptive estimator and the anytime-valid targets keep the AVF, their bounds holding for any AVF), and the
+gate's message says which (:func:`~advgym.evaluation.estimate.method_key`).
 
 Its parts live beside it: :mod:`~advgym.evaluation.settings` (the options), :mod:`~advgym.evaluation.result`
 (what an evaluation produced), :mod:`~advgym.evaluation.estimate` (the estimation phase) and
@@ -102,13 +102,15 @@ def _harder_starts_first(inputs: EvaluationInputs, wrapper: Any, settings: Evalu
 
     A training run's episodes are its agents under their own exploration (SB3 samples actions while it
     trains), which may fail in another way than the final agent does; where the domain declares harder starts,
-    the final agent's own episodes from them show its failures (:mod:`advgym.data.continuation`). So for the
-    final agent, with the run directory's data (not ``--data``) and no ``--avf``, the evaluation makes
-    continuation data instead. A checkpoint's θ, and ``--mode select``'s ranking of checkpoints, need the
-    training data: they keep them.
+    the final agent's own episodes from them show its failures (:mod:`advgym.data.continuation`). So with
+    ``harder_starts`` (``--harder-starts``), for the final agent, with the run directory's data (not ``--data``)
+    and no ``--avf``, the evaluation makes continuation data instead. A checkpoint's θ, and ``--mode select``'s
+    ranking of checkpoints, need the training data: they keep them. Off by default: on the committed
+    InvertedDoublePendulum PPO its interval was wider than plain Monte Carlo's at the default budget.
     """
     return (
-        not inputs.data_given
+        settings.harder_starts
+        and not inputs.data_given
         and inputs.avf_path is None
         and inputs.theta is None
         and settings.mode != "select"
@@ -226,7 +228,8 @@ def _evaluate(inputs: EvaluationInputs, out: Path, settings: EvaluationSettings,
                                        episodes=int(settings.continuation_episodes), seed=settings.seed,
                                        deterministic=settings.deterministic, workers=settings.workers,
                                        backend=settings.backend, progress=progress, policy_key=identity,
-                                       stop_early=True, evaluation_episodes=episodes)  # fmt: skip
+                                       stop_early=True, evaluation_episodes=episodes,
+                                       harder_starts=settings.harder_starts)  # fmt: skip
         data_dir, continuation = out / CONTINUATION_DIR, len(dataset)
         no_avf = unusable_reason(dataset)
         timings["continuation_s"] = time.perf_counter() - t

@@ -65,6 +65,10 @@ class EvaluationSettings:
     """Estimate until a confidence sequence certifies p to within this factor ρ (``episodes`` is the cap)."""
     certify_below: float | None = None
     """Estimate until a confidence sequence decides p < p₀ or p > p₀ at this p₀ (``episodes`` is the cap)."""
+    harder_starts: bool = False
+    """Fit the AVF on continuation data that include the domain's harder starts (the policy under test, noise-free,
+    from a wider P_X; :mod:`advgym.data.continuation`), in place of the training data of the final agent's run. Off:
+    a run's training data, and continuation data of the noise levels alone, as without the option."""
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -89,6 +93,9 @@ class EvaluationSettings:
         if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 2:
             raise SettingError(f"{{continuation_episodes}} must be an integer >= 2, got {n!r}", "continuation_episodes")
         check_planned_episodes(int(n), "continuation_episodes", targets=False)
+        if not isinstance(self.harder_starts, (bool, np.bool_)):
+            raise SettingError(f"{{harder_starts}} is on or off (True or False), got {self.harder_starts!r}",
+                               "harder_starts")  # fmt: skip
         target = ("precision", "certify_below", "mode")
         if self.precision is not None or self.certify_below is not None:
             stopping_rule(self.precision, self.certify_below)  # the one check of a target
