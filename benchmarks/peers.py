@@ -41,7 +41,7 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -66,9 +66,29 @@ from advgym.estimation import (
     Seam,
     SplittingEstimator,
 )
+from advgym.estimation.peers import GaussianMixture
 
 STEP = 1.5
 METHODS = ("vmc", "cem", "cem+avf", "ams", "avf", "avf-adaptive")
+
+
+class CrossEntropy(CrossEntropyEstimator):
+    """The library's cross-entropy estimator, its hybrid start g_0 fitted once per (space, AVF, seed).
+
+    g_0 depends on neither the budget nor the stage size (it is fitted to P_X draws from its own stream,
+    ``[seed, 43]``), and fitting it (EM on 20,000 draws) is most of a hybrid run's time on a pool; every
+    trial t at every budget uses seed t, so the fit is the same each time and is kept (the same numbers).
+    """
+
+    _starts: ClassVar[dict[tuple[Any, ...], GaussianMixture]] = {}
+
+    def start(self, space: Any, score: Any, seed: int) -> GaussianMixture:
+        if score is None:
+            return super().start(space, score, seed)
+        key = (space, score, seed, self.start_samples, self.alpha, self.components, self.inflation)
+        if key not in self._starts:  # keyed by the objects, which the dict keeps alive (no id() reuse)
+            self._starts[key] = super().start(space, score, seed)
+        return self._starts[key]
 
 
 class Target:
@@ -147,7 +167,7 @@ def run_estimate(method: str, target: Target, t: int, seed: int) -> tuple[float,
     elif method in ("cem", "cem+avf"):
         score = target.score if method == "cem+avf" else None
         e = (
-            CrossEntropyEstimator()
+            CrossEntropy()
             .run(Seam(None, target.evaluate_robustness, space=target.space, score=score), episodes=t, seed=seed)
             .estimate
         )
@@ -217,7 +237,7 @@ def search_row(method: str, target: Target, trials: int, budget: int) -> dict[st
             )
         else:
             # Searching, the stages are small (100 episodes; the estimation default grows with the budget).
-            record = CrossEntropyEstimator(stage_size=100).run(
+            record = CrossEntropy(stage_size=100).run(
                 Seam(
                     None,
                     target.evaluate_robustness,

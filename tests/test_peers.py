@@ -127,6 +127,34 @@ def test_cross_entropy_is_unbiased_and_covers_on_a_known_truth() -> None:
     assert all(e.certified_high >= e.p for e in est)
 
 
+def test_cross_entropy_on_a_finite_space_depends_only_on_its_seed() -> None:
+    """A space reused across runs (as the benchmarks' trials reuse the pool's) gives each seed's run as a fresh one.
+
+    The space caches the proposal q of the last mixture; keyed by id(), a new mixture that took a freed one's
+    address was served the old q, so the same seed gave other numbers from run to run.
+    """
+    x, c, r = synthetic_pool(2000)
+    evaluate = lookup(c, r)
+
+    def p_hat(space: FiniteSpace, seed: int) -> float:
+        return CrossEntropyEstimator().run(Seam(None, evaluate, space=space), episodes=400, seed=seed).estimate.p
+
+    shared = FiniteSpace(x)
+    reused = [p_hat(shared, s) for s in range(20)]
+    assert reused == [p_hat(FiniteSpace(x), s) for s in range(20)]
+    # And directly: a mixture made where a freed one was (CPython reuses the address at once) gets its own q.
+    far = GaussianMixture(np.ones(1), np.full((1, 2), 3.0), np.eye(2)[None])
+    shared.log_ratio(far, np.arange(5))
+    address = id(far)
+    del far
+    g = GaussianMixture.standard(2)
+    for _ in range(100):
+        if id(g) == address:
+            break
+        g = GaussianMixture.standard(2)
+    assert np.array_equal(shared.log_ratio(g, np.arange(5)), FiniteSpace(x).log_ratio(g, np.arange(5)))
+
+
 @pytest.mark.slow
 def test_splitting_is_unbiased_on_a_known_truth() -> None:
     """Splitting on initial conditions: the mean of 60 runs within 4 s.e. of p (no coverage claimed)."""
@@ -218,5 +246,22 @@ def test_a_pool_based_estimate_equals_its_committed_figure(domain: str) -> None:
     p_hat, p = np.array([e.p for e in runs]), float(pool.failure.mean())
     assert p == row["p"]
     assert float(np.mean([e.episodes for e in runs])) == point["episodes"]
+    assert float(p_hat.mean() / p) == pytest.approx(point["mean_p_hat_over_p"], rel=1e-12)
+    assert float(np.mean((p_hat <= p / 3) | (p_hat >= 3 * p))) == point["outside"]
+
+
+def test_a_cross_entropy_estimate_on_a_pool_equals_its_committed_figure() -> None:
+    """The committed peers table's first adaptive cross-entropy point on highway (T = 225: one stage of 100, then
+    the final stage), run again: the same numbers (``benchmarks/peers.py``: trial t with seed t, one space for all)."""
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    from harness.outcome_pool import OutcomePool
+
+    row = next(r for r in json.loads((REPO / "benchmarks/results/peers.json").read_text())["rows"]
+               if r["domain"] == "highway" and r["agent"] == "s0-final")  # fmt: skip
+    point = next(q for q in row["estimation"]["cem"]["points"] if q["knob"] == 225)
+    pool = OutcomePool.load(REPO / "benchmarks/pools/highway/s0-final")
+    seam = Seam(None, pool.evaluate_robustness, space=FiniteSpace(pool.x))
+    p_hat = np.array([CrossEntropyEstimator().run(seam, episodes=225, seed=s).estimate.p for s in range(row["trials"])])
+    p = float(pool.failure.mean())
     assert float(p_hat.mean() / p) == pytest.approx(point["mean_p_hat_over_p"], rel=1e-12)
     assert float(np.mean((p_hat <= p / 3) | (p_hat >= 3 * p))) == point["outside"]

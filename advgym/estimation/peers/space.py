@@ -201,7 +201,8 @@ class FiniteSpace:
         self.size = n
         self.neighbours = int(neighbours)
         self._graph: np.ndarray | None = None
-        self._cache: tuple[int, np.ndarray, np.ndarray] | None = None
+        self._cache: tuple[GaussianMixture, np.ndarray, np.ndarray] | None = None
+        """The last mixture's (g, log q, q) over the items: held, so a new mixture never passes for it."""
 
     @property
     def graph(self) -> np.ndarray:
@@ -223,10 +224,12 @@ class FiniteSpace:
         return np.asarray(states, dtype=np.int64)
 
     def _log_q(self, g: GaussianMixture) -> tuple[np.ndarray, np.ndarray]:
-        if self._cache is None or self._cache[0] != id(g):
+        # Keyed by the mixture itself, not its id(): a freed mixture's id is reused by the next one, whose
+        # draws then came from the previous mixture's q, depending on memory (the results changed run to run).
+        if self._cache is None or self._cache[0] is not g:
             logits = g.logpdf(self.z) - _log_phi(self.z)
             log_q = logits - special.logsumexp(logits)
-            self._cache = (id(g), log_q, np.exp(log_q))
+            self._cache = (g, log_q, np.exp(log_q))
         return self._cache[1], self._cache[2]
 
     def sample_q(self, g: GaussianMixture, n: int, rng: np.random.Generator) -> np.ndarray:
