@@ -280,13 +280,16 @@ def main(argv: list[str] | None = None) -> int:
         (out / "coverage_tail_model.md").write_text(text)
         print(text)
         return 0
-    domains = args.domain or ["cartpole", "highway", "humanoid", "synthetic"]
-    # Rows of the domains not run now are kept from an earlier run, so one domain can be redone alone.
+    order = ["cartpole", "highway", "humanoid", "synthetic"]
+    domains = args.domain or order
+    # Rows of the domains not run now are kept from an earlier run, so one domain can be redone alone; the file
+    # keeps the domains in one order whichever were run.
     previous = out / "coverage.json"
     kept = json.loads(previous.read_text())["rows"] if previous.is_file() else []
     rows = [r for r in kept if r["domain"] not in domains]
     for name in domains:
         rows += synthetic_rows(args.trials) if name == "synthetic" else pool_rows(name, args.trials)
+        rows.sort(key=lambda r: order.index(r["domain"]) if r["domain"] in order else len(order))  # stable
         (out / "coverage.json").write_text(json.dumps({"trials": args.trials, "seed": SEED, "rows": rows}, indent=2))
     text = markdown(rows)
     (out / "coverage.md").write_text(text)
