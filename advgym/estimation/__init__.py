@@ -34,7 +34,13 @@ from advgym.estimation.intervals import (
     vmc_estimate,
 )
 from advgym.estimation.peers import CrossEntropyEstimator, FiniteSpace, LatentSpace, SplittingEstimator
-from advgym.estimation.proposal import Proposal, ProposalPlan, importance_sampling_estimate, rejection_sample
+from advgym.estimation.proposal import (
+    Proposal,
+    ProposalPlan,
+    check_alpha,
+    importance_sampling_estimate,
+    rejection_sample,
+)
 from advgym.estimation.selection import SelectionResult, select_most_reliable
 from advgym.estimation.stratified import AdaptiveAVFEstimator, StagedPlan
 from advgym.estimation.vmc import VMCEstimator
@@ -64,6 +70,7 @@ __all__ = [
     "WeightDetails",
     "betting_upper_bound",
     "certified_upper_bound",
+    "check_alpha",
     "clopper_pearson",
     "empirical_bernstein_upper_bound",
     "gamma_interval",
