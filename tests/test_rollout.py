@@ -307,7 +307,8 @@ def test_scripts_run_as_written(how: str, workers: int, warning: str | None, tmp
         return
     # One warning, at the script's line that started the engine (the first frame outside advgym).
     assert len(lines) == 1, run.stderr
-    assert lines[0].startswith("<stdin>:7: RuntimeWarning: advgym runs the episodes in this process, not in 2")
+    line = 1 + next(i for i, text in enumerate(source.splitlines()) if "with RolloutEngine(" in text)
+    assert lines[0].startswith(f"<stdin>:{line}: RuntimeWarning: advgym runs the episodes in this process, not in 2")
     assert warning in lines[0] and "to use workers (workers=1 silences this)" in lines[0]
 
 
