@@ -403,4 +403,4 @@ def test_a_real_rl_zoo3_run_folder(tmp_path: Path) -> None:
             "--no-progress", "--out", str(out)]  # fmt: skip
     assert main(args) == 0
     report = json.loads((out / "report.json").read_text())
-    assert report["inputs"]["env_id"] == "advgym/CartPole-v0" and report["cost"]["continuation_episodes"] == 100
+    assert report["inputs"]["env_id"] == "advgym/CartPole-v0" and report["avf"]["cost"]["continuation_episodes"] == 100

@@ -148,7 +148,7 @@ def test_every_mapped_id_zoo_folder_evaluates_with_two_workers(
     args = ["--policy", str(model), "--mode", "estimate", "--episodes", "6", "--continuation-episodes", "12",
             "--workers", "2", "--no-progress", "--no-video", "--out", str(out)]  # fmt: skip
     assert main(args) == 0, capsys.readouterr().err
-    assert json.loads((out / "report.json").read_text())["cost"]["total_episodes"] > 0
+    assert json.loads((out / "report.json").read_text())["avf"]["cost"]["total_episodes"] > 0
 
 
 def unsendable_cartpole() -> Any:
