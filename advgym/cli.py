@@ -193,7 +193,9 @@ def evaluate_parser() -> argparse.ArgumentParser:
     p.add_argument("--harder-starts", action="store_true",
                    help="fit the AVF on continuation data that also run the policy itself, noise-free, from the "
                    "domain's harder starts (a wider P_X; the MuJoCo envs: their reset noise at 1.5x and 2x), in "
-                   "place of the final agent's training data (not with --data or --avf). It helps a policy whose "
+                   "place of the final agent's training data (refused where it would change nothing: with "
+                   "--data, --avf, a checkpoint or --mode select, or on a domain without harder starts). It helps "
+                   "a policy whose "
                    "rare failures come from its starts while its noisy versions fail another way: on the "
                    "committed InvertedDoublePendulum PPO the AVF then ranks failures at AUC 0.97 (0.67 from the "
                    "training data), but its interval can be wider than plain Monte Carlo's at small budgets "

@@ -106,11 +106,10 @@ def test_harder_starts_run_the_policy_under_test_from_a_wider_p_x(tmp_path: Path
 
 
 def test_with_harder_starts_a_run_directorys_training_data_give_way_to_them_for_the_final_agent(
-    tmp_path: Path,
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     # The committed InvertedDoublePendulum run with --harder-starts: its final agent is evaluated on continuation
-    # data with the domain's harder starts (the training episodes are its agents under their own exploration);
-    # --data keeps the training data as given, and a checkpoint keeps them for its θ.
+    # data with the domain's harder starts (the training episodes are its agents under their own exploration).
     run = REPO / "examples/agents/idp_ppo_s0"
     common = ["--mode", "estimate", "--episodes", "10", "--workers", "1", "--no-progress", "--harder-starts"]
     assert main(["--policy", str(run / "model.zip"), "--continuation-episodes", "14", *common,
@@ -120,14 +119,18 @@ def test_with_harder_starts_a_run_directorys_training_data_give_way_to_them_for_
     assert report["settings"]["harder_starts"] is True
     made = FailureDataset.load(tmp_path / "final" / CONTINUATION_DIR)
     assert len(made.meta["continuation"]["harder_starts"]) == 2 and (made.env_index >= 5).sum() == 4
+    # Where it would change nothing, it is refused before any episode runs, in one line naming the flag.
     given = ["--data", str(run / "dataset")]
-    assert main(["--policy", str(run / "model.zip"), *given, *common, "--out", str(tmp_path / "given")]) == 0
-    report = json.loads((tmp_path / "given" / "report.json").read_text())
-    assert report["dataset"]["source"] == "training" and report["avf"]["cost"]["continuation_episodes"] == 0
     checkpoint = str(run / "checkpoints" / "ckpt-000100000.zip")
-    assert main(["--policy", checkpoint, *common, "--out", str(tmp_path / "checkpoint")]) == 0
-    report = json.loads((tmp_path / "checkpoint" / "report.json").read_text())
-    assert report["dataset"]["source"] == "training" and report["avf"]["cost"]["continuation_episodes"] == 0
+    cartpole = str(REPO / "examples/agents/cartpole/model.zip")
+    for args, why in (([str(run / "model.zip"), *given], "a given dataset"), ([checkpoint], "a checkpoint's"),
+                      ([cartpole], "declares no harder starts")):  # fmt: skip
+        out = tmp_path / "refused"
+        capsys.readouterr()
+        assert main(["--policy", *args, *common, "--out", str(out)]) == 2
+        message = capsys.readouterr().err
+        assert "--harder-starts would change nothing here" in message and why in message, message
+        assert not (out / "episodes.jsonl").exists()
 
 
 def test_without_harder_starts_the_final_agent_keeps_its_training_data_and_continuation_its_noise_levels(

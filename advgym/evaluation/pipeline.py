@@ -97,25 +97,30 @@ def _saved_avf_key(out_dir: Path) -> str | None:
     return key if isinstance(key, str) else None
 
 
-def _harder_starts_first(inputs: EvaluationInputs, wrapper: Any, settings: EvaluationSettings) -> bool:
-    """Whether continuation data with the domain's harder starts replace the training data of the policy's run.
+def _check_harder_starts(inputs: EvaluationInputs, wrapper: Any, settings: EvaluationSettings) -> None:
+    """Refuse ``harder_starts`` where it would change nothing, before any episode runs.
 
-    A training run's episodes are its agents under their own exploration (SB3 samples actions while it
-    trains), which may fail in another way than the final agent does; where the domain declares harder starts,
-    the final agent's own episodes from them show its failures (:mod:`advgym.data.continuation`). So with
-    ``harder_starts`` (``--harder-starts``), for the final agent, with the run directory's data (not ``--data``)
-    and no ``--avf``, the evaluation makes continuation data instead. A checkpoint's θ, and ``--mode select``'s
-    ranking of checkpoints, need the training data: they keep them. Off by default: on the committed
+    With ``harder_starts`` (``--harder-starts``) the final agent's AVF is fitted on continuation data that
+    include the domain's harder starts (:mod:`advgym.data.continuation`), in place of its run's training data:
+    a training run's episodes are its agents under their own exploration (SB3 samples actions while it trains),
+    which may fail in another way than the final agent does. A given AVF or dataset, a checkpoint's θ and
+    ``--mode select``'s ranking of checkpoints use the training data, and a domain may declare no harder
+    starts: the option would be silently ignored there, so it is refused. Off by default: on the committed
     InvertedDoublePendulum PPO its interval was wider than plain Monte Carlo's at the default budget.
     """
-    return (
-        settings.harder_starts
-        and not inputs.data_given
-        and inputs.avf_path is None
-        and inputs.theta is None
-        and settings.mode != "select"
-        and bool(wrapper.harder_starts())
-    )
+    if not settings.harder_starts:
+        return
+    ignored = [
+        (inputs.avf_path is not None, "a given AVF is used as it is"),
+        (inputs.data_given, "a given dataset is used as it is"),
+        (inputs.theta is not None, "a checkpoint's θ needs its run's training data"),
+        (settings.mode == "select", "{mode} select ranks checkpoints on their run's training data"),
+        (not wrapper.harder_starts(), f"{inputs.env_id} declares no harder starts"),
+    ]
+    for applies, why in ignored:
+        if applies:
+            raise SettingError(f"{{harder_starts}} would change nothing here: {why}; leave it out", "harder_starts",
+                               *(["mode"] if "{mode}" in why else []))  # fmt: skip
 
 
 def _obtain_avf(
@@ -192,6 +197,7 @@ def _evaluate(inputs: EvaluationInputs, out: Path, settings: EvaluationSettings,
         env_spec(env)  # an env worker processes cannot rebuild is refused now, not after the continuation episodes
     if settings.mode == "select":  # before the continuation episodes and the AVF: select needs the run's checkpoints
         check_selectable(inputs)
+    _check_harder_starts(inputs, wrapper, settings)
     if settings.estimator == "ams" and episodes < (least := SplittingEstimator().minimum_episodes()):
         raise SettingError(
             f"{{estimator}} ams needs {{episodes}} >= {least}: its first level runs all {least} "
@@ -220,7 +226,7 @@ def _evaluate(inputs: EvaluationInputs, out: Path, settings: EvaluationSettings,
     # What the episodes depend on about the policy: its file, and rl-zoo3's observation statistics.
     identity = policy_identity(inputs.policy, inputs.zoo)
     dataset, data_dir, continuation, no_avf = None, inputs.data_dir, 0, None
-    if data_dir is not None and _harder_starts_first(inputs, wrapper, settings):
+    if data_dir is not None and settings.harder_starts:
         data_dir = None  # the run's own training data give way to continuation data with harder starts
     if data_dir is None and inputs.avf_path is None:  # nothing to learn the AVF from: make continuation data
         t = time.perf_counter()
