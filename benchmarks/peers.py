@@ -24,7 +24,7 @@ resamples of each T's trials (``designs.bootstrap_range``). AMS has no budget kn
 grid is the particle count (×1.5 from 20) and its T is the mean episodes it used there.
 
 Synthetic-v0 (p ≈ 1.0e-3) enters through a pool of its own episodes built here (the oracle f* as the
-"AVF"), CartPole and highway through their committed pools.
+"AVF"), CartPole, highway and the stock InvertedDoublePendulum (``idp``) through their committed pools.
 
     nice -n 10 python benchmarks/peers.py --domain synthetic --domain cartpole --trials 100
     python benchmarks/peers.py --domain cartpole --trials 30 --method avf-adaptive   # one method again
@@ -313,7 +313,7 @@ def _winner(values: dict[str, float | None]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--domain", action="append", choices=("synthetic", "cartpole", "highway"))
+    parser.add_argument("--domain", action="append", choices=("synthetic", "cartpole", "highway", "idp"))
     parser.add_argument("--method", action="append", choices=METHODS,
                         help="only these (repeatable; default: all); the rest are kept from --out")  # fmt: skip
     parser.add_argument("--trials", type=int, default=100)

@@ -38,6 +38,20 @@ def test_cartpole_robustness_is_at_most_zero_exactly_at_failures() -> None:
     assert np.all(r[c] <= 0.0) and np.all(r[~c] > 0.0) and np.all(r <= 1.0)
 
 
+@pytest.mark.parametrize("env_id", ["InvertedDoublePendulum-v5", "InvertedPendulum-v5"])
+def test_pendulum_robustness_is_at_most_zero_exactly_at_failures(env_id: str) -> None:
+    wide = {"push_fraction": 1.0, "push_scale": 0.3 if env_id == "InvertedDoublePendulum-v5" else 0.03}  # 3× P_X
+    env = EnvSpec("advgym/StockLocomotion-v0", {"env_id": env_id, "max_episode_steps": 15, **wide}).make()
+    wrapper = get_initial_condition_wrapper(env)
+    xs = wrapper.sample_initial_conditions(40, np.random.default_rng(0))  # wide starts: both outcomes
+    outcomes = [run_episode(lambda obs: np.zeros(1, dtype=np.float32), env, x, int(s))
+                for x, s in zip(xs, episode_seeds(0, 40), strict=True)]  # fmt: skip
+    c = np.array([o.failure for o in outcomes])
+    r = np.array([o.robustness for o in outcomes])
+    assert c.any() and not c.all()
+    assert np.all(r[c] <= 0.0) and np.all(r[~c] > 0.0)
+
+
 def test_synthetic_robustness_is_exact() -> None:
     env = make_env("advgym/Synthetic-v0")
     rng = np.random.default_rng(1)

@@ -66,6 +66,10 @@ class StockLocomotionScenario(InitialConditionWrapper):
 
     Failure C: the env's unhealthy termination (the body falls, or leaves its healthy range); its time
     limit is a success. ``terminate_when_unhealthy=False`` leaves no failure and is refused.
+
+    Robustness (``info["robustness"]``), for the pendulums, whose failure is one inequality: the tip's
+    height above 1 [m] (InvertedDoublePendulum), the pole angle's margin to ±0.2 rad (InvertedPendulum).
+    The locomotion envs fail on any of several conditions and report none.
     """
 
     def __init__(
@@ -162,6 +166,15 @@ class StockLocomotionScenario(InitialConditionWrapper):
 
     def _is_failure(self, obs: Any, terminated: bool, truncated: bool, info: dict) -> bool:
         return terminated
+
+    def _robustness(self, obs: Any, info: dict) -> float | None:
+        data: Any = self.env.unwrapped.data  # type: ignore[attr-defined]
+        if self.env_id == "InvertedDoublePendulum-v5":  # terminated = bool(y <= 1), y the tip site's height
+            return float(data.site_xpos[0][2]) - 1.0
+        if self.env_id == "InvertedPendulum-v5":  # terminated = not (finite and |angle| <= 0.2)
+            angle = float(data.qpos[1])
+            return 0.2 - abs(angle) if np.isfinite(angle) else 0.0
+        return None
 
 
 def _env_defaults(env_id: str) -> dict[str, Any]:

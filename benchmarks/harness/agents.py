@@ -107,6 +107,24 @@ DOMAINS: dict[str, Domain] = {
         # step the pool's global argmax of f (≈ 4 entries decided the cost). 10,000 needs 10^6 episodes.
         n_candidates=200,
     ),
+    # A stock env: PPO seed 0, 200k steps, SB3's defaults, on InvertedDoublePendulum-v5 itself
+    # (examples/train_stock_ppo.py), its training recorded on the stock env; p = 0.0021 from 10,000 stock-env
+    # episodes. The pool stops at 30 failures (≈ 14,000 episodes of 1,000 steps); n0 = 100 as on highway.
+    "idp": Domain(
+        "idp",
+        "advgym/StockLocomotion-v0",
+        (
+            Agent(
+                "s0-final",
+                "examples/agents/idp_ppo_s0/model.zip",
+                min_episodes=10_000,
+                min_failures=30,
+                env_config={"env_id": "InvertedDoublePendulum-v5"},
+            ),
+        ),
+        block_size=500,
+        n_candidates=100,
+    ),
 }
 
 
