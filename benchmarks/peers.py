@@ -46,7 +46,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness.agent_pools import fitted, load_agents
+from harness.agent_pools import fitted, load_agents, relative
 from harness.agents import RESULTS, get_domain
 from harness.curves import DELTA, NORMALIZER_SAMPLES, outside, vmc_exact
 from harness.designs import bootstrap_range, needed
@@ -54,7 +54,7 @@ from harness.outcome_pool import refused_in_one_line
 from harness.pool_stats import percentile_range, search_summary
 from harness.search_costs import candidates_for
 
-from advgym.data.dataset import atomic_write_bytes, atomic_write_json
+from advgym.data.dataset import FailureDataset, atomic_write_bytes, atomic_write_json
 from advgym.engine.envs import EnvSpec, get_initial_condition_wrapper
 from advgym.engine.episode import episode_seeds
 from advgym.engine.rollout import run_episodes
@@ -70,6 +70,8 @@ from advgym.estimation.peers import GaussianMixture
 
 STEP = 1.5
 METHODS = ("vmc", "cem", "cem+avf", "ams", "avf", "avf-adaptive")
+AVF_METHODS = ("vmc", "cem+avf", "avf", "avf-adaptive")
+"""With ``--avf-data``: VMC, for reference, and the methods that use the AVF."""
 
 
 class CrossEntropy(CrossEntropyEstimator):
@@ -136,17 +138,25 @@ def synthetic_target(episodes: int, seed: int = 0) -> Target:
     return Target("synthetic", "action0", x, c, r, wrapper.failure_probability(x), np.full(episodes, "P_X"))
 
 
-def pool_targets(domain_name: str) -> list[Target]:
-    """The domain's final agents whose pools record robustness, with their AVFs fitted (``harness``)."""
+def pool_targets(domain_name: str, avf_data: FailureDataset | None = None, label: str = "") -> list[Target]:
+    """The domain's final agents whose pools record robustness, with their AVFs fitted (``harness``).
+
+    ``avf_data``: fit every agent's AVF on this dataset in place of its run's training data; each target is
+    then named ``<agent>, AVF on <label>``.
+    """
     from harness.pool_components import components
 
     agents = [a for a in load_agents(get_domain(domain_name)) if a.name.endswith("final")]
     agents = [a for a in agents if a.pool.robustness is not None]
+    if avf_data is not None:
+        for agent in agents:
+            agent.train = avf_data
     out = []
     for agent in fitted(agents):
         assert agent.scores is not None and agent.pool.robustness is not None
         labels = components(agent.pool)
-        out.append(Target(domain_name, agent.name, agent.pool.x, agent.pool.failure, agent.pool.robustness,
+        name = agent.name if avf_data is None else f"{agent.name}, AVF on {label}"
+        out.append(Target(domain_name, name, agent.pool.x, agent.pool.failure, agent.pool.robustness,
                           agent.scores, labels))  # fmt: skip
     return out
 
@@ -272,11 +282,16 @@ def markdown(rows: list[dict[str, Any]]) -> str:
     lines = ["# advgym beside the peer methods", ""]
     for row in rows:
         lines += [f"## {row['domain']} / {row['agent']} — p = {row['p']:.3g} ({row['pool_size']:,} pool entries, "
-                  f"{row['failures']:,} failures; {row['trials']} trials per point)", "",
-                  "| method | episodes to a first failure (95 % range) "
-                  "| episodes to a 3-approximation at 95 % (range) |",
-                  "|---|---|---|"]  # fmt: skip
+                  f"{row['failures']:,} failures; {row['trials']} trials per point)", ""]  # fmt: skip
+        if "avf_data" in row:
+            lines += [f"The AVF fitted on `{row['avf_data']}` ({row['avf_data_episodes']:,} episodes of the policy, "
+                      "not counted below: add them to the AVF methods' figures); the methods that use no AVF are "
+                      "those of the row without it.", ""]  # fmt: skip
+        lines += ["| method | episodes to a first failure (95 % range) "
+                  "| episodes to a 3-approximation at 95 % (range) |", "|---|---|---|"]  # fmt: skip
         for m in METHODS:
+            if m not in row["estimation"] and "avf_data" in row:
+                continue
             if m not in row["estimation"]:
                 lines.append(f"| {m} | not run (the bounded run stopped first) | |")
                 continue
@@ -320,6 +335,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--search-budget", type=int, default=20_000)
     parser.add_argument("--t-cap", type=int, default=60_000, help="largest budget the estimation walk tries")
     parser.add_argument("--synthetic-episodes", type=int, default=100_000)
+    parser.add_argument("--avf-data", metavar="DIR",
+                        help="fit the AVF on this dataset (e.g. a --harder-starts continuation) in place of the "
+                             "agents' training data; default methods then vmc and those that use the AVF")  # fmt: skip
+    parser.add_argument("--avf-data-label", default="other data", help="how the rows name --avf-data")
     parser.add_argument("--out", default=str(RESULTS / "peers"))
     parser.add_argument("--render", action="store_true", help="only write the .md again from --out's JSON")
     args = parser.parse_args(argv)
@@ -333,9 +352,16 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("the following arguments are required: --domain (unless --render)")
     commands: list[str] = saved.get("commands", [])
     commands.append("python benchmarks/peers.py " + " ".join(sys.argv[1:] if argv is None else argv))
-    methods = [m for m in METHODS if not args.method or m in args.method]
+    avf_data = None if args.avf_data is None else FailureDataset.load(args.avf_data)
+    default = AVF_METHODS if avf_data is not None else METHODS
+    methods = [m for m in METHODS if (m in args.method if args.method else m in default)]
     for domain in args.domain:
-        targets = [synthetic_target(args.synthetic_episodes)] if domain == "synthetic" else pool_targets(domain)
+        if domain == "synthetic":
+            if avf_data is not None:
+                parser.error("--avf-data: Synthetic-v0's AVF is its exact f*")
+            targets = [synthetic_target(args.synthetic_episodes)]
+        else:
+            targets = pool_targets(domain, avf_data, args.avf_data_label)
         if not targets:
             print(f"[{domain}] no final agent's pool records robustness; skipped", flush=True)
         for target in targets:
@@ -352,6 +378,8 @@ def main(argv: list[str] | None = None) -> int:
                 row = {"domain": domain, "agent": target.name, "p": target.p, "pool_size": target.n,
                        "failures": int(target.failure.sum()), "trials": args.trials,
                        "search": {}, "estimation": {}}  # fmt: skip
+                if avf_data is not None:
+                    row["avf_data"], row["avf_data_episodes"] = relative(Path(args.avf_data)), len(avf_data)
                 rows.append(row)
             for m in methods:  # written after each method, so a bounded run keeps what it finished
                 row["search"][m] = search_row(m, target, args.trials, args.search_budget)

@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
 import strata
 from harness import curves, pool_components
 from harness.agent_pools import fit_avf, load_agents
-from harness.agents import Agent, get_domain
+from harness.agents import REPO, Agent, get_domain
 from harness.outcome_pool import OutcomePool, SearchSeam, block_path
 from harness.pool_builder import build
 from run_all import run_domain
@@ -251,6 +251,28 @@ def test_peers_reruns_one_method_and_keeps_the_others(tmp_path: Path) -> None:
     assert out.with_suffix(".md").read_text() == written
     with pytest.raises(SystemExit, match="was run with 2 trials"):
         peers.main([*small[:3], "3", *small[4:], "--method", "avf"])
+
+
+def test_peers_fits_the_avf_on_other_data_in_a_row_of_its_own(tmp_path: Path) -> None:
+    # The committed InvertedDoublePendulum pool, its AVF fitted on the run's own training data given as --avf-data:
+    # a second row for the same pool, naming the data and its episodes, with VMC and the methods that use the AVF.
+    import peers
+
+    out = tmp_path / "peers"
+    data = REPO / "examples/agents/idp_ppo_s0/dataset"
+    small = ["--domain", "idp", "--trials", "2", "--search-budget", "100", "--t-cap", "150", "--out", str(out)]
+    assert peers.main([*small, "--method", "vmc"]) == 0
+    assert peers.main([*small, "--avf-data", str(data), "--avf-data-label", "its training data"]) == 0
+    rows = json.loads(out.with_suffix(".json").read_text())["rows"]
+    assert [r["agent"] for r in rows] == ["s0-final", "s0-final, AVF on its training data"]
+    other = rows[1]
+    assert other["avf_data"] == "examples/agents/idp_ppo_s0/dataset" and other["avf_data_episodes"] == 4964
+    assert set(other["estimation"]) == set(peers.AVF_METHODS) and rows[0]["p"] == other["p"]
+    assert other["search"]["vmc"] == rows[0]["search"]["vmc"]
+    written = out.with_suffix(".md").read_text().split("AVF on its training data")[1]  # the second row's section
+    assert "(4,964 episodes of the policy, not counted below" in written and "| cem |" not in written
+    with pytest.raises(SystemExit):
+        peers.main(["--domain", "synthetic", "--avf-data", str(data), "--out", str(out)])
 
 
 def test_stock_envs_lockstep_monte_carlo_runs_the_same_episodes_batched() -> None:
