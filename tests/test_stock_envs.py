@@ -10,6 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from advgym.wrappers import domain_for, make_domain
+from advgym.wrappers.registry import STOCK_HIGHWAY_IDS
 from scipy import stats
 
 import advgym  # noqa: F401  (registers the domains)
@@ -109,6 +110,30 @@ def test_highway_config_is_taken_as_gym_make_gets_it() -> None:
         make_domain("highway-fast-v0", lane_count=4)
     with pytest.raises(ValueError, match="other_vehicles_type"):
         make_domain("highway-fast-v0", other_vehicles_type="highway_env.vehicle.behavior.LinearVehicle")
+
+
+@pytest.mark.parametrize(
+    ("config", "refused"),
+    [
+        ({"vehicles_denisty": 0.5}, r"no config key\(s\) \['vehicles_denisty'\] \(did you mean 'vehicles_density'"),
+        ({"observation": {"type": "Kinematics", "vehicles_cnt": 5}}, r"config.observation has no key\(s\) \['vehi"),
+        ({"action": {"type": "DiscreteMetaAction", "target_speed": [20, 30]}}, r"did you mean 'target_speeds'"),
+    ],
+)
+def test_a_highway_config_key_highway_env_would_ignore_is_refused(config: dict, refused: str) -> None:
+    # highway-env ignores keys it does not know: a misspelt one would evaluate its default without a word.
+    with pytest.raises(ValueError, match=refused):
+        make_domain("highway-fast-v0", config=config)
+
+
+def test_every_highway_id_takes_its_own_default_observation_and_action_config() -> None:
+    # intersection's default observation holds "flatten", which its observation class ignores: given back, accepted.
+    for env_id in STOCK_HIGHWAY_IDS:
+        defaults = type(gym.make(env_id).unwrapped).default_config()
+        config = {section: defaults[section] for section in ("observation", "action")}
+        assert get_initial_condition_wrapper(make_domain(env_id, config=config)).highway_config == config
+    good = {"vehicles_density": 0.5, "observation": {"type": "Kinematics", "vehicles_count": 5, "normalize": True}}
+    assert get_initial_condition_wrapper(make_domain("highway-fast-v0", config=good)).highway_config == good
 
 
 @pytest.mark.parametrize("env_id", LOCOMOTION)

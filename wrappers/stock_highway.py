@@ -18,7 +18,9 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import functools
+import inspect
 import multiprocessing
 import os
 import signal
@@ -152,11 +154,14 @@ class StockHighwayScenario(InitialConditionWrapper):
         spec = gym.spec(env_id)
         base: Any = spec.entry_point if callable(spec.entry_point) else load_env_creator(str(spec.entry_point))
         known = base.default_config()
-        unknown = sorted(set(config_entries) - set(known))
+        # highway-env ignores a key its config does not have: a misspelt one would evaluate the default silently.
+        unknown = sorted(set(config or {}) - set(known)) + sorted(set(config_entries) - set(known))
         if unknown:
+            close = difflib.get_close_matches(str(unknown[0]), list(known), n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
             raise ValueError(
-                f"{env_id} has no config key(s) {cut(str(unknown))}; its config keys are {sorted(known)} "
-                "(pass highway-env's config as config={...} or as these keywords)"
+                f"{env_id} has no config key(s) {cut(str(unknown))}{hint}; highway-env would ignore them; its config "
+                f"keys are {sorted(known)} (pass highway-env's config as config={{...}} or as these keywords)"
             )
         both = sorted(set(config or {}) & set(config_entries))
         if both:
@@ -175,6 +180,8 @@ class StockHighwayScenario(InitialConditionWrapper):
         self._sampler.reset(seed=0)
         sampler = self._sampler.unwrapped
         _check_supported(env_id, sampler)
+        for section, built in (("observation", sampler.observation_type), ("action", sampler.action_type)):
+            _check_section_keys(env_id, section, merged.get(section), built, known.get(section))
         self.codec = SceneCodec(sampler, _slots(sampler))
         self.env.unwrapped.codec = self.codec  # type: ignore[attr-defined]
         self.initial_condition_names = self.codec.names
@@ -331,6 +338,30 @@ def _check_config(env_id: str, config: dict[str, Any], defaults: dict[str, Any])
         raise ValueError(
             f"{env_id} config policy_frequency ({shown(policy)}) exceeds simulation_frequency ({shown(simulation)}): "
             "each action would run no simulation step"
+        )
+
+
+def _check_section_keys(env_id: str, section: str, entries: Any, built: Any, default: Any) -> None:
+    """Refuse keys of ``config[section]`` that the observation or action class built from it does not take.
+
+    highway-env passes the section to that class as keyword arguments, and the classes take ``**kwargs``: a key
+    none of them names is ignored, so a misspelt one would leave the default in force silently. A key of the env's
+    own default section is accepted (intersection's default observation has ``flatten``, which its class ignores).
+    """
+    if not isinstance(entries, dict):
+        return
+    variadic = (inspect.Parameter.VAR_POSITIONAL, inspect.Parameter.VAR_KEYWORD)
+    taken = {"type"} | {name for cls in type(built).__mro__ if "__init__" in vars(cls)
+                        for name, p in inspect.signature(cls.__init__).parameters.items()
+                        if p.kind not in variadic and name not in ("self", "env")}  # fmt: skip
+    taken |= set(default) if isinstance(default, dict) else set()
+    unknown = sorted(set(entries) - taken)
+    if unknown:
+        close = difflib.get_close_matches(str(unknown[0]), sorted(taken), n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise ValueError(
+            f"{env_id} config.{section} has no key(s) {cut(str(unknown))}{hint} for its type "
+            f"{shown(entries.get('type'))}; highway-env would ignore them; it takes {sorted(taken)}"
         )
 
 
