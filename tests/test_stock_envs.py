@@ -116,7 +116,7 @@ def test_highway_config_is_taken_as_gym_make_gets_it() -> None:
     ("config", "refused"),
     [
         ({"vehicles_denisty": 0.5}, r"no config key\(s\) \['vehicles_denisty'\] \(did you mean 'vehicles_density'"),
-        ({"observation": {"type": "Kinematics", "vehicles_cnt": 5}}, r"config.observation has no key\(s\) \['vehi"),
+        ({"observation": {"type": "Kinematics", "vehicles_cnt": 5}}, r"\(type 'Kinematics'\) has no key\(s\) \['ve"),
         ({"action": {"type": "DiscreteMetaAction", "target_speed": [20, 30]}}, r"did you mean 'target_speeds'"),
     ],
 )

@@ -156,13 +156,9 @@ class StockHighwayScenario(InitialConditionWrapper):
         known = base.default_config()
         # highway-env ignores a key its config does not have: a misspelt one would evaluate the default silently.
         unknown = sorted(set(config or {}) - set(known)) + sorted(set(config_entries) - set(known))
-        if unknown:
-            close = difflib.get_close_matches(str(unknown[0]), list(known), n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise ValueError(
-                f"{env_id} has no config key(s) {cut(str(unknown))}{hint}; highway-env would ignore them; its config "
-                f"keys are {sorted(known)} (pass highway-env's config as config={{...}} or as these keywords)"
-            )
+        _refuse_ignored(unknown, known, f"{env_id} has no config key(s)",
+                        f"its config keys are {sorted(known)} (pass highway-env's config as config={{...}} or as "
+                        "these keywords)")  # fmt: skip
         both = sorted(set(config or {}) & set(config_entries))
         if both:
             key = both[0]
@@ -355,14 +351,16 @@ def _check_section_keys(env_id: str, section: str, entries: Any, built: Any, def
                         for name, p in inspect.signature(cls.__init__).parameters.items()
                         if p.kind not in variadic and name not in ("self", "env")}  # fmt: skip
     taken |= set(default) if isinstance(default, dict) else set()
-    unknown = sorted(set(entries) - taken)
+    _refuse_ignored(sorted(set(entries) - taken), taken, f"{env_id} config.{section} (type "
+                    f"{shown(entries.get('type'))}) has no key(s)", f"it takes {sorted(taken)}")  # fmt: skip
+
+
+def _refuse_ignored(unknown: list[str], known: Any, what: str, takes: str) -> None:
+    """Refuse, in one line naming the nearest known key, config keys highway-env would ignore (none: nothing)."""
     if unknown:
-        close = difflib.get_close_matches(str(unknown[0]), sorted(taken), n=1)
+        close = difflib.get_close_matches(str(unknown[0]), sorted(known), n=1)
         hint = f" (did you mean {close[0]!r}?)" if close else ""
-        raise ValueError(
-            f"{env_id} config.{section} has no key(s) {cut(str(unknown))}{hint} for its type "
-            f"{shown(entries.get('type'))}; highway-env would ignore them; it takes {sorted(taken)}"
-        )
+        raise ValueError(f"{what} {cut(str(unknown))}{hint}; highway-env would ignore them; {takes}")
 
 
 def _check_supported(env_id: str, env: Any) -> None:
