@@ -174,7 +174,7 @@ class StockHighwayScenario(InitialConditionWrapper):
         super().__init__(gym.make(scene_spec, config=dict(merged), render_mode=render_mode))
         self._sampler = gym.make(scene_spec, config=dict(merged))
         self._sampler.reset(seed=0)
-        sampler = self._sampler.unwrapped
+        sampler: Any = self._sampler.unwrapped
         _check_supported(env_id, sampler)
         for section, built in (("observation", sampler.observation_type), ("action", sampler.action_type)):
             _check_section_keys(env_id, section, merged.get(section), built, known.get(section))
@@ -348,7 +348,7 @@ def _check_section_keys(env_id: str, section: str, entries: Any, built: Any, def
         return
     variadic = (inspect.Parameter.VAR_POSITIONAL, inspect.Parameter.VAR_KEYWORD)
     taken = {"type"} | {name for cls in type(built).__mro__ if "__init__" in vars(cls)
-                        for name, p in inspect.signature(cls.__init__).parameters.items()
+                        for name, p in inspect.signature(vars(cls)["__init__"]).parameters.items()
                         if p.kind not in variadic and name not in ("self", "env")}  # fmt: skip
     taken |= set(default) if isinstance(default, dict) else set()
     _refuse_ignored(sorted(set(entries) - taken), taken, f"{env_id} config.{section} (type "
