@@ -85,6 +85,18 @@ CASES = {
         evaluate_args=("--mode", "estimate", "--harder-starts", "--episodes", "3000"),
         mc_of="idp-ppo",
     ),
+    "idp-ppo-harder-10000": Case(
+        policy="examples/agents/idp_ppo_s0/model.zip",
+        env="InvertedDoublePendulum-v5",
+        evaluate_args=("--mode", "estimate", "--harder-starts", "--episodes", "10000"),
+        mc_of="idp-ppo",
+    ),
+    "idp-ppo-harder-20000": Case(
+        policy="examples/agents/idp_ppo_s0/model.zip",
+        env="InvertedDoublePendulum-v5",
+        evaluate_args=("--mode", "estimate", "--harder-starts", "--episodes", "20000"),
+        mc_of="idp-ppo",
+    ),
     "drift-ppo": Case(
         policy="examples/agents/drift_ppo_s0/model.zip",
         env="drift_env:Drift-v0",

@@ -112,6 +112,19 @@ def test_highway_config_is_taken_as_gym_make_gets_it() -> None:
         make_domain("highway-fast-v0", other_vehicles_type="highway_env.vehicle.behavior.LinearVehicle")
 
 
+def test_reports_draw_fewer_scenes_where_each_draw_is_a_reset() -> None:
+    # A stock highway P_X draw builds a scene (6-20 ms; about 0.2 s on intersection): the report's figures, which
+    # only show P_X, draw 2,000 there instead of 20,000 and 16,384 (36,000 draws: about 6 min on highway-fast-v0).
+    from advgym.report.failure_modes import COSTLY_DRAW_SAMPLES, REFERENCE_SAMPLES, report_draws
+
+    highway = get_initial_condition_wrapper(make_domain("highway-fast-v0"))
+    cartpole = get_initial_condition_wrapper(make_env("advgym/CartPole-v0"))
+    assert highway.costly_draws and not cartpole.costly_draws
+    assert report_draws(highway, REFERENCE_SAMPLES) == report_draws(highway, 20_000) == COSTLY_DRAW_SAMPLES == 2000
+    assert report_draws(cartpole, REFERENCE_SAMPLES) == REFERENCE_SAMPLES and report_draws(cartpole, 500) == 500
+    assert report_draws(None, 20_000) == 20_000  # a result read back without its env: as before
+
+
 @pytest.mark.parametrize(
     ("config", "refused"),
     [

@@ -135,6 +135,8 @@ class StockHighwayScenario(InitialConditionWrapper):
     ``spawn_probability``, at a random position and route), so those draws are the seed's.
     """
 
+    costly_draws = True  # each P_X draw builds a stock scene: 6-20 ms, about 0.2 s for intersection
+
     def __init__(
         self,
         env_id: str = "highway-fast-v0",

@@ -73,6 +73,17 @@ MIN_SEPARATION = 0.4
 """A component describes a mode only if its Kolmogorov–Smirnov distance is at least this (and significant)."""
 REFERENCE_SAMPLES = 16384
 """P_X draws the modes are compared with."""
+COSTLY_DRAW_SAMPLES = 2000
+"""The P_X draws of each report figure where a draw runs the env's reset (``costly_draws``: the stock highway
+envs), in place of :data:`REFERENCE_SAMPLES` and the score histogram's 20,000: 36,000 draws would cost about 6 min
+on ``highway-fast-v0`` and an hour on ``intersection-v0``, more than the evaluation itself."""
+
+
+def report_draws(wrapper: Any, samples: int) -> int:
+    """The P_X draws a report figure makes: ``samples``, or :data:`COSTLY_DRAW_SAMPLES` where draws are costly."""
+    return min(samples, COSTLY_DRAW_SAMPLES) if getattr(wrapper, "costly_draws", False) else samples
+
+
 MIN_REFERENCE = 100
 """A mode is compared with its component's draws only when there are at least this many."""
 _REFERENCE_STREAM = 61  # the P_X draws: np.random.default_rng([seed, _REFERENCE_STREAM])
@@ -374,9 +385,8 @@ def evaluation_failure_modes(result: Evaluation, wrapper: Any) -> FailureModes:
     if not xs:
         return FailureModes([], names)
     x = np.stack(xs)
-    reference, reference_components = wrapper.sample_components(
-        REFERENCE_SAMPLES, np.random.default_rng([int(result.settings["seed"]), _REFERENCE_STREAM])
-    )
+    reference_rng = np.random.default_rng([int(result.settings["seed"]), _REFERENCE_STREAM])
+    reference, reference_components = wrapper.sample_components(report_draws(wrapper, REFERENCE_SAMPLES), reference_rng)
     modes = find_failure_modes(
         x, wrapper.initial_condition_space, names=names, units=getattr(wrapper, "initial_condition_units", ()),
         weights=np.array(weights) if headline is not None else None, reference=reference,

@@ -19,6 +19,7 @@ from matplotlib.figure import Figure
 
 from advgym.estimation import Plan, StagedPlan, vmc_estimate
 from advgym.evaluation.result import Evaluation
+from advgym.report.failure_modes import report_draws
 
 COLORS = {"avf": "tab:blue", "avf-adaptive": "tab:green", "vmc": "tab:orange"}
 _SCORE_STREAM = 41  # P_X draws for the score histogram: np.random.default_rng([seed, _SCORE_STREAM])
@@ -108,6 +109,7 @@ def plot_avf_scores(result: Evaluation, path: Path, samples: int = 20_000) -> st
     """Histogram of log10 f(x, θ) over P_X, with the tried and the failing initial conditions' scores."""
     if result.avf is None:
         return None
+    samples = report_draws(result.wrapper, samples)
     rng = np.random.default_rng([result.settings["seed"], _SCORE_STREAM])
     theta = result.inputs.theta
     scores = np.log10(result.avf.predict(result.sample(samples, rng), theta))
