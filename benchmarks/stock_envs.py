@@ -57,6 +57,12 @@ class Case:
     """Another case whose Monte Carlo is this one's too (the same policy on the same env)."""
 
 
+def _idp_harder(*extra: str) -> Case:
+    """The committed InvertedDoublePendulum PPO with ``--harder-starts`` and ``extra``, beside idp-ppo's Monte Carlo."""
+    return Case(policy="examples/agents/idp_ppo_s0/model.zip", env="InvertedDoublePendulum-v5",
+                evaluate_args=("--mode", "estimate", "--harder-starts", *extra), mc_of="idp-ppo")  # fmt: skip
+
+
 CASES = {
     "highway-fast-dqn": Case(
         policy="examples/agents/highway_fast_dqn_s0/model.zip",
@@ -73,30 +79,8 @@ CASES = {
         env="InvertedDoublePendulum-v5",
         evaluate_args=("--mode", "estimate"),
     ),
-    "idp-ppo-harder": Case(
-        policy="examples/agents/idp_ppo_s0/model.zip",
-        env="InvertedDoublePendulum-v5",
-        evaluate_args=("--mode", "estimate", "--harder-starts"),
-        mc_of="idp-ppo",
-    ),
-    "idp-ppo-harder-3000": Case(
-        policy="examples/agents/idp_ppo_s0/model.zip",
-        env="InvertedDoublePendulum-v5",
-        evaluate_args=("--mode", "estimate", "--harder-starts", "--episodes", "3000"),
-        mc_of="idp-ppo",
-    ),
-    "idp-ppo-harder-10000": Case(
-        policy="examples/agents/idp_ppo_s0/model.zip",
-        env="InvertedDoublePendulum-v5",
-        evaluate_args=("--mode", "estimate", "--harder-starts", "--episodes", "10000"),
-        mc_of="idp-ppo",
-    ),
-    "idp-ppo-harder-20000": Case(
-        policy="examples/agents/idp_ppo_s0/model.zip",
-        env="InvertedDoublePendulum-v5",
-        evaluate_args=("--mode", "estimate", "--harder-starts", "--episodes", "20000"),
-        mc_of="idp-ppo",
-    ),
+    "idp-ppo-harder": _idp_harder(),
+    **{f"idp-ppo-harder-{t}": _idp_harder("--episodes", str(t)) for t in (3000, 10000, 20000)},
     "drift-ppo": Case(
         policy="examples/agents/drift_ppo_s0/model.zip",
         env="drift_env:Drift-v0",
