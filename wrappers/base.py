@@ -52,7 +52,7 @@ class InitialConditionWrapper(gym.Wrapper):
     """The unit of each component of x (``"m"``, ``"m/s"``, ``""`` for none), for reports; empty: not stated."""
     costly_draws: bool = False
     """True where a P_X draw runs the env's own reset (the stock highway domains, up to 0.2 s a draw): reports
-    then make fewer draws for what they only show (:data:`advgym.report.plots.COSTLY_DRAW_SAMPLES`); estimators
+    then make fewer draws for what they only show (:data:`advgym.report.failure_modes.COSTLY_DRAW_SAMPLES`); estimators
     draw what their statistics need either way."""
 
     def __init__(self, env: gym.Env) -> None:
